@@ -1,0 +1,31 @@
+# Two commands set everything up on a fresh machine:
+#   make demo   - install into .venv and rebase the bundled AndyLow into Andy.x3d
+#   make test   - install into .venv (with the test extras) and run the tests
+VENV ?= .venv
+PY := $(VENV)/bin/python
+
+.PHONY: demo test model golden bench clean
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/hanim-rebase models/AndyLow.wrl -o Andy.x3d --report
+
+test: $(VENV)/.installed
+	$(PY) -m pytest
+
+# Regenerate the bundled model and the golden files after a deliberate change.
+model: $(VENV)/.installed
+	$(PY) models/make_andylow.py
+
+golden: $(VENV)/.installed
+	$(VENV)/bin/hanim-rebase models/AndyLow.wrl -o tests/golden/Andy.x3d
+
+bench: $(VENV)/.installed
+	$(PY) bench/bench_rebase.py
+
+clean:
+	rm -rf $(VENV) Andy.x3d build *.egg-info

@@ -1,0 +1,586 @@
+"""The H-Anim model and its extraction from a VRML97 scene graph.
+
+The model (ISO/IEC 19774-1 concepts) is a tree of :class:`Joint` objects,
+each with at most one :class:`Segment` holding :class:`Mesh` geometry and
+:class:`Site` objects. Vertex arrays are ``(N, 3)`` float64 in metres.
+
+:func:`from_scene` finds the humanoid in a parsed VRML97 scene — H-Anim 1.1
+PROTO instances (``Humanoid``/``Joint``/``Segment``/``Site``, also with an
+``HAnim`` prefix) or X3D-style ``HAnim*`` nodes in VRML syntax — walks
+``humanoidBody`` (1.1) or ``skeleton`` (2.0), and returns a
+:class:`Humanoid` whose geometry is expressed in the **humanoid frame** (the
+frame of the Humanoid node's children), with every Transform inside a
+segment and every joint transform of the source baked into the vertices.
+That frame is the one the rebase step measures in.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Iterator
+
+import numpy as np
+
+from . import vrml
+from .errors import HumanoidError
+
+__all__ = [
+    "Appearance",
+    "Mesh",
+    "Site",
+    "Segment",
+    "Joint",
+    "Humanoid",
+    "from_scene",
+    "transform_matrix",
+    "rotation_matrix",
+    "role",
+]
+
+log = logging.getLogger(__name__)
+
+IDENTITY_ROTATION = (0.0, 0.0, 1.0, 0.0)
+
+
+def rotation_matrix(rotation) -> np.ndarray:
+    """3x3 matrix of an SFRotation (x, y, z, angle); a zero axis is the identity."""
+    x, y, z, a = (float(v) for v in rotation)
+    n = np.sqrt(x * x + y * y + z * z)
+    if n == 0.0 or a == 0.0:
+        return np.eye(3)
+    x, y, z = x / n, y / n, z / n
+    c, s = np.cos(a), np.sin(a)
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ]
+    )
+
+
+def transform_matrix(translation=(0, 0, 0), rotation=IDENTITY_ROTATION, scale=(1, 1, 1),
+                     scale_orientation=IDENTITY_ROTATION, center=(0, 0, 0)) -> np.ndarray:
+    """4x4 matrix of an X3D/VRML Transform: T * C * R * SR * S * -SR * -C.
+
+    ISO/IEC 14772-1 6.52 (Transform); the same composition serves HAnimJoint,
+    HAnimSite and HAnimHumanoid.
+    """
+    M = np.eye(4)
+    R = rotation_matrix(rotation)
+    SR = rotation_matrix(scale_orientation)
+    L = R @ SR @ np.diag(np.asarray(scale, dtype=float)) @ SR.T
+    c = np.asarray(center, dtype=float)
+    M[:3, :3] = L
+    M[:3, 3] = np.asarray(translation, dtype=float) + c - L @ c
+    return M
+
+
+def _apply(M: np.ndarray, points: np.ndarray) -> np.ndarray:
+    if np.array_equal(M, np.eye(4)):
+        return points
+    return points @ M[:3, :3].T + M[:3, 3]
+
+
+@dataclass(eq=False)
+class Appearance:
+    """An Appearance node kept as a generic node; shared by object identity."""
+
+    node: vrml.Node
+
+
+@dataclass(eq=False)
+class Mesh:
+    """One Shape's geometry: an IndexedFaceSet, IndexedLineSet or PointSet.
+
+    ``points`` (N, 3) are in the frame of the segment that holds the mesh.
+    ``fields`` keeps the geometry's other fields (ccw, solid, creaseAngle,
+    normalIndex, texCoordIndex, ...) as parsed. ``normals`` (M, 3),
+    ``tex_coords`` (T, 2) and ``colors`` (C, 3) are optional. ``key``
+    identifies the source geometry and its baked transform, so meshes that
+    were one DEF/USE geometry can be written shared again.
+    """
+
+    kind: str
+    points: np.ndarray
+    coord_index: np.ndarray
+    fields: dict[str, Any] = field(default_factory=dict)
+    normals: np.ndarray | None = None
+    tex_coords: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    appearance: Appearance | None = None
+    name: str | None = None
+    key: tuple | None = None
+
+    def shifted(self, offset: np.ndarray) -> Mesh:
+        """A copy whose points are moved by ``offset`` (3,), metres."""
+        offset = np.asarray(offset, dtype=float)
+        key = None if self.key is None else (*self.key, offset.tobytes())
+        return Mesh(self.kind, self.points + offset, self.coord_index, dict(self.fields),
+                    self.normals, self.tex_coords, self.colors, self.appearance, self.name, key)
+
+
+@dataclass(eq=False)
+class Site:
+    """An H-Anim Site: a named location (and orientation) on a segment."""
+
+    name: str
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rotation: tuple = IDENTITY_ROTATION
+    children: list[vrml.Node] = field(default_factory=list)
+    def_name: str | None = None
+
+
+@dataclass(eq=False)
+class Segment:
+    name: str
+    meshes: list[Mesh] = field(default_factory=list)
+    sites: list[Site] = field(default_factory=list)
+    mass: float = 0.0
+    center_of_mass: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def points(self) -> np.ndarray:
+        """All mesh points of the segment, (N, 3)."""
+        arrays = [m.points for m in self.meshes]
+        return np.concatenate(arrays) if arrays else np.zeros((0, 3))
+
+    @property
+    def vertex_count(self) -> int:
+        return sum(len(m.points) for m in self.meshes)
+
+
+@dataclass(eq=False)
+class Joint:
+    """An H-Anim Joint. ``center`` and ``translation`` are in the parent's frame."""
+
+    name: str
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rotation: tuple = IDENTITY_ROTATION
+    scale: tuple = (1.0, 1.0, 1.0)
+    scale_orientation: tuple = IDENTITY_ROTATION
+    llimit: list[float] = field(default_factory=list)
+    ulimit: list[float] = field(default_factory=list)
+    limit_orientation: tuple = IDENTITY_ROTATION
+    stiffness: list[float] = field(default_factory=list)
+    segment: Segment | None = None
+    children: list[Joint] = field(default_factory=list)
+    parent: Joint | None = None
+    has_center: bool = False  # the source set a center (pivot=center uses it)
+
+    def matrix(self) -> np.ndarray:
+        """This joint's local 4x4 transform in its parent's frame."""
+        return transform_matrix(self.translation, self.rotation, self.scale,
+                                self.scale_orientation, self.center)
+
+    def walk(self) -> Iterator[Joint]:
+        """This joint and its descendants, depth first, children in order."""
+        stack = [self]
+        while stack:
+            j = stack.pop()
+            yield j
+            stack.extend(reversed(j.children))
+
+
+@dataclass(eq=False)
+class Humanoid:
+    """An H-Anim humanoid: a joint tree with segments, sites and viewpoints."""
+
+    name: str
+    root: Joint
+    version: str = "2.0"
+    info: list[str] = field(default_factory=list)
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rotation: tuple = IDENTITY_ROTATION
+    scale: tuple = (1.0, 1.0, 1.0)
+    scale_orientation: tuple = IDENTITY_ROTATION
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    view_sites: list[Site] = field(default_factory=list)
+    source: str = ""
+    warnings: list[str] = field(default_factory=list)
+    order: list[str] | None = None  # the joints list order, when it is not depth first
+
+    def joints(self) -> list[Joint]:
+        """Every joint, in the order of the humanoid's ``joints`` list."""
+        tree = list(self.root.walk())
+        if self.order is None:
+            return tree
+        by_name = {j.name: j for j in tree}
+        ordered = [by_name[n] for n in self.order if n in by_name]
+        rest = [j for j in tree if j.name not in set(self.order)]
+        return ordered + rest
+
+    def joint(self, name: str) -> Joint:
+        for j in self.root.walk():
+            if j.name == name:
+                return j
+        raise KeyError(name)
+
+    def world_matrices(self, rotations: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
+        """Each joint's 4x4 matrix from its frame to the humanoid frame.
+
+        ``rotations`` overrides joint rotations by name (SFRotation tuples),
+        which poses the skeleton; joints not named keep their own rotation.
+        """
+        rotations = rotations or {}
+        out: dict[str, np.ndarray] = {}
+        stack: list[tuple[Joint, np.ndarray]] = [(self.root, np.eye(4))]
+        while stack:
+            j, parent = stack.pop()
+            rot = rotations.get(j.name, j.rotation)
+            M = parent @ transform_matrix(j.translation, rot, j.scale, j.scale_orientation, j.center)
+            out[j.name] = M
+            stack.extend((c, M) for c in j.children)
+        return out
+
+    def world_points(self, rotations: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
+        """Each segment's points placed in the humanoid frame through its joint chain."""
+        mats = self.world_matrices(rotations)
+        return {
+            j.name: _apply(mats[j.name], j.segment.points)
+            for j in self.root.walk()
+            if j.segment is not None
+        }
+
+
+# --------------------------------------------------------------------------
+# Extraction from a VRML97 scene.
+
+_ROLES = {"Humanoid", "Joint", "Segment", "Site", "Displacer"}
+
+
+def role(node: vrml.Node) -> str | None:
+    """'Humanoid', 'Joint', 'Segment', 'Site' or 'Displacer' for H-Anim nodes, else None.
+
+    Recognises H-Anim 1.1 PROTO names, ``HAnim``-prefixed PROTO names and
+    the native X3D ``HAnim*`` node types.
+    """
+    t = node.type
+    if t.startswith("HAnim"):
+        t = t[5:]
+    return t if t in _ROLES else None
+
+
+def _vec3(value, default=(0.0, 0.0, 0.0)) -> np.ndarray:
+    if value is None or isinstance(value, vrml.IsLink):
+        value = default
+    arr = np.asarray(value, dtype=float).reshape(-1)
+    if arr.size != 3:
+        raise HumanoidError(f"expected 3 numbers, got {arr.size}")
+    return arr
+
+
+def _rot(value) -> tuple:
+    if value is None or isinstance(value, vrml.IsLink):
+        return IDENTITY_ROTATION
+    return tuple(float(v) for v in np.asarray(value, dtype=float).reshape(-1)[:4])
+
+
+def _floats(value) -> list[float]:
+    if value is None:
+        return []
+    return [float(v) for v in np.asarray(value, dtype=float).reshape(-1)]
+
+
+def _node_matrix(node: vrml.Node) -> np.ndarray:
+    return transform_matrix(
+        node.get("translation", (0, 0, 0)), _rot(node.get("rotation")), node.get("scale", (1, 1, 1)),
+        _rot(node.get("scaleOrientation")), node.get("center", (0, 0, 0)),
+    )
+
+
+class _Extractor:
+    def __init__(self, scene: vrml.Scene) -> None:
+        self.scene = scene
+        self.warnings: list[str] = []
+        self.seen_joints: set[int] = set()
+
+    def warn(self, node: vrml.Node | None, message: str) -> None:
+        where = f"{self.scene.filename}:{node.line}: " if node is not None else f"{self.scene.filename}: "
+        text = where + message
+        self.warnings.append(text)
+        log.warning(text)
+
+    def humanoid(self) -> Humanoid:
+        found = [n for n in self.scene.walk() if role(n) == "Humanoid"]
+        if not found:
+            raise HumanoidError(
+                f"{self.scene.filename}: no H-Anim Humanoid found "
+                "(expected a Humanoid/HAnimHumanoid node or PROTO instance)"
+            )
+        if len(found) > 1:
+            self.warn(found[1], f"{len(found)} humanoids in the file; using the first")
+        h = found[0]
+        body = h.get("skeleton") or h.get("humanoidBody") or []
+        roots = [self.joint_tree(n, np.eye(4), None) for n in self.joint_roots(body, h)]
+        roots = [r for r in roots if r is not None]
+        if not roots:
+            raise HumanoidError(f"{self.scene.filename}:{h.line}: humanoid has no joints "
+                                "in its humanoidBody/skeleton")
+        if len(roots) > 1:
+            names = ", ".join(r.name for r in roots)
+            raise HumanoidError(f"{self.scene.filename}:{h.line}: humanoid has {len(roots)} "
+                                f"root joints ({names}); expected one")
+        name = h.get("name") or h.def_name or "humanoid"
+        order = [j.get("name") for j in (h.get("joints") or []) if isinstance(j, vrml.Node)]
+        human = Humanoid(
+            name=str(name),
+            root=roots[0],
+            version=str(h.get("version") or ""),
+            info=list(h.get("info") or []),
+            translation=_vec3(h.get("translation")),
+            rotation=_rot(h.get("rotation")),
+            scale=tuple(_vec3(h.get("scale"), (1, 1, 1))),
+            scale_orientation=_rot(h.get("scaleOrientation")),
+            center=_vec3(h.get("center")),
+            source=self.scene.filename,
+            order=[n for n in order if n] or None,
+        )
+        for i, v in enumerate(h.get("viewpoints") or []):
+            human.view_sites.append(self.view_site(v, i))
+        listed = {j.name for j in human.root.walk()}
+        missing = [n for n in (human.order or []) if n not in listed]
+        if missing:
+            self.warn(h, f"joints list names joints not in the skeleton: {', '.join(missing)}")
+        human.warnings = self.warnings
+        return human
+
+    def joint_roots(self, nodes, owner) -> list[vrml.Node]:
+        out = []
+        for n in nodes:
+            r = role(n)
+            if r == "Joint":
+                out.append(n)
+            elif r is None and n.type in ("Group", "Transform"):
+                if n.type == "Transform" and not np.array_equal(_node_matrix(n), np.eye(4)):
+                    self.warn(n, "Transform around the skeleton root is not supported; ignored")
+                out.extend(self.joint_roots(n.get("children") or [], owner))
+            else:
+                self.warn(n, f"{n.type} in the humanoid's body is not a Joint; ignored")
+        return out
+
+    def joint_tree(self, node: vrml.Node, parent_world: np.ndarray, parent: Joint | None) -> Joint | None:
+        if id(node) in self.seen_joints:
+            self.warn(node, f"joint {node.get('name')!r} is USEd twice in the skeleton; "
+                      "the second use is ignored")
+            return None
+        self.seen_joints.add(id(node))
+        name = node.get("name") or node.def_name
+        if not name:
+            raise HumanoidError(f"{self.scene.filename}:{node.line}: Joint without a name")
+        if isinstance(name, str) and name.startswith("hanim_") and not node.get("name"):
+            name = name[6:]
+        j = Joint(
+            name=str(name),
+            center=_vec3(node.get("center")),
+            translation=_vec3(node.get("translation")),
+            rotation=_rot(node.get("rotation")),
+            scale=tuple(_vec3(node.get("scale"), (1, 1, 1))),
+            scale_orientation=_rot(node.get("scaleOrientation")),
+            llimit=_floats(node.get("llimit")),
+            ulimit=_floats(node.get("ulimit")),
+            limit_orientation=_rot(node.get("limitOrientation")),
+            stiffness=_floats(node.get("stiffness")),
+            parent=parent,
+            # A center of 0 0 0 is what 1.1 files such as AndyLow leave unset.
+            has_center=bool(np.any(_vec3(node.get("center")) != 0.0)),
+        )
+        world = parent_world @ j.matrix()
+        # Rebasing needs geometry in the humanoid frame at the default pose,
+        # so the source's own joint transforms are baked into the vertices and
+        # the joint keeps only where its center is in the humanoid frame.
+        j.center = (parent_world @ np.append(j.translation + j.center, 1.0))[:3]
+        j.translation = np.zeros(3)
+        if not np.allclose(j.rotation[3], 0.0) or not np.allclose(j.scale, 1.0):
+            self.warn(node, f"joint {j.name} is not at its default pose (rotation or scale set); "
+                      "its geometry is taken as posed")
+        j.rotation, j.scale, j.scale_orientation = IDENTITY_ROTATION, (1.0, 1.0, 1.0), IDENTITY_ROTATION
+        loose: list[Mesh] = []
+        for child in node.get("children") or []:
+            r = role(child)
+            if r == "Joint":
+                sub = self.joint_tree(child, world, j)
+                if sub is not None:
+                    j.children.append(sub)
+            elif r == "Segment":
+                seg = self.segment(child, world, j)
+                if j.segment is None:
+                    j.segment = seg
+                else:
+                    self.warn(child, f"joint {j.name} has more than one segment; "
+                              f"segment {seg.name} is merged into {j.segment.name}")
+                    j.segment.meshes.extend(seg.meshes)
+                    j.segment.sites.extend(seg.sites)
+            elif r == "Site":
+                if j.segment is None:
+                    j.segment = Segment(f"{j.name}_segment")
+                j.segment.sites.append(self.site(child, world))
+            else:
+                loose.extend(self.geometry(child, world, j.name))
+        if loose:
+            self.warn(node, f"joint {j.name} holds geometry outside a segment; it is kept in its segment")
+            if j.segment is None:
+                j.segment = Segment(f"{j.name}_segment")
+            j.segment.meshes.extend(loose)
+        return j
+
+    def segment(self, node: vrml.Node, world: np.ndarray, joint: Joint) -> Segment:
+        name = node.get("name") or node.def_name or f"{joint.name}_segment"
+        seg = Segment(str(name), mass=float(node.get("mass") or 0.0),
+                      center_of_mass=_apply(world, _vec3(node.get("centerOfMass"))[None])[0])
+        if node.get("displacers"):
+            self.warn(node, f"segment {name}: displacers are not carried over")
+        for child in node.get("children") or []:
+            r = role(child)
+            if r == "Joint":
+                # Some 1.1 files nest the child joints inside the segment.
+                sub = self.joint_tree(child, world, joint)
+                if sub is not None:
+                    joint.children.append(sub)
+            elif r == "Site":
+                seg.sites.append(self.site(child, world))
+            else:
+                seg.meshes.extend(self.geometry(child, world, str(name)))
+        return seg
+
+    def site(self, node: vrml.Node, world: np.ndarray) -> Site:
+        M = world @ _node_matrix(node)
+        name = node.get("name") or node.def_name or "site"
+        R = M[:3, :3]
+        rot = _matrix_to_rotation(R / np.cbrt(max(abs(np.linalg.det(R)), 1e-300)))
+        return Site(str(name), translation=M[:3, 3].copy(), rotation=rot,
+                    children=list(node.get("children") or []), def_name=node.def_name)
+
+    def view_site(self, node: vrml.Node, index: int) -> Site:
+        if role(node) == "Site":
+            return self.site(node, np.eye(4))
+        label = node.def_name or f"viewpoint{index}"
+        return Site(f"{label}_view", children=[node])
+
+    def geometry(self, node: vrml.Node, M: np.ndarray, owner: str) -> list[Mesh]:
+        """Meshes of a Shape, Group or Transform, baked into the owner's frame."""
+        t = node.type
+        if t in ("Group", "Transform", "Billboard", "Collision", "Anchor"):
+            if t == "Transform":
+                M = M @ _node_matrix(node)
+            out: list[Mesh] = []
+            for c in node.get("children") or []:
+                out.extend(self.geometry(c, M, owner))
+            return out
+        if t == "Switch":
+            choice = node.get("choice") or []
+            which = int(node.get("whichChoice", -1))
+            return self.geometry(choice[which], M, owner) if 0 <= which < len(choice) else []
+        if t == "LOD":
+            levels = node.get("level") or []
+            return self.geometry(levels[0], M, owner) if levels else []
+        if t == "Shape":
+            mesh = self.shape(node, M, owner)
+            return [] if mesh is None else [mesh]
+        if t in ("WorldInfo",):
+            return []
+        self.warn(node, f"{t} in segment {owner} is not geometry and is not carried over")
+        return []
+
+    def shape(self, node: vrml.Node, M: np.ndarray, owner: str) -> Mesh | None:
+        geom = node.get("geometry")
+        app = node.get("appearance")
+        appearance = self.appearance(app) if isinstance(app, vrml.Node) else None
+        if geom is None:
+            return None
+        kind = geom.type
+        if kind in ("Box", "Sphere", "Cylinder", "Cone"):
+            points, index = _primitive(geom)
+            fields: dict[str, Any] = {"solid": bool(geom.get("solid", True))}
+            kind = "IndexedFaceSet"
+            self.warn(geom, f"{geom.type} in segment {owner} is tessellated into an IndexedFaceSet")
+        elif kind in ("IndexedFaceSet", "IndexedLineSet", "PointSet"):
+            coord = geom.get("coord")
+            if coord is None:
+                return None
+            points = np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
+            index = np.asarray(geom.get("coordIndex", np.zeros(0, dtype=np.int64)), dtype=np.int64).reshape(-1)
+            if index.size and (index.max() >= len(points) or index.min() < -1):
+                raise HumanoidError(
+                    f"{self.scene.filename}:{geom.line}: coordIndex of {kind} in segment {owner} "
+                    f"refers to vertex {int(index.max())} but Coordinate has {len(points)} points")
+            fields = {k: v for k, v in geom.fields.items()
+                      if k not in ("coord", "coordIndex", "normal", "texCoord", "color")}
+        else:
+            raise HumanoidError(
+                f"{self.scene.filename}:{geom.line}: {kind} geometry in segment {owner} "
+                "is not supported (use IndexedFaceSet, IndexedLineSet, PointSet or a primitive)")
+        pts = _apply(M, points)
+        normals = tex = colors = None
+        if geom.type == kind:
+            nnode = geom.get("normal")
+            if isinstance(nnode, vrml.Node):
+                normals = np.asarray(nnode.get("vector", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
+                if not np.array_equal(M, np.eye(4)):
+                    normals = normals @ np.linalg.inv(M[:3, :3])
+                    lengths = np.linalg.norm(normals, axis=1, keepdims=True)
+                    normals = normals / np.where(lengths == 0, 1, lengths)
+            tnode = geom.get("texCoord")
+            if isinstance(tnode, vrml.Node):
+                tex = np.asarray(tnode.get("point", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
+            cnode = geom.get("color")
+            if isinstance(cnode, vrml.Node):
+                colors = np.asarray(cnode.get("color", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
+        return Mesh(kind, pts, index, fields, normals, tex, colors, appearance,
+                    name=geom.def_name, key=(id(geom), M.tobytes()))
+
+    def appearance(self, node: vrml.Node) -> Appearance:
+        cache = self.__dict__.setdefault("_appearances", {})
+        if id(node) not in cache:
+            cache[id(node)] = Appearance(node)
+        return cache[id(node)]
+
+
+def _matrix_to_rotation(R: np.ndarray) -> tuple:
+    """SFRotation (unit axis, angle in [0, pi]) of a 3x3 rotation matrix."""
+    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    if angle < 1e-12:
+        return IDENTITY_ROTATION
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    n = np.linalg.norm(axis)
+    if n < 1e-9:  # angle near pi: axis from the symmetric part
+        d = np.diag(R)
+        i = int(np.argmax(d))
+        axis = (R[:, i] + np.eye(3)[i]) / 2.0
+        n = np.linalg.norm(axis)
+    axis = axis / n
+    return (float(axis[0]), float(axis[1]), float(axis[2]), angle)
+
+
+def _primitive(geom: vrml.Node) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    if geom.type == "Box":
+        m = trimesh.creation.box(extents=geom.get("size", (2, 2, 2)))
+    elif geom.type == "Sphere":
+        m = trimesh.creation.uv_sphere(radius=float(geom.get("radius", 1.0)), count=(12, 12))
+    elif geom.type == "Cylinder":
+        m = trimesh.creation.cylinder(radius=float(geom.get("radius", 1.0)),
+                                      height=float(geom.get("height", 2.0)), sections=16)
+        m.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+    else:
+        m = trimesh.creation.cone(radius=float(geom.get("bottomRadius", 1.0)),
+                                  height=float(geom.get("height", 2.0)), sections=16)
+        # trimesh's cone stands on z=0 along +z; VRML's is centred on the origin along +y.
+        m.apply_translation([0, 0, -float(geom.get("height", 2.0)) / 2])
+        m.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
+    faces = np.asarray(m.faces, dtype=np.int64)
+    index = np.hstack([faces, -np.ones((len(faces), 1), dtype=np.int64)]).reshape(-1)
+    return np.asarray(m.vertices, dtype=float), index
+
+
+def from_scene(scene: vrml.Scene) -> Humanoid:
+    """The first H-Anim humanoid of a parsed VRML97 scene, in the humanoid frame.
+
+    Raises :class:`~hanim_tools.errors.HumanoidError` when the scene holds no
+    humanoid or its skeleton cannot be used.
+    """
+    return _Extractor(scene).humanoid()

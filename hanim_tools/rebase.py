@@ -1,0 +1,289 @@
+"""The rebase step: find each joint's connection point and nest the skeleton.
+
+Thesis chapter III (Figure 12). For each segment and axis, with ``lo`` and
+``hi`` the smallest and largest vertex coordinate and ``length = hi - lo``,
+the connection point is measured from the edge nearest the humanoid's
+origin::
+
+    case 1, |hi| <  |lo|:  connection = hi - length * ratio
+    case 2, otherwise:     connection = lo + length * ratio
+
+The connection becomes the joint's position in the humanoid frame. Two
+layouts are written:
+
+``local`` (the thesis's Andy)
+    each segment's vertices are shifted by ``-connection`` so the joint is
+    their local origin; each joint's ``translation`` is its connection minus
+    its parent's; every ``center`` is zero.
+``centers`` (H-Anim 2.0's BASIC configuration)
+    vertices stay in the humanoid frame; each joint's ``center`` is its
+    connection; every ``translation`` is zero.
+
+Either way, at zero rotations every vertex lands where it was in the source.
+All geometry work is numpy over whole arrays; the Python loops run over
+joints, never over vertices.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .errors import RebaseError
+from .humanoid import Humanoid, Joint, Mesh, Segment, Site
+from .skeleton import ANDY15, ANDY15_CANDIDATES, default_ratio, to_hanim11, to_hanim20
+
+__all__ = ["RebaseOptions", "rebase", "connection_points", "reduce_to_andy15", "load_rig"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RebaseOptions:
+    """What the rebase step does.
+
+    ``ratios`` maps a segment (or joint) name to its (x, y, z) ratios and
+    overrides :func:`~hanim_tools.skeleton.default_ratio`. ``pivot`` is
+    ``"ratio"`` (the thesis's rule) or ``"center"`` (the source's joint
+    centers where it set them, the rule for joints without geometry).
+    ``names`` is ``"1.1"``, ``"2.0"`` or ``None`` (keep the source's).
+    """
+
+    ratios: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    pivot: Literal["ratio", "center"] = "ratio"
+    layout: Literal["local", "centers"] = "local"
+    joints: Literal["all", "andy15"] = "all"
+    names: Literal["1.1", "2.0"] | None = None
+
+    def __post_init__(self) -> None:
+        if self.pivot not in ("ratio", "center"):
+            raise RebaseError(f"pivot must be 'ratio' or 'center', got {self.pivot!r}")
+        if self.layout not in ("local", "centers"):
+            raise RebaseError(f"layout must be 'local' or 'centers', got {self.layout!r}")
+        if self.joints not in ("all", "andy15"):
+            raise RebaseError(f"joints must be 'all' or 'andy15', got {self.joints!r}")
+        if self.names not in (None, "1.1", "2.0"):
+            raise RebaseError(f"names must be '1.1' or '2.0', got {self.names!r}")
+        for name, r in self.ratios.items():
+            r = tuple(float(v) for v in r)
+            if len(r) != 3 or not all(0.0 <= v <= 1.0 for v in r):
+                raise RebaseError(f"ratios of {name} must be three numbers in [0, 1], got {r}")
+            self.ratios[name] = r
+
+
+def load_rig(text: str, filename: str = "<rig>") -> dict[str, tuple[float, float, float]]:
+    """Per-segment ratios from a rig file (TOML or JSON, by the file name).
+
+    The file has a table ``ratios`` mapping segment names to ``[x, y, z]``
+    (or a single number, which sets y and keeps the defaults for x and z)::
+
+        [ratios]
+        l_thigh = [0.5, 0.85, 0.5]
+        skull = 0.05
+    """
+    try:
+        data = json.loads(text) if filename.endswith(".json") else tomllib.loads(text)
+    except (ValueError, tomllib.TOMLDecodeError) as exc:
+        raise RebaseError(f"{filename}: cannot read rig file: {exc}") from exc
+    table = data.get("ratios")
+    if not isinstance(table, dict):
+        raise RebaseError(f"{filename}: rig file needs a table 'ratios' of segment names")
+    return {name: parse_ratio(name, value, filename) for name, value in table.items()}
+
+
+def parse_ratio(name: str, value, where: str = "") -> tuple[float, float, float]:
+    """A ratio triple from a number (y only) or a list of three numbers."""
+    try:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            x, _, z = default_ratio(name)
+            return (x, float(value), z)
+        if isinstance(value, (list, tuple)) and len(value) == 3:
+            return tuple(float(v) for v in value)  # type: ignore[return-value]
+    except (TypeError, ValueError):
+        pass
+    raise RebaseError(f"{where}: ratio of {name} must be a number or three numbers, got {value!r}")
+
+
+def connection_points(lo: np.ndarray, hi: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """The thesis's connection points, vectorized over segments.
+
+    ``lo``, ``hi``: (S, 3) per-segment minimum and maximum vertex coordinates
+    in the humanoid frame (metres); ``ratio``: (S, 3). Returns (S, 3).
+    """
+    length = hi - lo
+    case1 = np.abs(hi) < np.abs(lo)
+    return np.where(case1, hi - length * ratio, lo + length * ratio)
+
+
+def _ratio_for(joint: Joint, options: RebaseOptions) -> tuple[float, float, float]:
+    seg = joint.segment.name if joint.segment is not None else joint.name
+    for key in (seg, joint.name):
+        if key in options.ratios:
+            return options.ratios[key]
+    return default_ratio(seg)
+
+
+def reduce_to_andy15(h: Humanoid) -> Humanoid:
+    """The humanoid reduced to the thesis's 15 joints (:data:`ANDY15`).
+
+    Each kept joint is the first of its :data:`ANDY15_CANDIDATES` the source
+    has (matched by 1.1 or 2.0 name); it takes the table's joint and segment
+    names. Every other joint is dropped and its segment's meshes and sites
+    are merged into the segment of its nearest kept ancestor. Works on a
+    humanoid-frame model (as :func:`~hanim_tools.humanoid.from_scene` gives).
+    """
+    present = {to_hanim11(j.name): j for j in h.root.walk()}
+    chosen: dict[int, str] = {}
+    for spec in ANDY15:
+        for cand in ANDY15_CANDIDATES[spec.joint]:
+            if cand in present:
+                chosen[id(present[cand])] = spec.joint
+                break
+        else:
+            looked = ", ".join(ANDY15_CANDIDATES[spec.joint][:4])
+            raise RebaseError(f"cannot reduce {h.name} to andy15: it has no joint for "
+                              f"{spec.joint} (looked for {looked}{'...' if len(ANDY15_CANDIDATES[spec.joint]) > 4 else ''})")
+    specs = {s.joint: s for s in ANDY15}
+    if id(h.root) not in chosen:
+        raise RebaseError(f"cannot reduce {h.name} to andy15: its root joint {h.root.name} "
+                          "is not HumanoidRoot")
+    kept: dict[str, Joint] = {}
+
+    def absorb(target: Joint, src: Joint) -> None:
+        if src.segment is None:
+            return
+        if target.segment is None:
+            target.segment = Segment(specs[target.name].segment)
+        target.segment.meshes.extend(src.segment.meshes)
+        target.segment.sites.extend(src.segment.sites)
+
+    stack: list[tuple[Joint, Joint | None]] = [(h.root, None)]
+    while stack:
+        src, keeper = stack.pop()
+        name = chosen.get(id(src))
+        if name is not None:
+            new = Joint(name=name, center=src.center.copy(), has_center=src.has_center,
+                        llimit=src.llimit, ulimit=src.ulimit, stiffness=src.stiffness,
+                        limit_orientation=src.limit_orientation, parent=keeper)
+            if src.segment is not None:
+                new.segment = Segment(specs[name].segment, list(src.segment.meshes),
+                                      list(src.segment.sites), src.segment.mass,
+                                      src.segment.center_of_mass)
+            if keeper is not None:
+                if keeper.name != specs[name].parent:
+                    raise RebaseError(
+                        f"cannot reduce {h.name} to andy15: {src.name} lies under "
+                        f"{keeper.name}, but {name} belongs under {specs[name].parent}")
+                keeper.children.append(new)
+            kept[name] = new
+            keeper = new
+        else:
+            assert keeper is not None
+            absorb(keeper, src)
+        stack.extend((c, keeper) for c in reversed(src.children))
+    order = {s.joint: s.number for s in ANDY15}
+    for j in kept.values():
+        j.children.sort(key=lambda c: order[c.name])
+    out = _copy_humanoid(h, kept["HumanoidRoot"])
+    out.order = [s.joint for s in ANDY15]
+    return out
+
+
+def _copy_humanoid(h: Humanoid, root: Joint) -> Humanoid:
+    return Humanoid(
+        name=h.name, root=root, version=h.version, info=list(h.info), translation=h.translation,
+        rotation=h.rotation, scale=h.scale, scale_orientation=h.scale_orientation, center=h.center,
+        view_sites=list(h.view_sites), source=h.source, warnings=list(h.warnings), order=h.order,
+    )
+
+
+def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
+    """The rebased humanoid (a new model; ``h`` is not changed).
+
+    ``h`` must be in the humanoid frame with zero joint translations, as
+    :func:`~hanim_tools.humanoid.from_scene` returns it.
+    """
+    options = options or RebaseOptions()
+    if options.joints == "andy15":
+        h = reduce_to_andy15(h)
+    joints = list(h.root.walk())
+    unused = set(options.ratios) - {j.name for j in joints} - {
+        j.segment.name for j in joints if j.segment is not None}
+    if unused:
+        raise RebaseError(f"ratios given for segments the humanoid does not have: {', '.join(sorted(unused))}")
+    n = len(joints)
+    lo = np.zeros((n, 3))
+    hi = np.zeros((n, 3))
+    has_geom = np.zeros(n, dtype=bool)
+    for i, j in enumerate(joints):
+        if j.segment is not None and j.segment.vertex_count:
+            pts = [m.points for m in j.segment.meshes if len(m.points)]
+            lo[i] = np.min([p.min(axis=0) for p in pts], axis=0)
+            hi[i] = np.max([p.max(axis=0) for p in pts], axis=0)
+            has_geom[i] = True
+    ratios = np.array([_ratio_for(j, options) for j in joints], dtype=float)
+    conn = connection_points(lo, hi, ratios)
+    index = {id(j): i for i, j in enumerate(joints)}
+    world = np.zeros((n, 3))
+    for i, j in enumerate(joints):  # parents come before children (depth first)
+        use_center = (options.pivot == "center" and j.has_center) or not has_geom[i]
+        if use_center and (j.has_center or j.parent is None):
+            world[i] = j.center
+        elif use_center:
+            world[i] = world[index[id(j.parent)]]
+        else:
+            world[i] = conn[i]
+    new_joints: list[Joint] = []
+    for i, j in enumerate(joints):
+        parent_world = world[index[id(j.parent)]] if j.parent is not None else np.zeros(3)
+        if options.layout == "local":
+            translation, center, shift = world[i] - parent_world, np.zeros(3), -world[i]
+        else:
+            translation, center, shift = np.zeros(3), world[i].copy(), np.zeros(3)
+        seg = None
+        if j.segment is not None:
+            s = j.segment
+            seg = Segment(
+                s.name,
+                [m.shifted(shift) if shift.any() else m for m in s.meshes],
+                [Site(t.name, t.translation + shift, t.rotation, t.children, t.def_name) for t in s.sites],
+                s.mass,
+                s.center_of_mass + shift,
+            )
+        name = j.name
+        if options.names == "2.0":
+            name = to_hanim20(name)
+        elif options.names == "1.1":
+            name = to_hanim11(name)
+        new_joints.append(Joint(
+            name=name, center=center, translation=translation, rotation=j.rotation, scale=j.scale,
+            scale_orientation=j.scale_orientation, llimit=j.llimit, ulimit=j.ulimit,
+            limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
+            has_center=options.layout == "centers",
+        ))
+    for i, j in enumerate(joints):
+        for c in j.children:
+            child = new_joints[index[id(c)]]
+            child.parent = new_joints[i]
+            new_joints[i].children.append(child)
+    out = _copy_humanoid(h, new_joints[0])
+    if h.order is not None:
+        rename = {j.name: new_joints[i].name for i, j in enumerate(joints)}
+        out.order = [rename.get(n, n) for n in h.order]
+    return out
+
+
+def read_rig_file(path: str | Path) -> dict[str, tuple[float, float, float]]:
+    """Read a rig file from disk (the one path-opening helper of this module)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise RebaseError(f"{p}: cannot read rig file: {exc.strerror}") from exc
+    return load_rig(text, str(p))

@@ -1,0 +1,767 @@
+"""VRML97 classic-encoding parser (ISO/IEC 14772-1:1997, clauses 4 and 5).
+
+Text in, scene graph out: :func:`parse` takes a ``str`` (the caller decodes
+and, for ``.wrl.gz``, decompresses) and returns a :class:`Scene`. Nothing
+here opens files.
+
+What is covered: the ``#VRML V2.0 utf8`` header (and ``#X3D V3.x utf8`` with
+its PROFILE/COMPONENT/META/UNIT statements), comments anywhere, CR/LF/CRLF,
+commas as white space, strings over several lines with ``\\"`` and ``\\\\``
+escapes, every number form (``.5``, ``-1e-3``, ``+2``, ``0x1F``), SF and MF
+fields (an MF value may be written as a single SF value without brackets),
+TRUE/FALSE/NULL, DEF/USE (a USEd node is the same Python object), PROTO
+with field defaults and IS, EXTERNPROTO (interface only, never fetched),
+ROUTE, Script nodes with their interface declarations, and node types the
+parser does not know, kept as generic nodes whose field types are inferred.
+
+Field types come from the built-in node table below (VRML97 plus the X3D
+HAnim nodes), from PROTO/EXTERNPROTO interfaces, and from Script
+declarations. Large numeric MF arrays (``point``, ``coordIndex``) are cut
+out of the text and converted by numpy in one call; only when that fast
+path fails does a token-by-token parse run, to say exactly where and why.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import VRMLSyntaxError
+
+__all__ = [
+    "Node",
+    "FieldDecl",
+    "Proto",
+    "Route",
+    "Scene",
+    "IsLink",
+    "parse",
+    "field_type",
+    "NODE_FIELDS",
+]
+
+log = logging.getLogger(__name__)
+
+# --------------------------------------------------------------------------
+# Built-in node field types (fields and exposedFields only: those are the
+# ones that may carry a value inside a node body).
+
+_BBOX = "bboxCenter SFVec3f, bboxSize SFVec3f"
+_NODE_SPEC = {
+    "Anchor": f"children MFNode, description SFString, parameter MFString, url MFString, {_BBOX}",
+    "Appearance": "material SFNode, texture SFNode, textureTransform SFNode",
+    "AudioClip": "description SFString, loop SFBool, pitch SFFloat, startTime SFTime, stopTime SFTime, url MFString",
+    "Background": "groundAngle MFFloat, groundColor MFColor, backUrl MFString, bottomUrl MFString, frontUrl MFString, leftUrl MFString, rightUrl MFString, topUrl MFString, skyAngle MFFloat, skyColor MFColor",
+    "Billboard": f"axisOfRotation SFVec3f, children MFNode, {_BBOX}",
+    "Box": "size SFVec3f",
+    "Collision": f"children MFNode, collide SFBool, proxy SFNode, {_BBOX}",
+    "Color": "color MFColor",
+    "ColorInterpolator": "key MFFloat, keyValue MFColor",
+    "Cone": "bottomRadius SFFloat, height SFFloat, side SFBool, bottom SFBool",
+    "Coordinate": "point MFVec3f",
+    "CoordinateInterpolator": "key MFFloat, keyValue MFVec3f",
+    "Cylinder": "bottom SFBool, height SFFloat, radius SFFloat, side SFBool, top SFBool",
+    "CylinderSensor": "autoOffset SFBool, diskAngle SFFloat, enabled SFBool, maxAngle SFFloat, minAngle SFFloat, offset SFFloat",
+    "DirectionalLight": "ambientIntensity SFFloat, color SFColor, direction SFVec3f, intensity SFFloat, on SFBool",
+    "ElevationGrid": "color SFNode, normal SFNode, texCoord SFNode, height MFFloat, ccw SFBool, colorPerVertex SFBool, creaseAngle SFFloat, normalPerVertex SFBool, solid SFBool, xDimension SFInt32, xSpacing SFFloat, zDimension SFInt32, zSpacing SFFloat",
+    "Extrusion": "beginCap SFBool, ccw SFBool, convex SFBool, creaseAngle SFFloat, crossSection MFVec2f, endCap SFBool, orientation MFRotation, scale MFVec2f, solid SFBool, spine MFVec3f",
+    "Fog": "color SFColor, fogType SFString, visibilityRange SFFloat",
+    "FontStyle": "family MFString, horizontal SFBool, justify MFString, language SFString, leftToRight SFBool, size SFFloat, spacing SFFloat, style SFString, topToBottom SFBool",
+    "Group": f"children MFNode, {_BBOX}",
+    "ImageTexture": "url MFString, repeatS SFBool, repeatT SFBool",
+    "IndexedFaceSet": "color SFNode, coord SFNode, normal SFNode, texCoord SFNode, ccw SFBool, colorIndex MFInt32, colorPerVertex SFBool, convex SFBool, coordIndex MFInt32, creaseAngle SFFloat, normalIndex MFInt32, normalPerVertex SFBool, solid SFBool, texCoordIndex MFInt32",
+    "IndexedLineSet": "color SFNode, coord SFNode, colorIndex MFInt32, colorPerVertex SFBool, coordIndex MFInt32",
+    "Inline": f"url MFString, {_BBOX}",
+    "LOD": "level MFNode, center SFVec3f, range MFFloat",
+    "Material": "ambientIntensity SFFloat, diffuseColor SFColor, emissiveColor SFColor, shininess SFFloat, specularColor SFColor, transparency SFFloat",
+    "MovieTexture": "loop SFBool, speed SFFloat, startTime SFTime, stopTime SFTime, url MFString, repeatS SFBool, repeatT SFBool",
+    "NavigationInfo": "avatarSize MFFloat, headlight SFBool, speed SFFloat, type MFString, visibilityLimit SFFloat",
+    "Normal": "vector MFVec3f",
+    "NormalInterpolator": "key MFFloat, keyValue MFVec3f",
+    "OrientationInterpolator": "key MFFloat, keyValue MFRotation",
+    "PixelTexture": "image SFImage, repeatS SFBool, repeatT SFBool",
+    "PlaneSensor": "autoOffset SFBool, enabled SFBool, maxPosition SFVec2f, minPosition SFVec2f, offset SFVec3f",
+    "PointLight": "ambientIntensity SFFloat, attenuation SFVec3f, color SFColor, intensity SFFloat, location SFVec3f, on SFBool, radius SFFloat",
+    "PointSet": "color SFNode, coord SFNode",
+    "PositionInterpolator": "key MFFloat, keyValue MFVec3f",
+    "ProximitySensor": "center SFVec3f, size SFVec3f, enabled SFBool",
+    "ScalarInterpolator": "key MFFloat, keyValue MFFloat",
+    "Script": "url MFString, directOutput SFBool, mustEvaluate SFBool",
+    "Shape": "appearance SFNode, geometry SFNode",
+    "Sound": "direction SFVec3f, intensity SFFloat, location SFVec3f, maxBack SFFloat, maxFront SFFloat, minBack SFFloat, minFront SFFloat, priority SFFloat, source SFNode, spatialize SFBool",
+    "Sphere": "radius SFFloat",
+    "SphereSensor": "autoOffset SFBool, enabled SFBool, offset SFRotation",
+    "SpotLight": "ambientIntensity SFFloat, attenuation SFVec3f, beamWidth SFFloat, color SFColor, cutOffAngle SFFloat, direction SFVec3f, intensity SFFloat, location SFVec3f, on SFBool, radius SFFloat",
+    "Switch": "choice MFNode, whichChoice SFInt32",
+    "Text": "string MFString, fontStyle SFNode, length MFFloat, maxExtent SFFloat",
+    "TextureCoordinate": "point MFVec2f",
+    "TextureTransform": "center SFVec2f, rotation SFFloat, scale SFVec2f, translation SFVec2f",
+    "TimeSensor": "cycleInterval SFTime, enabled SFBool, loop SFBool, startTime SFTime, stopTime SFTime",
+    "TouchSensor": "enabled SFBool",
+    "Transform": f"center SFVec3f, children MFNode, rotation SFRotation, scale SFVec3f, scaleOrientation SFRotation, translation SFVec3f, {_BBOX}",
+    "Viewpoint": "fieldOfView SFFloat, jump SFBool, orientation SFRotation, position SFVec3f, description SFString",
+    "VisibilitySensor": "center SFVec3f, enabled SFBool, size SFVec3f",
+    "WorldInfo": "info MFString, title SFString",
+    # X3D HAnim nodes (ISO/IEC 19775-1 clause 26) written in the classic encoding.
+    "HAnimHumanoid": f"center SFVec3f, info MFString, joints MFNode, name SFString, rotation SFRotation, scale SFVec3f, scaleOrientation SFRotation, segments MFNode, sites MFNode, skeleton MFNode, skin MFNode, skinCoord SFNode, skinNormal SFNode, translation SFVec3f, version SFString, viewpoints MFNode, loa SFInt32, skeletalConfiguration SFString, description SFString, {_BBOX}",
+    "HAnimJoint": f"center SFVec3f, children MFNode, displacers MFNode, limitOrientation SFRotation, llimit MFFloat, name SFString, rotation SFRotation, scale SFVec3f, scaleOrientation SFRotation, skinCoordIndex MFInt32, skinCoordWeight MFFloat, stiffness MFFloat, translation SFVec3f, ulimit MFFloat, description SFString, {_BBOX}",
+    "HAnimSegment": f"centerOfMass SFVec3f, children MFNode, coord SFNode, displacers MFNode, mass SFFloat, momentsOfInertia MFFloat, name SFString, description SFString, {_BBOX}",
+    "HAnimSite": f"center SFVec3f, children MFNode, name SFString, rotation SFRotation, scale SFVec3f, scaleOrientation SFRotation, translation SFVec3f, description SFString, {_BBOX}",
+    "HAnimDisplacer": "coordIndex MFInt32, displacements MFVec3f, name SFString, weight SFFloat, description SFString",
+}
+
+NODE_FIELDS: dict[str, dict[str, str]] = {
+    node: dict(item.split() for item in spec.split(", ")) for node, spec in _NODE_SPEC.items()
+}
+
+# Number of scalars in one value of each numeric type.
+_WIDTH = {
+    "Float": 1, "Time": 1, "Double": 1, "Int32": 1, "Vec2f": 2, "Vec2d": 2,
+    "Vec3f": 3, "Vec3d": 3, "Color": 3, "Rotation": 4, "ColorRGBA": 4,
+    "Vec4f": 4, "Vec4d": 4, "Matrix3f": 9, "Matrix3d": 9, "Matrix4f": 16, "Matrix4d": 16,
+}
+_FIELD_TYPES = {p + t for p in ("SF", "MF") for t in (*_WIDTH, "Bool", "String", "Node")} | {"SFImage", "MFImage"}
+_ACCESS = {
+    "field": "field", "exposedField": "exposedField", "eventIn": "eventIn", "eventOut": "eventOut",
+    # X3D names for the same access types, accepted in the classic encoding.
+    "initializeOnly": "field", "inputOutput": "exposedField", "inputOnly": "eventIn", "outputOnly": "eventOut",
+}
+_KEYWORDS = {"DEF", "USE", "PROTO", "EXTERNPROTO", "ROUTE", "TO", "IS", "TRUE", "FALSE", "NULL",
+             "PROFILE", "COMPONENT", "META", "UNIT", "IMPORT", "EXPORT", "AS"}
+
+
+def field_type(node_type: str, name: str) -> str | None:
+    """The VRML type name ("SFVec3f", ...) of a built-in node's field, or None."""
+    return NODE_FIELDS.get(node_type, {}).get(name)
+
+
+# --------------------------------------------------------------------------
+# Scene-graph data.
+
+
+@dataclass(frozen=True)
+class IsLink:
+    """A field inside a PROTO body bound to the PROTO's interface field ``name``."""
+
+    name: str
+
+
+@dataclass
+class FieldDecl:
+    """One interface declaration of a PROTO, EXTERNPROTO or Script."""
+
+    access: str  # field | exposedField | eventIn | eventOut
+    type: str
+    name: str
+    default: Any = None
+    is_link: str | None = None  # Script declarations may say "IS name"
+
+
+class Node:
+    """One node: its type name, the fields set in the file, and where it was.
+
+    ``fields`` holds only what the file wrote; :meth:`get` falls back to the
+    PROTO's declared default, then to ``default``. ``interface`` is the
+    Script's declarations (in order). ``proto`` is the PROTO or EXTERNPROTO
+    this node instantiates, if any.
+    """
+
+    __slots__ = ("type", "fields", "def_name", "line", "column", "interface", "proto")
+
+    def __init__(self, type_: str, *, def_name: str | None = None, line: int = 0, column: int = 0,
+                 proto: Proto | None = None) -> None:
+        self.type = type_
+        self.fields: dict[str, Any] = {}
+        self.def_name = def_name
+        self.line = line
+        self.column = column
+        self.interface: list[FieldDecl] = []
+        self.proto = proto
+
+    def get(self, name: str, default: Any = None) -> Any:
+        if name in self.fields:
+            return self.fields[name]
+        if self.proto is not None:
+            decl = self.proto.decl(name)
+            if decl is not None and decl.default is not None:
+                return decl.default
+        return default
+
+    def __repr__(self) -> str:
+        d = f"DEF {self.def_name} " if self.def_name else ""
+        return f"<{d}{self.type} at line {self.line}>"
+
+
+@dataclass
+class Proto:
+    """A PROTO (with body) or EXTERNPROTO (with URLs, never fetched)."""
+
+    name: str
+    interface: list[FieldDecl]
+    body: list[Node] = field(default_factory=list)
+    external: bool = False
+    urls: list[str] = field(default_factory=list)
+    line: int = 0
+
+    def decl(self, name: str) -> FieldDecl | None:
+        for d in self.interface:
+            if d.name == name:
+                return d
+        return None
+
+
+@dataclass(frozen=True)
+class Route:
+    from_node: str
+    from_field: str
+    to_node: str
+    to_field: str
+    line: int = 0
+
+
+@dataclass
+class Scene:
+    """A parsed VRML97 file: root nodes, PROTOs, ROUTEs and DEF names."""
+
+    header: str
+    nodes: list[Node]
+    protos: dict[str, Proto]
+    routes: list[Route]
+    defs: dict[str, Node]
+    filename: str = "<string>"
+    warnings: list[str] = field(default_factory=list)
+
+    def walk(self):
+        """Every node reachable from the root nodes, each once, depth first."""
+        seen: set[int] = set()
+        stack = list(reversed(self.nodes))
+        while stack:
+            node = stack.pop()
+            if id(node) in seen:
+                continue
+            seen.add(id(node))
+            yield node
+            for value in reversed(list(node.fields.values())):
+                if isinstance(value, Node):
+                    stack.append(value)
+                elif isinstance(value, list):
+                    stack.extend(v for v in reversed(value) if isinstance(v, Node))
+
+
+# --------------------------------------------------------------------------
+# Lexer.
+
+_SKIP = re.compile(r"(?:[ \t\r\n\f\v,]+|#[^\r\n]*)*")
+_NUMBER = r"[+-]?(?:0[xX][0-9a-fA-F]+|(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)"
+_ID = r"[^\x00-\x20\x22\x23\x27\x2b\x2c\x2d\x2e\x30-\x39\x5b\x5c\x5d\x7b\x7d\x7f][^\x00-\x20\x22\x23\x27\x2c\x2e\x5b\x5c\x5d\x7b\x7d\x7f]*"
+_TOKEN = re.compile(
+    rf"(?P<num>{_NUMBER})|(?P<str>\"(?:[^\"\\]|\\.)*\")|(?P<punct>[{{}}\[\].])|(?P<id>{_ID})",
+    re.DOTALL,
+)
+_HEX = re.compile(r"[+-]?0[xX]")
+_NUMERIC_ONLY = re.compile(r"[0-9eE.+\- \t\r\n\f\v,]*\Z")
+_COMMENT = re.compile(r"#[^\r\n]*")
+# The body of a numeric array up to its ']', stepping over comments (which may hold ']').
+_ARRAY_BODY = re.compile(r"(?:[^\]#\"]+|#[^\r\n]*)*")
+_UNESCAPE = re.compile(r"\\(.)", re.DOTALL)
+_HEADER = re.compile(r"#(VRML V2\.0|X3D V[34]\.\d+) utf8[^\r\n]*")
+
+EOF_TOKEN = ("eof", "", 0, 0)
+
+
+def _describe(tok: tuple) -> str:
+    kind, text = tok[0], tok[1]
+    if kind == "eof":
+        return "end of file"
+    if len(text) > 40:
+        text = text[:37] + "..."
+    return f"'{text}'"
+
+
+class _Parser:
+    def __init__(self, text: str, filename: str) -> None:
+        self.text = text
+        self.filename = filename
+        self.pos = 0
+        self._tok: tuple | None = None
+        self._line_starts: list[int] | None = None
+        self.protos: dict[str, Proto] = {}
+        self.routes: list[Route] = []
+        self.warnings: list[str] = []
+        self.def_stack: list[dict[str, Node]] = [{}]
+        self.proto_depth = 0
+        self.x3d = False
+
+    # -- positions and errors ------------------------------------------
+    def where(self, pos: int) -> tuple[int, int]:
+        if self._line_starts is None:
+            starts = [0]
+            for m in re.finditer(r"\r\n|\r|\n", self.text):
+                starts.append(m.end())
+            self._line_starts = starts
+        i = bisect.bisect_right(self._line_starts, pos) - 1
+        return i + 1, pos - self._line_starts[i] + 1
+
+    def error(self, message: str, pos: int, *, found: str | None = None,
+              expected: str | None = None) -> VRMLSyntaxError:
+        line, col = self.where(pos)
+        return VRMLSyntaxError(message, filename=self.filename, line=line, column=col,
+                               found=found, expected=expected)
+
+    def expected(self, what: str, tok: tuple | None = None) -> VRMLSyntaxError:
+        tok = tok or self.peek()
+        found = _describe(tok)
+        return self.error(f"expected {what}, found {found}", tok[2], found=found, expected=what)
+
+    # -- tokens ----------------------------------------------------------
+    def peek(self) -> tuple:
+        if self._tok is None:
+            pos = _SKIP.match(self.text, self.pos).end()
+            if pos >= len(self.text):
+                self._tok = ("eof", "", pos, pos)
+            else:
+                m = _TOKEN.match(self.text, pos)
+                if m is None:
+                    ch = self.text[pos]
+                    if ch == '"':
+                        raise self.error("unterminated string", pos, found='"', expected='closing "')
+                    raise self.error(f"unexpected character {ch!r}", pos, found=repr(ch),
+                                     expected="a token")
+                self._tok = (m.lastgroup, m.group(), pos, m.end())
+        return self._tok
+
+    def next(self) -> tuple:
+        tok = self.peek()
+        self.pos = tok[3]
+        self._tok = None
+        return tok
+
+    def accept(self, text: str) -> bool:
+        tok = self.peek()
+        if tok[1] == text and tok[0] in ("punct", "id"):
+            self.next()
+            return True
+        return False
+
+    def expect(self, text: str, what: str | None = None) -> tuple:
+        tok = self.peek()
+        if tok[1] != text or tok[0] not in ("punct", "id"):
+            raise self.expected(what or f"'{text}'")
+        return self.next()
+
+    def ident(self, what: str) -> tuple:
+        tok = self.peek()
+        if tok[0] != "id" or tok[1] in _KEYWORDS:
+            raise self.expected(what)
+        return self.next()
+
+    # -- statements ------------------------------------------------------
+    def parse_scene(self) -> Scene:
+        m = _HEADER.match(self.text)
+        if m is None:
+            first = self.text.split("\n", 1)[0].strip()[:40]
+            if first.startswith("#VRML V1.0"):
+                raise self.error("VRML 1.0 files are not supported (VRML97 needs '#VRML V2.0 utf8')",
+                                 0, found=first, expected="#VRML V2.0 utf8")
+            raise self.error(f"expected the header '#VRML V2.0 utf8', found '{first}'", 0,
+                             found=first, expected="#VRML V2.0 utf8")
+        header = m.group()
+        self.x3d = header.startswith("#X3D")
+        self.pos = m.end()
+        nodes: list[Node] = []
+        while True:
+            tok = self.peek()
+            if tok[0] == "eof":
+                break
+            node = self.statement()
+            if node is not None:
+                nodes.append(node)
+        return Scene(header=header, nodes=nodes, protos=self.protos, routes=self.routes,
+                     defs=self.def_stack[0], filename=self.filename, warnings=self.warnings)
+
+    def statement(self) -> Node | None:
+        tok = self.peek()
+        if tok[0] == "id":
+            word = tok[1]
+            if word == "PROTO":
+                self.proto()
+                return None
+            if word == "EXTERNPROTO":
+                self.externproto()
+                return None
+            if word == "ROUTE":
+                self.route()
+                return None
+            if word in ("PROFILE", "COMPONENT", "META", "UNIT", "IMPORT", "EXPORT"):
+                self.x3d_statement(word)
+                return None
+        return self.node_statement()
+
+    def x3d_statement(self, word: str) -> None:
+        self.next()
+        counts = {"PROFILE": 1, "COMPONENT": 1, "META": 2, "UNIT": 3}
+        if word in counts:
+            for _ in range(counts[word]):
+                tok = self.next()
+                if tok[0] == "eof":
+                    raise self.expected(f"the arguments of {word}", tok)
+                if word == "COMPONENT" and self.accept(":"):
+                    self.next()
+        else:  # IMPORT a.b AS c / EXPORT a AS b
+            self.ident("a node name")
+            if word == "IMPORT":
+                self.expect(".")
+                self.ident("a node name")
+            if self.accept("AS"):
+                self.ident("a name")
+
+    def route(self) -> None:
+        start = self.next()[2]
+        a = self.ident("a node name after ROUTE")[1]
+        self.expect(".", "'.' between node and field in ROUTE")
+        b = self.ident("a field name")[1]
+        self.expect("TO", "'TO' in ROUTE")
+        c = self.ident("a node name after TO")[1]
+        self.expect(".", "'.' between node and field in ROUTE")
+        d = self.ident("a field name")[1]
+        self.routes.append(Route(a, b, c, d, self.where(start)[0]))
+
+    def interface(self, *, external: bool, script: bool = False) -> list[FieldDecl]:
+        decls: list[FieldDecl] = []
+        while not self.accept("]"):
+            decls.append(self.declaration(external=external, script=script))
+        return decls
+
+    def declaration(self, *, external: bool, script: bool = False) -> FieldDecl:
+        tok = self.peek()
+        access = _ACCESS.get(tok[1]) if tok[0] == "id" else None
+        if access is None:
+            raise self.expected("an interface declaration (field, exposedField, eventIn, eventOut) or ']'")
+        self.next()
+        ttok = self.peek()
+        if ttok[0] != "id" or ttok[1] not in _FIELD_TYPES:
+            raise self.expected("a field type such as SFVec3f")
+        self.next()
+        name = self.ident("a field name")[1]
+        decl = FieldDecl(access, ttok[1], name)
+        if script and self.peek()[1] == "IS":
+            self.next()
+            decl.is_link = self.ident("an interface field name after IS")[1]
+            return decl
+        if access in ("field", "exposedField") and not external:
+            decl.default = self.value(ttok[1], f"field '{name}'")
+        return decl
+
+    def proto(self) -> None:
+        start = self.next()[2]
+        name = self.ident("a PROTO name")[1]
+        self.expect("[", "'[' opening the PROTO interface")
+        decls = self.interface(external=False)
+        proto = Proto(name, decls, line=self.where(start)[0])
+        self.expect("{", "'{' opening the PROTO body")
+        self.def_stack.append({})
+        self.proto_depth += 1
+        self.protos[name] = proto  # a PROTO may instantiate itself only after it is declared
+        try:
+            body: list[Node] = []
+            while not self.accept("}"):
+                if self.peek()[0] == "eof":
+                    raise self.expected("'}' closing the PROTO body")
+                node = self.statement()
+                if node is not None:
+                    body.append(node)
+        finally:
+            self.def_stack.pop()
+            self.proto_depth -= 1
+        proto.body = body
+
+    def externproto(self) -> None:
+        start = self.next()[2]
+        name = self.ident("an EXTERNPROTO name")[1]
+        self.expect("[", "'[' opening the EXTERNPROTO interface")
+        decls = self.interface(external=True)
+        urls = self.value("MFString", "EXTERNPROTO url")
+        line = self.where(start)[0]
+        self.protos[name] = Proto(name, decls, external=True, urls=list(urls), line=line)
+        msg = (f"{self.filename}:{line}: EXTERNPROTO {name} is not fetched "
+               f"({', '.join(urls) or 'no url'}); its instances are kept as generic nodes")
+        self.warnings.append(msg)
+        log.warning(msg)
+
+    def node_statement(self) -> Node | None:
+        tok = self.peek()
+        if tok[0] == "id" and tok[1] == "DEF":
+            self.next()
+            name = self.ident("a node name after DEF")[1]
+            return self.node(def_name=name)
+        if tok[0] == "id" and tok[1] == "USE":
+            self.next()
+            ntok = self.ident("a node name after USE")
+            for scope in (self.def_stack[-1],):
+                if ntok[1] in scope:
+                    return scope[ntok[1]]
+            raise self.error(f"USE of undefined node name '{ntok[1]}'", ntok[2],
+                             found=ntok[1], expected="a name given earlier with DEF")
+        if tok[0] == "id" and tok[1] == "NULL":
+            raise self.expected("a node")
+        return self.node()
+
+    def node(self, def_name: str | None = None) -> Node:
+        tok = self.peek()
+        if tok[0] != "id" or tok[1] in _KEYWORDS:
+            raise self.expected("a node type")
+        self.next()
+        line, col = self.where(tok[2])
+        ntype = tok[1]
+        proto = self.protos.get(ntype)
+        node = Node(ntype, def_name=def_name, line=line, column=col, proto=proto)
+        if def_name is not None:
+            # DEF is visible inside its own body? No: VRML forbids self-reference cycles,
+            # but registering first keeps a later USE in the body from failing confusingly.
+            self.def_stack[-1][def_name] = node
+        self.expect("{", f"'{{' after node type '{ntype}'")
+        while True:
+            ftok = self.peek()
+            if ftok[0] == "punct" and ftok[1] == "}":
+                self.next()
+                break
+            if ftok[0] == "eof":
+                raise self.expected(f"'}}' closing {ntype} (opened at line {line})")
+            if ftok[0] == "id" and ftok[1] in ("PROTO", "EXTERNPROTO", "ROUTE"):
+                self.statement()
+                continue
+            if ntype == "Script" and ftok[0] == "id" and ftok[1] in _ACCESS:
+                node.interface.append(self.declaration(external=False, script=True))
+                continue
+            if ftok[0] != "id" or ftok[1] in _KEYWORDS:
+                raise self.expected(f"a field name of {ntype} or '}}'")
+            self.next()
+            fname = ftok[1]
+            if self.peek()[1] == "IS" and self.peek()[0] == "id":
+                # IS may bind eventIns and eventOuts too, which the field table omits.
+                self.next()
+                if self.proto_depth == 0:
+                    raise self.error("IS is only allowed inside a PROTO body", ftok[2])
+                node.fields[fname] = IsLink(self.ident("an interface field name after IS")[1])
+                continue
+            ftype = self.node_field_type(node, fname)
+            if (ftype is None and proto is None and ntype in NODE_FIELDS and ntype != "Script"
+                    and not self.x3d):
+                raise self.error(f"{ntype} has no field '{fname}'", ftok[2], found=fname,
+                                 expected=f"a field of {ntype}")
+            if ftype is None and proto is not None and not proto.external:
+                raise self.error(f"PROTO {ntype} declares no field '{fname}'", ftok[2],
+                                 found=fname, expected=f"a field of {ntype}")
+            node.fields[fname] = self.value(ftype, f"field '{fname}' of {ntype}")
+        return node
+
+    def node_field_type(self, node: Node, name: str) -> str | None:
+        if node.proto is not None:
+            d = node.proto.decl(name)
+            return d.type if d is not None else None
+        t = field_type(node.type, name)
+        if t is None and node.type == "Script":
+            for d in node.interface:
+                if d.name == name:
+                    return d.type
+        return t
+
+    # -- values ----------------------------------------------------------
+    def value(self, ftype: str | None, what: str) -> Any:
+        if ftype is None:
+            return self.guess_value(what)
+        kind = ftype[2:]
+        mf = ftype.startswith("MF")
+        if kind == "Node":
+            return self.mf_nodes(what) if mf else self.sf_node(what)
+        if kind == "String":
+            return self.mf(self.sf_string, what) if mf else self.sf_string(what)
+        if kind == "Bool":
+            return self.mf(self.sf_bool, what) if mf else self.sf_bool(what)
+        if kind == "Image":
+            return self.image(what)
+        width = _WIDTH[kind]
+        integer = kind == "Int32"
+        if mf:
+            return self.mf_numbers(width, integer, what, ftype)
+        values = self.numbers(width, integer, what, ftype)
+        return values[0] if width == 1 else tuple(values)
+
+    def sf_node(self, what: str) -> Node | None:
+        tok = self.peek()
+        if tok[0] == "id" and tok[1] == "NULL":
+            self.next()
+            return None
+        if tok[0] != "id":
+            raise self.expected(f"a node or NULL for {what}")
+        return self.node_statement()
+
+    def mf_nodes(self, what: str) -> list[Node]:
+        if self.accept("["):
+            nodes = []
+            while not self.accept("]"):
+                tok = self.peek()
+                if tok[0] != "id" or tok[1] in ("TO", "IS", "TRUE", "FALSE"):
+                    raise self.expected(f"a node or ']' in {what}")
+                if tok[1] in ("PROTO", "EXTERNPROTO", "ROUTE"):
+                    self.statement()
+                    continue
+                if tok[1] == "NULL":
+                    self.next()
+                    continue
+                nodes.append(self.node_statement())
+            return nodes
+        node = self.sf_node(what)
+        return [] if node is None else [node]
+
+    def mf(self, one, what: str) -> list:
+        if self.accept("["):
+            out = []
+            while not self.accept("]"):
+                out.append(one(what))
+            return out
+        return [one(what)]
+
+    def sf_string(self, what: str) -> str:
+        tok = self.peek()
+        if tok[0] != "str":
+            raise self.expected(f"a string for {what}")
+        self.next()
+        return _UNESCAPE.sub(r"\1", tok[1][1:-1])
+
+    def sf_bool(self, what: str) -> bool:
+        tok = self.peek()
+        if tok[0] == "id" and tok[1] in ("TRUE", "FALSE"):
+            self.next()
+            return tok[1] == "TRUE"
+        raise self.expected(f"TRUE or FALSE for {what}")
+
+    def number(self, integer: bool, what: str) -> float | int:
+        tok = self.peek()
+        if tok[0] != "num":
+            raise self.expected(f"{'an integer' if integer else 'a number'} for {what}")
+        text = tok[1]
+        if _HEX.match(text):
+            value: float | int = int(text, 16)
+            self.next()
+            return value if integer else float(value)
+        if integer:
+            try:
+                value = int(text)
+            except ValueError:
+                raise self.error(f"{what} expects an integer, got '{text}'", tok[2],
+                                 found=text, expected="an integer") from None
+            self.next()
+            return value
+        self.next()
+        return float(text)
+
+    def numbers(self, width: int, integer: bool, what: str, ftype: str) -> list:
+        start = self.peek()[2]
+        out = []
+        for _ in range(width):
+            if self.peek()[0] != "num":
+                if out:
+                    kind = "integers" if integer else "floats"
+                    raise self.error(f"{what} expects {width} {kind}, got {len(out)}", start,
+                                     found=_describe(self.peek()), expected=f"{width} numbers")
+                raise self.expected(f"{ftype} value for {what}")
+            out.append(self.number(integer, what))
+        return out
+
+    def mf_numbers(self, width: int, integer: bool, what: str, ftype: str) -> np.ndarray:
+        tok = self.peek()
+        dtype = np.int64 if integer else np.float64
+        if not (tok[0] == "punct" and tok[1] == "["):
+            if tok[0] != "num":
+                raise self.expected(f"'[' or a {ftype} value for {what}")
+            arr = np.asarray(self.numbers(width, integer, what, ftype), dtype=dtype)
+            return arr if width == 1 else arr.reshape(1, width)
+        self.next()
+        open_pos = tok[2]
+        end = _ARRAY_BODY.match(self.text, self.pos).end()
+        if end < len(self.text) and self.text[end] == "]":
+            body = self.text[self.pos:end]
+            if "#" in body:
+                body = _COMMENT.sub(" ", body)
+            if _NUMERIC_ONLY.match(body):
+                try:
+                    arr = np.array(body.replace(",", " ").split(), dtype=dtype)
+                except (ValueError, OverflowError):
+                    arr = None
+                if arr is not None and arr.size % width == 0:
+                    self.pos = end + 1
+                    self._tok = None
+                    return arr if width == 1 else arr.reshape(-1, width)
+        # Slow path: hex numbers, a bad token, or a count that does not divide.
+        values: list = []
+        while True:
+            t = self.peek()
+            if t[0] == "punct" and t[1] == "]":
+                self.next()
+                break
+            if t[0] != "num":
+                raise self.expected(f"a number or ']' in {what} (opened at line {self.where(open_pos)[0]})")
+            values.append(self.number(integer, what))
+        if len(values) % width:
+            kind = "integers" if integer else "floats"
+            raise self.error(f"{what} expects a multiple of {width} {kind}, got {len(values)}",
+                             open_pos, found=str(len(values)), expected=f"a multiple of {width}")
+        arr = np.asarray(values, dtype=dtype)
+        return arr if width == 1 else arr.reshape(-1, width)
+
+    def image(self, what: str) -> list[int]:
+        w, h, c = (int(v) for v in self.numbers(3, True, what, "SFImage"))
+        if w < 0 or h < 0 or not 0 <= c <= 4:
+            raise self.error(f"{what}: bad SFImage size {w} {h} {c}", self.pos)
+        return [w, h, c] + [int(v) for v in self.numbers(w * h, True, what, "SFImage")] if w * h else [w, h, c]
+
+    def guess_value(self, what: str) -> Any:
+        """Parse a value of unknown type (a field of an unknown node type)."""
+        tok = self.peek()
+        kind, text = tok[0], tok[1]
+        if kind == "punct" and text == "[":
+            # Look at the first element to decide.
+            save_pos, save_tok = self.pos, self._tok
+            self.next()
+            first = self.peek()
+            self.pos, self._tok = save_pos, save_tok
+            if first[0] == "num":
+                return self.mf_numbers(1, False, what, "MFFloat")
+            if first[0] == "str":
+                return self.mf(self.sf_string, what)
+            if first[0] == "id" and first[1] in ("TRUE", "FALSE"):
+                return self.mf(self.sf_bool, what)
+            if first[0] == "punct" and first[1] == "]":
+                self.next()
+                self.next()
+                return []
+            return self.mf_nodes(what)
+        if kind == "num":
+            values = []
+            while self.peek()[0] == "num":
+                values.append(self.number(False, what))
+            return values[0] if len(values) == 1 else tuple(values)
+        if kind == "str":
+            return self.sf_string(what)
+        if kind == "id" and text in ("TRUE", "FALSE"):
+            return self.sf_bool(what)
+        if kind == "id":
+            return self.sf_node(what)
+        raise self.expected(f"a value for {what}")
+
+
+def parse(text: str, filename: str = "<string>") -> Scene:
+    """Parse VRML97 classic-encoding ``text`` into a :class:`Scene`.
+
+    Raises :class:`~hanim_tools.errors.VRMLSyntaxError` (with file, line,
+    column, what was found and what was expected) on any syntax error.
+    """
+    if text.startswith("\ufeff"):
+        text = text[1:]
+    return _Parser(text, filename).parse_scene()

@@ -1,0 +1,370 @@
+"""X3D XML writer for H-Anim humanoids (ISO/IEC 19775-1 clause 26, 19776-1).
+
+:func:`to_x3d` takes a :class:`~hanim_tools.humanoid.Humanoid` and returns
+the bytes of an X3D 4.0 (or 3.3) document: an ``HAnimHumanoid`` whose root
+joint goes into ``skeleton``, ``HAnimJoint``/``HAnimSegment``/``HAnimSite``
+nodes named ``hanim_<name>``, complete ``joints``, ``segments`` and
+``sites`` lists (browsers silently ignore joints missing from ``joints``),
+and the thesis's Figure 19 mechanism: a ``MotionUpdater`` Script with one
+inputOnly MFRotation ``set_pose`` and one outputOnly SFRotation per joint,
+each ROUTEd to its joint's ``set_rotation``, so setting ``set_pose`` alone
+drives the whole humanoid.
+
+The output is deterministic: no dates, fixed number formatting
+(:mod:`hanim_tools.numfmt`), attributes in a fixed order.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import numpy as np
+from lxml import etree
+
+from . import vrml
+from .humanoid import IDENTITY_ROTATION, Humanoid, Joint, Mesh, Site
+from .numfmt import format_float, format_floats, format_ints
+
+__all__ = ["to_x3d", "X3DOptions", "SCRIPT_NAME", "pose_order", "joint_def", "rotation_field"]
+
+SCRIPT_NAME = "MotionUpdater"
+GENERATOR = "hanim-tools"
+
+_DOCTYPES = {
+    "4.0": ("ISO//Web3D//DTD X3D 4.0//EN", "https://www.web3d.org/specifications/x3d-4.0.dtd"),
+    "3.3": ("ISO//Web3D//DTD X3D 3.3//EN", "https://www.web3d.org/specifications/x3d-3.3.dtd"),
+}
+
+# The containerField each node type takes by default (X3D XML encoding);
+# a child whose field differs gets an explicit containerField.
+_DEFAULT_CONTAINER = {
+    "Material": "material", "TwoSidedMaterial": "material", "PhysicalMaterial": "material",
+    "UnlitMaterial": "material", "ImageTexture": "texture", "PixelTexture": "texture",
+    "MovieTexture": "texture", "MultiTexture": "texture", "TextureTransform": "textureTransform",
+    "Appearance": "appearance", "Coordinate": "coord", "CoordinateDouble": "coord",
+    "Normal": "normal", "TextureCoordinate": "texCoord", "Color": "color", "ColorRGBA": "color",
+    "FontStyle": "fontStyle", "Box": "geometry", "Sphere": "geometry", "Cone": "geometry",
+    "Cylinder": "geometry", "IndexedFaceSet": "geometry", "IndexedLineSet": "geometry",
+    "PointSet": "geometry", "Text": "geometry", "ElevationGrid": "geometry", "Extrusion": "geometry",
+    "AudioClip": "source", "HAnimDisplacer": "displacers",
+}
+_NCNAME_BAD = re.compile(r"[^A-Za-z0-9_.\-]")
+
+
+class X3DOptions:
+    """Writer options: X3D ``version`` ("4.0" or "3.3"), ``script`` on or off,
+    and ``meta``: extra (name, content) pairs for the head."""
+
+    def __init__(self, version: str = "4.0", script: bool = True,
+                 meta: list[tuple[str, str]] | None = None, title: str | None = None) -> None:
+        if version not in _DOCTYPES:
+            raise ValueError(f"X3D version must be 4.0 or 3.3, got {version}")
+        self.version = version
+        self.script = script
+        self.meta = meta or []
+        self.title = title
+
+
+def joint_def(name: str) -> str:
+    """The DEF name of a joint, segment or site: ``hanim_<name>``."""
+    return "hanim_" + name
+
+
+def rotation_field(joint: str) -> str:
+    """The MotionUpdater output field that is ROUTEd to a joint's set_rotation."""
+    return f"{joint}_rotation_changed"
+
+
+def pose_order(h: Humanoid) -> list[str]:
+    """The joint names in ``set_pose`` order: the humanoid's ``joints`` list order."""
+    return [j.name for j in h.joints()]
+
+
+def _mfstring(values: list[str]) -> str:
+    return " ".join('"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"' for v in values)
+
+
+def _rot_attr(rot) -> str | None:
+    x, y, z, a = (float(v) for v in rot)
+    n = (x * x + y * y + z * z) ** 0.5
+    if a == 0.0 or n == 0.0:
+        return None
+    x, y, z = x / n, y / n, z / n
+    # SFRotation convention: angle in [0, pi]; (axis, -a) == (-axis, a).
+    a = a % (2 * np.pi)
+    if a > np.pi:
+        a = 2 * np.pi - a
+        x, y, z = -x, -y, -z
+    if a == 0.0:
+        return None
+    return format_floats([x, y, z, a])
+
+
+def _vec_attr(v, default=(0.0, 0.0, 0.0)) -> str | None:
+    arr = np.asarray(v, dtype=float).reshape(-1)
+    text = format_floats(arr)
+    return None if text == format_floats(np.asarray(default, dtype=float)) else text
+
+
+def _value_attr(value: Any) -> str | None:
+    """An attribute string for a generic field value, or None for node values."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        return format_float(value)
+    if isinstance(value, str):
+        return value
+    if isinstance(value, tuple):
+        return format_floats(value)
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind in "iu":
+            return format_ints(value)
+        return format_floats(value, group=value.shape[1] if value.ndim == 2 and value.shape[1] > 1 else 1)
+    if isinstance(value, list):
+        if not value:
+            return None
+        if all(isinstance(v, str) for v in value):
+            return _mfstring(value)
+        if all(isinstance(v, bool) for v in value):
+            return " ".join("true" if v else "false" for v in value)
+    return None
+
+
+class _Writer:
+    def __init__(self, h: Humanoid, options: X3DOptions) -> None:
+        self.h = h
+        self.o = options
+        self.used_ids: set[str] = set()
+        self.node_defs: dict[int, str] = {}
+        self.mesh_defs: dict[tuple, str] = {}
+        self.mesh_counts: dict[tuple, int] = {}
+        self.site_defs: list[str] = []
+
+    # -- names -------------------------------------------------------------
+    def unique_id(self, wanted: str) -> str:
+        base = _NCNAME_BAD.sub("_", wanted) or "node"
+        if not (base[0].isalpha() or base[0] == "_"):
+            base = "_" + base
+        name, k = base, 2
+        while name in self.used_ids:
+            name = f"{base}_{k}"
+            k += 1
+        self.used_ids.add(name)
+        return name
+
+    # -- document ------------------------------------------------------------
+    def document(self) -> bytes:
+        v = self.o.version
+        xsd = "http://www.w3.org/2001/XMLSchema-instance"
+        root = etree.Element("X3D", nsmap={"xsd": xsd})
+        root.set("profile", "Immersive")
+        root.set("version", v)
+        root.set(f"{{{xsd}}}noNamespaceSchemaLocation", f"https://www.web3d.org/specifications/x3d-{v}.xsd")
+        head = etree.SubElement(root, "head")
+        etree.SubElement(head, "component", name="HAnim" if v == "4.0" else "H-Anim", level="1")
+        metas = [("title", self.o.title or f"{self.h.name}.x3d"), ("generator", GENERATOR)]
+        if self.h.source:
+            metas.append(("source", self.h.source))
+        metas.extend(self.o.meta)
+        for name, content in metas:
+            etree.SubElement(head, "meta", name=name, content=content)
+        scene = etree.SubElement(root, "Scene")
+        joints = self.h.joints()
+        for j in joints:
+            self.used_ids.add(joint_def(j.name))
+            if j.segment is not None:
+                self.used_ids.add(joint_def(j.segment.name))
+        self.count_meshes()
+        self.humanoid(scene, joints)
+        if self.o.script:
+            self.script(scene, joints)
+        pub, sysid = _DOCTYPES[v]
+        return etree.tostring(
+            root, xml_declaration=True, encoding="UTF-8", pretty_print=True,
+            doctype=f'<!DOCTYPE X3D PUBLIC "{pub}" "{sysid}">',
+        )
+
+    def count_meshes(self) -> None:
+        for j in self.h.root.walk():
+            if j.segment is not None:
+                for m in j.segment.meshes:
+                    if m.key is not None:
+                        self.mesh_counts[m.key] = self.mesh_counts.get(m.key, 0) + 1
+
+    def humanoid(self, scene: etree._Element, joints: list[Joint]) -> None:
+        h = self.h
+        el = etree.SubElement(scene, "HAnimHumanoid")
+        el.set("DEF", self.unique_id(h.name))
+        el.set("name", _NCNAME_BAD.sub("_", h.name))
+        el.set("version", "2.0")
+        if h.info:
+            el.set("info", _mfstring(h.info))
+        for attr, value, default in (
+            ("translation", h.translation, (0, 0, 0)), ("center", h.center, (0, 0, 0)),
+            ("scale", h.scale, (1, 1, 1)),
+        ):
+            text = _vec_attr(value, default)
+            if text is not None:
+                el.set(attr, text)
+        for attr, rot in (("rotation", h.rotation), ("scaleOrientation", h.scale_orientation)):
+            text = _rot_attr(rot)
+            if text is not None:
+                el.set(attr, text)
+        self.joint(el, h.root, "skeleton")
+        for j in joints:
+            etree.SubElement(el, "HAnimJoint", USE=joint_def(j.name), containerField="joints")
+        for j in joints:
+            if j.segment is not None:
+                etree.SubElement(el, "HAnimSegment", USE=joint_def(j.segment.name), containerField="segments")
+        for name in self.site_defs:
+            etree.SubElement(el, "HAnimSite", USE=name, containerField="sites")
+        for site in h.view_sites:
+            self.site(el, site, "viewpoints")
+
+    def joint(self, parent: etree._Element, j: Joint, container: str | None) -> None:
+        el = etree.SubElement(parent, "HAnimJoint")
+        el.set("DEF", joint_def(j.name))
+        el.set("name", j.name)
+        for attr, value, default in (("center", j.center, (0, 0, 0)), ("translation", j.translation, (0, 0, 0)),
+                                     ("scale", j.scale, (1, 1, 1))):
+            text = _vec_attr(value, default)
+            if text is not None:
+                el.set(attr, text)
+        for attr, rot in (("rotation", j.rotation), ("scaleOrientation", j.scale_orientation),
+                          ("limitOrientation", j.limit_orientation)):
+            text = _rot_attr(rot)
+            if text is not None:
+                el.set(attr, text)
+        for attr, values in (("llimit", j.llimit), ("ulimit", j.ulimit), ("stiffness", j.stiffness)):
+            if values and not (attr == "stiffness" and not any(values)):
+                el.set(attr, format_floats(values))
+        if container is not None:
+            el.set("containerField", container)
+        if j.segment is not None:
+            self.segment(el, j)
+        for c in j.children:
+            self.joint(el, c, None)
+
+    def segment(self, parent: etree._Element, j: Joint) -> None:
+        s = j.segment
+        assert s is not None
+        el = etree.SubElement(parent, "HAnimSegment")
+        el.set("DEF", joint_def(s.name))
+        el.set("name", s.name)
+        if s.mass:
+            el.set("mass", format_float(s.mass))
+            text = _vec_attr(s.center_of_mass)
+            if text is not None:
+                el.set("centerOfMass", text)
+        for k, m in enumerate(s.meshes):
+            self.shape(el, m, s.name, k)
+        for site in s.sites:
+            self.site_defs.append(self.site(el, site, None))
+
+    def site(self, parent: etree._Element, site: Site, container: str | None) -> str:
+        el = etree.SubElement(parent, "HAnimSite")
+        name = self.unique_id(joint_def(site.name))
+        el.set("DEF", name)
+        el.set("name", _NCNAME_BAD.sub("_", site.name))
+        text = _vec_attr(site.translation)
+        if text is not None:
+            el.set("translation", text)
+        text = _rot_attr(site.rotation)
+        if text is not None:
+            el.set("rotation", text)
+        if container is not None:
+            el.set("containerField", container)
+        for c in site.children:
+            self.generic(el, c, "children")
+        return name
+
+    def shape(self, parent: etree._Element, m: Mesh, seg: str, k: int) -> None:
+        shape = etree.SubElement(parent, "Shape")
+        if m.appearance is not None:
+            self.generic(shape, m.appearance.node, "appearance")
+        if m.key is not None and m.key in self.mesh_defs:
+            etree.SubElement(shape, m.kind, USE=self.mesh_defs[m.key])
+            return
+        g = etree.SubElement(shape, m.kind)
+        shared = m.key is not None and self.mesh_counts.get(m.key, 0) > 1
+        if m.name or shared:
+            name = self.unique_id(m.name or f"{seg}_geometry_{k}")
+            g.set("DEF", name)
+            if m.key is not None:
+                self.mesh_defs[m.key] = name
+        if m.kind != "PointSet":
+            g.set("coordIndex", format_ints(m.coord_index))
+        for key in sorted(m.fields):
+            text = _value_attr(m.fields[key])
+            if text is not None:
+                g.set(key, text)
+        etree.SubElement(g, "Coordinate", point=format_floats(m.points, group=3))
+        if m.normals is not None:
+            etree.SubElement(g, "Normal", vector=format_floats(m.normals, group=3))
+        if m.tex_coords is not None:
+            etree.SubElement(g, "TextureCoordinate", point=format_floats(m.tex_coords, group=2))
+        if m.colors is not None:
+            etree.SubElement(g, "Color", color=format_floats(m.colors, group=3))
+
+    def generic(self, parent: etree._Element, node: vrml.Node, container: str) -> None:
+        """Write a generic (non-H-Anim) node and its subtree, keeping DEF/USE sharing."""
+        if id(node) in self.node_defs:
+            el = etree.SubElement(parent, node.type, USE=self.node_defs[id(node)])
+            if _DEFAULT_CONTAINER.get(node.type, "children") != container:
+                el.set("containerField", container)
+            return
+        el = etree.SubElement(parent, node.type)
+        if node.def_name:
+            name = self.unique_id(node.def_name)
+            el.set("DEF", name)
+            self.node_defs[id(node)] = name
+        children: list[tuple[str, vrml.Node]] = []
+        for key, value in node.fields.items():
+            if isinstance(value, vrml.IsLink) or value is None:
+                continue
+            if isinstance(value, vrml.Node):
+                children.append((key, value))
+                continue
+            if isinstance(value, list) and value and all(isinstance(v, vrml.Node) for v in value):
+                children.extend((key, v) for v in value)
+                continue
+            text = _value_attr(value)
+            if text is not None:
+                el.set(key, text)
+        if _DEFAULT_CONTAINER.get(node.type, "children") != container:
+            el.set("containerField", container)
+        for key, child in children:
+            self.generic(el, child, key)
+
+    def script(self, scene: etree._Element, joints: list[Joint]) -> None:
+        names = [j.name for j in joints]
+        el = etree.SubElement(scene, "Script", DEF=SCRIPT_NAME)
+        # Mixed content is not re-indented by lxml, so the line breaks are set here.
+        indent = "\n      "
+        first = etree.SubElement(el, "field", accessType="inputOnly", name="set_pose", type="MFRotation",
+                         appinfo="one rotation per joint, in the order of the humanoid's joints list: "
+                         + " ".join(names))
+        first.tail = indent
+        for n in names:
+            f = etree.SubElement(el, "field", accessType="outputOnly", name=rotation_field(n), type="SFRotation")
+            f.tail = indent
+        f.tail = "\n    "
+        lines = ["", "ecmascript:", "function set_pose (value, timestamp)", "{",
+                 "    var n = value.length;"]
+        for i, n in enumerate(names):
+            lines.append(f"    if (n > {i}) {rotation_field(n)} = value[{i}];")
+        lines += ["}", ""]
+        el.text = etree.CDATA("\n".join(lines))
+        # The CDATA must come first (lxml can only put it in .text); the newline after it
+        # is carried by the first field's indentation.
+        for n in names:
+            etree.SubElement(scene, "ROUTE", fromNode=SCRIPT_NAME, fromField=rotation_field(n),
+                             toNode=joint_def(n), toField="set_rotation")
+
+
+def to_x3d(h: Humanoid, options: X3DOptions | None = None) -> bytes:
+    """The humanoid as an X3D XML document (UTF-8 bytes)."""
+    return _Writer(h, options or X3DOptions()).document()
