@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import bisect
 import logging
+import math
 import re
 from dataclasses import dataclass, field
 from typing import Any
@@ -271,7 +272,7 @@ _ARRAY_BODY = re.compile(r"(?:[^\]#\"]+|#[^\r\n]*)*")
 _UNESCAPE = re.compile(r"\\(.)", re.DOTALL)
 _HEADER = re.compile(r"#(VRML V2\.0|X3D V[34]\.\d+) utf8[^\r\n]*")
 
-EOF_TOKEN = ("eof", "", 0, 0)
+_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 
 
 def _describe(tok: tuple) -> str:
@@ -646,20 +647,27 @@ class _Parser:
         if tok[0] != "num":
             raise self.expected(f"{'an integer' if integer else 'a number'} for {what}")
         text = tok[1]
+        value: float | int
         if _HEX.match(text):
-            value: float | int = int(text, 16)
-            self.next()
-            return value if integer else float(value)
-        if integer:
+            value = int(text, 16)
+        elif integer:
             try:
                 value = int(text)
             except ValueError:
                 raise self.error(f"{what} expects an integer, got '{text}'", tok[2],
                                  found=text, expected="an integer") from None
-            self.next()
-            return value
+        else:
+            value = float(text)
+        if integer and not _INT32_MIN <= value <= _INT32_MAX:
+            raise self.error(f"{what}: {text} is outside the 32-bit integer range", tok[2],
+                             found=text, expected="a 32-bit integer")
+        if not integer:
+            value = float(value) if abs(value) < 1e308 else float("inf")
+            if not math.isfinite(value):
+                raise self.error(f"{what}: {text} is too large for a float", tok[2],
+                                 found=text, expected="a finite number")
         self.next()
-        return float(text)
+        return value
 
     def numbers(self, width: int, integer: bool, what: str, ftype: str) -> list:
         start = self.peek()[2]
@@ -690,10 +698,17 @@ class _Parser:
             if "#" in body:
                 body = _COMMENT.sub(" ", body)
             if _NUMERIC_ONLY.match(body):
+                flat = body.replace(",", " ")
                 try:
-                    arr = np.array(body.replace(",", " ").split(), dtype=dtype)
+                    # fromstring stops with ValueError at the first bad number; an
+                    # empty body would give one bogus value, so it is handled apart.
+                    arr = np.fromstring(flat, dtype=dtype, sep=" ") if flat.strip() else np.zeros(0, dtype)
                 except (ValueError, OverflowError):
                     arr = None
+                if arr is not None and arr.size and (
+                        (integer and (arr.min() < _INT32_MIN or arr.max() > _INT32_MAX))
+                        or (not integer and not np.isfinite(arr).all())):
+                    arr = None  # the slow path says which number is out of range
                 if arr is not None and arr.size % width == 0:
                     self.pos = end + 1
                     self._tok = None
@@ -764,4 +779,9 @@ def parse(text: str, filename: str = "<string>") -> Scene:
     """
     if text.startswith("\ufeff"):
         text = text[1:]
-    return _Parser(text, filename).parse_scene()
+    parser = _Parser(text, filename)
+    try:
+        return parser.parse_scene()
+    except RecursionError:
+        raise parser.error("nodes are nested too deeply to parse", parser.pos,
+                           expected="fewer nested nodes") from None

@@ -200,8 +200,11 @@ class _Writer:
         el.set("DEF", self.unique_id(h.name))
         el.set("name", _NCNAME_BAD.sub("_", h.name))
         el.set("version", "2.0")
-        if h.info:
-            el.set("info", _mfstring(h.info))
+        info = list(h.info)
+        if self.o.script:
+            info.append(f"{SCRIPT_NAME}.set_pose order: " + " ".join(j.name for j in joints))
+        if info:
+            el.set("info", _mfstring(info))
         for attr, value, default in (
             ("translation", h.translation, (0, 0, 0)), ("center", h.center, (0, 0, 0)),
             ("scale", h.scale, (1, 1, 1)),
