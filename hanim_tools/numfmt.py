@@ -19,22 +19,32 @@ __all__ = ["DECIMALS", "format_floats", "format_ints", "format_float"]
 
 DECIMALS = 9
 _LIMIT = 9.0e9  # |x| * 10**DECIMALS must fit in an int64
-_TRIPLES = np.array([[48 + i // 100, 48 + i // 10 % 10, 48 + i % 10] for i in range(1000)],
-                    dtype=np.uint8)
+# The ASCII digits of 0000..9999, four bytes each, as one uint32 per entry: a
+# table lookup writes four digits at once.
+_QUADS = np.frombuffer(b"".join(b"%04d" % i for i in range(10000)), dtype=np.uint32)
+
+
+def _digit_block(values: np.ndarray, width: int) -> np.ndarray:
+    """(N, width) uint8 ASCII digits of non-negative ``values``, zero padded.
+
+    ``width`` is rounded up to whole groups of four digits internally and the
+    leading groups cut off.
+    """
+    groups = -(-width // 4)
+    out = np.empty((values.size, groups), dtype=np.uint32)
+    tmp = values.astype(np.int64, copy=True)
+    for g in range(groups - 1, -1, -1):
+        if g:
+            tmp, rem = np.divmod(tmp, 10000)
+        else:
+            rem = tmp
+        np.take(_QUADS, rem, out=out[:, g])
+    return out.view(np.uint8).reshape(values.size, groups * 4)[:, groups * 4 - width:]
 
 
 def _put_digits(out: np.ndarray, values: np.ndarray) -> None:
     """Write the zero-padded digits of non-negative ``values`` into ``out`` (N, width)."""
-    width = out.shape[1]
-    tmp = values.astype(np.int64, copy=True)
-    k = width
-    while k > 0:
-        chunk = tmp % 1000
-        tmp //= 1000
-        tri = _TRIPLES[chunk]
-        take = min(3, k)
-        out[:, k - take:k] = tri[:, 3 - take:]
-        k -= take
+    out[...] = _digit_block(values, out.shape[1])
 
 
 def _count_digits(values: np.ndarray) -> np.ndarray:
@@ -123,13 +133,8 @@ def format_floats(values, sep: str = " ", group: int = 1) -> str:
     frac = chars[:, f0:f0 + D]
     _put_digits(frac, fpart)
     # Decimals kept: up to the last non-zero digit.
-    last = np.zeros(a.size, dtype=np.int8)
-    rest = fpart.copy()
-    for k in range(D, 0, -1):
-        done = last == 0
-        nz = (rest % 10 != 0) & done
-        last[nz] = k
-        rest //= 10
+    nonzero = frac != 48
+    last = np.where(nonzero.any(axis=1), D - np.argmax(nonzero[:, ::-1], axis=1), 0)
     keep[:, f0:f0 + D] = np.arange(D)[None, :] < last[:, None]
     chars[:, f0 - 1] = ord(".")
     keep[:, f0 - 1] = last > 0

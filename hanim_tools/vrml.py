@@ -23,7 +23,6 @@ path fails does a token-by-token parse run, to say exactly where and why.
 
 from __future__ import annotations
 
-import bisect
 import logging
 import math
 import re
@@ -265,7 +264,19 @@ _TOKEN = re.compile(
     re.DOTALL,
 )
 _HEX = re.compile(r"[+-]?0[xX]")
-_NUMERIC_ONLY = re.compile(r"[0-9eE.+\- \t\r\n\f\v,]*\Z")
+_NUMERIC_BYTES = np.zeros(256, dtype=bool)
+_NUMERIC_BYTES[np.frombuffer(b"0123456789eE.+- \t\r\n\f\v,", dtype=np.uint8)] = True
+
+
+def _numeric_only(body: str) -> bool:
+    """True when ``body`` holds only the characters of decimal numbers and separators.
+
+    numpy's parser also takes 'nan', 'inf' and hex floats, which VRML does not;
+    this check (vectorized: a regex over megabytes is slow) keeps them out.
+    """
+    if not body.isascii():
+        return False
+    return bool(_NUMERIC_BYTES[np.frombuffer(body.encode("ascii"), dtype=np.uint8)].all())
 _COMMENT = re.compile(r"#[^\r\n]*")
 # The body of a numeric array up to its ']', stepping over comments (which may hold ']').
 _ARRAY_BODY = re.compile(r"(?:[^\]#\"]+|#[^\r\n]*)*")
@@ -290,7 +301,8 @@ class _Parser:
         self.filename = filename
         self.pos = 0
         self._tok: tuple | None = None
-        self._line_starts: list[int] | None = None
+        self._newline: str | None = None
+        self._cursor = (0, 1)
         self.protos: dict[str, Proto] = {}
         self.routes: list[Route] = []
         self.warnings: list[str] = []
@@ -300,13 +312,24 @@ class _Parser:
 
     # -- positions and errors ------------------------------------------
     def where(self, pos: int) -> tuple[int, int]:
-        if self._line_starts is None:
-            starts = [0]
-            for m in re.finditer(r"\r\n|\r|\n", self.text):
-                starts.append(m.end())
-            self._line_starts = starts
-        i = bisect.bisect_right(self._line_starts, pos) - 1
-        return i + 1, pos - self._line_starts[i] + 1
+        """1-based (line, column) of a text offset.
+
+        Lines end at LF, CRLF or a lone CR. Offsets are asked for mostly in
+        increasing order, so lines are counted from the last answer with
+        str.count (C speed) rather than by indexing every line of a large file.
+        """
+        text = self.text
+        nl = self._newline
+        if nl is None:
+            nl = self._newline = "\n" if "\n" in text or "\r" not in text else "\r"
+        last_pos, last_line = self._cursor
+        if pos >= last_pos:
+            line = last_line + text.count(nl, last_pos, pos)
+        else:
+            line = 1 + text.count(nl, 0, pos)
+        self._cursor = (pos, line)
+        start = text.rfind(nl, 0, pos) + 1
+        return line, pos - start + 1
 
     def error(self, message: str, pos: int, *, found: str | None = None,
               expected: str | None = None) -> VRMLSyntaxError:
@@ -692,12 +715,15 @@ class _Parser:
             return arr if width == 1 else arr.reshape(1, width)
         self.next()
         open_pos = tok[2]
-        end = _ARRAY_BODY.match(self.text, self.pos).end()
-        if end < len(self.text) and self.text[end] == "]":
+        end = self.text.find("]", self.pos)
+        if end >= 0 and "#" in self.text[self.pos:end]:
+            # A comment may hold ']': find the real end stepping over comments.
+            end = _ARRAY_BODY.match(self.text, self.pos).end()
+        if 0 <= end < len(self.text) and self.text[end] == "]":
             body = self.text[self.pos:end]
             if "#" in body:
                 body = _COMMENT.sub(" ", body)
-            if _NUMERIC_ONLY.match(body):
+            if _numeric_only(body):
                 flat = body.replace(",", " ")
                 try:
                     # fromstring stops with ValueError at the first bad number; an

@@ -1,0 +1,131 @@
+"""hanim-rebase as a user runs it: files, stdout, report, exit codes, messages."""
+
+from __future__ import annotations
+
+import gzip
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from lxml import etree
+
+from hanim_tools import cli
+from hanim_tools.skeleton import ANDY15
+
+from .conftest import ANDYLOW, ROOT, x3d_schema
+
+BIN = Path(sys.executable).parent
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(list(args), capture_output=True, text=True, cwd=ROOT, timeout=120)
+
+
+def test_console_script_writes_valid_x3d(tmp_path):
+    out = tmp_path / "Andy.x3d"
+    p = run(str(BIN / "hanim-rebase"), "models/AndyLow.wrl", "-o", str(out))
+    assert p.returncode == 0, p.stderr
+    assert p.stdout == "" and p.stderr == ""
+    assert x3d_schema("4.0").validate(etree.parse(str(out)))
+
+
+def test_python_dash_m(tmp_path):
+    out = tmp_path / "a.x3d"
+    p = run(sys.executable, "-m", "hanim_tools", "models/AndyLow.wrl", "-o", str(out))
+    assert p.returncode == 0, p.stderr
+    assert out.read_bytes().startswith(b"<?xml")
+
+
+def test_stdout_and_report(capfdbinary):
+    assert cli.rebase_main([str(ANDYLOW), "-o", "-", "--report"]) == 0
+    out, err = capfdbinary.readouterr()
+    assert out.startswith(b"<?xml") and b"</X3D>" in out
+    lines = err.decode().splitlines()
+    assert lines[0].split()[:3] == ["#", "joint", "parent"]
+    rows = [line.split() for line in lines[1:]]
+    assert [r[1] for r in rows] == [s.joint for s in ANDY15]
+    assert [r[2] for r in rows] == [s.parent or "-" for s in ANDY15]
+    assert [int(r[0]) for r in rows] == list(range(15))
+    hip = rows[1]
+    assert [float(v) for v in hip[3:6]] == pytest.approx([0.095, 0.874, 0.005])
+    assert [float(v) for v in hip[6:9]] == pytest.approx([0.095, -0.046, 0.005])
+    assert int(hip[9]) == 42
+
+
+def test_gzipped_input_gives_the_same_output(tmp_path):
+    # A gzipped file keeps its .wrl name here, so the recorded source name is the same too.
+    (tmp_path / "gz").mkdir()
+    (tmp_path / "plain").mkdir()
+    gz = tmp_path / "gz" / "AndyLow.wrl"
+    gz.write_bytes(gzip.compress(ANDYLOW.read_bytes()))
+    a, b = tmp_path / "plain" / "Andy.x3d", tmp_path / "gz" / "Andy.x3d"
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(a)]) == 0
+    assert cli.rebase_main([str(gz), "-o", str(b)]) == 0
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_nancy_converts(nancy_path, tmp_path):
+    out = tmp_path / "Nancy.x3d"
+    p = run(str(BIN / "hanim-rebase"), str(nancy_path), "-o", str(out))
+    assert p.returncode == 0, p.stderr
+    assert x3d_schema("4.0").validate(etree.parse(str(out)))
+
+
+@pytest.mark.parametrize("content, message", [
+    ("#VRML V2.0 utf8\nTransform { translation 1 2 }\n", "bad.wrl:2:25: field 'translation' of Transform expects 3 floats, got 2"),
+    ("#VRML V2.0 utf8\nGroup {}\n", "bad.wrl: no H-Anim Humanoid found"),
+    ("not vrml at all", "bad.wrl:1:1: expected the header '#VRML V2.0 utf8'"),
+    ("#VRML V2.0 utf8\nHumanoid { humanoidBody [] }\n", "humanoid has no joints"),
+])
+def test_bad_input_exits_2_with_one_clear_line(tmp_path, content, message):
+    bad = tmp_path / "bad.wrl"
+    bad.write_text(content)
+    p = run(str(BIN / "hanim-rebase"), str(bad), "-o", str(tmp_path / "out.x3d"))
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines() == [f"hanim-rebase: error: {message}"] or (
+        message in p.stderr and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1)
+    assert not (tmp_path / "out.x3d").exists()
+
+
+def test_missing_input_and_bad_output(tmp_path):
+    p = run(str(BIN / "hanim-rebase"), "no/such.wrl", "-o", str(tmp_path / "o.x3d"))
+    assert p.returncode == 2 and p.stderr.startswith("hanim-rebase: error: no/such.wrl: cannot read")
+    p = run(str(BIN / "hanim-rebase"), "models/AndyLow.wrl", "-o", str(tmp_path / "o.obj"))
+    assert p.returncode == 2 and "unknown output format '.obj'" in p.stderr
+    p = run(str(BIN / "hanim-rebase"), "models/AndyLow.wrl", "-o", str(tmp_path / "nodir" / "o.x3d"))
+    assert p.returncode == 2 and "cannot write" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_ratio_flags_and_rig_file(tmp_path):
+    rig = tmp_path / "rig.toml"
+    rig.write_text("[ratios]\nl_calf = 0.5\n")
+    (tmp_path / "b").mkdir()
+    a, b = tmp_path / "a.x3d", tmp_path / "b" / "a.x3d"
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(a), "--rig", str(rig)]) == 0
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(b), "--ratio", "l_calf=0.5,0.5,0.5"]) == 0
+    assert a.read_bytes() == b.read_bytes()
+    knee = etree.parse(str(a)).find(".//HAnimJoint[@name='l_knee']")
+    assert knee.get("translation") != etree.parse(str(ROOT / "tests/golden/Andy.x3d")).find(
+        ".//HAnimJoint[@name='l_knee']").get("translation")
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(a), "--ratio", "l_tail=0.5"]) == 2
+    with pytest.raises(SystemExit) as e:
+        cli.rebase_main([str(ANDYLOW), "-o", str(a), "--ratio", "l_calf=x"])
+    assert e.value.code == 2
+
+
+def test_x3d_33_and_centers_from_the_command_line(tmp_path):
+    out = tmp_path / "a.x3d"
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(out), "--x3d-version", "3.3", "--layout", "centers"]) == 0
+    doc = etree.parse(str(out))
+    assert doc.getroot().get("version") == "3.3"
+    assert x3d_schema("3.3").validate(doc)
+    assert doc.find(".//HAnimJoint[@name='l_knee']").get("translation") is None
+
+
+def test_progress_bar_only_on_a_terminal(capsys):
+    p = cli.Progress(["a", "b"], enabled=True)
+    p.step("a")
+    p.close()
+    assert capsys.readouterr().err == ""  # pytest's stderr is not a terminal
