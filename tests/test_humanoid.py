@@ -1,0 +1,114 @@
+"""Extraction of the H-Anim model from scene graphs of several styles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from lxml import etree
+
+from hanim_tools import humanoid, rebase, vrml, x3d
+from hanim_tools.errors import HumanoidError
+from hanim_tools.rebase import RebaseOptions
+
+from .conftest import x3d_world_points
+
+BOX = "IndexedFaceSet { coord Coordinate { point [ 0 0 0, 1 0 0, 0 1 0, 0 0 1 ] } coordIndex [ 0 1 2 -1 0 2 3 -1 ] }"
+
+
+def scene(body: str) -> vrml.Scene:
+    return vrml.parse("#VRML V2.0 utf8\n" + body, "t.wrl")
+
+
+def test_native_hanim_nodes_in_vrml_syntax_and_transforms_baked():
+    h = humanoid.from_scene(scene(f"""
+    HAnimHumanoid {{ name "n" skeleton [
+      HAnimJoint {{ name "humanoid_root" children [
+        HAnimSegment {{ name "sacrum" children [
+          Transform {{ translation 1 2 3 rotation 0 0 1 1.5707963267948966 scale 2 2 2 center 0 1 0
+            children Shape {{ geometry {BOX} }} }} ] }} ] }} ] }}"""))
+    assert h.root.name == "humanoid_root" and h.root.segment.name == "sacrum"
+    pts = h.root.segment.points
+    # T * C * R * S * -C on each point: p -> t + c + R(S(p - c)).
+    R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=float)
+    src = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
+    expected = np.array([1, 2, 3]) + np.array([0, 1, 0]) + (2 * (src - [0, 1, 0])) @ R.T
+    np.testing.assert_allclose(pts, expected, atol=1e-12)
+
+
+def test_joint_translations_of_the_source_are_baked_into_the_humanoid_frame():
+    h = humanoid.from_scene(scene(f"""
+    PROTO Joint [ exposedField SFString name "" exposedField SFVec3f translation 0 0 0
+                  exposedField SFVec3f center 0 0 0 exposedField MFNode children [] ] {{ Group {{}} }}
+    PROTO Segment [ exposedField SFString name "" exposedField MFNode children [] ] {{ Group {{}} }}
+    PROTO Humanoid [ exposedField MFNode humanoidBody [] exposedField SFString name "" ] {{ Group {{}} }}
+    Humanoid {{ name "h" humanoidBody Joint {{ name "HumanoidRoot" translation 0 1 0
+      children [ Joint {{ name "l_hip" translation 0.1 0 0 children Segment {{ name "l_thigh"
+        children Shape {{ geometry {BOX} }} }} }} ] }} }}"""))
+    thigh = h.joint("l_hip").segment.points
+    np.testing.assert_allclose(thigh[0], [0.1, 1, 0])
+    np.testing.assert_allclose(h.joint("l_hip").center, [0.1, 1, 0])
+
+
+def test_shared_geometry_stays_shared_where_it_can():
+    text = f"""
+    HAnimHumanoid {{ name "h" skeleton HAnimJoint {{ name "humanoid_root" children [
+      HAnimSegment {{ name "a" children Shape {{ appearance DEF APP Appearance {{ material Material {{}} }}
+                                                geometry DEF G {BOX} }} }}
+      HAnimJoint {{ name "b_joint" center 0 5 0 children HAnimSegment {{ name "b"
+        children Shape {{ appearance USE APP geometry USE G }} }} }} ] }} }}"""
+    h = humanoid.from_scene(scene(text))
+    centers = etree.fromstring(x3d.to_x3d(rebase.rebase(h, RebaseOptions(layout="centers"))))
+    assert len(centers.findall(".//IndexedFaceSet[@DEF='G']")) == 1
+    assert len(centers.findall(".//IndexedFaceSet[@USE='G']")) == 1
+    local_bytes = x3d.to_x3d(rebase.rebase(h, RebaseOptions(layout="local", pivot="center")))
+    local = etree.fromstring(local_bytes)
+    # Shifted by different joints, the two copies differ, so they are written apart...
+    assert len(local.findall(".//IndexedFaceSet[@USE]")) == 0
+    assert len(local.findall(".//IndexedFaceSet")) == 2
+    # ...while the appearance is still one node.
+    assert len(local.findall(".//Appearance[@DEF='APP']")) == 1 and len(local.findall(".//Appearance[@USE='APP']")) == 1
+    world = x3d_world_points(local_bytes)
+    np.testing.assert_allclose(world["a"], world["b"])
+
+
+def test_primitives_are_tessellated_with_a_warning(caplog):
+    h = humanoid.from_scene(scene(
+        'HAnimHumanoid { skeleton HAnimJoint { name "humanoid_root" children HAnimSegment { name "s"'
+        ' children Transform { translation 0 1 0 children Shape { geometry Sphere { radius 0.5 } } } } } }'))
+    pts = h.root.segment.points
+    assert len(pts) > 50
+    np.testing.assert_allclose(np.linalg.norm(pts - [0, 1, 0], axis=1), 0.5, atol=1e-9)
+    assert any("Sphere in segment s is tessellated" in w for w in h.warnings)
+
+
+def test_sites_and_viewpoints():
+    h = humanoid.from_scene(scene(
+        'HAnimHumanoid { skeleton HAnimJoint { name "humanoid_root" children HAnimSegment { name "s"'
+        f' children [ Shape {{ geometry {BOX} }} HAnimSite {{ name "s_tip_pt" translation 0 2 0 }} ] }} }}'
+        ' viewpoints [ DEF Front Viewpoint { position 0 1 3 } ] }'))
+    (site,) = h.root.segment.sites
+    assert site.name == "s_tip_pt"
+    np.testing.assert_allclose(site.translation, [0, 2, 0])
+    assert [s.name for s in h.view_sites] == ["Front_view"]
+    r = rebase.rebase(h)
+    joint_pos = r.root.translation
+    np.testing.assert_allclose(r.root.segment.sites[0].translation + joint_pos, [0, 2, 0])
+    doc = etree.fromstring(x3d.to_x3d(r))
+    assert doc.find(".//HAnimSite[@containerField='viewpoints']/Viewpoint[@DEF='Front']") is not None
+    assert doc.find(".//HAnimSite[@USE='hanim_s_tip_pt'][@containerField='sites']") is not None
+
+
+@pytest.mark.parametrize("body, message", [
+    ("Group {}", "no H-Anim Humanoid found"),
+    ('HAnimHumanoid { skeleton [ HAnimJoint { name "a" } HAnimJoint { name "b" } ] }', "2 root joints (a, b)"),
+    ('HAnimHumanoid { skeleton HAnimJoint { children HAnimSegment {} } }', "Joint without a name"),
+    ('HAnimHumanoid { skeleton HAnimJoint { name "r" children HAnimSegment { name "s" children Shape {'
+     ' geometry IndexedFaceSet { coord Coordinate { point [ 0 0 0 ] } coordIndex [ 0 5 -1 ] } } } } }',
+     "refers to vertex 5 but Coordinate has 1 points"),
+    ('HAnimHumanoid { skeleton HAnimJoint { name "r" children HAnimSegment { name "s" children Shape {'
+     ' geometry ElevationGrid { } } } } }', "ElevationGrid geometry in segment s is not supported"),
+])
+def test_unusable_humanoids_are_clear_errors(body, message):
+    with pytest.raises(HumanoidError) as e:
+        humanoid.from_scene(scene(body))
+    assert message in str(e.value) and str(e.value).startswith("t.wrl")
