@@ -12,7 +12,7 @@ from pathlib import Path
 from . import __version__
 from .errors import HanimError
 
-__all__ = ["rebase_main", "Progress"]
+__all__ = ["rebase_main", "sim_main", "calibrate_main", "Progress"]
 
 log = logging.getLogger("hanim_tools")
 
@@ -160,3 +160,255 @@ def rebase_main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hanim-rebase: interrupted", file=sys.stderr)
         return 130
+
+
+# --------------------------------------------------------------------------
+# hanim-sim
+
+
+def _sensor_list(text: str) -> list[int]:
+    out: set[int] = set()
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                a, b = part.split("-")
+                out.update(range(int(a), int(b) + 1))
+            elif part:
+                out.add(int(part))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected sensor numbers like 0-14 or 9,10,11; got {text!r}") from None
+    if not out or min(out) < 0 or max(out) > 14:
+        raise argparse.ArgumentTypeError(f"sensor numbers must be within 0-14; got {text!r}")
+    return sorted(out)
+
+
+def _disturbance(text: str) -> tuple[float, float, tuple[float, float, float]]:
+    try:
+        a, b, x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START,END,X,Y,Z (s, s, uT); got {text!r}") from None
+    return a, b, (x, y, z)
+
+
+def sim_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-sim",
+        description="Simulate the 15 MARG sensors of the skeleton from a known body motion: write the "
+        "ground truth and send the raw sensor stream over UDP in real time.",
+        epilog="Example: hanim-sim --motion arm-raise --out truth.npz",
+    )
+    p.add_argument("--motion", default="arm-raise",
+                   help="still, arm-raise, walk, fast, calibration, or a .npz/.json file of per-joint "
+                   "rotations over time (default arm-raise)")
+    p.add_argument("--duration", type=float, help="seconds to simulate (default: the motion's own length)")
+    p.add_argument("--count", type=int, help="number of samples to send (overrides --duration)")
+    p.add_argument("--loop", action="store_true", help="keep going, continuing the motion, until Ctrl-C")
+    p.add_argument("--rate", type=float, default=100.0, help="samples per second (default 100)")
+    p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 2 = twice as fast, 0 = as fast as possible")
+    p.add_argument("--out", metavar="FILE.npz", help="write the ground truth (orientations per sensor and joint)")
+    p.add_argument("--calibration-out", metavar="FILE.json",
+                   help="write the simulated sensors' true calibration file")
+    p.add_argument("--raw", metavar="FILE", help="also write the raw byte stream to a file")
+    p.add_argument("--host", default="127.0.0.1", help="where to send (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000,
+                   help="UDP port; with --layout sensor, sensor N goes to port+N (default 8000)")
+    p.add_argument("--layout", choices=("sensor", "frame"), default="sensor",
+                   help="sensor: one stream and port per sensor (the 3-channel unit); "
+                   "frame: one stream of 15-channel frames")
+    p.add_argument("--packet-size", type=int,
+                   help="adapter datagram size in bytes, cutting samples anywhere (default 42 for "
+                   "sensor, 200 for frame; 0 = one datagram per sample or frame)")
+    p.add_argument("--sensors", type=_sensor_list, default=list(range(15)),
+                   help="which sensors to send, e.g. 9-11 (default 0-14)")
+    p.add_argument("--no-send", action="store_true", help="write the files only, send nothing")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor errors and noise")
+    p.add_argument("--mount", choices=("random", "none"), default="random",
+                   help="sensor mounting rotations on their segments (default random, up to 20 degrees)")
+    p.add_argument("--disturbance", type=_disturbance, metavar="START,END,X,Y,Z",
+                   help="add a magnetic disturbance (uT, ENU) between two times")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    return p
+
+
+def _load_motion(spec: str):
+    from .marg import sim
+
+    if spec in sim.MOTIONS:
+        return sim.builtin_motion(spec)
+    path = Path(spec)
+    if not path.exists():
+        raise HanimError(f"{spec}: no such motion (built in: {', '.join(sim.MOTIONS)}) and no such file")
+    try:
+        if path.suffix == ".npz":
+            import numpy as np
+
+            with np.load(path) as data:
+                return sim.motion_from_file({k: data[k] for k in data.files}, path.name)
+        import json
+
+        return sim.motion_from_file(json.loads(path.read_text()), path.name)
+    except (OSError, ValueError) as exc:
+        raise HanimError(f"{spec}: cannot read the motion: {exc}") from exc
+
+
+def simulate_and_send(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .marg import sim
+    from .marg.calibration import Calibration, dumps
+    from .marg.sender import UdpSender, pace
+
+    motion = _load_motion(args.motion)
+    if args.rate <= 0 or args.speed < 0:
+        raise HanimError("--rate must be positive and --speed not negative")
+    model = sim.SensorModel(seed=args.seed, mount=args.mount)
+    duration = args.duration if args.duration is not None else motion.duration
+    if args.count is not None:
+        duration = args.count / args.rate
+    chunk = 10.0
+    first = sim.simulate(motion, rate_hz=args.rate, duration=min(duration, chunk), model=model,
+                         disturbance=args.disturbance)
+    if args.out:
+        rec = first if duration <= chunk else sim.simulate(motion, rate_hz=args.rate, duration=duration,
+                                                           model=model, disturbance=args.disturbance)
+        try:
+            np.savez_compressed(args.out, **rec.save())
+        except OSError as exc:
+            raise HanimError(f"{args.out}: cannot write: {exc.strerror}") from exc
+    if args.calibration_out:
+        from . import files
+
+        cal = Calibration(first.calibration.sensors, created="", source=first.calibration.source)
+        files.write_output(args.calibration_out, dumps(cal).encode())
+    raw = open(args.raw, "wb") if args.raw else None  # noqa: SIM115 - closed below
+    sender = None if args.no_send else UdpSender(args.host, args.port)
+    if args.no_send and not args.raw:
+        return EXIT_OK
+    packet = args.packet_size if args.packet_size is not None else (42 if args.layout == "sensor" else 200)
+    adapters = sim.Adapters(args.layout, packet, args.sensors)
+    # Pacing matters only to a listener; a file-only run goes as fast as it can.
+    period = 0.0 if args.speed == 0 or sender is None else 1.0 / (args.rate * args.speed)
+    total = None if args.loop else int(round(duration * args.rate))
+    log.info("sending %s to %s:%d (%s layout, %d-byte packets, %s samples)", motion.name, args.host, args.port,
+             args.layout, packet, "endless" if total is None else total)
+    start = time.perf_counter()
+    index = 0
+    try:
+        rec = first
+        offset = 0
+        while total is None or index < total:
+            if index - offset >= len(rec.t):
+                offset = index
+                rec = sim.simulate(motion, rate_hz=args.rate, duration=chunk, start=index / args.rate,
+                                   model=model, disturbance=args.disturbance)
+            k = index - offset
+            grams = adapters.step(index & 0xFFFF, rec.counts[k], rec.saturated[k])
+            pace(start, index, period)
+            if sender is not None:
+                sender.send(grams)
+            if raw is not None:
+                for _, d in grams:
+                    raw.write(d)
+            index += 1
+    except KeyboardInterrupt:
+        log.info("stopped after %d samples", index)
+    finally:
+        if raw is not None:
+            raw.close()
+        if sender is not None:
+            if sender.errors:
+                log.warning("%d of %d datagrams could not be sent", sender.errors, sender.errors + sender.sent)
+            sender.close()
+    return EXIT_OK
+
+
+def sim_main(argv: list[str] | None = None) -> int:
+    """hanim-sim [--motion M] [--out truth.npz] [--host H --port P --layout L]."""
+    args = sim_parser().parse_args(argv)
+    _setup_logging(-1 if args.quiet else args.verbose)
+    try:
+        return simulate_and_send(args)
+    except HanimError as exc:
+        print(f"hanim-sim: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:
+        print(f"hanim-sim: error: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+# --------------------------------------------------------------------------
+# hanim-calibrate
+
+
+def calibrate_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-calibrate",
+        description="Fit each MARG sensor's calibration (gyroscope bias from a still period; "
+        "accelerometer and magnetometer bias, scale and misalignment by ellipsoid fits) from a raw "
+        "recording in which the sensors are turned through many orientations, and write one "
+        "calibration file for all sensors.",
+        epilog="Example: hanim-sim --motion calibration --no-send --raw cal.raw && "
+        "hanim-calibrate cal.raw -o calibration.json",
+    )
+    p.add_argument("recording", help="raw MARG byte stream (either layout), e.g. from hanim-sim --raw")
+    p.add_argument("-o", "--output", required=True, help="calibration file to write (JSON)")
+    p.add_argument("--rate", type=float, default=100.0, help="sample rate of the recording (default 100)")
+    p.add_argument("--field-ut", type=float, default=50.0, help="local magnetic field strength in uT (default 50)")
+    p.add_argument("--gravity", type=float, default=9.80665, help="local gravity in m/s^2")
+    p.add_argument("--still-seconds", type=float, default=1.0, help="length of the still window for the gyro bias")
+    p.add_argument("-q", "--quiet", action="store_true", help="no per-sensor summary")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    return p
+
+
+def calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from . import files
+    from .errors import CalibrationError
+    from .marg.calibration import STILL_RATE, Calibration, dumps, fit_sensor
+    from .marg.frames import Decoder
+
+    try:
+        data = Path(args.recording).read_bytes()
+    except OSError as exc:
+        raise HanimError(f"{args.recording}: cannot read: {exc.strerror}") from exc
+    dec = Decoder()
+    by_sensor: dict[int, list] = {}
+    for s in dec.feed(data):
+        by_sensor.setdefault(s.sensor, []).append(s.counts)
+    if not by_sensor:
+        raise CalibrationError(f"{args.recording}: no MARG samples found "
+                               f"({dec.stats.bytes_in} bytes, {dec.stats.crc_errors} CRC errors)")
+    sensors = {}
+    for sid, rows in sorted(by_sensor.items()):
+        counts = np.array(rows)
+        try:
+            cal = fit_sensor(counts, args.rate, field_ut=args.field_ut, gravity=args.gravity,
+                             still_seconds=args.still_seconds)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{args.recording}: sensor {sid}: {exc}") from exc
+        sensors[sid] = cal
+        if not args.quiet:
+            gyr, acc, mag = cal.apply(counts)
+            still = np.linalg.norm(gyr, axis=1) < STILL_RATE
+            ea = np.std(np.linalg.norm(acc[still] if still.sum() >= 50 else acc, axis=1)) / args.gravity
+            em = np.std(np.linalg.norm(mag, axis=1)) / args.field_ut
+            print(f"sensor {sid:2d}: {len(counts)} samples ({still.sum()} still), |acc| spread {100 * ea:.2f}%, "
+                  f"|mag| spread {100 * em:.2f}%")
+    text = dumps(Calibration(sensors, source=Path(args.recording).name))
+    files.write_output(args.output, text.encode())
+    return EXIT_OK
+
+
+def calibrate_main(argv: list[str] | None = None) -> int:
+    """hanim-calibrate RECORDING -o calibration.json."""
+    args = calibrate_parser().parse_args(argv)
+    _setup_logging(-1 if args.quiet else 0)
+    try:
+        return calibrate(args)
+    except HanimError as exc:
+        print(f"hanim-calibrate: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE

@@ -139,3 +139,27 @@ def default_ratio(segment: str) -> tuple[float, float, float]:
     ):
         return (0.5, 0.1, 0.5)
     return (0.5, 0.5, 0.5)
+
+
+# Andy's default-pose joint translations (metres, X3D frame, each relative to its
+# parent; the root's from the humanoid origin), as hanim-rebase computes them for
+# the bundled models/AndyLow.wrl (a test keeps the two in step). The simulator
+# uses them for the body's kinematics.
+ANDY15_OFFSETS: tuple[tuple[float, float, float], ...] = (
+    (0.0, 0.92, 0.0),
+    (0.095, -0.046, 0.005),
+    (0.0, -0.416, -0.01),
+    (0.0, -0.377, 0.055),
+    (-0.095, -0.046, 0.005),
+    (0.0, -0.416, -0.01),
+    (0.0, -0.377, 0.055),
+    (0.0, 0.11, 0.0),
+    (0.0, 0.495, 0.01),
+    (0.235, 0.4, 0.0),
+    (0.005, -0.278, 0.005),
+    (0.002, -0.261, 0.005),
+    (-0.235, 0.4, 0.0),
+    (-0.005, -0.278, 0.005),
+    (-0.002, -0.261, 0.005),
+)
+__all__ += ["ANDY15_OFFSETS"]

@@ -213,3 +213,11 @@ def test_hanim20_names():
     assert "l_talocrural" in names and "r_radiocarpal" in names and "l_ankle" not in names
     data = x3d.to_x3d(r)
     assert b'DEF="hanim_humanoid_root"' in data and b'toNode="hanim_l_radiocarpal"' in data
+
+
+def test_simulator_offsets_match_the_rebased_model():
+    from hanim_tools.skeleton import ANDY15_OFFSETS
+
+    r = rebase.rebase(load(ANDYLOW))
+    got = np.array([j.translation for j in r.joints()])
+    np.testing.assert_allclose(got, np.array(ANDY15_OFFSETS), atol=1e-9)

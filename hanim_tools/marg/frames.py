@@ -1,0 +1,244 @@
+"""Raw MARG sample codec: per-sensor samples and 15-channel frames (spec: docs/marg.md).
+
+A MARG sample is nine 12-bit ADC counts (0..4095): angular rate x, y, z,
+acceleration x, y, z, magnetic field x, y, z, in that order. Two wire
+layouts carry them:
+
+*sample* (one sensor per stream, the thesis's 3-channel control unit)::
+
+    AA 55 | id | counter (u16 LE) | 9 x 12 bit + 4 status bits (14 bytes) | CRC-16 (LE)   = 21 bytes
+
+*frame* (all sensors in one stream, the planned 15-channel unit)::
+
+    AA 66 | counter (u16 LE) | mask (u16 LE) | 14 bytes per sensor set in mask | CRC-16 (LE)
+    = 8 + 14 n bytes (218 for 15 sensors)
+
+The CRC is CRC-16/CCITT-FALSE (polynomial 0x1021, initial 0xFFFF) over
+everything after the sync bytes. Serial adapters cut the byte stream into
+datagrams of a fixed size without regard for these boundaries, so the
+:class:`Decoder` is incremental: bytes in, samples out. It finds the sync
+pattern, checks length and CRC, resynchronises after garbage, loss or a
+split, counts what it drops, and never raises on bad bytes.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "Sample",
+    "Decoder",
+    "DecoderStats",
+    "encode_sample",
+    "encode_frame",
+    "pack_counts",
+    "unpack_counts",
+    "crc16",
+    "SAMPLE_SIZE",
+    "FRAME_HEADER",
+    "PAYLOAD_SIZE",
+    "frame_size",
+    "MAX_SENSORS",
+]
+
+SYNC_SAMPLE = b"\xaa\x55"
+SYNC_FRAME = b"\xaa\x66"
+PAYLOAD_SIZE = 14
+SAMPLE_SIZE = 2 + 1 + 2 + PAYLOAD_SIZE + 2
+FRAME_HEADER = 2 + 2 + 2
+MAX_SENSORS = 16
+CHANNELS = 9
+
+
+def frame_size(n_sensors: int) -> int:
+    """Bytes of a 15-channel-layout frame carrying ``n_sensors`` samples."""
+    return FRAME_HEADER + PAYLOAD_SIZE * n_sensors + 2
+
+
+def _crc_table() -> list[int]:
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
+        table.append(crc & 0xFFFF)
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE of ``data`` (check value of b"123456789" is 0x29B1)."""
+    crc = 0xFFFF
+    table = _CRC_TABLE
+    for b in data:
+        crc = ((crc << 8) & 0xFFFF) ^ table[((crc >> 8) ^ b) & 0xFF]
+    return crc
+
+
+def pack_counts(counts, status: int = 0) -> bytes:
+    """Nine 12-bit counts and 4 status bits as 14 bytes (little-endian nibble packing)."""
+    c = [int(v) for v in counts]
+    if len(c) != CHANNELS or any(not 0 <= v <= 0xFFF for v in c):
+        raise ValueError(f"need nine counts in 0..4095, got {c}")
+    if not 0 <= status <= 0xF:
+        raise ValueError(f"status must fit in 4 bits, got {status}")
+    out = bytearray()
+    for i in range(0, 8, 2):
+        a, b = c[i], c[i + 1]
+        out += bytes((a & 0xFF, (a >> 8) | ((b & 0xF) << 4), b >> 4))
+    out += bytes((c[8] & 0xFF, (c[8] >> 8) | (status << 4)))
+    return bytes(out)
+
+
+def unpack_counts(payload: bytes) -> tuple[np.ndarray, int]:
+    """The inverse of :func:`pack_counts`: (counts (9,) int, status)."""
+    p = payload
+    c = []
+    for i in range(0, 12, 3):
+        c.append(p[i] | ((p[i + 1] & 0xF) << 8))
+        c.append((p[i + 1] >> 4) | (p[i + 2] << 4))
+    c.append(p[12] | ((p[13] & 0xF) << 8))
+    return np.array(c, dtype=np.int64), p[13] >> 4
+
+
+def encode_sample(sensor: int, counter: int, counts, status: int = 0) -> bytes:
+    """One per-sensor sample (21 bytes)."""
+    if not 0 <= sensor <= 0xFF:
+        raise ValueError(f"sensor id must be 0..255, got {sensor}")
+    body = bytes((sensor,)) + struct.pack("<H", counter & 0xFFFF) + pack_counts(counts, status)
+    return SYNC_SAMPLE + body + struct.pack("<H", crc16(body))
+
+
+def encode_frame(counter: int, samples: dict[int, object], status: dict[int, int] | None = None) -> bytes:
+    """One 15-channel frame: ``samples`` maps sensor numbers (0..15) to nine counts."""
+    status = status or {}
+    mask = 0
+    payload = bytearray()
+    for sensor in sorted(samples):
+        if not 0 <= sensor < MAX_SENSORS:
+            raise ValueError(f"sensor number must be 0..15 in a frame, got {sensor}")
+        mask |= 1 << sensor
+        payload += pack_counts(samples[sensor], status.get(sensor, 0))
+    body = struct.pack("<HH", counter & 0xFFFF, mask) + bytes(payload)
+    return SYNC_FRAME + body + struct.pack("<H", crc16(body))
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One decoded MARG sample: raw counts of one sensor at one instant."""
+
+    sensor: int
+    counter: int
+    counts: np.ndarray  # (9,) int: gyr xyz, acc xyz, mag xyz
+    status: int = 0
+
+
+@dataclass
+class DecoderStats:
+    """What the decoder saw and dropped (counted, never raised)."""
+
+    bytes_in: int = 0
+    samples: int = 0
+    frames: int = 0
+    bytes_skipped: int = 0  # garbage between valid samples/frames
+    crc_errors: int = 0
+    lost: int = 0  # samples missing according to the counters
+    lost_by_sensor: dict[int, int] = field(default_factory=dict)
+
+
+class Decoder:
+    """Incremental decoder for both layouts, mixed freely in one stream.
+
+    :meth:`feed` takes any bytes (a datagram, part of one, several) and
+    returns the complete samples found so far. A sample split across
+    datagrams is completed by the next :meth:`feed`. The buffer never holds
+    more than one maximal frame, so a hostile stream cannot grow it.
+    """
+
+    _MAX = frame_size(MAX_SENSORS)
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.stats = DecoderStats()
+        self._last_counter: dict[int, int] = {}
+
+    def _note_counter(self, sensor: int, counter: int) -> None:
+        last = self._last_counter.get(sensor)
+        if last is not None:
+            gap = (counter - last - 1) & 0xFFFF
+            if 0 < gap < 0x8000:  # a large "gap" is a restart or reorder, not loss
+                self.stats.lost += gap
+                self.stats.lost_by_sensor[sensor] = self.stats.lost_by_sensor.get(sensor, 0) + gap
+        self._last_counter[sensor] = counter
+
+    def feed(self, data: bytes) -> list[Sample]:
+        buf = self._buf
+        buf += data
+        self.stats.bytes_in += len(data)
+        out: list[Sample] = []
+        pos = 0
+        n = len(buf)
+        while True:
+            i = buf.find(b"\xaa", pos)
+            if i < 0:
+                self.stats.bytes_skipped += n - pos
+                pos = n
+                break
+            self.stats.bytes_skipped += i - pos
+            pos = i
+            if n - pos < 2:
+                break
+            kind = buf[pos + 1]
+            if kind == 0x55:
+                if n - pos < SAMPLE_SIZE:
+                    break
+                body = bytes(buf[pos + 2:pos + SAMPLE_SIZE - 2])
+                (crc,) = struct.unpack_from("<H", buf, pos + SAMPLE_SIZE - 2)
+                if crc16(body) != crc:
+                    self.stats.crc_errors += 1
+                    self.stats.bytes_skipped += 1
+                    pos += 1
+                    continue
+                sensor = body[0]
+                (counter,) = struct.unpack_from("<H", body, 1)
+                counts, status = unpack_counts(body[3:])
+                self._note_counter(sensor, counter)
+                out.append(Sample(sensor, counter, counts, status))
+                self.stats.samples += 1
+                pos += SAMPLE_SIZE
+            elif kind == 0x66:
+                if n - pos < FRAME_HEADER:
+                    break
+                counter, mask = struct.unpack_from("<HH", buf, pos + 2)
+                sensors = [s for s in range(MAX_SENSORS) if mask >> s & 1]
+                size = frame_size(len(sensors))
+                if n - pos < size:
+                    break
+                body = bytes(buf[pos + 2:pos + size - 2])
+                (crc,) = struct.unpack_from("<H", buf, pos + size - 2)
+                if not sensors or crc16(body) != crc:
+                    self.stats.crc_errors += 1
+                    self.stats.bytes_skipped += 1
+                    pos += 1
+                    continue
+                for k, sensor in enumerate(sensors):
+                    off = 4 + k * PAYLOAD_SIZE
+                    counts, status = unpack_counts(body[off:off + PAYLOAD_SIZE])
+                    self._note_counter(sensor, counter)
+                    out.append(Sample(sensor, counter, counts, status))
+                self.stats.samples += len(sensors)
+                self.stats.frames += 1
+                pos += size
+            else:
+                self.stats.bytes_skipped += 1
+                pos += 1
+        del buf[:pos]
+        if len(buf) > self._MAX:  # cannot happen with the checks above; a guard all the same
+            self.stats.bytes_skipped += len(buf) - self._MAX
+            del buf[: len(buf) - self._MAX]
+        return out

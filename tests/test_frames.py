@@ -1,0 +1,104 @@
+"""Raw MARG codec: round trips, resynchronisation, splits, counting, never raising."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hanim_tools.marg import frames
+from hanim_tools.marg.frames import Decoder, encode_frame, encode_sample
+
+counts9 = st.lists(st.integers(0, 4095), min_size=9, max_size=9)
+
+
+def test_crc_check_value():
+    assert frames.crc16(b"123456789") == 0x29B1  # CRC-16/CCITT-FALSE
+
+
+def test_sizes():
+    assert len(encode_sample(3, 7, [0] * 9)) == frames.SAMPLE_SIZE == 21
+    assert len(encode_frame(0, {j: [0] * 9 for j in range(15)})) == frames.frame_size(15) == 218
+
+
+@given(counts9, st.integers(0, 15))
+def test_pack_round_trip(c, status):
+    got, st_ = frames.unpack_counts(frames.pack_counts(c, status))
+    assert got.tolist() == c and st_ == status
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 14), st.integers(0, 65535), counts9, st.integers(0, 15)), min_size=1,
+                max_size=20), st.lists(st.integers(1, 60), min_size=1, max_size=10))
+def test_sample_stream_round_trips_through_any_split(samples, cuts):
+    stream = b"".join(encode_sample(s, c, v, f) for s, c, v, f in samples)
+    dec = Decoder()
+    got, pos, k = [], 0, 0
+    while pos < len(stream):
+        step = cuts[k % len(cuts)]
+        got.extend(dec.feed(stream[pos:pos + step]))
+        pos += step
+        k += 1
+    assert [(g.sensor, g.counter, g.counts.tolist(), g.status) for g in got] == [
+        (s, c, v, f) for s, c, v, f in samples]
+    assert dec.stats.crc_errors == 0 and dec.stats.bytes_skipped == 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.dictionaries(st.integers(0, 15), counts9, min_size=1, max_size=16), min_size=1, max_size=8),
+       st.integers(1, 250))
+def test_frame_stream_round_trips_in_fixed_packets(frames_, packet):
+    stream = b"".join(encode_frame(i, f) for i, f in enumerate(frames_))
+    dec = Decoder()
+    got = []
+    for i in range(0, len(stream), packet):
+        got.extend(dec.feed(stream[i:i + packet]))
+    want = [(i, s, f[s]) for i, f in enumerate(frames_) for s in sorted(f)]
+    assert [(g.counter, g.sensor, g.counts.tolist()) for g in got] == want
+    assert dec.stats.frames == len(frames_)
+
+
+def test_resynchronises_after_garbage_and_counts_it():
+    good = [encode_sample(1, i, [i] * 9) for i in range(5)]
+    junk = b"\xaa\x55garbage\xaa\xaa\x66\x01"
+    stream = good[0] + junk + good[1] + b"\x00" * 7 + good[2] + good[3][:10] + good[4]
+    dec = Decoder()
+    got = dec.feed(stream)
+    assert [g.counter for g in got] == [0, 1, 2, 4]
+    assert dec.stats.bytes_skipped > 0 and dec.stats.crc_errors >= 1
+    assert dec.stats.lost == 1 and dec.stats.lost_by_sensor == {1: 1}  # counter 3 never arrived
+
+
+def test_corrupted_crc_is_dropped():
+    s = bytearray(encode_sample(2, 9, [5] * 9))
+    s[8] ^= 0x01
+    dec = Decoder()
+    assert dec.feed(bytes(s) + encode_sample(2, 10, [6] * 9))[0].counter == 10
+    assert dec.stats.crc_errors == 1
+
+
+def test_counter_wraps_without_counting_loss():
+    dec = Decoder()
+    dec.feed(encode_sample(0, 65535, [0] * 9) + encode_sample(0, 0, [0] * 9))
+    assert dec.stats.lost == 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600))
+def test_never_raises_and_never_grows_on_hostile_bytes(data):
+    dec = Decoder()
+    dec.feed(data)
+    dec.feed(data[::-1])
+    assert len(dec._buf) <= frames.frame_size(16)
+    # A good sample after any garbage is still found.
+    got = dec.feed(b"\x00" * 240 + encode_sample(4, 1, [1] * 9))
+    assert any(g.sensor == 4 and g.counter == 1 for g in got)
+
+
+def test_bad_arguments_to_the_encoder():
+    with pytest.raises(ValueError):
+        encode_sample(1, 0, [4096] + [0] * 8)
+    with pytest.raises(ValueError):
+        encode_frame(0, {16: [0] * 9})
+    assert np.array_equal(frames.unpack_counts(frames.pack_counts(range(9)))[0], np.arange(9))

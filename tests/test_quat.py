@@ -1,0 +1,60 @@
+"""Quaternion helpers: conventions (w, x, y, z), Hamilton, active rotations."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hanim_tools import quat
+
+unit_q = st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(
+    lambda v: np.linalg.norm(v) > 0.1).map(lambda v: np.array(v) / np.linalg.norm(v))
+
+
+def test_conventions():
+    q = quat.from_axis_angle([0, 0, 1], np.pi / 2)
+    np.testing.assert_allclose(q, [np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])
+    np.testing.assert_allclose(quat.rotate(q, [1, 0, 0]), [0, 1, 0], atol=1e-15)  # active, right-handed
+    a = quat.from_axis_angle([1, 0, 0], 0.3)
+    b = quat.from_axis_angle([0, 1, 0], 0.5)
+    v = np.array([0.2, -0.4, 0.9])
+    # p ⊗ q applies q first.
+    np.testing.assert_allclose(quat.rotate(quat.multiply(a, b), v), quat.rotate(a, quat.rotate(b, v)))
+
+
+@given(unit_q, unit_q)
+def test_matrix_and_multiply_agree(p, q):
+    np.testing.assert_allclose(quat.to_matrix(quat.multiply(p, q)), quat.to_matrix(p) @ quat.to_matrix(q), atol=1e-12)
+    back = quat.from_matrix(quat.to_matrix(q))
+    assert quat.angle_between(back, q) < 1e-6
+
+
+@given(unit_q)
+def test_axis_angle_is_an_sfrotation(q):
+    r = quat.to_axis_angle(q)
+    assert abs(np.linalg.norm(r[:3]) - 1) < 1e-12 and 0 <= r[3] <= np.pi + 1e-12
+    assert quat.angle_between(quat.from_axis_angle(r[:3], r[3]), q) < 1e-6
+    assert quat.angle_between(quat.from_rotvec(quat.to_rotvec(q)), q) < 1e-6
+
+
+def test_identity_sfrotation():
+    np.testing.assert_array_equal(quat.to_axis_angle(quat.identity()), [0, 0, 1, 0])
+
+
+def test_enu_from_x3d():
+    # The default humanoid faces +Z, which is north; up is up; its left (+X) is west.
+    q = quat.Q_ENU_FROM_X3D
+    np.testing.assert_allclose(quat.rotate(q, [0, 0, 1]), [0, 1, 0], atol=1e-15)
+    np.testing.assert_allclose(quat.rotate(q, [0, 1, 0]), [0, 0, 1], atol=1e-15)
+    np.testing.assert_allclose(quat.rotate(q, [1, 0, 0]), [-1, 0, 0], atol=1e-15)
+    r = quat.from_axis_angle([0.3, 0.2, 0.9], 1.1)
+    assert quat.angle_between(quat.x3d_from_enu(quat.enu_from_x3d(r)), r) < 1e-7
+
+
+def test_slerp_ends_and_middle():
+    a = quat.identity()
+    b = quat.from_axis_angle([0, 1, 0], 1.0)
+    assert quat.angle_between(quat.slerp(a, b, 0.0), a) < 1e-7
+    assert quat.angle_between(quat.slerp(a, b, 1.0), b) < 1e-7
+    assert quat.angle_between(quat.slerp(a, b, 0.5), quat.from_axis_angle([0, 1, 0], 0.5)) < 1e-7
