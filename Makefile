@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,bench]'
 	touch $@
 
 demo: $(VENV)/.installed
@@ -26,6 +26,8 @@ golden: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) bench/bench_rebase.py
+	$(PY) bench/bench_orientation.py
+	$(PY) bench/bench_throughput.py
 
 clean:
 	rm -rf $(VENV) Andy.x3d build *.egg-info

@@ -87,3 +87,23 @@ def test_broad_trials():
     assert np.sqrt(np.mean(total**2)) < 2.5
     assert isinstance(make_estimator("vqf", rate), VQFEstimator)
     assert isinstance(make_estimator("quest", rate), QuestEstimator)
+
+
+@pytest.mark.parametrize("name", ["quest", "vqf"])
+def test_sensor_bank_matches_one_estimator_per_sensor(walk, name):
+    """One bank for all sensors gives what one estimator per sensor gives, in any arrival order."""
+    from hanim_tools.marg.bank import SensorBank
+
+    bank = SensorBank(walk.calibration, walk.rate_hz, estimator=name)
+    n = 300
+    got = np.zeros((n, 15, 4))
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        order = rng.permutation(15)
+        # The sensors of one instant arrive in two groups, in random order.
+        for part in (order[:7], order[7:]):
+            got[i, part] = bank.update(part, walk.counts[i, part])
+    for j in (0, 5, 11):
+        g, a, m = units(walk, j)
+        want = make_estimator(name, walk.rate_hz).update_batch(a[:n], m[:n], g[:n])
+        np.testing.assert_allclose(quat.angle_between(got[:, j], want), 0, atol=1e-6)

@@ -25,7 +25,7 @@ def test_sizes():
 @given(counts9, st.integers(0, 15))
 def test_pack_round_trip(c, status):
     got, st_ = frames.unpack_counts(frames.pack_counts(c, status))
-    assert got.tolist() == c and st_ == status
+    assert list(got) == c and st_ == status
 
 
 @settings(max_examples=200, deadline=None)
@@ -40,7 +40,7 @@ def test_sample_stream_round_trips_through_any_split(samples, cuts):
         got.extend(dec.feed(stream[pos:pos + step]))
         pos += step
         k += 1
-    assert [(g.sensor, g.counter, g.counts.tolist(), g.status) for g in got] == [
+    assert [(g.sensor, g.counter, list(g.counts), g.status) for g in got] == [
         (s, c, v, f) for s, c, v, f in samples]
     assert dec.stats.crc_errors == 0 and dec.stats.bytes_skipped == 0
 
@@ -55,7 +55,7 @@ def test_frame_stream_round_trips_in_fixed_packets(frames_, packet):
     for i in range(0, len(stream), packet):
         got.extend(dec.feed(stream[i:i + packet]))
     want = [(i, s, f[s]) for i, f in enumerate(frames_) for s in sorted(f)]
-    assert [(g.counter, g.sensor, g.counts.tolist()) for g in got] == want
+    assert [(g.counter, g.sensor, list(g.counts)) for g in got] == want
     assert dec.stats.frames == len(frames_)
 
 
@@ -101,4 +101,4 @@ def test_bad_arguments_to_the_encoder():
         encode_sample(1, 0, [4096] + [0] * 8)
     with pytest.raises(ValueError):
         encode_frame(0, {16: [0] * 9})
-    assert np.array_equal(frames.unpack_counts(frames.pack_counts(range(9)))[0], np.arange(9))
+    assert frames.unpack_counts(frames.pack_counts(range(9)))[0] == tuple(range(9))

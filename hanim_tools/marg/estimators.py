@@ -174,6 +174,11 @@ class VQFEstimator:
         self._vqf.update(b[0], b[1], b[2])
         return self._vqf.getQuat9D()
 
+    def update_units(self, u: np.ndarray) -> np.ndarray:
+        """One sample given as one row (9,) of gyr, acc, mag: the server's fast path."""
+        self._vqf.update(u[0:3], u[3:6], u[6:9])
+        return self._vqf.getQuat9D()
+
     def update_batch(self, acc: np.ndarray, mag: np.ndarray, gyr: np.ndarray | None = None) -> np.ndarray:
         if gyr is None:
             raise ValueError("the vqf estimator needs gyroscope samples")

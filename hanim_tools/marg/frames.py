@@ -23,10 +23,10 @@ split, counts what it drops, and never raises on bad bytes.
 
 from __future__ import annotations
 
+import binascii
 import struct
 from dataclasses import dataclass, field
-
-import numpy as np
+from typing import NamedTuple
 
 __all__ = [
     "Sample",
@@ -58,26 +58,12 @@ def frame_size(n_sensors: int) -> int:
     return FRAME_HEADER + PAYLOAD_SIZE * n_sensors + 2
 
 
-def _crc_table() -> list[int]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return table
-
-
-_CRC_TABLE = _crc_table()
-
-
 def crc16(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE of ``data`` (check value of b"123456789" is 0x29B1)."""
-    crc = 0xFFFF
-    table = _CRC_TABLE
-    for b in data:
-        crc = ((crc << 8) & 0xFFFF) ^ table[((crc >> 8) ^ b) & 0xFF]
-    return crc
+    """CRC-16/CCITT-FALSE of ``data`` (check value of b"123456789" is 0x29B1).
+
+    binascii.crc_hqx is this CRC (polynomial 0x1021, not reflected), in C.
+    """
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def pack_counts(counts, status: int = 0) -> bytes:
@@ -95,15 +81,15 @@ def pack_counts(counts, status: int = 0) -> bytes:
     return bytes(out)
 
 
-def unpack_counts(payload: bytes) -> tuple[np.ndarray, int]:
-    """The inverse of :func:`pack_counts`: (counts (9,) int, status)."""
-    p = payload
-    c = []
-    for i in range(0, 12, 3):
-        c.append(p[i] | ((p[i + 1] & 0xF) << 8))
-        c.append((p[i + 1] >> 4) | (p[i + 2] << 4))
-    c.append(p[12] | ((p[13] & 0xF) << 8))
-    return np.array(c, dtype=np.int64), p[13] >> 4
+def unpack_counts(payload: bytes) -> tuple[tuple[int, ...], int]:
+    """The inverse of :func:`pack_counts`: (nine counts, status).
+
+    The packing puts count i at bits 12 i .. 12 i + 11 of the payload read as
+    one little-endian integer, and the status at bits 108..111.
+    """
+    v = int.from_bytes(payload[:PAYLOAD_SIZE], "little")
+    return (v & 0xFFF, v >> 12 & 0xFFF, v >> 24 & 0xFFF, v >> 36 & 0xFFF, v >> 48 & 0xFFF,
+            v >> 60 & 0xFFF, v >> 72 & 0xFFF, v >> 84 & 0xFFF, v >> 96 & 0xFFF), v >> 108 & 0xF
 
 
 def encode_sample(sensor: int, counter: int, counts, status: int = 0) -> bytes:
@@ -128,13 +114,12 @@ def encode_frame(counter: int, samples: dict[int, object], status: dict[int, int
     return SYNC_FRAME + body + struct.pack("<H", crc16(body))
 
 
-@dataclass(frozen=True)
-class Sample:
+class Sample(NamedTuple):
     """One decoded MARG sample: raw counts of one sensor at one instant."""
 
     sensor: int
     counter: int
-    counts: np.ndarray  # (9,) int: gyr xyz, acc xyz, mag xyz
+    counts: tuple[int, ...]  # nine counts: gyr xyz, acc xyz, mag xyz
     status: int = 0
 
 
@@ -176,7 +161,24 @@ class Decoder:
                 self.stats.lost_by_sensor[sensor] = self.stats.lost_by_sensor.get(sensor, 0) + gap
         self._last_counter[sensor] = counter
 
+    def _one_sample(self, data: bytes) -> list[Sample] | None:
+        """Fast path: a datagram that is exactly one valid sample, with nothing buffered."""
+        if binascii.crc_hqx(data[2:SAMPLE_SIZE - 2], 0xFFFF) != int.from_bytes(data[SAMPLE_SIZE - 2:], "little"):
+            return None
+        sensor = data[2]
+        counter = data[3] | data[4] << 8
+        counts, status = unpack_counts(data[5:5 + PAYLOAD_SIZE])
+        self._note_counter(sensor, counter)
+        st = self.stats
+        st.bytes_in += SAMPLE_SIZE
+        st.samples += 1
+        return [Sample(sensor, counter, counts, status)]
+
     def feed(self, data: bytes) -> list[Sample]:
+        if not self._buf and len(data) == SAMPLE_SIZE and data[0] == 0xAA and data[1] == 0x55:
+            fast = self._one_sample(data)
+            if fast is not None:
+                return fast
         buf = self._buf
         buf += data
         self.stats.bytes_in += len(data)
