@@ -23,6 +23,7 @@ model: $(VENV)/.installed
 
 golden: $(VENV)/.installed
 	$(VENV)/bin/hanim-rebase models/AndyLow.wrl -o tests/golden/Andy.x3d
+	$(VENV)/bin/hanim-rebase models/AndyLow.wrl -o tests/golden/Andy.usda
 
 bench: $(VENV)/.installed
 	$(PY) bench/bench_rebase.py

@@ -70,12 +70,13 @@ def _ratio_arg(text: str) -> tuple[str, object]:
 def rebase_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hanim-rebase",
-        description="Rebuild an H-Anim humanoid (VRML97 H-Anim 1.1/2.0) into a nested X3D "
-        "HAnim humanoid whose segments rotate about their own joints.",
+        description="Rebuild an H-Anim humanoid (VRML97 H-Anim 1.1/2.0, or X3D) into a nested X3D "
+        "HAnim humanoid whose segments rotate about their own joints, or a UsdSkel character.",
         epilog="Example: hanim-rebase models/AndyLow.wrl -o Andy.x3d --report",
     )
-    p.add_argument("input", help="input humanoid: .wrl, .wrl.gz or .wrz (VRML97)")
-    p.add_argument("-o", "--output", required=True, help="output file: .x3d, or - for X3D on stdout")
+    p.add_argument("input", help="input humanoid: VRML97 (.wrl, .wrl.gz, .wrz) or X3D XML (.x3d), by content")
+    p.add_argument("-o", "--output", required=True,
+                   help="output file: .x3d, .usda, .usd or .usdc; - for X3D on stdout")
     p.add_argument("--layout", choices=("local", "centers"), default="local",
                    help="local: vertices relative to their joint, nested translations (the thesis's "
                    "Andy, default); centers: vertices in the humanoid frame, joint centers set")
@@ -92,6 +93,8 @@ def rebase_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", metavar="FILE", help="rig file (TOML or JSON) with a [ratios] table")
     p.add_argument("--x3d-version", choices=("4.0", "3.3"), default="4.0", help="X3D version (default 4.0)")
     p.add_argument("--no-script", action="store_true", help="leave out the MotionUpdater Script and ROUTEs")
+    p.add_argument("--pose", metavar="FILE.json",
+                   help="USD output: pose the SkelAnimation, JSON {joint: [x, y, z, angle]} (default: rest pose)")
     p.add_argument("--report", action="store_true",
                    help="print one line per joint: number, name, parent, world position, translation, vertices")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
@@ -111,6 +114,26 @@ def _report(h, stream) -> None:
         verts = j.segment.vertex_count if j.segment is not None else 0
         stream.write(f"{i:>3} {j.name:<16} {parent:<16} {format_floats(world.round(6)):<30} "
                      f"{format_floats(j.translation.round(6)):<30} {verts}\n")
+
+
+def _read_pose(path: str) -> dict:
+    """A pose file: JSON {joint name: [x, y, z, angle]} (SFRotation, radians)."""
+    import json
+
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise HanimError(f"{path}: cannot read the pose: {exc.strerror}") from exc
+    except ValueError as exc:
+        raise HanimError(f"{path}: the pose is not JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise HanimError(f"{path}: a pose is an object of joint names to [x, y, z, angle]")
+    pose = {}
+    for name, rot in data.items():
+        if not (isinstance(rot, list) and len(rot) == 4 and all(isinstance(v, (int, float)) for v in rot)):
+            raise HanimError(f"{path}: the rotation of {name} must be [x, y, z, angle], got {rot!r}")
+        pose[name] = tuple(float(v) for v in rot)
+    return pose
 
 
 def convert(args: argparse.Namespace) -> int:
@@ -139,7 +162,10 @@ def convert(args: argparse.Namespace) -> int:
         title = Path(args.output).name if args.output != "-" else f"{result.name}.x3d"
         data = to_x3d(result, X3DOptions(version=args.x3d_version, script=not args.no_script, title=title))
     else:
-        raise HanimError(f"{args.output}: USD output is not supported by this version; write .x3d")
+        from .usd import to_usd
+
+        pose = _read_pose(args.pose) if args.pose else None
+        data = to_usd(result, Path(args.output).suffix.lower().lstrip("."), pose=pose)
     files.write_output(args.output, data)
     progress.close()
     if args.report:

@@ -52,8 +52,9 @@ def read_humanoid(path: str | Path) -> humanoid.Humanoid:
     name = Path(path).name if str(path) != "-" else "<stdin>"
     head = text.lstrip("\ufeff \t\r\n")[:200]
     if head.startswith("<"):
-        raise HanimError(f"{name}: X3D XML input is not supported by this version; "
-                         "give a VRML97 (.wrl) humanoid")
+        from . import x3d_reader
+
+        return x3d_reader.read_x3d(text, name)
     scene = vrml.parse(text, name)
     return humanoid.from_scene(scene)
 

@@ -8,10 +8,13 @@ each with at most one :class:`Segment` holding :class:`Mesh` geometry and
 PROTO instances (``Humanoid``/``Joint``/``Segment``/``Site``, also with an
 ``HAnim`` prefix) or X3D-style ``HAnim*`` nodes in VRML syntax — walks
 ``humanoidBody`` (1.1) or ``skeleton`` (2.0), and returns a
-:class:`Humanoid` whose geometry is expressed in the **humanoid frame** (the
-frame of the Humanoid node's children), with every Transform inside a
-segment and every joint transform of the source baked into the vertices.
-That frame is the one the rebase step measures in.
+:class:`Humanoid` as authored: each joint's center, translation and rotation,
+and each segment's geometry in its joint's frame (Transforms inside a
+segment are applied to the vertices). :func:`baked` turns that into the
+**humanoid frame** (the frame of the Humanoid node's children) with every
+joint transform applied to the vertices, which is where the rebase step
+measures. For H-Anim 1.1 files such as AndyLow and Nancy, whose joints set
+only centers, the two are the same.
 """
 
 from __future__ import annotations
@@ -26,10 +29,12 @@ from . import vrml
 from .errors import HumanoidError
 
 __all__ = [
+    "baked",
     "Appearance",
     "Mesh",
     "Site",
     "Segment",
+    "Skin",
     "Joint",
     "Humanoid",
     "from_scene",
@@ -153,6 +158,21 @@ class Segment:
 
 
 @dataclass(eq=False)
+class Skin:
+    """A skinned humanoid's skin: shapes sharing one coordinate set, deformed by the joints.
+
+    ``points`` (N, 3) are in the humanoid frame at the default pose (X3D's
+    ``skinCoord``); each mesh in ``meshes`` indexes them. The weights live on
+    the joints (``skin_index``, ``skin_weight``).
+    """
+
+    points: np.ndarray
+    meshes: list[Mesh] = field(default_factory=list)
+    name: str | None = None
+    normals: np.ndarray | None = None
+
+
+@dataclass(eq=False)
 class Joint:
     """An H-Anim Joint. ``center`` and ``translation`` are in the parent's frame."""
 
@@ -170,6 +190,8 @@ class Joint:
     children: list[Joint] = field(default_factory=list)
     parent: Joint | None = None
     has_center: bool = False  # the source set a center (pivot=center uses it)
+    skin_index: np.ndarray | None = None  # skinCoordIndex: skin vertices this joint moves
+    skin_weight: np.ndarray | None = None  # skinCoordWeight: their weights
 
     def matrix(self) -> np.ndarray:
         """This joint's local 4x4 transform in its parent's frame."""
@@ -202,6 +224,7 @@ class Humanoid:
     source: str = ""
     warnings: list[str] = field(default_factory=list)
     order: list[str] | None = None  # the joints list order, when it is not depth first
+    skin: Skin | None = None
 
     def joints(self) -> list[Joint]:
         """Every joint, in the order of the humanoid's ``joints`` list."""
@@ -341,12 +364,33 @@ class _Extractor:
         )
         for i, v in enumerate(h.get("viewpoints") or []):
             human.view_sites.append(self.view_site(v, i))
+        human.skin = self.skin(h)
         listed = {j.name for j in human.root.walk()}
         missing = [n for n in (human.order or []) if n not in listed]
         if missing:
             self.warn(h, f"joints list names joints not in the skeleton: {', '.join(missing)}")
         human.warnings = self.warnings
         return human
+
+    def skin(self, h: vrml.Node) -> Skin | None:
+        """The skin of a skinned humanoid: skinCoord, the skin shapes that use it, skinNormal."""
+        coord = h.get("skinCoord")
+        shapes = h.get("skin") or []
+        if coord is None and not shapes:
+            return None
+        if coord is None:
+            self.warn(h, "humanoid has skin shapes but no skinCoord; the skin is not carried over")
+            return None
+        points = np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
+        normal = h.get("skinNormal")
+        skin = Skin(points, name=coord.def_name,
+                    normals=None if normal is None else np.asarray(normal.get("vector"), dtype=float).reshape(-1, 3))
+        for node in shapes:
+            for m in self.geometry(node, np.eye(4), "skin"):
+                if m.points.shape != points.shape or not np.array_equal(m.points, points):
+                    self.warn(node, "a skin shape does not use the humanoid's skinCoord; kept with its own points")
+                skin.meshes.append(m)
+        return skin
 
     def joint_roots(self, nodes, owner) -> list[vrml.Node]:
         out = []
@@ -363,6 +407,8 @@ class _Extractor:
         return out
 
     def joint_tree(self, node: vrml.Node, parent_world: np.ndarray, parent: Joint | None) -> Joint | None:
+        """The joint and its subtree; geometry in each joint's own frame (parent_world is unused
+        for joints below the root: each joint's frame is its parent's, transformed)."""
         if id(node) in self.seen_joints:
             self.warn(node, f"joint {node.get('name')!r} is USEd twice in the skeleton; "
                       "the second use is ignored")
@@ -388,16 +434,19 @@ class _Extractor:
             # A center of 0 0 0 is what 1.1 files such as AndyLow leave unset.
             has_center=bool(np.any(_vec3(node.get("center")) != 0.0)),
         )
-        world = parent_world @ j.matrix()
-        # Rebasing needs geometry in the humanoid frame at the default pose,
-        # so the source's own joint transforms are baked into the vertices and
-        # the joint keeps only where its center is in the humanoid frame.
-        j.center = (parent_world @ np.append(j.translation + j.center, 1.0))[:3]
-        j.translation = np.zeros(3)
-        if not np.allclose(j.rotation[3], 0.0) or not np.allclose(j.scale, 1.0):
-            self.warn(node, f"joint {j.name} is not at its default pose (rotation or scale set); "
-                      "its geometry is taken as posed")
-        j.rotation, j.scale, j.scale_orientation = IDENTITY_ROTATION, (1.0, 1.0, 1.0), IDENTITY_ROTATION
+        if node.get("skinCoordIndex") is not None:
+            j.skin_index = np.asarray(node.get("skinCoordIndex"), dtype=np.int64).reshape(-1)
+            weights = node.get("skinCoordWeight")
+            j.skin_weight = (np.ones(len(j.skin_index)) if weights is None
+                             else np.asarray(weights, dtype=float).reshape(-1))
+            if len(j.skin_weight) not in (len(j.skin_index), 1):
+                raise HumanoidError(f"{self.scene.filename}:{node.line}: joint {j.name} has "
+                                    f"{len(j.skin_index)} skinCoordIndex values but {len(j.skin_weight)} weights")
+            if len(j.skin_weight) == 1:
+                j.skin_weight = np.full(len(j.skin_index), float(j.skin_weight[0]))
+        # The model keeps the joint as authored and its geometry in the joint's own
+        # frame; baked() turns that into the humanoid frame when the rebase needs it.
+        world = np.eye(4)
         loose: list[Mesh] = []
         for child in node.get("children") or []:
             r = role(child)
@@ -447,8 +496,13 @@ class _Extractor:
         return seg
 
     def site(self, node: vrml.Node, world: np.ndarray) -> Site:
-        M = world @ _node_matrix(node)
         name = node.get("name") or node.def_name or "site"
+        plain = node.get("center") is None and node.get("scale") is None and node.get("scaleOrientation") is None
+        if plain and np.array_equal(world, np.eye(4)):
+            # Kept exactly as authored (a round trip must not pass it through a matrix).
+            return Site(str(name), translation=_vec3(node.get("translation")), rotation=_rot(node.get("rotation")),
+                        children=list(node.get("children") or []), def_name=node.def_name)
+        M = world @ _node_matrix(node)
         R = M[:3, :3]
         rot = _matrix_to_rotation(R / np.cbrt(max(abs(np.linalg.det(R)), 1e-300)))
         return Site(str(name), translation=M[:3, 3].copy(), rotation=rot,
@@ -584,3 +638,59 @@ def from_scene(scene: vrml.Scene) -> Humanoid:
     humanoid or its skeleton cannot be used.
     """
     return _Extractor(scene).humanoid()
+
+
+def baked(h: Humanoid) -> Humanoid:
+    """The same humanoid in the humanoid frame, at the pose it was authored in.
+
+    Every joint's transform is applied to its segment's vertices, normals and
+    sites; each joint keeps only its center, now in the humanoid frame
+    (translations zero, rotations identity). A joint authored with a rotation
+    or scale is taken as posed, with a warning.
+    """
+    mats = h.world_matrices()
+    warnings = list(h.warnings)
+    new: dict[int, Joint] = {}
+    for j in h.root.walk():
+        M = mats[j.name]
+        if abs(j.rotation[3]) > 1e-12 or not np.allclose(j.scale, 1.0):
+            warnings.append(f"{h.source}: joint {j.name} is not at its default pose (rotation or scale "
+                            "set); its geometry is taken as posed")
+            log.warning(warnings[-1])
+        seg = None
+        if j.segment is not None:
+            s = j.segment
+            R = M[:3, :3]
+            meshes = []
+            for m in s.meshes:
+                if np.array_equal(M, np.eye(4)):
+                    meshes.append(m)
+                    continue
+                normals = m.normals
+                if normals is not None:
+                    normals = normals @ np.linalg.inv(R)
+                    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+                key = None if m.key is None else (*m.key, M.tobytes())
+                meshes.append(Mesh(m.kind, _apply(M, m.points), m.coord_index, dict(m.fields), normals,
+                                   m.tex_coords, m.colors, m.appearance, m.name, key))
+            sites = []
+            for t in s.sites:
+                SM = M @ transform_matrix(t.translation, t.rotation)
+                sites.append(Site(t.name, SM[:3, 3].copy(), _matrix_to_rotation(SM[:3, :3]), t.children, t.def_name))
+            seg = Segment(s.name, meshes, sites, s.mass, _apply(M, s.center_of_mass[None])[0])
+        new[id(j)] = Joint(
+            name=j.name, center=(M @ np.append(j.center, 1.0))[:3], llimit=j.llimit, ulimit=j.ulimit,
+            limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
+            has_center=j.has_center, skin_index=j.skin_index, skin_weight=j.skin_weight,
+        )
+    for j in h.root.walk():
+        for c in j.children:
+            new[id(c)].parent = new[id(j)]
+            new[id(j)].children.append(new[id(c)])
+    out = Humanoid(
+        name=h.name, root=new[id(h.root)], version=h.version, info=list(h.info), translation=h.translation,
+        rotation=h.rotation, scale=h.scale, scale_orientation=h.scale_orientation, center=h.center,
+        view_sites=list(h.view_sites), source=h.source, warnings=warnings, order=h.order,
+        skin=h.skin,
+    )
+    return out

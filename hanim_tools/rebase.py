@@ -36,7 +36,7 @@ from typing import Literal
 import numpy as np
 
 from .errors import RebaseError
-from .humanoid import Humanoid, Joint, Mesh, Segment, Site
+from .humanoid import Humanoid, Joint, Mesh, Segment, Site, baked
 from .skeleton import ANDY15, ANDY15_CANDIDATES, default_ratio, to_hanim11, to_hanim20
 
 __all__ = ["RebaseOptions", "rebase", "connection_points", "reduce_to_andy15", "load_rig"]
@@ -156,6 +156,12 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
     kept: dict[str, Joint] = {}
 
     def absorb(target: Joint, src: Joint) -> None:
+        if src.skin_index is not None and len(src.skin_index):
+            idx = np.concatenate([target.skin_index if target.skin_index is not None else [], src.skin_index])
+            w = np.concatenate([target.skin_weight if target.skin_weight is not None else [],
+                                src.skin_weight if src.skin_weight is not None else np.ones(len(src.skin_index))])
+            uniq, inv = np.unique(idx.astype(np.int64), return_inverse=True)
+            target.skin_index, target.skin_weight = uniq, np.bincount(inv, weights=w)
         if src.segment is None:
             return
         if target.segment is None:
@@ -170,7 +176,8 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
         if name is not None:
             new = Joint(name=name, center=src.center.copy(), has_center=src.has_center,
                         llimit=src.llimit, ulimit=src.ulimit, stiffness=src.stiffness,
-                        limit_orientation=src.limit_orientation, parent=keeper)
+                        limit_orientation=src.limit_orientation, parent=keeper,
+                        skin_index=src.skin_index, skin_weight=src.skin_weight)
             if src.segment is not None:
                 new.segment = Segment(specs[name].segment, list(src.segment.meshes),
                                       list(src.segment.sites), src.segment.mass,
@@ -200,16 +207,18 @@ def _copy_humanoid(h: Humanoid, root: Joint) -> Humanoid:
         name=h.name, root=root, version=h.version, info=list(h.info), translation=h.translation,
         rotation=h.rotation, scale=h.scale, scale_orientation=h.scale_orientation, center=h.center,
         view_sites=list(h.view_sites), source=h.source, warnings=list(h.warnings), order=h.order,
+        skin=h.skin,
     )
 
 
 def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
     """The rebased humanoid (a new model; ``h`` is not changed).
 
-    ``h`` must be in the humanoid frame with zero joint translations, as
-    :func:`~hanim_tools.humanoid.from_scene` returns it.
+    ``h`` may be as authored (:func:`~hanim_tools.humanoid.from_scene`,
+    the X3D reader): it is :func:`~hanim_tools.humanoid.baked` first.
     """
     options = options or RebaseOptions()
+    h = baked(h)
     if options.joints == "andy15":
         h = reduce_to_andy15(h)
     joints = list(h.root.walk())
@@ -265,7 +274,7 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
             name=name, center=center, translation=translation, rotation=j.rotation, scale=j.scale,
             scale_orientation=j.scale_orientation, llimit=j.llimit, ulimit=j.ulimit,
             limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
-            has_center=options.layout == "centers",
+            has_center=options.layout == "centers", skin_index=j.skin_index, skin_weight=j.skin_weight,
         ))
     for i, j in enumerate(joints):
         for c in j.children:

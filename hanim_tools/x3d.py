@@ -226,6 +226,28 @@ class _Writer:
             etree.SubElement(el, "HAnimSite", USE=name, containerField="sites")
         for site in h.view_sites:
             self.site(el, site, "viewpoints")
+        if h.skin is not None:
+            self.skin(el, h.skin)
+
+    def skin(self, parent: etree._Element, skin) -> None:
+        """skinCoord (shared by every skin shape), skinNormal and the skin shapes."""
+        name = self.unique_id(skin.name or "hanim_skin_coord")
+        etree.SubElement(parent, "Coordinate", DEF=name, containerField="skinCoord",
+                         point=format_floats(skin.points, group=3))
+        if skin.normals is not None:
+            etree.SubElement(parent, "Normal", containerField="skinNormal", vector=format_floats(skin.normals, group=3))
+        for m in skin.meshes:
+            shape = etree.SubElement(parent, "Shape", containerField="skin")
+            if m.appearance is not None:
+                self.generic(shape, m.appearance.node, "appearance")
+            g = etree.SubElement(shape, m.kind)
+            if m.kind != "PointSet":
+                g.set("coordIndex", format_ints(m.coord_index))
+            for key in sorted(m.fields):
+                text = _value_attr(m.fields[key])
+                if text is not None:
+                    g.set(key, text)
+            etree.SubElement(g, "Coordinate", USE=name)
 
     def joint(self, parent: etree._Element, j: Joint, container: str | None) -> None:
         el = etree.SubElement(parent, "HAnimJoint")
@@ -244,6 +266,9 @@ class _Writer:
         for attr, values in (("llimit", j.llimit), ("ulimit", j.ulimit), ("stiffness", j.stiffness)):
             if values and not (attr == "stiffness" and not any(values)):
                 el.set(attr, format_floats(values))
+        if j.skin_index is not None and len(j.skin_index):
+            el.set("skinCoordIndex", format_ints(j.skin_index))
+            el.set("skinCoordWeight", format_floats(j.skin_weight))
         if container is not None:
             el.set("containerField", container)
         if j.segment is not None:

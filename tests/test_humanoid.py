@@ -44,9 +44,14 @@ def test_joint_translations_of_the_source_are_baked_into_the_humanoid_frame():
     Humanoid {{ name "h" humanoidBody Joint {{ name "HumanoidRoot" translation 0 1 0
       children [ Joint {{ name "l_hip" translation 0.1 0 0 children Segment {{ name "l_thigh"
         children Shape {{ geometry {BOX} }} }} }} ] }} }}"""))
-    thigh = h.joint("l_hip").segment.points
-    np.testing.assert_allclose(thigh[0], [0.1, 1, 0])
-    np.testing.assert_allclose(h.joint("l_hip").center, [0.1, 1, 0])
+    # As authored: the geometry is in the joint's frame, the translations are kept...
+    np.testing.assert_allclose(h.joint("l_hip").segment.points[0], [0, 0, 0])
+    np.testing.assert_allclose(h.joint("l_hip").translation, [0.1, 0, 0])
+    # ...and baked into the humanoid frame for the rebase.
+    b = humanoid.baked(h)
+    np.testing.assert_allclose(b.joint("l_hip").segment.points[0], [0.1, 1, 0])
+    np.testing.assert_allclose(b.joint("l_hip").center, [0.1, 1, 0])
+    assert not b.joint("l_hip").translation.any()
 
 
 def test_shared_geometry_stays_shared_where_it_can():

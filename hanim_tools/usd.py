@@ -1,0 +1,336 @@
+"""USD writer: the humanoid as a UsdSkel character (usd-core's ``pxr``, imported lazily).
+
+Layout of the stage (``upAxis = "Y"``, ``metersPerUnit = 1``, the SkelRoot
+as default prim)::
+
+    /<name>                 SkelRoot, bound to the Skeleton (skel:skeleton)
+      Skeleton              joints = joint paths in hierarchy order
+                            ("HumanoidRoot", "HumanoidRoot/l_hip", ...), jointNames as
+                            authored, restTransforms (each joint's frame in its
+                            parent's: the nested translations), bindTransforms (the
+                            world matrices of the rest pose), skel:animationSource
+      Animation             SkelAnimation: the rest pose, a --pose, or a motion
+      Geometry/<segment>    one Mesh per segment shape, rigidly skinned: constant
+                            primvars:skel:jointIndices [j] and jointWeights [1]
+                            (element size 1), geomBindTransform identity (the points
+                            are in the skeleton's space at the bind pose)
+      Geometry/skin_<k>     the skin of a skinned humanoid: per-vertex jointIndices
+                            and jointWeights, element size = the most influences
+      Materials/<name>      UsdPreviewSurface from each source Material
+
+UsdSkel joints are rigid frames, so each joint's frame sits at its world
+connection point whatever the X3D layout; the skinned result is the same.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import tempfile
+from typing import Any
+
+import numpy as np
+
+from . import vrml
+from .errors import HanimError
+from .humanoid import Humanoid, Joint, Mesh
+
+__all__ = ["to_usd", "joint_paths", "validate_stage", "stage_from_humanoid"]
+
+log = logging.getLogger(__name__)
+_BAD = re.compile(r"[^A-Za-z0-9_]")
+
+
+def _ident(name: str) -> str:
+    s = _BAD.sub("_", name) or "_"
+    return "_" + s if s[0].isdigit() else s
+
+
+def joint_paths(h: Humanoid) -> list[str]:
+    """Skeleton joint paths in hierarchy order (parents before children)."""
+    out: list[str] = []
+    paths: dict[int, str] = {}
+    for j in h.root.walk():
+        p = _ident(j.name) if j.parent is None else f"{paths[id(j.parent)]}/{_ident(j.name)}"
+        paths[id(j)] = p
+        out.append(p)
+    return out
+
+
+def _faces(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
+    """faceVertexCounts and faceVertexIndices from a -1 separated coordIndex."""
+    idx = np.asarray(m.coord_index, dtype=np.int64)
+    if idx.size == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32)
+    if idx[-1] != -1:
+        idx = np.append(idx, -1)
+    ends = np.flatnonzero(idx == -1)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    counts = ends - starts
+    keep = counts >= 3
+    verts = idx[idx != -1]
+    if not keep.all():  # degenerate faces (fewer than 3 vertices) are dropped
+        mask = np.repeat(keep, counts)
+        verts = verts[mask]
+        counts = counts[keep]
+    return counts.astype(np.int32), verts.astype(np.int32)
+
+
+def _material_values(node: vrml.Node | None) -> dict[str, Any]:
+    mat = node.get("material") if node is not None else None
+    if mat is None or not isinstance(mat, vrml.Node):
+        return {}
+    values = {
+        "diffuseColor": tuple(mat.get("diffuseColor", (0.8, 0.8, 0.8))),
+        "emissiveColor": tuple(mat.get("emissiveColor", (0.0, 0.0, 0.0))),
+        "opacity": 1.0 - float(mat.get("transparency", 0.0)),
+        # VRML shininess (0..1, 1 = sharp highlight) as a roughness.
+        "roughness": float(np.clip(1.0 - float(mat.get("shininess", 0.2)), 0.0, 1.0)),
+    }
+    if mat.get("specularColor") is not None:
+        values["specularColor"] = tuple(mat.get("specularColor"))
+        values["useSpecularWorkflow"] = 1
+    return values
+
+
+def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
+                        motion: tuple[np.ndarray, np.ndarray] | None = None, fps: float = 100.0):
+    """Build the in-memory ``Usd.Stage`` of a (rebased) humanoid.
+
+    ``pose`` maps joint names to SFRotation (x, y, z, angle) for a posed
+    SkelAnimation; ``motion`` is (times in s (T,), joint-local quaternions
+    (T, J, 4) w, x, y, z in skeleton order) for a recorded one.
+    """
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
+
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    root_path = Sdf.Path("/" + _ident(h.name))
+    root = UsdSkel.Root.Define(stage, root_path)
+    stage.SetDefaultPrim(root.GetPrim())
+    if h.translation.any() or h.rotation[3] != 0 or tuple(h.scale) != (1.0, 1.0, 1.0):
+        from .humanoid import transform_matrix
+
+        M = transform_matrix(h.translation, h.rotation, h.scale, h.scale_orientation, h.center)
+        root.AddTransformOp().Set(Gf.Matrix4d(M.T.tolist()))
+    joints = list(h.root.walk())
+    paths = joint_paths(h)
+    index = {id(j): i for i, j in enumerate(joints)}
+    mats = h.world_matrices(rotations={j.name: (0.0, 0.0, 1.0, 0.0) for j in joints})
+    # Rounded like the X3D writer's numbers, so the file shows 0.92 rather than 0.9199999999999999.
+    world_pos = np.round(np.array([(mats[j.name] @ np.append(j.center, 1.0))[:3] for j in joints]), 12)
+    parent_pos = np.array([world_pos[index[id(j.parent)]] if j.parent is not None else np.zeros(3) for j in joints])
+    local = np.round(world_pos - parent_pos, 12) + 0.0
+
+    def translate(v) -> Gf.Matrix4d:
+        m = Gf.Matrix4d(1.0)
+        m.SetTranslateOnly(Gf.Vec3d(*map(float, v)))
+        return m
+
+    skel = UsdSkel.Skeleton.Define(stage, root_path.AppendChild("Skeleton"))
+    skel.CreateJointsAttr(Vt.TokenArray(paths))
+    skel.CreateJointNamesAttr(Vt.TokenArray([j.name for j in joints]))
+    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([translate(v) for v in local]))
+    skel.CreateBindTransformsAttr(Vt.Matrix4dArray([translate(v) for v in world_pos]))
+
+    anim = UsdSkel.Animation.Define(stage, root_path.AppendChild("Animation"))
+    anim.CreateJointsAttr(Vt.TokenArray(paths))
+    anim.CreateTranslationsAttr(Vt.Vec3fArray.FromNumpy(local.astype(np.float32)))
+    anim.CreateScalesAttr(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * len(joints)))
+    rot_attr = anim.CreateRotationsAttr()
+    from . import quat
+
+    if motion is not None:
+        times, qs = motion
+        qs = np.asarray(qs, dtype=float)
+        if qs.shape[1:] != (len(joints), 4):
+            raise HanimError(f"a motion must have {len(joints)} joints per frame, got {qs.shape[1:]}")
+        stage.SetTimeCodesPerSecond(fps)
+        stage.SetStartTimeCode(float(times[0] * fps))
+        stage.SetEndTimeCode(float(times[-1] * fps))
+        for t, q in zip(times, qs):
+            rot_attr.Set(Vt.QuatfArray([Gf.Quatf(*map(float, r)) for r in quat.normalize(q)]), float(t * fps))
+    else:
+        pose = pose or {}
+        unknown = set(pose) - {j.name for j in joints}
+        if unknown:
+            raise HanimError(f"the pose names joints the humanoid does not have: {', '.join(sorted(unknown))}")
+        rots = []
+        for j in joints:
+            r = pose.get(j.name, j.rotation)
+            q = quat.from_axis_angle(np.asarray(r[:3], dtype=float), float(r[3]))
+            rots.append(Gf.Quatf(*map(float, q)))
+        rot_attr.Set(Vt.QuatfArray(rots))
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    UsdSkel.BindingAPI.Apply(root.GetPrim()).CreateSkeletonRel().SetTargets([skel.GetPath()])
+
+    geom_scope = UsdGeom.Scope.Define(stage, root_path.AppendChild("Geometry"))
+    mat_scope_path = root_path.AppendChild("Materials")
+    materials: dict[int, Any] = {}
+    used_names: set[str] = set()
+
+    def unique(name: str) -> str:
+        base, k, n = _ident(name), 2, _ident(name)
+        while n in used_names:
+            n = f"{base}_{k}"
+            k += 1
+        used_names.add(n)
+        return n
+
+    def material_for(m: Mesh, hint: str):
+        if m.appearance is None:
+            return None
+        key = id(m.appearance.node)
+        if key in materials:
+            return materials[key]
+        values = _material_values(m.appearance.node)
+        if m.appearance.node.get("texture") is not None:
+            log.warning("textures are not written to USD (appearance %s)", m.appearance.node.def_name or "")
+        if not materials:
+            UsdGeom.Scope.Define(stage, mat_scope_path)
+        name = unique(m.appearance.node.def_name or (m.appearance.node.get("material").def_name
+                                                     if isinstance(m.appearance.node.get("material"), vrml.Node)
+                                                     and m.appearance.node.get("material").def_name
+                                                     else f"{hint}_material"))
+        mat = UsdShade.Material.Define(stage, mat_scope_path.AppendChild(name))
+        shader = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("PreviewSurface"))
+        shader.CreateIdAttr("UsdPreviewSurface")
+        for key_, value in values.items():
+            if key_ == "useSpecularWorkflow":
+                shader.CreateInput(key_, Sdf.ValueTypeNames.Int).Set(int(value))
+            elif isinstance(value, tuple):
+                shader.CreateInput(key_, Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*map(float, value)))
+            else:
+                shader.CreateInput(key_, Sdf.ValueTypeNames.Float).Set(float(value))
+        mat.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+        materials[key] = mat
+        return mat
+
+    def define_mesh(name: str, m: Mesh, points: np.ndarray):
+        if m.kind != "IndexedFaceSet":
+            log.warning("%s in %s is not written to USD (only IndexedFaceSet geometry is)", m.kind, name)
+            return None
+        mesh = UsdGeom.Mesh.Define(stage, geom_scope.GetPath().AppendChild(unique(name)))
+        counts, verts = _faces(m)
+        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, dtype=np.float32)))
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(verts))
+        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded if m.fields.get("ccw", True) else UsdGeom.Tokens.leftHanded)
+        mesh.CreateDoubleSidedAttr(not bool(m.fields.get("solid", True)))
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
+        if m.normals is not None and len(m.normals):
+            _normals(mesh, m, counts, UsdGeom, Vt)
+        mat = material_for(m, name)
+        if mat is not None:
+            UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
+        return mesh
+
+    for j in joints:
+        if j.segment is None:
+            continue
+        M = mats[j.name]
+        for k, m in enumerate(j.segment.meshes):
+            pts = m.points @ M[:3, :3].T + M[:3, 3]
+            mesh = define_mesh(j.segment.name if k == 0 else f"{j.segment.name}_{k}", m, pts)
+            if mesh is None:
+                continue
+            binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+            binding.CreateJointIndicesPrimvar(True, 1).Set(Vt.IntArray([index[id(j)]]))
+            binding.CreateJointWeightsPrimvar(True, 1).Set(Vt.FloatArray([1.0]))
+            binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+    if h.skin is not None:
+        _skin(h, joints, index, define_mesh, UsdSkel, Gf, Vt)
+    return stage
+
+
+def _normals(mesh, m: Mesh, counts: np.ndarray, UsdGeom, Vt) -> None:
+    normals = np.asarray(m.normals, dtype=np.float32)
+    per_vertex = bool(m.fields.get("normalPerVertex", True))
+    nidx = m.fields.get("normalIndex")
+    if per_vertex:
+        if nidx is not None and len(nidx):
+            idx = np.asarray(nidx, dtype=np.int64)
+            idx = idx[idx != -1]
+            if len(idx) != counts.sum():
+                log.warning("normalIndex does not match the faces; normals not written")
+                return
+            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals[idx]))
+            mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
+        elif len(normals) == len(m.points):
+            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals))
+            mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    else:
+        idx = np.asarray(nidx, dtype=np.int64) if nidx is not None and len(nidx) else np.arange(len(counts))
+        idx = idx[idx != -1]
+        if len(idx) == len(counts):
+            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals[idx]))
+            mesh.SetNormalsInterpolation(UsdGeom.Tokens.uniform)
+
+
+def _skin(h: Humanoid, joints: list[Joint], index: dict[int, int], define_mesh, UsdSkel, Gf, Vt) -> None:
+    """Per-vertex joint influences of the skin, padded to the largest influence count."""
+    n = len(h.skin.points)
+    influences: list[list[tuple[int, float]]] = [[] for _ in range(n)]
+    for j in joints:
+        if j.skin_index is None:
+            continue
+        for v, w in zip(j.skin_index.tolist(), j.skin_weight.tolist()):
+            if 0 <= v < n and w > 0:
+                influences[v].append((index[id(j)], w))
+    size = max(1, max((len(i) for i in influences), default=1))
+    ji = np.zeros((n, size), dtype=np.int32)
+    jw = np.zeros((n, size), dtype=np.float32)
+    for v, inf in enumerate(influences):
+        if not inf:
+            jw[v, 0] = 1.0  # an unweighted vertex follows the root
+            continue
+        total = sum(w for _, w in inf)
+        for k, (jj, w) in enumerate(sorted(inf, key=lambda p: -p[1])):
+            ji[v, k] = jj
+            jw[v, k] = w / total
+    for k, m in enumerate(h.skin.meshes):
+        mesh = define_mesh(f"skin_{k}", m, h.skin.points)
+        if mesh is None:
+            continue
+        binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+        binding.CreateJointIndicesPrimvar(False, size).Set(Vt.IntArray.FromNumpy(ji.reshape(-1)))
+        binding.CreateJointWeightsPrimvar(False, size).Set(Vt.FloatArray.FromNumpy(jw.reshape(-1)))
+        binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+
+
+def validate_stage(stage) -> list[str]:
+    """Messages of every validator usd-core registers, run on the stage (empty: valid)."""
+    from pxr import UsdValidation
+
+    reg = UsdValidation.ValidationRegistry()
+    ctx = UsdValidation.ValidationContext(reg.GetOrLoadAllValidators())
+    return [f"{e.GetName()}: {e.GetMessage()}" for e in ctx.Validate(stage)]
+
+
+def to_usd(h: Humanoid, fmt: str = "usda", **kw) -> bytes:
+    """The humanoid as a USD layer: ``fmt`` 'usda' (text) or 'usdc' (crate).
+
+    Keywords go to :func:`stage_from_humanoid`. Usd's own writer needs a file
+    for the crate format, so that one goes through a temporary file.
+    """
+    try:
+        stage = stage_from_humanoid(h, **kw)
+    except ImportError as exc:  # pragma: no cover - usd-core is a dependency
+        raise HanimError(f"USD output needs usd-core (pip install usd-core): {exc}") from exc
+    layer = stage.GetRootLayer()
+    if fmt == "usda":
+        return layer.ExportToString().encode("utf-8")
+    # A .usd file may hold either encoding; the crate (binary) one is what .usd means by default.
+    fd, tmp = tempfile.mkstemp(suffix=".usdc")
+    os.close(fd)
+    try:
+        if not layer.Export(tmp):
+            raise HanimError(f"usd-core could not write {fmt}")
+        with open(tmp, "rb") as f:
+            return f.read()
+    finally:
+        os.unlink(tmp)

@@ -1,0 +1,204 @@
+"""X3D XML reader for H-Anim humanoids (X3D 3.0 to 4.0, ISO/IEC 19776-1).
+
+:func:`read_x3d` parses the XML with lxml into the same generic scene graph
+the VRML97 parser builds (:class:`~hanim_tools.vrml.Node`: DEF/USE give the
+same object, attribute values typed by the node's field table), resolving
+each child's field from its ``containerField`` or the X3D default, and hands
+it to :func:`~hanim_tools.humanoid.from_scene`. The model keeps the humanoid
+as authored, so X3D written by hanim-rebase reads back and writes again byte
+for byte.
+
+Recognised and regenerated on writing: the ``MotionUpdater`` Script and its
+ROUTEs, and the ``set_pose`` order line of the humanoid's info. Not carried
+over, each with a warning naming the node and line: ProtoDeclare,
+ProtoInstance, Inline, other Scripts, and scene content outside the humanoid.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+
+import numpy as np
+from lxml import etree
+
+from . import humanoid, vrml
+from .errors import X3DInputError
+from .x3d import _DEFAULT_CONTAINER, SCRIPT_NAME
+
+__all__ = ["read_x3d", "parse_attribute"]
+
+log = logging.getLogger(__name__)
+
+_WIDTH = {"Float": 1, "Time": 1, "Double": 1, "Int32": 1, "Vec2f": 2, "Vec2d": 2, "Vec3f": 3, "Vec3d": 3,
+          "Color": 3, "Rotation": 4, "ColorRGBA": 4, "Vec4f": 4, "Vec4d": 4}
+_MFSTRING = re.compile(r'"((?:[^"\\]|\\.)*)"', re.S)
+_UNESCAPE = re.compile(r"\\(.)", re.S)
+_SKIP_ATTRS = {"DEF", "USE", "containerField", "class", "id", "style"}
+_UNSUPPORTED = {"ProtoDeclare", "ExternProtoDeclare", "ProtoInstance", "Inline", "IMPORT", "EXPORT"}
+_POSE_ORDER = f"{SCRIPT_NAME}.set_pose order: "
+
+
+def parse_attribute(value: str, ftype: str, where: str):
+    """An X3D XML attribute string as a typed value (the same types the VRML parser gives)."""
+    kind = ftype[2:]
+    mf = ftype.startswith("MF")
+    if kind == "String":
+        if not mf:
+            return value
+        found = _MFSTRING.findall(value)
+        if not found and value.strip():
+            return [value.strip()]  # browsers accept one unquoted string
+        return [_UNESCAPE.sub(r"\1", s) for s in found]
+    if kind == "Bool":
+        words = value.replace(",", " ").split()
+        if any(w not in ("true", "false", "TRUE", "FALSE") for w in words) or (not mf and len(words) != 1):
+            raise X3DInputError(f"{where} expects {'booleans' if mf else 'true or false'}, got {value!r}")
+        vals = [w.lower() == "true" for w in words]
+        return vals if mf else vals[0]
+    if kind == "Node":
+        raise X3DInputError(f"{where} is a node field and cannot be an attribute")
+    integer = kind == "Int32" or kind == "Image"
+    text = value.replace(",", " ")
+    try:
+        arr = np.array(text.split(), dtype=np.int64 if integer else np.float64)
+    except ValueError:
+        raise X3DInputError(f"{where} expects {'integers' if integer else 'numbers'}, got {value[:60]!r}") from None
+    if not integer and not np.isfinite(arr).all():
+        raise X3DInputError(f"{where} holds a number that is not finite")
+    if kind == "Image":
+        return [int(v) for v in arr]
+    width = _WIDTH.get(kind, 1)
+    if mf:
+        if arr.size % width:
+            raise X3DInputError(f"{where} expects a multiple of {width} numbers, got {arr.size}")
+        return arr if width == 1 else arr.reshape(-1, width)
+    if arr.size != width:
+        raise X3DInputError(f"{where} expects {width} number{'s' if width > 1 else ''}, got {arr.size}")
+    return (int(arr[0]) if integer else float(arr[0])) if width == 1 else tuple(float(v) for v in arr)
+
+
+def _default_container(child: str, parent: str, use: bool) -> str:
+    if parent == "HAnimHumanoid":
+        return {
+            "HAnimJoint": "joints" if use else "skeleton", "HAnimSegment": "segments" if use else "skeleton",
+            "HAnimSite": "sites" if use else "skeleton", "Coordinate": "skinCoord", "CoordinateDouble": "skinCoord",
+            "Normal": "skinNormal", "HAnimMotion": "motions",
+        }.get(child, "skin")
+    return _DEFAULT_CONTAINER.get(child, "children")
+
+
+class _Reader:
+    def __init__(self, filename: str) -> None:
+        self.filename = filename
+        self.defs: dict[str, vrml.Node] = {}
+        self.warnings: list[str] = []
+        self.routes: list[vrml.Route] = []
+
+    def warn(self, el, message: str) -> None:
+        text = f"{self.filename}:{el.sourceline}: {message}"
+        self.warnings.append(text)
+        log.warning(text)
+
+    def error(self, el, message: str) -> X3DInputError:
+        return X3DInputError(f"{self.filename}:{el.sourceline}: {message}")
+
+    def node(self, el) -> vrml.Node | None:
+        tag = el.tag
+        if not isinstance(tag, str):
+            return None  # comments and processing instructions
+        if tag == "ROUTE":
+            self.routes.append(vrml.Route(el.get("fromNode", ""), el.get("fromField", ""), el.get("toNode", ""),
+                                          el.get("toField", ""), el.sourceline or 0))
+            return None
+        if tag in _UNSUPPORTED:
+            name = el.get("name") or el.get("DEF") or el.get("url") or ""
+            self.warn(el, f"{tag} {name} is not supported and is not carried over".replace("  ", " "))
+            return None
+        if tag in ("field", "fieldValue", "IS", "connect", "meta", "head", "component", "unit"):
+            return None
+        use = el.get("USE")
+        if use is not None:
+            if use not in self.defs:
+                raise self.error(el, f"USE of undefined node name {use!r}")
+            return self.defs[use]
+        node = vrml.Node(tag, def_name=el.get("DEF"), line=el.sourceline or 0)
+        if node.def_name:
+            self.defs[node.def_name] = node
+        for attr, value in el.attrib.items():
+            if attr in _SKIP_ATTRS or attr.startswith("{"):
+                continue
+            ftype = vrml.field_type(tag, attr)
+            where = f"{self.filename}:{el.sourceline}: attribute {attr!r} of {tag}"
+            node.fields[attr] = parse_attribute(value, ftype, where) if ftype else value
+        if tag == "Script":
+            self.script(el, node)
+        for child in el:
+            cn = self.node(child)
+            if cn is None:
+                continue
+            cf = child.get("containerField") or _default_container(child.tag, tag, child.get("USE") is not None)
+            if vrml.field_type(tag, cf) == "SFNode":
+                node.fields[cf] = cn
+            else:
+                node.fields.setdefault(cf, []).append(cn)
+        return node
+
+    def script(self, el, node: vrml.Node) -> None:
+        for f in el.findall("field"):
+            node.interface.append(vrml.FieldDecl(f.get("accessType", "initializeOnly"), f.get("type", ""),
+                                                 f.get("name", ""), f.get("value")))
+        if el.text and el.text.strip():
+            node.fields.setdefault("url", [el.text.strip()])
+
+
+def read_x3d(text: str, filename: str = "<x3d>") -> humanoid.Humanoid:
+    """The H-Anim humanoid of an X3D XML document, as authored.
+
+    Raises :class:`~hanim_tools.errors.X3DInputError` for XML that is not
+    well formed or not X3D, and :class:`~hanim_tools.errors.HumanoidError`
+    when it holds no usable humanoid.
+    """
+    parser = etree.XMLParser(resolve_entities=False, no_network=True, huge_tree=True, remove_comments=True,
+                             load_dtd=False)
+    try:
+        root = etree.fromstring(text.encode("utf-8"), parser)
+    except etree.XMLSyntaxError as exc:
+        line, col = exc.position if exc.position else (0, 0)
+        raise X3DInputError(f"{filename}:{line}:{col}: not well-formed XML: {exc.msg}") from exc
+    if root.tag != "X3D":
+        raise X3DInputError(f"{filename}:{root.sourceline}: expected an <X3D> document, found <{root.tag}>")
+    version = root.get("version", "")
+    if version not in ("3.0", "3.1", "3.2", "3.3", "4.0"):
+        log.warning("%s: X3D version %r; reading it as 4.0", filename, version)
+    scene_el = root.find("Scene")
+    if scene_el is None:
+        raise X3DInputError(f"{filename}: the X3D document has no <Scene>")
+    reader = _Reader(filename)
+    nodes = [n for n in (reader.node(el) for el in scene_el) if n is not None]
+    motion = [n for n in nodes if n.type == "Script" and n.def_name == SCRIPT_NAME]
+    for n in nodes:
+        if n.type == "Script" and n.def_name != SCRIPT_NAME:
+            msg = f"{filename}:{n.line}: Script {n.def_name or ''} is not carried over (only the MotionUpdater is)"
+            reader.warnings.append(msg)
+            log.warning(msg)
+        elif humanoid.role(n) is None and n.type not in ("Script", "WorldInfo"):
+            msg = f"{filename}:{n.line}: {n.type} {n.def_name or ''} outside the humanoid is not carried over"
+            reader.warnings.append(msg.replace("  ", " "))
+            log.warning(reader.warnings[-1])
+    for r in reader.routes:
+        if not (motion and r.from_node == SCRIPT_NAME):
+            msg = f"{filename}:{r.line}: ROUTE {r.from_node}.{r.from_field} TO {r.to_node}.{r.to_field} is not carried over"
+            reader.warnings.append(msg)
+            log.warning(msg)
+    scene = vrml.Scene(header=f"X3D {version}", nodes=nodes, protos={}, routes=reader.routes, defs=reader.defs,
+                       filename=filename, warnings=reader.warnings)
+    h = humanoid.from_scene(scene)
+    h.info = [i for i in h.info if not i.startswith(_POSE_ORDER)]
+    head = root.find("head")
+    if head is not None:
+        for meta in head.findall("meta"):
+            if meta.get("name") == "source" and meta.get("content"):
+                h.source = meta.get("content")
+    h.warnings = reader.warnings + h.warnings
+    return h

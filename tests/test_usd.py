@@ -1,0 +1,195 @@
+"""USD output: UsdSkel structure, validation, and the same pose giving the same vertices as X3D."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hanim_tools import cli, humanoid, rebase, vrml, x3d
+from hanim_tools.humanoid import Skin
+from hanim_tools.rebase import RebaseOptions
+
+from .conftest import ANDYLOW, GOLDEN, x3d_world_points
+
+pxr = pytest.importorskip("pxr")
+from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdValidation  # noqa: E402
+
+from hanim_tools.usd import stage_from_humanoid, to_usd, validate_stage  # noqa: E402
+
+POSE = {  # several joints, nested ones included (shoulder -> elbow -> wrist, hip -> knee)
+    "l_shoulder": (-1.0, 0.0, 0.0, np.pi / 2),
+    "l_elbow": (0.0, 0.0, 1.0, 0.6),
+    "l_wrist": (0.0, 1.0, 0.0, 0.4),
+    "r_hip": (1.0, 0.2, 0.0, 0.5),
+    "r_knee": (1.0, 0.0, 0.0, 0.8),
+    "vl5": (0.0, 1.0, 0.0, 0.3),
+    "HumanoidRoot": (0.0, 1.0, 0.0, -0.25),
+}
+
+
+def andy(layout="local") -> humanoid.Humanoid:
+    h = humanoid.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
+    return rebase.rebase(h, RebaseOptions(layout=layout))
+
+
+def skinned_points(stage) -> dict[str, np.ndarray]:
+    """Mesh name -> points skinned by usd-core at the stage's default time."""
+    cache = UsdSkel.Cache()
+    root = UsdSkel.Root(stage.GetDefaultPrim())
+    cache.Populate(root, Usd.TraverseInstanceProxies())
+    out = {}
+    for binding in cache.ComputeSkelBindings(root, Usd.TraverseInstanceProxies()):
+        skel_query = cache.GetSkelQuery(binding.GetSkeleton())
+        xforms = skel_query.ComputeSkinningTransforms(Usd.TimeCode.Default())
+        for target in binding.GetSkinningTargets():
+            prim = target.GetPrim()
+            points = UsdGeom.Mesh(prim).GetPointsAttr().Get()
+            assert target.ComputeSkinnedPoints(xforms, points, Usd.TimeCode.Default())
+            out[prim.GetName()] = np.array(points, dtype=float)
+    return out
+
+
+def test_stage_structure():
+    stage = stage_from_humanoid(andy())
+    assert UsdGeom.GetStageUpAxis(stage) == "Y" and UsdGeom.GetStageMetersPerUnit(stage) == 1.0
+    root = stage.GetDefaultPrim()
+    assert root.GetPath() == Sdf.Path("/Andy") and root.IsA(UsdSkel.Root)
+    skel = UsdSkel.Skeleton(stage.GetPrimAtPath("/Andy/Skeleton"))
+    joints = list(skel.GetJointsAttr().Get())
+    assert joints[:4] == ["HumanoidRoot", "HumanoidRoot/l_hip", "HumanoidRoot/l_hip/l_knee",
+                          "HumanoidRoot/l_hip/l_knee/l_ankle"]
+    assert list(skel.GetJointNamesAttr().Get())[10] == "l_elbow"
+    rest = skel.GetRestTransformsAttr().Get()
+    bind = skel.GetBindTransformsAttr().Get()
+    np.testing.assert_allclose(rest[0].ExtractTranslation(), [0, 0.92, 0], atol=1e-12)
+    np.testing.assert_allclose(rest[1].ExtractTranslation(), [0.095, -0.046, 0.005], atol=1e-12)
+    np.testing.assert_allclose(bind[1].ExtractTranslation(), [0.095, 0.874, 0.005], atol=1e-12)
+    mesh = stage.GetPrimAtPath("/Andy/Geometry/l_forearm")
+    b = UsdSkel.BindingAPI(mesh)
+    idx, w = b.GetJointIndicesPrimvar(), b.GetJointWeightsPrimvar()
+    assert list(idx.Get()) == [10] and list(w.Get()) == [1.0]
+    assert idx.GetElementSize() == 1 and w.GetElementSize() == 1
+    mat = UsdShade.MaterialBindingAPI(mesh).ComputeBoundMaterial()[0]
+    shader = UsdShade.Shader(stage.GetPrimAtPath(mat.GetPath().AppendChild("PreviewSurface")))
+    np.testing.assert_allclose(shader.GetInput("diffuseColor").Get(), [0.85, 0.25, 0.15], atol=1e-6)
+    assert shader.GetInput("opacity").Get() == 1.0
+
+
+def test_passes_every_usd_validator():
+    stage = stage_from_humanoid(andy(), pose=POSE)
+    assert len(UsdValidation.ValidationRegistry().GetOrLoadAllValidators()) > 10
+    assert validate_stage(stage) == []
+
+
+@pytest.mark.parametrize("layout", ["local", "centers"])
+def test_rest_pose_skinning_equals_the_x3d_world_vertices(layout):
+    h = andy(layout)
+    usd = skinned_points(stage_from_humanoid(h))
+    world = x3d_world_points(x3d.to_x3d(h))
+    assert set(usd) == set(world)
+    for name, pts in world.items():
+        np.testing.assert_allclose(usd[name], pts, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("layout", ["local", "centers"])
+def test_a_pose_gives_the_same_vertices_in_usd_and_x3d(layout):
+    h = andy(layout)
+    usd = skinned_points(stage_from_humanoid(h, pose=POSE))
+    world = x3d_world_points(x3d.to_x3d(h), POSE)
+    rest = x3d_world_points(x3d.to_x3d(h))
+    for name, pts in world.items():
+        np.testing.assert_allclose(usd[name], pts, atol=1e-6, rtol=0)
+    assert np.abs(world["l_hand"] - rest["l_hand"]).max() > 0.3  # the pose really moves things
+
+
+def test_golden_andy_usda(tmp_path):
+    """Regenerate with `make golden` after a deliberate change."""
+    out = tmp_path / "Andy.usda"
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(out)]) == 0
+    assert out.read_bytes() == (GOLDEN / "Andy.usda").read_bytes()
+
+
+def test_usdc_and_usd_outputs_open(tmp_path):
+    for ext in ("usdc", "usd"):
+        out = tmp_path / f"Andy.{ext}"
+        assert cli.rebase_main([str(ANDYLOW), "-o", str(out)]) == 0
+        assert out.read_bytes()[:8] == b"PXR-USDC"
+        stage = Usd.Stage.Open(str(out))
+        assert stage.GetDefaultPrim().GetName() == "Andy"
+
+
+def test_pose_file_from_the_command_line(tmp_path, capsys):
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps({k: list(v) for k, v in POSE.items()}))
+    out = tmp_path / "posed.usda"
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(out), "--pose", str(pose)]) == 0
+    usd = skinned_points(Usd.Stage.Open(str(out)))
+    world = x3d_world_points(x3d.to_x3d(andy()), POSE)
+    np.testing.assert_allclose(usd["l_hand"], world["l_hand"], atol=1e-6)
+    pose.write_text('{"l_tail": [0, 0, 1, 1]}')
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(out), "--pose", str(pose)]) == 2
+    assert "does not have: l_tail" in capsys.readouterr().err
+
+
+def test_motion_as_time_samples():
+    h = andy()
+    n = len(list(h.root.walk()))
+    t = np.array([0.0, 0.5, 1.0])
+    q = np.zeros((3, n, 4))
+    q[..., 0] = 1.0
+    q[2, 10] = (np.cos(0.5), np.sin(0.5), 0, 0)
+    stage = stage_from_humanoid(h, motion=(t, q), fps=100.0)
+    anim = UsdSkel.Animation(stage.GetPrimAtPath("/Andy/Animation"))
+    assert anim.GetRotationsAttr().GetTimeSamples() == [0.0, 50.0, 100.0]
+    assert stage.GetEndTimeCode() == 100.0
+    assert validate_stage(stage) == []
+
+
+def make_skinned() -> humanoid.Humanoid:
+    """Andy with one skin: every segment's vertices, weighted to their joint, the forearm
+    blended half and half with the upper arm."""
+    h = andy("centers")
+    pts, faces, offset = [], [], 0
+    for j in h.root.walk():
+        m = j.segment.meshes[0]
+        pts.append(m.points)
+        idx = m.coord_index.copy()
+        idx[idx >= 0] += offset
+        faces.append(idx)
+        n = len(m.points)
+        j.skin_index = np.arange(offset, offset + n)
+        j.skin_weight = np.ones(n)
+        offset += n
+    shoulder, elbow = h.joint("l_shoulder"), h.joint("l_elbow")
+    elbow.skin_weight = np.full(len(elbow.skin_index), 0.5)
+    shoulder.skin_index = np.concatenate([shoulder.skin_index, elbow.skin_index])
+    shoulder.skin_weight = np.concatenate([shoulder.skin_weight, np.full(len(elbow.skin_index), 0.5)])
+    first = h.root.segment.meshes[0]
+    skin_mesh = humanoid.Mesh("IndexedFaceSet", np.concatenate(pts), np.concatenate(faces), {}, appearance=first.appearance)
+    h.skin = Skin(np.concatenate(pts), [skin_mesh], name="andy_skin")
+    return h
+
+
+def test_skinned_humanoid_to_usd_keeps_its_weights():
+    h = make_skinned()
+    stage = stage_from_humanoid(h, pose={"l_shoulder": (1.0, 0.0, 0.0, 0.5), "l_elbow": (1.0, 0.0, 0.0, 0.5)})
+    assert validate_stage(stage) == []
+    b = UsdSkel.BindingAPI(stage.GetPrimAtPath("/Andy/Geometry/skin_0"))
+    assert b.GetJointIndicesPrimvar().GetElementSize() == 2
+    assert b.GetJointIndicesPrimvar().GetInterpolation() == "vertex"
+    skinned = skinned_points(stage)["skin_0"]
+    # Linear blend skinning by hand: forearm vertices half shoulder, half elbow (both at rest + pose).
+    mats_rest = h.world_matrices()
+    mats_pose = h.world_matrices({"l_shoulder": (1.0, 0.0, 0.0, 0.5), "l_elbow": (1.0, 0.0, 0.0, 0.5)})
+    fi = h.joint("l_elbow").skin_index
+    p = h.skin.points[fi]
+    ph = np.c_[p, np.ones(len(p))]
+    expect = np.zeros((len(p), 3))
+    for name in ("l_shoulder", "l_elbow"):
+        K = mats_pose[name] @ np.linalg.inv(mats_rest[name])
+        expect += 0.5 * (ph @ K.T)[:, :3]
+    np.testing.assert_allclose(skinned[fi], expect, atol=1e-6)
+    ri = h.joint("r_wrist").skin_index
+    np.testing.assert_allclose(skinned[ri], h.skin.points[ri], atol=1e-6)  # unposed joints: unchanged

@@ -1,0 +1,170 @@
+"""X3D HAnim input: lossless round trips, defaults, skinned humanoids, warnings and errors."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from lxml import etree
+
+from hanim_tools import cli, humanoid, rebase, vrml, x3d
+from hanim_tools.errors import HumanoidError, X3DInputError
+from hanim_tools.rebase import RebaseOptions
+from hanim_tools.x3d_reader import read_x3d
+
+from .conftest import ANDYLOW, GOLDEN, ROOT, x3d_schema, x3d_world_points
+from .test_usd import make_skinned
+
+
+def write(h, **kw) -> bytes:
+    return x3d.to_x3d(h, x3d.X3DOptions(**kw))
+
+
+def test_golden_round_trip_is_byte_identical():
+    data = (GOLDEN / "Andy.x3d").read_bytes()
+    h = read_x3d(data.decode(), "Andy.x3d")
+    assert h.warnings == []
+    assert write(h, title="Andy.x3d") == data
+
+
+@pytest.mark.parametrize("layout", ["local", "centers"])
+@pytest.mark.parametrize("version", ["4.0", "3.3"])
+def test_round_trips_of_written_files(nancy_path, layout, version):
+    src = humanoid.from_scene(vrml.parse(nancy_path.read_text(), "nancy.wrl"))
+    first = write(rebase.rebase(src, RebaseOptions(layout=layout)), version=version)
+    again = write(read_x3d(first.decode(), "n.x3d"), version=version)
+    assert again == first
+
+
+def test_skinned_humanoid_round_trip_and_schema():
+    h = make_skinned()
+    first = write(h)
+    assert x3d_schema("4.0").validate(etree.fromstring(first)), x3d_schema("4.0").error_log
+    back = read_x3d(first.decode(), "skinned.x3d")
+    assert back.skin is not None and len(back.skin.points) == len(h.skin.points)
+    np.testing.assert_array_equal(back.joint("l_shoulder").skin_index, h.joint("l_shoulder").skin_index)
+    np.testing.assert_allclose(back.joint("l_elbow").skin_weight, 0.5)
+    assert write(back) == first
+    doc = etree.fromstring(first)
+    assert doc.find(".//HAnimHumanoid/Coordinate[@containerField='skinCoord']").get("DEF") == "andy_skin"
+    assert doc.find(".//Shape[@containerField='skin']//Coordinate").get("USE") == "andy_skin"
+
+
+def test_rebase_from_x3d_to_centers_keeps_every_vertex(tmp_path):
+    out = tmp_path / "Andy2.x3d"
+    assert cli.rebase_main([str(GOLDEN / "Andy.x3d"), "--layout", "centers", "-o", str(out)]) == 0
+    a = x3d_world_points((GOLDEN / "Andy.x3d").read_bytes())
+    b = x3d_world_points(out.read_bytes())
+    for name in a:
+        np.testing.assert_allclose(b[name], a[name], atol=1e-6)
+    doc = etree.parse(str(out))
+    assert doc.find(".//HAnimJoint[@name='l_elbow']").get("translation") is None
+    assert x3d_schema("4.0").validate(doc)
+    # ...and on to USD.
+    usd = tmp_path / "Andy2.usda"
+    assert cli.rebase_main([str(out), "-o", str(usd)]) == 0
+    assert b"def SkelRoot" in usd.read_bytes()
+
+
+HAND = """<?xml version="1.0" encoding="UTF-8"?>
+<X3D profile="Immersive" version="3.3">
+  <head><component name="H-Anim" level="1"/></head>
+  <Scene>
+    <HAnimHumanoid DEF="hum" name="hand_made" version="2.0" translation="1 0 0" rotation="0 1 0 1.5707963"
+                   scale="2 2 2" info='"authorName=test"'>
+      <HAnimJoint DEF="hanim_humanoid_root" name="humanoid_root" center="0 1 0">
+        <HAnimSegment DEF="hanim_sacrum" name="sacrum">
+          <Transform translation="0 1 0">
+            <Shape>
+              <Appearance><Material DEF="M" diffuseColor="1 0 0" transparency="0.25"/></Appearance>
+              <IndexedFaceSet DEF="G" coordIndex="0 1 2 -1 0 2 3 -1" solid="false">
+                <Coordinate point="0 0 0, 1 0 0, 0 1 0, 0 0 1"/>
+              </IndexedFaceSet>
+            </Shape>
+          </Transform>
+        </HAnimSegment>
+        <HAnimJoint DEF="hanim_l_hip" name="l_hip" center="0.1 0.9 0">
+          <HAnimSegment DEF="hanim_l_thigh" name="l_thigh">
+            <Shape><Appearance><Material USE="M"/></Appearance><IndexedFaceSet USE="G"/></Shape>
+          </HAnimSegment>
+        </HAnimJoint>
+      </HAnimJoint>
+      <HAnimJoint USE="hanim_humanoid_root"/>
+      <HAnimJoint USE="hanim_l_hip"/>
+      <HAnimSegment USE="hanim_sacrum"/>
+    </HAnimHumanoid>
+    <ProtoDeclare name="Thing"><ProtoInterface/><ProtoBody><Group/></ProtoBody></ProtoDeclare>
+    <Inline url='"other.x3d"'/>
+    <Script DEF="Other"><![CDATA[ecmascript: function initialize() {}]]></Script>
+    <ROUTE fromNode="Other" fromField="x" toNode="hanim_l_hip" toField="set_rotation"/>
+  </Scene>
+</X3D>
+"""
+
+
+def test_hand_written_x3d_defaults_sharing_and_transforms(caplog):
+    with caplog.at_level(logging.WARNING):
+        h = read_x3d(HAND, "hand.x3d")
+    assert h.name == "hand_made" and h.info == ["authorName=test"]
+    assert [j.name for j in h.joints()] == ["humanoid_root", "l_hip"]  # root found without containerField
+    np.testing.assert_allclose(h.translation, [1, 0, 0])
+    np.testing.assert_allclose(h.scale, [2, 2, 2])
+    assert h.rotation[3] == pytest.approx(1.5707963)
+    sacrum = h.root.segment.meshes[0]
+    np.testing.assert_allclose(sacrum.points[1], [1, 1, 0])  # the Transform is applied
+    thigh = h.joint("l_hip").segment.meshes[0]
+    # USE gives the very same Material node, so it is written once and USEd again.
+    assert thigh.appearance.node.fields["material"] is sacrum.appearance.node.fields["material"]
+    out = etree.fromstring(write(rebase.rebase(h)))
+    hum = out.find(".//HAnimHumanoid")
+    assert hum.get("translation") == "1 0 0" and hum.get("scale") == "2 2 2"
+    assert len(out.findall(".//Material[@DEF='M']")) == 1 and len(out.findall(".//Material[@USE='M']")) == 1
+    text = "\n".join(h.warnings)
+    for what in ("hand.x3d:28: ProtoDeclare Thing is not supported", "hand.x3d:29: Inline",
+                 "hand.x3d:30: Script Other is not carried over",
+                 "hand.x3d:31: ROUTE Other.x TO hanim_l_hip.set_rotation"):
+        assert what in text, what
+    assert "ProtoDeclare Thing" in caplog.text
+
+
+@pytest.mark.parametrize("text, error, message", [
+    ("<X3D><Scene><Group>", X3DInputError, "not well-formed XML"),
+    ("<svg/>", X3DInputError, "expected an <X3D> document, found <svg>"),
+    ("<X3D version='4.0'/>", X3DInputError, "has no <Scene>"),
+    ("<X3D version='4.0'><Scene><Group/></Scene></X3D>", HumanoidError, "no H-Anim Humanoid found"),
+    ("<X3D version='4.0'><Scene><HAnimHumanoid><HAnimJoint name='r' center='1 2'/></HAnimHumanoid></Scene></X3D>",
+     X3DInputError, "x.x3d:1: attribute 'center' of HAnimJoint expects 3 numbers, got 2"),
+    ("<X3D version='4.0'><Scene><HAnimHumanoid><HAnimJoint USE='nope'/></HAnimHumanoid></Scene></X3D>",
+     X3DInputError, "USE of undefined node name 'nope'"),
+])
+def test_bad_x3d_is_a_clear_error(text, error, message):
+    with pytest.raises(error, match=message):
+        read_x3d(text, "x.x3d")
+
+
+def test_bad_x3d_from_the_command_line(tmp_path):
+    bad = tmp_path / "bad.x3d"
+    bad.write_text("<X3D><Scene><HAnimHumanoid><HAnimJoint name='r' rotation='0 1 x 0'/></HAnimHumanoid></Scene></X3D>")
+    assert cli.rebase_main([str(bad), "-o", str(tmp_path / "o.x3d")]) == 2
+
+
+def test_external_entities_are_not_resolved(tmp_path):
+    secret = tmp_path / "secret.txt"
+    secret.write_text("TOPSECRET")
+    text = (f'<?xml version="1.0"?><!DOCTYPE X3D [<!ENTITY e SYSTEM "file://{secret}">]>'
+            "<X3D version='4.0'><Scene><HAnimHumanoid name='h' info='&e;'><HAnimJoint name='r'/>"
+            "</HAnimHumanoid></Scene></X3D>")
+    try:
+        h = read_x3d(text, "xxe.x3d")
+    except X3DInputError:
+        return
+    assert all("TOPSECRET" not in i for i in h.info)
+
+
+def test_the_bundled_model_converted_by_the_readme_commands(tmp_path):
+    a = tmp_path / "Andy.x3d"
+    assert cli.rebase_main([str(ANDYLOW), "-o", str(a)]) == 0
+    b = tmp_path / "Andy2.x3d"
+    assert cli.rebase_main([str(a), "--layout", "centers", "-o", str(b)]) == 0
+    assert (ROOT / "README.md").read_text().count("--layout centers") >= 1
