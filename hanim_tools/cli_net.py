@@ -1,0 +1,194 @@
+"""Console scripts of the live half: hanim-serve and hanim-stream."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+from .cli import EXIT_OK, EXIT_USAGE, _setup_logging
+from .errors import HanimError
+
+__all__ = ["serve_main", "stream_main"]
+
+log = logging.getLogger("hanim_tools")
+
+
+def _secret(args) -> bytes | None:
+    if getattr(args, "secret_file", None):
+        try:
+            return Path(args.secret_file).read_bytes().strip()
+        except OSError as exc:
+            raise HanimError(f"{args.secret_file}: cannot read the secret: {exc.strerror}") from exc
+    return args.secret.encode() if getattr(args, "secret", None) else None
+
+
+def serve_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-serve",
+        description="The MUTUP server: read MARG sensors over UDP, calibrate, estimate each sensor's "
+        "orientation, and stream the latest frame of all sensors to many clients (a TCP control "
+        "link and a UDP data link each).",
+        epilog="Example: hanim-serve --calibration calibration.json (with hanim-sim in another terminal)",
+    )
+    p.add_argument("--bind", default="127.0.0.1", help="address for the client port (default 127.0.0.1; "
+                   "0.0.0.0 for all)")
+    p.add_argument("--port", type=int, default=7000, help="client port, TCP control and UDP data (default 7000)")
+    p.add_argument("--sensor-port", type=int, default=8000, help="first sensor UDP port (default 8000)")
+    p.add_argument("--layout", choices=("sensor", "frame"), default="sensor",
+                   help="sensor: one port per sensor (8000+N); frame: one 15-channel stream")
+    p.add_argument("--sensor-source", action="append", default=[], metavar="ADDR",
+                   help="accept sensor data only from this address (repeatable; default 127.0.0.1 and ::1)")
+    p.add_argument("--calibration", metavar="FILE.json", help="the sensors' calibration file (default nominal)")
+    p.add_argument("--estimator", choices=("vqf", "quest"), default="vqf", help="orientation estimator (default vqf)")
+    p.add_argument("--rate", type=float, default=100.0, help="sensor sample rate in Hz (default 100)")
+    p.add_argument("--max-clients", type=int, default=64, help="client limit; more get a 'busy' answer")
+    p.add_argument("--per-address", type=int, default=16, help="connection limit per client address")
+    p.add_argument("--handshake-timeout", type=float, default=5.0, help="seconds to finish the handshake")
+    p.add_argument("--secret", help="shared secret: clients must prove it (HMAC challenge-response)")
+    p.add_argument("--secret-file", help="read the shared secret from a file")
+    p.add_argument("--multicast", metavar="GROUP", help="also send frames to this multicast group (LANs)")
+    p.add_argument("--status-interval", type=float, default=5.0, help="seconds between status lines")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    return p
+
+
+async def _serve(args) -> int:
+    from .marg.calibration import loads
+    from .mutup.server import MutupServer, ServerConfig
+
+    cal = None
+    if args.calibration:
+        try:
+            cal = loads(Path(args.calibration).read_text(encoding="utf-8"), args.calibration)
+        except OSError as exc:
+            raise HanimError(f"{args.calibration}: cannot read: {exc.strerror}") from exc
+    cfg = ServerConfig(
+        bind=args.bind, port=args.port, sensor_port=args.sensor_port, layout=args.layout,
+        sensor_sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"), calibration=cal,
+        estimator=args.estimator, rate_hz=args.rate, max_clients=args.max_clients, per_address=args.per_address,
+        handshake_timeout=args.handshake_timeout, secret=_secret(args), status_interval=args.status_interval,
+        multicast=args.multicast,
+    )
+    server = MutupServer(cfg)
+    try:
+        await server.start()
+    except OSError as exc:
+        raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):
+            pass
+    await stop.wait()
+    log.info("shutting down")
+    await server.close()
+    return EXIT_OK
+
+
+def serve_main(argv: list[str] | None = None) -> int:
+    """hanim-serve [--port 7000] [--sensor-port 8000] [--calibration FILE] ..."""
+    args = serve_parser().parse_args(argv)
+    _setup_logging(-1 if args.quiet else max(args.verbose, 0) + 1)
+    try:
+        return asyncio.run(_serve(args))
+    except HanimError as exc:
+        print(f"hanim-serve: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_OK
+
+
+def stream_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-stream",
+        description="Receive the sensors' orientations from a hanim-serve and turn them into joint "
+        "rotations for the nested 15-joint skeleton (c = inverse(parent) x own), as ROUTE updates.",
+        epilog="Example: hanim-stream --server 127.0.0.1 --events",
+    )
+    p.add_argument("--server", required=True, help="host of the hanim-serve")
+    p.add_argument("--port", type=int, default=7000, help="its port (default 7000)")
+    p.add_argument("--name", default="hanim-stream", help="client name shown by the server")
+    p.add_argument("--secret", help="shared secret, if the server asks for one")
+    p.add_argument("--secret-file", help="read the shared secret from a file")
+    p.add_argument("--events", action="store_true", help="write the joint updates (ROUTE events) to stdout")
+    p.add_argument("--format", choices=("text", "jsonl"), default="text",
+                   help="text: 'hanim_l_elbow set_rotation x y z angle' per changed joint; jsonl: one object per frame")
+    p.add_argument("-o", "--output", help="write the events to a file instead of stdout")
+    p.add_argument("--reset", action="store_true",
+                   help="pose calibration: once frames flow, take the current pose as the default pose "
+                   "(for every client of the server)")
+    p.add_argument("--count", type=int, help="stop after this many frames")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--no-reconnect", action="store_true", help="exit when the server goes away")
+    p.add_argument("--multicast", metavar="GROUP", help="also receive the server's multicast frames")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    return p
+
+
+async def _stream(args) -> int:
+    from .mutup.client import MutupClient
+    from .stream import EventWriter, stream
+
+    out = sys.stdout
+    if args.output:
+        try:
+            out = open(args.output, "w", encoding="utf-8")  # noqa: SIM115 - closed below
+        except OSError as exc:
+            raise HanimError(f"{args.output}: cannot write: {exc.strerror}") from exc
+    writer = EventWriter(out, args.format) if args.events else None
+    client = MutupClient(args.server, args.port, name=args.name, secret=_secret(args),
+                         reconnect=not args.no_reconnect, multicast=args.multicast)
+    start = time.monotonic()
+    count = 0
+    last_report = start
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, task.cancel)
+        except (NotImplementedError, RuntimeError):
+            pass
+    try:
+        async for f in stream(args.server, args.port, reset=args.reset, client=client):
+            count += 1
+            if writer is not None:
+                writer.write(f)
+            now = time.monotonic()
+            if writer is None and now - last_report >= 5.0:
+                r = client.receiver
+                log.info("frames %d | gaps %d | old %d | bad %d | stale %s | %s", r.received, r.gaps, r.old, r.bad,
+                         ",".join(map(str, f.stale)) or "none", "calibrated" if f.calibrated else "uncalibrated")
+                last_report = now
+            if (args.count and count >= args.count) or (args.duration and now - start >= args.duration):
+                break
+    except asyncio.CancelledError:
+        pass
+    finally:
+        if out is not sys.stdout:
+            out.close()
+    return EXIT_OK
+
+
+def stream_main(argv: list[str] | None = None) -> int:
+    """hanim-stream --server HOST [--port P] [--events] [--format text|jsonl] [--reset]."""
+    args = stream_parser().parse_args(argv)
+    _setup_logging(-1 if args.quiet else args.verbose + (0 if args.events else 1))
+    try:
+        return asyncio.run(_stream(args))
+    except HanimError as exc:
+        print(f"hanim-stream: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_OK

@@ -1,0 +1,196 @@
+"""The streaming driver: sensor orientations -> joint rotations -> outputs.
+
+The thesis's client kept three layers of data, and so does :class:`PoseSolver`:
+
+1. the sensors' own orientations (sensor-to-earth, ENU, as the server sends them);
+2. the joint-local rotations of the nested skeleton: for each joint,
+   ``c = inverse(t) ⊗ h`` with ``t`` the world orientation of its parent's
+   segment and ``h`` its own (thesis chapter III); a joint without a sensor
+   takes its parent's orientation;
+3. the X3D SFRotation values (unit axis, angle in [0, pi], identity ``0 0 1 0``)
+   sent as ``set_rotation`` to each ``hanim_<joint>`` (the ROUTE updates).
+
+Pose calibration (:meth:`PoseSolver.reset`): with the wearer standing in the
+H-Anim default pose, the current sensor orientations become the reference.
+A segment's world orientation in the X3D frame is then
+``W = C^-1 ⊗ S ⊗ S0^-1 ⊗ C``, with ``S0`` the reference and ``C`` the
+rotation from the avatar's frame into ENU (:data:`~hanim_tools.quat.Q_ENU_FROM_X3D`
+turned about the vertical by the wearer's heading, taken from the root
+sensor, which is worn facing forward). Each sensor's mounting on its segment
+and the wearer's heading drop out. Until then each sensor is assumed aligned
+with its segment and the wearer to face north: ``W = Q_ENU_FROM_X3D^-1 ⊗ S``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from dataclasses import dataclass
+from typing import AsyncIterator, TextIO
+
+import numpy as np
+
+from . import quat
+from .mutup.client import MutupClient
+from .mutup.protocol import STATUS_NOT_SEEN, STATUS_STALE, Frame
+from .skeleton import ANDY15, ANDY15_PARENTS
+
+__all__ = ["PoseSolver", "StreamFrame", "EventWriter", "stream", "heading_of"]
+
+log = logging.getLogger(__name__)
+
+_FORWARD = np.array([0.0, 0.0, 1.0])  # the avatar's forward (+Z) in a segment (= sensor) frame
+
+
+def heading_of(q_sensor: np.ndarray) -> np.ndarray:
+    """The rotation about ENU's vertical that turns north into the sensor's forward direction.
+
+    The sensor's forward is its +Z axis (the segment's forward when the
+    sensor is aligned with it), projected on the horizontal plane.
+    """
+    f = quat.rotate(q_sensor, _FORWARD)
+    theta = np.arctan2(-f[0], f[1])
+    return quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), theta)
+
+
+@dataclass
+class StreamFrame:
+    """One frame through the three layers; arrays (15, 4), joint order of ANDY15."""
+
+    seq: int
+    timestamp_us: int
+    sensors: np.ndarray  # sensor-to-earth, ENU
+    world: np.ndarray  # segment-to-world, X3D frame
+    local: np.ndarray  # joint-local rotations, X3D frame
+    rotations: np.ndarray  # SFRotation x, y, z, angle
+    stale: list[int]
+    calibrated: bool
+
+
+class PoseSolver:
+    """Sensor orientations to joint rotations for the 15-joint skeleton."""
+
+    def __init__(self, parents: tuple[int, ...] = ANDY15_PARENTS) -> None:
+        self.parents = parents
+        self.n = len(parents)
+        self._ref_inv: np.ndarray | None = None
+        self._c = quat.Q_ENU_FROM_X3D.copy()
+        self._c_inv = quat.conjugate(self._c)
+
+    @property
+    def calibrated(self) -> bool:
+        return self._ref_inv is not None
+
+    def reset(self, sensors: np.ndarray, present: np.ndarray | None = None) -> None:
+        """Take ``sensors`` (n, 4) as the default pose (pose calibration)."""
+        s = quat.normalize(np.asarray(sensors, dtype=float))
+        self._ref_inv = quat.conjugate(s)
+        heading = heading_of(s[0]) if present is None or present[0] else quat.identity()
+        self._c = quat.multiply(heading, quat.Q_ENU_FROM_X3D)
+        self._c_inv = quat.conjugate(self._c)
+
+    def world(self, sensors: np.ndarray, present: np.ndarray | None = None) -> np.ndarray:
+        """Segment world orientations (n, 4) in the X3D frame."""
+        s = quat.normalize(np.asarray(sensors, dtype=float))
+        if self._ref_inv is None:
+            w = quat.multiply(self._c_inv, s)
+        else:
+            w = quat.multiply(quat.multiply(self._c_inv, quat.multiply(s, self._ref_inv)), self._c)
+        if present is not None and not np.all(present):
+            for j in range(self.n):  # parents first: a joint without a sensor follows its parent
+                if not present[j]:
+                    p = self.parents[j]
+                    w[j] = w[p] if p >= 0 else quat.identity()
+        return w
+
+    def local(self, world: np.ndarray) -> np.ndarray:
+        """Joint-local rotations: inverse(parent's world) ⊗ own world; the root keeps its world."""
+        parent = np.array([p if p >= 0 else j for j, p in enumerate(self.parents)])
+        loc = quat.multiply(quat.conjugate(world[parent]), world)
+        roots = np.array([p < 0 for p in self.parents])
+        loc[roots] = world[roots]
+        return quat.canonical(loc)
+
+    def solve(self, frame: Frame) -> StreamFrame:
+        present = frame.present & ((frame.status & STATUS_NOT_SEEN) == 0)
+        w = self.world(frame.quats, present)
+        loc = self.local(w)
+        stale = [int(k) for k in np.flatnonzero(frame.status & (STATUS_STALE | STATUS_NOT_SEEN))]
+        return StreamFrame(frame.seq, frame.timestamp_us, frame.quats, w, loc, quat.to_axis_angle(loc), stale,
+                           self.calibrated)
+
+
+def _fmt(v: float) -> str:
+    text = f"{v:.6f}".rstrip("0").rstrip(".")
+    return "0" if text in ("-0", "") else text
+
+
+class EventWriter:
+    """ROUTE updates as text: per frame, one line per changed joint.
+
+    ``text``: ``hanim_l_elbow set_rotation 1 0 0 1.570796`` (DEF name,
+    field, x y z angle, six decimals); ``jsonl``: one JSON object per frame
+    with the changed joints, the sequence number, the timestamp and the
+    stale sensors. A value is "changed" when its six-decimal text differs.
+    """
+
+    def __init__(self, out: TextIO, fmt: str = "text", names: list[str] | None = None) -> None:
+        if fmt not in ("text", "jsonl"):
+            raise ValueError(f"format must be text or jsonl, got {fmt!r}")
+        self.out = out
+        self.fmt = fmt
+        self.defs = ["hanim_" + n for n in (names or [s.joint for s in ANDY15])]
+        self._last: list[str | None] = [None] * len(self.defs)
+
+    def write(self, f: StreamFrame) -> int:
+        changed = {}
+        for j, r in enumerate(f.rotations):
+            text = " ".join(_fmt(v) for v in r)
+            if text != self._last[j]:
+                self._last[j] = text
+                changed[self.defs[j]] = text
+        if self.fmt == "text":
+            for name, text in changed.items():
+                self.out.write(f"{name} set_rotation {text}\n")
+        else:
+            self.out.write(json.dumps({"seq": f.seq, "time_us": f.timestamp_us, "stale": f.stale,
+                                       "set_rotation": {k: [float(x) for x in v.split()] for k, v in changed.items()}},
+                                      separators=(",", ":")) + "\n")
+        self.out.flush()
+        return len(changed)
+
+
+async def stream(host: str, port: int = 7000, *, name: str = "hanim-stream", secret: bytes | None = None,
+                 reset: bool = False, client: MutupClient | None = None,
+                 solver: PoseSolver | None = None) -> AsyncIterator[StreamFrame]:
+    """Joint rotations from a hanim-serve, frame by frame: ``async for f in stream("host"): ...``.
+
+    ``reset``: ask for a pose reset as soon as frames flow. Resets from the
+    server (any client may ask) are applied to the next frame.
+    """
+    client = client or MutupClient(host, port, name=name, secret=secret)
+    solver = solver or PoseSolver()
+    asked = not reset
+    frames = client.frames()
+    try:
+        async for frame in frames:
+            if not asked:
+                asked = True
+                await client.request_reset()
+            if client.take_resets():
+                solver.reset(frame.quats, frame.present)
+                log.info("pose reset at frame %d", frame.seq)
+            yield solver.solve(frame)
+    finally:
+        await client.close()
+        await frames.aclose()
+
+
+def run_events(host: str, port: int, out: TextIO, fmt: str, **kw) -> None:  # pragma: no cover - thin wrapper
+    async def main() -> None:
+        writer = EventWriter(out, fmt)
+        async for f in stream(host, port, **kw):
+            writer.write(f)
+
+    asyncio.run(main())
