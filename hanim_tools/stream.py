@@ -60,6 +60,7 @@ class StreamFrame:
 
     seq: int
     timestamp_us: int
+    counter: int  # the sensors' sample counter of the frame
     sensors: np.ndarray  # sensor-to-earth, ENU
     world: np.ndarray  # segment-to-world, X3D frame
     local: np.ndarray  # joint-local rotations, X3D frame
@@ -117,8 +118,8 @@ class PoseSolver:
         w = self.world(frame.quats, present)
         loc = self.local(w)
         stale = [int(k) for k in np.flatnonzero(frame.status & (STATUS_STALE | STATUS_NOT_SEEN))]
-        return StreamFrame(frame.seq, frame.timestamp_us, frame.quats, w, loc, quat.to_axis_angle(loc), stale,
-                           self.calibrated)
+        return StreamFrame(frame.seq, frame.timestamp_us, frame.counter, frame.quats, w, loc,
+                           quat.to_axis_angle(loc), stale, self.calibrated)
 
 
 def _fmt(v: float) -> str:
@@ -154,7 +155,8 @@ class EventWriter:
             for name, text in changed.items():
                 self.out.write(f"{name} set_rotation {text}\n")
         else:
-            self.out.write(json.dumps({"seq": f.seq, "time_us": f.timestamp_us, "stale": f.stale,
+            self.out.write(json.dumps({"seq": f.seq, "counter": f.counter, "time_us": f.timestamp_us,
+                                       "calibrated": f.calibrated, "stale": f.stale,
                                        "set_rotation": {k: [float(x) for x in v.split()] for k, v in changed.items()}},
                                       separators=(",", ":")) + "\n")
         self.out.flush()
@@ -166,8 +168,9 @@ async def stream(host: str, port: int = 7000, *, name: str = "hanim-stream", sec
                  solver: PoseSolver | None = None) -> AsyncIterator[StreamFrame]:
     """Joint rotations from a hanim-serve, frame by frame: ``async for f in stream("host"): ...``.
 
-    ``reset``: ask for a pose reset as soon as frames flow. Resets from the
-    server (any client may ask) are applied to the next frame.
+    ``reset``: ask for a pose reset as soon as frames carry every sensor
+    (none stale or unseen). Resets from the server (any client may ask) are
+    applied to the next frame.
     """
     client = client or MutupClient(host, port, name=name, secret=secret)
     solver = solver or PoseSolver()
@@ -175,7 +178,7 @@ async def stream(host: str, port: int = 7000, *, name: str = "hanim-stream", sec
     frames = client.frames()
     try:
         async for frame in frames:
-            if not asked:
+            if not asked and not np.any(frame.status & (STATUS_STALE | STATUS_NOT_SEEN)):
                 asked = True
                 await client.request_reset()
             if client.take_resets():

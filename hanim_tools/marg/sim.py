@@ -255,7 +255,7 @@ class SensorModel:
     misalignment: float = 0.01
     bias_counts: float = 30.0
     gyro_bias: float = 0.01  # rad/s
-    mount: str = "random"  # 'random' (up to 20° per axis) or 'none'
+    mount: str = "random"  # 'random' (up to 20° per axis; the root sensor without yaw) or 'none'
     seed: int = 0
 
     def draw(self) -> tuple[Calibration, np.ndarray]:
@@ -276,6 +276,11 @@ class SensorModel:
             mounts = quat.identity((N_SENSORS,))
         else:
             mounts = quat.from_rotvec(rng.uniform(-np.deg2rad(20), np.deg2rad(20), (N_SENSORS, 3)))
+            # The root sensor is the heading reference of the pose calibration: worn facing
+            # forward, tilted (a pitch after a roll) but not turned about the vertical.
+            pitch, roll = rng.uniform(-np.deg2rad(15), np.deg2rad(15), 2)
+            mounts[0] = quat.multiply(quat.from_axis_angle([1.0, 0.0, 0.0], pitch),
+                                      quat.from_axis_angle([0.0, 0.0, 1.0], roll))
         return Calibration(sensors, source=f"hanim-sim sensor model, seed {self.seed}"), mounts
 
 
