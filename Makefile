@@ -29,6 +29,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/bench_rebase.py
 	$(PY) bench/bench_orientation.py
 	$(PY) bench/bench_throughput.py
+	$(PY) bench/bench_fanout.py
 
 clean:
 	rm -rf $(VENV) Andy.x3d build *.egg-info

@@ -293,7 +293,7 @@ def simulate_and_send(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else motion.duration
     if args.count is not None:
         duration = args.count / args.rate
-    chunk = 10.0
+    chunk = 1.0  # short, so making the next second of data never stalls the real-time stream
     first = sim.simulate(motion, rate_hz=args.rate, duration=min(duration, chunk), model=model,
                          disturbance=args.disturbance)
     if args.out:
@@ -319,16 +319,26 @@ def simulate_and_send(args: argparse.Namespace) -> int:
     total = None if args.loop else int(round(duration * args.rate))
     log.info("sending %s to %s:%d (%s layout, %d-byte packets, %s samples)", motion.name, args.host, args.port,
              args.layout, packet, "endless" if total is None else total)
+    from concurrent.futures import ThreadPoolExecutor
+
+    def make(at: int):
+        return sim.simulate(motion, rate_hz=args.rate, duration=chunk, start=at / args.rate, model=model,
+                            disturbance=args.disturbance)
+
+    # The next second of data is simulated on a worker thread while this one sends, so
+    # the stream never pauses for it (numpy lets the two interleave).
+    pool = ThreadPoolExecutor(max_workers=1)
     start = time.perf_counter()
     index = 0
     try:
         rec = first
         offset = 0
+        upcoming = pool.submit(make, len(first.t))
         while total is None or index < total:
             if index - offset >= len(rec.t):
                 offset = index
-                rec = sim.simulate(motion, rate_hz=args.rate, duration=chunk, start=index / args.rate,
-                                   model=model, disturbance=args.disturbance)
+                rec = upcoming.result()
+                upcoming = pool.submit(make, offset + len(rec.t))
             k = index - offset
             grams = adapters.step(index & 0xFFFF, rec.counts[k], rec.saturated[k])
             pace(start, index, period)
@@ -341,6 +351,7 @@ def simulate_and_send(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         log.info("stopped after %d samples", index)
     finally:
+        pool.shutdown(wait=False, cancel_futures=True)
         if raw is not None:
             raw.close()
         if sender is not None:

@@ -28,6 +28,19 @@ def _secret(args) -> bytes | None:
     return args.secret.encode() if getattr(args, "secret", None) else None
 
 
+def _raise_file_limit(want: int) -> None:
+    """Each client holds a TCP socket; raise the soft descriptor limit toward what --max-clients needs."""
+    try:
+        import resource
+
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        target = want if hard == resource.RLIM_INFINITY else min(want, hard)
+        if soft != resource.RLIM_INFINITY and soft < target:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+    except (ImportError, ValueError, OSError) as exc:
+        log.warning("cannot raise the open-file limit: %s", exc)
+
+
 def serve_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hanim-serve",
@@ -77,6 +90,7 @@ async def _serve(args) -> int:
         handshake_timeout=args.handshake_timeout, secret=_secret(args), status_interval=args.status_interval,
         multicast=args.multicast,
     )
+    _raise_file_limit(2 * cfg.max_clients + 64)
     server = MutupServer(cfg)
     try:
         await server.start()

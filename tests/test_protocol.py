@@ -186,3 +186,30 @@ def test_fuzz_control_link(chunks):
             client.receive(c)
     except ProtocolError:
         pass
+
+
+@pytest.mark.parametrize("batched", [True, False])
+def test_fanout_reaches_every_address(batched):
+    import socket
+
+    from hanim_tools.mutup.fanout import Fanout
+
+    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(40)]
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for r in receivers:
+            r.bind(("127.0.0.1", 0))
+            r.settimeout(2)
+        sender.setblocking(False)
+        fan = Fanout(sender)
+        fan.enabled = fan.enabled and batched
+        addrs = [r.getsockname() for r in receivers]
+        for k in range(3):
+            data = bytes([k]) * (100 + k)
+            assert fan.send(data, addrs) == (40, 0)
+            assert all(r.recv(4096) == data for r in receivers)
+        assert fan.send(b"x", []) == (0, 0)
+    finally:
+        sender.close()
+        for r in receivers:
+            r.close()

@@ -33,6 +33,7 @@ from ..marg.calibration import Calibration
 from ..marg.frames import Decoder
 from ..skeleton import ANDY15
 from . import protocol as P
+from .fanout import Fanout
 
 __all__ = ["ServerConfig", "MutupServer", "ServerStats"]
 
@@ -94,19 +95,6 @@ class _Client:
         self.task: asyncio.Task | None = None
 
 
-class _SensorPort(asyncio.DatagramProtocol):
-    def __init__(self, server: MutupServer, port: int) -> None:
-        self.server = server
-        self.decoder = Decoder()
-        server.stats.decoders[port] = self.decoder
-
-    def datagram_received(self, data: bytes, addr) -> None:
-        self.server._sensor_datagram(self.decoder, data, addr)
-
-    def error_received(self, exc: Exception) -> None:  # ICMP and such: nothing to do
-        log.debug("sensor socket error: %s", exc)
-
-
 class _DataPort(asyncio.DatagramProtocol):
     def __init__(self, server: MutupServer) -> None:
         self.server = server
@@ -133,6 +121,10 @@ class MutupServer:
         self.seq = 0
         self._pending: list = []
         self._pending_time_us = 0
+        self._pending_sensors: set[int] = set()
+        self._active: set[int] = set(range(n))  # sensors heard from lately
+        self._sensor_socks: list[socket.socket] = []
+        self._target_cache: list | None = None
         self.stats = ServerStats()
         self.clients: dict[int, _Client] = {}
         self.by_cookie: dict[bytes, _Client] = {}
@@ -154,9 +146,20 @@ class MutupServer:
         cfg = self.cfg
         ports = [cfg.sensor_port + k for k in range(cfg.n_sensors)] if cfg.layout == "sensor" else [cfg.sensor_port]
         for port in ports:
-            t, _ = await loop.create_datagram_endpoint(lambda p=port: _SensorPort(self, p),
-                                                       local_addr=(cfg.sensor_bind, port))
-            self._transports.append(t)
+            # Sensor sockets are read straight from the selector, all queued datagrams per
+            # wake-up: at 1,500 datagrams a second the transport layer's cost shows.
+            sock = socket.socket(socket.AF_INET6 if ":" in cfg.sensor_bind else socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+                sock.bind((cfg.sensor_bind, port))
+            except OSError:
+                sock.close()
+                raise
+            sock.setblocking(False)
+            decoder = Decoder()
+            self.stats.decoders[port] = decoder
+            loop.add_reader(sock.fileno(), self._sensor_readable, sock, decoder)
+            self._sensor_socks.append(sock)
         # The data socket is made here so that the fan-out can call its sendto() directly,
         # without the transport's per-datagram bookkeeping.
         family = socket.AF_INET6 if ":" in cfg.bind else socket.AF_INET
@@ -171,6 +174,7 @@ class MutupServer:
         t, _ = await loop.create_datagram_endpoint(lambda: _DataPort(self), sock=sock)
         self._transports.append(t)
         self._data_sock = sock
+        self._fanout = Fanout(sock)
         if cfg.multicast:
             self._data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, cfg.multicast_ttl)
         self._tcp = await asyncio.start_server(self._handle, cfg.bind, cfg.port, limit=P.MAX_CONTROL * 4)
@@ -193,6 +197,11 @@ class MutupServer:
             self._drop(c, "server shutting down", bye=True)
         if self._tcp is not None:
             self._tcp.close()
+        loop = asyncio.get_running_loop()
+        for sock in self._sensor_socks:
+            loop.remove_reader(sock.fileno())
+            sock.close()
+        self._sensor_socks.clear()
         for t in self._transports:
             t.close()
         for task in self._tasks:
@@ -202,6 +211,17 @@ class MutupServer:
         self._closed.set()
 
     # -- sensors -----------------------------------------------------------
+    def _sensor_readable(self, sock: socket.socket, decoder: Decoder) -> None:
+        for _ in range(64):  # bounded, so one flooded port cannot starve the others
+            try:
+                data, addr = sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. an ICMP error queued on the socket
+                log.debug("sensor socket: %s", exc)
+                return
+            self._sensor_datagram(decoder, data, addr)
+
     def _sensor_datagram(self, decoder: Decoder, data: bytes, addr) -> None:
         if addr[0] not in self._sources:
             self.stats.rejected_sensor_datagrams += 1
@@ -215,9 +235,16 @@ class MutupServer:
             return
         if not self._pending:
             self._pending_time_us = time.time_ns() // 1000
+            self._pending_sensors = set()
         self._pending.extend(samples)
+        self._pending_sensors.update(s.sensor for s in samples)
         self.stats.samples += len(samples)
-        if self._flush_handle is None:
+        if self._pending_sensors >= self._active:
+            # Every sensor heard from lately has reported: no reason to wait any longer.
+            if self._flush_handle is not None:
+                self._flush_handle.cancel()
+            self._flush()
+        elif self._flush_handle is None:
             self._flush_handle = asyncio.get_running_loop().call_later(self.cfg.coalesce, self._flush)
 
     def _apply(self, samples: list, now: float) -> None:
@@ -255,6 +282,7 @@ class MutupServer:
         for key in sorted(groups):
             self._apply(groups[key], now)
             self._send_frame(now, self._pending_time_us)
+        self._active = set(np.flatnonzero(now - self.last_seen <= self.cfg.stale_after).tolist())
 
     def _send_frame(self, now: float, timestamp_us: int) -> None:
         """Encode the shared frame once and send it to every streaming client."""
@@ -266,17 +294,7 @@ class MutupServer:
         sock = self._data_sock
         if sock is None:
             return
-        sent = drops = 0
-        for c in self.clients.values():
-            if c.addr is None:
-                continue
-            try:
-                sock.sendto(frame, c.addr)
-                sent += 1
-            except (BlockingIOError, InterruptedError):
-                drops += 1
-            except OSError:
-                drops += 1
+        sent, drops = self._fanout.send(frame, self._targets())
         if self.cfg.multicast:
             try:
                 sock.sendto(frame, (self.cfg.multicast, self.cfg.port))
@@ -285,6 +303,12 @@ class MutupServer:
                 drops += 1
         self.stats.datagrams_out += sent
         self.stats.send_drops += drops
+
+    def _targets(self) -> list:
+        """The streaming clients' data addresses, rebuilt only when a client comes, goes or moves."""
+        if self._target_cache is None:
+            self._target_cache = [c.addr for c in self.clients.values() if c.addr is not None]
+        return self._target_cache
 
     # -- clients: UDP ----------------------------------------------------------
     def _data_datagram(self, data: bytes, addr) -> None:
@@ -298,6 +322,7 @@ class MutupServer:
         if client.addr != addr:
             # The cookie proves the sender receives at this address (also after a NAT rebinding).
             client.addr = addr
+            self._target_cache = None
         if client.conn.state is P.State.WELCOMED:
             client.conn.proved()
             self._write(client)
@@ -313,6 +338,7 @@ class MutupServer:
     def _drop(self, client: _Client, reason: str, *, bye: bool = False, error: bool = False) -> None:
         if self.clients.pop(client.session, None) is None:
             return
+        self._target_cache = None
         self.by_cookie.pop(client.conn.cookie, None)
         if not client.writer.is_closing():
             try:
