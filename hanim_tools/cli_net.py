@@ -10,11 +10,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from . import __version__
 from .cli import EXIT_OK, EXIT_USAGE, _setup_logging
 from .errors import HanimError
 
-__all__ = ["serve_main", "stream_main"]
+__all__ = ["serve_main", "stream_main", "view_main"]
 
 log = logging.getLogger("hanim_tools")
 
@@ -145,6 +147,12 @@ def stream_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--no-reconnect", action="store_true", help="exit when the server goes away")
     p.add_argument("--multicast", metavar="GROUP", help="also receive the server's multicast frames")
+    p.add_argument("--view", action="store_true",
+                   help="show the avatar in a web page: start a local HTTP and WebSocket server and print its URL")
+    p.add_argument("--x3d", metavar="FILE", help="with --view: the humanoid to show (.x3d, or .wrl converted on "
+                   "the fly; default the bundled Andy)")
+    p.add_argument("--http-host", default="127.0.0.1", help="with --view: address of the page (default 127.0.0.1)")
+    p.add_argument("--http-port", type=int, default=8080, help="with --view: port of the page (default 8080)")
     p.add_argument("-v", "--verbose", action="count", default=0)
     p.add_argument("-q", "--quiet", action="store_true")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -164,6 +172,10 @@ async def _stream(args) -> int:
     writer = EventWriter(out, args.format) if args.events else None
     client = MutupClient(args.server, args.port, name=args.name, secret=_secret(args),
                          reconnect=not args.no_reconnect, multicast=args.multicast)
+    viewer = None
+    if args.view:
+        viewer = await _start_viewer(args.x3d, "stream", args.http_host, args.http_port,
+                                     on_message=lambda msg: _viewer_request(client, msg))
     start = time.monotonic()
     count = 0
     last_report = start
@@ -179,6 +191,10 @@ async def _stream(args) -> int:
             count += 1
             if writer is not None:
                 writer.write(f)
+            if viewer is not None:
+                viewer.broadcast({"type": "frame", "seq": f.seq, "counter": f.counter, "t_us": f.timestamp_us,
+                                  "rot": np.round(f.rotations, 6).tolist(), "stale": f.stale,
+                                  "calibrated": f.calibrated})
             now = time.monotonic()
             if writer is None and now - last_report >= 5.0:
                 r = client.receiver
@@ -192,7 +208,72 @@ async def _stream(args) -> int:
     finally:
         if out is not sys.stdout:
             out.close()
+        if viewer is not None:
+            await viewer.close()
     return EXIT_OK
+
+
+async def _viewer_request(client, msg: dict) -> None:
+    if msg.get("type") == "reset":
+        await client.request_reset()
+
+
+async def _start_viewer(model_path: str | None, mode: str, host: str, port: int, on_message=None):
+    from .skeleton import ANDY15
+    from .viewer.server import ViewerServer, load_model
+
+    data, joints, has_script = load_model(model_path)
+    viewer = ViewerServer(data, joints, has_script, mode=mode, host=host, port=port, on_message=on_message,
+                          title=Path(model_path).stem if model_path else "Andy")
+    viewer.config["frame_joints"] = [s.joint for s in ANDY15]
+    try:
+        await viewer.start()
+    except OSError as exc:
+        raise HanimError(f"cannot serve the viewer on {host}:{port}: {exc.strerror or exc}") from exc
+    print(f"viewer: {viewer.url}", flush=True)
+    return viewer
+
+
+def view_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-view",
+        description="Open a humanoid in the browser viewer (X_ITE), with a control per joint to turn it: "
+        "for checking a converted humanoid by eye.",
+        epilog="Example: hanim-view Andy.x3d   (then open the printed URL)",
+    )
+    p.add_argument("file", nargs="?", help="the humanoid: .x3d, or .wrl converted on the fly (default the bundled Andy)")
+    p.add_argument("--http-host", default="127.0.0.1", help="address of the page (default 127.0.0.1)")
+    p.add_argument("--http-port", type=int, default=8080, help="port of the page (default 8080)")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    return p
+
+
+async def _view(args) -> int:
+    viewer = await _start_viewer(args.file, "view", args.http_host, args.http_port)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):
+            pass
+    await stop.wait()
+    await viewer.close()
+    return EXIT_OK
+
+
+def view_main(argv: list[str] | None = None) -> int:
+    """hanim-view [FILE.x3d|FILE.wrl] [--http-port P]."""
+    args = view_parser().parse_args(argv)
+    _setup_logging(args.verbose)
+    try:
+        return asyncio.run(_view(args))
+    except HanimError as exc:
+        print(f"hanim-view: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_OK
 
 
 def stream_main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,157 @@
+// hanim-tools viewer: loads the humanoid into X_ITE and drives it from the WebSocket.
+// Streamed frames set the MotionUpdater Script's set_pose field (the thesis's Figure 19:
+// its ROUTEs move the joints); a humanoid without that Script gets each HAnimJoint's
+// rotation set directly. window.hanimViewer exposes the state for tests.
+"use strict";
+
+const state = window.hanimViewer = {
+  ready: false, connected: false, paused: false, frames: 0, applied: 0,
+  latencies: [], errors: [], lastFrame: null, config: null,
+};
+window.addEventListener("error", (e) => state.errors.push(String(e.message || e)));
+window.addEventListener("unhandledrejection", (e) => state.errors.push(String(e.reason)));
+
+const $ = (id) => document.getElementById(id);
+const nowUs = () => (performance.timeOrigin + performance.now()) * 1000;
+
+function quatToRotation(w, x, y, z) {
+  const s = Math.hypot(x, y, z);
+  if (s < 1e-12) return [0, 0, 1, 0];
+  if (w < 0) { w = -w; x = -x; y = -y; z = -z; }
+  return [x / s, y / s, z / s, 2 * Math.atan2(s, w)];
+}
+
+function eulerToRotation(ax, ay, az) {  // degrees, applied x then y then z
+  const h = Math.PI / 360;
+  const [cx, sx, cy, sy, cz, sz] = [Math.cos(ax * h), Math.sin(ax * h), Math.cos(ay * h), Math.sin(ay * h),
+                                    Math.cos(az * h), Math.sin(az * h)];
+  // q = qz * qy * qx
+  const w = cz * cy * cx + sz * sy * sx, x = cz * cy * sx - sz * sy * cx;
+  const y = cz * sy * cx + sz * cy * sx, z = sz * cy * cx - cz * sy * sx;
+  return quatToRotation(w, x, y, z);
+}
+
+async function main() {
+  const config = state.config = await (await fetch("/config.json")).json();
+  $("title").textContent = `${config.title} — ${config.mode === "view" ? "hanim-view" : "live"}`;
+  const browser = X3D.getBrowser($("canvas"));
+  await browser.loadURL(new X3D.MFString("/model.x3d"));
+  const scene = browser.currentScene;
+  const named = (name) => { try { return scene.getNamedNode(name); } catch (e) { return null; } };
+  const updater = config.script ? named("MotionUpdater") : null;
+  const joints = config.joints.map((n) => named("hanim_" + n));
+  state.scene = scene;
+  state.rotationOf = (name) => {
+    const j = named("hanim_" + name);
+    if (!j) return null;
+    const r = j.rotation;
+    return [r.x, r.y, r.z, r.angle];
+  };
+  state.setJoint = (name, x, y, z, a) => {
+    const j = named("hanim_" + name);
+    if (j) j.rotation = new X3D.SFRotation(x, y, z, a);
+  };
+  let frameIndex = null;  // the model's joints -> positions in the stream's frames
+
+  function apply(msg) {
+    if (!frameIndex) {
+      const names = msg.joints || state.frameJoints || [];
+      frameIndex = config.joints.map((n) => names.indexOf(n));
+    }
+    const rots = frameIndex.map((k) => (k >= 0 ? msg.rot[k] : [0, 0, 1, 0]));
+    if (updater) {
+      updater.set_pose = new X3D.MFRotation(...rots.map((r) => new X3D.SFRotation(r[0], r[1], r[2], r[3])));
+    } else {
+      rots.forEach((r, i) => { if (joints[i]) joints[i].rotation = new X3D.SFRotation(r[0], r[1], r[2], r[3]); });
+    }
+    state.applied += 1;
+    const lat = (nowUs() - msg.t_us) / 1000;
+    state.latencies.push(lat);
+    if (state.latencies.length > 5000) state.latencies.splice(0, 1000);
+  }
+
+  state.ready = true;
+  if (config.mode === "view") {
+    $("connection").textContent = "no stream";
+    $("connection").className = "badge idle";
+    $("reset").disabled = true;
+    $("pause").disabled = true;
+    buildJointControls(config.joints, state.setJoint);
+    return;
+  }
+
+  let ws = null, backoff = 250, window_frames = 0, lastRate = performance.now();
+  const connect = () => {
+    ws = new WebSocket(`ws://${location.host}/ws`);
+    ws.onopen = () => { state.connected = true; backoff = 250; $("connection").textContent = "connected";
+                        $("connection").className = "badge on"; };
+    ws.onclose = () => {
+      state.connected = false;
+      $("connection").textContent = "disconnected — retrying";
+      $("connection").className = "badge off";
+      setTimeout(connect, backoff);
+      backoff = Math.min(backoff * 2, 5000);
+    };
+    ws.onmessage = (ev) => {
+      const msg = JSON.parse(ev.data);
+      if (msg.type === "hello") { state.frameJoints = msg.frame_joints; frameIndex = null; return; }
+      if (msg.type === "status") { $("connection").textContent = msg.text; return; }
+      if (msg.type !== "frame") return;
+      state.frames += 1;
+      window_frames += 1;
+      state.lastFrame = msg;
+      $("stale").textContent = msg.stale.length ? `stale: ${msg.stale.join(", ")}` : "all sensors live";
+      $("calibration").textContent = msg.calibrated ? "calibrated" : "not calibrated (reset pose)";
+      if (!state.paused) apply(msg);
+    };
+  };
+  connect();
+  $("reset").onclick = () => { if (ws && ws.readyState === 1) ws.send(JSON.stringify({ type: "reset" })); };
+  $("pause").onclick = () => {
+    state.paused = !state.paused;
+    $("pause").textContent = state.paused ? "resume" : "pause";
+  };
+  setInterval(() => {
+    const t = performance.now();
+    $("rate").textContent = `${(window_frames * 1000 / (t - lastRate)).toFixed(0)} frames/s`;
+    window_frames = 0;
+    lastRate = t;
+    const l = state.latencies.slice(-200).sort((a, b) => a - b);
+    if (l.length) $("latency").textContent = `latency ${l[Math.floor(l.length / 2)].toFixed(1)} ms`;
+  }, 1000);
+}
+
+function buildJointControls(names, setJoint) {
+  const panel = $("joints");
+  panel.hidden = false;
+  for (const name of names) {
+    const box = document.createElement("div");
+    box.className = "joint";
+    const label = document.createElement("label");
+    label.textContent = name;
+    box.appendChild(label);
+    const values = [0, 0, 0];
+    ["x", "y", "z"].forEach((axis, k) => {
+      const row = document.createElement("div");
+      row.className = "axis";
+      const input = document.createElement("input");
+      Object.assign(input, { type: "range", min: -180, max: 180, step: 1, value: 0 });
+      input.dataset.joint = name;
+      input.dataset.axis = axis;
+      const out = document.createElement("span");
+      out.textContent = "0°";
+      input.oninput = () => {
+        values[k] = Number(input.value);
+        out.textContent = `${input.value}°`;
+        setJoint(name, ...eulerToRotation(values[0], values[1], values[2]));
+      };
+      const tag = document.createElement("span");
+      tag.textContent = axis;
+      row.append(tag, input, out);
+      box.appendChild(row);
+    });
+    panel.appendChild(box);
+  }
+}
+
+main().catch((e) => { state.errors.push(String(e && e.stack || e)); console.error(e); });

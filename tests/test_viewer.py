@@ -1,0 +1,157 @@
+"""The live avatar in a real browser: hanim-sim -> hanim-serve -> hanim-stream --view -> X_ITE in Chromium."""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from .browser import launch, require_browser
+from .conftest import ROOT, SHARED
+from .test_mutup import free_ports
+
+BIN = Path(sys.executable).parent
+
+
+def png_array(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), dtype=np.int16)
+
+
+def start(cmd, **kw) -> subprocess.Popen:
+    return subprocess.Popen([str(BIN / cmd[0]), *cmd[1:]], **kw)
+
+
+def stop(*procs) -> None:
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs:
+        if p is not None:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            if p.stdout is not None:
+                p.stdout.close()
+
+
+def wait_url(proc: subprocess.Popen, timeout: float = 20.0) -> str:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        m = re.search(r"viewer: (http://\S+)", line or "")
+        if m:
+            return m.group(1)
+        if proc.poll() is not None:
+            break
+    raise AssertionError("the viewer did not print its URL")
+
+
+def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
+    require_browser()
+    from playwright.sync_api import sync_playwright
+
+    base = free_ports(17)
+    port, http = base + 15, base + 16
+    cal = tmp_path / "cal.json"
+    assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
+    serve = start(["hanim-serve", "--port", str(port), "--sensor-port", str(base), "--calibration", str(cal), "-q"])
+    simp = view = None
+    try:
+        time.sleep(1.0)
+        simp = start(["hanim-sim", "--motion", "arm-raise", "--loop", "--port", str(base), "-q"])
+        view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port", str(http),
+                      "-q"], stdout=subprocess.PIPE, text=True)
+        url = wait_url(view)
+        with sync_playwright() as pw:
+            browser = launch(pw)
+            page = browser.new_page(viewport={"width": 960, "height": 720})
+            console = []
+            page.on("console", lambda m: console.append((m.type, m.text)))
+            page.on("pageerror", lambda e: console.append(("pageerror", str(e))))
+            page.goto(url)
+            page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
+            page.wait_for_function("window.hanimViewer.applied > 50", timeout=30000)
+
+            def counter() -> int:
+                return page.evaluate("window.hanimViewer.lastFrame.counter") % 800
+
+            # Pose calibration with the arm down (the first second of each 8 s cycle): the button.
+            deadline = time.time() + 20
+            while not (10 <= counter() <= 60) and time.time() < deadline:
+                time.sleep(0.01)
+            page.click("#reset")
+            page.wait_for_function("window.hanimViewer.lastFrame.calibrated", timeout=5000)
+            down = png_array(page.screenshot())
+            angles, up = [], None
+            t0 = time.time()
+            while time.time() - t0 < 9.0:
+                r = page.evaluate("window.hanimViewer.rotationOf('l_shoulder')")
+                angles.append(np.degrees(r[3]))
+                if up is None and 380 <= counter() <= 440:
+                    up = png_array(page.screenshot())
+                    if os.environ.get("HANIM_SCREENSHOT"):
+                        page.screenshot(path=os.environ["HANIM_SCREENSHOT"])
+                time.sleep(0.05)
+            state = page.evaluate("({frames: window.hanimViewer.frames, applied: window.hanimViewer.applied,"
+                                  " errors: window.hanimViewer.errors, lat: window.hanimViewer.latencies.slice(-300)})")
+            status = page.text_content("#connection")
+            browser.close()
+    finally:
+        stop(view, simp, serve)
+    # The arm goes up by 90 degrees about -x and back (tolerance 6 degrees).
+    assert 84.0 <= max(angles) <= 96.0, max(angles)
+    assert min(angles) < 10.0
+    assert state["applied"] > 500 and status == "connected"
+    # The picture changes as the avatar moves.
+    assert up is not None and down.shape == up.shape
+    changed = np.mean(np.abs(up - down).sum(axis=2) > 30)
+    assert changed > 0.002, changed
+    # No errors in the page.
+    assert state["errors"] == []
+    assert [c for c in console if c[0] in ("error", "pageerror")] == []
+    assert np.percentile(state["lat"], 50) < 30.0
+
+
+def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
+    require_browser()
+    from playwright.sync_api import sync_playwright
+
+    http = free_ports(1)
+    view = start(["hanim-view", str(nancy_path), "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
+    try:
+        url = wait_url(view)
+        with sync_playwright() as pw:
+            browser = launch(pw)
+            page = browser.new_page()
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url)
+            page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
+            names = page.evaluate("window.hanimViewer.config.joints")
+            assert "sacroiliac" in names and len(names) == 17  # Nancy's own skeleton
+            before = page.evaluate("window.hanimViewer.rotationOf('l_elbow')")
+            page.evaluate("""() => {
+                const el = document.querySelector('input[data-joint="l_elbow"][data-axis="x"]');
+                el.value = 90; el.dispatchEvent(new Event('input'));
+            }""")
+            after = page.evaluate("window.hanimViewer.rotationOf('l_elbow')")
+            assert page.is_disabled("#reset")
+            browser.close()
+    finally:
+        stop(view)
+    assert before[3] == 0.0
+    np.testing.assert_allclose(after, [1, 0, 0, np.pi / 2], atol=1e-5)
+    assert errors == []
