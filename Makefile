@@ -1,10 +1,11 @@
 # Two commands set everything up on a fresh machine:
 #   make demo   - install into .venv and rebase the bundled AndyLow into Andy.x3d
-#   make test   - install into .venv (with the test extras) and run the tests
+#   make test   - install into .venv (with the test extras) and node_modules, and run the tests
+# and one more runs the live system: make live (sim -> serve -> the browser viewer).
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test model golden bench clean
+.PHONY: demo live test model golden bench clean
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -14,7 +15,14 @@ $(VENV)/.installed: pyproject.toml
 demo: $(VENV)/.installed
 	$(VENV)/bin/hanim-rebase models/AndyLow.wrl -o Andy.x3d --report
 
-test: $(VENV)/.installed
+# X_ITE for the browser viewer, exactly as package-lock.json pins it.
+node_modules/.package-lock.json: package.json package-lock.json
+	npm ci --no-audit --no-fund
+
+live: $(VENV)/.installed node_modules/.package-lock.json
+	$(VENV)/bin/hanim-demo
+
+test: $(VENV)/.installed node_modules/.package-lock.json
 	$(PY) -m pytest
 
 # Regenerate the bundled model and the golden files after a deliberate change.
@@ -32,4 +40,4 @@ bench: $(VENV)/.installed
 	$(PY) bench/bench_fanout.py
 
 clean:
-	rm -rf $(VENV) Andy.x3d build *.egg-info
+	rm -rf $(VENV) node_modules Andy.x3d Andy.usda build *.egg-info

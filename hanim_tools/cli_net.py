@@ -16,7 +16,7 @@ from . import __version__
 from .cli import EXIT_OK, EXIT_USAGE, _setup_logging
 from .errors import HanimError
 
-__all__ = ["serve_main", "stream_main", "view_main"]
+__all__ = ["serve_main", "stream_main", "view_main", "demo_main"]
 
 log = logging.getLogger("hanim_tools")
 
@@ -287,3 +287,61 @@ def stream_main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         return EXIT_OK
+
+
+def demo_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-demo",
+        description="The whole live system on this machine: hanim-sim (15 simulated sensors) -> hanim-serve -> "
+        "hanim-stream --view. Prints the URL of the page where Andy moves.",
+    )
+    p.add_argument("--motion", default="arm-raise", help="the simulated motion (default arm-raise; also walk, fast)")
+    p.add_argument("--port", type=int, default=7000, help="hanim-serve's client port (default 7000)")
+    p.add_argument("--sensor-port", type=int, default=8000, help="first sensor port (default 8000)")
+    p.add_argument("--http-port", type=int, default=8080, help="port of the page (default 8080)")
+    p.add_argument("--x3d", metavar="FILE", help="the humanoid to show (default the bundled Andy)")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    return p
+
+
+def demo_main(argv: list[str] | None = None) -> int:
+    """hanim-demo: run sim, server and viewer together until Ctrl-C."""
+    import subprocess
+    import tempfile
+
+    args = demo_parser().parse_args(argv)
+    _setup_logging(args.verbose + 1)
+    bin_dir = Path(sys.executable).parent
+    with tempfile.TemporaryDirectory() as tmp:
+        cal = Path(tmp) / "calibration.json"
+        # The simulated sensors' own calibration, as hanim-calibrate would fit it.
+        if subprocess.run([str(bin_dir / "hanim-sim"), "--no-send", "--calibration-out", str(cal), "-q"]).returncode:
+            print("hanim-demo: error: hanim-sim failed", file=sys.stderr)
+            return EXIT_USAGE
+        serve = subprocess.Popen([str(bin_dir / "hanim-serve"), "--port", str(args.port), "--sensor-port",
+                                  str(args.sensor_port), "--calibration", str(cal), "-q"])
+        sim = None
+        try:
+            time.sleep(1.0)
+            if serve.poll() is not None:
+                print("hanim-demo: error: hanim-serve did not start (is the port in use?)", file=sys.stderr)
+                return EXIT_USAGE
+            sim = subprocess.Popen([str(bin_dir / "hanim-sim"), "--motion", args.motion, "--loop", "--port",
+                                    str(args.sensor_port), "-q"])
+            # The motion starts in the H-Anim default pose: the reset calibrates on it.
+            stream_args = ["--server", "127.0.0.1", "--port", str(args.port), "--view", "--reset",
+                           "--http-port", str(args.http_port)]
+            if args.x3d:
+                stream_args += ["--x3d", args.x3d]
+            print("hanim-demo: open the viewer URL below; Ctrl-C stops everything", flush=True)
+            return stream_main(stream_args)
+        finally:
+            for p in (sim, serve):
+                if p is not None and p.poll() is None:
+                    p.send_signal(signal.SIGINT)
+            for p in (sim, serve):
+                if p is not None:
+                    try:
+                        p.wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        p.kill()

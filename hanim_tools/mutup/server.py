@@ -416,8 +416,9 @@ class MutupServer:
         except (ConnectionError, OSError) as exc:
             self._drop(client, f"connection lost ({exc.__class__.__name__})")
         except asyncio.CancelledError:
+            # Shutting down: say bye and end quietly (asyncio's stream server logs a
+            # cancelled handler as an error).
             self._drop(client, "server shutting down", bye=True)
-            raise
         finally:
             if client.session in self.clients:
                 self._drop(client, "connection ended")
