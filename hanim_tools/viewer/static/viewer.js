@@ -35,6 +35,7 @@ async function main() {
   const config = state.config = await (await fetch("/config.json")).json();
   $("title").textContent = `${config.title} — ${config.mode === "view" ? "hanim-view" : "live"}`;
   const browser = X3D.getBrowser($("canvas"));
+  tuneForRenderer(browser);
   await browser.loadURL(new X3D.MFString("/model.x3d"));
   const scene = browser.currentScene;
   const named = (name) => { try { return scene.getNamedNode(name); } catch (e) { return null; } };
@@ -119,6 +120,27 @@ async function main() {
     const l = state.latencies.slice(-200).sort((a, b) => a - b);
     if (l.length) $("latency").textContent = `latency ${l[Math.floor(l.length / 2)].toFixed(1)} ms`;
   }, 1000);
+}
+
+// With software WebGL (SwiftShader: headless, no GPU) every rendered frame costs the page's
+// main thread tens of milliseconds, during which frames from the WebSocket wait. There the
+// page renders without multisampling and at most 30 times a second; URL parameters
+// (?multisampling=N&fps=N) override either way.
+function tuneForRenderer(browser) {
+  const params = new URLSearchParams(location.search);
+  let software = false;
+  try {
+    const gl = document.createElement("canvas").getContext("webgl2") || document.createElement("canvas").getContext("webgl");
+    const info = gl && gl.getExtension("WEBGL_debug_renderer_info");
+    const renderer = info ? gl.getParameter(info.UNMASKED_RENDERER_WEBGL) : "";
+    software = /swiftshader|llvmpipe|software/i.test(renderer);
+    state.renderer = renderer;
+  } catch (e) { /* no WebGL details: keep the defaults */ }
+  const ms = params.get("multisampling") ?? (software ? "0" : null);
+  const fps = params.get("fps") ?? (software ? "30" : null);
+  if (ms !== null) browser.setBrowserOption("Multisampling", Number(ms));
+  if (fps !== null) browser.setBrowserOption("MaximumFrameRate", Number(fps));
+  state.software = software;
 }
 
 function buildJointControls(names, setJoint) {
