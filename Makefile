@@ -38,6 +38,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/bench_orientation.py
 	$(PY) bench/bench_throughput.py
 	$(PY) bench/bench_fanout.py
+	$(PY) bench/bench_viewer.py
 
 clean:
 	rm -rf $(VENV) node_modules Andy.x3d Andy.usda build *.egg-info
