@@ -24,6 +24,7 @@ import resource
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -38,6 +39,7 @@ from hanim_tools.mutup import protocol as P  # noqa: E402
 
 BIN = Path(sys.executable).parent
 WARMUP = 3.0  # seconds of receiving before measuring
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # 35 on Linux
 _HEAD = P._HEAD
 
 
@@ -52,11 +54,15 @@ class Client:
         self.conn = P.ClientConnection(name=f"bench{k}")
         self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 18)
+        # Kernel receive timestamps: when each datagram reached this socket, whatever this
+        # (single-threaded) harness was doing at that moment.
+        self.udp.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         self.udp.bind(("127.0.0.1", 0))
         self.udp.setblocking(False)
         self.udp_port = 0
         self.seqs: list[int] = []
-        self.lat: list[float] = []
+        self.lat: list[float] = []  # kernel arrival - frame timestamp, ms
+        self.read_lat: list[float] = []  # harness read time - frame timestamp, ms
 
     def handshake(self) -> None:
         deadline = time.monotonic() + 20
@@ -159,15 +165,21 @@ def run(n: int, seconds: float, port: int, base: int) -> dict:
                     continue
                 while True:
                     try:
-                        data = c.udp.recv(2048)
+                        data, anc, _, _ = c.udp.recvmsg(2048, 64)
                     except BlockingIOError:
                         break
                     if not recording:
                         continue  # the warm-up drains what queued while the clients were set up
                     rx = time.time_ns() // 1000
                     _, _, _, seq, _, ts, _ = _HEAD.unpack_from(data)
+                    arrival = rx
+                    for level, kind, value in anc:
+                        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
+                            sec, nsec = struct.unpack("qq", value[:16])
+                            arrival = sec * 1_000_000 + nsec // 1000
                     c.seqs.append(seq)
-                    c.lat.append((rx - ts) / 1000.0)
+                    c.lat.append((arrival - ts) / 1000.0)
+                    c.read_lat.append((rx - ts) / 1000.0)
         cpu = cpu_seconds(serve.pid) - cpu0
         elapsed = time.monotonic() - t0
         gc.enable()
@@ -185,9 +197,11 @@ def run(n: int, seconds: float, port: int, base: int) -> dict:
     got = sum(len(c.seqs) for c in clients)
     expected = sum((max(c.seqs) - min(c.seqs) + 1) if c.seqs else 0 for c in clients)
     lat = np.concatenate([np.array(c.lat) for c in clients if c.lat]) if got else np.zeros(1)
+    read = np.concatenate([np.array(c.read_lat) for c in clients if c.read_lat]) if got else np.zeros(1)
     rate = np.mean([len(c.seqs) / elapsed for c in clients])
     return {"clients": n, "frames": got, "loss": 1 - got / max(expected, 1), "rate": rate,
             "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+            "read_p50": float(np.percentile(read, 50)), "read_p99": float(np.percentile(read, 99)),
             "cpu": 100.0 * cpu / elapsed}
 
 
@@ -206,20 +220,23 @@ def main(argv: list[str] | None = None) -> int:
         r = run(n, args.seconds, args.port, args.sensor_port)
         rows.append(r)
         print(f"{n:5d} clients: {r['frames']} frames, {r['rate']:.1f} frames/s each, loss {100 * r['loss']:.2f}%, "
-              f"latency p50 {r['p50']:.2f} ms p99 {r['p99']:.2f} ms, server CPU {r['cpu']:.1f}% of a core",
+              f"latency p50 {r['p50']:.2f} ms p99 {r['p99']:.2f} ms (read by the harness: p99 {r['read_p99']:.2f} ms), "
+              f"server CPU {r['cpu']:.1f}% of a core",
               flush=True)
     lines = ["## MUTUP fan-out", "",
              f"Command: `python bench/bench_fanout.py --seconds {args.seconds:g} --clients "
              f"{' '.join(map(str, args.clients))}` on {machine()}.",
              "One hanim-serve (vqf), hanim-sim sending 15 sensors at 100 Hz (one datagram per sample), N clients",
-             "in the benchmark process on loopback. Latency: client receive time minus the frame's timestamp",
-             "(the server's receipt of the sensor data). Loss: frames missing by sequence number. Measured after",
+             "in the benchmark process on loopback. Latency: the kernel's receive timestamp of the datagram at the",
+             "client's socket (SO_TIMESTAMPNS) minus the frame's timestamp (the server's receipt of the sensor",
+             "data); *read* latency is when this single-threaded harness got round to reading it, which adds its own",
+             "queueing across 1000 sockets. Loss: frames missing by sequence number. Measured after",
              f"{WARMUP:g} s of warm-up (the backlog queued while {max(args.clients)} clients connect is drained first).", "",
-             "| clients | frames delivered | frames/s per client | loss | latency p50 | latency p99 | server CPU (one core) |",
-             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| clients | frames delivered | frames/s per client | loss | latency p50 | latency p99 | read p50 / p99 | server CPU (one core) |",
+             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         lines.append(f"| {r['clients']} | {r['frames']:,} | {r['rate']:.1f} | {100 * r['loss']:.2f}% | {r['p50']:.2f} ms "
-                     f"| {r['p99']:.2f} ms | {r['cpu']:.1f}% |")
+                     f"| {r['p99']:.2f} ms | {r['read_p50']:.2f} / {r['read_p99']:.2f} ms | {r['cpu']:.1f}% |")
     lines += ["", "Targets: 20 clients under 10% of one core; 1000 clients at 100 Hz with under 1% loss and p99",
               "latency under 10 ms on loopback."]
     body = "\n".join(lines)

@@ -12,7 +12,7 @@ from pathlib import Path
 from . import __version__
 from .errors import HanimError
 
-__all__ = ["rebase_main", "sim_main", "calibrate_main", "Progress"]
+__all__ = ["rebase_main", "sim_main", "calibrate_main", "Progress", "run_command"]
 
 log = logging.getLogger("hanim_tools")
 
@@ -43,6 +43,18 @@ class Progress:
         if self.enabled:
             sys.stderr.write("\r" + " " * 60 + "\r")
             sys.stderr.flush()
+
+
+def run_command(prog: str, body, *extra_errors: type[BaseException]) -> int:
+    """Run a console script's body: a user error is one line on stderr and exit status 2."""
+    try:
+        return body()
+    except (HanimError, *extra_errors) as exc:
+        text = getattr(exc, "strerror", None) if isinstance(exc, OSError) else None
+        print(f"{prog}: error: {text or exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_OK if prog != "hanim-rebase" else 130
 
 
 def _setup_logging(verbosity: int) -> None:
@@ -178,14 +190,7 @@ def rebase_main(argv: list[str] | None = None) -> int:
     parser = rebase_parser()
     args = parser.parse_args(argv)
     _setup_logging(-1 if args.quiet else args.verbose)
-    try:
-        return convert(args)
-    except HanimError as exc:
-        print(f"hanim-rebase: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("hanim-rebase: interrupted", file=sys.stderr)
-        return 130
+    return run_command("hanim-rebase", lambda: convert(args))
 
 
 # --------------------------------------------------------------------------
@@ -365,14 +370,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     """hanim-sim [--motion M] [--out truth.npz] [--host H --port P --layout L]."""
     args = sim_parser().parse_args(argv)
     _setup_logging(-1 if args.quiet else args.verbose)
-    try:
-        return simulate_and_send(args)
-    except HanimError as exc:
-        print(f"hanim-sim: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except OSError as exc:
-        print(f"hanim-sim: error: {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_command("hanim-sim", lambda: simulate_and_send(args), OSError)
 
 
 # --------------------------------------------------------------------------
@@ -444,8 +442,4 @@ def calibrate_main(argv: list[str] | None = None) -> int:
     """hanim-calibrate RECORDING -o calibration.json."""
     args = calibrate_parser().parse_args(argv)
     _setup_logging(-1 if args.quiet else 0)
-    try:
-        return calibrate(args)
-    except HanimError as exc:
-        print(f"hanim-calibrate: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_command("hanim-calibrate", lambda: calibrate(args))

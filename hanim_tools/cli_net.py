@@ -13,12 +13,28 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .cli import EXIT_OK, EXIT_USAGE, _setup_logging
+from .cli import EXIT_OK, EXIT_USAGE, _setup_logging, run_command
 from .errors import HanimError
 
 __all__ = ["serve_main", "stream_main", "view_main", "demo_main"]
 
 log = logging.getLogger("hanim_tools")
+
+
+def _on_signals(callback) -> None:
+    """Call ``callback`` on SIGINT and SIGTERM (where the loop supports signal handlers)."""
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, callback)
+        except (NotImplementedError, RuntimeError):
+            pass
+
+
+async def _until_signalled() -> None:
+    stop = asyncio.Event()
+    _on_signals(stop.set)
+    await stop.wait()
 
 
 def _secret(args) -> bytes | None:
@@ -98,14 +114,7 @@ async def _serve(args) -> int:
         await server.start()
     except OSError as exc:
         raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, stop.set)
-        except (NotImplementedError, RuntimeError):
-            pass
-    await stop.wait()
+    await _until_signalled()
     log.info("shutting down")
     await server.close()
     return EXIT_OK
@@ -115,13 +124,7 @@ def serve_main(argv: list[str] | None = None) -> int:
     """hanim-serve [--port 7000] [--sensor-port 8000] [--calibration FILE] ..."""
     args = serve_parser().parse_args(argv)
     _setup_logging(-1 if args.quiet else max(args.verbose, 0) + 1)
-    try:
-        return asyncio.run(_serve(args))
-    except HanimError as exc:
-        print(f"hanim-serve: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return EXIT_OK
+    return run_command("hanim-serve", lambda: asyncio.run(_serve(args)))
 
 
 def stream_parser() -> argparse.ArgumentParser:
@@ -179,13 +182,7 @@ async def _stream(args) -> int:
     start = time.monotonic()
     count = 0
     last_report = start
-    loop = asyncio.get_running_loop()
-    task = asyncio.current_task()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, task.cancel)
-        except (NotImplementedError, RuntimeError):
-            pass
+    _on_signals(asyncio.current_task().cancel)
     try:
         async for f in stream(args.server, args.port, reset=args.reset, client=client):
             count += 1
@@ -251,14 +248,7 @@ def view_parser() -> argparse.ArgumentParser:
 
 async def _view(args) -> int:
     viewer = await _start_viewer(args.file, "view", args.http_host, args.http_port)
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, stop.set)
-        except (NotImplementedError, RuntimeError):
-            pass
-    await stop.wait()
+    await _until_signalled()
     await viewer.close()
     return EXIT_OK
 
@@ -267,26 +257,14 @@ def view_main(argv: list[str] | None = None) -> int:
     """hanim-view [FILE.x3d|FILE.wrl] [--http-port P]."""
     args = view_parser().parse_args(argv)
     _setup_logging(args.verbose)
-    try:
-        return asyncio.run(_view(args))
-    except HanimError as exc:
-        print(f"hanim-view: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return EXIT_OK
+    return run_command("hanim-view", lambda: asyncio.run(_view(args)))
 
 
 def stream_main(argv: list[str] | None = None) -> int:
     """hanim-stream --server HOST [--port P] [--events] [--format text|jsonl] [--reset]."""
     args = stream_parser().parse_args(argv)
     _setup_logging(-1 if args.quiet else args.verbose + (0 if args.events else 1))
-    try:
-        return asyncio.run(_stream(args))
-    except HanimError as exc:
-        print(f"hanim-stream: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return EXIT_OK
+    return run_command("hanim-stream", lambda: asyncio.run(_stream(args)))
 
 
 def demo_parser() -> argparse.ArgumentParser:

@@ -133,6 +133,16 @@ def _value_attr(value: Any) -> str | None:
     return None
 
 
+def _geometry_attributes(g: etree._Element, m: Mesh) -> None:
+    """coordIndex and the geometry's other fields, in a fixed order."""
+    if m.kind != "PointSet":
+        g.set("coordIndex", format_ints(m.coord_index))
+    for key in sorted(m.fields):
+        text = _value_attr(m.fields[key])
+        if text is not None:
+            g.set(key, text)
+
+
 class _Writer:
     def __init__(self, h: Humanoid, options: X3DOptions) -> None:
         self.h = h
@@ -241,12 +251,7 @@ class _Writer:
             if m.appearance is not None:
                 self.generic(shape, m.appearance.node, "appearance")
             g = etree.SubElement(shape, m.kind)
-            if m.kind != "PointSet":
-                g.set("coordIndex", format_ints(m.coord_index))
-            for key in sorted(m.fields):
-                text = _value_attr(m.fields[key])
-                if text is not None:
-                    g.set(key, text)
+            _geometry_attributes(g, m)
             etree.SubElement(g, "Coordinate", USE=name)
 
     def joint(self, parent: etree._Element, j: Joint, container: str | None) -> None:
@@ -323,12 +328,7 @@ class _Writer:
             g.set("DEF", name)
             if m.key is not None:
                 self.mesh_defs[m.key] = name
-        if m.kind != "PointSet":
-            g.set("coordIndex", format_ints(m.coord_index))
-        for key in sorted(m.fields):
-            text = _value_attr(m.fields[key])
-            if text is not None:
-                g.set(key, text)
+        _geometry_attributes(g, m)
         etree.SubElement(g, "Coordinate", point=format_floats(m.points, group=3))
         if m.normals is not None:
             etree.SubElement(g, "Normal", vector=format_floats(m.normals, group=3))
