@@ -83,7 +83,8 @@ def serve_parser() -> argparse.ArgumentParser:
     p.add_argument("--handshake-timeout", type=float, default=5.0, help="seconds to finish the handshake")
     p.add_argument("--secret", help="shared secret: clients must prove it (HMAC challenge-response)")
     p.add_argument("--secret-file", help="read the shared secret from a file")
-    p.add_argument("--multicast", metavar="GROUP", help="also send frames to this multicast group (LANs)")
+    p.add_argument("--multicast", metavar="GROUP",
+                   help="also send every frame to this multicast group, on the client port + 1 (LANs)")
     p.add_argument("--status-interval", type=float, default=5.0, help="seconds between status lines")
     p.add_argument("-v", "--verbose", action="count", default=0)
     p.add_argument("-q", "--quiet", action="store_true")
@@ -149,7 +150,8 @@ def stream_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, help="stop after this many frames")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--no-reconnect", action="store_true", help="exit when the server goes away")
-    p.add_argument("--multicast", metavar="GROUP", help="also receive the server's multicast frames")
+    p.add_argument("--multicast", action="store_true",
+                   help="also receive the frames the server multicasts (if it offers a group)")
     p.add_argument("--view", action="store_true",
                    help="show the avatar in a web page: start a local HTTP and WebSocket server and print its URL")
     p.add_argument("--x3d", metavar="FILE", help="with --view: the humanoid to show (.x3d, or .wrl converted on "

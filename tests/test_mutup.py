@@ -309,3 +309,22 @@ def test_fuzzing_the_server_it_keeps_serving(attacks):
     frames, alive = run(main())
     assert len(frames) > 40  # the honest client kept receiving
     assert alive["samples"] > 0
+
+
+def test_multicast_transport():
+    async def main():
+        server, base, port = make_server(multicast="239.255.42.7")
+        await server.start()
+        feeder = Sensors(base)
+        feed = asyncio.ensure_future(feeder.run(1.5))
+        client = MutupClient("127.0.0.1", port, multicast=True)
+        frames = await collect(client, 1.3)
+        await feed
+        feeder.close()
+        await server.close()
+        return frames, client
+
+    frames, client = run(main())
+    assert client.multicast_joined and len(frames) > 50
+    # Every frame came twice (unicast and multicast) and the copy was dropped as old.
+    assert client.receiver.old > 0.8 * client.receiver.received

@@ -56,7 +56,7 @@ class MutupClient:
 
     def __init__(self, host: str, port: int = 7000, *, name: str = "hanim-stream", secret: bytes | None = None,
                  reconnect: bool = True, max_backoff: float = 8.0, queue_size: int = 256,
-                 multicast: str | None = None) -> None:
+                 multicast: bool = False) -> None:
         self.host = host
         self.port = port
         self.name = name
@@ -64,6 +64,7 @@ class MutupClient:
         self.reconnect = reconnect
         self.max_backoff = max_backoff
         self.multicast = multicast
+        self.multicast_joined = False
         self.receiver = P.FrameReceiver()
         self.stats = ClientStats()
         self.welcome: dict = {}
@@ -200,8 +201,13 @@ class MutupClient:
                         self.welcome = ev.data
                         transport, _ = await loop.create_datagram_endpoint(
                             lambda: _Datagrams(self), remote_addr=(self.host, int(ev.data["udp_port"])))
-                        if self.multicast:
-                            mtransport = await self._join_multicast(loop)
+                        offer = ev.data.get("multicast")
+                        if self.multicast and isinstance(offer, dict):
+                            local = writer.get_extra_info("sockname")
+                            mtransport = await self._join_multicast(loop, str(offer.get("group")),
+                                                                    int(offer.get("port", 0)), local[0])
+                        elif self.multicast:
+                            log.warning("the server offers no multicast; receiving by unicast only")
                         keep = asyncio.ensure_future(self._prove(transport, conn))
                     elif ev.kind == "ready":
                         self.stats.connects += 1
@@ -244,23 +250,25 @@ class MutupClient:
                 transport.sendto(P.encode_cookie(conn.cookie))
             await asyncio.sleep(1.0 if conn.state is P.State.STREAMING else 0.2)
 
-    async def _join_multicast(self, loop):
-        """A second UDP socket, bound to the server's port and joined to the multicast group.
+    async def _join_multicast(self, loop, group: str, port: int, interface: str):
+        """A second UDP socket, bound to the group's port and joined to the group the server offers,
+        on the interface that leads to the server (the local address of the control link).
 
-        Frames may then arrive twice (unicast and multicast); the receiver
-        drops the second copy as old.
+        Frames then arrive twice (unicast and multicast); the receiver drops
+        the second copy as old.
         """
         import struct
 
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            sock.bind(("", self.port))
-            mreq = struct.pack("4s4s", socket.inet_aton(self.multicast), socket.inet_aton("0.0.0.0"))
+            sock.bind(("", port))
+            mreq = struct.pack("4s4s", socket.inet_aton(group), socket.inet_aton(interface))
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
         except OSError as exc:
             sock.close()
-            log.warning("cannot join multicast group %s: %s", self.multicast, exc)
+            log.warning("cannot join multicast group %s:%d: %s", group, port, exc)
             return None
+        self.multicast_joined = True
         transport, _ = await loop.create_datagram_endpoint(lambda: _Datagrams(self), sock=sock)
         return transport

@@ -63,6 +63,7 @@ class ServerConfig:
     coalesce: float = 0.002
     heartbeat: float = 0.1
     multicast: str | None = None
+    multicast_port: int = 0  # 0: the client port + 1
     multicast_ttl: int = 1
 
 
@@ -177,6 +178,10 @@ class MutupServer:
         self._fanout = Fanout(sock)
         if cfg.multicast:
             self._data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, cfg.multicast_ttl)
+            self._data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            if cfg.bind not in ("", "0.0.0.0"):
+                # Send the group's datagrams out of the interface the server is bound to.
+                self._data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(cfg.bind))
         self._tcp = await asyncio.start_server(self._handle, cfg.bind, cfg.port, limit=P.MAX_CONTROL * 4)
         self._tasks.append(asyncio.ensure_future(self._housekeeping()))
         log.info("listening on %s:%d (TCP control, UDP data); sensors on UDP %s %s, from %s",
@@ -297,7 +302,7 @@ class MutupServer:
         sent, drops = self._fanout.send(frame, self._targets())
         if self.cfg.multicast:
             try:
-                sock.sendto(frame, (self.cfg.multicast, self.cfg.port))
+                sock.sendto(frame, (self.cfg.multicast, self._multicast_port()))
                 sent += 1
             except OSError:
                 drops += 1
@@ -423,10 +428,16 @@ class MutupServer:
             if client.session in self.clients:
                 self._drop(client, "connection ended")
 
+    def _multicast_port(self) -> int:
+        return self.cfg.multicast_port or self.ports[1] + 1
+
     def layout(self) -> dict:
         n = self.cfg.n_sensors
-        return {"sensors": n, "joints": list(range(n)), "names": [s.joint for s in ANDY15][:n],
-                "rate": self.cfg.rate_hz, "estimator": self.cfg.estimator}
+        out = {"sensors": n, "joints": list(range(n)), "names": [s.joint for s in ANDY15][:n],
+               "rate": self.cfg.rate_hz, "estimator": self.cfg.estimator}
+        if self.cfg.multicast:
+            out["multicast"] = {"group": self.cfg.multicast, "port": self._multicast_port()}
+        return out
 
     def _event(self, client: _Client, ev: P.Event) -> None:
         if ev.kind == "hello":
