@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             plot_data = (path.stem, t, series)
     if trials:
         lines.append("| **BROAD mean total** | " + " | ".join(f"**{np.mean(totals[e]):.2f}**" for e in ESTIMATORS) + " |")
-        lines += ["", f"Targets: QUEST at most 1° on simulated still data; the default estimator (vqf) at most 2.5°",
+        lines += ["", "Targets: QUEST at most 1° on simulated still data; the default estimator (vqf) at most 2.5°",
                   f"mean total RMSE on the BROAD trials (got {np.mean(totals['vqf']):.2f}°).", "",
                   f"![error over time]({PLOT.name})"]
     if plot_data is not None and not args.no_write:

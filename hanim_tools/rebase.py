@@ -36,7 +36,7 @@ from typing import Literal
 import numpy as np
 
 from .errors import RebaseError
-from .humanoid import Humanoid, Joint, Mesh, Segment, Site, baked
+from .humanoid import Humanoid, Joint, Segment, Site, baked
 from .skeleton import ANDY15, ANDY15_CANDIDATES, default_ratio, to_hanim11, to_hanim20
 
 __all__ = ["RebaseOptions", "rebase", "connection_points", "reduce_to_andy15", "load_rig"]

@@ -23,7 +23,6 @@ with its segment and the wearer to face north: ``W = Q_ENU_FROM_X3D^-1 ⊗ S``.
 
 from __future__ import annotations
 
-import asyncio
 import json
 import logging
 from dataclasses import dataclass
@@ -188,12 +187,3 @@ async def stream(host: str, port: int = 7000, *, name: str = "hanim-stream", sec
     finally:
         await client.close()
         await frames.aclose()
-
-
-def run_events(host: str, port: int, out: TextIO, fmt: str, **kw) -> None:  # pragma: no cover - thin wrapper
-    async def main() -> None:
-        writer = EventWriter(out, fmt)
-        async for f in stream(host, port, **kw):
-            writer.write(f)
-
-    asyncio.run(main())

@@ -23,7 +23,7 @@ import numpy as np
 from lxml import etree
 
 from . import vrml
-from .humanoid import IDENTITY_ROTATION, Humanoid, Joint, Mesh, Site
+from .humanoid import Humanoid, Joint, Mesh, Site
 from .numfmt import format_float, format_floats, format_ints
 
 __all__ = ["to_x3d", "X3DOptions", "SCRIPT_NAME", "pose_order", "joint_def", "rotation_field"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 from pathlib import Path
@@ -25,9 +26,7 @@ def require_browser():
     missing = []
     if not Path(CHROMIUM).exists() and not shutil.which("chromium"):
         missing.append(f"Chromium ({CHROMIUM}; apt-get install chromium)")
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("playwright") is None:
         missing.append("Playwright for Python (pip install playwright)")
     try:
         xite_dir()

@@ -16,7 +16,7 @@ from .conftest import ANDYLOW, GOLDEN, x3d_world_points
 pxr = pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdValidation  # noqa: E402
 
-from hanim_tools.usd import stage_from_humanoid, to_usd, validate_stage  # noqa: E402
+from hanim_tools.usd import stage_from_humanoid, validate_stage  # noqa: E402
 
 POSE = {  # several joints, nested ones included (shoulder -> elbow -> wrist, hip -> knee)
     "l_shoulder": (-1.0, 0.0, 0.0, np.pi / 2),

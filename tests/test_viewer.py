@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -13,10 +12,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from .browser import launch, require_browser
-from .conftest import ROOT, SHARED
 from .test_mutup import free_ports
 
 BIN = Path(sys.executable).parent

@@ -60,9 +60,8 @@ class SensorBank:
         if sensors.size and (sensors.min() < 0 or sensors.max() >= self.n):
             raise ValueError(f"sensor numbers must be 0..{self.n - 1}")
         u = self.units(sensors, np.asarray(counts, dtype=float).reshape(-1, 9))
-        gyr, acc, mag = u[:, 0:3], u[:, 3:6], u[:, 6:9]
         if self.estimator == "quest":
-            return self._quest(sensors, acc, mag)
+            return self._quest(sensors, u[:, 3:6], u[:, 6:9])
         out = np.empty((len(sensors), 4))
         if self.estimator == "vqf":
             # The hot path of the server: the VQF objects are called directly.

@@ -139,7 +139,6 @@ class MutupServer:
         self._sources = set(config.sensor_sources)
         self._closed = asyncio.Event()
         self._last_status = (time.monotonic(), 0, 0)
-        self.last_frame: bytes | None = None
 
     # -- start and stop ----------------------------------------------------
     async def start(self) -> None:
@@ -295,7 +294,6 @@ class MutupServer:
         frame = P.encode_frame(self.seq, self.counter, timestamp_us, self.quats, self.status_bits(now))
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         self.stats.frames += 1
-        self.last_frame = frame
         sock = self._data_sock
         if sock is None:
             return
