@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .browser import launch, require_browser
+from .conftest import ROOT
 from .test_mutup import free_ports
 
 BIN = Path(sys.executable).parent
@@ -151,4 +152,51 @@ def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
         stop(view)
     assert before[3] == 0.0
     np.testing.assert_allclose(after, [1, 0, 0, np.pi / 2], atol=1e-5)
+    assert errors == []
+
+
+def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
+    """--x3d with no MotionUpdater: the page sets each joint's rotation itself. Then the
+    viewer process is restarted and the page reconnects on its own."""
+    require_browser()
+    from playwright.sync_api import sync_playwright
+
+    base = free_ports(17)
+    port, http = base + 15, base + 16
+    plain = tmp_path / "Andy-noscript.x3d"
+    assert subprocess.run([str(BIN / "hanim-rebase"), str(ROOT / "models" / "AndyLow.wrl"), "--no-script",
+                           "-o", str(plain)]).returncode == 0
+    serve = start(["hanim-serve", "--port", str(port), "--sensor-port", str(base), "-q"])
+    simp = view = None
+    view_cmd = ["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--x3d", str(plain),
+                "--http-port", str(http), "-q"]
+    try:
+        time.sleep(1.0)
+        simp = start(["hanim-sim", "--motion", "arm-raise", "--loop", "--mount", "none", "--port", str(base), "-q"])
+        view = start(view_cmd, stdout=subprocess.PIPE, text=True)
+        url = wait_url(view)
+        with sync_playwright() as pw:
+            browser = launch(pw)
+            page = browser.new_page()
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url)
+            page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
+            assert page.evaluate("window.hanimViewer.config.script") is False
+            page.wait_for_function("window.hanimViewer.applied > 20", timeout=30000)
+            # The joints carry exactly the rotations of the last frame (set directly, no Script).
+            joint, sent = page.evaluate("[window.hanimViewer.rotationOf('l_shoulder'),"
+                                        " window.hanimViewer.lastFrame.rot[9]]")
+            stop(view)
+            page.wait_for_function("!window.hanimViewer.connected", timeout=10000)
+            view = start(view_cmd, stdout=subprocess.PIPE, text=True)
+            wait_url(view)
+            page.wait_for_function("window.hanimViewer.connected", timeout=20000)
+            applied = page.evaluate("window.hanimViewer.applied")
+            page.wait_for_function(f"window.hanimViewer.applied > {applied + 50}", timeout=20000)
+            browser.close()
+    finally:
+        stop(view, simp, serve)
+    np.testing.assert_allclose(joint, sent, atol=1e-5)
+    assert sent[3] > 0.0  # a real rotation, not the identity
     assert errors == []
