@@ -118,13 +118,18 @@ class Mesh:
     appearance: Appearance | None = None
     name: str | None = None
     key: tuple | None = None
+    coord_id: int | None = None  # identity of the source Coordinate node
+    shares_coord: bool = False  # its Coordinate is its segment's coord (the displacers move it)
+
+    def replaced(self, points: np.ndarray, normals: np.ndarray | None, key_extra: bytes) -> Mesh:
+        key = None if self.key is None else (*self.key, key_extra)
+        return Mesh(self.kind, points, self.coord_index, dict(self.fields), normals, self.tex_coords, self.colors,
+                    self.appearance, self.name, key, self.coord_id, self.shares_coord)
 
     def shifted(self, offset: np.ndarray) -> Mesh:
         """A copy whose points are moved by ``offset`` (3,), metres."""
         offset = np.asarray(offset, dtype=float)
-        key = None if self.key is None else (*self.key, offset.tobytes())
-        return Mesh(self.kind, self.points + offset, self.coord_index, dict(self.fields),
-                    self.normals, self.tex_coords, self.colors, self.appearance, self.name, key)
+        return self.replaced(self.points + offset, self.normals, offset.tobytes())
 
 
 @dataclass(eq=False)
@@ -140,11 +145,23 @@ class Site:
 
 @dataclass(eq=False)
 class Segment:
+    """A segment: its meshes and sites and, for displacers (morph targets), its own
+    ``coord`` points (N, 3) that the displacers' coordIndex refer to."""
+
     name: str
     meshes: list[Mesh] = field(default_factory=list)
     sites: list[Site] = field(default_factory=list)
     mass: float = 0.0
     center_of_mass: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    coord: np.ndarray | None = None
+    coord_name: str | None = None
+    displacers: list[vrml.Node] = field(default_factory=list)
+
+    def moved(self, M: np.ndarray, meshes: list[Mesh], sites: list[Site]) -> Segment:
+        """A copy with new meshes and sites, its coord points and center of mass moved by the 4x4 ``M``."""
+        coord = None if self.coord is None else _apply(M, self.coord)
+        return Segment(self.name, meshes, sites, self.mass, _apply(M, self.center_of_mass[None])[0],
+                       coord, self.coord_name, self.displacers)
 
     @property
     def points(self) -> np.ndarray:
@@ -480,8 +497,13 @@ class _Extractor:
         name = node.get("name") or node.def_name or f"{joint.name}_segment"
         seg = Segment(str(name), mass=float(node.get("mass") or 0.0),
                       center_of_mass=_apply(world, _vec3(node.get("centerOfMass"))[None])[0])
-        if node.get("displacers"):
-            self.warn(node, f"segment {name}: displacers are not carried over")
+        coord = node.get("coord")
+        if isinstance(coord, vrml.Node):
+            seg.coord = _apply(world, np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3))
+            seg.coord_name = coord.def_name
+        seg.displacers = [d for d in (node.get("displacers") or []) if role(d) == "Displacer"]
+        if seg.displacers and seg.coord is None:
+            self.warn(node, f"segment {name} has displacers but no coord for them to move")
         for child in node.get("children") or []:
             r = role(child)
             if r == "Joint":
@@ -493,6 +515,9 @@ class _Extractor:
                 seg.sites.append(self.site(child, world))
             else:
                 seg.meshes.extend(self.geometry(child, world, str(name)))
+        if isinstance(coord, vrml.Node):
+            for m in seg.meshes:  # shapes drawing the segment's own coord, which the displacers move
+                m.shares_coord = m.coord_id == id(coord) and np.array_equal(m.points, seg.coord)
         return seg
 
     def site(self, node: vrml.Node, world: np.ndarray) -> Site:
@@ -583,8 +608,10 @@ class _Extractor:
             cnode = geom.get("color")
             if isinstance(cnode, vrml.Node):
                 colors = np.asarray(cnode.get("color", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
+        coord = geom.get("coord")
         return Mesh(kind, pts, index, fields, normals, tex, colors, appearance,
-                    name=geom.def_name, key=(id(geom), M.tobytes()))
+                    name=geom.def_name, key=(id(geom), M.tobytes()),
+                    coord_id=id(coord) if isinstance(coord, vrml.Node) and np.array_equal(M, np.eye(4)) else None)
 
     def appearance(self, node: vrml.Node) -> Appearance:
         cache = self.__dict__.setdefault("_appearances", {})
@@ -670,14 +697,15 @@ def baked(h: Humanoid) -> Humanoid:
                 if normals is not None:
                     normals = normals @ np.linalg.inv(R)
                     normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-                key = None if m.key is None else (*m.key, M.tobytes())
-                meshes.append(Mesh(m.kind, _apply(M, m.points), m.coord_index, dict(m.fields), normals,
-                                   m.tex_coords, m.colors, m.appearance, m.name, key))
+                meshes.append(m.replaced(_apply(M, m.points), normals, M.tobytes()))
             sites = []
             for t in s.sites:
                 SM = M @ transform_matrix(t.translation, t.rotation)
                 sites.append(Site(t.name, SM[:3, 3].copy(), _matrix_to_rotation(SM[:3, :3]), t.children, t.def_name))
-            seg = Segment(s.name, meshes, sites, s.mass, _apply(M, s.center_of_mass[None])[0])
+            if s.displacers and not np.allclose(M[:3, :3], np.eye(3)):
+                warnings.append(f"{h.source}: segment {s.name}: its displacements are not turned with "
+                                "the joint's authored rotation")
+            seg = s.moved(M, meshes, sites)
         new[id(j)] = Joint(
             name=j.name, center=(M @ np.append(j.center, 1.0))[:3], llimit=j.llimit, ulimit=j.ulimit,
             limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,

@@ -35,6 +35,7 @@ from typing import Literal
 
 import numpy as np
 
+from . import vrml
 from .errors import RebaseError
 from .humanoid import Humanoid, Joint, Segment, Site, baked
 from .skeleton import ANDY15, ANDY15_CANDIDATES, default_ratio, to_hanim11, to_hanim20
@@ -166,8 +167,19 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
             return
         if target.segment is None:
             target.segment = Segment(specs[target.name].segment)
-        target.segment.meshes.extend(src.segment.meshes)
-        target.segment.sites.extend(src.segment.sites)
+        t, s = target.segment, src.segment
+        t.meshes.extend(s.meshes)
+        t.sites.extend(s.sites)
+        if s.coord is not None:
+            # The merged displacers index the concatenated coord points.
+            offset = 0 if t.coord is None else len(t.coord)
+            t.coord = s.coord.copy() if t.coord is None else np.concatenate([t.coord, s.coord])
+            for d in s.displacers:
+                moved = vrml.Node(d.type, def_name=d.def_name, line=d.line, column=d.column)
+                moved.fields = dict(d.fields)
+                if "coordIndex" in moved.fields:
+                    moved.fields["coordIndex"] = np.asarray(moved.fields["coordIndex"], dtype=np.int64) + offset
+                t.displacers.append(moved)
 
     stack: list[tuple[Joint, Joint | None]] = [(h.root, None)]
     while stack:
@@ -179,9 +191,9 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
                         limit_orientation=src.limit_orientation, parent=keeper,
                         skin_index=src.skin_index, skin_weight=src.skin_weight)
             if src.segment is not None:
-                new.segment = Segment(specs[name].segment, list(src.segment.meshes),
-                                      list(src.segment.sites), src.segment.mass,
-                                      src.segment.center_of_mass)
+                s = src.segment
+                new.segment = Segment(specs[name].segment, list(s.meshes), list(s.sites), s.mass,
+                                      s.center_of_mass, s.coord, s.coord_name, list(s.displacers))
             if keeper is not None:
                 if keeper.name != specs[name].parent:
                     raise RebaseError(
@@ -258,13 +270,10 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
         seg = None
         if j.segment is not None:
             s = j.segment
-            seg = Segment(
-                s.name,
-                [m.shifted(shift) if shift.any() else m for m in s.meshes],
-                [Site(t.name, t.translation + shift, t.rotation, t.children, t.def_name) for t in s.sites],
-                s.mass,
-                s.center_of_mass + shift,
-            )
+            T = np.eye(4)
+            T[:3, 3] = shift
+            seg = s.moved(T, [m.shifted(shift) if shift.any() else m for m in s.meshes],
+                          [Site(t.name, t.translation + shift, t.rotation, t.children, t.def_name) for t in s.sites])
         name = j.name
         if options.names == "2.0":
             name = to_hanim20(name)

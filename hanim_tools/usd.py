@@ -232,6 +232,9 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     for j in joints:
         if j.segment is None:
             continue
+        if j.segment.displacers:
+            log.warning("segment %s: its displacers are not written to USD (they would be blend shapes)",
+                        j.segment.name)
         M = mats[j.name]
         for k, m in enumerate(j.segment.meshes):
             pts = m.points @ M[:3, :3].T + M[:3, 3]

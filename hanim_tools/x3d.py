@@ -152,6 +152,7 @@ class _Writer:
         self.mesh_defs: dict[tuple, str] = {}
         self.mesh_counts: dict[tuple, int] = {}
         self.site_defs: list[str] = []
+        self.segment_coord: str | None = None
 
     # -- names -------------------------------------------------------------
     def unique_id(self, wanted: str) -> str:
@@ -292,8 +293,17 @@ class _Writer:
             text = _vec_attr(s.center_of_mass)
             if text is not None:
                 el.set("centerOfMass", text)
+        self.segment_coord = None
+        if s.coord is not None:
+            # Written first, so that shapes drawing it can USE it.
+            c = etree.SubElement(el, "Coordinate", containerField="coord", point=format_floats(s.coord, group=3))
+            if s.coord_name or any(m.shares_coord for m in s.meshes):
+                self.segment_coord = self.unique_id(s.coord_name or f"{s.name}_coord")
+                c.set("DEF", self.segment_coord)
         for k, m in enumerate(s.meshes):
             self.shape(el, m, s.name, k)
+        for d in s.displacers:
+            self.generic(el, d, "displacers")
         for site in s.sites:
             self.site_defs.append(self.site(el, site, None))
 
@@ -329,7 +339,10 @@ class _Writer:
             if m.key is not None:
                 self.mesh_defs[m.key] = name
         _geometry_attributes(g, m)
-        etree.SubElement(g, "Coordinate", point=format_floats(m.points, group=3))
+        if m.shares_coord and self.segment_coord:
+            etree.SubElement(g, "Coordinate", USE=self.segment_coord)
+        else:
+            etree.SubElement(g, "Coordinate", point=format_floats(m.points, group=3))
         if m.normals is not None:
             etree.SubElement(g, "Normal", vector=format_floats(m.normals, group=3))
         if m.tex_coords is not None:

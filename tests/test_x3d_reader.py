@@ -168,3 +168,44 @@ def test_the_bundled_model_converted_by_the_readme_commands(tmp_path):
     b = tmp_path / "Andy2.x3d"
     assert cli.rebase_main([str(a), "--layout", "centers", "-o", str(b)]) == 0
     assert (ROOT / "README.md").read_text().count("--layout centers") >= 1
+
+
+DISPLACED = """<X3D profile="Immersive" version="4.0"><head><component name="HAnim" level="1"/></head><Scene>
+  <HAnimHumanoid name="face" version="2.0">
+    <HAnimJoint DEF="hanim_humanoid_root" name="humanoid_root" containerField="skeleton">
+      <HAnimJoint DEF="hanim_skullbase" name="skullbase" center="0 1.5 0">
+        <HAnimSegment DEF="hanim_skull" name="skull">
+          <Coordinate DEF="skull_coord" containerField="coord" point="0 1.5 0, 0.1 1.5 0, 0 1.6 0"/>
+          <Shape><IndexedFaceSet coordIndex="0 1 2 -1"><Coordinate USE="skull_coord"/></IndexedFaceSet></Shape>
+          <HAnimDisplacer name="l_eyebrow_raiser_action" coordIndex="1 2" displacements="0 0.01 0, 0 0.02 0" weight="0.5"/>
+        </HAnimSegment>
+      </HAnimJoint>
+    </HAnimJoint>
+  </HAnimHumanoid>
+</Scene></X3D>"""
+
+
+def test_displacers_are_read_rebased_and_written():
+    h = read_x3d(DISPLACED, "face.x3d")
+    seg = h.joint("skullbase").segment
+    assert seg.coord is not None and len(seg.displacers) == 1
+    assert not [w for w in h.warnings if "displacer" in w]
+    r = rebase.rebase(h, RebaseOptions(layout="local", pivot="center"))
+    data = write(r)
+    # ISO/IEC 19775-1 gives HAnimSegment a coord field, but the official 4.0 schema does not
+    # allow it yet (a TODO in x3d-4.0.xsd): that is the one complaint it may have.
+    schema = x3d_schema("4.0")
+    if not schema.validate(etree.fromstring(data)):
+        errors = [e.message for e in schema.error_log]
+        assert len(errors) == 1 and "Element 'Coordinate': This element is not expected" in errors[0], errors
+    doc = etree.fromstring(data)
+    skull = doc.find(".//HAnimSegment[@name='skull']")
+    coord = skull.find("Coordinate[@containerField='coord']")
+    # In the local layout the displacers' coord moves with the segment's vertices (to its joint).
+    np.testing.assert_allclose(np.array(coord.get("point").replace(",", " ").split(), float).reshape(-1, 3)[0],
+                               [0, 0, 0], atol=1e-12)
+    # The shape still draws the coord the displacers move.
+    assert skull.find(".//IndexedFaceSet/Coordinate").get("USE") == coord.get("DEF") == "skull_coord"
+    d = skull.find("HAnimDisplacer")
+    assert d.get("name") == "l_eyebrow_raiser_action" and d.get("coordIndex") == "1 2" and d.get("weight") == "0.5"
+    assert write(read_x3d(data.decode(), "again.x3d")) == data  # and the round trip stays lossless
