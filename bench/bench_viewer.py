@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench._report import machine, write_section  # noqa: E402
-from tests.browser import launch  # noqa: E402
+from tests.browser import open_viewer  # noqa: E402
 from tests.test_viewer import BIN, start, stop, wait_url  # noqa: E402
 
 
@@ -54,11 +54,8 @@ def main(argv: list[str] | None = None) -> int:
                           "--http-port", str(args.http_port), "-q"], stdout=subprocess.PIPE, text=True)
             url = wait_url(view)
             with sync_playwright() as pw:
-                browser = launch(pw)
                 w, h = (int(v) for v in args.size.split("x"))
-                page = browser.new_page(viewport={"width": w, "height": h})
-                page.goto(url)
-                page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
+                browser, page, _ = open_viewer(pw, url, {"width": w, "height": h})
                 time.sleep(3.0)
                 page.evaluate("window.hanimViewer.latencies = []")
                 a0 = page.evaluate("window.hanimViewer.applied")

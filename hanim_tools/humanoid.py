@@ -355,7 +355,7 @@ class _Extractor:
             self.warn(found[1], f"{len(found)} humanoids in the file; using the first")
         h = found[0]
         body = h.get("skeleton") or h.get("humanoidBody") or []
-        roots = [self.joint_tree(n, np.eye(4), None) for n in self.joint_roots(body, h)]
+        roots = [self.joint_tree(n, None) for n in self.joint_roots(body, h)]
         roots = [r for r in roots if r is not None]
         if not roots:
             raise HumanoidError(f"{self.scene.filename}:{h.line}: humanoid has no joints "
@@ -423,9 +423,8 @@ class _Extractor:
                 self.warn(n, f"{n.type} in the humanoid's body is not a Joint; ignored")
         return out
 
-    def joint_tree(self, node: vrml.Node, parent_world: np.ndarray, parent: Joint | None) -> Joint | None:
-        """The joint and its subtree; geometry in each joint's own frame (parent_world is unused
-        for joints below the root: each joint's frame is its parent's, transformed)."""
+    def joint_tree(self, node: vrml.Node, parent: Joint | None) -> Joint | None:
+        """The joint and its subtree, as authored; each segment's geometry in its joint's frame."""
         if id(node) in self.seen_joints:
             self.warn(node, f"joint {node.get('name')!r} is USEd twice in the skeleton; "
                       "the second use is ignored")
@@ -463,16 +462,16 @@ class _Extractor:
                 j.skin_weight = np.full(len(j.skin_index), float(j.skin_weight[0]))
         # The model keeps the joint as authored and its geometry in the joint's own
         # frame; baked() turns that into the humanoid frame when the rebase needs it.
-        world = np.eye(4)
+        own = np.eye(4)
         loose: list[Mesh] = []
         for child in node.get("children") or []:
             r = role(child)
             if r == "Joint":
-                sub = self.joint_tree(child, world, j)
+                sub = self.joint_tree(child, j)
                 if sub is not None:
                     j.children.append(sub)
             elif r == "Segment":
-                seg = self.segment(child, world, j)
+                seg = self.segment(child, j)
                 if j.segment is None:
                     j.segment = seg
                 else:
@@ -483,9 +482,9 @@ class _Extractor:
             elif r == "Site":
                 if j.segment is None:
                     j.segment = Segment(f"{j.name}_segment")
-                j.segment.sites.append(self.site(child, world))
+                j.segment.sites.append(self.site(child, own))
             else:
-                loose.extend(self.geometry(child, world, j.name))
+                loose.extend(self.geometry(child, own, j.name))
         if loose:
             self.warn(node, f"joint {j.name} holds geometry outside a segment; it is kept in its segment")
             if j.segment is None:
@@ -493,13 +492,14 @@ class _Extractor:
             j.segment.meshes.extend(loose)
         return j
 
-    def segment(self, node: vrml.Node, world: np.ndarray, joint: Joint) -> Segment:
+    def segment(self, node: vrml.Node, joint: Joint) -> Segment:
+        """A segment, in its joint's frame."""
+        own = np.eye(4)
         name = node.get("name") or node.def_name or f"{joint.name}_segment"
-        seg = Segment(str(name), mass=float(node.get("mass") or 0.0),
-                      center_of_mass=_apply(world, _vec3(node.get("centerOfMass"))[None])[0])
+        seg = Segment(str(name), mass=float(node.get("mass") or 0.0), center_of_mass=_vec3(node.get("centerOfMass")))
         coord = node.get("coord")
         if isinstance(coord, vrml.Node):
-            seg.coord = _apply(world, np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3))
+            seg.coord = np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
             seg.coord_name = coord.def_name
         seg.displacers = [d for d in (node.get("displacers") or []) if role(d) == "Displacer"]
         if seg.displacers and seg.coord is None:
@@ -508,13 +508,13 @@ class _Extractor:
             r = role(child)
             if r == "Joint":
                 # Some 1.1 files nest the child joints inside the segment.
-                sub = self.joint_tree(child, world, joint)
+                sub = self.joint_tree(child, joint)
                 if sub is not None:
                     joint.children.append(sub)
             elif r == "Site":
-                seg.sites.append(self.site(child, world))
+                seg.sites.append(self.site(child, own))
             else:
-                seg.meshes.extend(self.geometry(child, world, str(name)))
+                seg.meshes.extend(self.geometry(child, own, str(name)))
         if isinstance(coord, vrml.Node):
             for m in seg.meshes:  # shapes drawing the segment's own coord, which the displacers move
                 m.shares_coord = m.coord_id == id(coord) and np.array_equal(m.points, seg.coord)

@@ -41,3 +41,19 @@ def require_browser():
 
 def launch(playwright):
     return playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+
+
+def open_viewer(playwright, url: str, viewport: dict | None = None):
+    """Chromium on the viewer page, once X_ITE has loaded the humanoid.
+
+    Returns (browser, page, console): ``console`` collects (type, text) of the
+    page's console messages and uncaught errors (type "pageerror").
+    """
+    browser = launch(playwright)
+    page = browser.new_page(viewport=viewport) if viewport else browser.new_page()
+    console: list[tuple[str, str]] = []
+    page.on("console", lambda m: console.append((m.type, m.text)))
+    page.on("pageerror", lambda e: console.append(("pageerror", str(e))))
+    page.goto(url)
+    page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
+    return browser, page, console

@@ -211,14 +211,13 @@ def test_a_silent_sensor_becomes_stale():
         task = asyncio.ensure_future(collect(client, 2.0))
         await sensors.run(0.8)
         sensors.sensors.remove(4)  # sensor 4 goes silent
-        t_silent = time.monotonic()
         await sensors.run(1.0)
         frames = await task
         sensors.close()
         await server.close()
-        return frames, t_silent
+        return frames
 
-    frames, _ = run(main())
+    frames = run(main())
     status4 = np.array([f.status[4] for f in frames])
     assert np.any(status4 == 0)  # it was fresh...
     assert status4[-1] & P.STATUS_STALE  # ...and is stale at the end

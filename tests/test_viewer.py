@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .browser import launch, require_browser
+from .browser import open_viewer, require_browser
 from .conftest import ROOT
 from .test_mutup import free_ports
 
@@ -74,13 +74,7 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
                       "-q"], stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
         with sync_playwright() as pw:
-            browser = launch(pw)
-            page = browser.new_page(viewport={"width": 960, "height": 720})
-            console = []
-            page.on("console", lambda m: console.append((m.type, m.text)))
-            page.on("pageerror", lambda e: console.append(("pageerror", str(e))))
-            page.goto(url)
-            page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
+            browser, page, console = open_viewer(pw, url, {"width": 960, "height": 720})
             page.wait_for_function("window.hanimViewer.applied > 50", timeout=30000)
 
             def counter() -> int:
@@ -132,12 +126,7 @@ def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
     try:
         url = wait_url(view)
         with sync_playwright() as pw:
-            browser = launch(pw)
-            page = browser.new_page()
-            errors = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(url)
-            page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
+            browser, page, console = open_viewer(pw, url)
             names = page.evaluate("window.hanimViewer.config.joints")
             assert "sacroiliac" in names and len(names) == 17  # Nancy's own skeleton
             before = page.evaluate("window.hanimViewer.rotationOf('l_elbow')")
@@ -152,7 +141,7 @@ def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
         stop(view)
     assert before[3] == 0.0
     np.testing.assert_allclose(after, [1, 0, 0, np.pi / 2], atol=1e-5)
-    assert errors == []
+    assert [c for c in console if c[0] == "pageerror"] == []
 
 
 def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
@@ -176,12 +165,7 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
         view = start(view_cmd, stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
         with sync_playwright() as pw:
-            browser = launch(pw)
-            page = browser.new_page()
-            errors = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(url)
-            page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
+            browser, page, console = open_viewer(pw, url)
             assert page.evaluate("window.hanimViewer.config.script") is False
             page.wait_for_function("window.hanimViewer.applied > 20", timeout=30000)
             # The joints carry exactly the rotations of the last frame (set directly, no Script).
@@ -199,4 +183,4 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
         stop(view, simp, serve)
     np.testing.assert_allclose(joint, sent, atol=1e-5)
     assert sent[3] > 0.0  # a real rotation, not the identity
-    assert errors == []
+    assert [c for c in console if c[0] == "pageerror"] == []
