@@ -54,7 +54,7 @@ def simulated(motion: str, duration: float) -> dict[str, tuple[float, float, flo
         per = []
         for j in range(15):
             g, a, m = rec.calibration[j].apply(rec.counts[:, j])
-            q = estimate_orientation(a, m, g, rate_hz=rec.rate_hz, estimator=est)
+            q = estimate_orientation(g, a, m, rate_hz=rec.rate_hz, estimator=est)
             per.append([rmse_deg(e[skip:]) for e in errors(q, rec.q_sensor[:, j])])
         out[est] = tuple(np.mean(per, axis=0))
     return out
@@ -69,7 +69,7 @@ def broad(path: Path):
     ok = move & ~np.isnan(opt).any(axis=1)
     res, series = {}, {}
     for est in ESTIMATORS:
-        q = estimate_orientation(acc, mag, gyr, rate_hz=rate, estimator=est)
+        q = estimate_orientation(gyr, acc, mag, rate_hz=rate, estimator=est)
         tot, hd, inc = errors(q[ok], opt[ok])
         res[est] = (rmse_deg(tot), rmse_deg(hd), rmse_deg(inc))
         full = np.full(len(q), np.nan)

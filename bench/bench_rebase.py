@@ -23,7 +23,8 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import ROOT, machine, median_time, write_section  # noqa: E402
-from hanim_tools import cli, humanoid, rebase, vrml, x3d  # noqa: E402
+from hanim_tools import extract, humanoid, rebase, scene, vrml, x3d  # noqa: E402
+from hanim_tools.cli import rebase as rebase_cli
 from hanim_tools.numfmt import format_floats, format_ints  # noqa: E402
 
 ANDYLOW = ROOT / "models" / "AndyLow.wrl"
@@ -69,11 +70,11 @@ def subdivided_andylow(target: int) -> str:
 
 def stage_times(text: str, name: str, repeat: int) -> dict[str, float]:
     scene = vrml.parse(text, name)
-    h = humanoid.from_scene(scene)
+    h = extract.from_scene(scene)
     r = rebase.rebase(h)
     return {
         "parse": median_time(lambda: vrml.parse(text, name), repeat),
-        "extract": median_time(lambda: humanoid.from_scene(scene), repeat),
+        "extract": median_time(lambda: extract.from_scene(scene), repeat),
         "rebase": median_time(lambda: rebase.rebase(h), repeat),
         "write": median_time(lambda: x3d.to_x3d(r), repeat),
         "vertices": sum(j.segment.vertex_count for j in h.root.walk() if j.segment),
@@ -81,7 +82,7 @@ def stage_times(text: str, name: str, repeat: int) -> dict[str, float]:
 
 
 def end_to_end(path: Path, out: Path, repeat: int) -> float:
-    return median_time(lambda: cli.rebase_main([str(path), "-o", str(out)]), repeat)
+    return median_time(lambda: rebase_cli.main([str(path), "-o", str(out)]), repeat)
 
 
 def process_time(path: Path, out: Path, repeat: int) -> float:

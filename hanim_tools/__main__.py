@@ -2,7 +2,7 @@
 
 import sys
 
-from .cli import rebase_main
+from .cli.rebase import main as rebase_main
 
 if __name__ == "__main__":
     sys.exit(rebase_main())

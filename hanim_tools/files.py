@@ -1,35 +1,79 @@
 """The one place that turns paths into models and models into files.
 
-:func:`read_humanoid` sniffs the content (gzip, X3D XML, VRML97) rather than
-trusting the extension; :func:`write_output` picks the writer from the output
-extension. Everything else in the package works on ``str``/``bytes``.
+Readers and writers are looked up in tables (as trimesh looks up its
+exporters): :data:`READERS` by content (gzip, then X3D XML or VRML97, never
+trusting the extension), :data:`WRITERS` by the output's extension.
+:func:`read_humanoid` and :func:`write_humanoid` are what the commands call;
+:func:`read_bytes`, :func:`read_text` and :func:`write_bytes` serve every
+other path the package opens (calibrations, rigs, poses, motions, secrets).
+Everything else in the package works on ``str``/``bytes``.
+
+Writes are atomic: the data goes to a temporary file beside the target,
+which is renamed over it only when complete, so a full disk or a killed run
+never leaves a truncated output. Decompression is limited
+(:data:`MAX_DECOMPRESSED`, ``HANIM_MAX_DECOMPRESSED`` to raise it) and
+streamed, so a small hostile ``.wrl.gz`` cannot take the memory.
 """
 
 from __future__ import annotations
 
-import gzip
+import contextlib
 import logging
+import os
 import sys
+import tempfile
 import zlib
 from pathlib import Path
+from typing import BinaryIO, Callable, Iterator
 
-from . import humanoid, vrml
 from .errors import HanimError
 
-__all__ = ["read_text", "read_humanoid", "write_output", "output_format", "OUTPUT_FORMATS"]
+__all__ = [
+    "read_bytes", "read_text", "decode", "read_humanoid", "write_bytes", "write_humanoid", "output_format",
+    "READERS", "WRITERS", "MAX_DECOMPRESSED", "bundled_model", "atomic_writer",
+]
 
 log = logging.getLogger(__name__)
 
-OUTPUT_FORMATS = {".x3d": "x3d", ".usda": "usd", ".usd": "usd", ".usdc": "usd"}
+MAX_DECOMPRESSED = int(os.environ.get("HANIM_MAX_DECOMPRESSED", 512 * 1024 * 1024))
+_PACKAGE = Path(__file__).resolve().parent
 
 
-def decode(data: bytes, name: str) -> str:
-    """Decompress (gzip) and decode (UTF-8, else Latin-1 with a warning) file content."""
+def bundled_model() -> Path:
+    """The bundled AndyLow.wrl, shipped as package data (so it works outside a checkout too)."""
+    return _PACKAGE / "data" / "AndyLow.wrl"
+
+
+def _gunzip(data: bytes, name: str, limit: int) -> bytes:
+    """Decompress gzip data (several members allowed), refusing more than ``limit`` bytes of output."""
+    out = bytearray()
+    rest = data
+    try:
+        while rest:
+            d = zlib.decompressobj(16 + zlib.MAX_WBITS)
+            while rest:
+                chunk = d.decompress(rest, 1 << 20)
+                out += chunk
+                if len(out) > limit:
+                    raise HanimError(f"{name}: decompresses to more than {limit} bytes; refused (raise the "
+                                     "limit with HANIM_MAX_DECOMPRESSED=bytes if the file is genuine)")
+                rest = d.unconsumed_tail
+                if d.eof:
+                    break
+            if not d.eof:
+                raise HanimError(f"{name}: damaged gzip data: the stream ends early")
+            rest = d.unused_data
+            if rest[:2] != b"\x1f\x8b":
+                break
+    except zlib.error as exc:
+        raise HanimError(f"{name}: damaged gzip data: {exc}") from exc
+    return bytes(out)
+
+
+def decode(data: bytes, name: str, limit: int | None = None) -> str:
+    """Decompress (gzip, limited) and decode (UTF-8, else Latin-1 with a warning) file content."""
     if data[:2] == b"\x1f\x8b":
-        try:
-            data = gzip.decompress(data)
-        except (OSError, EOFError, zlib.error) as exc:
-            raise HanimError(f"{name}: damaged gzip data: {exc}") from exc
+        data = _gunzip(data, name, MAX_DECOMPRESSED if limit is None else limit)
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -37,46 +81,136 @@ def decode(data: bytes, name: str) -> str:
         return data.decode("latin-1")
 
 
-def read_text(path: str | Path) -> str:
-    p = Path(path)
+def read_bytes(path: str | Path, what: str = "") -> bytes:
+    """A file's bytes ('-' is standard input); one clear error when it cannot be read."""
     try:
-        data = sys.stdin.buffer.read() if str(path) == "-" else p.read_bytes()
+        return sys.stdin.buffer.read() if str(path) == "-" else Path(path).read_bytes()
     except OSError as exc:
-        raise HanimError(f"{p}: cannot read: {exc.strerror}") from exc
-    return decode(data, p.name)
+        raise HanimError(f"{path}: cannot read{' the ' + what if what else ''}: {exc.strerror}") from exc
 
 
-def read_humanoid(path: str | Path) -> humanoid.Humanoid:
-    """Read a VRML97 (.wrl, .wrl.gz, .wrz) or X3D XML humanoid from a path."""
+def read_text(path: str | Path, what: str = "") -> str:
+    return decode(read_bytes(path, what), _display(path))
+
+
+def _display(path: str | Path) -> str:
+    return "<stdin>" if str(path) == "-" else Path(path).name
+
+
+def _read_x3d(text: str, name: str):
+    from .x3d_reader import read_x3d
+
+    return read_x3d(text, name)
+
+
+def _read_vrml(text: str, name: str):
+    from .extract import from_scene
+    from .vrml import parse
+
+    return from_scene(parse(text, name))
+
+
+# name, content test, reader(text, name) -> Humanoid
+READERS: list[tuple[str, Callable[[str], bool], Callable]] = [
+    ("x3d", lambda head: head.startswith("<"), _read_x3d),
+    ("vrml", lambda head: True, _read_vrml),
+]
+
+
+def read_humanoid(path: str | Path):
+    """Read a VRML97 (.wrl, .wrl.gz, .wrz) or X3D XML humanoid from a path, by its content."""
     text = read_text(path)
-    name = Path(path).name if str(path) != "-" else "<stdin>"
     head = text.lstrip("\ufeff \t\r\n")[:200]
-    if head.startswith("<"):
-        from . import x3d_reader
+    for fmt, test, reader in READERS:
+        if test(head):
+            h = reader(text, _display(path))
+            h.source_format = fmt
+            return h
+    raise AssertionError("the last reader takes everything")  # pragma: no cover
 
-        return x3d_reader.read_x3d(text, name)
-    scene = vrml.parse(text, name)
-    return humanoid.from_scene(scene)
+
+def _write_x3d(h, path: str, *, x3d_version: str = "4.0", script: bool = True, pose=None, **_) -> bytes:
+    from .x3d import X3DOptions, to_x3d
+
+    title = Path(path).name if path != "-" else f"{h.name}.x3d"
+    return to_x3d(h, X3DOptions(version=x3d_version, script=script, title=title))
+
+
+def _write_usd(h, path: str, *, pose=None, **_) -> bytes:
+    from .usd import to_usd
+
+    return to_usd(h, Path(path).suffix.lower().lstrip(".") or "usda", pose=pose)
+
+
+# extension -> (format name, writer(humanoid, path, **options) -> bytes)
+WRITERS: dict[str, tuple[str, Callable]] = {
+    ".x3d": ("x3d", _write_x3d),
+    ".usda": ("usd", _write_usd),
+    ".usd": ("usd", _write_usd),
+    ".usdc": ("usd", _write_usd),
+}
 
 
 def output_format(path: str) -> str:
-    """'x3d' or 'usd' from an output path's extension; '-' is X3D on stdout."""
+    """The format name ('x3d', 'usd') of an output path's extension; '-' is X3D on stdout."""
     if path == "-":
         return "x3d"
-    fmt = OUTPUT_FORMATS.get(Path(path).suffix.lower())
-    if fmt is None:
-        known = ", ".join(sorted(OUTPUT_FORMATS))
+    entry = WRITERS.get(Path(path).suffix.lower())
+    if entry is None:
+        known = ", ".join(sorted(WRITERS))
         raise HanimError(f"{path}: unknown output format {Path(path).suffix or '(no extension)'!r}; "
                          f"expected one of {known}")
-    return fmt
+    return entry[0]
 
 
-def write_output(path: str, data: bytes) -> None:
-    if path == "-":
+def write_humanoid(h, path: str, **options) -> None:
+    """Write a humanoid with the writer its extension names ('-': X3D on stdout), atomically."""
+    output_format(path)
+    _, writer = WRITERS[".x3d" if path == "-" else Path(path).suffix.lower()]
+    write_bytes(path, writer(h, path, **options))
+
+
+@contextlib.contextmanager
+def atomic_writer(path: str | Path) -> Iterator[BinaryIO]:
+    """A binary file that becomes ``path`` only when the ``with`` block ends without an error.
+
+    It is a temporary file beside the target, synced and renamed over it at
+    the end (keeping the target's permissions); on any error it is removed and
+    the target is untouched. Errors of the file system are one clear HanimError.
+    """
+    target = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent)
+    except OSError as exc:
+        raise HanimError(f"{path}: cannot write: {exc.strerror or exc}") from exc
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        if target.exists():
+            os.chmod(tmp, target.stat().st_mode & 0o777)
+        else:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, target)
+        tmp = None
+    except OSError as exc:
+        raise HanimError(f"{path}: cannot write: {exc.strerror or exc}") from exc
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+
+
+def write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` ('-' is standard output), atomically (:func:`atomic_writer`)."""
+    if str(path) == "-":
         sys.stdout.buffer.write(data)
         sys.stdout.buffer.flush()
         return
-    try:
-        Path(path).write_bytes(data)
-    except OSError as exc:
-        raise HanimError(f"{path}: cannot write: {exc.strerror}") from exc
+    with atomic_writer(path) as f:
+        f.write(data)

@@ -7,6 +7,12 @@ rotations: ``rotate(q, v)`` turns the vector ``v``. A sensor's orientation
 Arrays have shape ``(..., 4)`` for quaternions and ``(..., 3)`` for vectors;
 the functions broadcast over the leading axes.
 
+Most of the work is scipy's ``Rotation`` (scalar-first); :func:`multiply`,
+:func:`conjugate`, :func:`normalize` and :func:`to_axis_angle` stay in numpy
+because the pose solver calls them for every frame of every client, where
+building ``Rotation`` objects costs about three times as much (measured: 22
+against 61 µs for 15 products). The X3D SFRotation conversions live here too.
+
 The earth frame for sensor fusion is ENU (x east, y north, z up); the X3D
 world and the H-Anim default pose are Y-up with the humanoid facing +Z and
 its left side +X. :data:`Q_ENU_FROM_X3D` is the one rotation between them.
@@ -30,6 +36,10 @@ __all__ = [
     "to_rotvec",
     "slerp",
     "identity",
+    "sfrotation_matrix",
+    "sfrotation_from_matrix",
+    "sfrotation_canonical",
+    "IDENTITY_SFROTATION",
     "canonical",
     "Q_ENU_FROM_X3D",
     "enu_from_x3d",
@@ -78,14 +88,21 @@ def canonical(q: np.ndarray) -> np.ndarray:
     return np.where(q[..., :1] < 0, -q, q)
 
 
+def _rotations(q: np.ndarray):
+    """scipy Rotations of (..., 4) scalar-first quaternions, and the leading shape."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(q, dtype=float)
+    return Rotation.from_quat(np.array(q.reshape(-1, 4)), scalar_first=True), q.shape[:-1]
+
+
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
+    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4) (scipy's Rotation.apply)."""
     q = np.asarray(q, dtype=float)
     v = np.asarray(v, dtype=float)
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    shape = np.broadcast_shapes(q.shape[:-1], v.shape[:-1])
+    r, _ = _rotations(np.broadcast_to(q, (*shape, 4)))
+    return r.apply(np.array(np.broadcast_to(v, (*shape, 3)).reshape(-1, 3))).reshape(*shape, 3)
 
 
 def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -118,55 +135,31 @@ def to_axis_angle(q: np.ndarray) -> np.ndarray:
 
 def from_rotvec(r: np.ndarray) -> np.ndarray:
     """Quaternions of rotation vectors (axis times angle, radians), (..., 3) -> (..., 4)."""
+    from scipy.spatial.transform import Rotation
+
     r = np.asarray(r, dtype=float)
-    angle = np.linalg.norm(r, axis=-1)
-    half = 0.5 * angle
-    # sin(half)/angle, with its limit 1/2 at zero
-    k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5 - angle**2 / 48.0)
-    return np.concatenate([np.cos(half)[..., None], r * k[..., None]], axis=-1)
+    return Rotation.from_rotvec(r.reshape(-1, 3)).as_quat(scalar_first=True).reshape(*r.shape[:-1], 4)
 
 
 def to_rotvec(q: np.ndarray) -> np.ndarray:
     """Rotation vectors (axis times angle in [0, pi]) of unit quaternions, (..., 3)."""
-    q = canonical(normalize(q))
-    v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1)
-    angle = 2.0 * np.arctan2(s, q[..., 0])
-    k = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
-    return v * k[..., None]
+    r, shape = _rotations(q)
+    return r.as_rotvec().reshape(*shape, 3)
 
 
 def to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of unit quaternions (..., 4)."""
-    q = normalize(q)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=-2,
-    )
+    r, shape = _rotations(q)
+    return r.as_matrix().reshape(*shape, 3, 3)
 
 
 def from_matrix(m: np.ndarray) -> np.ndarray:
-    """Unit quaternions (w >= 0) of rotation matrices (..., 3, 3) (Shepperd's method)."""
+    """Unit quaternions (w >= 0) of rotation matrices (..., 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
     m = np.asarray(m, dtype=float)
-    tr = np.trace(m, axis1=-2, axis2=-1)
-    cands = np.stack(
-        [
-            np.stack([1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-            np.stack([m[..., 2, 1] - m[..., 1, 2], 1 + 2 * m[..., 0, 0] - tr, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-            np.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 + 2 * m[..., 1, 1] - tr, m[..., 1, 2] + m[..., 2, 1]], -1),
-            np.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + 2 * m[..., 2, 2] - tr], -1),
-        ],
-        axis=-2,
-    )
-    diag = np.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
-    best = np.argmax(diag, axis=-1)
-    q = np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
-    return canonical(normalize(q))
+    q = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat(canonical=False, scalar_first=True)
+    return canonical(q).reshape(*m.shape[:-2], 4)
 
 
 def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -176,19 +169,74 @@ def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def slerp(p: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Spherical interpolation from ``p`` (t=0) to ``q`` (t=1) along the short arc."""
+    """Spherical interpolation from ``p`` (t=0) to ``q`` (t=1) along the short arc, (..., 4)."""
     p = normalize(p)
     q = normalize(q)
-    t = np.asarray(t, dtype=float)[..., None]
-    d = np.sum(p * q, axis=-1, keepdims=True)
-    q = np.where(d < 0, -q, q)
-    d = np.abs(d)
-    theta = np.arccos(np.clip(d, -1.0, 1.0))
-    s = np.sin(theta)
-    small = s < 1e-9
-    a = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / np.where(small, 1.0, s))
-    b = np.where(small, t, np.sin(t * theta) / np.where(small, 1.0, s))
-    return normalize(a * p + b * q)
+    t = np.asarray(t, dtype=float)
+    shape = np.broadcast_shapes(p.shape[:-1], q.shape[:-1], t.shape)
+    p, q = np.broadcast_to(p, (*shape, 4)), np.broadcast_to(q, (*shape, 4))
+    # p ⊗ exp(t · log(p⁻¹ ⊗ q)), on the short arc: the relative rotation with w >= 0.
+    rel = canonical(multiply(conjugate(p), q))
+    step = from_rotvec(to_rotvec(rel) * np.broadcast_to(t, shape)[..., None])
+    return normalize(multiply(p, step))
+
+
+# --------------------------------------------------------------------------
+# X3D SFRotation (x, y, z, angle): the one home of its conversions.
+
+
+def sfrotation_matrix(rotation) -> np.ndarray:
+    """3x3 matrix of an SFRotation (x, y, z, angle); a zero axis or angle is the identity."""
+    x, y, z, a = (float(v) for v in rotation)
+    n = np.sqrt(x * x + y * y + z * z)
+    if n == 0.0 or a == 0.0:
+        return np.eye(3)
+    x, y, z = x / n, y / n, z / n
+    c, s = np.cos(a), np.sin(a)
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ]
+    )
+
+
+def sfrotation_from_matrix(R: np.ndarray) -> tuple:
+    """SFRotation (unit axis, angle in [0, pi]) of a 3x3 rotation matrix; identity ``(0, 0, 1, 0)``."""
+    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    if angle < 1e-12:
+        return IDENTITY_SFROTATION
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    n = np.linalg.norm(axis)
+    if n < 1e-9:  # angle near pi: axis from the symmetric part
+        d = np.diag(R)
+        i = int(np.argmax(d))
+        axis = (R[:, i] + np.eye(3)[i]) / 2.0
+        n = np.linalg.norm(axis)
+    axis = axis / n
+    return (float(axis[0]), float(axis[1]), float(axis[2]), float(angle))
+
+
+def sfrotation_canonical(rotation) -> tuple | None:
+    """The same SFRotation with a unit axis and the angle in [0, pi]; None for the identity."""
+    x, y, z, a = (float(v) for v in rotation)
+    n = (x * x + y * y + z * z) ** 0.5
+    if a == 0.0 or n == 0.0:
+        return None
+    x, y, z = x / n, y / n, z / n
+    # (axis, -a) == (-axis, a)
+    a = a % (2 * np.pi)
+    if a > np.pi:
+        a = 2 * np.pi - a
+        x, y, z = -x, -y, -z
+    if a == 0.0:
+        return None
+    return (x, y, z, a)
+
+
+IDENTITY_SFROTATION = (0.0, 0.0, 1.0, 0.0)
 
 
 # X3D world (Y up, humanoid facing +Z, its left +X) -> ENU (x east, y north, z up):

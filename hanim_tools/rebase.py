@@ -26,16 +26,16 @@ joints, never over vertices.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import tomllib
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
-from . import vrml
+from . import scene
 from .errors import RebaseError
 from .humanoid import Humanoid, Joint, Segment, Site, baked
 from .skeleton import ANDY15, ANDY15_CANDIDATES, default_ratio, to_hanim11, to_hanim20
@@ -137,7 +137,7 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
     has (matched by 1.1 or 2.0 name); it takes the table's joint and segment
     names. Every other joint is dropped and its segment's meshes and sites
     are merged into the segment of its nearest kept ancestor. Works on a
-    humanoid-frame model (as :func:`~hanim_tools.humanoid.from_scene` gives).
+    humanoid-frame model (as :func:`~hanim_tools.extract.from_scene` gives).
     """
     present = {to_hanim11(j.name): j for j in h.root.walk()}
     chosen: dict[int, str] = {}
@@ -175,7 +175,7 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
             offset = 0 if t.coord is None else len(t.coord)
             t.coord = s.coord.copy() if t.coord is None else np.concatenate([t.coord, s.coord])
             for d in s.displacers:
-                moved = vrml.Node(d.type, def_name=d.def_name, line=d.line, column=d.column)
+                moved = scene.Node(d.type, def_name=d.def_name, line=d.line, column=d.column)
                 moved.fields = dict(d.fields)
                 if "coordIndex" in moved.fields:
                     moved.fields["coordIndex"] = np.asarray(moved.fields["coordIndex"], dtype=np.int64) + offset
@@ -215,18 +215,14 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
 
 
 def _copy_humanoid(h: Humanoid, root: Joint) -> Humanoid:
-    return Humanoid(
-        name=h.name, root=root, version=h.version, info=list(h.info), translation=h.translation,
-        rotation=h.rotation, scale=h.scale, scale_orientation=h.scale_orientation, center=h.center,
-        view_sites=list(h.view_sites), source=h.source, warnings=list(h.warnings), order=h.order,
-        skin=h.skin,
-    )
+    return dataclasses.replace(h, root=root, info=list(h.info), view_sites=list(h.view_sites),
+                               warnings=list(h.warnings))
 
 
 def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
     """The rebased humanoid (a new model; ``h`` is not changed).
 
-    ``h`` may be as authored (:func:`~hanim_tools.humanoid.from_scene`,
+    ``h`` may be as authored (:func:`~hanim_tools.extract.from_scene`,
     the X3D reader): it is :func:`~hanim_tools.humanoid.baked` first.
     """
     options = options or RebaseOptions()
@@ -295,13 +291,3 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
         rename = {j.name: new_joints[i].name for i, j in enumerate(joints)}
         out.order = [rename.get(n, n) for n in h.order]
     return out
-
-
-def read_rig_file(path: str | Path) -> dict[str, tuple[float, float, float]]:
-    """Read a rig file from disk (the one path-opening helper of this module)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise RebaseError(f"{p}: cannot read rig file: {exc.strerror}") from exc
-    return load_rig(text, str(p))

@@ -32,8 +32,8 @@ import numpy as np
 
 from . import quat
 from .mutup.client import MutupClient
-from .mutup.protocol import STATUS_NOT_SEEN, STATUS_STALE, Frame
-from .skeleton import ANDY15, ANDY15_PARENTS
+from .mutup.datagrams import STATUS_NOT_SEEN, STATUS_STALE, Frame
+from .skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
 __all__ = ["PoseSolver", "StreamFrame", "EventWriter", "stream", "heading_of"]
 
@@ -55,7 +55,7 @@ def heading_of(q_sensor: np.ndarray) -> np.ndarray:
 
 @dataclass
 class StreamFrame:
-    """One frame through the three layers; arrays (15, 4), joint order of ANDY15."""
+    """One frame through the three layers; arrays (n, 4), in the joint order of the server's layout."""
 
     seq: int
     timestamp_us: int
@@ -69,7 +69,11 @@ class StreamFrame:
 
 
 class PoseSolver:
-    """Sensor orientations to joint rotations for the 15-joint skeleton."""
+    """Sensor orientations to joint rotations for a skeleton given by its parent numbers (parents first).
+
+    The default is the thesis's 15 joints; the streaming driver builds one
+    from the server's welcome, so any skeleton and sensor count streams.
+    """
 
     def __init__(self, parents: tuple[int, ...] = ANDY15_PARENTS) -> None:
         self.parents = parents
@@ -140,7 +144,7 @@ class EventWriter:
             raise ValueError(f"format must be text or jsonl, got {fmt!r}")
         self.out = out
         self.fmt = fmt
-        self.defs = ["hanim_" + n for n in (names or [s.joint for s in ANDY15])]
+        self.defs = ["hanim_" + n for n in (names or ANDY15_NAMES)]
         self._last: list[str | None] = [None] * len(self.defs)
 
     def write(self, f: StreamFrame) -> int:
@@ -162,21 +166,37 @@ class EventWriter:
         return len(changed)
 
 
-async def stream(host: str, port: int = 7000, *, name: str = "hanim-stream", secret: bytes | None = None,
-                 reset: bool = False, client: MutupClient | None = None,
-                 solver: PoseSolver | None = None) -> AsyncIterator[StreamFrame]:
+def _client(source, name: str, secret: bytes | None) -> MutupClient:
+    if isinstance(source, MutupClient):
+        return source
+    if isinstance(source, tuple):
+        host, port = source
+        return MutupClient(host, int(port), name=name, secret=secret)
+    host, sep, port = str(source).rpartition(":")
+    if sep and port.isdigit() and "]" not in port:
+        return MutupClient(host.strip("[]"), int(port), name=name, secret=secret)
+    return MutupClient(str(source), name=name, secret=secret)
+
+
+async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "hanim-stream",
+                 secret: bytes | None = None, reset: bool = False) -> AsyncIterator[StreamFrame]:
     """Joint rotations from a hanim-serve, frame by frame: ``async for f in stream("host"): ...``.
 
-    ``reset``: ask for a pose reset as soon as frames carry every sensor
-    (none stale or unseen). Resets from the server (any client may ask) are
-    applied to the next frame.
+    ``source`` is a :class:`MutupClient` (connected or not), ``"host"``,
+    ``"host:port"`` or ``(host, port)``. The pose solver is built for the
+    skeleton the server's welcome names. ``reset``: ask for a pose reset as
+    soon as frames carry every sensor (none stale or unseen). Resets from the
+    server (any client may ask) are applied to the next frame.
     """
-    client = client or MutupClient(host, port, name=name, secret=secret)
-    solver = solver or PoseSolver()
+    client = _client(source, name, secret)
+    solver: PoseSolver | None = None
     asked = not reset
     frames = client.frames()
     try:
         async for frame in frames:
+            layout = client.layout
+            if solver is None or (layout is not None and solver.parents != layout.parents):
+                solver = PoseSolver(layout.parents if layout is not None else ANDY15_PARENTS)
             if not asked and not np.any(frame.status & (STATUS_STALE | STATUS_NOT_SEEN)):
                 asked = True
                 await client.request_reset()

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from . import vrml
+from . import scene
 from .errors import HanimError
 from .humanoid import Humanoid, Joint, Mesh
 
@@ -77,9 +77,9 @@ def _faces(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
     return counts.astype(np.int32), verts.astype(np.int32)
 
 
-def _material_values(node: vrml.Node | None) -> dict[str, Any]:
+def _material_values(node: scene.Node | None) -> dict[str, Any]:
     mat = node.get("material") if node is not None else None
-    if mat is None or not isinstance(mat, vrml.Node):
+    if mat is None or not isinstance(mat, scene.Node):
         return {}
     values = {
         "diffuseColor": tuple(mat.get("diffuseColor", (0.8, 0.8, 0.8))),
@@ -191,7 +191,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         if not materials:
             UsdGeom.Scope.Define(stage, mat_scope_path)
         name = unique(m.appearance.node.def_name or (m.appearance.node.get("material").def_name
-                                                     if isinstance(m.appearance.node.get("material"), vrml.Node)
+                                                     if isinstance(m.appearance.node.get("material"), scene.Node)
                                                      and m.appearance.node.get("material").def_name
                                                      else f"{hint}_material"))
         mat = UsdShade.Material.Define(stage, mat_scope_path.AppendChild(name))

@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 from lxml import etree
 
-from . import vrml
+from . import scene
+from .quat import sfrotation_canonical
 from .humanoid import Humanoid, Joint, Mesh, Site
 from .numfmt import format_float, format_floats, format_ints
 
@@ -86,19 +87,8 @@ def _mfstring(values: list[str]) -> str:
 
 
 def _rot_attr(rot) -> str | None:
-    x, y, z, a = (float(v) for v in rot)
-    n = (x * x + y * y + z * z) ** 0.5
-    if a == 0.0 or n == 0.0:
-        return None
-    x, y, z = x / n, y / n, z / n
-    # SFRotation convention: angle in [0, pi]; (axis, -a) == (-axis, a).
-    a = a % (2 * np.pi)
-    if a > np.pi:
-        a = 2 * np.pi - a
-        x, y, z = -x, -y, -z
-    if a == 0.0:
-        return None
-    return format_floats([x, y, z, a])
+    r = sfrotation_canonical(rot)
+    return None if r is None else format_floats(list(r))
 
 
 def _vec_attr(v, default=(0.0, 0.0, 0.0)) -> str | None:
@@ -350,7 +340,7 @@ class _Writer:
         if m.colors is not None:
             etree.SubElement(g, "Color", color=format_floats(m.colors, group=3))
 
-    def generic(self, parent: etree._Element, node: vrml.Node, container: str) -> None:
+    def generic(self, parent: etree._Element, node: scene.Node, container: str) -> None:
         """Write a generic (non-H-Anim) node and its subtree, keeping DEF/USE sharing."""
         if id(node) in self.node_defs:
             el = etree.SubElement(parent, node.type, USE=self.node_defs[id(node)])
@@ -362,14 +352,14 @@ class _Writer:
             name = self.unique_id(node.def_name)
             el.set("DEF", name)
             self.node_defs[id(node)] = name
-        children: list[tuple[str, vrml.Node]] = []
+        children: list[tuple[str, scene.Node]] = []
         for key, value in node.fields.items():
-            if isinstance(value, vrml.IsLink) or value is None:
+            if isinstance(value, scene.IsLink) or value is None:
                 continue
-            if isinstance(value, vrml.Node):
+            if isinstance(value, scene.Node):
                 children.append((key, value))
                 continue
-            if isinstance(value, list) and value and all(isinstance(v, vrml.Node) for v in value):
+            if isinstance(value, list) and value and all(isinstance(v, scene.Node) for v in value):
                 children.extend((key, v) for v in value)
                 continue
             text = _value_attr(value)

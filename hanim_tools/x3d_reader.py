@@ -1,10 +1,10 @@
 """X3D XML reader for H-Anim humanoids (X3D 3.0 to 4.0, ISO/IEC 19776-1).
 
 :func:`read_x3d` parses the XML with lxml into the same generic scene graph
-the VRML97 parser builds (:class:`~hanim_tools.vrml.Node`: DEF/USE give the
+the VRML97 parser builds (:class:`~hanim_tools.scene.Node`: DEF/USE give the
 same object, attribute values typed by the node's field table), resolving
 each child's field from its ``containerField`` or the X3D default, and hands
-it to :func:`~hanim_tools.humanoid.from_scene`. The model keeps the humanoid
+it to :func:`~hanim_tools.extract.from_scene`. The model keeps the humanoid
 as authored, so X3D written by hanim-rebase reads back and writes again byte
 for byte.
 
@@ -22,7 +22,8 @@ import re
 import numpy as np
 from lxml import etree
 
-from . import humanoid, vrml
+from . import extract, scene
+from .humanoid import Humanoid
 from .errors import X3DInputError
 from .x3d import _DEFAULT_CONTAINER, SCRIPT_NAME
 
@@ -91,9 +92,9 @@ def _default_container(child: str, parent: str, use: bool) -> str:
 class _Reader:
     def __init__(self, filename: str) -> None:
         self.filename = filename
-        self.defs: dict[str, vrml.Node] = {}
+        self.defs: dict[str, scene.Node] = {}
         self.warnings: list[str] = []
-        self.routes: list[vrml.Route] = []
+        self.routes: list[scene.Route] = []
 
     def warn(self, el, message: str) -> None:
         text = f"{self.filename}:{el.sourceline}: {message}"
@@ -103,12 +104,12 @@ class _Reader:
     def error(self, el, message: str) -> X3DInputError:
         return X3DInputError(f"{self.filename}:{el.sourceline}: {message}")
 
-    def node(self, el) -> vrml.Node | None:
+    def node(self, el) -> scene.Node | None:
         tag = el.tag
         if not isinstance(tag, str):
             return None  # comments and processing instructions
         if tag == "ROUTE":
-            self.routes.append(vrml.Route(el.get("fromNode", ""), el.get("fromField", ""), el.get("toNode", ""),
+            self.routes.append(scene.Route(el.get("fromNode", ""), el.get("fromField", ""), el.get("toNode", ""),
                                           el.get("toField", ""), el.sourceline or 0))
             return None
         if tag in _UNSUPPORTED:
@@ -122,13 +123,13 @@ class _Reader:
             if use not in self.defs:
                 raise self.error(el, f"USE of undefined node name {use!r}")
             return self.defs[use]
-        node = vrml.Node(tag, def_name=el.get("DEF"), line=el.sourceline or 0)
+        node = scene.Node(tag, def_name=el.get("DEF"), line=el.sourceline or 0)
         if node.def_name:
             self.defs[node.def_name] = node
         for attr, value in el.attrib.items():
             if attr in _SKIP_ATTRS or attr.startswith("{"):
                 continue
-            ftype = vrml.field_type(tag, attr)
+            ftype = scene.field_type(tag, attr)
             where = f"{self.filename}:{el.sourceline}: attribute {attr!r} of {tag}"
             node.fields[attr] = parse_attribute(value, ftype, where) if ftype else value
         if tag == "Script":
@@ -138,21 +139,21 @@ class _Reader:
             if cn is None:
                 continue
             cf = child.get("containerField") or _default_container(child.tag, tag, child.get("USE") is not None)
-            if vrml.field_type(tag, cf) == "SFNode":
+            if scene.field_type(tag, cf) == "SFNode":
                 node.fields[cf] = cn
             else:
                 node.fields.setdefault(cf, []).append(cn)
         return node
 
-    def script(self, el, node: vrml.Node) -> None:
+    def script(self, el, node: scene.Node) -> None:
         for f in el.findall("field"):
-            node.interface.append(vrml.FieldDecl(f.get("accessType", "initializeOnly"), f.get("type", ""),
+            node.interface.append(scene.FieldDecl(f.get("accessType", "initializeOnly"), f.get("type", ""),
                                                  f.get("name", ""), f.get("value")))
         if el.text and el.text.strip():
             node.fields.setdefault("url", [el.text.strip()])
 
 
-def read_x3d(text: str, filename: str = "<x3d>") -> humanoid.Humanoid:
+def read_x3d(text: str, filename: str = "<x3d>") -> Humanoid:
     """The H-Anim humanoid of an X3D XML document, as authored.
 
     Raises :class:`~hanim_tools.errors.X3DInputError` for XML that is not
@@ -182,7 +183,7 @@ def read_x3d(text: str, filename: str = "<x3d>") -> humanoid.Humanoid:
             msg = f"{filename}:{n.line}: Script {n.def_name or ''} is not carried over (only the MotionUpdater is)"
             reader.warnings.append(msg)
             log.warning(msg)
-        elif humanoid.role(n) is None and n.type not in ("Script", "WorldInfo"):
+        elif extract.role(n) is None and n.type not in ("Script", "WorldInfo"):
             msg = f"{filename}:{n.line}: {n.type} {n.def_name or ''} outside the humanoid is not carried over"
             reader.warnings.append(msg.replace("  ", " "))
             log.warning(reader.warnings[-1])
@@ -191,9 +192,10 @@ def read_x3d(text: str, filename: str = "<x3d>") -> humanoid.Humanoid:
             msg = f"{filename}:{r.line}: ROUTE {r.from_node}.{r.from_field} TO {r.to_node}.{r.to_field} is not carried over"
             reader.warnings.append(msg)
             log.warning(msg)
-    scene = vrml.Scene(header=f"X3D {version}", nodes=nodes, protos={}, routes=reader.routes, defs=reader.defs,
-                       filename=filename, warnings=reader.warnings)
-    h = humanoid.from_scene(scene)
+    graph = scene.Scene(header=f"X3D {version}", nodes=nodes, protos={}, routes=reader.routes, defs=reader.defs,
+                        filename=filename, warnings=reader.warnings)
+    h = extract.from_scene(graph)
+    h.motion_updater = bool(motion)
     h.info = [i for i in h.info if not i.startswith(_POSE_ORDER)]
     head = root.find("head")
     if head is not None:

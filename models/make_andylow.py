@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Generate models/AndyLow.wrl: the project's stand-in for the 1998 "AndyLow".
+"""Generate hanim_tools/data/AndyLow.wrl (models/AndyLow.wrl links to it): the project's stand-in for the 1998 "AndyLow".
 
 The original AndyLow is not ours to ship, so this script builds a humanoid
 with the same structure and the same defect the thesis had to repair:
@@ -324,7 +324,7 @@ DEF Andy Humanoid {{
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
-    out = Path(args[0]) if args else Path(__file__).with_name("AndyLow.wrl")
+    out = Path(args[0]) if args else Path(__file__).resolve().parents[1] / "hanim_tools" / "data" / "AndyLow.wrl"
     out.write_text(build(), encoding="utf-8", newline="\n")
     print(f"wrote {out}")
     return 0

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from hanim_tools import cli
+from hanim_tools.cli import calibrate as calibrate_cli
+from hanim_tools.cli import sim as sim_cli
 from hanim_tools.errors import CalibrationError
 from hanim_tools.marg import sim
 from hanim_tools.marg.calibration import Calibration, dumps, fit_ellipsoid, fit_sensor, loads
@@ -85,17 +86,17 @@ def test_bad_files_are_clear_errors(text, message):
 def test_hanim_calibrate_command(tmp_path, capsys):
     raw = tmp_path / "cal.raw"
     truth = tmp_path / "true.json"
-    assert cli.sim_main(["--motion", "calibration", "--no-send", "--raw", str(raw), "--seed", "5",
+    assert sim_cli.main(["--motion", "calibration", "--no-send", "--raw", str(raw), "--seed", "5",
                          "--calibration-out", str(truth), "--sensors", "0,9"]) == 0
     out = tmp_path / "fit.json"
-    assert cli.calibrate_main([str(raw), "-o", str(out)]) == 0
+    assert calibrate_cli.main([str(raw), "-o", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "sensor  0:" in printed and "sensor  9:" in printed
     fit, true = loads(out.read_text()), loads(truth.read_text())
     assert set(fit.sensors) == {0, 9}
     for j in (0, 9):
         assert np.abs(fit[j].mag.bias - true[j].mag.bias).max() < 1.5
-    assert cli.calibrate_main([str(tmp_path / "none.raw"), "-o", str(out)]) == 2
+    assert calibrate_cli.main([str(tmp_path / "none.raw"), "-o", str(out)]) == 2
     (tmp_path / "junk.raw").write_bytes(b"\x00" * 100)
-    assert cli.calibrate_main([str(tmp_path / "junk.raw"), "-o", str(out)]) == 2
+    assert calibrate_cli.main([str(tmp_path / "junk.raw"), "-o", str(out)]) == 2
     assert "no MARG samples found" in capsys.readouterr().err

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 from lxml import etree
 
-from hanim_tools import cli
+from hanim_tools.cli import rebase as rebase_cli
+from hanim_tools.cli import common
 from hanim_tools.skeleton import ANDY15
 
 from .conftest import ANDYLOW, ROOT, x3d_schema
@@ -38,7 +39,7 @@ def test_python_dash_m(tmp_path):
 
 
 def test_stdout_and_report(capfdbinary):
-    assert cli.rebase_main([str(ANDYLOW), "-o", "-", "--report"]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", "-", "--report"]) == 0
     out, err = capfdbinary.readouterr()
     assert out.startswith(b"<?xml") and b"</X3D>" in out
     lines = err.decode().splitlines()
@@ -60,8 +61,8 @@ def test_gzipped_input_gives_the_same_output(tmp_path):
     gz = tmp_path / "gz" / "AndyLow.wrl"
     gz.write_bytes(gzip.compress(ANDYLOW.read_bytes()))
     a, b = tmp_path / "plain" / "Andy.x3d", tmp_path / "gz" / "Andy.x3d"
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(a)]) == 0
-    assert cli.rebase_main([str(gz), "-o", str(b)]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(a)]) == 0
+    assert rebase_cli.main([str(gz), "-o", str(b)]) == 0
     assert a.read_bytes() == b.read_bytes()
 
 
@@ -102,21 +103,21 @@ def test_ratio_flags_and_rig_file(tmp_path):
     rig.write_text("[ratios]\nl_calf = 0.5\n")
     (tmp_path / "b").mkdir()
     a, b = tmp_path / "a.x3d", tmp_path / "b" / "a.x3d"
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(a), "--rig", str(rig)]) == 0
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(b), "--ratio", "l_calf=0.5,0.5,0.5"]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(a), "--rig", str(rig)]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(b), "--ratio", "l_calf=0.5,0.5,0.5"]) == 0
     assert a.read_bytes() == b.read_bytes()
     knee = etree.parse(str(a)).find(".//HAnimJoint[@name='l_knee']")
     assert knee.get("translation") != etree.parse(str(ROOT / "tests/golden/Andy.x3d")).find(
         ".//HAnimJoint[@name='l_knee']").get("translation")
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(a), "--ratio", "l_tail=0.5"]) == 2
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(a), "--ratio", "l_tail=0.5"]) == 2
     with pytest.raises(SystemExit) as e:
-        cli.rebase_main([str(ANDYLOW), "-o", str(a), "--ratio", "l_calf=x"])
+        rebase_cli.main([str(ANDYLOW), "-o", str(a), "--ratio", "l_calf=x"])
     assert e.value.code == 2
 
 
 def test_x3d_33_and_centers_from_the_command_line(tmp_path):
     out = tmp_path / "a.x3d"
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(out), "--x3d-version", "3.3", "--layout", "centers"]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(out), "--x3d-version", "3.3", "--layout", "centers"]) == 0
     doc = etree.parse(str(out))
     assert doc.getroot().get("version") == "3.3"
     assert x3d_schema("3.3").validate(doc)
@@ -124,7 +125,7 @@ def test_x3d_33_and_centers_from_the_command_line(tmp_path):
 
 
 def test_progress_bar_only_on_a_terminal(capsys):
-    p = cli.Progress(["a", "b"], enabled=True)
+    p = common.Progress(["a", "b"], enabled=True)
     p.step("a")
     p.close()
     assert capsys.readouterr().err == ""  # pytest's stderr is not a terminal

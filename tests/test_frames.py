@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -31,6 +32,11 @@ def test_pack_round_trip(c, status):
 @given(st.lists(st.tuples(st.integers(0, 14), st.integers(0, 65535), counts9, st.integers(0, 15)), min_size=1,
                 max_size=20), st.lists(st.integers(1, 60), min_size=1, max_size=10))
 def test_sample_stream_round_trips_through_any_split(samples, cuts):
+    # Each sample one counter on from the previous one of its sensor (a repeated counter is a duplicate).
+    start: dict[int, int] = {}
+    samples = [(s, start.setdefault(s, c) + sum(1 for x in samples[:i] if x[0] == s), v, f)
+               for i, (s, c, v, f) in enumerate(samples)]
+    samples = [(s, c & 0xFFFF, v, f) for s, c, v, f in samples]
     stream = b"".join(encode_sample(s, c, v, f) for s, c, v, f in samples)
     dec = Decoder()
     got, pos, k = [], 0, 0
@@ -101,3 +107,29 @@ def test_bad_arguments_to_the_encoder():
     with pytest.raises(ValueError):
         encode_frame(0, {16: [0] * 9})
     assert frames.unpack_counts(frames.pack_counts(range(9)))[0] == tuple(range(9))
+
+
+def test_duplicates_and_late_samples_are_dropped_and_loss_is_counted_right():
+    """The findings: 400 duplicated datagrams gave 400 samples; 200 shuffled samples were 6,652 'lost'."""
+    rng = np.random.default_rng(1)
+    dec = Decoder()
+    got = []
+    for c in range(200):
+        d = encode_sample(5, c, [c % 4096] * 9)
+        got += dec.feed(d) + dec.feed(d)  # every datagram twice
+    assert [g.counter for g in got] == list(range(200))
+    assert dec.stats.duplicates == 200 and dec.stats.lost == 0
+    dec = Decoder()
+    order = np.arange(200)
+    for k in range(0, 200, 10):  # reordered within blocks of ten, as a network may
+        rng.shuffle(order[k:k + 10])
+    got = [g for c in order for g in dec.feed(encode_sample(6, int(c), [1] * 9))]
+    counters = [g.counter for g in got]
+    assert counters == sorted(counters)  # what goes on is in order: late ones are dropped
+    assert len(got) + dec.stats.late == 200 and dec.stats.lost == 0 and dec.stats.duplicates == 0
+    # Real loss is still loss: every third sample never comes.
+    dec = Decoder()
+    for c in range(300):
+        if c % 3:
+            dec.feed(encode_sample(7, c, [1] * 9))
+    assert dec.stats.lost == 99 and dec.stats.late == 0

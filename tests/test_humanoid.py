@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from lxml import etree
 
-from hanim_tools import humanoid, rebase, vrml, x3d
+from hanim_tools import extract, humanoid, rebase, scene, vrml, x3d
 from hanim_tools.errors import HumanoidError
 from hanim_tools.rebase import RebaseOptions
 
@@ -15,12 +15,12 @@ from .conftest import x3d_world_points
 BOX = "IndexedFaceSet { coord Coordinate { point [ 0 0 0, 1 0 0, 0 1 0, 0 0 1 ] } coordIndex [ 0 1 2 -1 0 2 3 -1 ] }"
 
 
-def scene(body: str) -> vrml.Scene:
+def scene(body: str) -> scene.Scene:
     return vrml.parse("#VRML V2.0 utf8\n" + body, "t.wrl")
 
 
 def test_native_hanim_nodes_in_vrml_syntax_and_transforms_baked():
-    h = humanoid.from_scene(scene(f"""
+    h = extract.from_scene(scene(f"""
     HAnimHumanoid {{ name "n" skeleton [
       HAnimJoint {{ name "humanoid_root" children [
         HAnimSegment {{ name "sacrum" children [
@@ -36,7 +36,7 @@ def test_native_hanim_nodes_in_vrml_syntax_and_transforms_baked():
 
 
 def test_joint_translations_of_the_source_are_baked_into_the_humanoid_frame():
-    h = humanoid.from_scene(scene(f"""
+    h = extract.from_scene(scene(f"""
     PROTO Joint [ exposedField SFString name "" exposedField SFVec3f translation 0 0 0
                   exposedField SFVec3f center 0 0 0 exposedField MFNode children [] ] {{ Group {{}} }}
     PROTO Segment [ exposedField SFString name "" exposedField MFNode children [] ] {{ Group {{}} }}
@@ -61,7 +61,7 @@ def test_shared_geometry_stays_shared_where_it_can():
                                                 geometry DEF G {BOX} }} }}
       HAnimJoint {{ name "b_joint" center 0 5 0 children HAnimSegment {{ name "b"
         children Shape {{ appearance USE APP geometry USE G }} }} }} ] }} }}"""
-    h = humanoid.from_scene(scene(text))
+    h = extract.from_scene(scene(text))
     centers = etree.fromstring(x3d.to_x3d(rebase.rebase(h, RebaseOptions(layout="centers"))))
     assert len(centers.findall(".//IndexedFaceSet[@DEF='G']")) == 1
     assert len(centers.findall(".//IndexedFaceSet[@USE='G']")) == 1
@@ -77,7 +77,7 @@ def test_shared_geometry_stays_shared_where_it_can():
 
 
 def test_primitives_are_tessellated_with_a_warning(caplog):
-    h = humanoid.from_scene(scene(
+    h = extract.from_scene(scene(
         'HAnimHumanoid { skeleton HAnimJoint { name "humanoid_root" children HAnimSegment { name "s"'
         ' children Transform { translation 0 1 0 children Shape { geometry Sphere { radius 0.5 } } } } } }'))
     pts = h.root.segment.points
@@ -87,7 +87,7 @@ def test_primitives_are_tessellated_with_a_warning(caplog):
 
 
 def test_sites_and_viewpoints():
-    h = humanoid.from_scene(scene(
+    h = extract.from_scene(scene(
         'HAnimHumanoid { skeleton HAnimJoint { name "humanoid_root" children HAnimSegment { name "s"'
         f' children [ Shape {{ geometry {BOX} }} HAnimSite {{ name "s_tip_pt" translation 0 2 0 }} ] }} }}'
         ' viewpoints [ DEF Front Viewpoint { position 0 1 3 } ] }'))
@@ -115,5 +115,5 @@ def test_sites_and_viewpoints():
 ])
 def test_unusable_humanoids_are_clear_errors(body, message):
     with pytest.raises(HumanoidError) as e:
-        humanoid.from_scene(scene(body))
+        extract.from_scene(scene(body))
     assert message in str(e.value) and str(e.value).startswith("t.wrl")

@@ -7,7 +7,7 @@ import importlib.util
 import numpy as np
 import trimesh
 
-from hanim_tools import humanoid, vrml
+from hanim_tools import extract, humanoid, scene, vrml
 from hanim_tools.skeleton import ANDY15
 
 from .conftest import ANDYLOW, ROOT
@@ -37,7 +37,7 @@ def test_structure_and_defect():
 
 
 def test_segments_are_closed_outward_meshes_in_the_default_pose():
-    h = humanoid.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
+    h = extract.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
     allpts = []
     for j in h.root.walk():
         (mesh,) = j.segment.meshes

@@ -20,8 +20,9 @@ from hypothesis import strategies as st
 from hanim_tools import quat
 from hanim_tools.marg import sim
 from hanim_tools.marg.frames import encode_sample
-from hanim_tools.mutup import protocol as P
-from hanim_tools.mutup.client import AuthError, MutupClient
+from hanim_tools.errors import HanimError
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.server import MutupServer, ServerConfig
 
 BIN = Path(sys.executable).parent
@@ -59,18 +60,19 @@ class Sensors:
     async def run(self, seconds: float) -> None:
         end = time.monotonic() + seconds
         start = time.monotonic()
+        first = self.i
         while time.monotonic() < end:
             k = self.i % len(self.rec.t)
             for j in self.sensors:
                 self.sock.sendto(encode_sample(j, self.i & 0xFFFF, self.rec.counts[k, j]), ("127.0.0.1", self.base + j))
             self.i += 1
-            await asyncio.sleep(max(0.0, start + self.i * 0.01 - time.monotonic()))
+            await asyncio.sleep(max(0.0, start + (self.i - first) * 0.01 - time.monotonic()))
 
     def close(self) -> None:
         self.sock.close()
 
 
-async def collect(client: MutupClient, seconds: float) -> list[P.Frame]:
+async def collect(client: MutupClient, seconds: float) -> list[D.Frame]:
     frames = []
     gen = client.frames()
 
@@ -170,7 +172,7 @@ def test_join_leave_limits_and_killed_clients():
         t1, t2 = asyncio.ensure_future(collect(c1, 1.5)), asyncio.ensure_future(collect(c2, 1.5))
         await asyncio.sleep(0.5)
         over = MutupClient("127.0.0.1", port, name="over", reconnect=False)
-        with pytest.raises(Exception, match="busy"):
+        with pytest.raises(HanimError, match=r"refused us \(busy\): the server is full"):
             async for _ in over.frames():
                 pass
         assert server.stats.busy >= 1
@@ -208,7 +210,7 @@ def test_a_silent_sensor_becomes_stale():
         await server.start()
         sensors = Sensors(base)
         client = MutupClient("127.0.0.1", port)
-        task = asyncio.ensure_future(collect(client, 2.0))
+        task = asyncio.ensure_future(collect(client, 1.7))  # ends while the other sensors still send
         await sensors.run(0.8)
         sensors.sensors.remove(4)  # sensor 4 goes silent
         await sensors.run(1.0)
@@ -220,7 +222,7 @@ def test_a_silent_sensor_becomes_stale():
     frames = run(main())
     status4 = np.array([f.status[4] for f in frames])
     assert np.any(status4 == 0)  # it was fresh...
-    assert status4[-1] & P.STATUS_STALE  # ...and is stale at the end
+    assert status4[-1] & D.STATUS_STALE  # ...and is stale at the end
     assert all(f.status[3] == 0 for f in frames[-20:])  # its neighbours are not
 
 
@@ -256,11 +258,11 @@ def test_authentication_end_to_end():
         sensors = asyncio.ensure_future(feeder.run(1.5))
         good = await collect(MutupClient("127.0.0.1", port, secret=b"s3cret"), 1.0)
         bad = MutupClient("127.0.0.1", port, secret=b"wrong", reconnect=False)
-        with pytest.raises(AuthError):
+        with pytest.raises(HanimError, match=r"refused us \(auth\): authentication failed"):
             async for _ in bad.frames():
                 pass
         none = MutupClient("127.0.0.1", port, reconnect=False)
-        with pytest.raises(AuthError, match="shared secret"):
+        with pytest.raises(HanimError, match="shared secret"):
             async for _ in none.frames():
                 pass
         await sensors
@@ -327,3 +329,30 @@ def test_multicast_transport():
     assert client.multicast_joined and len(frames) > 50
     # Every frame came twice (unicast and multicast) and the copy was dropped as old.
     assert client.receiver.old > 0.8 * client.receiver.received
+
+
+@pytest.mark.parametrize("batched", [True, False])
+def test_fanout_reaches_every_address(batched):
+    import socket
+
+    from hanim_tools.mutup.fanout import Fanout
+
+    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(40)]
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for r in receivers:
+            r.bind(("127.0.0.1", 0))
+            r.settimeout(2)
+        sender.setblocking(False)
+        fan = Fanout(sender)
+        fan.enabled = fan.enabled and batched
+        addrs = [r.getsockname() for r in receivers]
+        for k in range(3):
+            data = bytes([k]) * (100 + k)
+            assert fan.send(data, addrs) == (40, 0)
+            assert all(r.recv(4096) == data for r in receivers)
+        assert fan.send(b"x", []) == (0, 0)
+    finally:
+        sender.close()
+        for r in receivers:
+            r.close()

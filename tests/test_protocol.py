@@ -1,6 +1,11 @@
-"""MUTUP's sans-I/O core: framing, handshakes, authentication, frames; fuzzed."""
+"""MUTUP's sans-I/O core: framing, handshakes, return routability, deadlines, frames; fuzzed.
+
+No sockets here: the state machines and codecs are driven directly, with the time passed in.
+"""
 
 from __future__ import annotations
+
+import struct
 
 import numpy as np
 import pytest
@@ -8,50 +13,102 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hanim_tools import quat
-from hanim_tools.errors import ProtocolError
+from hanim_tools.errors import LocalProtocolError, ProtocolError, RemoteProtocolError
+from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup import protocol as P
+from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
+
+LAYOUT = P.Layout(ANDY15_NAMES, ANDY15_PARENTS, 100.0, "vqf")
+CLIENT_ADDR = ("127.0.0.1", 40000)
 
 
 def handshake(secret_server=None, secret_client=None):
-    server = P.ServerConnection(secret=secret_server, now=0.0)
+    server = P.ServerConnection(secret=secret_server, now=0.0, session=7)
     client = P.ClientConnection(name="viewer", secret=secret_client)
     client.receive(server.data_to_send())
     events = server.receive(client.data_to_send(), now=0.1)
     return server, client, events
 
 
+def streaming(now: float = 0.2):
+    """A server and client connection through the whole handshake, with the data address proven."""
+    server, client, _ = handshake()
+    server.welcome(7000, LAYOUT)
+    client.receive(server.data_to_send())
+    token = server.probe(client.probe_key, CLIENT_ADDR, now)
+    assert client.token(token)
+    events = server.receive(client.data_to_send(), now)
+    assert events == [P.Proved(CLIENT_ADDR, True)]
+    assert client.receive(server.data_to_send()) == [P.Ready()]
+    return server, client
+
+
 def test_control_framing_round_trip_and_limits():
-    msgs = [{"type": "status"}, {"type": "hello", "name": "é" * 10, "version": 1}]
+    msgs = [{"type": "status"}, {"type": "hello", "name": "é" * 10, "version": 2}]
     wire = b"".join(P.encode_control(m) for m in msgs)
     dec = P.ControlDecoder()
     got = []
     for i in range(len(wire)):  # one byte at a time
         got.extend(dec.feed(wire[i:i + 1]))
     assert got == msgs
-    with pytest.raises(ProtocolError, match="exceeds"):
+    with pytest.raises(RemoteProtocolError, match="exceeds"):
         P.ControlDecoder().feed(b"\xff\xff")
-    with pytest.raises(ProtocolError, match="exceeds"):
+    with pytest.raises(LocalProtocolError, match="exceeds"):
         P.encode_control({"type": "x", "pad": "a" * 5000})
-    with pytest.raises(ProtocolError, match="not JSON"):
+    with pytest.raises(RemoteProtocolError, match="not JSON"):
         P.ControlDecoder().feed(b"\x00\x03abc")
 
 
-def test_message_without_type_is_rejected():
-    with pytest.raises(ProtocolError, match="with a 'type'"):
+def test_message_without_type_and_deeply_nested_json_are_peer_errors():
+    with pytest.raises(RemoteProtocolError, match="with a 'type'"):
         P.ControlDecoder().feed(b"\x00\x02[]")
+    deep = b"[" * 4000 + b"]" * 4000
+    with pytest.raises(RemoteProtocolError, match="nested too deeply|not JSON"):
+        P.ControlDecoder(limit=9000).feed(struct.pack(">H", len(deep)) + deep)
 
 
-def test_handshake_without_auth():
+def test_handshake_and_return_routability():
     server, client, events = handshake()
-    assert [e.kind for e in events] == ["hello"] and events[0].data["name"] == "viewer"
-    assert server.state is P.State.WELCOMED
-    server.welcome(7, 7000, {"sensors": 15, "rate": 100.0})
-    ev = client.receive(server.data_to_send())
-    assert ev[0].kind == "welcome" and client.cookie == server.cookie and client.state is P.State.WELCOMED
-    server.proved()
-    assert server.state is P.State.STREAMING
-    assert [e.kind for e in client.receive(server.data_to_send())] == ["ready"]
-    assert client.state is P.State.STREAMING
+    assert events == [P.Hello("viewer")] and server.state is P.State.WELCOMED
+    server.welcome(7000, LAYOUT)
+    (welcome,) = client.receive(server.data_to_send())
+    assert welcome == P.Welcome(7, 7000, LAYOUT) and client.state is P.State.WELCOMED
+    # The probe names the session; the server answers the probe's address with a token of the same size.
+    probe = client.probe_datagram()
+    assert D.decode_probe(probe) == (7, server.probe_key)
+    token = server.probe(server.probe_key, CLIENT_ADDR, now=0.2)
+    assert len(token) <= len(probe) and server.state is P.State.WELCOMED and server.addr is None
+    assert client.token(token)
+    assert server.receive(client.data_to_send(), now=0.3) == [P.Proved(CLIENT_ADDR, True)]
+    assert server.state is P.State.STREAMING and server.addr == CLIENT_ADDR
+    assert client.receive(server.data_to_send()) == [P.Ready()] and client.state is P.State.STREAMING
+
+
+def test_a_spoofed_probe_never_proves_the_victims_address():
+    server, client, _ = handshake()
+    server.welcome(7000, LAYOUT)
+    client.receive(server.data_to_send())
+    victim = ("192.0.2.9", 5000)
+    token = server.probe(server.probe_key, victim, now=0.2)  # the attacker spoofed the victim's address
+    assert token is not None  # one token of probe size goes to the victim, nothing more
+    # The attacker cannot read the token: anything else it sends proves nothing.
+    forged = {"type": "prove", "token": "00" * D.KEY_SIZE}
+    assert server.receive(P.encode_control(forged), now=0.3) == []
+    assert server.state is P.State.WELCOMED and server.addr is None
+    # More probes get at most one token per interval, and a wrong key gets none.
+    assert server.probe(server.probe_key, victim, now=0.21) is None
+    assert server.probe(b"x" * D.KEY_SIZE, victim, now=1.0) is None
+
+
+def test_a_nat_rebinding_is_proven_again_before_frames_move():
+    server, client = streaming()
+    moved = ("127.0.0.1", 40001)
+    assert server.probe(server.probe_key, CLIENT_ADDR, now=1.0) is None  # the proven address: keepalive only
+    token = server.probe(server.probe_key, moved, now=1.1)
+    assert server.addr == CLIENT_ADDR  # frames still go to the proven address
+    assert client.token(token)
+    assert server.receive(client.data_to_send(), now=1.2) == [P.Proved(moved, False)]
+    assert server.addr == moved and server.state is P.State.STREAMING
 
 
 def test_auth_challenge_response_never_sends_the_secret():
@@ -62,17 +119,22 @@ def test_auth_challenge_response_never_sends_the_secret():
     client.receive(challenge)
     hello = client.data_to_send()
     assert secret not in challenge + hello
-    assert [e.kind for e in server.receive(hello, now=0.0)] == ["hello"]
-    # The wrong secret fails, and the state stays where it was.
+    assert server.receive(hello, now=0.0) == [P.Hello("viewer")]
+    # The wrong secret fails with the code 'auth', and the state stays where it was.
     server2 = P.ServerConnection(secret=secret, now=0.0)
     bad = P.ClientConnection(name="viewer", secret=b"guess")
     bad.receive(server2.data_to_send())
-    with pytest.raises(ProtocolError, match="authentication failed"):
+    with pytest.raises(RemoteProtocolError, match="authentication failed") as info:
         server2.receive(bad.data_to_send(), now=0.0)
-    assert server2.state is P.State.CHALLENGED
+    assert info.value.code == "auth" and server2.state is P.State.CHALLENGED
+    # A non-ASCII digest is a refusal too, not an exception from hmac.
+    server3 = P.ServerConnection(secret=secret, now=0.0)
+    with pytest.raises(RemoteProtocolError, match="authentication failed"):
+        server3.receive(P.encode_control({"type": "hello", "version": 2, "name": "v", "auth": "é" * 64}), 0.0)
     # No secret at all, when the server asks for one, is a clear client-side error.
-    with pytest.raises(ProtocolError, match="requires a shared secret"):
+    with pytest.raises(RemoteProtocolError, match="requires a shared secret") as info:
         P.ClientConnection(name="x").receive(P.ServerConnection(secret=secret, now=0.0).data_to_send())
+    assert info.value.code == "auth"
 
 
 def test_a_replayed_digest_does_not_work_with_a_new_nonce():
@@ -83,43 +145,117 @@ def test_a_replayed_digest_does_not_work_with_a_new_nonce():
     hello = c.data_to_send()
     b = P.ServerConnection(secret=secret, now=0.0)
     b.data_to_send()
-    with pytest.raises(ProtocolError, match="authentication failed"):
+    with pytest.raises(RemoteProtocolError, match="authentication failed"):
         b.receive(hello, now=0.0)
+
+
+def test_a_version_1_client_is_refused_with_the_code_version():
+    server = P.ServerConnection(secret=None, now=0.0)
+    with pytest.raises(RemoteProtocolError, match="version 1 is not supported.*speaks version 2") as info:
+        server.receive(P.encode_control({"type": "hello", "version": 1, "name": "old"}), now=0.0)
+    assert info.value.code == "version"
+    server.error(info.value.code, str(info.value))
+    (refused,) = P.ClientConnection(name="reader").receive(server.data_to_send())
+    assert refused.code == "version" and "speaks version 2" in refused.reason
+    old = P.ClientConnection(name="new")
+    with pytest.raises(RemoteProtocolError, match="speaks protocol 1") as info:
+        old.receive(P.encode_control({"type": "challenge", "version": 1, "nonce": "n", "auth": False}))
+    assert info.value.code == "version"
+
+
+def test_refusals_carry_a_code_not_a_text_to_match():
+    server, client, _ = handshake()
+    server.error("busy", "the server is full (64 clients)")
+    assert client.receive(server.data_to_send()) == [P.Refused("busy", "the server is full (64 clients)")]
+    assert server.state is P.State.CLOSED and server.data_to_send() == b""  # closed: nothing more is sent
+    s2, c2, _ = handshake()
+    s2.bye("server shutting down")
+    assert c2.receive(s2.data_to_send()) == [P.ServerBye("server shutting down")]
 
 
 def test_illegal_transitions_raise_and_leave_the_state():
     server = P.ServerConnection(secret=None, now=0.0)
-    with pytest.raises(ProtocolError, match="before hello"):
+    with pytest.raises(RemoteProtocolError, match="before hello"):
         server.receive(P.encode_control({"type": "status"}), now=0.0)
     assert server.state is P.State.CHALLENGED
-    with pytest.raises(ProtocolError, match="not allowed in state challenged"):
-        server.proved()
+    with pytest.raises(LocalProtocolError, match="welcome is not allowed in state challenged"):
+        server.welcome(7000, LAYOUT)
     assert server.state is P.State.CHALLENGED
     s, c, _ = handshake()
-    with pytest.raises(ProtocolError, match="hello after the handshake"):
-        s.receive(P.encode_control({"type": "hello", "version": 1, "name": "x"}), now=0.0)
+    with pytest.raises(RemoteProtocolError, match="hello after the handshake"):
+        s.receive(P.encode_control({"type": "hello", "version": 2, "name": "x"}), now=0.0)
     assert s.state is P.State.WELCOMED
-    with pytest.raises(ProtocolError, match="unknown control message"):
+    with pytest.raises(RemoteProtocolError, match="unknown control message"):
         s.receive(P.encode_control({"type": "format_disk"}), now=0.0)
-    with pytest.raises(ProtocolError, match="version 2 is not supported"):
-        P.ServerConnection(secret=None, now=0.0).receive(
-            P.encode_control({"type": "hello", "version": 2, "name": "x"}), now=0.0)
+    with pytest.raises(RemoteProtocolError, match="reset kind"):
+        s.receive(P.encode_control({"type": "reset", "kind": "everything"}), now=0.0)
+    assert s.receive(P.encode_control({"type": "reset", "kind": "yaw"}), now=0.0) == [P.ResetRequest("yaw")]
+    with pytest.raises(LocalProtocolError, match="no probe before the welcome"):
+        P.ClientConnection(name="x").probe_datagram()
+
+
+def test_deadlines_pings_and_timeouts():
+    t = P.Timeouts(login=2.0, handshake=5.0, keepalive=2.0, client=6.0)
+    server = P.ServerConnection(secret=None, now=10.0, timeouts=t)
+    assert server.next_deadline() == 12.0  # the login deadline
+    assert server.tick(11.9) is None and server.tick(12.0) == "timeout"
+    server, client = streaming(now=0.3)
+    server.timeouts = t
+    server.data_to_send()
+    assert server.next_deadline() == pytest.approx(2.3)
+    assert server.tick(2.3) is None
+    ping = server.data_to_send()
+    assert b'"ping"' in ping
+    client.receive(ping)
+    assert server.receive(client.data_to_send(), now=2.4) == [P.Pong()]
+    assert server.tick(8.3) is None  # heard from at 2.4
+    assert server.tick(8.4) == "timeout"
+
+
+def test_hostile_welcomes_are_peer_errors():
+    good = {"type": "welcome", "session": 1, "udp_port": 7000, "probe": "ab" * 16, **LAYOUT.to_json()}
+    for bad, what in [({"udp_port": "abc"}, "udp_port"), ({"udp_port": 70000}, "udp_port"),
+                      ({"session": -1}, "session"), ({"probe": "zz"}, "probe key"),
+                      ({"names": ["a"] * 40, "parents": [-1] + [0] * 39}, "joints"),
+                      ({"parents": [-1, 5] + [0] * 13}, "parents"), ({"rate": "fast"}, "rate")]:
+        client = P.ClientConnection(name="x")
+        client.receive(P.encode_control({"type": "challenge", "version": 2, "nonce": "n", "auth": False}))
+        with pytest.raises(RemoteProtocolError, match=what):
+            client.receive(P.encode_control({**good, **bad}))
+        assert client.state is P.State.HELLO_SENT
+
+
+def test_a_welcome_carries_any_skeleton():
+    layout = P.Layout(("root", "spine", "head", "l_arm"), (-1, 0, 1, 1), 60.0, "quest")
+    server, client, _ = handshake()
+    server.welcome(7000, layout)
+    (welcome,) = client.receive(server.data_to_send())
+    assert welcome.layout == layout and welcome.layout.sensors == 4
 
 
 def test_frames_round_trip_and_status():
-    q = quat.normalize(np.random.default_rng(0).normal(size=(15, 4)))
-    status = np.arange(15, dtype=np.uint8) % 8
-    f = P.decode_frame(P.encode_frame(41, 1234, 1_700_000_000_000_000, q, status))
+    rng = np.random.default_rng(0)
+    q = quat.normalize(rng.normal(size=(15, 4)))
+    status = np.arange(15, dtype=np.uint8) % 4
+    f = D.decode_frame(D.encode_frame(41, 1234, 1_700_000_000_000_000, q, status))
     assert (f.seq, f.counter, f.timestamp_us) == (41, 1234, 1_700_000_000_000_000)
-    np.testing.assert_allclose(f.quats, q, atol=1e-7)
+    np.testing.assert_allclose(f.quats, q, atol=1e-6)
     np.testing.assert_array_equal(f.status, status)
     assert f.present.all()
-    # A partial mask: absent sensors read as identity and not seen.
-    g = P.decode_frame(P.encode_frame(1, 1, 1, q, status, mask=0b101))
+    g = D.decode_frame(D.encode_frame(1, 1, 1, q, status, mask=0b101))
     assert g.present.tolist() == [True, False, True] + [False] * 12
     np.testing.assert_array_equal(g.quats[1], [1, 0, 0, 0])
-    assert g.status[1] == P.STATUS_NOT_SEEN
-    assert len(P.encode_frame(0, 0, 0, q, status)) == 24 + 15 * 17
+    assert g.status[1] == D.STATUS_NOT_SEEN
+    assert len(D.encode_frame(0, 0, 0, q, status)) == 24 + 15 * 17
+    h = D.decode_frame(D.encode_frame(0, 0, 0, q[:4], status[:4]), n_sensors=4)
+    assert len(h.quats) == 4
+
+
+def test_a_frame_never_carries_a_non_finite_quaternion():
+    q = quat.identity((15,))
+    q[3] = np.nan
+    with pytest.raises(LocalProtocolError, match="not finite"):
+        D.encode_frame(0, 0, 0, q, np.zeros(15, np.uint8))
 
 
 @pytest.mark.parametrize("mutate, message", [
@@ -131,14 +267,14 @@ def test_frames_round_trip_and_status():
     (lambda b: b[:24] + np.array([2, 0, 0, 0], "<f4").tobytes() + b[40:], "not of unit length"),
 ])
 def test_malformed_frames(mutate, message):
-    good = P.encode_frame(1, 1, 1, quat.identity((15,)), np.zeros(15, np.uint8))
-    with pytest.raises(ProtocolError, match=message):
-        P.decode_frame(mutate(good))
+    good = D.encode_frame(1, 1, 1, quat.identity((15,)), np.zeros(15, np.uint8))
+    with pytest.raises(RemoteProtocolError, match=message):
+        D.decode_frame(mutate(good))
 
 
 def test_receiver_drops_old_and_counts_gaps_and_restarts():
-    r = P.FrameReceiver()
-    mk = lambda s: P.encode_frame(s, 0, 0, quat.identity((15,)), np.zeros(15, np.uint8))  # noqa: E731
+    r = D.FrameReceiver()
+    mk = lambda s: D.encode_frame(s, 0, 0, quat.identity((15,)), np.zeros(15, np.uint8))  # noqa: E731
     got = [r.feed(mk(s)) for s in (5, 6, 9, 8, 9, 10)]
     assert [g.seq if g else None for g in got] == [5, 6, 9, None, None, 10]
     assert r.gaps == 2 and r.old == 2 and r.received == 4
@@ -147,69 +283,64 @@ def test_receiver_drops_old_and_counts_gaps_and_restarts():
     assert r.feed(mk(100_000)) is not None  # ahead: counted as a gap
     assert r.gaps == gaps + 100_000 - 11
     assert r.feed(mk(3)) is not None  # far behind: a restarted server, not an old datagram
-    r2 = P.FrameReceiver()
+    r2 = D.FrameReceiver()
     assert r2.feed(mk(0xFFFFFFFF)) is not None and r2.feed(mk(0)) is not None and r2.gaps == 0  # wraps
     assert r.feed(b"junk") is None and r.bad == 1
 
 
-def test_cookie_datagrams():
-    c = b"0123456789abcdef"
-    assert P.decode_cookie(P.encode_cookie(c)) == c
-    assert P.decode_cookie(b"MUTC" + c[:-1]) is None and P.decode_cookie(b"XXXX" + c) is None
+def test_probe_and_token_datagrams():
+    k = b"0123456789abcdef"
+    assert D.decode_probe(D.encode_probe(9, k)) == (9, k)
+    assert D.decode_token(D.encode_token(9, k)) == (9, k)
+    assert D.decode_probe(D.encode_token(9, k)) is None and D.decode_token(D.encode_probe(9, k)) is None
+    assert D.decode_probe(D.encode_probe(9, k)[:-1]) is None and D.PROBE_SIZE == D.TOKEN_SIZE == 24
 
 
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=400))
 def test_fuzz_frame_decoders(data):
     try:
-        P.decode_frame(data)
-    except ProtocolError:
+        D.decode_frame(data)
+    except RemoteProtocolError:
         pass
-    r = P.FrameReceiver()
+    r = D.FrameReceiver()
     r.feed(data)  # counts, never raises
     assert r.bad + r.received == 1
-    assert P.decode_cookie(data) in (None, data[4:])
+    probe = D.decode_probe(data)
+    assert probe is None or (len(data) == 24 and data[:4] == b"MUTP" and probe[1] == data[8:])
+
+
+_VALID = [P.encode_control(m) for m in (
+    {"type": "hello", "version": 2, "name": "x"}, {"type": "status"}, {"type": "reset"}, {"type": "pong"},
+    {"type": "bye"}, {"type": "prove", "token": "00" * 16})]
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.binary(max_size=80), max_size=6))
+@given(st.lists(st.one_of(st.binary(max_size=80), st.sampled_from(_VALID)), max_size=8))
 def test_fuzz_control_link(chunks):
-    server = P.ServerConnection(secret=b"k", now=0.0)
-    try:
-        for c in chunks:
-            server.receive(c, now=0.0)
-    except ProtocolError:
-        pass
-    client = P.ClientConnection(name="x", secret=b"k")
-    try:
-        for c in chunks:
-            client.receive(c)
-    except ProtocolError:
-        pass
-
-
-@pytest.mark.parametrize("batched", [True, False])
-def test_fanout_reaches_every_address(batched):
-    import socket
-
-    from hanim_tools.mutup.fanout import Fanout
-
-    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(40)]
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        for r in receivers:
-            r.bind(("127.0.0.1", 0))
-            r.settimeout(2)
-        sender.setblocking(False)
-        fan = Fanout(sender)
-        fan.enabled = fan.enabled and batched
-        addrs = [r.getsockname() for r in receivers]
-        for k in range(3):
-            data = bytes([k]) * (100 + k)
-            assert fan.send(data, addrs) == (40, 0)
-            assert all(r.recv(4096) == data for r in receivers)
-        assert fan.send(b"x", []) == (0, 0)
-    finally:
-        sender.close()
-        for r in receivers:
-            r.close()
+    """Any byte stream: the server either raises a RemoteProtocolError with a known code (and its
+    state is what it was before that chunk) or returns typed events; it never streams unproven."""
+    server = P.ServerConnection(secret=None, now=0.0)
+    server.data_to_send()
+    kinds = (P.Hello, P.Proved, P.StatusRequest, P.ResetRequest, P.Bye, P.Pong)
+    for c in chunks:
+        before = server.state
+        try:
+            events = server.receive(c, now=0.0)
+        except RemoteProtocolError as exc:
+            assert exc.code in ("protocol", "version", "auth")
+            assert server.state in (before, P.State.WELCOMED)  # a chunk may hold a good hello before the bad part
+            break
+        assert all(isinstance(e, kinds) for e in events)
+        if server.state is P.State.WELCOMED:
+            server.welcome(7000, LAYOUT)
+    assert server.state is not P.State.STREAMING and server.addr is None  # no token was ever sent
+    client = P.ClientConnection(name="x")
+    for c in chunks:
+        try:
+            events = client.receive(c)
+        except ProtocolError as exc:
+            assert isinstance(exc, RemoteProtocolError)
+            break
+        assert all(isinstance(e, (P.Welcome, P.Ready, P.Refused, P.ServerBye, P.StatusReport, P.ResetNotice))
+                   for e in events)

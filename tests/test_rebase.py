@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hanim_tools import humanoid, rebase, vrml, x3d
+from hanim_tools import extract, humanoid, rebase, scene, vrml, x3d
 from hanim_tools.errors import RebaseError
 from hanim_tools.rebase import RebaseOptions, connection_points, load_rig
 from hanim_tools.skeleton import ANDY15, default_ratio
@@ -14,7 +14,7 @@ from .conftest import ANDYLOW, x3d_joint_positions, x3d_world_points
 
 
 def load(path) -> humanoid.Humanoid:
-    return humanoid.from_scene(vrml.parse(path.read_text(encoding="utf-8"), path.name))
+    return extract.from_scene(vrml.parse(path.read_text(encoding="utf-8"), path.name))
 
 
 def source_world(h: humanoid.Humanoid) -> dict[str, np.ndarray]:

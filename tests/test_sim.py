@@ -127,7 +127,7 @@ def test_end_to_end_on_loopback(tmp_path, layout):
         counts = np.array([r.counts for r in rows])
         idx = np.array([r.counter for r in rows])
         g, a, m = cal[j].apply(counts)
-        q = estimate_orientation(a, m, g, rate_hz=100.0)
+        q = estimate_orientation(g, a, m, rate_hz=100.0)
         err = np.degrees(quat.angle_between(q, q_true[idx, j]))[100:]
         assert np.sqrt(np.mean(err**2)) < 3.0, (j, np.sqrt(np.mean(err**2)))
         assert err.max() < 8.0

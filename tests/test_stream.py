@@ -9,7 +9,7 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.marg import sim
-from hanim_tools.mutup.protocol import STATUS_NOT_SEEN, Frame
+from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, Frame
 from hanim_tools.skeleton import ANDY15
 from hanim_tools.stream import EventWriter, PoseSolver
 

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from hanim_tools import cli, humanoid, rebase, vrml, x3d
+from hanim_tools import extract, humanoid, rebase, vrml, x3d
+from hanim_tools.cli import rebase as rebase_cli
 from hanim_tools.humanoid import Skin
 from hanim_tools.rebase import RebaseOptions
 
@@ -30,7 +31,7 @@ POSE = {  # several joints, nested ones included (shoulder -> elbow -> wrist, hi
 
 
 def andy(layout="local") -> humanoid.Humanoid:
-    h = humanoid.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
+    h = extract.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
     return rebase.rebase(h, RebaseOptions(layout=layout))
 
 
@@ -107,14 +108,14 @@ def test_a_pose_gives_the_same_vertices_in_usd_and_x3d(layout):
 def test_golden_andy_usda(tmp_path):
     """Regenerate with `make golden` after a deliberate change."""
     out = tmp_path / "Andy.usda"
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(out)]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(out)]) == 0
     assert out.read_bytes() == (GOLDEN / "Andy.usda").read_bytes()
 
 
 def test_usdc_and_usd_outputs_open(tmp_path):
     for ext in ("usdc", "usd"):
         out = tmp_path / f"Andy.{ext}"
-        assert cli.rebase_main([str(ANDYLOW), "-o", str(out)]) == 0
+        assert rebase_cli.main([str(ANDYLOW), "-o", str(out)]) == 0
         assert out.read_bytes()[:8] == b"PXR-USDC"
         stage = Usd.Stage.Open(str(out))
         assert stage.GetDefaultPrim().GetName() == "Andy"
@@ -124,12 +125,12 @@ def test_pose_file_from_the_command_line(tmp_path, capsys):
     pose = tmp_path / "pose.json"
     pose.write_text(json.dumps({k: list(v) for k, v in POSE.items()}))
     out = tmp_path / "posed.usda"
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(out), "--pose", str(pose)]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(out), "--pose", str(pose)]) == 0
     usd = skinned_points(Usd.Stage.Open(str(out)))
     world = x3d_world_points(x3d.to_x3d(andy()), POSE)
     np.testing.assert_allclose(usd["l_hand"], world["l_hand"], atol=1e-6)
     pose.write_text('{"l_tail": [0, 0, 1, 1]}')
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(out), "--pose", str(pose)]) == 2
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(out), "--pose", str(pose)]) == 2
     assert "does not have: l_tail" in capsys.readouterr().err
 
 

@@ -10,14 +10,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hanim_tools import vrml
+from hanim_tools import scene, vrml
 from hanim_tools.errors import HanimError, VRMLSyntaxError
 from hanim_tools.files import decode
 
 H = "#VRML V2.0 utf8\n"
 
 
-def parse(body: str, header: str = H) -> vrml.Scene:
+def parse(body: str, header: str = H) -> scene.Scene:
     return vrml.parse(header + body, "t.wrl")
 
 
@@ -106,7 +106,7 @@ def test_proto_defaults_and_is():
     p = s.protos["Thing"]
     assert [d.name for d in p.interface] == ["where", "tags", "poke"]
     body = p.body[0]
-    assert body.fields["translation"] == vrml.IsLink("where")
+    assert body.fields["translation"] == scene.IsLink("where")
     a, b = s.nodes
     assert a.proto is p and a.get("where") == (1.0, 2.0, 3.0) and a.get("tags") == ["a"]
     assert b.get("where") == (4.0, 5.0, 6.0)
@@ -133,7 +133,7 @@ def test_externproto_is_kept_with_a_warning(caplog):
 def test_routes():
     s = parse("DEF T TimeSensor {} DEF I OrientationInterpolator {}\n"
               "ROUTE T.fraction_changed TO I.set_fraction")
-    assert s.routes == [vrml.Route("T", "fraction_changed", "I", "set_fraction", 3)]
+    assert s.routes == [scene.Route("T", "fraction_changed", "I", "set_fraction", 3)]
 
 
 def test_script_with_declarations():

@@ -8,7 +8,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from lxml import etree
 
-from hanim_tools import cli, humanoid, numfmt, rebase, vrml, x3d
+from hanim_tools import extract, humanoid, numfmt, rebase, vrml, x3d
+from hanim_tools.cli import rebase as rebase_cli
 from hanim_tools.rebase import RebaseOptions
 from hanim_tools.skeleton import ANDY15, LOA1_JOINTS, to_hanim20
 
@@ -16,14 +17,14 @@ from .conftest import ANDYLOW, GOLDEN, x3d_schema
 
 
 def andy(**opts) -> bytes:
-    h = humanoid.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
+    h = extract.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
     return x3d.to_x3d(rebase.rebase(h, RebaseOptions(**opts)))
 
 
 def test_golden_andy_x3d_byte_for_byte(tmp_path):
     """Regenerate with `make golden` after a deliberate change to the output."""
     out = tmp_path / "Andy.x3d"
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(out)]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(out)]) == 0
     assert out.read_bytes() == (GOLDEN / "Andy.x3d").read_bytes()
 
 
@@ -34,7 +35,7 @@ def test_output_is_deterministic():
 @pytest.mark.parametrize("version", ["4.0", "3.3"])
 @pytest.mark.parametrize("layout", ["local", "centers"])
 def test_schema_valid(version, layout):
-    h = humanoid.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
+    h = extract.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
     data = x3d.to_x3d(rebase.rebase(h, RebaseOptions(layout=layout)), x3d.X3DOptions(version=version))
     schema = x3d_schema(version)
     doc = etree.fromstring(data)
@@ -46,14 +47,14 @@ def test_schema_valid(version, layout):
 
 @pytest.mark.parametrize("joints", ["all", "andy15"])
 def test_nancy_schema_valid(nancy_path, joints):
-    h = humanoid.from_scene(vrml.parse(nancy_path.read_text(), "nancy.wrl"))
+    h = extract.from_scene(vrml.parse(nancy_path.read_text(), "nancy.wrl"))
     data = x3d.to_x3d(rebase.rebase(h, RebaseOptions(joints=joints)))
     schema = x3d_schema("4.0")
     assert schema.validate(etree.fromstring(data)), schema.error_log
 
 
 def test_nancy_keeps_shared_materials_shared(nancy_path):
-    h = humanoid.from_scene(vrml.parse(nancy_path.read_text(), "nancy.wrl"))
+    h = extract.from_scene(vrml.parse(nancy_path.read_text(), "nancy.wrl"))
     doc = etree.fromstring(x3d.to_x3d(rebase.rebase(h)))
     defs = doc.findall(".//Material[@DEF='Pants_Color']")
     uses = doc.findall(".//Material[@USE='Pants_Color']")
@@ -100,7 +101,7 @@ def test_humanoid_lists_are_complete_and_script_routes_every_joint():
 
 def test_info_records_origin_and_pose_order(tmp_path):
     out = tmp_path / "Andy.x3d"
-    cli.rebase_main([str(ANDYLOW), "-o", str(out), "--joints", "andy15"])
+    rebase_cli.main([str(ANDYLOW), "-o", str(out), "--joints", "andy15"])
     hum = etree.parse(str(out)).find(".//HAnimHumanoid")
     info = hum.get("info")
     assert "humanoidVersion=AndyLow stand-in 1.0" in info
@@ -109,7 +110,7 @@ def test_info_records_origin_and_pose_order(tmp_path):
 
 
 def test_no_script_option():
-    h = humanoid.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
+    h = extract.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
     doc = etree.fromstring(x3d.to_x3d(rebase.rebase(h), x3d.X3DOptions(script=False)))
     assert doc.find(".//Script") is None and doc.find(".//ROUTE") is None
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from lxml import etree
 
-from hanim_tools import cli, humanoid, rebase, vrml, x3d
+from hanim_tools import extract, humanoid, rebase, vrml, x3d
+from hanim_tools.cli import rebase as rebase_cli
 from hanim_tools.errors import HumanoidError, X3DInputError
 from hanim_tools.rebase import RebaseOptions
 from hanim_tools.x3d_reader import read_x3d
@@ -31,7 +32,7 @@ def test_golden_round_trip_is_byte_identical():
 @pytest.mark.parametrize("layout", ["local", "centers"])
 @pytest.mark.parametrize("version", ["4.0", "3.3"])
 def test_round_trips_of_written_files(nancy_path, layout, version):
-    src = humanoid.from_scene(vrml.parse(nancy_path.read_text(), "nancy.wrl"))
+    src = extract.from_scene(vrml.parse(nancy_path.read_text(), "nancy.wrl"))
     first = write(rebase.rebase(src, RebaseOptions(layout=layout)), version=version)
     again = write(read_x3d(first.decode(), "n.x3d"), version=version)
     assert again == first
@@ -53,7 +54,7 @@ def test_skinned_humanoid_round_trip_and_schema():
 
 def test_rebase_from_x3d_to_centers_keeps_every_vertex(tmp_path):
     out = tmp_path / "Andy2.x3d"
-    assert cli.rebase_main([str(GOLDEN / "Andy.x3d"), "--layout", "centers", "-o", str(out)]) == 0
+    assert rebase_cli.main([str(GOLDEN / "Andy.x3d"), "--layout", "centers", "-o", str(out)]) == 0
     a = x3d_world_points((GOLDEN / "Andy.x3d").read_bytes())
     b = x3d_world_points(out.read_bytes())
     for name in a:
@@ -63,7 +64,7 @@ def test_rebase_from_x3d_to_centers_keeps_every_vertex(tmp_path):
     assert x3d_schema("4.0").validate(doc)
     # ...and on to USD.
     usd = tmp_path / "Andy2.usda"
-    assert cli.rebase_main([str(out), "-o", str(usd)]) == 0
+    assert rebase_cli.main([str(out), "-o", str(usd)]) == 0
     assert b"def SkelRoot" in usd.read_bytes()
 
 
@@ -146,7 +147,7 @@ def test_bad_x3d_is_a_clear_error(text, error, message):
 def test_bad_x3d_from_the_command_line(tmp_path):
     bad = tmp_path / "bad.x3d"
     bad.write_text("<X3D><Scene><HAnimHumanoid><HAnimJoint name='r' rotation='0 1 x 0'/></HAnimHumanoid></Scene></X3D>")
-    assert cli.rebase_main([str(bad), "-o", str(tmp_path / "o.x3d")]) == 2
+    assert rebase_cli.main([str(bad), "-o", str(tmp_path / "o.x3d")]) == 2
 
 
 def test_external_entities_are_not_resolved(tmp_path):
@@ -164,9 +165,9 @@ def test_external_entities_are_not_resolved(tmp_path):
 
 def test_the_bundled_model_converted_by_the_readme_commands(tmp_path):
     a = tmp_path / "Andy.x3d"
-    assert cli.rebase_main([str(ANDYLOW), "-o", str(a)]) == 0
+    assert rebase_cli.main([str(ANDYLOW), "-o", str(a)]) == 0
     b = tmp_path / "Andy2.x3d"
-    assert cli.rebase_main([str(a), "--layout", "centers", "-o", str(b)]) == 0
+    assert rebase_cli.main([str(a), "--layout", "centers", "-o", str(b)]) == 0
     assert (ROOT / "README.md").read_text().count("--layout centers") >= 1
 
 

@@ -4,9 +4,14 @@ The thesis's server made one QUEST object per sensor and typed each
 sensor's calibration in by hand; its future work asked for one estimator
 serving all sensors with the calibration from a file. :class:`SensorBank`
 is that: raw counts of any sensor in, its sensor-to-earth (ENU) quaternion
-(w, x, y, z) out. With the ``quest`` estimator the samples of one instant are
-solved in one vectorized call; ``vqf`` keeps one filter per sensor (each
-call is a few microseconds of compiled code).
+(w, x, y, z) out. It is calibration plus dispatch: the estimator is one
+filter over all sensors (:mod:`.estimators`), called through its public
+``step``.
+
+A sample whose units are degenerate (:func:`~.estimators.valid_samples`)
+never reaches the filter; a sensor whose estimate comes out non-finite is
+reset. Both are reported in :attr:`SensorBank.invalid` for the frame's status
+bits.
 """
 
 from __future__ import annotations
@@ -14,8 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .calibration import Calibration
-from .estimators import DEFAULT_ESTIMATOR, QuestParams, _alpha, make_estimator
-from .quest import quest
+from .estimators import DEFAULT_ESTIMATOR, make_estimator
 
 __all__ = ["SensorBank"]
 
@@ -29,17 +33,11 @@ class SensorBank:
         self.rate_hz = float(rate_hz)
         self.estimator = estimator
         self.n = n_sensors
+        self.filter = make_estimator(estimator, rate_hz, params, n=n_sensors)
         self.updates = np.zeros(n_sensors, dtype=np.int64)
-        if estimator == "quest":
-            self.params = params or QuestParams()
-            self._a = _alpha(self.params.prefilter_tau, self.rate_hz)
-            self._ad = _alpha(self.params.dip_tau, self.rate_hz)
-            self._acc = np.zeros((n_sensors, 3))
-            self._mag = np.zeros((n_sensors, 3))
-            self._dip = np.zeros(n_sensors)
-        else:
-            self._filters = [make_estimator(estimator, rate_hz, params) for _ in range(n_sensors)]
-            self._vqfs = [getattr(f, "_vqf", None) for f in self._filters]
+        self.rejected = np.zeros(n_sensors, dtype=np.int64)  # degenerate samples kept out of the filter
+        self.resets = np.zeros(n_sensors, dtype=np.int64)  # estimates gone bad and reset
+        self.invalid = np.zeros(n_sensors, dtype=bool)  # the sensor's last sample was not taken
         cal = [self.calibration[j] for j in range(n_sensors)]
         # Stacked calibration for vectorized unit conversion: value = (c - bias) @ M^T.
         self._bias = np.array([[*c.gyr.bias, *c.acc.bias, *c.mag.bias] for c in cal])
@@ -49,51 +47,36 @@ class SensorBank:
             self._mat[j, 3:6, 3:6] = c.acc.matrix.T
             self._mat[j, 6:9, 6:9] = c.mag.matrix.T
 
+    @property
+    def nominal(self) -> bool:
+        """True when no sensor has a calibration of its own (the converters' nominal scale)."""
+        return not self.calibration.sensors
+
     def units(self, sensors: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """Raw counts (k, 9) of the given sensors to units (k, 9): gyr rad/s, acc m/s², mag µT."""
         c = np.asarray(counts, dtype=float) - self._bias[sensors]
         return np.matmul(c[:, None, :], self._mat[sensors])[:, 0, :]
 
     def update(self, sensors, counts) -> np.ndarray:
-        """Orientations (k, 4) after one new sample of each listed sensor; ``counts`` (k, 9)."""
+        """Orientations (k, 4) after one new sample of each listed sensor; ``counts`` (k, 9).
+
+        Each sensor may be listed once. A rejected sample leaves its sensor's
+        orientation where it was and sets ``invalid`` for it.
+        """
         sensors = np.asarray(sensors, dtype=np.intp).reshape(-1)
         if sensors.size and (sensors.min() < 0 or sensors.max() >= self.n):
             raise ValueError(f"sensor numbers must be 0..{self.n - 1}")
         u = self.units(sensors, np.asarray(counts, dtype=float).reshape(-1, 9))
-        if self.estimator == "quest":
-            return self._quest(sensors, u[:, 3:6], u[:, 6:9])
-        out = np.empty((len(sensors), 4))
-        if self.estimator == "vqf":
-            # The hot path of the server: the VQF objects are called directly.
-            g3 = u.reshape(-1, 3, 3)
-            vqfs = self._vqfs
-            for k, j in enumerate(sensors.tolist()):
-                v = vqfs[j]
-                row = g3[k]
-                v.update(row[0], row[1], row[2])
-                out[k] = v.getQuat9D()
-        else:
-            for k, j in enumerate(sensors.tolist()):
-                out[k] = self._filters[j].update_units(u[k])
-        self.updates[sensors] += 1
-        return out
-
-    def _quest(self, sensors: np.ndarray, acc: np.ndarray, mag: np.ndarray) -> np.ndarray:
-        first = self.updates[sensors] == 0
-        a = np.where(first[:, None], 1.0, self._a)
-        fa = self._acc[sensors] + a * (acc - self._acc[sensors])
-        fm = self._mag[sensors] + a * (mag - self._mag[sensors])
-        self._acc[sensors] = fa
-        self._mag[sensors] = fm
-        self.updates[sensors] += 1
-        p = self.params
-        if p.dip_deg is not None:
-            return quest(fa, fm, dip_rad=np.deg2rad(p.dip_deg), weights=p.weights)
-        ua = fa / np.linalg.norm(fa, axis=1, keepdims=True)
-        um = fm / np.linalg.norm(fm, axis=1, keepdims=True)
-        measured = np.arccos(np.clip(np.sum(ua * um, axis=1), -1.0, 1.0)) - np.pi / 2
-        ad = np.where(first, 1.0, self._ad)
-        dip = self._dip[sensors] + ad * (measured - self._dip[sensors])
-        self._dip[sensors] = dip
-        ref = np.stack([np.zeros_like(dip), np.cos(dip), -np.sin(dip)], axis=1)
-        return quest(fa, fm, ref_mag=ref, weights=p.weights)
+        q = self.filter.step(u[:, 0:3], u[:, 3:6], u[:, 6:9], sensors)
+        ok = self.filter.last_valid
+        bad = ~np.isfinite(q).all(axis=1) | (np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-6)
+        if bad.any():
+            gone = sensors[bad]
+            self.filter.reset(gone)
+            self.resets[gone] += 1
+            q[bad] = (1.0, 0.0, 0.0, 0.0)
+            ok = ok & ~bad
+        self.updates[sensors[ok]] += 1
+        self.rejected[sensors[~ok]] += 1
+        self.invalid[sensors] = ~ok
+        return q

@@ -40,6 +40,8 @@ __all__ = [
     "fit_ellipsoid",
     "fit_gyro_bias",
     "fit_sensor",
+    "fit_recording",
+    "SensorFit",
     "find_still",
     "dumps",
     "loads",
@@ -205,6 +207,45 @@ def fit_sensor(counts: np.ndarray, rate_hz: float, *, field_ut: float = 50.0,
     still = rate < STILL_RATE
     acc_points = c[still, 3:6] if still.sum() >= 50 else c[:, 3:6]
     return SensorCalibration(gyr, fit_ellipsoid(acc_points, gravity), fit_ellipsoid(c[:, 6:9], field_ut))
+
+
+@dataclass
+class SensorFit:
+    """What :func:`fit_recording` found for one sensor, for a summary line."""
+
+    sensor: int
+    samples: int
+    still: int
+    acc_spread: float  # relative spread of |acc| over the still samples
+    mag_spread: float  # relative spread of |mag|
+
+
+def fit_recording(data: bytes, rate_hz: float, *, field_ut: float = 50.0, gravity: float = GRAVITY,
+                  still_seconds: float = 1.0, where: str = "<recording>") -> tuple[Calibration, list[SensorFit]]:
+    """Fit every sensor of a raw MARG byte stream (either layout): the calibration and a summary per sensor."""
+    from .frames import Decoder
+
+    dec = Decoder()
+    by_sensor: dict[int, list] = {}
+    for smp in dec.feed(data):
+        by_sensor.setdefault(smp.sensor, []).append(smp.counts)
+    if not by_sensor:
+        raise CalibrationError(f"{where}: no MARG samples found "
+                               f"({dec.stats.bytes_in} bytes, {dec.stats.crc_errors} CRC errors)")
+    sensors, fits = {}, []
+    for sid, rows in sorted(by_sensor.items()):
+        counts = np.array(rows)
+        try:
+            cal = fit_sensor(counts, rate_hz, field_ut=field_ut, gravity=gravity, still_seconds=still_seconds)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{where}: sensor {sid}: {exc}") from exc
+        sensors[sid] = cal
+        gyr, acc, mag = cal.apply(counts)
+        still = np.linalg.norm(gyr, axis=1) < STILL_RATE
+        ea = np.std(np.linalg.norm(acc[still] if still.sum() >= 50 else acc, axis=1)) / gravity
+        em = np.std(np.linalg.norm(mag, axis=1)) / field_ut
+        fits.append(SensorFit(sid, len(counts), int(still.sum()), float(ea), float(em)))
+    return Calibration(sensors), fits
 
 
 def dumps(cal: Calibration) -> str:

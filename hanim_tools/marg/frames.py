@@ -132,7 +132,9 @@ class DecoderStats:
     frames: int = 0
     bytes_skipped: int = 0  # garbage between valid samples/frames
     crc_errors: int = 0
-    lost: int = 0  # samples missing according to the counters
+    lost: int = 0  # samples missing according to the counters (and never delivered)
+    duplicates: int = 0  # dropped: the same counter again
+    late: int = 0  # dropped: behind the newest counter of their sensor (reordered)
     lost_by_sensor: dict[int, int] = field(default_factory=dict)
 
 
@@ -146,20 +148,59 @@ class Decoder:
     """
 
     _MAX = frame_size(MAX_SENSORS)
+    REORDER_WINDOW = 256  # samples: a counter less than this far behind is late, further is a restart
+    _WINDOW_MASK = (1 << REORDER_WINDOW) - 1
 
     def __init__(self) -> None:
         self._buf = bytearray()
         self.stats = DecoderStats()
         self._last_counter: dict[int, int] = {}
+        # per sensor: (bit k set = counter newest - k was skipped and has not come, samples since the first)
+        self._missing: dict[int, tuple[int, int]] = {}
 
-    def _note_counter(self, sensor: int, counter: int) -> None:
+    def _accept(self, sensor: int, counter: int) -> bool:
+        """Whether a sample is new, by its sensor's 16-bit counter; counts loss, duplicates and late ones.
+
+        A counter ahead of the newest (by less than half the counter range) is
+        new, and the counters it skips are counted lost. The same counter again
+        is a duplicate. One up to :attr:`REORDER_WINDOW` behind is a duplicate
+        of one already seen, or a late arrival: late ones are dropped too (the
+        filters need samples in order) but are no longer lost. One further
+        behind is a restarted sensor, whose count starts afresh.
+        """
         last = self._last_counter.get(sensor)
+        st = self.stats
         if last is not None:
-            gap = (counter - last - 1) & 0xFFFF
-            if 0 < gap < 0x8000:  # a large "gap" is a restart or reorder, not loss
-                self.stats.lost += gap
-                self.stats.lost_by_sensor[sensor] = self.stats.lost_by_sensor.get(sensor, 0) + gap
+            ahead = (counter - last) & 0xFFFF
+            missing, span = self._missing[sensor]
+            if ahead == 0:
+                st.duplicates += 1
+                return False
+            if ahead >= 0x8000 and 0x10000 - ahead < self.REORDER_WINDOW:
+                back = 0x10000 - ahead
+                if missing >> back & 1:  # a skipped one, arriving late
+                    self._missing[sensor] = (missing & ~(1 << back), span)
+                    st.late += 1
+                    st.lost -= 1
+                    st.lost_by_sensor[sensor] -= 1
+                elif back > span:  # from before this sensor's first sample here
+                    st.late += 1
+                else:
+                    st.duplicates += 1
+                return False
+            if ahead < 0x8000:
+                gap = ahead - 1
+                if gap:
+                    st.lost += gap
+                    st.lost_by_sensor[sensor] = st.lost_by_sensor.get(sensor, 0) + gap
+                skipped = ((1 << gap) - 1) << 1
+                self._missing[sensor] = ((missing << ahead | skipped) & self._WINDOW_MASK,
+                                         min(span + ahead, self.REORDER_WINDOW))
+                self._last_counter[sensor] = counter
+                return True
+        self._missing[sensor] = (0, 0)  # first sample, or a restart
         self._last_counter[sensor] = counter
+        return True
 
     def _one_sample(self, data: bytes) -> list[Sample] | None:
         """Fast path: a datagram that is exactly one valid sample, with nothing buffered."""
@@ -167,12 +208,12 @@ class Decoder:
             return None
         sensor = data[2]
         counter = data[3] | data[4] << 8
-        counts, status = unpack_counts(data[5:5 + PAYLOAD_SIZE])
-        self._note_counter(sensor, counter)
         st = self.stats
         st.bytes_in += SAMPLE_SIZE
+        if not self._accept(sensor, counter):
+            return []
         st.samples += 1
-        return [Sample(sensor, counter, counts, status)]
+        return [Sample(sensor, counter, *unpack_counts(data[5:5 + PAYLOAD_SIZE]))]
 
     def feed(self, data: bytes) -> list[Sample]:
         if not self._buf and len(data) == SAMPLE_SIZE and data[0] == 0xAA and data[1] == 0x55:
@@ -208,10 +249,9 @@ class Decoder:
                     continue
                 sensor = body[0]
                 (counter,) = struct.unpack_from("<H", body, 1)
-                counts, status = unpack_counts(body[3:])
-                self._note_counter(sensor, counter)
-                out.append(Sample(sensor, counter, counts, status))
-                self.stats.samples += 1
+                if self._accept(sensor, counter):
+                    out.append(Sample(sensor, counter, *unpack_counts(body[3:])))
+                    self.stats.samples += 1
                 pos += SAMPLE_SIZE
             elif kind == 0x66:
                 if n - pos < FRAME_HEADER:
@@ -229,11 +269,10 @@ class Decoder:
                     pos += 1
                     continue
                 for k, sensor in enumerate(sensors):
-                    off = 4 + k * PAYLOAD_SIZE
-                    counts, status = unpack_counts(body[off:off + PAYLOAD_SIZE])
-                    self._note_counter(sensor, counter)
-                    out.append(Sample(sensor, counter, counts, status))
-                self.stats.samples += len(sensors)
+                    if self._accept(sensor, counter):
+                        off = 4 + k * PAYLOAD_SIZE
+                        out.append(Sample(sensor, counter, *unpack_counts(body[off:off + PAYLOAD_SIZE])))
+                        self.stats.samples += 1
                 self.stats.frames += 1
                 pos += size
             else:

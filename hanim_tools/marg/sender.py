@@ -7,7 +7,7 @@ import socket
 import time
 from typing import Iterable
 
-__all__ = ["UdpSender", "pace"]
+__all__ = ["UdpSender", "pace", "run_simulation"]
 
 log = logging.getLogger(__name__)
 
@@ -50,3 +50,54 @@ def pace(start: float, index: int, period: float) -> None:
     delay = start + index * period - time.perf_counter()
     if delay > 0:
         time.sleep(delay)
+
+
+def run_simulation(motion, model, *, rate_hz: float, speed: float, samples: int | None, layout: str,
+                   packet_size: int, sensors: list[int], sender: UdpSender | None, raw=None,
+                   disturbance=None, first=None, chunk: float = 1.0) -> int:
+    """Simulate ``motion`` and send it as the sensors would, in real time; the samples sent.
+
+    ``samples`` None runs until interrupted, continuing the motion. The next
+    ``chunk`` seconds of data are simulated on a worker thread while this one
+    sends, so the stream never pauses for them (numpy lets the two
+    interleave). ``raw``, a binary file, also gets every datagram. Pacing
+    matters only to a listener: with no ``sender`` (or ``speed`` 0) it runs as
+    fast as it can. ``first``, the first chunk if the caller simulated it already.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from . import sim
+
+    adapters = sim.Adapters(layout, packet_size, sensors)
+    period = 0.0 if speed == 0 or sender is None else 1.0 / (rate_hz * speed)
+
+    def make(at: int):
+        return sim.simulate(motion, rate_hz=rate_hz, duration=chunk, start=at / rate_hz, model=model,
+                            disturbance=disturbance)
+
+    pool = ThreadPoolExecutor(max_workers=1)
+    start = time.perf_counter()
+    index = 0
+    try:
+        rec = first if first is not None else make(0)
+        offset = 0
+        upcoming = pool.submit(make, len(rec.t))
+        while samples is None or index < samples:
+            if index - offset >= len(rec.t):
+                offset = index
+                rec = upcoming.result()
+                upcoming = pool.submit(make, offset + len(rec.t))
+            k = index - offset
+            grams = adapters.step(index & 0xFFFF, rec.counts[k], rec.saturated[k])
+            pace(start, index, period)
+            if sender is not None:
+                sender.send(grams)
+            if raw is not None:
+                for _, d in grams:
+                    raw.write(d)
+            index += 1
+    except KeyboardInterrupt:
+        log.info("stopped after %d samples", index)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+    return index

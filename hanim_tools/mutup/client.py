@@ -1,11 +1,13 @@
 """The MUTUP client (asyncio layer around :mod:`.protocol`).
 
-:class:`MutupClient` connects over TCP, answers the challenge, proves its
-UDP address by sending the cookie from its own UDP socket (again every
-second, which also keeps a NAT mapping open), and yields the frames it
-receives. When the server goes away it reconnects with exponential backoff
-and resumes; frames older than the newest seen are dropped and gaps counted
-(:class:`~.protocol.FrameReceiver`).
+:class:`MutupClient` connects over TCP, answers the challenge, and proves
+its UDP address: it probes from its own UDP socket, the server answers that
+address with a token, and the client returns the token over TCP (again
+every second as a keepalive, and whenever a NAT rebinding moves it). It
+yields the frames it receives, decoded for the skeleton the server's
+welcome names. When the server goes away it reconnects with backoff (reset
+after every session that streamed) and resumes; frames older than the newest
+seen are dropped and gaps counted (:class:`~.datagrams.FrameReceiver`).
 """
 
 from __future__ import annotations
@@ -13,19 +15,19 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
+import struct
 from dataclasses import dataclass
 from typing import AsyncIterator
 
-from ..errors import HanimError, ProtocolError
+from ..errors import HanimError, ProtocolError, RefusedError
+from . import datagrams as D
 from . import protocol as P
 
-__all__ = ["MutupClient", "ClientStats", "AuthError"]
+__all__ = ["MutupClient", "ClientStats"]
 
 log = logging.getLogger(__name__)
 
-
-class AuthError(HanimError):
-    """The server refused us for a reason retrying will not fix (authentication, version)."""
+_RETRYABLE = (OSError, ConnectionError, asyncio.TimeoutError, asyncio.IncompleteReadError)
 
 
 @dataclass
@@ -34,6 +36,7 @@ class ClientStats:
     reconnects: int = 0
     busy: int = 0
     queue_drops: int = 0
+    tokens: int = 0
 
 
 class _Datagrams(asyncio.DatagramProtocol):
@@ -50,12 +53,15 @@ class _Datagrams(asyncio.DatagramProtocol):
 class MutupClient:
     """Frames from a hanim-serve; ``async for frame in client.frames(): ...``.
 
-    ``reconnect``: keep trying (backoff 0.5 s doubling to ``max_backoff``)
-    when the server is unreachable, busy or goes away.
+    ``reconnect``: keep trying (backoff 0.25 s doubling to ``max_backoff``,
+    back to the start after every session that streamed) when the server is
+    unreachable, busy or goes away. A refusal that retrying cannot fix (wrong
+    secret, protocol version) and a server that breaks the protocol end it
+    with a :class:`~hanim_tools.errors.HanimError`.
     """
 
     def __init__(self, host: str, port: int = 7000, *, name: str = "hanim-stream", secret: bytes | None = None,
-                 reconnect: bool = True, max_backoff: float = 8.0, queue_size: int = 256,
+                 reconnect: bool = True, max_backoff: float = 1.0, queue_size: int = 256,
                  multicast: bool = False) -> None:
         self.host = host
         self.port = port
@@ -65,19 +71,23 @@ class MutupClient:
         self.max_backoff = max_backoff
         self.multicast = multicast
         self.multicast_joined = False
-        self.receiver = P.FrameReceiver()
+        self.receiver = D.FrameReceiver()
         self.stats = ClientStats()
-        self.welcome: dict = {}
+        self.layout: P.Layout | None = None
+        self.session: int | None = None
         self.connected = asyncio.Event()
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=queue_size)
         self._conn: P.ClientConnection | None = None
         self._writer: asyncio.StreamWriter | None = None
-        self._resets: list[dict] = []
+        self._resets: list[P.ResetNotice] = []
         self._closing = False
         self._status_waiters: list[asyncio.Future] = []
 
+    def __repr__(self) -> str:
+        return f"<MutupClient {self.host}:{self.port}>"
+
     # -- public API --------------------------------------------------------
-    async def frames(self) -> AsyncIterator[P.Frame]:
+    async def frames(self) -> AsyncIterator[D.Frame]:
         """Frames as they arrive, across reconnections, until :meth:`close`."""
         runner = asyncio.ensure_future(self._run())
         try:
@@ -101,26 +111,19 @@ class MutupClient:
             except (asyncio.CancelledError, Exception):  # noqa: BLE001 - shutting down
                 pass
 
-    def take_resets(self) -> list[dict]:
-        """Reset (pose calibration) requests that arrived since the last call."""
+    def take_resets(self) -> list[P.ResetNotice]:
+        """Reset (pose calibration) notices that arrived since the last call."""
         out, self._resets = self._resets, []
         return out
 
-    async def send(self, msg: dict) -> None:
-        if self._conn is None or self._writer is None:
-            raise HanimError("not connected")
-        self._conn.send(msg)
-        self._flush()
-        await self._writer.drain()
-
-    async def request_reset(self) -> None:
-        """Ask the server for a pose reset; it is relayed to every client (this one included)."""
-        await self.send({"type": "reset"})
+    async def request_reset(self, kind: str = "full") -> None:
+        """Ask the server for a reset; it is relayed to every client (this one included)."""
+        await self._send(lambda c: c.request_reset(kind))
 
     async def request_status(self, timeout: float = 2.0) -> dict:
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._status_waiters.append(fut)
-        await self.send({"type": "status"})
+        await self._send(lambda c: c.request_status())
         return await asyncio.wait_for(fut, timeout)
 
     async def close(self) -> None:
@@ -128,7 +131,7 @@ class MutupClient:
         if self._conn is not None and self._writer is not None and not self._writer.is_closing():
             try:
                 # Written, not drained: the transport sends it before the socket closes.
-                self._conn.send({"type": "bye", "reason": "client closing"})
+                self._conn.bye()
                 self._flush()
                 self._writer.close()
             except (OSError, RuntimeError, ConnectionError):
@@ -137,6 +140,13 @@ class MutupClient:
             self._queue.put_nowait(None)
 
     # -- internals ------------------------------------------------------------
+    async def _send(self, action) -> None:
+        if self._conn is None or self._writer is None:
+            raise HanimError("not connected")
+        action(self._conn)
+        self._flush()
+        await asyncio.wait_for(self._writer.drain(), 5.0)
+
     def _flush(self) -> None:
         if self._conn is not None and self._writer is not None and not self._writer.is_closing():
             data = self._conn.data_to_send()
@@ -144,6 +154,12 @@ class MutupClient:
                 self._writer.write(data)
 
     def _datagram(self, data: bytes) -> None:
+        conn = self._conn
+        if conn is not None and data[:4] == D.TOKEN_MAGIC:
+            if conn.token(data):
+                self.stats.tokens += 1
+                self._flush()
+            return
         frame = self.receiver.feed(data)
         if frame is None:
             return
@@ -156,18 +172,25 @@ class MutupClient:
         self._queue.put_nowait(frame)
 
     async def _run(self) -> None:
-        backoff = 0.5
+        backoff = 0.25
+        where = f"{self.host}:{self.port}"
         while not self._closing:
             try:
                 await self._session()
-                backoff = 0.5
-            except AuthError:
-                raise
-            except (OSError, ConnectionError, ProtocolError, asyncio.TimeoutError, asyncio.IncompleteReadError) as exc:
+            except RefusedError as exc:
+                if exc.fatal or not self.reconnect:
+                    raise HanimError(f"{where}: {exc}") from exc
+                log.warning("%s: %s; retrying in %.2f s", where, exc, backoff)
+            except ProtocolError as exc:  # a server that breaks the protocol: retrying will not help
+                if exc.code in ("auth", "version"):
+                    raise HanimError(f"{where}: {exc}") from exc
+                raise HanimError(f"{where}: not a hanim-serve this client can talk to: {exc}") from exc
+            except _RETRYABLE as exc:
                 if not self.reconnect or self._closing:
-                    raise HanimError(f"{self.host}:{self.port}: {exc}") from exc
-                log.warning("connection to %s:%d: %s; retrying in %.1f s", self.host, self.port,
-                            exc or exc.__class__.__name__, backoff)
+                    raise HanimError(f"{where}: {exc or exc.__class__.__name__}") from exc
+                log.warning("connection to %s: %s; retrying", where, exc or exc.__class__.__name__)
+            if self.connected.is_set():
+                backoff = 0.25  # a session that streamed was a good one: start the backoff over
             self.connected.clear()
             if self._closing or not self.reconnect:
                 break
@@ -178,6 +201,7 @@ class MutupClient:
             self._queue.put_nowait(None)
 
     async def _session(self) -> None:
+        """One connection, until it fails: it always ends by an exception."""
         loop = asyncio.get_running_loop()
         reader, writer = await asyncio.wait_for(asyncio.open_connection(self.host, self.port), 5.0)
         self._writer = writer
@@ -189,50 +213,41 @@ class MutupClient:
                 data = await asyncio.wait_for(reader.read(4096), 30.0)
                 if not data:
                     raise ConnectionError("the server closed the connection")
-                try:
-                    events = conn.receive(data)
-                except ProtocolError as exc:
-                    if "secret" in str(exc) or "protocol" in str(exc):
-                        raise AuthError(str(exc)) from exc
-                    raise
+                events = conn.receive(data)
                 self._flush()
                 for ev in events:
-                    if ev.kind == "welcome":
-                        self.welcome = ev.data
+                    if isinstance(ev, P.Welcome):
+                        self.layout, self.session = ev.layout, ev.session
+                        if self.receiver.n != ev.layout.sensors:
+                            self.receiver = D.FrameReceiver(ev.layout.sensors)
                         transport, _ = await loop.create_datagram_endpoint(
-                            lambda: _Datagrams(self), remote_addr=(self.host, int(ev.data["udp_port"])))
-                        offer = ev.data.get("multicast")
-                        if self.multicast and isinstance(offer, dict):
+                            lambda: _Datagrams(self), remote_addr=(self.host, ev.udp_port))
+                        offer = ev.layout.multicast
+                        if self.multicast and offer:
                             local = writer.get_extra_info("sockname")
-                            mtransport = await self._join_multicast(loop, str(offer.get("group")),
-                                                                    int(offer.get("port", 0)), local[0])
+                            mtransport = await self._join_multicast(loop, offer["group"], offer["port"], local[0])
                         elif self.multicast:
                             log.warning("the server offers no multicast; receiving by unicast only")
-                        keep = asyncio.ensure_future(self._prove(transport, conn))
-                    elif ev.kind == "ready":
+                        keep = asyncio.ensure_future(self._probe(transport, conn))
+                    elif isinstance(ev, P.Ready):
                         self.stats.connects += 1
                         self.receiver.newest = None  # a (re)started server numbers frames anew
                         self.connected.set()
-                        log.info("streaming from %s:%d (session %s)", self.host, self.port,
-                                 self.welcome.get("session"))
-                    elif ev.kind == "busy":
-                        self.stats.busy += 1
-                        raise ConnectionError(f"server busy: {ev.data.get('reason', '')}")
-                    elif ev.kind == "error":
-                        reason = str(ev.data.get("reason", ""))
-                        if "authentication" in reason or "version" in reason:
-                            raise AuthError(f"the server refused us: {reason}")
-                        raise ConnectionError(f"server error: {reason}")
-                    elif ev.kind == "bye":
-                        raise ConnectionError(f"server said bye: {ev.data.get('reason', '')}")
-                    elif ev.kind == "reset":
-                        self._resets.append(ev.data)
-                    elif ev.kind == "status":
+                        log.info("streaming from %s:%d (session %s)", self.host, self.port, self.session)
+                    elif isinstance(ev, P.Refused):
+                        if ev.code == "busy":
+                            self.stats.busy += 1
+                        raise RefusedError(ev.code, ev.reason)
+                    elif isinstance(ev, P.ServerBye):
+                        raise ConnectionError(f"server said bye: {ev.reason}")
+                    elif isinstance(ev, P.ResetNotice):
+                        self._resets.append(ev)
+                    elif isinstance(ev, P.StatusReport):
                         for fut in self._status_waiters:
                             if not fut.done():
                                 fut.set_result(ev.data)
                         self._status_waiters.clear()
-                await writer.drain()
+                await asyncio.wait_for(writer.drain(), 5.0)
         finally:
             if keep is not None:
                 keep.cancel()
@@ -243,12 +258,12 @@ class MutupClient:
             self._conn = None
             self._writer = None
 
-    async def _prove(self, transport, conn: P.ClientConnection) -> None:
-        """Send the cookie from our UDP socket: fast until streaming, then as a keepalive."""
+    async def _probe(self, transport, conn: P.ClientConnection) -> None:
+        """Probe from our UDP socket: often until streaming, then once a second as a keepalive."""
+        probe = conn.probe_datagram()
         while True:
-            if conn.cookie is not None:
-                transport.sendto(P.encode_cookie(conn.cookie))
-            await asyncio.sleep(1.0 if conn.state is P.State.STREAMING else 0.2)
+            transport.sendto(probe)
+            await asyncio.sleep(1.0 if conn.state is P.State.STREAMING else 0.1)
 
     async def _join_multicast(self, loop, group: str, port: int, interface: str):
         """A second UDP socket, bound to the group's port and joined to the group the server offers,
@@ -257,8 +272,6 @@ class MutupClient:
         Frames then arrive twice (unicast and multicast); the receiver drops
         the second copy as old.
         """
-        import struct
-
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:

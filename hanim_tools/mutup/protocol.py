@@ -1,14 +1,22 @@
-"""MUTUP: a TCP control link plus a UDP data link per client (spec: docs/protocol.md).
+"""MUTUP's control link: framing, typed events and the two state machines (spec: docs/protocol.md).
 
 Sans-I/O: nothing here touches a socket, an event loop or the clock. The
-classes take bytes (and the current time, from the caller) and return
-events and bytes to send; the asyncio server and client are thin layers
-around them, and the tests drive them directly.
+connections take bytes (and the current time, from the caller) and return
+typed events; what they have to send is queued and taken with
+:meth:`data_to_send`. The asyncio server and client are thin layers around
+them, and the tests drive them directly.
 
 Control messages are JSON objects, each preceded by its length as a
-big-endian u16, at most :data:`MAX_CONTROL` bytes. Data datagrams are
-binary (:func:`encode_frame`). Quaternions are (w, x, y, z), sensor-to-earth,
-ENU, as everywhere in hanim-tools.
+big-endian u16, at most :data:`MAX_CONTROL` bytes. A peer's violation raises
+:class:`~hanim_tools.errors.RemoteProtocolError` (with the refusal code to
+answer with) and leaves the state as it was; asking a state machine for a
+transition its state does not allow raises
+:class:`~hanim_tools.errors.LocalProtocolError`.
+
+Protocol version 2 proves the data link's address the other way round from
+version 1: the client probes from its UDP socket, the server answers that
+address with a fresh token, and only a client that returns the token over
+its TCP link gets frames there (no UDP reflection, see docs/security.md).
 """
 
 from __future__ import annotations
@@ -21,29 +29,22 @@ import secrets
 import struct
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from ..errors import ProtocolError
+from ..errors import LocalProtocolError, RemoteProtocolError
+from . import datagrams as D
 
 __all__ = [
-    "VERSION", "MAX_CONTROL", "STATUS_STALE", "STATUS_SATURATED", "STATUS_NOT_SEEN",
-    "encode_control", "ControlDecoder", "encode_frame", "decode_frame", "Frame", "FrameReceiver",
-    "encode_cookie", "decode_cookie", "auth_digest", "State", "ServerConnection", "ClientConnection",
-    "Event", "FRAME_MAGIC", "COOKIE_MAGIC",
+    "VERSION", "MAX_CONTROL", "MAX_NAME", "encode_control", "ControlDecoder", "auth_digest", "State",
+    "Timeouts", "ServerConnection", "ClientConnection", "Layout",
+    "Hello", "Proved", "StatusRequest", "ResetRequest", "Bye", "Pong",
+    "Welcome", "Ready", "Refused", "ServerBye", "StatusReport", "ResetNotice",
+    "RESET_KINDS",
 ]
 
-VERSION = 1
+VERSION = 2
 MAX_CONTROL = 4096
-FRAME_MAGIC = b"MUTD"
-COOKIE_MAGIC = b"MUTC"
-COOKIE_SIZE = 16
-# Per-sensor status bits in a frame.
-STATUS_STALE = 1  # nothing from the sensor for 200 ms
-STATUS_SATURATED = 2  # the raw sample hit the end of a converter's range
-STATUS_NOT_SEEN = 4  # no sample from this sensor yet (its quaternion is the identity)
-
-_HEAD = struct.Struct("<4sBBIIQH")  # magic, version, flags, seq, sample counter, timestamp us, mask
-_SENSOR = struct.Struct("<4fB")
+MAX_NAME = 64
+RESET_KINDS = ("full", "yaw", "mounting")
+_LEN = struct.Struct(">H")
 
 
 # --------------------------------------------------------------------------
@@ -54,12 +55,12 @@ def encode_control(msg: dict) -> bytes:
     """One control message on the wire: u16 length, then compact JSON."""
     body = json.dumps(msg, separators=(",", ":"), sort_keys=True).encode("utf-8")
     if len(body) > MAX_CONTROL:
-        raise ProtocolError(f"control message of {len(body)} bytes exceeds the {MAX_CONTROL}-byte limit")
-    return struct.pack(">H", len(body)) + body
+        raise LocalProtocolError(f"control message of {len(body)} bytes exceeds the {MAX_CONTROL}-byte limit")
+    return _LEN.pack(len(body)) + body
 
 
 class ControlDecoder:
-    """Split a TCP byte stream into control messages; raise ProtocolError on any violation."""
+    """Split a TCP byte stream into control messages; raise RemoteProtocolError on any violation."""
 
     def __init__(self, limit: int = MAX_CONTROL) -> None:
         self._buf = bytearray()
@@ -69,9 +70,9 @@ class ControlDecoder:
         self._buf += data
         out = []
         while len(self._buf) >= 2:
-            (n,) = struct.unpack_from(">H", self._buf)
+            (n,) = _LEN.unpack_from(self._buf)
             if n > self.limit:
-                raise ProtocolError(f"control message of {n} bytes exceeds the {self.limit}-byte limit")
+                raise RemoteProtocolError(f"control message of {n} bytes exceeds the {self.limit}-byte limit")
             if len(self._buf) < 2 + n:
                 break
             body = bytes(self._buf[2:2 + n])
@@ -79,125 +80,141 @@ class ControlDecoder:
             try:
                 msg = json.loads(body.decode("utf-8"))
             except (UnicodeDecodeError, ValueError) as exc:
-                raise ProtocolError(f"control message is not JSON: {exc}") from exc
+                raise RemoteProtocolError(f"control message is not JSON: {exc}") from exc
+            except RecursionError:
+                raise RemoteProtocolError("control message is nested too deeply") from None
             if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
-                raise ProtocolError("control message must be an object with a 'type'")
+                raise RemoteProtocolError("control message must be an object with a 'type'")
             out.append(msg)
         return out
-
-
-# --------------------------------------------------------------------------
-# Data datagrams
-
-
-@dataclass
-class Frame:
-    """One data datagram: the latest orientation of every sensor."""
-
-    seq: int
-    counter: int
-    timestamp_us: int
-    quats: np.ndarray  # (n, 4) w, x, y, z, sensor-to-earth ENU; identity where absent
-    status: np.ndarray  # (n,) uint8 status bits
-    present: np.ndarray  # (n,) bool: in the datagram's mask
-    flags: int = 0
-
-
-def encode_frame(seq: int, counter: int, timestamp_us: int, quats: np.ndarray, status: np.ndarray,
-                 mask: int | None = None, flags: int = 0) -> bytes:
-    """A data datagram: 24-byte header, then (w, x, y, z float32, status u8) per sensor in ``mask``."""
-    n = len(quats)
-    if mask is None:
-        mask = (1 << n) - 1
-    head = _HEAD.pack(FRAME_MAGIC, VERSION, flags, seq & 0xFFFFFFFF, counter & 0xFFFFFFFF,
-                      timestamp_us & 0xFFFFFFFFFFFFFFFF, mask)
-    rec = np.zeros(bin(mask).count("1"), dtype=[("q", "<f4", 4), ("s", "u1")])
-    sel = [k for k in range(n) if mask >> k & 1]
-    rec["q"] = np.asarray(quats, dtype=np.float32)[sel]
-    rec["s"] = np.asarray(status, dtype=np.uint8)[sel]
-    return head + rec.tobytes()
-
-
-def decode_frame(data: bytes, n_sensors: int = 15) -> Frame:
-    """Parse a data datagram; raises ProtocolError for anything malformed."""
-    if len(data) < _HEAD.size:
-        raise ProtocolError(f"datagram of {len(data)} bytes is shorter than a frame header")
-    magic, version, flags, seq, counter, ts, mask = _HEAD.unpack_from(data)
-    if magic != FRAME_MAGIC:
-        raise ProtocolError("datagram does not start with the MUTD magic")
-    if version != VERSION:
-        raise ProtocolError(f"frame version {version}, expected {VERSION}")
-    if mask >> n_sensors:
-        raise ProtocolError(f"frame names sensors beyond {n_sensors}")
-    idx = [k for k in range(n_sensors) if mask >> k & 1]
-    expect = _HEAD.size + _SENSOR.size * len(idx)
-    if len(data) != expect:
-        raise ProtocolError(f"frame of {len(data)} bytes, expected {expect} for {len(idx)} sensors")
-    rec = np.frombuffer(data, dtype=[("q", "<f4", 4), ("s", "u1")], offset=_HEAD.size)
-    quats = np.zeros((n_sensors, 4))
-    quats[:, 0] = 1.0
-    status = np.full(n_sensors, STATUS_NOT_SEEN, dtype=np.uint8)
-    present = np.zeros(n_sensors, dtype=bool)
-    q = rec["q"].astype(np.float64)
-    if not np.isfinite(q).all():
-        raise ProtocolError("frame holds a quaternion that is not finite")
-    norms = np.linalg.norm(q, axis=1)
-    if np.any(np.abs(norms - 1.0) > 1e-3):
-        raise ProtocolError("frame holds a quaternion that is not of unit length")
-    quats[idx] = q / norms[:, None]
-    status[idx] = rec["s"]
-    present[idx] = True
-    return Frame(seq, counter, ts, quats, status, present, flags)
-
-
-class FrameReceiver:
-    """Drops datagrams older than the newest seen, counts gaps, bad datagrams and reorders.
-
-    A sequence number far behind the newest (more than ``restart_gap``) is taken
-    as a restarted server, not as an old datagram.
-    """
-
-    def __init__(self, n_sensors: int = 15, restart_gap: int = 1000) -> None:
-        self.n = n_sensors
-        self.restart_gap = restart_gap
-        self.newest: int | None = None
-        self.received = 0
-        self.gaps = 0  # frames missing between consecutive received ones
-        self.old = 0  # dropped: older than the newest
-        self.bad = 0  # dropped: malformed
-
-    def feed(self, data: bytes) -> Frame | None:
-        try:
-            frame = decode_frame(data, self.n)
-        except ProtocolError:
-            self.bad += 1
-            return None
-        if self.newest is not None:
-            delta = (frame.seq - self.newest) & 0xFFFFFFFF
-            if delta == 0 or (delta >= 0x80000000 and (0x100000000 - delta) <= self.restart_gap):
-                self.old += 1
-                return None
-            if delta < 0x80000000:
-                self.gaps += delta - 1
-        self.newest = frame.seq
-        self.received += 1
-        return frame
-
-
-def encode_cookie(cookie: bytes) -> bytes:
-    return COOKIE_MAGIC + cookie
-
-
-def decode_cookie(data: bytes) -> bytes | None:
-    """The cookie of a proof datagram, or None for anything else."""
-    if len(data) == len(COOKIE_MAGIC) + COOKIE_SIZE and data.startswith(COOKIE_MAGIC):
-        return bytes(data[len(COOKIE_MAGIC):])
-    return None
 
 
 def auth_digest(secret: bytes, nonce: str, name: str) -> str:
     """HMAC-SHA256 over the server's nonce and the client's name: the secret never crosses the wire."""
     return hmac.new(secret, f"{nonce}|{name}".encode(), hashlib.sha256).hexdigest()
+
+
+# --------------------------------------------------------------------------
+# Events
+
+
+@dataclass(frozen=True)
+class Hello:
+    name: str
+
+
+@dataclass(frozen=True)
+class Proved:
+    """The client returned its token: frames go to ``addr`` from now on (``first``: streaming starts)."""
+
+    addr: tuple
+    first: bool
+
+
+@dataclass(frozen=True)
+class StatusRequest:
+    pass
+
+
+@dataclass(frozen=True)
+class ResetRequest:
+    kind: str = "full"
+
+
+@dataclass(frozen=True)
+class Bye:
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Pong:
+    pass
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What the server streams: the skeleton (joint names, parent numbers) and the sensors.
+
+    Sensor k drives joint k; ``parents[k]`` is -1 for the root and smaller
+    than ``k`` otherwise (parents first).
+    """
+
+    names: tuple[str, ...]
+    parents: tuple[int, ...]
+    rate: float = 100.0
+    estimator: str = ""
+    multicast: dict | None = None
+    extra: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def sensors(self) -> int:
+        return len(self.names)
+
+    def to_json(self) -> dict:
+        out = {"sensors": self.sensors, "names": list(self.names), "parents": list(self.parents),
+               "rate": self.rate, "estimator": self.estimator, **self.extra}
+        if self.multicast:
+            out["multicast"] = self.multicast
+        return out
+
+    @classmethod
+    def from_json(cls, msg: dict) -> Layout:
+        """Validate a welcome's layout; a hostile or broken server gets a RemoteProtocolError."""
+        names, parents, rate = msg.get("names"), msg.get("parents"), msg.get("rate", 100.0)
+        if not isinstance(names, list) or not 1 <= len(names) <= D.MAX_SENSORS \
+                or not all(isinstance(n, str) and 0 < len(n) <= MAX_NAME for n in names):
+            raise RemoteProtocolError(f"welcome names no usable joints (1 to {D.MAX_SENSORS} names)")
+        if not isinstance(parents, list) or len(parents) != len(names) or not all(
+                type(p) is int and (p == -1 if k == 0 else -1 <= p < k) for k, p in enumerate(parents)):
+            raise RemoteProtocolError("welcome's parents must list one parent per joint, parents first")
+        if type(rate) not in (int, float) or not 0 < rate <= 10000:
+            raise RemoteProtocolError(f"welcome's rate {rate!r} is not a rate in Hz")
+        mc = msg.get("multicast")
+        if mc is not None and not (isinstance(mc, dict) and isinstance(mc.get("group"), str)
+                                   and _is_port(mc.get("port"))):
+            raise RemoteProtocolError("welcome's multicast offer is malformed")
+        return cls(tuple(names), tuple(parents), float(rate), str(msg.get("estimator", ""))[:32], mc)
+
+
+@dataclass(frozen=True)
+class Welcome:
+    session: int
+    udp_port: int
+    layout: Layout
+
+
+@dataclass(frozen=True)
+class Ready:
+    pass
+
+
+@dataclass(frozen=True)
+class Refused:
+    """The server refused us: ``code`` is one of errors.REFUSAL_CODES."""
+
+    code: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class ServerBye:
+    reason: str
+
+
+@dataclass(frozen=True)
+class StatusReport:
+    data: dict
+
+
+@dataclass(frozen=True)
+class ResetNotice:
+    seq: int
+    by: str
+    kind: str = "full"
+
+
+def _is_port(v) -> bool:
+    return type(v) is int and 0 < v < 65536
 
 
 # --------------------------------------------------------------------------
@@ -223,12 +240,15 @@ _CLIENT_TRANSITIONS = {
 }
 
 
-@dataclass
-class Event:
-    """Something the connection's owner must act on: ``kind`` and its data."""
+@dataclass(frozen=True)
+class Timeouts:
+    """Server-side deadlines of one control link, seconds."""
 
-    kind: str  # server: hello, status, reset, bye, pong, closed; client: welcome, ready, ...
-    data: dict = field(default_factory=dict)
+    login: float = 2.0  # challenge to hello: the pre-login pool's deadline
+    handshake: float = 5.0  # challenge to streaming
+    keepalive: float = 2.0  # a ping after this much silence
+    client: float = 6.0  # silence (TCP and UDP) after which the client is dropped
+    token_interval: float = 0.25  # at most one token datagram per this interval and session
 
 
 class _Connection:
@@ -242,11 +262,12 @@ class _Connection:
     def _go(self, trigger: str) -> None:
         nxt = self._table.get((self.state, trigger))
         if nxt is None:
-            raise ProtocolError(f"{trigger!r} is not allowed in state {self.state.value}")
+            raise LocalProtocolError(f"{trigger!r} is not allowed in state {self.state.value}")
         self.state = nxt
 
-    def send(self, msg: dict) -> None:
-        self._out += encode_control(msg)
+    def _send(self, msg: dict) -> None:
+        if self.state is not State.CLOSED:
+            self._out += encode_control(msg)
 
     def data_to_send(self) -> bytes:
         out = bytes(self._out)
@@ -261,63 +282,164 @@ class ServerConnection(_Connection):
     """The server's side of one client's control link.
 
     Created when the TCP connection is accepted; it queues the challenge at
-    once. :meth:`receive` takes bytes and returns events; a protocol
-    violation raises :class:`ProtocolError` (the owner sends an error and
-    closes) and leaves the state as it was.
+    once. :meth:`receive` takes bytes and returns events; a violation raises
+    :class:`RemoteProtocolError` (the owner answers with :meth:`error` and
+    closes) and leaves the state as it was. :meth:`probe` answers a UDP probe
+    with a token datagram for its source address; :meth:`tick` sends pings
+    and says when the link has timed out; :meth:`next_deadline` says when to
+    call it next.
     """
 
     _table = _SERVER_TRANSITIONS
 
-    def __init__(self, *, secret: bytes | None, now: float, nonce: str | None = None) -> None:
+    def __init__(self, *, secret: bytes | None, now: float, session: int = 0, nonce: str | None = None,
+                 timeouts: Timeouts | None = None) -> None:
         super().__init__()
         self.secret = secret
+        self.session = session
+        self.timeouts = timeouts or Timeouts()
         self.nonce = nonce or secrets.token_hex(16)
-        self.cookie = secrets.token_bytes(COOKIE_SIZE)
+        self.probe_key = secrets.token_bytes(D.KEY_SIZE)
         self.created = now
         self.last_heard = now
+        self.last_ping = now
         self.name = ""
-        self.send({"type": "challenge", "version": VERSION, "nonce": self.nonce, "auth": secret is not None})
+        self.addr: tuple | None = None  # the proven data address
+        self._token: bytes | None = None
+        self._token_addr: tuple | None = None
+        self._token_sent = -float("inf")
+        self._send({"type": "challenge", "version": VERSION, "nonce": self.nonce, "auth": secret is not None})
 
-    def receive(self, data: bytes, now: float) -> list[Event]:
+    def receive(self, data: bytes, now: float) -> list:
         if self.state is State.CLOSED:
             return []
         events = []
         for msg in self._decoder.feed(data):
             self.last_heard = now
-            events.append(self._handle(msg))
+            ev = self._handle(msg)
+            if ev is not None:
+                events.append(ev)
         return events
 
-    def _handle(self, msg: dict) -> Event:
+    def _handle(self, msg: dict):
         kind = msg["type"]
         if kind == "hello":
             if self.state is not State.CHALLENGED:
-                raise ProtocolError("hello after the handshake")
-            if msg.get("version") != VERSION:
-                raise ProtocolError(f"protocol version {msg.get('version')!r} is not supported (server speaks {VERSION})")
+                raise RemoteProtocolError("hello after the handshake")
+            version = msg.get("version")
+            if version != VERSION:
+                raise RemoteProtocolError(f"protocol version {version!r} is not supported; this server speaks "
+                                          f"version {VERSION} (update the client)", code="version")
             name = msg.get("name", "")
-            if not isinstance(name, str) or len(name) > 64:
-                raise ProtocolError("client name must be a string of at most 64 characters")
+            if not isinstance(name, str) or len(name) > MAX_NAME:
+                raise RemoteProtocolError(f"client name must be a string of at most {MAX_NAME} characters")
             if self.secret is not None:
                 auth = msg.get("auth")
-                if not isinstance(auth, str) or not hmac.compare_digest(auth, auth_digest(self.secret, self.nonce, name)):
-                    raise ProtocolError("authentication failed")
+                want = auth_digest(self.secret, self.nonce, name)
+                if not isinstance(auth, str) or not auth.isascii() or not hmac.compare_digest(auth, want):
+                    raise RemoteProtocolError("authentication failed", code="auth")
             self._go("hello")
             self.name = name
-            return Event("hello", {"name": name})
+            return Hello(name)
         if self.state is State.CHALLENGED:
-            raise ProtocolError(f"{kind!r} before hello")
-        if kind in ("status", "reset", "bye", "pong"):
-            return Event(kind, msg)
-        raise ProtocolError(f"unknown control message {kind!r}")
+            raise RemoteProtocolError(f"{kind!r} before hello")
+        if kind == "prove":
+            return self._prove(msg.get("token"))
+        if kind == "status":
+            return StatusRequest()
+        if kind == "reset":
+            what = msg.get("kind", "full")
+            if what not in RESET_KINDS:
+                raise RemoteProtocolError(f"reset kind {what!r} is not one of {', '.join(RESET_KINDS)}")
+            return ResetRequest(what)
+        if kind == "bye":
+            return Bye(str(msg.get("reason", ""))[:200])
+        if kind == "pong":
+            return Pong()
+        raise RemoteProtocolError(f"unknown control message {kind!r}")
 
-    def welcome(self, session: int, udp_port: int, layout: dict) -> None:
-        self.send({"type": "welcome", "session": session, "cookie": self.cookie.hex(), "udp_port": udp_port,
-                   **layout})
+    def _prove(self, token) -> Proved | None:
+        if not isinstance(token, str) or len(token) != 2 * D.KEY_SIZE:
+            raise RemoteProtocolError("prove needs the token as hex")
+        if self._token is None or not hmac.compare_digest(token.encode("ascii", "replace"),
+                                                          self._token.hex().encode()):
+            return None  # a token overtaken by a newer one: the client will prove again
+        addr = self._token_addr
+        self._token = self._token_addr = None
+        first = self.state is State.WELCOMED
+        if first:
+            self._go("proved")
+            self._send({"type": "ready"})
+        self.addr = addr
+        return Proved(addr, first)
 
-    def proved(self) -> None:
-        """The client's cookie came back over UDP: start streaming."""
-        self._go("proved")
-        self.send({"type": "ready"})
+    # -- what the server sends -------------------------------------------------
+    def welcome(self, udp_port: int, layout: Layout) -> None:
+        if self.state is not State.WELCOMED:
+            raise LocalProtocolError(f"welcome is not allowed in state {self.state.value}")
+        self._send({"type": "welcome", "session": self.session, "probe": self.probe_key.hex(),
+                    "udp_port": udp_port, **layout.to_json()})
+
+    def probe(self, key: bytes, addr: tuple, now: float) -> bytes | None:
+        """A UDP probe for this session came from ``addr``: the token datagram to send there, if any.
+
+        A probe from the proven address only keeps the link alive. One from
+        any other address gets a fresh token (at most one per
+        ``token_interval``), which proves nothing until it comes back over TCP.
+        """
+        if self.state not in (State.WELCOMED, State.STREAMING) or not hmac.compare_digest(key, self.probe_key):
+            return None
+        self.last_heard = now
+        if addr == self.addr:
+            return None
+        if now - self._token_sent < self.timeouts.token_interval:
+            return None
+        self._token_sent = now
+        self._token = secrets.token_bytes(D.KEY_SIZE)
+        self._token_addr = addr
+        return D.encode_token(self.session, self._token)
+
+    def ping(self, now: float) -> None:
+        self.last_ping = now
+        self._send({"type": "ping", "t": round(now, 3)})
+
+    def status(self, data: dict) -> None:
+        self._send({"type": "status", **data})
+
+    def reset(self, seq: int, by: str, kind: str = "full") -> None:
+        if self.state in (State.WELCOMED, State.STREAMING):
+            self._send({"type": "reset", "seq": seq, "by": by, "kind": kind})
+
+    def error(self, code: str, reason: str) -> None:
+        self._send({"type": "error", "code": code, "reason": reason})
+        self.close()
+
+    def bye(self, reason: str) -> None:
+        self._send({"type": "bye", "reason": reason})
+        self.close()
+
+    # -- time ----------------------------------------------------------------
+    def next_deadline(self) -> float:
+        """The next time :meth:`tick` has something to do (monotonic seconds of the caller's clock)."""
+        t = self.timeouts
+        if self.state is State.CHALLENGED:
+            return self.created + min(t.login, t.handshake)
+        if self.state is not State.STREAMING:
+            return self.created + t.handshake
+        return min(max(self.last_heard, self.last_ping) + t.keepalive, self.last_heard + t.client)
+
+    def tick(self, now: float) -> str | None:
+        """Send a ping when due; the refusal code ('timeout') when the link has timed out, else None."""
+        t = self.timeouts
+        if self.state is State.CLOSED:
+            return None
+        if self.state is not State.STREAMING:
+            return "timeout" if now >= self.next_deadline() else None
+        if now >= self.last_heard + t.client:
+            return "timeout"
+        if now >= max(self.last_heard, self.last_ping) + t.keepalive:
+            self.ping(now)
+        return None
 
 
 class ClientConnection(_Connection):
@@ -329,40 +451,95 @@ class ClientConnection(_Connection):
         super().__init__()
         self.name = name
         self.secret = secret
-        self.cookie: bytes | None = None
-        self.welcome: dict = {}
+        self.session: int | None = None
+        self.probe_key: bytes | None = None
+        self.layout: Layout | None = None
         self._challenged = False
 
-    def receive(self, data: bytes) -> list[Event]:
+    def receive(self, data: bytes) -> list:
         events = []
         for msg in self._decoder.feed(data):
-            kind = msg["type"]
-            if kind == "challenge" and not self._challenged:
-                self._challenged = True
-                if msg.get("version") != VERSION:
-                    raise ProtocolError(f"server speaks protocol {msg.get('version')!r}, this client {VERSION}")
-                if msg.get("auth") and self.secret is None:
-                    raise ProtocolError("the server requires a shared secret (--secret)")
-                hello = {"type": "hello", "version": VERSION, "name": self.name}
-                if self.secret is not None:
-                    hello["auth"] = auth_digest(self.secret, str(msg.get("nonce", "")), self.name)
-                self._go("hello")
-                self.send(hello)
-            elif kind == "welcome":
-                self._go("welcome")
-                try:
-                    self.cookie = bytes.fromhex(msg["cookie"])
-                except (KeyError, TypeError, ValueError) as exc:
-                    raise ProtocolError("welcome without a valid cookie") from exc
-                self.welcome = msg
-                events.append(Event("welcome", msg))
-            elif kind == "ready":
-                self._go("ready")
-                events.append(Event("ready", msg))
-            elif kind == "ping":
-                self.send({"type": "pong", "t": msg.get("t")})
-            elif kind in ("busy", "error", "bye", "status", "reset"):
-                events.append(Event(kind, msg))
-            else:
-                raise ProtocolError(f"unknown control message {kind!r}")
+            ev = self._handle(msg)
+            if ev is not None:
+                events.append(ev)
         return events
+
+    def _handle(self, msg: dict):
+        kind = msg["type"]
+        if kind == "challenge" and not self._challenged:
+            self._challenged = True
+            if msg.get("version") != VERSION:
+                raise RemoteProtocolError(f"the server speaks protocol {msg.get('version')!r}, this client "
+                                          f"{VERSION}", code="version")
+            if msg.get("auth") and self.secret is None:
+                raise RemoteProtocolError("the server requires a shared secret (--secret)", code="auth")
+            hello = {"type": "hello", "version": VERSION, "name": self.name}
+            if self.secret is not None:
+                hello["auth"] = auth_digest(self.secret, str(msg.get("nonce", "")), self.name)
+            self._go("hello")
+            self._send(hello)
+            return None
+        if kind == "welcome":
+            if self.state is not State.HELLO_SENT:
+                raise RemoteProtocolError(f"welcome in state {self.state.value}")
+            session, port = msg.get("session"), msg.get("udp_port")
+            if type(session) is not int or not 0 <= session < 1 << 32:
+                raise RemoteProtocolError(f"welcome's session {session!r} is not a session number")
+            if not _is_port(port):
+                raise RemoteProtocolError(f"welcome's udp_port {port!r} is not a port number")
+            try:
+                key = bytes.fromhex(msg.get("probe"))
+            except (TypeError, ValueError):
+                key = b""
+            if len(key) != D.KEY_SIZE:
+                raise RemoteProtocolError("welcome without a valid probe key")
+            layout = Layout.from_json(msg)
+            self._go("welcome")
+            self.session, self.probe_key, self.layout = session, key, layout
+            return Welcome(session, port, layout)
+        if kind == "ready":
+            if self.state is not State.WELCOMED:
+                raise RemoteProtocolError(f"ready in state {self.state.value}")
+            self._go("ready")
+            return Ready()
+        if kind == "ping":
+            self._send({"type": "pong"})
+            return None
+        if kind == "error" or kind == "busy":
+            return Refused(str(msg.get("code", "busy" if kind == "busy" else "protocol"))[:32],
+                           str(msg.get("reason", ""))[:500])
+        if kind == "bye":
+            return ServerBye(str(msg.get("reason", ""))[:500])
+        if kind == "status":
+            return StatusReport({k: v for k, v in msg.items() if k != "type"})
+        if kind == "reset":
+            seq, what = msg.get("seq", 0), msg.get("kind", "full")
+            return ResetNotice(seq if type(seq) is int else 0, str(msg.get("by", ""))[:MAX_NAME],
+                               what if what in RESET_KINDS else "full")
+        raise RemoteProtocolError(f"unknown control message {kind!r}")
+
+    # -- what the client sends ------------------------------------------------
+    def probe_datagram(self) -> bytes:
+        if self.probe_key is None or self.session is None:
+            raise LocalProtocolError("no probe before the welcome")
+        return D.encode_probe(self.session, self.probe_key)
+
+    def token(self, data: bytes) -> bool:
+        """A datagram arrived on the data socket; if it is our token, prove it over TCP."""
+        tok = D.decode_token(data)
+        if tok is None or tok[0] != self.session or self.state not in (State.WELCOMED, State.STREAMING):
+            return False
+        self._send({"type": "prove", "token": tok[1].hex()})
+        return True
+
+    def request_status(self) -> None:
+        self._send({"type": "status"})
+
+    def request_reset(self, kind: str = "full") -> None:
+        if kind not in RESET_KINDS:
+            raise LocalProtocolError(f"reset kind {kind!r} is not one of {', '.join(RESET_KINDS)}")
+        self._send({"type": "reset", "kind": kind})
+
+    def bye(self, reason: str = "client closing") -> None:
+        self._send({"type": "bye", "reason": reason})
+        self.close()

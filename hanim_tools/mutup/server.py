@@ -1,20 +1,16 @@
-"""hanim-serve: the MUTUP server (asyncio layer around :mod:`.protocol`).
+"""hanim-serve: the MUTUP server, an asyncio layer that only moves bytes.
 
 Sensors in: UDP datagrams of raw MARG data, in either layout of
-docs/marg.md, accepted only from configured source addresses, decoded
-(one decoder per port), calibrated and turned into orientations by one
-:class:`~hanim_tools.marg.bank.SensorBank`.
+docs/marg.md, accepted only from configured source addresses and decoded
+(one decoder per port); the :class:`~.hub.Hub` calibrates, estimates and
+turns them into frames. Clients: a TCP control link each, driven by a
+:class:`~.protocol.ServerConnection`, and a UDP data link proven by
+return routability (the client probes, the server answers that address with
+a token, the client returns the token over TCP; docs/protocol.md).
 
-The shared frame (the thesis's "shared array"): the latest orientation and
-status of every sensor, encoded once per update and sent to every streaming
-client. Samples that arrive within :attr:`ServerConfig.coalesce` of each
-other (the 15 datagrams of one sample instant) make one frame.
-
-Clients: a TCP control link each (challenge, hello with optional HMAC
-authentication, welcome with a cookie) and a UDP data link, set up only
-after the client proves it receives there: it sends the cookie from its UDP
-socket and the server streams to that datagram's source address, never to
-an address named in a message. Peer faults are counted and survived.
+Every decision lives in the sans-I/O parts; this module reads sockets,
+calls them with the time, and writes what they return, always with a
+deadline. Peer faults are counted and survived (docs/security.md).
 """
 
 from __future__ import annotations
@@ -25,15 +21,15 @@ import socket
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from ..errors import ProtocolError
 from ..marg.bank import SensorBank
 from ..marg.calibration import Calibration
 from ..marg.frames import Decoder
-from ..skeleton import ANDY15
+from ..skeleton import ANDY15_NAMES, ANDY15_PARENTS
+from . import datagrams as D
 from . import protocol as P
 from .fanout import Fanout
+from .hub import Hub, HubConfig
 
 __all__ = ["ServerConfig", "MutupServer", "ServerStats"]
 
@@ -51,10 +47,17 @@ class ServerConfig:
     calibration: Calibration | None = None
     estimator: str = "vqf"
     rate_hz: float = 100.0
-    n_sensors: int = 15
-    max_clients: int = 64
-    per_address: int = 16
-    handshake_timeout: float = 5.0
+    names: tuple[str, ...] = ANDY15_NAMES  # the skeleton the sensors drive: sensor k -> joint k
+    parents: tuple[int, ...] = ANDY15_PARENTS
+    max_clients: int = 64  # logged-in clients
+    per_address: int = 16  # logged-in clients per address
+    max_pending: int = 64  # connections before login (their own pool)
+    pending_per_address: int = 4
+    login_timeout: float = 2.0  # challenge to hello
+    handshake_timeout: float = 5.0  # challenge to streaming
+    write_timeout: float = 2.0  # every write to a client must drain within this
+    max_write_buffer: int = 256 * 1024  # bytes queued to a client that does not read
+    reset_interval: float = 0.5  # at most one reset per client per this interval
     secret: bytes | None = None
     stale_after: float = 0.2
     keepalive: float = 2.0
@@ -62,38 +65,47 @@ class ServerConfig:
     status_interval: float = 5.0
     coalesce: float = 0.002
     heartbeat: float = 0.1
+    token_rate: float = 1000.0  # token datagrams per second, all sessions together
     multicast: str | None = None
     multicast_port: int = 0  # 0: the client port + 1
     multicast_ttl: int = 1
 
+    @property
+    def n_sensors(self) -> int:
+        return len(self.names)
+
 
 @dataclass
 class ServerStats:
-    samples: int = 0
-    frames: int = 0
     datagrams_out: int = 0
     send_drops: int = 0
     rejected_sensor_datagrams: int = 0
     bad_data_datagrams: int = 0
     protocol_errors: int = 0
     busy: int = 0
+    pending_evicted: int = 0
     handshake_timeouts: int = 0
     clients_total: int = 0
     timed_out: int = 0
+    slow_dropped: int = 0
+    tokens_sent: int = 0
+    tokens_limited: int = 0
+    resets: int = 0
+    resets_limited: int = 0
     decoders: dict[int, Decoder] = field(default_factory=dict)
 
 
 class _Client:
-    __slots__ = ("conn", "writer", "session", "addr", "peer", "last_udp", "task")
+    __slots__ = ("conn", "writer", "peer", "task", "logged_in", "last_reset", "resets_dropped")
 
-    def __init__(self, conn: P.ServerConnection, writer: asyncio.StreamWriter, session: int, peer: str) -> None:
+    def __init__(self, conn: P.ServerConnection, writer: asyncio.StreamWriter, peer: str) -> None:
         self.conn = conn
         self.writer = writer
-        self.session = session
-        self.addr: tuple | None = None
         self.peer = peer
-        self.last_udp = 0.0
         self.task: asyncio.Task | None = None
+        self.logged_in = False
+        self.last_reset = -float("inf")
+        self.resets_dropped = 0
 
 
 class _DataPort(asyncio.DatagramProtocol):
@@ -111,33 +123,29 @@ class MutupServer:
     """The server. ``await start()``, then ``await serve_forever()`` or ``close()``."""
 
     def __init__(self, config: ServerConfig) -> None:
-        self.cfg = config
-        n = config.n_sensors
-        self.bank = SensorBank(config.calibration, config.rate_hz, estimator=config.estimator, n_sensors=n)
-        self.quats = np.zeros((n, 4))
-        self.quats[:, 0] = 1.0
-        self.last_seen = np.full(n, -np.inf)
-        self.saturated = np.zeros(n, dtype=bool)
-        self.counter = 0
-        self.seq = 0
-        self._pending: list = []
-        self._pending_time_us = 0
-        self._pending_sensors: set[int] = set()
-        self._active: set[int] = set(range(n))  # sensors heard from lately
+        self.cfg = c = config
+        if len(c.parents) != len(c.names):
+            raise ValueError("the skeleton needs one parent per joint")
+        self.bank = SensorBank(c.calibration, c.rate_hz, estimator=c.estimator, n_sensors=c.n_sensors)
+        self.hub = Hub(self.bank, HubConfig(c.n_sensors, c.stale_after, c.coalesce, c.heartbeat))
+        self.timeouts = P.Timeouts(login=c.login_timeout, handshake=c.handshake_timeout, keepalive=c.keepalive,
+                                   client=c.client_timeout)
+        self.stats = ServerStats()
+        self.clients: dict[int, _Client] = {}  # every control link, by session; logged in or not
+        self._pending_by_ip: dict[str, int] = {}
+        self._sessions = 0
         self._sensor_socks: list[socket.socket] = []
         self._target_cache: list | None = None
-        self.stats = ServerStats()
-        self.clients: dict[int, _Client] = {}
-        self.by_cookie: dict[bytes, _Client] = {}
-        self._sessions = 0
-        self._flush_handle: asyncio.TimerHandle | None = None
-        self._last_flush = 0.0
+        self._timer: asyncio.TimerHandle | None = None
+        self._timer_when = 0.0
         self._transports: list[asyncio.BaseTransport] = []
         self._data_sock: socket.socket | None = None
         self._tcp: asyncio.Server | None = None
         self._tasks: list[asyncio.Task] = []
-        self._sources = set(config.sensor_sources)
+        self._sources = set(c.sensor_sources)
         self._closed = asyncio.Event()
+        self._token_budget = c.token_rate
+        self._token_time = time.monotonic()
         self._last_status = (time.monotonic(), 0, 0)
 
     # -- start and stop ----------------------------------------------------
@@ -148,43 +156,32 @@ class MutupServer:
         for port in ports:
             # Sensor sockets are read straight from the selector, all queued datagrams per
             # wake-up: at 1,500 datagrams a second the transport layer's cost shows.
-            sock = socket.socket(socket.AF_INET6 if ":" in cfg.sensor_bind else socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-                sock.bind((cfg.sensor_bind, port))
-            except OSError:
-                sock.close()
-                raise
-            sock.setblocking(False)
+            sock = _udp_socket(cfg.sensor_bind, port, socket.SO_RCVBUF, 1 << 20)
             decoder = Decoder()
             self.stats.decoders[port] = decoder
             loop.add_reader(sock.fileno(), self._sensor_readable, sock, decoder)
             self._sensor_socks.append(sock)
         # The data socket is made here so that the fan-out can call its sendto() directly,
         # without the transport's per-datagram bookkeeping.
-        family = socket.AF_INET6 if ":" in cfg.bind else socket.AF_INET
-        sock = socket.socket(family, socket.SOCK_DGRAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-            sock.bind((cfg.bind, cfg.port))
-        except OSError:
-            sock.close()
-            raise
-        sock.setblocking(False)
+        sock = self._data_sock = _udp_socket(cfg.bind, cfg.port, socket.SO_SNDBUF, 4 << 20)
         t, _ = await loop.create_datagram_endpoint(lambda: _DataPort(self), sock=sock)
         self._transports.append(t)
-        self._data_sock = sock
         self._fanout = Fanout(sock)
         if cfg.multicast:
-            self._data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, cfg.multicast_ttl)
-            self._data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, cfg.multicast_ttl)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
             if cfg.bind not in ("", "0.0.0.0"):
                 # Send the group's datagrams out of the interface the server is bound to.
-                self._data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(cfg.bind))
+                sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(cfg.bind))
         self._tcp = await asyncio.start_server(self._handle, cfg.bind, cfg.port, limit=P.MAX_CONTROL * 4)
-        self._tasks.append(asyncio.ensure_future(self._housekeeping()))
+        self._tasks.append(asyncio.ensure_future(self._status_lines()))
+        self._schedule()
         log.info("listening on %s:%d (TCP control, UDP data); sensors on UDP %s %s, from %s",
                  cfg.bind, cfg.port, ",".join(map(str, ports)), cfg.layout, ", ".join(sorted(self._sources)))
+        if self.bank.nominal:
+            log.warning("no calibration file: the sensors run on their converters' nominal scale, so "
+                        "orientations may drift or be off (make one with hanim-calibrate, or hanim-sim "
+                        "--calibration-out for simulated sensors)")
 
     @property
     def ports(self) -> tuple[int, int]:
@@ -198,7 +195,7 @@ class MutupServer:
 
     async def close(self) -> None:
         for c in list(self.clients.values()):
-            self._drop(c, "server shutting down", bye=True)
+            self._drop(c, "server shutting down", code="shutdown")
         if self._tcp is not None:
             self._tcp.close()
         loop = asyncio.get_running_loop()
@@ -210,248 +207,275 @@ class MutupServer:
             t.close()
         for task in self._tasks:
             task.cancel()
-        if self._flush_handle is not None:
-            self._flush_handle.cancel()
+        if self._timer is not None:
+            self._timer.cancel()
         self._closed.set()
 
-    # -- sensors -----------------------------------------------------------
+    # -- sensors and frames ----------------------------------------------------
     def _sensor_readable(self, sock: socket.socket, decoder: Decoder) -> None:
         for _ in range(64):  # bounded, so one flooded port cannot starve the others
             try:
                 data, addr = sock.recvfrom(4096)
             except (BlockingIOError, InterruptedError):
-                return
+                break
             except OSError as exc:  # e.g. an ICMP error queued on the socket
                 log.debug("sensor socket: %s", exc)
+                break
+            if addr[0] not in self._sources:
+                self.stats.rejected_sensor_datagrams += 1
+                continue
+            samples = decoder.feed(data)
+            if samples:
+                self._send_frames(self.hub.add(samples, time.monotonic(), time.time_ns() // 1000))
+        self._schedule()
+
+    def _schedule(self) -> None:
+        """Arm the one timer at the hub's next deadline, unless it is armed for earlier already
+        (an early wake-up finds nothing due and re-arms)."""
+        when = self.hub.next_deadline()
+        if self._timer is not None:
+            if self._timer_when <= when:
                 return
-            self._sensor_datagram(decoder, data, addr)
+            self._timer.cancel()
+        loop = asyncio.get_running_loop()
+        self._timer_when = when
+        self._timer = loop.call_at(loop.time() + max(0.0, when - time.monotonic()), self._on_timer)
 
-    def _sensor_datagram(self, decoder: Decoder, data: bytes, addr) -> None:
-        if addr[0] not in self._sources:
-            self.stats.rejected_sensor_datagrams += 1
+    def _on_timer(self) -> None:
+        self._timer = None
+        if self._closed.is_set():
             return
-        samples = decoder.feed(data)
-        if not samples:
-            return
-        n = self.cfg.n_sensors
-        samples = [s for s in samples if s.sensor < n]
-        if not samples:
-            return
-        if not self._pending:
-            self._pending_time_us = time.time_ns() // 1000
-            self._pending_sensors = set()
-        self._pending.extend(samples)
-        self._pending_sensors.update(s.sensor for s in samples)
-        self.stats.samples += len(samples)
-        if self._pending_sensors >= self._active:
-            # Every sensor heard from lately has reported: no reason to wait any longer.
-            if self._flush_handle is not None:
-                self._flush_handle.cancel()
-            self._flush()
-        elif self._flush_handle is None:
-            self._flush_handle = asyncio.get_running_loop().call_later(self.cfg.coalesce, self._flush)
+        self._send_frames(self.hub.tick(time.monotonic(), time.time_ns() // 1000))
+        self._schedule()
 
-    def _apply(self, samples: list, now: float) -> None:
-        sensors = [s.sensor for s in samples]
-        quats = self.bank.update(sensors, [s.counts for s in samples])
-        self.quats[sensors] = quats
-        self.last_seen[sensors] = now
-        self.saturated[sensors] = [bool(s.status & 1) for s in samples]
-        self.counter = samples[-1].counter
-
-    def status_bits(self, now: float) -> np.ndarray:
-        bits = np.zeros(self.cfg.n_sensors, dtype=np.uint8)
-        bits[now - self.last_seen > self.cfg.stale_after] |= P.STATUS_STALE
-        bits[~np.isfinite(self.last_seen)] |= P.STATUS_NOT_SEEN
-        bits[self.saturated] |= P.STATUS_SATURATED
-        return bits
-
-    def _flush(self) -> None:
-        """Turn the pending samples into frames: one per sample instant (sample counter).
-
-        Adapters may deliver several samples of a sensor in one datagram (two in
-        the thesis's setup), so a batch can span instants; each instant gets its
-        own frame, in order, so clients still see the sensor rate.
-        """
-        self._flush_handle = None
-        now = time.monotonic()
-        pending, self._pending = self._pending, []
-        if not pending:
-            self._send_frame(now, time.time_ns() // 1000)
-            return
-        first = pending[0].counter
-        groups: dict[int, list] = {}
-        for smp in pending:
-            groups.setdefault((smp.counter - first) & 0xFFFF, []).append(smp)
-        for key in sorted(groups):
-            self._apply(groups[key], now)
-            self._send_frame(now, self._pending_time_us)
-        self._active = set(np.flatnonzero(now - self.last_seen <= self.cfg.stale_after).tolist())
-
-    def _send_frame(self, now: float, timestamp_us: int) -> None:
-        """Encode the shared frame once and send it to every streaming client."""
-        self._last_flush = now
-        frame = P.encode_frame(self.seq, self.counter, timestamp_us, self.quats, self.status_bits(now))
-        self.seq = (self.seq + 1) & 0xFFFFFFFF
-        self.stats.frames += 1
-        sock = self._data_sock
-        if sock is None:
-            return
-        sent, drops = self._fanout.send(frame, self._targets())
-        if self.cfg.multicast:
-            try:
-                sock.sendto(frame, (self.cfg.multicast, self._multicast_port()))
-                sent += 1
-            except OSError:
-                drops += 1
-        self.stats.datagrams_out += sent
-        self.stats.send_drops += drops
+    def _send_frames(self, frames: list[bytes]) -> None:
+        """Send each frame, encoded once by the hub, to every streaming client."""
+        for ev in self.hub.take_events():
+            name = self.cfg.names[ev.sensor]
+            if ev.state == "invalid":
+                log.warning("sensor %d (%s): degenerate samples rejected; its estimate is held", ev.sensor, name)
+            elif ev.state == "stale":
+                log.info("sensor %d (%s) is stale", ev.sensor, name)
+        for frame in frames:
+            sent, drops = self._fanout.send(frame, self._targets())
+            if self.cfg.multicast:
+                try:
+                    self._data_sock.sendto(frame, (self.cfg.multicast, self._multicast_port()))
+                    sent += 1
+                except OSError:
+                    drops += 1
+            self.stats.datagrams_out += sent
+            self.stats.send_drops += drops
 
     def _targets(self) -> list:
-        """The streaming clients' data addresses, rebuilt only when a client comes, goes or moves."""
+        """The streaming clients' proven data addresses, rebuilt only when a client comes, goes or moves."""
         if self._target_cache is None:
-            self._target_cache = [c.addr for c in self.clients.values() if c.addr is not None]
+            self._target_cache = [c.conn.addr for c in self.clients.values()
+                                  if c.conn.state is P.State.STREAMING and c.conn.addr is not None]
         return self._target_cache
 
     # -- clients: UDP ----------------------------------------------------------
     def _data_datagram(self, data: bytes, addr) -> None:
-        cookie = P.decode_cookie(data)
-        client = self.by_cookie.get(cookie) if cookie is not None else None
+        probe = D.decode_probe(data)
+        client = self.clients.get(probe[0]) if probe is not None else None
         if client is None:
             self.stats.bad_data_datagrams += 1
             return
-        client.last_udp = time.monotonic()
-        client.conn.last_heard = client.last_udp
-        if client.addr != addr:
-            # The cookie proves the sender receives at this address (also after a NAT rebinding).
-            client.addr = addr
-            self._target_cache = None
-        if client.conn.state is P.State.WELCOMED:
-            client.conn.proved()
-            self._write(client)
-            log.info("client %d (%s, %s) streaming to %s:%d", client.session, client.conn.name, client.peer,
-                     addr[0], addr[1])
+        now = time.monotonic()
+        token = client.conn.probe(probe[1], addr, now)
+        if token is None:
+            return
+        # Tokens go to unproven addresses: no larger than the probe (both 24 bytes), and rate-limited.
+        self._token_budget = min(self.cfg.token_rate, self._token_budget + (now - self._token_time) * self.cfg.token_rate)
+        self._token_time = now
+        if self._token_budget < 1.0:
+            self.stats.tokens_limited += 1
+            return
+        self._token_budget -= 1.0
+        try:
+            self._data_sock.sendto(token, addr)
+            self.stats.tokens_sent += 1
+        except OSError:
+            self.stats.send_drops += 1
 
     # -- clients: TCP ------------------------------------------------------------
-    def _write(self, client: _Client) -> None:
+    def _write(self, client: _Client) -> bool:
+        """Queue what the connection has to send; False (and the client dropped) if it does not read."""
         data = client.conn.data_to_send()
-        if data and not client.writer.is_closing():
-            client.writer.write(data)
+        w = client.writer
+        if data and not w.is_closing():
+            w.write(data)
+            if w.transport.get_write_buffer_size() > self.cfg.max_write_buffer:
+                self.stats.slow_dropped += 1
+                self._drop(client, "not reading its control link", code="slow", say=False)
+                return False
+        return True
 
-    def _drop(self, client: _Client, reason: str, *, bye: bool = False, error: bool = False) -> None:
-        if self.clients.pop(client.session, None) is None:
+    def _drop(self, client: _Client, reason: str, *, code: str | None = None, say: bool = True) -> None:
+        """Forget a client; with ``code``, tell it why (error, or bye for a shutdown) when ``say``."""
+        if self.clients.pop(client.conn.session, None) is None:
             return
+        if not client.logged_in:
+            self._unpend(client)
         self._target_cache = None
-        self.by_cookie.pop(client.conn.cookie, None)
-        if not client.writer.is_closing():
-            try:
-                if bye or error:
-                    client.conn.send({"type": "error" if error else "bye", "reason": reason})
-                    self._write(client)
-                client.writer.close()
-            except (OSError, RuntimeError):
-                pass
+        if say and code is not None and client.conn.state is not P.State.CLOSED:
+            if code == "shutdown":
+                client.conn.bye(reason)
+            else:
+                client.conn.error(code, reason)
+            data = client.conn.data_to_send()
+            if data and not client.writer.is_closing():
+                client.writer.write(data)
         client.conn.close()
-        log.info("client %d (%s) left: %s", client.session, client.peer, reason)
-
-    async def _reject(self, writer: asyncio.StreamWriter, kind: str, reason: str) -> None:
         try:
-            writer.write(P.encode_control({"type": kind, "reason": reason}))
-            await asyncio.wait_for(writer.drain(), 1.0)
-        except (OSError, asyncio.TimeoutError, ConnectionError):
+            client.writer.close()
+        except (OSError, RuntimeError):
             pass
-        finally:
+        if client.task is not None and client.task is not asyncio.current_task():
+            client.task.cancel()
+        log.info("client %d (%s) left: %s", client.conn.session, client.peer, reason)
+
+    def _unpend(self, client: _Client) -> None:
+        n = self._pending_by_ip.get(client.peer, 0) - 1
+        if n > 0:
+            self._pending_by_ip[client.peer] = n
+        else:
+            self._pending_by_ip.pop(client.peer, None)
+
+    def _admit(self, writer: asyncio.StreamWriter, ip: str) -> _Client | None:
+        """A new connection joins the pre-login pool, or is refused (per-address cap).
+
+        A full pool makes room by dropping its oldest member: an attacker must
+        then open connections faster than a real client logs in to keep it out.
+        """
+        cfg = self.cfg
+        if self._pending_by_ip.get(ip, 0) >= cfg.pending_per_address:
+            self.stats.busy += 1
+            writer.write(P.encode_control({"type": "error", "code": "busy",
+                                           "reason": f"too many connections logging in from {ip}"}))
             writer.close()
+            return None
+        pending = [c for c in self.clients.values() if not c.logged_in]
+        if len(pending) >= cfg.max_pending:
+            oldest = min(pending, key=lambda c: c.conn.created)
+            self.stats.pending_evicted += 1
+            self._drop(oldest, "pre-login pool full; oldest dropped", code="busy")
+        self._sessions = (self._sessions + 1) & 0xFFFFFFFF or 1
+        conn = P.ServerConnection(secret=cfg.secret, now=time.monotonic(), session=self._sessions,
+                                  timeouts=self.timeouts)
+        client = _Client(conn, writer, ip)
+        self.clients[conn.session] = client
+        self._pending_by_ip[ip] = self._pending_by_ip.get(ip, 0) + 1
+        self.stats.clients_total += 1
+        return client
+
+    def _login(self, client: _Client, name: str) -> None:
+        """Hello accepted: move from the pre-login pool to the clients, if there is room."""
+        cfg = self.cfg
+        ip = client.peer
+        self._unpend(client)
+        client.logged_in = True
+        logged = [c for c in self.clients.values() if c.logged_in and c is not client]
+        if len(logged) >= cfg.max_clients:
+            reason = f"the server is full ({cfg.max_clients} clients)"
+        elif sum(1 for c in logged if c.peer == ip) >= cfg.per_address:
+            reason = f"too many clients from {ip} (limit {cfg.per_address})"
+        else:
+            client.conn.welcome(self.ports[1], self.layout())
+            log.info("client %d (%s, %s) joined", client.conn.session, name, ip)
+            return
+        self.stats.busy += 1
+        self._drop(client, reason, code="busy")
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername")
-        ip = peer[0] if peer else "?"
+        client = self._admit(writer, peer[0] if peer else "?")
+        if client is None:
+            return
+        client.task = asyncio.current_task()
+        conn = client.conn
         cfg = self.cfg
-        if len(self.clients) >= cfg.max_clients:
-            self.stats.busy += 1
-            await self._reject(writer, "busy", f"the server is full ({cfg.max_clients} clients)")
-            return
-        if sum(1 for c in self.clients.values() if c.peer == ip) >= cfg.per_address:
-            self.stats.busy += 1
-            await self._reject(writer, "busy", f"too many connections from {ip} (limit {cfg.per_address})")
-            return
-        now = time.monotonic()
-        conn = P.ServerConnection(secret=cfg.secret, now=now)
-        self._sessions += 1
-        client = _Client(conn, writer, self._sessions, ip)
-        self.clients[client.session] = client
-        self.by_cookie[conn.cookie] = client
-        self.stats.clients_total += 1
-        self._write(client)
         try:
-            while client.session in self.clients:
-                timeout = cfg.keepalive
-                if conn.state is not P.State.STREAMING:
-                    timeout = max(0.05, conn.created + cfg.handshake_timeout - time.monotonic())
+            self._write(client)
+            while conn.session in self.clients:
+                now = time.monotonic()
                 try:
-                    data = await asyncio.wait_for(reader.read(4096), timeout)
+                    data = await asyncio.wait_for(reader.read(4096), max(0.01, conn.next_deadline() - now))
                 except asyncio.TimeoutError:
-                    now = time.monotonic()
-                    if conn.state is not P.State.STREAMING and now - conn.created >= cfg.handshake_timeout:
-                        self.stats.handshake_timeouts += 1
-                        self._drop(client, "handshake timeout", error=True)
+                    data = None
+                now = time.monotonic()
+                if data is None:
+                    code = conn.tick(now)
+                    if code is not None:
+                        if conn.state is P.State.STREAMING:
+                            self.stats.timed_out += 1
+                            self._drop(client, "client stopped answering", code="timeout")
+                        else:
+                            self.stats.handshake_timeouts += 1
+                            self._drop(client, "handshake timeout", code="timeout")
                         break
-                    if now - conn.last_heard > cfg.client_timeout:
-                        self.stats.timed_out += 1
-                        self._drop(client, "client stopped answering")
-                        break
-                    conn.send({"type": "ping", "t": now})
-                    self._write(client)
-                    continue
-                if not data:
+                elif not data:
                     self._drop(client, "connection closed")
                     break
-                try:
-                    events = conn.receive(data, time.monotonic())
-                except ProtocolError as exc:
-                    self.stats.protocol_errors += 1
-                    self._drop(client, str(exc), error=True)
+                else:
+                    try:
+                        events = conn.receive(data, now)
+                    except ProtocolError as exc:
+                        self.stats.protocol_errors += 1
+                        self._drop(client, str(exc), code=exc.code)
+                        break
+                    for ev in events:
+                        self._event(client, ev, now)
+                if conn.session not in self.clients or not self._write(client):
                     break
-                for ev in events:
-                    self._event(client, ev)
-                self._write(client)
-                await writer.drain()
+                await asyncio.wait_for(writer.drain(), cfg.write_timeout)
+        except asyncio.TimeoutError:
+            self.stats.slow_dropped += 1
+            self._drop(client, "its control link did not drain in time", code="slow", say=False)
         except (ConnectionError, OSError) as exc:
             self._drop(client, f"connection lost ({exc.__class__.__name__})")
         except asyncio.CancelledError:
-            # Shutting down: say bye and end quietly (asyncio's stream server logs a
-            # cancelled handler as an error).
-            self._drop(client, "server shutting down", bye=True)
+            # Dropped from elsewhere, or shutting down: end quietly (asyncio's stream
+            # server logs a cancelled handler as an error).
+            self._drop(client, "server shutting down", code="shutdown")
         finally:
-            if client.session in self.clients:
-                self._drop(client, "connection ended")
+            self._drop(client, "connection ended")
 
     def _multicast_port(self) -> int:
         return self.cfg.multicast_port or self.ports[1] + 1
 
-    def layout(self) -> dict:
-        n = self.cfg.n_sensors
-        out = {"sensors": n, "joints": list(range(n)), "names": [s.joint for s in ANDY15][:n],
-               "rate": self.cfg.rate_hz, "estimator": self.cfg.estimator}
-        if self.cfg.multicast:
-            out["multicast"] = {"group": self.cfg.multicast, "port": self._multicast_port()}
-        return out
+    def layout(self) -> P.Layout:
+        mc = {"group": self.cfg.multicast, "port": self._multicast_port()} if self.cfg.multicast else None
+        return P.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
+                        {"calibrated": not self.bank.nominal})
 
-    def _event(self, client: _Client, ev: P.Event) -> None:
-        if ev.kind == "hello":
-            client.conn.welcome(client.session, self.ports[1], self.layout())
-            log.info("client %d (%s, %s) joined", client.session, ev.data["name"], client.peer)
-        elif ev.kind == "status":
-            client.conn.send({"type": "status", **self.status()})
-        elif ev.kind == "reset":
-            msg = {"type": "reset", "seq": self.seq, "by": client.conn.name}
-            for c in self.clients.values():
-                if c.conn.state in (P.State.WELCOMED, P.State.STREAMING):
-                    c.conn.send(msg)
-                    if c is not client:
-                        self._write(c)
-            log.info("pose reset requested by client %d (%s)", client.session, client.conn.name)
-        elif ev.kind == "bye":
+    def _event(self, client: _Client, ev, now: float) -> None:
+        conn = client.conn
+        if isinstance(ev, P.Hello):
+            self._login(client, ev.name)
+        elif isinstance(ev, P.Proved):
+            self._target_cache = None
+            log.info("client %d (%s, %s) %s %s:%d", conn.session, conn.name, client.peer,
+                     "streaming to" if ev.first else "moved to", ev.addr[0], ev.addr[1])
+        elif isinstance(ev, P.StatusRequest):
+            conn.status(self.status())
+        elif isinstance(ev, P.ResetRequest):
+            if now - client.last_reset < self.cfg.reset_interval:
+                self.stats.resets_limited += 1
+                client.resets_dropped += 1
+                return
+            if client.resets_dropped:
+                log.info("client %d (%s): %d reset requests dropped (at most one per %.1f s)", conn.session,
+                         conn.name, client.resets_dropped, self.cfg.reset_interval)
+                client.resets_dropped = 0
+            client.last_reset = now
+            self.stats.resets += 1
+            for c in list(self.clients.values()):
+                c.conn.reset(self.hub.seq, conn.name, ev.kind)
+                if c is not client:
+                    self._write(c)
+            log.info("%s reset requested by client %d (%s)", ev.kind, conn.session, conn.name)
+        elif isinstance(ev, P.Bye):
             self._drop(client, "said bye")
 
     # -- status --------------------------------------------------------------------
@@ -460,33 +484,44 @@ class MutupServer:
         t0, s0, f0 = self._last_status
         dt = max(now - t0, 1e-9)
         dec = self.stats.decoders.values()
-        stale = [int(k) for k in np.flatnonzero(self.status_bits(now) & (P.STATUS_STALE | P.STATUS_NOT_SEEN))]
+        st = self.stats
         return {
             "clients": sum(1 for c in self.clients.values() if c.conn.state is P.State.STREAMING),
             "connections": len(self.clients),
-            "samples_per_s": round((self.stats.samples - s0) / dt, 1),
-            "frames_per_s": round((self.stats.frames - f0) / dt, 1),
-            "samples": self.stats.samples, "frames": self.stats.frames,
+            "samples_per_s": round((self.hub.samples - s0) / dt, 1),
+            "frames_per_s": round((self.hub.frames - f0) / dt, 1),
+            "samples": self.hub.samples, "frames": self.hub.frames,
             "lost_samples": sum(d.stats.lost for d in dec), "crc_errors": sum(d.stats.crc_errors for d in dec),
+            "duplicate_samples": sum(d.stats.duplicates for d in dec),
+            "late_samples": sum(d.stats.late for d in dec),
             "bytes_skipped": sum(d.stats.bytes_skipped for d in dec),
-            "rejected_sensor_datagrams": self.stats.rejected_sensor_datagrams,
-            "bad_data_datagrams": self.stats.bad_data_datagrams, "protocol_errors": self.stats.protocol_errors,
-            "send_drops": self.stats.send_drops, "busy": self.stats.busy, "stale": stale,
+            "rejected_samples": int(self.bank.rejected.sum()), "estimator_resets": int(self.bank.resets.sum()),
+            "rejected_sensor_datagrams": st.rejected_sensor_datagrams,
+            "bad_data_datagrams": st.bad_data_datagrams, "protocol_errors": st.protocol_errors,
+            "send_drops": st.send_drops, "busy": st.busy, "slow_dropped": st.slow_dropped,
+            "stale": self.hub.stale(now), "calibrated": not self.bank.nominal,
         }
 
-    async def _housekeeping(self) -> None:
-        """Heartbeat frames while sensors are silent (so clients see them go stale), status lines."""
-        next_status = time.monotonic() + self.cfg.status_interval
+    async def _status_lines(self) -> None:
         while True:
-            await asyncio.sleep(self.cfg.heartbeat)
-            now = time.monotonic()
-            if now - self._last_flush >= self.cfg.heartbeat and self._flush_handle is None:
-                self._flush()
-            if now >= next_status:
-                st = self.status()
-                log.info("clients %d | in %.0f samples/s | out %.0f frames/s | lost %d, crc %d, rejected %d, "
-                         "send drops %d | stale %s", st["clients"], st["samples_per_s"], st["frames_per_s"],
-                         st["lost_samples"], st["crc_errors"], st["rejected_sensor_datagrams"], st["send_drops"],
-                         ",".join(map(str, st["stale"])) or "none")
-                self._last_status = (now, self.stats.samples, self.stats.frames)
-                next_status = now + self.cfg.status_interval
+            await asyncio.sleep(self.cfg.status_interval)
+            st = self.status()
+            log.info("clients %d | in %.0f samples/s | out %.0f frames/s | lost %d, dup %d, late %d, crc %d, "
+                     "rejected %d | send drops %d | stale %s%s", st["clients"], st["samples_per_s"],
+                     st["frames_per_s"], st["lost_samples"], st["duplicate_samples"], st["late_samples"],
+                     st["crc_errors"], st["rejected_sensor_datagrams"], st["send_drops"],
+                     ",".join(self.cfg.names[k] for k in st["stale"]) or "none",
+                     "" if st["calibrated"] else " | NOMINAL calibration")
+            self._last_status = (time.monotonic(), self.hub.samples, self.hub.frames)
+
+
+def _udp_socket(host: str, port: int, buf_opt: int, size: int) -> socket.socket:
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, buf_opt, size)
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    sock.setblocking(False)
+    return sock

@@ -1,10 +1,14 @@
 """The browser viewer's local server: one port for the page (HTTP) and its WebSocket.
 
-Serves the viewer page (``static/``), X_ITE from the project's
-``node_modules`` (installed from package-lock.json by the set-up; never a
-CDN, so the page works with no internet), the humanoid as X3D (a ``.wrl``
-is rebased on the fly), and a WebSocket that carries frames to the page
-and the page's requests (reset) back.
+Serves the viewer page (``static/``), X_ITE (found by :func:`xite_dir`:
+never a CDN, so the page works with no internet), the humanoid as X3D (a
+``.wrl`` is rebased on the fly), and a WebSocket that carries frames to the
+page and the page's requests (reset) back.
+
+Only this machine's pages may drive it: HTTP answers only requests whose
+``Host`` is a loopback name or the configured host (no DNS rebinding), and the
+WebSocket accepts only the page's own origin and ``allow_origins``
+(docs/security.md). Page requests are rate-limited per page.
 """
 
 from __future__ import annotations
@@ -14,64 +18,90 @@ import json
 import logging
 import mimetypes
 import os
+import time
 from pathlib import Path
+
+import numpy as np
 
 from ..errors import HanimError
 
-__all__ = ["ViewerServer", "xite_dir", "load_model"]
+__all__ = ["ViewerServer", "xite_dir", "load_model", "frame_message", "XITE_HINT"]
 
 log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).with_name("static")
-ROOT = Path(__file__).resolve().parents[2]
-BUNDLED = ROOT / "models" / "AndyLow.wrl"
+_CHECKOUT = Path(__file__).resolve().parents[2]
+_LOOPBACK_HOSTS = {"localhost", "127.0.0.1", "[::1]", "::1"}
+_MAX_PATH = 1024
+XITE_HINT = ("install it with 'npm install --prefix ~/.local/share/hanim-tools x_ite@15.0.1', "
+             "or set HANIM_XITE_DIR to a folder holding x_ite.min.js")
+
+
+def _user_xite() -> Path:
+    base = Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
+    return base / "hanim-tools" / "node_modules" / "x_ite" / "dist"
 
 
 def xite_dir() -> Path:
-    """X_ITE's dist folder: $HANIM_XITE_DIR, or node_modules/x_ite/dist of the checkout."""
+    """X_ITE's dist folder: $HANIM_XITE_DIR, else the checkout's node_modules, else the per-user place."""
     env = os.environ.get("HANIM_XITE_DIR")
-    path = Path(env) if env else ROOT / "node_modules" / "x_ite" / "dist"
-    if not (path / "x_ite.min.js").exists():
-        raise HanimError(f"X_ITE is not installed ({path} has no x_ite.min.js); run 'npm ci' in {ROOT} "
-                         "(make test does it), or set HANIM_XITE_DIR")
-    return path
+    candidates = [Path(env)] if env else [_CHECKOUT / "node_modules" / "x_ite" / "dist", _user_xite()]
+    for path in candidates:
+        if (path / "x_ite.min.js").exists():
+            return path
+    where = " or ".join(str(p) for p in candidates)
+    raise HanimError(f"X_ITE (the viewer's X3D browser) is not installed ({where} has no x_ite.min.js): "
+                     + XITE_HINT)
 
 
 def load_model(path: str | None) -> tuple[bytes, list[str], bool]:
     """The humanoid as X3D bytes, its joints in set_pose order, and whether it has a MotionUpdater.
 
-    ``.x3d`` files are served as they are; anything else (VRML97) is rebased
-    with the default options. ``None`` means the bundled Andy.
+    Read through :func:`~hanim_tools.files.read_humanoid`: X3D is served as it
+    is; anything else (VRML97) is rebased with the default options. ``None``
+    means the bundled Andy.
     """
-    from .. import files, x3d, x3d_reader
+    from .. import files, x3d
     from ..rebase import rebase
 
-    src = Path(path) if path else BUNDLED
-    text = files.read_text(src)
-    if text.lstrip("\ufeff \t\r\n").startswith("<"):
-        h = x3d_reader.read_x3d(text, src.name)
-        data = text.encode("utf-8")
-        has_script = b'DEF="MotionUpdater"' in data or b"DEF='MotionUpdater'" in data
-        return data, x3d.pose_order(h), has_script
-    h = rebase(files.read_humanoid(src))
+    src = Path(path) if path else files.bundled_model()
+    h = files.read_humanoid(src)
+    if h.source_format == "x3d":
+        return files.read_bytes(src), x3d.pose_order(h), h.motion_updater
+    h = rebase(h)
     return x3d.to_x3d(h), x3d.pose_order(h), True
+
+
+def frame_message(f) -> dict:
+    """A :class:`~hanim_tools.stream.StreamFrame` as the page's frame message."""
+    return {"type": "frame", "seq": f.seq, "counter": f.counter, "t_us": f.timestamp_us,
+            "rot": np.round(f.rotations, 6).tolist(), "stale": f.stale, "calibrated": f.calibrated}
 
 
 class ViewerServer:
     """HTTP + WebSocket on one port. ``broadcast()`` frames; ``on_message`` gets the page's messages."""
 
     def __init__(self, model: bytes, joints: list[str], has_script: bool, *, mode: str, host: str = "127.0.0.1",
-                 port: int = 8080, on_message=None, title: str = "Andy") -> None:
+                 port: int = 8080, on_message=None, title: str = "Andy", frame_joints: list[str] | None = None,
+                 allow_origins: list[str] | None = None, allow_hosts: list[str] | None = None,
+                 message_rate: float = 10.0) -> None:
         self.model = model
-        self.config = {"mode": mode, "joints": joints, "script": has_script, "title": title}
+        self.config = {"mode": mode, "joints": joints, "script": has_script, "title": title,
+                       "frame_joints": list(frame_joints or joints)}
         self.host = host
         self.port = port
         self.on_message = on_message
+        self.allow_origins = {o.rstrip("/") for o in allow_origins or []}
+        self.allow_hosts = {h.lower() for h in (allow_hosts or [])} | {host.lower()}
+        self.message_rate = message_rate
         self.clients: set = set()
         self.xite = xite_dir()
         self._server = None
         self.sent = 0
         self.dropped = 0
+        self.refused = 0
+        self.messages_dropped = 0
+        self.upstream: dict = {"type": "status", "upstream": "connecting", "reason": ""}
 
     @property
     def url(self) -> str:
@@ -95,12 +125,46 @@ class ViewerServer:
             return None
         return target
 
+    def _host_ok(self, host: str | None) -> bool:
+        if not host:
+            return False
+        name = host.lower()
+        if name.startswith("["):
+            name = name[:name.find("]") + 1]
+        else:
+            name = name.rsplit(":", 1)[0]
+        return name in _LOOPBACK_HOSTS or name in self.allow_hosts
+
+    def _origin_ok(self, origin: str | None, host: str | None) -> bool:
+        if origin is None:
+            return True  # not a browser page (a script or tool on this machine)
+        origin = origin.rstrip("/")
+        return origin == f"http://{host}" or origin in self.allow_origins
+
     def _http(self, connection, request):
+        try:
+            return self._route(connection, request)
+        except Exception as exc:  # noqa: BLE001 - a request must never take the viewer down
+            log.debug("viewer request failed: %s", exc)
+            return connection.respond(400, "bad request\n")
+
+    def _route(self, connection, request):
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
+        host = request.headers.get("Host")
+        if not self._host_ok(host):
+            self.refused += 1
+            return connection.respond(421, "this viewer answers only for its own host names\n")
         path = request.path.split("?", 1)[0]
+        if len(path) > _MAX_PATH or "\x00" in path or "%00" in path:
+            return connection.respond(400, "bad path\n")
         if path == "/ws":
+            if not self._origin_ok(request.headers.get("Origin"), host):
+                self.refused += 1
+                log.warning("refused a WebSocket from origin %s (use --allow-origin to permit it)",
+                            request.headers.get("Origin"))
+                return connection.respond(403, "cross-origin WebSocket refused\n")
             return None  # the WebSocket handshake goes on
         body, ctype = None, "application/octet-stream"
         if path == "/favicon.ico":
@@ -111,31 +175,39 @@ class ViewerServer:
             body, ctype = json.dumps(self.config).encode(), "application/json"
         elif path == "/model.x3d":
             body, ctype = self.model, "model/x3d+xml"
-        elif path.startswith("/static/"):
-            f = self._file(STATIC, path[len("/static/"):])
+        elif path.startswith("/static/") or path.startswith("/x_ite/"):
+            base = STATIC if path.startswith("/static/") else self.xite
+            f = self._file(base, path.split("/", 2)[2])
             if f is not None:
                 body = f.read_bytes()
-                ctype = mimetypes.guess_type(f.name)[0] or ctype
-        elif path.startswith("/x_ite/"):
-            f = self._file(self.xite, path[len("/x_ite/"):])
-            if f is not None:
-                body = f.read_bytes()
-                ctype = mimetypes.guess_type(f.name)[0] or ctype
-                if f.suffix in (".js", ".mjs"):
-                    ctype = "text/javascript"
+                ctype = "text/javascript" if f.suffix in (".js", ".mjs") else mimetypes.guess_type(f.name)[0] or ctype
         if body is None:
             return connection.respond(404, "not found\n")
-        headers = Headers([("Content-Type", ctype), ("Content-Length", str(len(body))), ("Cache-Control", "no-cache")])
+        headers = Headers([("Content-Type", ctype), ("Content-Length", str(len(body))), ("Cache-Control", "no-cache"),
+                           ("X-Content-Type-Options", "nosniff")])
         return Response(200, "OK", headers, body)
 
     async def _ws(self, ws) -> None:
         self.clients.add(ws)
+        allowance, last, dropped = self.message_rate, time.monotonic(), 0
         try:
             await ws.send(json.dumps({"type": "hello", **self.config}))
+            await ws.send(json.dumps(self.upstream))
             async for text in ws:
+                now = time.monotonic()
+                allowance = min(self.message_rate, allowance + (now - last) * self.message_rate)
+                last = now
+                if allowance < 1.0:
+                    dropped += 1
+                    self.messages_dropped += 1
+                    continue
+                allowance -= 1.0
+                if dropped:
+                    log.info("a page sent %d requests too fast; they were dropped", dropped)
+                    dropped = 0
                 try:
                     msg = json.loads(text)
-                except ValueError:
+                except (ValueError, RecursionError):
                     continue
                 if isinstance(msg, dict) and self.on_message is not None:
                     try:
@@ -146,6 +218,11 @@ class ViewerServer:
             log.debug("viewer connection ended: %s", exc)
         finally:
             self.clients.discard(ws)
+
+    def set_upstream(self, state: str, reason: str = "") -> None:
+        """Tell every page where the data comes from: 'connected', 'down' (and why)."""
+        self.upstream = {"type": "status", "upstream": state, "reason": reason}
+        self.broadcast(self.upstream)
 
     def broadcast(self, msg: dict) -> None:
         """Send to every page; a page still busy with the previous frame skips this one."""

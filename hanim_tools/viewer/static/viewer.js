@@ -84,29 +84,49 @@ async function main() {
   let ws = null, backoff = 250, window_frames = 0, lastRate = performance.now();
   const connect = () => {
     ws = new WebSocket(`ws://${location.host}/ws`);
-    ws.onopen = () => { state.connected = true; backoff = 250; $("connection").textContent = "connected";
-                        $("connection").className = "badge on"; };
+    ws.onopen = () => { state.connected = true; backoff = 250; showConnection(); };
     ws.onclose = () => {
       state.connected = false;
-      $("connection").textContent = "disconnected — retrying";
-      $("connection").className = "badge off";
+      showConnection();
       setTimeout(connect, backoff);
       backoff = Math.min(backoff * 2, 5000);
     };
     ws.onmessage = (ev) => {
       const msg = JSON.parse(ev.data);
       if (msg.type === "hello") { state.frameJoints = msg.frame_joints; frameIndex = null; return; }
-      if (msg.type === "status") { $("connection").textContent = msg.text; return; }
+      if (msg.type === "status") { state.upstream = msg; showConnection(); return; }
       if (msg.type !== "frame") return;
       state.frames += 1;
       window_frames += 1;
       state.lastFrame = msg;
-      $("stale").textContent = msg.stale.length ? `stale: ${msg.stale.join(", ")}` : "all sensors live";
+      state.lastFrameAt = performance.now();
+      const names = state.frameJoints || [];
+      state.allStale = msg.stale.length > 0 && msg.stale.length >= names.length;
+      $("stale").textContent = msg.stale.length
+        ? `stale: ${msg.stale.map((k) => names[k] || `sensor ${k}`).join(", ")}` : "all sensors live";
+      showConnection();
       $("calibration").textContent = msg.calibrated ? "calibrated" : "not calibrated (reset pose)";
       if (!state.paused) apply(msg);
     };
   };
+  // The badge says what is true now: the page's link, the hanim-serve behind it, and whether data arrives.
+  const showConnection = () => {
+    const badge = $("connection");
+    const silent = performance.now() - (state.lastFrameAt || 0) > 1000;
+    let text, cls;
+    if (!state.connected) { text = "viewer disconnected — retrying"; cls = "off"; }
+    else if (state.upstream && state.upstream.upstream === "down") {
+      text = `no data: ${state.upstream.reason || "the hanim-serve is down"}`; cls = "off";
+    } else if (silent) { text = "no data arriving"; cls = "off"; }
+    else if (state.allStale) { text = "no data: all sensors are stale"; cls = "off"; }
+    else { text = "connected"; cls = "on"; }
+    state.status = text;
+    if (badge.textContent !== text) badge.textContent = text;
+    badge.className = `badge ${cls}`;
+    if (silent || !state.connected) { $("latency").textContent = "latency –"; $("rate").textContent = "0 frames/s"; }
+  };
   connect();
+  setInterval(showConnection, 250);
   $("reset").onclick = () => { if (ws && ws.readyState === 1) ws.send(JSON.stringify({ type: "reset" })); };
   $("pause").onclick = () => {
     state.paused = !state.paused;
@@ -118,7 +138,7 @@ async function main() {
     window_frames = 0;
     lastRate = t;
     const l = state.latencies.slice(-200).sort((a, b) => a - b);
-    if (l.length) $("latency").textContent = `latency ${l[Math.floor(l.length / 2)].toFixed(1)} ms`;
+    if (l.length && performance.now() - (state.lastFrameAt || 0) <= 1000) $("latency").textContent = `latency ${l[Math.floor(l.length / 2)].toFixed(1)} ms`;
   }, 1000);
 }
 

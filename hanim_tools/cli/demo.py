@@ -1,0 +1,62 @@
+"""hanim-demo: the whole live system on this machine (sim -> serve -> the browser viewer)."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .common import EXIT_USAGE, add_common, setup_logging, stop_processes, verbosity
+from .stream import main as stream_main
+
+__all__ = ["parser", "main"]
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-demo",
+        description="The whole live system on this machine: hanim-sim (15 simulated sensors) -> hanim-serve -> "
+        "hanim-stream --view. Prints the URL of the page where Andy moves.",
+    )
+    p.add_argument("--motion", default="arm-raise", help="the simulated motion (default arm-raise; also walk, fast)")
+    p.add_argument("--port", type=int, default=7000, help="hanim-serve's client port (default 7000)")
+    p.add_argument("--sensor-port", type=int, default=8000, help="first sensor port (default 8000)")
+    p.add_argument("--http-port", type=int, default=8080, help="port of the page (default 8080)")
+    p.add_argument("--x3d", metavar="FILE", help="the humanoid to show (default the bundled Andy)")
+    add_common(p, quiet=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-demo: run sim, server and viewer together until Ctrl-C."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args, 1))
+    bin_dir = Path(sys.executable).parent
+    with tempfile.TemporaryDirectory() as tmp:
+        cal = Path(tmp) / "calibration.json"
+        # The simulated sensors' own calibration, as hanim-calibrate would fit it.
+        if subprocess.run([str(bin_dir / "hanim-sim"), "--no-send", "--calibration-out", str(cal), "-q"]).returncode:
+            print("hanim-demo: error: hanim-sim failed", file=sys.stderr)
+            return EXIT_USAGE
+        serve = subprocess.Popen([str(bin_dir / "hanim-serve"), "--port", str(args.port), "--sensor-port",
+                                  str(args.sensor_port), "--calibration", str(cal), "-q"])
+        sim = None
+        try:
+            time.sleep(1.0)
+            if serve.poll() is not None:
+                print("hanim-demo: error: hanim-serve did not start (is the port in use?)", file=sys.stderr)
+                return EXIT_USAGE
+            sim = subprocess.Popen([str(bin_dir / "hanim-sim"), "--motion", args.motion, "--loop", "--port",
+                                    str(args.sensor_port), "-q"])
+            # The motion starts in the H-Anim default pose: the reset calibrates on it.
+            stream_args = ["--server", "127.0.0.1", "--port", str(args.port), "--view", "--reset",
+                           "--http-port", str(args.http_port)]
+            if args.x3d:
+                stream_args += ["--x3d", args.x3d]
+            print("hanim-demo: open the viewer URL below; Ctrl-C stops everything", flush=True)
+            return stream_main(stream_args)
+        finally:
+            stop_processes([sim, serve])

@@ -1,0 +1,132 @@
+"""hanim-rebase: rebuild an H-Anim humanoid into a nested X3D HAnim humanoid or a UsdSkel character."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from .. import __version__
+from ..errors import HanimError
+from .common import EXIT_OK, Progress, add_common, run_command, setup_logging, verbosity
+
+__all__ = ["parser", "main", "convert"]
+
+
+def _ratio_arg(text: str) -> tuple[str, object]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected SEGMENT=Y or SEGMENT=X,Y,Z, got {text!r}")
+    parts = value.split(",")
+    try:
+        nums = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"ratio of {name} must be numbers, got {value!r}") from None
+    if len(nums) == 1:
+        return name, nums[0]
+    if len(nums) == 3:
+        return name, nums
+    raise argparse.ArgumentTypeError(f"ratio of {name} needs one or three numbers, got {len(nums)}")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-rebase",
+        description="Rebuild an H-Anim humanoid (VRML97 H-Anim 1.1/2.0, or X3D) into a nested X3D "
+        "HAnim humanoid whose segments rotate about their own joints, or a UsdSkel character.",
+        epilog="Example: hanim-rebase models/AndyLow.wrl -o Andy.x3d --report",
+    )
+    p.add_argument("input", help="input humanoid: VRML97 (.wrl, .wrl.gz, .wrz) or X3D XML (.x3d), by content")
+    p.add_argument("-o", "--output", required=True,
+                   help="output file: .x3d, .usda, .usd or .usdc; - for X3D on stdout")
+    p.add_argument("--layout", choices=("local", "centers"), default="local",
+                   help="local: vertices relative to their joint, nested translations (the thesis's "
+                   "Andy, default); centers: vertices in the humanoid frame, joint centers set")
+    p.add_argument("--pivot", choices=("ratio", "center"), default="ratio",
+                   help="where a joint is: ratio (the thesis's rule, default) or center (the "
+                   "source's joint centers, where it sets them)")
+    p.add_argument("--joints", choices=("all", "andy15"), default="all",
+                   help="keep the source's skeleton (default) or reduce it to the thesis's 15 joints")
+    p.add_argument("--names", choices=("1.1", "2.0"), default=None,
+                   help="joint names: H-Anim 1.1 (HumanoidRoot, l_ankle) or 2.0 (humanoid_root, "
+                   "l_talocrural); default keeps the source's")
+    p.add_argument("--ratio", action="append", type=_ratio_arg, default=[], metavar="SEG=Y|SEG=X,Y,Z",
+                   help="ratio of one segment (repeatable); one number sets y only")
+    p.add_argument("--rig", metavar="FILE", help="rig file (TOML or JSON) with a [ratios] table")
+    p.add_argument("--x3d-version", choices=("4.0", "3.3"), default="4.0", help="X3D version (default 4.0)")
+    p.add_argument("--no-script", action="store_true", help="leave out the MotionUpdater Script and ROUTEs")
+    p.add_argument("--pose", metavar="FILE.json",
+                   help="USD output: pose the SkelAnimation, JSON {joint: [x, y, z, angle]} (default: rest pose)")
+    p.add_argument("--report", action="store_true",
+                   help="print one line per joint: number, name, parent, world position, translation, vertices")
+    add_common(p)
+    return p
+
+
+def _report(h, stream) -> None:
+    from ..numfmt import format_floats
+
+    mats = h.world_matrices()
+    stream.write(f"{'#':>3} {'joint':<16} {'parent':<16} {'world position':<30} {'translation':<30} vertices\n")
+    for i, j in enumerate(h.joints()):
+        world = (mats[j.name] @ [*j.center, 1.0])[:3]  # the joint's center in the humanoid frame
+        parent = j.parent.name if j.parent is not None else "-"
+        verts = j.segment.vertex_count if j.segment is not None else 0
+        stream.write(f"{i:>3} {j.name:<16} {parent:<16} {format_floats(world.round(6)):<30} "
+                     f"{format_floats(j.translation.round(6)):<30} {verts}\n")
+
+
+def read_pose(path: str) -> dict:
+    """A pose file: JSON {joint name: [x, y, z, angle]} (SFRotation, radians)."""
+    from ..files import read_text
+
+    try:
+        data = json.loads(read_text(path, "pose"))
+    except ValueError as exc:
+        raise HanimError(f"{path}: the pose is not JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise HanimError(f"{path}: a pose is an object of joint names to [x, y, z, angle]")
+    pose = {}
+    for name, rot in data.items():
+        if not (isinstance(rot, list) and len(rot) == 4 and all(isinstance(v, (int, float)) for v in rot)):
+            raise HanimError(f"{path}: the rotation of {name} must be [x, y, z, angle], got {rot!r}")
+        pose[name] = tuple(float(v) for v in rot)
+    return pose
+
+
+def convert(args: argparse.Namespace) -> int:
+    from .. import files
+    from ..rebase import RebaseOptions, load_rig, parse_ratio, rebase
+
+    files.output_format(args.output)
+    size = 0 if args.input == "-" else os.path.getsize(args.input) if os.path.exists(args.input) else 0
+    progress = Progress(["read", "rebase", "write"], enabled=size > 4_000_000)
+    progress.step("read")
+    source = files.read_humanoid(args.input)
+    ratios = load_rig(files.read_text(args.rig, "rig file"), args.rig) if args.rig else {}
+    for name, value in args.ratio:
+        ratios[name] = parse_ratio(name, value, "--ratio")
+    options = RebaseOptions(ratios=ratios, pivot=args.pivot, layout=args.layout, joints=args.joints,
+                            names=args.names)
+    progress.step("rebase")
+    result = rebase(source, options)
+    from pathlib import Path
+
+    result.info.append(
+        f"conversion=hanim-rebase {__version__} from {Path(source.source).name}: layout={args.layout} "
+        f"pivot={args.pivot} joints={args.joints}")
+    progress.step("write")
+    files.write_humanoid(result, args.output, x3d_version=args.x3d_version, script=not args.no_script,
+                         pose=read_pose(args.pose) if args.pose else None)
+    progress.close()
+    if args.report:
+        _report(result, sys.stderr if args.output == "-" else sys.stdout)
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-rebase INPUT -o OUTPUT [options]."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args))
+    return run_command("hanim-rebase", lambda: convert(args))

@@ -1,0 +1,93 @@
+"""hanim-serve: the MUTUP server (sensors in, frames out to many clients)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+
+from ..errors import HanimError
+from .common import EXIT_OK, add_common, add_secret, run_command, secret_of, setup_logging, until_signalled, verbosity
+
+__all__ = ["parser", "main"]
+
+log = logging.getLogger("hanim_tools")
+
+
+def _raise_file_limit(want: int) -> None:
+    """Each client holds a TCP socket; raise the soft descriptor limit toward what --max-clients needs."""
+    try:
+        import resource
+
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        target = want if hard == resource.RLIM_INFINITY else min(want, hard)
+        if soft != resource.RLIM_INFINITY and soft < target:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+    except (ImportError, ValueError, OSError) as exc:
+        log.warning("cannot raise the open-file limit: %s", exc)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-serve",
+        description="The MUTUP server: read MARG sensors over UDP, calibrate, estimate each sensor's "
+        "orientation, and stream the latest frame of all sensors to many clients (a TCP control "
+        "link and a UDP data link each).",
+        epilog="Example: hanim-serve --calibration calibration.json (with hanim-sim in another terminal)",
+    )
+    p.add_argument("--bind", default="127.0.0.1", help="address for the client port (default 127.0.0.1; "
+                   "0.0.0.0 for all)")
+    p.add_argument("--port", type=int, default=7000, help="client port, TCP control and UDP data (default 7000)")
+    p.add_argument("--sensor-port", type=int, default=8000, help="first sensor UDP port (default 8000)")
+    p.add_argument("--layout", choices=("sensor", "frame"), default="sensor",
+                   help="sensor: one port per sensor (8000+N); frame: one 15-channel stream")
+    p.add_argument("--sensor-source", action="append", default=[], metavar="ADDR",
+                   help="accept sensor data only from this address (repeatable; default 127.0.0.1 and ::1)")
+    p.add_argument("--calibration", metavar="FILE.json", help="the sensors' calibration file (default nominal)")
+    p.add_argument("--estimator", choices=("vqf", "quest"), default="vqf", help="orientation estimator (default vqf)")
+    p.add_argument("--rate", type=float, default=100.0, help="sensor sample rate in Hz (default 100)")
+    p.add_argument("--max-clients", type=int, default=64, help="client limit; more get a 'busy' answer")
+    p.add_argument("--per-address", type=int, default=16, help="client limit per client address")
+    p.add_argument("--max-pending", type=int, default=64,
+                   help="connections still logging in (their own pool, the oldest dropped when full)")
+    p.add_argument("--pending-per-address", type=int, default=4, help="connections logging in per address")
+    p.add_argument("--handshake-timeout", type=float, default=5.0, help="seconds to finish the handshake")
+    add_secret(p, "clients must prove it")
+    p.add_argument("--multicast", metavar="GROUP",
+                   help="also send every frame to this multicast group, on the client port + 1 (LANs)")
+    p.add_argument("--status-interval", type=float, default=5.0, help="seconds between status lines")
+    add_common(p)
+    return p
+
+
+async def _serve(args) -> int:
+    from .. import files
+    from ..marg.calibration import loads
+    from ..mutup.server import MutupServer, ServerConfig
+
+    cal = loads(files.read_text(args.calibration, "calibration"), args.calibration) if args.calibration else None
+    cfg = ServerConfig(
+        bind=args.bind, port=args.port, sensor_port=args.sensor_port, layout=args.layout,
+        sensor_sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"), calibration=cal,
+        estimator=args.estimator, rate_hz=args.rate, max_clients=args.max_clients, per_address=args.per_address,
+        max_pending=args.max_pending, pending_per_address=args.pending_per_address,
+        handshake_timeout=args.handshake_timeout, secret=secret_of(args), status_interval=args.status_interval,
+        multicast=args.multicast,
+    )
+    _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
+    server = MutupServer(cfg)
+    try:
+        await server.start()
+    except OSError as exc:
+        raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
+    await until_signalled()
+    log.info("shutting down")
+    await server.close()
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-serve [--port 7000] [--sensor-port 8000] [--calibration FILE] ..."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args, 1))
+    return run_command("hanim-serve", lambda: asyncio.run(_serve(args)))

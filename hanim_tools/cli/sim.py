@@ -1,0 +1,159 @@
+"""hanim-sim: simulate the 15 MARG sensors from a known body motion and send them like the real ones."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+from pathlib import Path
+
+from ..errors import HanimError
+from .common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+
+__all__ = ["parser", "main"]
+
+log = logging.getLogger("hanim_tools")
+
+
+def _sensor_list(text: str) -> list[int]:
+    out: set[int] = set()
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                a, b = part.split("-")
+                out.update(range(int(a), int(b) + 1))
+            elif part:
+                out.add(int(part))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected sensor numbers like 0-14 or 9,10,11; got {text!r}") from None
+    if not out or min(out) < 0 or max(out) > 14:
+        raise argparse.ArgumentTypeError(f"sensor numbers must be within 0-14; got {text!r}")
+    return sorted(out)
+
+
+def _disturbance(text: str) -> tuple[float, float, tuple[float, float, float]]:
+    try:
+        a, b, x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START,END,X,Y,Z (s, s, uT); got {text!r}") from None
+    return a, b, (x, y, z)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-sim",
+        description="Simulate the 15 MARG sensors of the skeleton from a known body motion: write the "
+        "ground truth and send the raw sensor stream over UDP in real time.",
+        epilog="Example: hanim-sim --motion arm-raise --out truth.npz",
+    )
+    p.add_argument("--motion", default="arm-raise",
+                   help="still, arm-raise, walk, fast, calibration, or a .npz/.json file of per-joint "
+                   "rotations over time (default arm-raise)")
+    p.add_argument("--duration", type=float, help="seconds to simulate (default: the motion's own length)")
+    p.add_argument("--count", type=int, help="number of samples to send (overrides --duration)")
+    p.add_argument("--loop", action="store_true", help="keep going, continuing the motion, until Ctrl-C")
+    p.add_argument("--rate", type=float, default=100.0, help="samples per second (default 100)")
+    p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 2 = twice as fast, 0 = as fast as possible")
+    p.add_argument("--out", metavar="FILE.npz", help="write the ground truth (orientations per sensor and joint)")
+    p.add_argument("--calibration-out", metavar="FILE.json",
+                   help="write the simulated sensors' true calibration file")
+    p.add_argument("--raw", metavar="FILE", help="also write the raw byte stream to a file")
+    p.add_argument("--host", default="127.0.0.1", help="where to send (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000,
+                   help="UDP port; with --layout sensor, sensor N goes to port+N (default 8000)")
+    p.add_argument("--layout", choices=("sensor", "frame"), default="sensor",
+                   help="sensor: one stream and port per sensor (the 3-channel unit); "
+                   "frame: one stream of 15-channel frames")
+    p.add_argument("--packet-size", type=int,
+                   help="adapter datagram size in bytes, cutting samples anywhere (default 42 for "
+                   "sensor, 200 for frame; 0 = one datagram per sample or frame)")
+    p.add_argument("--sensors", type=_sensor_list, default=list(range(15)),
+                   help="which sensors to send, e.g. 9-11 (default 0-14)")
+    p.add_argument("--no-send", action="store_true", help="write the files only, send nothing")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sensor errors and noise")
+    p.add_argument("--mount", choices=("random", "none"), default="random",
+                   help="sensor mounting rotations on their segments (default random, up to 20 degrees)")
+    p.add_argument("--disturbance", type=_disturbance, metavar="START,END,X,Y,Z",
+                   help="add a magnetic disturbance (uT, ENU) between two times")
+    add_common(p)
+    return p
+
+
+def load_motion(spec: str):
+    from .. import files
+    from ..marg import sim
+
+    if spec in sim.MOTIONS:
+        return sim.builtin_motion(spec)
+    path = Path(spec)
+    if not path.exists():
+        raise HanimError(f"{spec}: no such motion (built in: {', '.join(sim.MOTIONS)}) and no such file")
+    try:
+        if path.suffix == ".npz":
+            import io
+
+            import numpy as np
+
+            with np.load(io.BytesIO(files.read_bytes(path, "motion"))) as data:
+                return sim.motion_from_file({k: data[k] for k in data.files}, path.name)
+        return sim.motion_from_file(json.loads(files.read_text(path, "motion")), path.name)
+    except (OSError, ValueError) as exc:
+        raise HanimError(f"{spec}: cannot read the motion: {exc}") from exc
+
+
+def simulate_and_send(args: argparse.Namespace) -> int:
+    import io
+
+    import numpy as np
+
+    from .. import files
+    from ..marg import sim
+    from ..marg.calibration import Calibration, dumps
+    from ..marg.sender import UdpSender, run_simulation
+
+    motion = load_motion(args.motion)
+    if args.rate <= 0 or args.speed < 0:
+        raise HanimError("--rate must be positive and --speed not negative")
+    model = sim.SensorModel(seed=args.seed, mount=args.mount)
+    duration = args.duration if args.duration is not None else motion.duration
+    if args.count is not None:
+        duration = args.count / args.rate
+    chunk = 1.0  # short, so making the next second of data never stalls the real-time stream
+    first = sim.simulate(motion, rate_hz=args.rate, duration=min(duration, chunk), model=model,
+                         disturbance=args.disturbance)
+    if args.out:
+        rec = first if duration <= chunk else sim.simulate(motion, rate_hz=args.rate, duration=duration,
+                                                           model=model, disturbance=args.disturbance)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **rec.save())
+        files.write_bytes(args.out, buf.getvalue())
+    if args.calibration_out:
+        cal = Calibration(first.calibration.sensors, created="", source=first.calibration.source)
+        files.write_bytes(args.calibration_out, dumps(cal).encode())
+    if args.no_send and not args.raw:
+        return EXIT_OK
+    sender = None if args.no_send else UdpSender(args.host, args.port)
+    packet = args.packet_size if args.packet_size is not None else (42 if args.layout == "sensor" else 200)
+    total = None if args.loop else int(round(duration * args.rate))
+    log.info("sending %s to %s:%d (%s layout, %d-byte packets, %s samples)", motion.name, args.host, args.port,
+             args.layout, packet, "endless" if total is None else total)
+    try:
+        with contextlib.ExitStack() as stack:
+            raw = stack.enter_context(files.atomic_writer(args.raw)) if args.raw else None
+            run_simulation(motion, model, rate_hz=args.rate, speed=args.speed, samples=total, layout=args.layout,
+                           packet_size=packet, sensors=args.sensors, sender=sender, raw=raw,
+                           disturbance=args.disturbance, first=first, chunk=chunk)
+    finally:
+        if sender is not None:
+            if sender.errors:
+                log.warning("%d of %d datagrams could not be sent", sender.errors, sender.errors + sender.sent)
+            sender.close()
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-sim [--motion M] [--out truth.npz] [--host H --port P --layout L]."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args))
+    return run_command("hanim-sim", lambda: simulate_and_send(args), OSError)

@@ -1,0 +1,156 @@
+"""hanim-stream: joint rotations from a hanim-serve, as ROUTE events, JSON lines or the live page."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import io
+import logging
+import sys
+import time
+
+from .common import (
+    EXIT_OK,
+    add_common,
+    add_http,
+    add_secret,
+    on_signals,
+    run_command,
+    secret_of,
+    setup_logging,
+    verbosity,
+)
+
+__all__ = ["parser", "main"]
+
+log = logging.getLogger("hanim_tools")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-stream",
+        description="Receive the sensors' orientations from a hanim-serve and turn them into joint "
+        "rotations for the nested skeleton the server names (c = inverse(parent) x own), as ROUTE updates.",
+        epilog="Example: hanim-stream --server 127.0.0.1 --events",
+    )
+    p.add_argument("--server", required=True, help="host of the hanim-serve")
+    p.add_argument("--port", type=int, default=7000, help="its port (default 7000)")
+    p.add_argument("--name", default="hanim-stream", help="client name shown by the server")
+    add_secret(p, "if the server asks for one")
+    p.add_argument("--events", action="store_true", help="write the joint updates (ROUTE events) to stdout")
+    p.add_argument("--format", choices=("text", "jsonl"), default="text",
+                   help="text: 'hanim_l_elbow set_rotation x y z angle' per changed joint; jsonl: one object per frame")
+    p.add_argument("-o", "--output", help="write the events to a file instead of stdout (it appears when the "
+                   "stream ends)")
+    p.add_argument("--reset", action="store_true",
+                   help="pose calibration: once frames flow, take the current pose as the default pose "
+                   "(for every client of the server)")
+    p.add_argument("--count", type=int, help="stop after this many frames")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--no-reconnect", action="store_true", help="exit when the server goes away")
+    p.add_argument("--multicast", action="store_true",
+                   help="also receive the frames the server multicasts (if it offers a group)")
+    p.add_argument("--view", action="store_true",
+                   help="show the avatar in a web page: start a local HTTP and WebSocket server and print its URL")
+    p.add_argument("--x3d", metavar="FILE", help="with --view: the humanoid to show (.x3d, or .wrl converted on "
+                   "the fly; default the bundled Andy)")
+    add_http(p, "with --view: ")
+    add_common(p)
+    return p
+
+
+async def _watch_upstream(client, viewer, where: str) -> None:
+    """Tell the page whether the hanim-serve is there, as it changes."""
+    state = None
+    while True:
+        now = "connected" if client.connected.is_set() else "down"
+        if now != state:
+            state = now
+            viewer.set_upstream(now, "" if now == "connected" else f"no connection to the hanim-serve at {where}")
+        await asyncio.sleep(0.2)
+
+
+async def _stream(args) -> int:
+    from .. import files
+    from ..mutup.client import MutupClient
+
+    client = MutupClient(args.server, args.port, name=args.name, secret=secret_of(args),
+                         reconnect=not args.no_reconnect, multicast=args.multicast)
+    with contextlib.ExitStack() as stack:
+        writer = None
+        if args.events:
+            out = sys.stdout
+            if args.output:
+                out = io.TextIOWrapper(stack.enter_context(files.atomic_writer(args.output)), encoding="utf-8")
+                stack.callback(out.detach)
+            writer = out
+        return await _run(args, client, writer)
+
+
+async def _run(args, client, out) -> int:
+    from ..stream import EventWriter, stream
+    from ..viewer.server import frame_message
+    from .view import start_viewer
+
+    viewer = watcher = None
+    if args.view:
+        async def on_page(msg: dict) -> None:
+            if msg.get("type") == "reset":
+                await client.request_reset(msg.get("kind", "full") if msg.get("kind") in ("full", "yaw",
+                                                                                          "mounting") else "full")
+
+        viewer = await start_viewer(args.x3d, "stream", args, on_message=on_page)
+        watcher = asyncio.ensure_future(_watch_upstream(client, viewer, f"{args.server}:{args.port}"))
+    writer = None
+    start = time.monotonic()
+    count = 0
+    last_report = start
+    names = None
+    on_signals(asyncio.current_task().cancel)
+    try:
+        async for f in stream(client, reset=args.reset):
+            count += 1
+            layout = client.layout
+            if layout is not None and layout.names != names:
+                names = layout.names
+                if out is not None:
+                    writer = EventWriter(out, args.format, list(names))
+                if viewer is not None:
+                    viewer.config["frame_joints"] = list(names)
+                    viewer.broadcast({"type": "hello", **viewer.config})
+            if writer is not None:
+                writer.write(f)
+            if viewer is not None:
+                viewer.broadcast(frame_message(f))
+            now = time.monotonic()
+            if out is None and now - last_report >= 5.0:
+                r = client.receiver
+                log.info("frames %d | gaps %d | old %d | bad %d | stale %s | %s", r.received, r.gaps, r.old, r.bad,
+                         ",".join(names[k] for k in f.stale) or "none",
+                         "calibrated" if f.calibrated else "uncalibrated")
+                last_report = now
+            if (args.count and count >= args.count) or (args.duration and now - start >= args.duration):
+                break
+    except asyncio.CancelledError:
+        pass
+    finally:
+        if watcher is not None:
+            watcher.cancel()
+        if viewer is not None:
+            await viewer.close()
+    if out is not None:
+        out.flush()
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-stream --server HOST [--port P] [--events] [--format text|jsonl] [--reset]."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args, 0 if args.events else 1))
+    if args.x3d and not args.view:
+        print("hanim-stream: error: --x3d goes with --view", file=sys.stderr)
+        return 2
+    return run_command("hanim-stream", lambda: asyncio.run(_stream(args)))
+
+

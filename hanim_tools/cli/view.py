@@ -1,0 +1,56 @@
+"""hanim-view: a humanoid in the browser viewer, with a control per joint."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+from pathlib import Path
+
+from ..errors import HanimError
+from .common import EXIT_OK, add_common, add_http, run_command, setup_logging, until_signalled, verbosity
+
+__all__ = ["parser", "main", "start_viewer"]
+
+
+async def start_viewer(model_path: str | None, mode: str, args, on_message=None, frame_joints=None):
+    """Load the humanoid, serve the viewer on ``args.http_host``/``http_port`` and print its URL."""
+    from ..viewer.server import ViewerServer, load_model
+
+    data, joints, has_script = load_model(model_path)
+    viewer = ViewerServer(data, joints, has_script, mode=mode, host=args.http_host, port=args.http_port,
+                          on_message=on_message, title=Path(model_path).stem if model_path else "Andy",
+                          frame_joints=frame_joints, allow_origins=args.allow_origin)
+    try:
+        await viewer.start()
+    except OSError as exc:
+        raise HanimError(f"cannot serve the viewer on {args.http_host}:{args.http_port}: "
+                         f"{exc.strerror or exc}") from exc
+    print(f"viewer: {viewer.url}", flush=True)
+    return viewer
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-view",
+        description="Open a humanoid in the browser viewer (X_ITE), with a control per joint to turn it: "
+        "for checking a converted humanoid by eye.",
+        epilog="Example: hanim-view Andy.x3d   (then open the printed URL)",
+    )
+    p.add_argument("file", nargs="?", help="the humanoid: .x3d, or .wrl converted on the fly (default the bundled Andy)")
+    add_http(p)
+    add_common(p, quiet=False)
+    return p
+
+
+async def _view(args) -> int:
+    viewer = await start_viewer(args.file, "view", args)
+    await until_signalled()
+    await viewer.close()
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-view [FILE.x3d|FILE.wrl] [--http-port P]."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args))
+    return run_command("hanim-view", lambda: asyncio.run(_view(args)))

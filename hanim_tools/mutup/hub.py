@@ -1,0 +1,163 @@
+"""The server's data path, sans-I/O: sensor samples and the time in; frames, sensor events, deadlines out.
+
+The hub is the thesis's "shared array": the latest orientation and status
+of every sensor, encoded once per sample instant and handed to the I/O layer
+to send to every streaming client. It groups the samples of one instant
+(the per-sensor datagrams of one sample counter) into one frame, sent as soon
+as every sensor heard from lately has reported, or :attr:`HubConfig.coalesce`
+after the first; while sensors are silent it still sends a frame every
+:attr:`HubConfig.heartbeat`, so clients see them go stale. Nothing here
+touches a socket or reads a clock: the caller passes ``now`` (monotonic
+seconds) and ``now_us`` (wall-clock microseconds, the frame's timestamp).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..marg.bank import SensorBank
+from ..marg.frames import Sample
+from . import datagrams as D
+
+__all__ = ["HubConfig", "Hub", "SensorChange"]
+
+
+@dataclass(frozen=True)
+class HubConfig:
+    n_sensors: int = 15
+    stale_after: float = 0.2  # seconds without a sample before a sensor is stale
+    coalesce: float = 0.002  # longest wait, after an instant's first sample, for the rest
+    heartbeat: float = 0.1  # a frame at least this often, samples or not
+
+
+@dataclass(frozen=True)
+class SensorChange:
+    """A sensor's state changed: 'live', 'stale' or 'invalid' (its samples were rejected)."""
+
+    sensor: int
+    state: str
+
+
+class Hub:
+    """Samples in, encoded frames out. ``add()`` and ``tick()`` return the datagrams to send now."""
+
+    def __init__(self, bank: SensorBank, config: HubConfig | None = None) -> None:
+        self.cfg = config or HubConfig(n_sensors=bank.n)
+        n = self.cfg.n_sensors
+        if bank.n != n:
+            raise ValueError(f"the bank has {bank.n} sensors, the hub {n}")
+        self.bank = bank
+        self.quats = np.zeros((n, 4))
+        self.quats[:, 0] = 1.0
+        self.last_seen = np.full(n, -np.inf)
+        self.saturated = np.zeros(n, dtype=bool)
+        self.counter = 0
+        self.seq = 0
+        self.frames = 0
+        self.samples = 0
+        self.ignored = 0  # samples of sensor numbers this hub does not have
+        self._pending: list[Sample] = []
+        self._pending_sensors: set[int] = set()
+        self._pending_since = 0.0
+        self._pending_us = 0
+        self._active: set[int] = set(range(n))  # sensors heard from lately
+        self._last_frame = -np.inf
+        self._state = ["not seen"] * n
+        self._events: list[SensorChange] = []
+
+    # -- in ------------------------------------------------------------------
+    def add(self, samples: list[Sample], now: float, now_us: int) -> list[bytes]:
+        """Take decoded samples; the frames to send now (when every active sensor has reported)."""
+        n = self.cfg.n_sensors
+        fresh = [s for s in samples if s.sensor < n]
+        self.ignored += len(samples) - len(fresh)
+        if not fresh:
+            return []
+        if not self._pending:
+            self._pending_since, self._pending_us = now, now_us
+            self._pending_sensors = set()
+        self._pending.extend(fresh)
+        self._pending_sensors.update(s.sensor for s in fresh)
+        self.samples += len(fresh)
+        if self._pending_sensors >= self._active:
+            return self._flush(now)
+        return []
+
+    def next_deadline(self) -> float:
+        """When :meth:`tick` has something to do next (monotonic seconds)."""
+        if self._pending:
+            return self._pending_since + self.cfg.coalesce
+        return self._last_frame + self.cfg.heartbeat
+
+    def tick(self, now: float, now_us: int) -> list[bytes]:
+        """The frames due at ``now``: a pending instant past its coalescing time, or a heartbeat."""
+        if self._pending:
+            if now >= self._pending_since + self.cfg.coalesce:
+                return self._flush(now)
+            return []
+        if now >= self._last_frame + self.cfg.heartbeat:
+            self._pending_us = now_us
+            return [self._frame(now)]
+        return []
+
+    def take_events(self) -> list[SensorChange]:
+        """Sensors that went stale, came back or were rejected since the last call."""
+        out, self._events = self._events, []
+        return out
+
+    # -- out -----------------------------------------------------------------
+    def status_bits(self, now: float) -> np.ndarray:
+        bits = np.zeros(self.cfg.n_sensors, dtype=np.uint8)
+        bits[now - self.last_seen > self.cfg.stale_after] |= D.STATUS_STALE
+        bits[~np.isfinite(self.last_seen)] |= D.STATUS_NOT_SEEN
+        bits[self.saturated] |= D.STATUS_SATURATED
+        bits[self.bank.invalid] |= D.STATUS_INVALID
+        return bits
+
+    def stale(self, now: float) -> list[int]:
+        return [int(k) for k in np.flatnonzero(self.status_bits(now) & (D.STATUS_STALE | D.STATUS_NOT_SEEN))]
+
+    def _flush(self, now: float) -> list[bytes]:
+        """The pending samples as frames: one per sample instant (sample counter), in order.
+
+        Adapters may deliver several samples of a sensor in one datagram (two in
+        the thesis's setup), so a batch can span instants; each instant gets its
+        own frame, so clients still see the sensor rate.
+        """
+        pending, self._pending = self._pending, []
+        first = pending[0].counter
+        groups: dict[int, dict[int, Sample]] = {}
+        for smp in pending:  # a sensor twice in one instant: the later sample wins
+            groups.setdefault((smp.counter - first) & 0xFFFF, {})[smp.sensor] = smp
+        out = []
+        for key in sorted(groups):
+            self._apply(list(groups[key].values()), now)
+            out.append(self._frame(now))
+        self._active = set(np.flatnonzero(now - self.last_seen <= self.cfg.stale_after).tolist())
+        return out
+
+    def _apply(self, samples: list[Sample], now: float) -> None:
+        sensors = [s.sensor for s in samples]
+        self.quats[sensors] = self.bank.update(sensors, [s.counts for s in samples])
+        self.last_seen[sensors] = now
+        self.saturated[sensors] = [bool(s.status & 1) for s in samples]
+        self.counter = samples[-1].counter
+
+    def _frame(self, now: float) -> bytes:
+        self._last_frame = now
+        bits = self.status_bits(now)
+        self._note_states(bits)
+        frame = D.encode_frame(self.seq, self.counter, self._pending_us, self.quats, bits)
+        self.seq = (self.seq + 1) & 0xFFFFFFFF
+        self.frames += 1
+        return frame
+
+    def _note_states(self, bits: np.ndarray) -> None:
+        for k, b in enumerate(bits.tolist()):
+            state = ("invalid" if b & D.STATUS_INVALID else "not seen" if b & D.STATUS_NOT_SEEN
+                     else "stale" if b & D.STATUS_STALE else "live")
+            if state != self._state[k]:
+                self._state[k] = state
+                self._events.append(SensorChange(k, state))
