@@ -4,7 +4,7 @@
 The server and the sensor simulator run as their own processes (the real
 command-line tools). The N clients live in this process: each does the real
 handshake (the sans-I/O ClientConnection over a TCP socket), proves its UDP
-socket with the cookie, answers pings and refreshes its cookie every second;
+socket by return routability (probe, token, prove), answers pings and probes every second;
 one epoll loop receives all their frames. Measured over ``--seconds``:
 frames delivered, loss (frames missing by sequence number, per client),
 sensor-to-client latency (receive time minus the frame's timestamp, which is
@@ -35,12 +35,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import machine, write_section  # noqa: E402
+from hanim_tools.mutup import datagrams as D  # noqa: E402
 from hanim_tools.mutup import protocol as P  # noqa: E402
 
 BIN = Path(sys.executable).parent
 WARMUP = 3.0  # seconds of receiving before measuring
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # 35 on Linux
-_HEAD = P._HEAD
+_HEAD = D._HEAD
 
 
 def cpu_seconds(pid: int) -> float:
@@ -78,15 +79,22 @@ class Client:
                 raise RuntimeError("server closed the connection")
             if data:
                 for ev in self.conn.receive(data):
-                    if ev.kind == "welcome":
-                        self.udp_port = int(ev.data["udp_port"])
-                    elif ev.kind == "busy":
-                        raise RuntimeError(f"busy: {ev.data}")
+                    if isinstance(ev, P.Welcome):
+                        self.udp_port = ev.udp_port
+                    elif isinstance(ev, P.Refused):
+                        raise RuntimeError(f"refused: {ev.code}: {ev.reason}")
+            if self.conn.probe_key is not None:
+                # Return routability (protocol v2): probe, take the token, prove it over TCP.
+                self.udp.sendto(self.conn.probe_datagram(), ("127.0.0.1", self.udp_port))
+                time.sleep(0.01)
+                try:
+                    while True:
+                        self.conn.token(self.udp.recv(2048))
+                except BlockingIOError:
+                    pass
             out = self.conn.data_to_send()
             if out:
                 self.tcp.sendall(out)
-            if self.conn.cookie is not None:
-                self.udp.sendto(P.encode_cookie(self.conn.cookie), ("127.0.0.1", self.udp_port))
         self.tcp.setblocking(False)
 
     def service_tcp(self) -> None:
@@ -139,7 +147,7 @@ def run(n: int, seconds: float, port: int, base: int) -> dict:
         t0 = warm_until
         end = t0 + seconds
         cpu0 = None
-        # Each client refreshes its cookie once a second, at its own phase (real clients
+        # Each client probes (a keepalive) once a second, at its own phase (real clients
         # are not synchronised; a burst of 1000 at once would be a test artefact).
         phase = {id(c): time.monotonic() + (k + 0.5) / max(n, 1) for k, c in enumerate(clients)}
         next_idx = 0
@@ -155,7 +163,7 @@ def run(n: int, seconds: float, port: int, base: int) -> dict:
                 c = clients[next_idx]
                 if phase[id(c)] > now:
                     break
-                c.udp.sendto(P.encode_cookie(c.conn.cookie), ("127.0.0.1", c.udp_port))
+                c.udp.sendto(c.conn.probe_datagram(), ("127.0.0.1", c.udp_port))
                 phase[id(c)] += 1.0
                 next_idx = (next_idx + 1) % n
             for fd, _ in ep.poll(0.002):
@@ -195,7 +203,10 @@ def run(n: int, seconds: float, port: int, base: int) -> dict:
                 except subprocess.TimeoutExpired:
                     p.kill()
     got = sum(len(c.seqs) for c in clients)
-    expected = sum((max(c.seqs) - min(c.seqs) + 1) if c.seqs else 0 for c in clients)
+    # Loss against what the server sent in the window, for every client (one that got nothing
+    # lost everything): the window's frames are the span of sequence numbers any client saw.
+    seen = [q for c in clients for q in (min(c.seqs), max(c.seqs)) if c.seqs]
+    expected = n * (max(seen) - min(seen) + 1) if seen else n
     lat = np.concatenate([np.array(c.lat) for c in clients if c.lat]) if got else np.zeros(1)
     read = np.concatenate([np.array(c.read_lat) for c in clients if c.read_lat]) if got else np.zeros(1)
     rate = np.mean([len(c.seqs) / elapsed for c in clients])

@@ -1,0 +1,381 @@
+"""The services under attack and faults, on loopback: each finding of the hardening review,
+shown to hold (docs/security.md)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hanim_tools import files
+from hanim_tools.errors import HanimError
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import protocol as P
+from hanim_tools.mutup.client import MutupClient
+from hanim_tools.mutup.server import MutupServer
+
+from .test_mutup import Sensors, collect, free_ports, make_server, run
+
+BIN = Path(sys.executable).parent
+
+
+async def tcp_handshake(port: int, name: str = "attacker", secret: bytes | None = None):
+    """A hand-driven client: connect, hello, wait for the welcome; the streams and the connection."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    conn = P.ClientConnection(name=name, secret=secret)
+    welcome = None
+    while welcome is None:
+        data = await asyncio.wait_for(reader.read(4096), 5)
+        assert data, "the server closed the connection"
+        for ev in conn.receive(data):
+            if isinstance(ev, P.Welcome):
+                welcome = ev
+        writer.write(conn.data_to_send())
+        await writer.drain()
+    return reader, writer, conn, welcome
+
+
+def test_no_udp_reflection_to_an_address_that_never_asked():
+    """An attacker probes with the victim's source address (the victim's socket stands for the
+    spoofed one) and answers pings on its own TCP link: the victim gets one token of probe size
+    per interval at most, and never a frame."""
+    async def main():
+        server, base, port = make_server()
+        await server.start()
+        feeder = Sensors(base)
+        feed = asyncio.ensure_future(feeder.run(3.0))
+        honest = asyncio.ensure_future(collect(MutupClient("127.0.0.1", port, name="honest"), 2.5))
+        reader, writer, conn, welcome = await tcp_handshake(port)
+        victim = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        victim.bind(("127.0.0.1", 0))
+        victim.setblocking(False)
+        sent = received = frames = 0
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:
+            probe = conn.probe_datagram()
+            victim.sendto(probe, ("127.0.0.1", welcome.udp_port))  # "spoofed": from the victim's address
+            sent += len(probe)
+            await asyncio.sleep(0.02)
+            try:
+                while True:
+                    data = victim.recv(4096)
+                    received += len(data)
+                    frames += data[:4] == D.FRAME_MAGIC
+            except BlockingIOError:
+                pass
+            try:  # answer pings, like a live attacker would
+                data = await asyncio.wait_for(reader.read(4096), 0.001)
+                conn.receive(data)
+                writer.write(conn.data_to_send())
+            except asyncio.TimeoutError:
+                pass
+        got = await honest
+        writer.close()
+        victim.close()
+        await feed
+        feeder.close()
+        await server.close()
+        return sent, received, frames, len(got), server.stats
+
+    sent, received, frames, honest_frames, stats = run(main())
+    assert frames == 0
+    assert received <= sent  # never more bytes to the victim than were sent in its name
+    assert received <= D.TOKEN_SIZE * (2.5 / 0.25 + 2)  # one token per 0.25 s at most
+    assert honest_frames > 150  # the honest client streamed throughout
+
+
+def test_the_pre_login_pool_keeps_a_real_client_getting_in():
+    """4 addresses x 16 connections that log in never and reconnect at once: a client that knows the
+    secret still gets in, within a second, every time."""
+    async def main():
+        server, base, port = make_server(secret=b"k3y", max_clients=8, pending_per_address=4, max_pending=32)
+        await server.start()
+        feeder = Sensors(base)
+        feed = asyncio.ensure_future(feeder.run(6.0))
+        stop = asyncio.Event()
+
+        async def hog(ip: str) -> None:
+            while not stop.is_set():
+                w = None
+                try:
+                    r, w = await asyncio.open_connection("127.0.0.1", port, local_addr=(ip, 0))
+                    await asyncio.wait_for(r.read(1 << 16), 3)  # the challenge, then nothing until closed
+                    await asyncio.wait_for(r.read(1 << 16), 3)
+                except (OSError, asyncio.TimeoutError):
+                    await asyncio.sleep(0.01)
+                finally:
+                    if w is not None:
+                        w.transport.abort()
+
+        hogs = [asyncio.ensure_future(hog(f"127.0.0.{a}")) for a in (2, 3, 4, 5) for _ in range(16)]
+        await asyncio.sleep(1.0)
+        times = []
+        for _ in range(3):
+            t0 = time.monotonic()
+            c = MutupClient("127.0.0.1", port, name="legit", secret=b"k3y", reconnect=False)
+            frames = c.frames()
+            await asyncio.wait_for(frames.__anext__(), 5)
+            times.append(time.monotonic() - t0)
+            await c.close()
+            await frames.aclose()
+        stop.set()
+        for h in hogs:
+            h.cancel()
+        await asyncio.gather(*hogs, return_exceptions=True)
+        await feed
+        feeder.close()
+        stats = server.stats
+        await server.close()
+        return times, stats
+
+    times, stats = run(main())
+    assert max(times) < 1.0, times
+    assert stats.busy > 0  # the hogs were refused past their per-address cap
+
+
+def test_a_client_that_never_reads_loses_its_slot_within_the_write_deadline():
+    async def main():
+        server, base, port = make_server(write_timeout=1.0, max_write_buffer=64 * 1024)
+        await server.start()
+        reader, writer, conn, _ = await tcp_handshake(port, "flood")
+        # 30,000 status requests, and then never read again.
+        writer.write(P.encode_control({"type": "status"}) * 30000)
+        t0 = time.monotonic()
+        while server.status()["connections"] and time.monotonic() - t0 < 10:
+            await asyncio.sleep(0.1)
+        gone = time.monotonic() - t0
+        writer.transport.abort()
+        stats = server.stats
+        await server.close()
+        return gone, stats
+
+    gone, stats = run(main())
+    assert gone < 4.0 and stats.slow_dropped == 1
+
+
+@pytest.mark.parametrize("payload, code", [
+    (b"[" * 3000 + b"]" * 1000, "protocol"),
+    (None, "auth"),
+])
+def test_deep_json_and_a_non_ascii_digest_get_an_error_and_are_counted(payload, code):
+    async def main():
+        server, base, port = make_server(secret=None if payload else b"s")
+        await server.start()
+        r, w = await asyncio.open_connection("127.0.0.1", port)
+        await r.read(4096)  # the challenge
+        msg = payload if payload else json.dumps({"type": "hello", "version": 2, "name": "x",
+                                                  "auth": "é" * 64}).encode()
+        w.write(struct.pack(">H", len(msg)) + msg)
+        await w.drain()
+        reply = await asyncio.wait_for(r.read(4096), 5)
+        w.close()
+        ok = await collect(MutupClient("127.0.0.1", port, secret=None if payload else b"s"), 0.8)
+        errors = server.stats.protocol_errors
+        await server.close()
+        return reply, errors, ok
+
+    reply, errors, ok = run(main())
+    msg = json.loads(reply[2:])
+    assert msg["type"] == "error" and msg["code"] == code and errors == 1
+    assert ok is not None  # the server still served the next client
+
+
+def _fake_server(welcome: bytes):
+    """A TCP server that challenges properly, then sends ``welcome`` (raw bytes) to whoever says hello."""
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(4)
+
+    def serve():
+        conn, _ = sock.accept()
+        conn.sendall(P.encode_control({"type": "challenge", "version": 2, "nonce": "n", "auth": False}))
+        conn.recv(4096)
+        conn.sendall(welcome)
+        time.sleep(2)
+        conn.close()
+
+    import threading
+
+    threading.Thread(target=serve, daemon=True).start()
+    return sock
+
+
+@pytest.mark.parametrize("welcome", [
+    P.encode_control({"type": "welcome", "session": 1, "udp_port": "abc", "probe": "00" * 16}),
+    P.encode_control({"type": "welcome", "session": 1, "udp_port": 70000, "probe": "00" * 16}),
+    struct.pack(">H", 4000) + b"[" * 4000,
+])
+def test_a_hostile_server_gets_one_line_and_exit_2_from_hanim_stream(welcome):
+    sock = _fake_server(welcome)
+    try:
+        p = subprocess.run([str(BIN / "hanim-stream"), "--server", "127.0.0.1", "--port",
+                            str(sock.getsockname()[1]), "--events"], capture_output=True, text=True, timeout=30)
+    finally:
+        sock.close()
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hanim-stream: error:") and "Traceback" not in p.stderr
+
+
+def test_the_client_is_back_within_two_seconds_after_each_of_five_restarts():
+    async def main():
+        server, base, port = make_server()
+        cfg = server.cfg
+        await server.start()
+        feeder = Sensors(base)
+        feed = asyncio.ensure_future(feeder.run(30.0))
+        client = MutupClient("127.0.0.1", port)
+        arrivals: list[float] = []
+
+        async def consume():
+            async for _ in client.frames():
+                arrivals.append(time.monotonic())
+
+        task = asyncio.ensure_future(consume())
+        await asyncio.sleep(1.0)
+        recover = []
+        for _ in range(5):
+            await server.close()
+            await asyncio.sleep(1.0)  # a one-second outage
+            server = MutupServer(cfg)
+            await server.start()
+            back = time.monotonic()
+            while not arrivals or arrivals[-1] < back:
+                await asyncio.sleep(0.02)
+                if time.monotonic() - back > 10:
+                    break
+            recover.append(arrivals[-1] - back)
+            await asyncio.sleep(0.5)
+        await client.close()
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        feed.cancel()
+        await asyncio.gather(feed, return_exceptions=True)
+        feeder.close()
+        await server.close()
+        return recover
+
+    recover = run(main())
+    assert len(recover) == 5 and max(recover) < 2.0, recover
+
+
+def test_writes_are_atomic(tmp_path):
+    target = tmp_path / "Andy.x3d"
+    target.write_bytes(b"the old file")
+    with pytest.raises(RuntimeError):
+        with files.atomic_writer(target) as f:
+            f.write(b"half of the new one")
+            raise RuntimeError("the disk filled up")
+    assert target.read_bytes() == b"the old file"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["Andy.x3d"]  # no part file left behind
+    files.write_bytes(target, b"new")
+    assert target.read_bytes() == b"new"
+    with pytest.raises(HanimError, match="cannot write"):
+        files.write_bytes(tmp_path / "no" / "such" / "dir.x3d", b"x")
+
+
+def test_a_hostile_gzip_is_refused_before_it_takes_the_memory(tmp_path):
+    import gzip
+
+    bomb = tmp_path / "bomb.wrl.gz"
+    bomb.write_bytes(gzip.compress(b"#VRML V2.0 utf8\n" + b" " * (64 << 20)))
+    assert bomb.stat().st_size < 200_000
+    with pytest.raises(HanimError, match="decompresses to more than"):
+        files.decode(bomb.read_bytes(), bomb.name, limit=8 << 20)
+    p = subprocess.run([str(BIN / "hanim-rebase"), str(bomb), "-o", str(tmp_path / "o.x3d")],
+                       capture_output=True, text=True, timeout=60, env={"HANIM_MAX_DECOMPRESSED": str(8 << 20),
+                                                                         "PATH": "/usr/bin:/bin"})
+    assert p.returncode == 2 and "decompresses to more than" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "o.x3d").exists()
+
+
+def test_the_viewer_answers_only_its_own_pages(tmp_path):
+    pytest.importorskip("websockets")
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
+
+    from hanim_tools.viewer.server import ViewerServer, xite_dir
+
+    try:
+        xite_dir()
+    except HanimError as exc:
+        pytest.skip(str(exc))
+
+    async def raw(port: int, request: bytes) -> bytes:
+        r, w = await asyncio.open_connection("127.0.0.1", port)
+        w.write(request)
+        await w.drain()
+        data = await asyncio.wait_for(r.read(65536), 5)
+        w.close()
+        return data
+
+    async def main():
+        resets = []
+
+        async def on_message(msg):
+            resets.append(msg)
+
+        v = ViewerServer(b"<X3D/>", ["a"], False, mode="stream", port=0, on_message=on_message,
+                         allow_origins=["https://friend.example"])
+        await v.start()
+        base = f"ws://127.0.0.1:{v.port}/ws"
+        out = {}
+        async with connect(base, origin=f"http://127.0.0.1:{v.port}") as ws:  # the page itself
+            out["hello"] = json.loads(await ws.recv())["type"]
+            for _ in range(500):
+                await ws.send(json.dumps({"type": "reset"}))
+            await asyncio.sleep(0.5)
+        for origin in ("http://evil.example", "null"):
+            with pytest.raises(InvalidStatus) as info:
+                async with connect(base, origin=origin):
+                    pass
+            out[origin] = info.value.response.status_code
+        async with connect(base, origin="https://friend.example") as ws:
+            out["friend"] = json.loads(await ws.recv())["type"]
+        out["rebinding"] = await raw(v.port, b"GET / HTTP/1.1\r\nHost: attacker.example:8080\r\n\r\n")
+        out["long"] = await raw(v.port, b"GET /" + b"a" * 5000 + b" HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        out["nul"] = await raw(v.port, b"GET /static/%00x HTTP/1.1\r\nHost: localhost\r\n\r\n")
+        out["ok"] = await raw(v.port, b"GET /config.json HTTP/1.1\r\nHost: localhost\r\n\r\n")
+        out["resets"] = len(resets)
+        await v.close()
+        return out
+
+    out = asyncio.run(main())
+    assert out["hello"] == "hello" and out["friend"] == "hello"
+    assert out["http://evil.example"] == 403 and out["null"] == 403
+    assert out["rebinding"].startswith(b"HTTP/1.1 421")
+    assert out["long"].startswith(b"HTTP/1.1 4") and b"Traceback" not in out["long"]
+    assert out["nul"].startswith(b"HTTP/1.1 400")
+    assert out["ok"].startswith(b"HTTP/1.1 200")
+    assert 1 <= out["resets"] <= 20  # 500 sent in a burst; about the 10-per-second allowance passed on
+
+
+def test_resets_are_rate_limited_at_the_server_per_client():
+    async def main():
+        server, base, port = make_server(reset_interval=0.5)
+        await server.start()
+        reader, writer, conn, _ = await tcp_handshake(port, "spammer")
+        other = MutupClient("127.0.0.1", port, name="other")
+        task = asyncio.ensure_future(collect(other, 1.5))
+        await asyncio.sleep(0.5)
+        for _ in range(5000):
+            conn.request_reset()
+        writer.write(conn.data_to_send())
+        await writer.drain()
+        await asyncio.sleep(0.5)
+        await task
+        relayed = len(other.take_resets())
+        stats = server.stats
+        writer.close()
+        await server.close()
+        return relayed, stats
+
+    relayed, stats = run(main())
+    assert stats.resets <= 3 and stats.resets_limited >= 4990 and relayed <= 3
