@@ -205,7 +205,7 @@ def run(n: int, seconds: float, port: int, base: int) -> dict:
     got = sum(len(c.seqs) for c in clients)
     # Loss against what the server sent in the window, for every client (one that got nothing
     # lost everything): the window's frames are the span of sequence numbers any client saw.
-    seen = [q for c in clients for q in (min(c.seqs), max(c.seqs)) if c.seqs]
+    seen = [q for c in clients if c.seqs for q in (min(c.seqs), max(c.seqs))]
     expected = n * (max(seen) - min(seen) + 1) if seen else n
     lat = np.concatenate([np.array(c.lat) for c in clients if c.lat]) if got else np.zeros(1)
     read = np.concatenate([np.array(c.read_lat) for c in clients if c.read_lat]) if got else np.zeros(1)

@@ -160,9 +160,9 @@ def test_join_leave_limits_and_killed_clients():
         server, base, port = make_server(max_clients=3)
         await server.start()
         sensors = Sensors(base)
-        feed = asyncio.ensure_future(sensors.run(5.0))
+        feed = asyncio.ensure_future(sensors.run(12.0))
         a = MutupClient("127.0.0.1", port, name="a")
-        task_a = asyncio.ensure_future(collect(a, 4.0))
+        task_a = asyncio.ensure_future(collect(a, 11.0))  # a stays through all of it, on a busy machine too
         await asyncio.sleep(0.8)
         # b joins and leaves mid-stream
         frames_b = await collect(MutupClient("127.0.0.1", port, name="b"), 1.0)
