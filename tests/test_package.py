@@ -1,0 +1,71 @@
+"""The package outside the checkout: built as a wheel, installed into a fresh virtual environment,
+every console script run from a temporary directory."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ["hanim-rebase", "hanim-sim", "hanim-calibrate", "hanim-serve", "hanim-stream", "hanim-view", "hanim-demo"]
+
+
+@pytest.mark.slow
+def test_the_wheel_works_outside_the_checkout(tmp_path):
+    pytest.importorskip("setuptools")
+    wheels = tmp_path / "wheels"
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                            "-w", str(wheels), str(ROOT)], capture_output=True, text=True, timeout=300)
+    if build.returncode and "No module named 'wheel'" in build.stderr + build.stdout:
+        pytest.skip("the 'wheel' package is not installed here")
+    assert build.returncode == 0, build.stderr
+    (wheel,) = wheels.glob("hanim_tools-*.whl")
+    env_dir = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(env_dir)], check=True, timeout=120)
+    site = Path(subprocess.run([str(env_dir / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                               capture_output=True, text=True, check=True).stdout.strip())
+    # The dependencies come from this environment's site-packages (a path line, so its .pth
+    # files, among them the checkout's editable install, are not run); the package from the wheel.
+    (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--prefix", str(env_dir), str(wheel)],
+                   check=True, timeout=300)
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    env = {"PATH": f"{env_dir / 'bin'}:/usr/bin:/bin", "HOME": str(work), "LANG": "C.UTF-8"}
+    py = str(env_dir / "bin" / "python")
+
+    def run(*args, **kw):
+        return subprocess.run(list(args), cwd=work, env={**env, **kw.pop("env", {})}, capture_output=True,
+                              text=True, timeout=120)
+
+    where = run(py, "-c", "import hanim_tools, hanim_tools.files as f; print(hanim_tools.__file__); "
+                          "print(f.bundled_model())")
+    assert where.returncode == 0, where.stderr
+    pkg, model = where.stdout.split()
+    assert str(ROOT) not in pkg and Path(model).is_file()  # the installed copy, with its bundled model
+    for script in SCRIPTS:
+        p = run(py, str(env_dir / "bin" / script), "--help")  # the venv's python, whatever the shebang
+        assert p.returncode == 0 and "usage:" in p.stdout, (script, p.stderr)
+    p = run(py, str(env_dir / "bin" / "hanim-rebase"), model, "-o", "Andy.x3d")
+    assert p.returncode == 0 and (work / "Andy.x3d").read_bytes() == (ROOT / "tests" / "golden" / "Andy.x3d").read_bytes()
+    p = run(py, str(env_dir / "bin" / "hanim-sim"), "--no-send", "--calibration-out", "cal.json", "-q")
+    assert p.returncode == 0 and (work / "cal.json").exists()
+    # Without X_ITE the viewer says in one line how to get it.
+    p = run(py, str(env_dir / "bin" / "hanim-view"), "--http-port", "0")
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "npm install --prefix ~/.local/share/hanim-tools x_ite" in lines[0]
+    if (ROOT / "node_modules" / "x_ite" / "dist" / "x_ite.min.js").exists():
+        code = ("import asyncio, types; from hanim_tools.cli.view import start_viewer\n"
+                "async def m():\n"
+                "    v = await start_viewer(None, 'view', types.SimpleNamespace(http_host='127.0.0.1', http_port=0,"
+                " allow_origin=[]))\n"
+                "    print(v.xite); await v.close()\n"
+                "asyncio.run(m())")
+        p = run(py, "-c", code, env={"HANIM_XITE_DIR": str(ROOT / "node_modules" / "x_ite" / "dist")})
+        assert p.returncode == 0 and "x_ite" in p.stdout, p.stderr
+    assert os.listdir(work)  # everything was written here, not in the checkout
