@@ -32,7 +32,7 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
     # The dependencies come from this environment's site-packages (a path line, so its .pth
     # files, among them the checkout's editable install, are not run); the package from the wheel.
     (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--prefix", str(env_dir), str(wheel)],
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--ignore-installed", "-q", "--prefix", str(env_dir), str(wheel)],
                    check=True, timeout=300)
     work = tmp_path / "elsewhere"
     work.mkdir()
