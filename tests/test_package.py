@@ -4,6 +4,7 @@ every console script run from a temporary directory."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -19,8 +20,13 @@ SCRIPTS = ["hanim-rebase", "hanim-sim", "hanim-calibrate", "hanim-serve", "hanim
 def test_the_wheel_works_outside_the_checkout(tmp_path):
     pytest.importorskip("setuptools")
     wheels = tmp_path / "wheels"
+    # Built from a copy of the sources: setuptools leaves a build/ folder behind, which must
+    # neither land in the checkout nor feed stale modules into later wheels.
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", ".venv", "node_modules", "build", "*.egg-info",
+                                                             "__pycache__", ".pytest_cache", ".hypothesis"))
     build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                            "-w", str(wheels), str(ROOT)], capture_output=True, text=True, timeout=300)
+                            "-w", str(wheels), str(src)], capture_output=True, text=True, timeout=300)
     if build.returncode and "No module named 'wheel'" in build.stderr + build.stdout:
         pytest.skip("the 'wheel' package is not installed here")
     assert build.returncode == 0, build.stderr

@@ -5,13 +5,14 @@ from __future__ import annotations
 import io
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from hanim_tools.cli.common import stop_processes
 
 from .browser import open_viewer, require_browser
 from .conftest import ROOT
@@ -31,18 +32,10 @@ def start(cmd, **kw) -> subprocess.Popen:
 
 
 def stop(*procs) -> None:
+    stop_processes(procs)
     for p in procs:
-        if p is not None and p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    for p in procs:
-        if p is not None:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-            if p.stdout is not None:
-                p.stdout.close()
+        if p is not None and p.stdout is not None:
+            p.stdout.close()
 
 
 def wait_url(proc: subprocess.Popen, timeout: float = 20.0) -> str:

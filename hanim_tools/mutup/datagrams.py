@@ -154,6 +154,13 @@ class FrameReceiver:
         return frame
 
 
+def _decode_addressed(data: bytes, magic: bytes) -> tuple[int, bytes] | None:
+    if len(data) != _ADDR.size or not data.startswith(magic):
+        return None
+    _, session, value = _ADDR.unpack(data)
+    return session, value
+
+
 def encode_probe(session: int, key: bytes) -> bytes:
     """The client's probe: its session and probe key (24 bytes, the size of a token)."""
     return _ADDR.pack(PROBE_MAGIC, session & 0xFFFFFFFF, key)
@@ -161,10 +168,7 @@ def encode_probe(session: int, key: bytes) -> bytes:
 
 def decode_probe(data: bytes) -> tuple[int, bytes] | None:
     """(session, key) of a probe datagram, or None for anything else."""
-    if len(data) != PROBE_SIZE or not data.startswith(PROBE_MAGIC):
-        return None
-    _, session, key = _ADDR.unpack(data)
-    return session, key
+    return _decode_addressed(data, PROBE_MAGIC)
 
 
 def encode_token(session: int, token: bytes) -> bytes:
@@ -174,7 +178,4 @@ def encode_token(session: int, token: bytes) -> bytes:
 
 def decode_token(data: bytes) -> tuple[int, bytes] | None:
     """(session, token) of a token datagram, or None for anything else."""
-    if len(data) != TOKEN_SIZE or not data.startswith(TOKEN_MAGIC):
-        return None
-    _, session, token = _ADDR.unpack(data)
-    return session, token
+    return _decode_addressed(data, TOKEN_MAGIC)
