@@ -32,7 +32,9 @@ from .humanoid import (
 )
 from .quat import sfrotation_from_matrix
 
-__all__ = ["from_scene", "role"]
+__all__ = ["from_scene", "role", "MAX_SHAPES"]
+
+MAX_SHAPES = 200_000  # shape instances after DEF/USE; a file that expands further is refused
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +89,9 @@ class _Extractor:
         self.scene = scene
         self.warnings: list[str] = []
         self.seen_joints: set[int] = set()
+        self.joint_lines: dict[str, int] = {}  # joint name -> the line it was first defined on
+        self.expanded: dict[tuple, list[Mesh]] = {}  # (grouping node, transform) -> its meshes
+        self.shapes = 0  # shape instances so far, DEF/USE expanded
 
     def warn(self, node: scene.Node | None, message: str) -> None:
         where = f"{self.scene.filename}:{node.line}: " if node is not None else f"{self.scene.filename}: "
@@ -185,6 +190,10 @@ class _Extractor:
             raise HumanoidError(f"{self.scene.filename}:{node.line}: Joint without a name")
         if isinstance(name, str) and name.startswith("hanim_") and not node.get("name"):
             name = name[6:]
+        if str(name) in self.joint_lines:
+            raise HumanoidError(f"{self.scene.filename}:{node.line}: a second joint named {name!r} "
+                                f"(the first is at line {self.joint_lines[str(name)]}); joint names must be unique")
+        self.joint_lines[str(name)] = node.line
         j = Joint(
             name=str(name),
             center=_vec3(node.get("center")),
@@ -290,14 +299,25 @@ class _Extractor:
         return Site(f"{label}_view", children=[node])
 
     def geometry(self, node: scene.Node, M: np.ndarray, owner: str) -> list[Mesh]:
-        """Meshes of a Shape, Group or Transform, baked into the owner's frame."""
+        """Meshes of a Shape, Group or Transform, baked into the owner's frame.
+
+        A grouping node met again (DEF/USE) under the same transform gives the
+        meshes it gave before, so shared content costs its size once; the shapes
+        it expands to are counted against :data:`MAX_SHAPES`.
+        """
         t = node.type
         if t in ("Group", "Transform", "Billboard", "Collision", "Anchor"):
             if t == "Transform":
                 M = M @ _node_matrix(node)
-            out: list[Mesh] = []
+            key = (id(node), M.tobytes())
+            out = self.expanded.get(key)
+            if out is not None:  # met again: its shapes count once more
+                self._count(node, len(out))
+                return out
+            out = []
             for c in node.get("children") or []:
                 out.extend(self.geometry(c, M, owner))
+            self.expanded[key] = out
             return out
         if t == "Switch":
             choice = node.get("choice") or []
@@ -307,12 +327,19 @@ class _Extractor:
             levels = node.get("level") or []
             return self.geometry(levels[0], M, owner) if levels else []
         if t == "Shape":
+            self._count(node, 1)
             mesh = self.shape(node, M, owner)
             return [] if mesh is None else [mesh]
         if t in ("WorldInfo",):
             return []
         self.warn(node, f"{t} in segment {owner} is not geometry and is not carried over")
         return []
+
+    def _count(self, node: scene.Node, n: int) -> None:
+        self.shapes += n
+        if self.shapes > MAX_SHAPES:
+            raise HumanoidError(f"{self.scene.filename}:{node.line}: DEF/USE sharing expands the humanoid to "
+                                f"more than {MAX_SHAPES} shapes; refused")
 
     def shape(self, node: scene.Node, M: np.ndarray, owner: str) -> Mesh | None:
         geom = node.get("geometry")

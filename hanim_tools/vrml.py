@@ -33,7 +33,7 @@ import numpy as np
 from .errors import VRMLSyntaxError
 from .scene import NODE_FIELDS, VALUE_WIDTH, FieldDecl, IsLink, Node, Proto, Route, Scene, field_type
 
-__all__ = ["parse"]
+__all__ = ["parse", "MAX_DEPTH"]
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +78,7 @@ _UNESCAPE = re.compile(r"\\(.)", re.DOTALL)
 _HEADER = re.compile(r"#(VRML V2\.0|X3D V[34]\.\d+) utf8[^\r\n]*")
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
+MAX_DEPTH = 100  # nested nodes; deeper is refused (real humanoids nest about 30 deep)
 
 
 def _describe(tok: tuple) -> str:
@@ -102,6 +103,7 @@ class _Parser:
         self.warnings: list[str] = []
         self.def_stack: list[dict[str, Node]] = [{}]
         self.proto_depth = 0
+        self.open_nodes: list[str | None] = []  # the DEF names (or None) of the nodes being parsed
         self.x3d = False
 
     # -- positions and errors ------------------------------------------
@@ -320,9 +322,12 @@ class _Parser:
         if tok[0] == "id" and tok[1] == "USE":
             self.next()
             ntok = self.ident("a node name after USE")
-            for scope in (self.def_stack[-1],):
-                if ntok[1] in scope:
-                    return scope[ntok[1]]
+            scope = self.def_stack[-1]
+            if ntok[1] in scope:
+                if ntok[1] in self.open_defs:
+                    raise self.error(f"USE {ntok[1]} inside the node it names (a cycle)", ntok[2],
+                                     found=ntok[1], expected="a node whose DEF is complete")
+                return scope[ntok[1]]
             raise self.error(f"USE of undefined node name '{ntok[1]}'", ntok[2],
                              found=ntok[1], expected="a name given earlier with DEF")
         if tok[0] == "id" and tok[1] == "NULL":
@@ -335,13 +340,26 @@ class _Parser:
             raise self.expected("a node type")
         self.next()
         line, col = self.where(tok[2])
+        if len(self.open_nodes) >= MAX_DEPTH:
+            raise self.error(f"nodes are nested too deeply (more than {MAX_DEPTH})", tok[2],
+                             expected=f"at most {MAX_DEPTH} nested nodes")
         ntype = tok[1]
         proto = self.protos.get(ntype)
         node = Node(ntype, def_name=def_name, line=line, column=col, proto=proto)
         if def_name is not None:
-            # DEF is visible inside its own body? No: VRML forbids self-reference cycles,
-            # but registering first keeps a later USE in the body from failing confusingly.
+            # Registered first, so that a USE in its own body is reported as the cycle it is.
             self.def_stack[-1][def_name] = node
+        self.open_nodes.append(def_name)
+        try:
+            return self._node_body(node, ntype, proto, line)
+        finally:
+            self.open_nodes.pop()
+
+    @property
+    def open_defs(self) -> set[str]:
+        return {n for n in self.open_nodes if n is not None}
+
+    def _node_body(self, node: Node, ntype: str, proto, line: int) -> Node:
         self.expect("{", f"'{{' after node type '{ntype}'")
         while True:
             ftok = self.peek()

@@ -25,6 +25,7 @@ from lxml import etree
 from . import extract, scene
 from .humanoid import Humanoid
 from .errors import X3DInputError
+from .vrml import MAX_DEPTH
 from .x3d import _DEFAULT_CONTAINER, SCRIPT_NAME
 
 __all__ = ["read_x3d", "parse_attribute"]
@@ -63,10 +64,13 @@ def parse_attribute(value: str, ftype: str, where: str):
     text = value.replace(",", " ")
     try:
         arr = np.array(text.split(), dtype=np.int64 if integer else np.float64)
-    except ValueError:
+    except (ValueError, OverflowError):
         raise X3DInputError(f"{where} expects {'integers' if integer else 'numbers'}, got {value[:60]!r}") from None
     if not integer and not np.isfinite(arr).all():
         raise X3DInputError(f"{where} holds a number that is not finite")
+    if kind == "Int32" and arr.size and (arr.min() < -(2**31) or arr.max() > 2**31 - 1):
+        bad = arr[(arr < -(2**31)) | (arr > 2**31 - 1)][0]
+        raise X3DInputError(f"{where}: {bad} is outside the 32-bit integer range")
     if kind == "Image":
         return [int(v) for v in arr]
     width = _WIDTH.get(kind, 1)
@@ -95,6 +99,7 @@ class _Reader:
         self.defs: dict[str, scene.Node] = {}
         self.warnings: list[str] = []
         self.routes: list[scene.Route] = []
+        self.open: list[str | None] = []  # DEF names (or None) of the elements being read
 
     def warn(self, el, message: str) -> None:
         text = f"{self.filename}:{el.sourceline}: {message}"
@@ -122,10 +127,21 @@ class _Reader:
         if use is not None:
             if use not in self.defs:
                 raise self.error(el, f"USE of undefined node name {use!r}")
+            if use in self.open:
+                raise self.error(el, f"USE {use} inside the node it names (a cycle)")
             return self.defs[use]
+        if len(self.open) >= MAX_DEPTH:
+            raise self.error(el, f"nodes are nested too deeply (more than {MAX_DEPTH})")
         node = scene.Node(tag, def_name=el.get("DEF"), line=el.sourceline or 0)
         if node.def_name:
             self.defs[node.def_name] = node
+        self.open.append(node.def_name)
+        try:
+            return self._fill(el, node, tag)
+        finally:
+            self.open.pop()
+
+    def _fill(self, el, node: scene.Node, tag: str) -> scene.Node:
         for attr, value in el.attrib.items():
             if attr in _SKIP_ATTRS or attr.startswith("{"):
                 continue
@@ -139,7 +155,11 @@ class _Reader:
             if cn is None:
                 continue
             cf = child.get("containerField") or _default_container(child.tag, tag, child.get("USE") is not None)
-            if scene.field_type(tag, cf) == "SFNode":
+            ftype = scene.field_type(tag, cf)
+            if ftype is not None and ftype not in ("SFNode", "MFNode"):
+                raise self.error(child, f"containerField {cf!r} of {child.tag} names a field of {tag} that "
+                                        f"holds no node ({ftype})")
+            if ftype == "SFNode":
                 node.fields[cf] = cn
             else:
                 node.fields.setdefault(cf, []).append(cn)
