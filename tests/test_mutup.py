@@ -356,3 +356,36 @@ def test_fanout_reaches_every_address(batched):
         sender.close()
         for r in receivers:
             r.close()
+
+
+def test_any_skeleton_streams_end_to_end():
+    """A server for a four-joint skeleton (a small suit): the client decodes four sensors and the
+    driver solves the pose for the skeleton the welcome names, not the 15 joints."""
+    from hanim_tools.stream import stream
+
+    names, parents = ("HumanoidRoot", "vl5", "skullbase", "l_shoulder"), (-1, 0, 1, 1)
+    thesis = [0, 7, 8, 9]  # the simulated sensors that play these joints
+
+    async def main():
+        server, base, port = make_server(names=names, parents=parents)
+        await server.start()
+        sensors = Sensors(base, sensors=range(4))
+        orig = sensors.rec.counts
+        sensors.rec.counts = orig.copy()
+        sensors.rec.counts[:, :4] = orig[:, thesis]
+        feed = asyncio.ensure_future(sensors.run(2.0))
+        got = []
+        client = MutupClient("127.0.0.1", port)
+        async for f in stream(client):
+            got.append(f)
+            if len(got) >= 60:
+                break
+        await feed
+        sensors.close()
+        await server.close()
+        return got, client
+
+    got, client = run(main())
+    assert client.layout.names == names and client.layout.parents == parents
+    assert all(f.rotations.shape == (4, 4) and f.local.shape == (4, 4) for f in got)
+    assert not got[-1].stale and client.receiver.bad == 0
