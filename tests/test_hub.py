@@ -96,3 +96,19 @@ def test_sensor_numbers_beyond_the_skeleton_are_ignored_and_counted(rec):
     got = hub.add(samples(rec, 0, range(6)), 0.0, 0)
     assert len(got) == 1 and hub.ignored == 2
     assert len(D.decode_frame(got[0], n_sensors=4).quats) == 4
+
+
+def test_stragglers_of_a_sent_instant_ride_with_the_next_frame(rec):
+    """On a busy server an instant may go out on its coalescing deadline with sensors missing;
+    they are taken when they come and sent with the next instant, so there is still one frame
+    per instant."""
+    hub = hub_for(rec, coalesce=0.002)
+    hub.add(samples(rec, 0), 0.0, 0)
+    parts = samples(rec, 1)
+    assert hub.add(parts[:10], 0.01, 0) == []
+    (first,) = hub.tick(0.0121, 0)  # the deadline: sent without sensors 10-14
+    assert hub.add(parts[10:], 0.013, 0) == []  # the stragglers: no frame of their own
+    assert hub.stragglers == 5
+    (second,) = hub.add(samples(rec, 2), 0.02, 0)
+    f1, f2 = D.decode_frame(first), D.decode_frame(second)
+    assert (f1.counter, f2.counter) == (1, 2) and hub.frames == 3

@@ -55,26 +55,31 @@ __all__ = [
 
 _MIN_NORM = 1e-3  # m/s² or µT: below this a vector has no direction worth trusting
 _MIN_SINE = 1e-4  # sine of the angle between gravity and the field below which they are parallel
-# Far beyond any body-worn sensor (12-bit converters: 35 rad/s, 78 m/s², 100 µT), short of overflow.
+# Lengths far beyond any body-worn sensor (12-bit converters: 35 rad/s, 78 m/s², 100 µT), short of overflow.
 _MAX_GYR, _MAX_ACC, _MAX_MAG = 1e3, 1e5, 1e7
 
 
 def valid_samples(gyr: np.ndarray | None, acc: np.ndarray, mag: np.ndarray) -> np.ndarray:
-    """(…,) bool: the samples an estimator may take: finite and within physical bounds, acc and mag
-    non-zero and not parallel."""
+    """(…,) bool: the samples an estimator may take: finite, each vector's length within physical
+    bounds, acc and mag non-zero and not parallel.
+
+    On the server's path for every sample instant, so written with squared lengths and an
+    explicit cross product (numpy's norm and cross cost four times as much on 15 rows).
+    """
     acc = np.asarray(acc, dtype=float)
     mag = np.asarray(mag, dtype=float)
-    ok = np.isfinite(acc).all(-1) & np.isfinite(mag).all(-1)
     with np.errstate(invalid="ignore", over="ignore"):
+        a2 = (acc * acc).sum(-1)
+        m2 = (mag * mag).sum(-1)
+        ok = (a2 > _MIN_NORM**2) & (a2 <= _MAX_ACC**2) & (m2 > _MIN_NORM**2) & (m2 <= _MAX_MAG**2)
         if gyr is not None:
             gyr = np.asarray(gyr, dtype=float)
-            ok &= np.isfinite(gyr).all(-1) & (np.abs(gyr) <= _MAX_GYR).all(-1)
-        ok &= (np.abs(acc) <= _MAX_ACC).all(-1) & (np.abs(mag) <= _MAX_MAG).all(-1)
-        na = np.linalg.norm(acc, axis=-1)
-        nm = np.linalg.norm(mag, axis=-1)
-        ok &= (na > _MIN_NORM) & (nm > _MIN_NORM)
-        sine = np.linalg.norm(np.cross(acc, mag), axis=-1) / np.where(ok, na * nm, 1.0)
-    return ok & (sine > _MIN_SINE)
+            g2 = (gyr * gyr).sum(-1)
+            ok &= g2 <= _MAX_GYR**2  # NaN compares False
+        ax, ay, az = acc[..., 0], acc[..., 1], acc[..., 2]
+        mx, my, mz = mag[..., 0], mag[..., 1], mag[..., 2]
+        c2 = (ay * mz - az * my) ** 2 + (az * mx - ax * mz) ** 2 + (ax * my - ay * mx) ** 2
+        return ok & (c2 > _MIN_SINE**2 * a2 * m2)
 
 
 def _hold(valid: np.ndarray, solved: np.ndarray, last: np.ndarray) -> np.ndarray:

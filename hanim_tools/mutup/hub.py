@@ -58,6 +58,8 @@ class Hub:
         self.frames = 0
         self.samples = 0
         self.ignored = 0  # samples of sensor numbers this hub does not have
+        self.stragglers = 0  # samples that came after their instant's frame; sent with the next one
+        self._sent_counter: int | None = None  # the sample counter of the last instant sent
         self._pending: list[Sample] = []
         self._pending_sensors: set[int] = set()
         self._pending_since = 0.0
@@ -73,6 +75,16 @@ class Hub:
         n = self.cfg.n_sensors
         fresh = [s for s in samples if s.sensor < n]
         self.ignored += len(samples) - len(fresh)
+        if self._sent_counter is not None and not self._pending:
+            # Stragglers of the instant just sent (it went out on its coalescing deadline): taken
+            # into the state now and sent with the next instant, not as a frame of their own,
+            # which on a busy server would double the frames and the fan-out work.
+            late = [s for s in fresh if s.counter == self._sent_counter]
+            if late:
+                self._apply(late, now)
+                self.stragglers += len(late)
+                self.samples += len(late)
+                fresh = [s for s in fresh if s.counter != self._sent_counter]
         if not fresh:
             return []
         if not self._pending:
@@ -133,8 +145,10 @@ class Hub:
             groups.setdefault((smp.counter - first) & 0xFFFF, {})[smp.sensor] = smp
         out = []
         for key in sorted(groups):
-            self._apply(list(groups[key].values()), now)
+            group = list(groups[key].values())
+            self._apply(group, now)
             out.append(self._frame(now))
+            self._sent_counter = group[-1].counter
         self._active = set(np.flatnonzero(now - self.last_seen <= self.cfg.stale_after).tolist())
         return out
 
