@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         for p in load:
             p.kill()
             p.wait()
-    lines = ["## MUTUP fan-out", "",
+    lines = ["## MUTUP fan-out" + (f", with {args.load} busy process(es) beside it" if args.load else ""), "",
              f"Command: `python bench/bench_fanout.py --seconds {args.seconds:g} --workers {args.workers} "
              f"--load {args.load} --clients {' '.join(map(str, args.clients))}` on {machine()}.",
              "One hanim-serve (vqf), hanim-sim sending 15 sensors at 100 Hz (one datagram per sample), N clients",
@@ -313,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     body = "\n".join(lines)
     print(body)
     if not args.no_write:
-        write_section("bench_fanout", body)
+        write_section("bench_fanout" if not args.load else "bench_fanout_load", body)
     return 0
 
 

@@ -112,3 +112,14 @@ def test_stragglers_of_a_sent_instant_ride_with_the_next_frame(rec):
     (second,) = hub.add(samples(rec, 2), 0.02, 0)
     f1, f2 = D.decode_frame(first), D.decode_frame(second)
     assert (f1.counter, f2.counter) == (1, 2) and hub.frames == 3
+
+
+def test_a_restarted_sensor_counter_is_not_taken_for_stragglers(rec):
+    hub = hub_for(rec)
+    def at(i, counter):
+        return [s._replace(counter=counter) for s in samples(rec, i)]
+
+    for i in range(5):
+        assert len(hub.add(at(i, 300 + i), i * 0.01, 0)) == 1
+    # The sensors restart counting from 0: far behind the last instant sent, so new instants.
+    assert len(hub.add(at(5, 0), 0.05, 0)) == 1 and hub.stragglers == 0

@@ -75,16 +75,15 @@ class Hub:
         n = self.cfg.n_sensors
         fresh = [s for s in samples if s.sensor < n]
         self.ignored += len(samples) - len(fresh)
-        if self._sent_counter is not None and not self._pending:
-            # Stragglers of the instant just sent (it went out on its coalescing deadline): taken
-            # into the state now and sent with the next instant, not as a frame of their own,
-            # which on a busy server would double the frames and the fan-out work.
-            late = [s for s in fresh if s.counter == self._sent_counter]
+        if self._sent_counter is not None:
+            # Stragglers of instants already sent (one goes out on its coalescing deadline when a
+            # busy server falls behind): taken into the state now and sent with the next frame,
+            # not as frames of their own, which would double the frames and the fan-out work.
+            late, fresh = _split_behind(fresh, self._sent_counter)
             if late:
-                self._apply(late, now)
+                self._apply(late, now, advance=False)
                 self.stragglers += len(late)
                 self.samples += len(late)
-                fresh = [s for s in fresh if s.counter != self._sent_counter]
         if not fresh:
             return []
         if not self._pending:
@@ -152,12 +151,13 @@ class Hub:
         self._active = set(np.flatnonzero(now - self.last_seen <= self.cfg.stale_after).tolist())
         return out
 
-    def _apply(self, samples: list[Sample], now: float) -> None:
+    def _apply(self, samples: list[Sample], now: float, advance: bool = True) -> None:
         sensors = [s.sensor for s in samples]
         self.quats[sensors] = self.bank.update(sensors, [s.counts for s in samples])
         self.last_seen[sensors] = now
         self.saturated[sensors] = [bool(s.status & 1) for s in samples]
-        self.counter = samples[-1].counter
+        if advance:
+            self.counter = samples[-1].counter
 
     def _frame(self, now: float) -> bytes:
         self._last_frame = now
@@ -175,3 +175,14 @@ class Hub:
             if state != self._state[k]:
                 self._state[k] = state
                 self._events.append(SensorChange(k, state))
+
+
+_STRAGGLER_WINDOW = 256  # instants: a counter this far behind the last one sent is a straggler; further, a restart
+
+
+def _split_behind(samples: list[Sample], sent: int) -> tuple[list[Sample], list[Sample]]:
+    """(samples of instants already sent, the others), by 16-bit sample counter."""
+    late, rest = [], []
+    for s in samples:
+        (late if (sent - s.counter) & 0xFFFF < _STRAGGLER_WINDOW else rest).append(s)
+    return late, rest
