@@ -44,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._report import machine, write_section  # noqa: E402
 from hanim_tools.cli.common import stop_processes  # noqa: E402
 from hanim_tools.mutup import datagrams as D  # noqa: E402
+from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P  # noqa: E402
 
 BIN = Path(sys.executable).parent
@@ -85,9 +86,9 @@ class Client:
                 raise RuntimeError("server closed the connection")
             if data:
                 for ev in self.conn.receive(data):
-                    if isinstance(ev, P.Welcome):
+                    if isinstance(ev, E.Welcome):
                         self.udp_port = ev.udp_port
-                    elif isinstance(ev, P.Refused):
+                    elif isinstance(ev, E.Refused):
                         raise RuntimeError(f"refused: {ev.code}: {ev.reason}")
             if self.conn.probe_key is not None and self.conn.state is P.State.WELCOMED:
                 self.udp.sendto(self.conn.probe_datagram(), ("127.0.0.1", self.udp_port))

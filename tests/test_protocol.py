@@ -15,10 +15,11 @@ from hypothesis import strategies as st
 from hanim_tools import quat
 from hanim_tools.errors import LocalProtocolError, ProtocolError, RemoteProtocolError
 from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
-LAYOUT = P.Layout(ANDY15_NAMES, ANDY15_PARENTS, 100.0, "vqf")
+LAYOUT = E.Layout(ANDY15_NAMES, ANDY15_PARENTS, 100.0, "vqf")
 CLIENT_ADDR = ("127.0.0.1", 40000)
 
 
@@ -38,8 +39,8 @@ def streaming(now: float = 0.2):
     token = server.probe(client.probe_key, CLIENT_ADDR, now)
     assert client.token(token)
     events = server.receive(client.data_to_send(), now)
-    assert events == [P.Proved(CLIENT_ADDR, True)]
-    assert client.receive(server.data_to_send()) == [P.Ready()]
+    assert events == [E.Proved(CLIENT_ADDR, True)]
+    assert client.receive(server.data_to_send()) == [E.Ready()]
     return server, client
 
 
@@ -69,19 +70,19 @@ def test_message_without_type_and_deeply_nested_json_are_peer_errors():
 
 def test_handshake_and_return_routability():
     server, client, events = handshake()
-    assert events == [P.Hello("viewer")] and server.state is P.State.WELCOMED
+    assert events == [E.Hello("viewer")] and server.state is P.State.WELCOMED
     server.welcome(7000, LAYOUT)
     (welcome,) = client.receive(server.data_to_send())
-    assert welcome == P.Welcome(7, 7000, LAYOUT) and client.state is P.State.WELCOMED
+    assert welcome == E.Welcome(7, 7000, LAYOUT) and client.state is P.State.WELCOMED
     # The probe names the session; the server answers the probe's address with a token of the same size.
     probe = client.probe_datagram()
     assert D.decode_probe(probe) == (7, server.probe_key)
     token = server.probe(server.probe_key, CLIENT_ADDR, now=0.2)
     assert len(token) <= len(probe) and server.state is P.State.WELCOMED and server.addr is None
     assert client.token(token)
-    assert server.receive(client.data_to_send(), now=0.3) == [P.Proved(CLIENT_ADDR, True)]
+    assert server.receive(client.data_to_send(), now=0.3) == [E.Proved(CLIENT_ADDR, True)]
     assert server.state is P.State.STREAMING and server.addr == CLIENT_ADDR
-    assert client.receive(server.data_to_send()) == [P.Ready()] and client.state is P.State.STREAMING
+    assert client.receive(server.data_to_send()) == [E.Ready()] and client.state is P.State.STREAMING
 
 
 def test_a_spoofed_probe_never_proves_the_victims_address():
@@ -107,7 +108,7 @@ def test_a_nat_rebinding_is_proven_again_before_frames_move():
     token = server.probe(server.probe_key, moved, now=1.1)
     assert server.addr == CLIENT_ADDR  # frames still go to the proven address
     assert client.token(token)
-    assert server.receive(client.data_to_send(), now=1.2) == [P.Proved(moved, False)]
+    assert server.receive(client.data_to_send(), now=1.2) == [E.Proved(moved, False)]
     assert server.addr == moved and server.state is P.State.STREAMING
 
 
@@ -119,7 +120,7 @@ def test_auth_challenge_response_never_sends_the_secret():
     client.receive(challenge)
     hello = client.data_to_send()
     assert secret not in challenge + hello
-    assert server.receive(hello, now=0.0) == [P.Hello("viewer")]
+    assert server.receive(hello, now=0.0) == [E.Hello("viewer")]
     # The wrong secret fails with the code 'auth', and the state stays where it was.
     server2 = P.ServerConnection(secret=secret, now=0.0)
     bad = P.ClientConnection(name="viewer", secret=b"guess")
@@ -166,11 +167,11 @@ def test_a_version_1_client_is_refused_with_the_code_version():
 def test_refusals_carry_a_code_not_a_text_to_match():
     server, client, _ = handshake()
     server.error("busy", "the server is full (64 clients)")
-    assert client.receive(server.data_to_send()) == [P.Refused("busy", "the server is full (64 clients)")]
+    assert client.receive(server.data_to_send()) == [E.Refused("busy", "the server is full (64 clients)")]
     assert server.state is P.State.CLOSED and server.data_to_send() == b""  # closed: nothing more is sent
     s2, c2, _ = handshake()
     s2.bye("server shutting down")
-    assert c2.receive(s2.data_to_send()) == [P.ServerBye("server shutting down")]
+    assert c2.receive(s2.data_to_send()) == [E.ServerBye("server shutting down")]
 
 
 def test_illegal_transitions_raise_and_leave_the_state():
@@ -189,7 +190,7 @@ def test_illegal_transitions_raise_and_leave_the_state():
         s.receive(P.encode_control({"type": "format_disk"}), now=0.0)
     with pytest.raises(RemoteProtocolError, match="reset kind"):
         s.receive(P.encode_control({"type": "reset", "kind": "everything"}), now=0.0)
-    assert s.receive(P.encode_control({"type": "reset", "kind": "yaw"}), now=0.0) == [P.ResetRequest("yaw")]
+    assert s.receive(P.encode_control({"type": "reset", "kind": "yaw"}), now=0.0) == [E.ResetRequest("yaw")]
     with pytest.raises(LocalProtocolError, match="no probe before the welcome"):
         P.ClientConnection(name="x").probe_datagram()
 
@@ -207,7 +208,7 @@ def test_deadlines_pings_and_timeouts():
     ping = server.data_to_send()
     assert b'"ping"' in ping
     client.receive(ping)
-    assert server.receive(client.data_to_send(), now=2.4) == [P.Pong()]
+    assert server.receive(client.data_to_send(), now=2.4) == [E.Pong()]
     assert server.tick(8.3) is None  # heard from at 2.4
     assert server.tick(8.4) == "timeout"
 
@@ -226,7 +227,7 @@ def test_hostile_welcomes_are_peer_errors():
 
 
 def test_a_welcome_carries_any_skeleton():
-    layout = P.Layout(("root", "spine", "head", "l_arm"), (-1, 0, 1, 1), 60.0, "quest")
+    layout = E.Layout(("root", "spine", "head", "l_arm"), (-1, 0, 1, 1), 60.0, "quest")
     server, client, _ = handshake()
     server.welcome(7000, layout)
     (welcome,) = client.receive(server.data_to_send())
@@ -322,7 +323,7 @@ def test_fuzz_control_link(chunks):
     state is what it was before that chunk) or returns typed events; it never streams unproven."""
     server = P.ServerConnection(secret=None, now=0.0)
     server.data_to_send()
-    kinds = (P.Hello, P.Proved, P.StatusRequest, P.ResetRequest, P.Bye, P.Pong)
+    kinds = (E.Hello, E.Proved, E.StatusRequest, E.ResetRequest, E.Bye, E.Pong)
     for c in chunks:
         before = server.state
         try:
@@ -342,5 +343,5 @@ def test_fuzz_control_link(chunks):
         except ProtocolError as exc:
             assert isinstance(exc, RemoteProtocolError)
             break
-        assert all(isinstance(e, (P.Welcome, P.Ready, P.Refused, P.ServerBye, P.StatusReport, P.ResetNotice))
+        assert all(isinstance(e, (E.Welcome, E.Ready, E.Refused, E.ServerBye, E.StatusReport, E.ResetNotice))
                    for e in events)

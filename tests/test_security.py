@@ -17,6 +17,7 @@ import pytest
 from hanim_tools import files
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.server import MutupServer
@@ -35,7 +36,7 @@ async def tcp_handshake(port: int, name: str = "attacker", secret: bytes | None 
         data = await asyncio.wait_for(reader.read(4096), 5)
         assert data, "the server closed the connection"
         for ev in conn.receive(data):
-            if isinstance(ev, P.Welcome):
+            if isinstance(ev, E.Welcome):
                 welcome = ev
         writer.write(conn.data_to_send())
         await writer.drain()

@@ -21,6 +21,7 @@ from typing import AsyncIterator
 
 from ..errors import HanimError, ProtocolError, RefusedError
 from . import datagrams as D
+from . import events as E
 from . import protocol as P
 
 __all__ = ["MutupClient", "ClientStats"]
@@ -73,13 +74,13 @@ class MutupClient:
         self.multicast_joined = False
         self.receiver = D.FrameReceiver()
         self.stats = ClientStats()
-        self.layout: P.Layout | None = None
+        self.layout: E.Layout | None = None
         self.session: int | None = None
         self.connected = asyncio.Event()
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=queue_size)
         self._conn: P.ClientConnection | None = None
         self._writer: asyncio.StreamWriter | None = None
-        self._resets: list[P.ResetNotice] = []
+        self._resets: list[E.ResetNotice] = []
         self._closing = False
         self._status_waiters: list[asyncio.Future] = []
 
@@ -111,7 +112,7 @@ class MutupClient:
             except (asyncio.CancelledError, Exception):  # noqa: BLE001 - shutting down
                 pass
 
-    def take_resets(self) -> list[P.ResetNotice]:
+    def take_resets(self) -> list[E.ResetNotice]:
         """Reset (pose calibration) notices that arrived since the last call."""
         out, self._resets = self._resets, []
         return out
@@ -216,7 +217,7 @@ class MutupClient:
                 events = conn.receive(data)
                 self._flush()
                 for ev in events:
-                    if isinstance(ev, P.Welcome):
+                    if isinstance(ev, E.Welcome):
                         self.layout, self.session = ev.layout, ev.session
                         if self.receiver.n != ev.layout.sensors:
                             self.receiver = D.FrameReceiver(ev.layout.sensors)
@@ -229,20 +230,20 @@ class MutupClient:
                         elif self.multicast:
                             log.warning("the server offers no multicast; receiving by unicast only")
                         keep = asyncio.ensure_future(self._probe(transport, conn))
-                    elif isinstance(ev, P.Ready):
+                    elif isinstance(ev, E.Ready):
                         self.stats.connects += 1
                         self.receiver.newest = None  # a (re)started server numbers frames anew
                         self.connected.set()
                         log.info("streaming from %s:%d (session %s)", self.host, self.port, self.session)
-                    elif isinstance(ev, P.Refused):
+                    elif isinstance(ev, E.Refused):
                         if ev.code == "busy":
                             self.stats.busy += 1
                         raise RefusedError(ev.code, ev.reason)
-                    elif isinstance(ev, P.ServerBye):
+                    elif isinstance(ev, E.ServerBye):
                         raise ConnectionError(f"server said bye: {ev.reason}")
-                    elif isinstance(ev, P.ResetNotice):
+                    elif isinstance(ev, E.ResetNotice):
                         self._resets.append(ev)
-                    elif isinstance(ev, P.StatusReport):
+                    elif isinstance(ev, E.StatusReport):
                         for fut in self._status_waiters:
                             if not fut.done():
                                 fut.set_result(ev.data)

@@ -27,23 +27,36 @@ import hmac
 import json
 import secrets
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from ..errors import LocalProtocolError, RemoteProtocolError
 from . import datagrams as D
+from .events import (
+    MAX_NAME,
+    RESET_KINDS,
+    Bye,
+    Hello,
+    Layout,
+    Pong,
+    Proved,
+    Ready,
+    Refused,
+    ResetNotice,
+    ResetRequest,
+    ServerBye,
+    StatusReport,
+    StatusRequest,
+    Welcome,
+    is_port,
+)
 
 __all__ = [
-    "VERSION", "MAX_CONTROL", "MAX_NAME", "encode_control", "ControlDecoder", "auth_digest", "State",
-    "Timeouts", "ServerConnection", "ClientConnection", "Layout",
-    "Hello", "Proved", "StatusRequest", "ResetRequest", "Bye", "Pong",
-    "Welcome", "Ready", "Refused", "ServerBye", "StatusReport", "ResetNotice",
-    "RESET_KINDS",
+    "VERSION", "MAX_CONTROL", "encode_control", "ControlDecoder", "auth_digest", "State", "Timeouts",
+    "ServerConnection", "ClientConnection",
 ]
 
 VERSION = 2
 MAX_CONTROL = 4096
-MAX_NAME = 64
-RESET_KINDS = ("full", "yaw", "mounting")
 _LEN = struct.Struct(">H")
 
 
@@ -92,129 +105,6 @@ class ControlDecoder:
 def auth_digest(secret: bytes, nonce: str, name: str) -> str:
     """HMAC-SHA256 over the server's nonce and the client's name: the secret never crosses the wire."""
     return hmac.new(secret, f"{nonce}|{name}".encode(), hashlib.sha256).hexdigest()
-
-
-# --------------------------------------------------------------------------
-# Events
-
-
-@dataclass(frozen=True)
-class Hello:
-    name: str
-
-
-@dataclass(frozen=True)
-class Proved:
-    """The client returned its token: frames go to ``addr`` from now on (``first``: streaming starts)."""
-
-    addr: tuple
-    first: bool
-
-
-@dataclass(frozen=True)
-class StatusRequest:
-    pass
-
-
-@dataclass(frozen=True)
-class ResetRequest:
-    kind: str = "full"
-
-
-@dataclass(frozen=True)
-class Bye:
-    reason: str = ""
-
-
-@dataclass(frozen=True)
-class Pong:
-    pass
-
-
-@dataclass(frozen=True)
-class Layout:
-    """What the server streams: the skeleton (joint names, parent numbers) and the sensors.
-
-    Sensor k drives joint k; ``parents[k]`` is -1 for the root and smaller
-    than ``k`` otherwise (parents first).
-    """
-
-    names: tuple[str, ...]
-    parents: tuple[int, ...]
-    rate: float = 100.0
-    estimator: str = ""
-    multicast: dict | None = None
-    extra: dict = field(default_factory=dict, compare=False)
-
-    @property
-    def sensors(self) -> int:
-        return len(self.names)
-
-    def to_json(self) -> dict:
-        out = {"sensors": self.sensors, "names": list(self.names), "parents": list(self.parents),
-               "rate": self.rate, "estimator": self.estimator, **self.extra}
-        if self.multicast:
-            out["multicast"] = self.multicast
-        return out
-
-    @classmethod
-    def from_json(cls, msg: dict) -> Layout:
-        """Validate a welcome's layout; a hostile or broken server gets a RemoteProtocolError."""
-        names, parents, rate = msg.get("names"), msg.get("parents"), msg.get("rate", 100.0)
-        if not isinstance(names, list) or not 1 <= len(names) <= D.MAX_SENSORS \
-                or not all(isinstance(n, str) and 0 < len(n) <= MAX_NAME for n in names):
-            raise RemoteProtocolError(f"welcome names no usable joints (1 to {D.MAX_SENSORS} names)")
-        if not isinstance(parents, list) or len(parents) != len(names) or not all(
-                type(p) is int and (p == -1 if k == 0 else -1 <= p < k) for k, p in enumerate(parents)):
-            raise RemoteProtocolError("welcome's parents must list one parent per joint, parents first")
-        if type(rate) not in (int, float) or not 0 < rate <= 10000:
-            raise RemoteProtocolError(f"welcome's rate {rate!r} is not a rate in Hz")
-        mc = msg.get("multicast")
-        if mc is not None and not (isinstance(mc, dict) and isinstance(mc.get("group"), str)
-                                   and _is_port(mc.get("port"))):
-            raise RemoteProtocolError("welcome's multicast offer is malformed")
-        return cls(tuple(names), tuple(parents), float(rate), str(msg.get("estimator", ""))[:32], mc)
-
-
-@dataclass(frozen=True)
-class Welcome:
-    session: int
-    udp_port: int
-    layout: Layout
-
-
-@dataclass(frozen=True)
-class Ready:
-    pass
-
-
-@dataclass(frozen=True)
-class Refused:
-    """The server refused us: ``code`` is one of errors.REFUSAL_CODES."""
-
-    code: str
-    reason: str
-
-
-@dataclass(frozen=True)
-class ServerBye:
-    reason: str
-
-
-@dataclass(frozen=True)
-class StatusReport:
-    data: dict
-
-
-@dataclass(frozen=True)
-class ResetNotice:
-    seq: int
-    by: str
-    kind: str = "full"
-
-
-def _is_port(v) -> bool:
-    return type(v) is int and 0 < v < 65536
 
 
 # --------------------------------------------------------------------------
@@ -485,7 +375,7 @@ class ClientConnection(_Connection):
             session, port = msg.get("session"), msg.get("udp_port")
             if type(session) is not int or not 0 <= session < 1 << 32:
                 raise RemoteProtocolError(f"welcome's session {session!r} is not a session number")
-            if not _is_port(port):
+            if not is_port(port):
                 raise RemoteProtocolError(f"welcome's udp_port {port!r} is not a port number")
             try:
                 key = bytes.fromhex(msg.get("probe"))

@@ -27,6 +27,7 @@ from ..marg.calibration import Calibration
 from ..marg.frames import Decoder
 from ..skeleton import ANDY15_NAMES, ANDY15_PARENTS
 from . import datagrams as D
+from . import events as E
 from . import protocol as P
 from .fanout import Fanout
 from .hub import Hub, HubConfig
@@ -444,22 +445,22 @@ class MutupServer:
     def _multicast_port(self) -> int:
         return self.cfg.multicast_port or self.ports[1] + 1
 
-    def layout(self) -> P.Layout:
+    def layout(self) -> E.Layout:
         mc = {"group": self.cfg.multicast, "port": self._multicast_port()} if self.cfg.multicast else None
-        return P.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
+        return E.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
                         {"calibrated": not self.bank.nominal})
 
     def _event(self, client: _Client, ev, now: float) -> None:
         conn = client.conn
-        if isinstance(ev, P.Hello):
+        if isinstance(ev, E.Hello):
             self._login(client, ev.name)
-        elif isinstance(ev, P.Proved):
+        elif isinstance(ev, E.Proved):
             self._target_cache = None
             log.info("client %d (%s, %s) %s %s:%d", conn.session, conn.name, client.peer,
                      "streaming to" if ev.first else "moved to", ev.addr[0], ev.addr[1])
-        elif isinstance(ev, P.StatusRequest):
+        elif isinstance(ev, E.StatusRequest):
             conn.status(self.status())
-        elif isinstance(ev, P.ResetRequest):
+        elif isinstance(ev, E.ResetRequest):
             if now - client.last_reset < self.cfg.reset_interval:
                 self.stats.resets_limited += 1
                 client.resets_dropped += 1
@@ -475,7 +476,7 @@ class MutupServer:
                 if c is not client:
                     self._write(c)
             log.info("%s reset requested by client %d (%s)", ev.kind, conn.session, conn.name)
-        elif isinstance(ev, P.Bye):
+        elif isinstance(ev, E.Bye):
             self._drop(client, "said bye")
 
     # -- status --------------------------------------------------------------------

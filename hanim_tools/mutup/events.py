@@ -1,0 +1,138 @@
+"""MUTUP's control-link events and the layout a welcome carries (spec: docs/protocol.md).
+
+Typed, frozen values: the state machines of :mod:`.protocol` return them, the
+asyncio layers act on them. ``Layout.from_json`` validates what a (possibly
+hostile) server sends.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..errors import RemoteProtocolError
+from . import datagrams as D
+
+__all__ = ["is_port", "Hello", "Proved", "StatusRequest", "ResetRequest", "Bye", "Pong", "Layout", "Welcome", "Ready", "Refused", "ServerBye", "StatusReport", "ResetNotice", "RESET_KINDS", "MAX_NAME"]
+
+MAX_NAME = 64
+RESET_KINDS = ("full", "yaw", "mounting")
+
+
+
+@dataclass(frozen=True)
+class Hello:
+    name: str
+
+
+@dataclass(frozen=True)
+class Proved:
+    """The client returned its token: frames go to ``addr`` from now on (``first``: streaming starts)."""
+
+    addr: tuple
+    first: bool
+
+
+@dataclass(frozen=True)
+class StatusRequest:
+    pass
+
+
+@dataclass(frozen=True)
+class ResetRequest:
+    kind: str = "full"
+
+
+@dataclass(frozen=True)
+class Bye:
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Pong:
+    pass
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What the server streams: the skeleton (joint names, parent numbers) and the sensors.
+
+    Sensor k drives joint k; ``parents[k]`` is -1 for the root and smaller
+    than ``k`` otherwise (parents first).
+    """
+
+    names: tuple[str, ...]
+    parents: tuple[int, ...]
+    rate: float = 100.0
+    estimator: str = ""
+    multicast: dict | None = None
+    extra: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def sensors(self) -> int:
+        return len(self.names)
+
+    def to_json(self) -> dict:
+        out = {"sensors": self.sensors, "names": list(self.names), "parents": list(self.parents),
+               "rate": self.rate, "estimator": self.estimator, **self.extra}
+        if self.multicast:
+            out["multicast"] = self.multicast
+        return out
+
+    @classmethod
+    def from_json(cls, msg: dict) -> Layout:
+        """Validate a welcome's layout; a hostile or broken server gets a RemoteProtocolError."""
+        names, parents, rate = msg.get("names"), msg.get("parents"), msg.get("rate", 100.0)
+        if not isinstance(names, list) or not 1 <= len(names) <= D.MAX_SENSORS \
+                or not all(isinstance(n, str) and 0 < len(n) <= MAX_NAME for n in names):
+            raise RemoteProtocolError(f"welcome names no usable joints (1 to {D.MAX_SENSORS} names)")
+        if not isinstance(parents, list) or len(parents) != len(names) or not all(
+                type(p) is int and (p == -1 if k == 0 else -1 <= p < k) for k, p in enumerate(parents)):
+            raise RemoteProtocolError("welcome's parents must list one parent per joint, parents first")
+        if type(rate) not in (int, float) or not 0 < rate <= 10000:
+            raise RemoteProtocolError(f"welcome's rate {rate!r} is not a rate in Hz")
+        mc = msg.get("multicast")
+        if mc is not None and not (isinstance(mc, dict) and isinstance(mc.get("group"), str)
+                                   and is_port(mc.get("port"))):
+            raise RemoteProtocolError("welcome's multicast offer is malformed")
+        return cls(tuple(names), tuple(parents), float(rate), str(msg.get("estimator", ""))[:32], mc)
+
+
+@dataclass(frozen=True)
+class Welcome:
+    session: int
+    udp_port: int
+    layout: Layout
+
+
+@dataclass(frozen=True)
+class Ready:
+    pass
+
+
+@dataclass(frozen=True)
+class Refused:
+    """The server refused us: ``code`` is one of errors.REFUSAL_CODES."""
+
+    code: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class ServerBye:
+    reason: str
+
+
+@dataclass(frozen=True)
+class StatusReport:
+    data: dict
+
+
+@dataclass(frozen=True)
+class ResetNotice:
+    seq: int
+    by: str
+    kind: str = "full"
+
+
+def is_port(v) -> bool:
+    return type(v) is int and 0 < v < 65536
