@@ -38,11 +38,13 @@ __all__ = [
     "Humanoid",
     "transform_matrix",
     "IDENTITY_ROTATION",
+    "SCRIPT_NAME",
 ]
 
 log = logging.getLogger(__name__)
 
 IDENTITY_ROTATION = IDENTITY_SFROTATION
+SCRIPT_NAME = "MotionUpdater"  # the Script of hanim-rebase's output whose set_pose drives the joints
 
 
 def transform_matrix(translation=(0, 0, 0), rotation=IDENTITY_ROTATION, scale=(1, 1, 1),

@@ -21,6 +21,7 @@ __all__ = [
     "field_type",
     "NODE_FIELDS",
     "VALUE_WIDTH",
+    "DEFAULT_CONTAINER",
 ]
 
 # --------------------------------------------------------------------------
@@ -219,3 +220,18 @@ class Scene:
                     stack.append(value)
                 elif isinstance(value, list):
                     stack.extend(v for v in reversed(value) if isinstance(v, Node))
+
+
+# The containerField each node type takes by default (X3D XML encoding);
+# a child whose field differs gets an explicit containerField.
+DEFAULT_CONTAINER = {
+    "Material": "material", "TwoSidedMaterial": "material", "PhysicalMaterial": "material",
+    "UnlitMaterial": "material", "ImageTexture": "texture", "PixelTexture": "texture",
+    "MovieTexture": "texture", "MultiTexture": "texture", "TextureTransform": "textureTransform",
+    "Appearance": "appearance", "Coordinate": "coord", "CoordinateDouble": "coord",
+    "Normal": "normal", "TextureCoordinate": "texCoord", "Color": "color", "ColorRGBA": "color",
+    "FontStyle": "fontStyle", "Box": "geometry", "Sphere": "geometry", "Cone": "geometry",
+    "Cylinder": "geometry", "IndexedFaceSet": "geometry", "IndexedLineSet": "geometry",
+    "PointSet": "geometry", "Text": "geometry", "ElevationGrid": "geometry", "Extrusion": "geometry",
+    "AudioClip": "source", "HAnimDisplacer": "displacers",
+}

@@ -24,12 +24,11 @@ from lxml import etree
 
 from . import scene
 from .quat import sfrotation_canonical
-from .humanoid import Humanoid, Joint, Mesh, Site
+from .humanoid import SCRIPT_NAME, Humanoid, Joint, Mesh, Site
 from .numfmt import format_float, format_floats, format_ints
 
 __all__ = ["to_x3d", "X3DOptions", "SCRIPT_NAME", "pose_order", "joint_def", "rotation_field"]
 
-SCRIPT_NAME = "MotionUpdater"
 GENERATOR = "hanim-tools"
 
 _DOCTYPES = {
@@ -37,19 +36,6 @@ _DOCTYPES = {
     "3.3": ("ISO//Web3D//DTD X3D 3.3//EN", "https://www.web3d.org/specifications/x3d-3.3.dtd"),
 }
 
-# The containerField each node type takes by default (X3D XML encoding);
-# a child whose field differs gets an explicit containerField.
-_DEFAULT_CONTAINER = {
-    "Material": "material", "TwoSidedMaterial": "material", "PhysicalMaterial": "material",
-    "UnlitMaterial": "material", "ImageTexture": "texture", "PixelTexture": "texture",
-    "MovieTexture": "texture", "MultiTexture": "texture", "TextureTransform": "textureTransform",
-    "Appearance": "appearance", "Coordinate": "coord", "CoordinateDouble": "coord",
-    "Normal": "normal", "TextureCoordinate": "texCoord", "Color": "color", "ColorRGBA": "color",
-    "FontStyle": "fontStyle", "Box": "geometry", "Sphere": "geometry", "Cone": "geometry",
-    "Cylinder": "geometry", "IndexedFaceSet": "geometry", "IndexedLineSet": "geometry",
-    "PointSet": "geometry", "Text": "geometry", "ElevationGrid": "geometry", "Extrusion": "geometry",
-    "AudioClip": "source", "HAnimDisplacer": "displacers",
-}
 _NCNAME_BAD = re.compile(r"[^A-Za-z0-9_.\-]")
 
 
@@ -344,7 +330,7 @@ class _Writer:
         """Write a generic (non-H-Anim) node and its subtree, keeping DEF/USE sharing."""
         if id(node) in self.node_defs:
             el = etree.SubElement(parent, node.type, USE=self.node_defs[id(node)])
-            if _DEFAULT_CONTAINER.get(node.type, "children") != container:
+            if scene.DEFAULT_CONTAINER.get(node.type, "children") != container:
                 el.set("containerField", container)
             return
         el = etree.SubElement(parent, node.type)
@@ -365,7 +351,7 @@ class _Writer:
             text = _value_attr(value)
             if text is not None:
                 el.set(key, text)
-        if _DEFAULT_CONTAINER.get(node.type, "children") != container:
+        if scene.DEFAULT_CONTAINER.get(node.type, "children") != container:
             el.set("containerField", container)
         for key, child in children:
             self.generic(el, child, key)

@@ -23,10 +23,9 @@ import numpy as np
 from lxml import etree
 
 from . import extract, scene
-from .humanoid import Humanoid
+from .humanoid import SCRIPT_NAME, Humanoid
 from .errors import X3DInputError
 from .vrml import MAX_DEPTH
-from .x3d import _DEFAULT_CONTAINER, SCRIPT_NAME
 
 __all__ = ["read_x3d", "parse_attribute"]
 
@@ -90,7 +89,7 @@ def _default_container(child: str, parent: str, use: bool) -> str:
             "HAnimSite": "sites" if use else "skeleton", "Coordinate": "skinCoord", "CoordinateDouble": "skinCoord",
             "Normal": "skinNormal", "HAnimMotion": "motions",
         }.get(child, "skin")
-    return _DEFAULT_CONTAINER.get(child, "children")
+    return scene.DEFAULT_CONTAINER.get(child, "children")
 
 
 class _Reader:

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from hanim_tools import quat
 from hanim_tools.marg import sim
 from hanim_tools.marg.frames import encode_sample
+from hanim_tools.cli.common import stop_processes
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup.client import MutupClient
@@ -123,10 +124,7 @@ def test_full_pipeline_with_the_command_line_tools(tmp_path):
         assert simp.returncode == 0
         time.sleep(0.5)
     finally:
-        for p, _ in streams:
-            p.send_signal(signal.SIGINT)
-        for p, _ in streams:
-            assert p.wait(timeout=10) == 0
+        assert stop_processes([p for p, _ in streams]) == [0] * len(streams)
         serve.send_signal(signal.SIGINT)
         _, log = serve.communicate(timeout=10)
         assert serve.returncode == 0
