@@ -23,6 +23,7 @@ from .humanoid import (
     Appearance,
     Humanoid,
     Joint,
+    Kept,
     Mesh,
     Segment,
     Site,
@@ -32,9 +33,12 @@ from .humanoid import (
 )
 from .quat import sfrotation_from_matrix
 
-__all__ = ["from_scene", "role", "MAX_SHAPES"]
+__all__ = ["from_scene", "role", "MAX_SHAPES", "KEEP_SHAPES", "KEEP_TOTAL"]
 
-MAX_SHAPES = 200_000  # shape instances after DEF/USE; a file that expands further is refused
+MAX_SHAPES = 200_000  # shape instances expanded into meshes, or distinct placements measured; more is refused
+KEEP_SHAPES = 1_000  # a shared (DEF/USE) group standing for more shape instances is kept, not expanded
+KEEP_TOTAL = 20_000  # in a segment whose content expands to more, every shared group is kept
+_GROUPS = ("Group", "Transform", "Billboard", "Collision", "Anchor")
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +96,10 @@ class _Extractor:
         self.joint_lines: dict[str, int] = {}  # joint name -> the line it was first defined on
         self.expanded: dict[tuple, list[Mesh]] = {}  # (grouping node, transform) -> its meshes
         self.shapes = 0  # shape instances so far, DEF/USE expanded
+        self.kept: list[Kept] = []  # the current segment's kept content (see geometry)
+        self.keep_shared = False  # the current segment expands past KEEP_TOTAL: keep all its shared groups
+        self._refs: dict[int, int] | None = None  # references to each node in the scene
+        self._instances: dict[int, int] = {}  # shape instances a node stands for
 
     def warn(self, node: scene.Node | None, message: str) -> None:
         where = f"{self.scene.filename}:{node.line}: " if node is not None else f"{self.scene.filename}: "
@@ -158,10 +166,14 @@ class _Extractor:
         skin = Skin(points, name=coord.def_name,
                     normals=None if normal is None else np.asarray(normal.get("vector"), dtype=float).reshape(-1, 3))
         for node in shapes:
+            self.kept = []
             for m in self.geometry(node, np.eye(4), "skin"):
                 if m.points.shape != points.shape or not np.array_equal(m.points, points):
                     self.warn(node, "a skin shape does not use the humanoid's skinCoord; kept with its own points")
                 skin.meshes.append(m)
+            if self.kept:
+                raise HumanoidError(f"{self.scene.filename}:{node.line}: the skin holds a shared group of "
+                                    f"{self.kept[0].shapes} shapes; a skin must be plain shapes")
         return skin
 
     def joint_roots(self, nodes, owner) -> list[scene.Node]:
@@ -223,6 +235,7 @@ class _Extractor:
         # frame; baked() turns that into the humanoid frame when the rebase needs it.
         own = np.eye(4)
         loose: list[Mesh] = []
+        loose_kept: list[Kept] = []
         for child in node.get("children") or []:
             r = role(child)
             if r == "Joint":
@@ -243,12 +256,14 @@ class _Extractor:
                     j.segment = Segment(f"{j.name}_segment")
                 j.segment.sites.append(self.site(child, own))
             else:
+                self.kept, self.keep_shared = loose_kept, False
                 loose.extend(self.geometry(child, own, j.name))
-        if loose:
+        if loose or loose_kept:
             self.warn(node, f"joint {j.name} holds geometry outside a segment; it is kept in its segment")
             if j.segment is None:
                 j.segment = Segment(f"{j.name}_segment")
             j.segment.meshes.extend(loose)
+            j.segment.kept.extend(loose_kept)
         return j
 
     def segment(self, node: scene.Node, joint: Joint) -> Segment:
@@ -263,6 +278,9 @@ class _Extractor:
         seg.displacers = [d for d in (node.get("displacers") or []) if role(d) == "Displacer"]
         if seg.displacers and seg.coord is None:
             self.warn(node, f"segment {name} has displacers but no coord for them to move")
+        self.kept = seg.kept
+        keep = self.keep_shared = sum(self.instances(c) for c in node.get("children") or []
+                                      if isinstance(c, scene.Node) and role(c) is None) > KEEP_TOTAL
         for child in node.get("children") or []:
             r = role(child)
             if r == "Joint":
@@ -270,6 +288,7 @@ class _Extractor:
                 sub = self.joint_tree(child, joint)
                 if sub is not None:
                     joint.children.append(sub)
+                self.kept, self.keep_shared = seg.kept, keep
             elif r == "Site":
                 seg.sites.append(self.site(child, own))
             else:
@@ -306,7 +325,10 @@ class _Extractor:
         it expands to are counted against :data:`MAX_SHAPES`.
         """
         t = node.type
-        if t in ("Group", "Transform", "Billboard", "Collision", "Anchor"):
+        if t in _GROUPS:
+            if self.references(node) > 1 and (self.keep_shared or self.instances(node) > KEEP_SHAPES):
+                self.kept.append(Kept(node, M.copy(), self.placed_points(node, M, owner), self.instances(node)))
+                return []
             if t == "Transform":
                 M = M @ _node_matrix(node)
             key = (id(node), M.tobytes())
@@ -334,6 +356,77 @@ class _Extractor:
             return []
         self.warn(node, f"{t} in segment {owner} is not geometry and is not carried over")
         return []
+
+    def references(self, node: scene.Node) -> int:
+        """How many fields in the scene hold this node (DEF/USE sharing makes it more than one)."""
+        if self._refs is None:
+            refs: dict[int, int] = {}
+            for n in self.scene.walk():
+                for value in n.fields.values():
+                    for v in (value if isinstance(value, list) else [value]):
+                        if isinstance(v, scene.Node):
+                            refs[id(v)] = refs.get(id(v), 0) + 1
+            self._refs = refs
+        return self._refs.get(id(node), 0)
+
+    def instances(self, node: scene.Node) -> int:
+        """The shape instances ``node`` stands for, DEF/USE expanded (memoized: linear in the scene)."""
+        got = self._instances.get(id(node))
+        if got is None:
+            t = node.type
+            if t == "Shape":
+                got = 1
+            elif t in _GROUPS:
+                got = sum(self.instances(c) for c in node.get("children") or [] if isinstance(c, scene.Node))
+            elif t == "Switch":
+                choice, which = node.get("choice") or [], int(node.get("whichChoice", -1))
+                got = self.instances(choice[which]) if 0 <= which < len(choice) else 0
+            elif t == "LOD":
+                levels = node.get("level") or []
+                got = self.instances(levels[0]) if levels else 0
+            else:
+                got = 0
+            self._instances[id(node)] = got
+        return got
+
+    def placed_points(self, node: scene.Node, M: np.ndarray, owner: str) -> np.ndarray:
+        """The vertex positions of ``node``'s geometry under ``M``, each distinct placement once.
+
+        A shared subtree met again under the same transform adds nothing, so
+        this is linear in the distinct placements; more than MAX_SHAPES of them
+        is refused.
+        """
+        seen: set[tuple] = set()
+        out: list[np.ndarray] = []
+        stack = [(node, M)]
+        while stack:
+            n, m = stack.pop()
+            key = (id(n), m.tobytes())
+            if key in seen:
+                continue
+            seen.add(key)
+            if len(seen) > MAX_SHAPES:
+                raise HumanoidError(f"{self.scene.filename}:{node.line}: {node.type} {node.def_name or ''} has "
+                                    f"more than {MAX_SHAPES} distinct placements of its shapes; refused")
+            t = n.type
+            if t in _GROUPS:
+                if t == "Transform":
+                    m = m @ _node_matrix(n)
+                stack.extend((c, m) for c in n.get("children") or [] if isinstance(c, scene.Node))
+            elif t == "Switch":
+                choice, which = n.get("choice") or [], int(n.get("whichChoice", -1))
+                if 0 <= which < len(choice):
+                    stack.append((choice[which], m))
+            elif t == "LOD":
+                levels = n.get("level") or []
+                if levels:
+                    stack.append((levels[0], m))
+            elif t == "Shape":
+                mesh = self.shape(n, m, owner)
+                if mesh is not None:
+                    out.append(mesh.points)
+        pts = np.concatenate(out) if out else np.zeros((0, 3))
+        return np.unique(pts, axis=0) if len(pts) else pts
 
     def _count(self, node: scene.Node, n: int) -> None:
         self.shapes += n

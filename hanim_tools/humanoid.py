@@ -33,10 +33,12 @@ __all__ = [
     "Mesh",
     "Site",
     "Segment",
+    "Kept",
     "Skin",
     "Joint",
     "Humanoid",
     "transform_matrix",
+    "transform_from_matrix",
     "IDENTITY_ROTATION",
     "SCRIPT_NAME",
 ]
@@ -62,6 +64,33 @@ def transform_matrix(translation=(0, 0, 0), rotation=IDENTITY_ROTATION, scale=(1
     M[:3, :3] = L
     M[:3, 3] = np.asarray(translation, dtype=float) + c - L @ c
     return M
+
+
+def transform_from_matrix(M: np.ndarray) -> tuple[np.ndarray, tuple, tuple, tuple]:
+    """(translation, rotation, scale, scaleOrientation) of an X3D Transform (center zero) equal to ``M``.
+
+    The inverse of :func:`transform_matrix`, for any affine 4x4: with the
+    singular value decomposition ``L = U S V^T``, rotation ``U V^T``,
+    scaleOrientation ``V`` and scale ``S`` give ``R SR S SR^-1 = L`` (a mirror
+    goes into one negative scale). A matrix without rotation or scale gives
+    identity rotations and unit scale exactly.
+    """
+    L = M[:3, :3]
+    t = M[:3, 3].copy()
+    if np.allclose(L, np.eye(3), rtol=0, atol=1e-12):
+        return t, IDENTITY_SFROTATION, (1.0, 1.0, 1.0), IDENTITY_SFROTATION
+    U, S, Vt = np.linalg.svd(L)
+    V = Vt.T
+    if np.linalg.det(U) < 0:
+        U[:, 2] = -U[:, 2]
+        S = S.copy()
+        S[2] = -S[2]
+    if np.linalg.det(V) < 0:
+        V[:, 2] = -V[:, 2]
+        S[2] = -S[2]
+    if np.allclose(S, 1.0, rtol=0, atol=1e-12):
+        return t, sfrotation_from_matrix(L), (1.0, 1.0, 1.0), IDENTITY_SFROTATION
+    return (t, sfrotation_from_matrix(U @ V.T), tuple(float(v) for v in S), sfrotation_from_matrix(V))
 
 
 def _apply(M: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -124,6 +153,26 @@ class Site:
 
 
 @dataclass(eq=False)
+class Kept:
+    """Shared content of a segment kept as the scene has it (a DEF/USE subtree too large to expand).
+
+    ``node`` is the scene subtree, written back as it is (its sharing intact);
+    ``matrix`` (4, 4) places it in the segment's frame; ``points`` (N, 3) are the
+    distinct vertex positions of its geometry in that frame (each shared
+    placement once), which is all the rebase needs to measure it; ``shapes``
+    counts the shape instances it stands for.
+    """
+
+    node: scene.Node
+    matrix: np.ndarray
+    points: np.ndarray
+    shapes: int
+
+    def moved(self, M: np.ndarray) -> Kept:
+        return Kept(self.node, M @ self.matrix, _apply(M, self.points), self.shapes)
+
+
+@dataclass(eq=False)
 class Segment:
     """A segment: its meshes and sites and, for displacers (morph targets), its own
     ``coord`` points (N, 3) that the displacers' coordIndex refer to."""
@@ -136,22 +185,25 @@ class Segment:
     coord: np.ndarray | None = None
     coord_name: str | None = None
     displacers: list[scene.Node] = field(default_factory=list)
+    kept: list[Kept] = field(default_factory=list)
 
     def moved(self, M: np.ndarray, meshes: list[Mesh], sites: list[Site]) -> Segment:
-        """A copy with new meshes and sites, its coord points and center of mass moved by the 4x4 ``M``."""
+        """A copy with new meshes and sites, its coord points, center of mass and kept content moved by
+        the 4x4 ``M``."""
         coord = None if self.coord is None else _apply(M, self.coord)
         return dataclasses.replace(self, meshes=meshes, sites=sites, coord=coord,
-                                   center_of_mass=_apply(M, self.center_of_mass[None])[0])
+                                   center_of_mass=_apply(M, self.center_of_mass[None])[0],
+                                   kept=[k.moved(M) for k in self.kept])
 
     @property
     def points(self) -> np.ndarray:
-        """All mesh points of the segment, (N, 3)."""
-        arrays = [m.points for m in self.meshes]
+        """All the segment's points (its meshes', and its kept content's distinct ones), (N, 3)."""
+        arrays = [m.points for m in self.meshes] + [k.points for k in self.kept]
         return np.concatenate(arrays) if arrays else np.zeros((0, 3))
 
     @property
     def vertex_count(self) -> int:
-        return sum(len(m.points) for m in self.meshes)
+        return sum(len(m.points) for m in self.meshes) + sum(len(k.points) for k in self.kept)
 
 
 @dataclass(eq=False)

@@ -169,6 +169,7 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
             target.segment = Segment(specs[target.name].segment)
         t, s = target.segment, src.segment
         t.meshes.extend(s.meshes)
+        t.kept.extend(s.kept)
         t.sites.extend(s.sites)
         if s.coord is not None:
             # The merged displacers index the concatenated coord points.
@@ -192,8 +193,9 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
                         skin_index=src.skin_index, skin_weight=src.skin_weight)
             if src.segment is not None:
                 s = src.segment
-                new.segment = Segment(specs[name].segment, list(s.meshes), list(s.sites), s.mass,
-                                      s.center_of_mass, s.coord, s.coord_name, list(s.displacers))
+                new.segment = dataclasses.replace(s, name=specs[name].segment, meshes=list(s.meshes),
+                                                  sites=list(s.sites), displacers=list(s.displacers),
+                                                  kept=list(s.kept))
             if keeper is not None:
                 if keeper.name != specs[name].parent:
                     raise RebaseError(
@@ -240,7 +242,8 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
     has_geom = np.zeros(n, dtype=bool)
     for i, j in enumerate(joints):
         if j.segment is not None and j.segment.vertex_count:
-            pts = [m.points for m in j.segment.meshes if len(m.points)]
+            pts = [m.points for m in j.segment.meshes if len(m.points)] + \
+                [k.points for k in j.segment.kept if len(k.points)]
             lo[i] = np.min([p.min(axis=0) for p in pts], axis=0)
             hi[i] = np.max([p.max(axis=0) for p in pts], axis=0)
             has_geom[i] = True

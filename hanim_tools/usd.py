@@ -235,6 +235,10 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         if j.segment.displacers:
             log.warning("segment %s: its displacers are not written to USD (they would be blend shapes)",
                         j.segment.name)
+        for kept in j.segment.kept:
+            log.warning("segment %s: the shared %s %s (%d shape instances) is not written to USD, which would "
+                        "need every instance as a mesh of its own", j.segment.name, kept.node.type,
+                        kept.node.def_name or "", kept.shapes)
         M = mats[j.name]
         for k, m in enumerate(j.segment.meshes):
             pts = m.points @ M[:3, :3].T + M[:3, 3]

@@ -24,7 +24,7 @@ from lxml import etree
 
 from . import scene
 from .quat import sfrotation_canonical
-from .humanoid import SCRIPT_NAME, Humanoid, Joint, Mesh, Site
+from .humanoid import SCRIPT_NAME, Humanoid, Joint, Kept, Mesh, Site, transform_from_matrix
 from .numfmt import format_float, format_floats, format_ints
 
 __all__ = ["to_x3d", "X3DOptions", "SCRIPT_NAME", "pose_order", "joint_def", "rotation_field"]
@@ -278,10 +278,22 @@ class _Writer:
                 c.set("DEF", self.segment_coord)
         for k, m in enumerate(s.meshes):
             self.shape(el, m, s.name, k)
+        for kept in s.kept:
+            self.kept(el, kept)
         for d in s.displacers:
             self.generic(el, d, "displacers")
         for site in s.sites:
             self.site_defs.append(self.site(el, site, None))
+
+    def kept(self, parent: etree._Element, kept: Kept) -> None:
+        """Shared content kept as the scene had it, under a Transform that places it (if it moves)."""
+        t, rotation, scale, orientation = transform_from_matrix(kept.matrix)
+        attrs = {"translation": _vec_attr(t), "rotation": _rot_attr(rotation),
+                 "scale": _vec_attr(scale, (1.0, 1.0, 1.0)), "scaleOrientation": _rot_attr(orientation)}
+        attrs = {k: v for k, v in attrs.items() if v is not None}
+        if attrs:
+            parent = etree.SubElement(parent, "Transform", **attrs)
+        self.generic(parent, kept.node, "children")
 
     def site(self, parent: etree._Element, site: Site, container: str | None) -> str:
         el = etree.SubElement(parent, "HAnimSite")

@@ -4,6 +4,7 @@ rebasing and writing. Also the reader findings of the hardening review, one by o
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -11,7 +12,7 @@ from hypothesis import strategies as st
 from hanim_tools import extract, vrml, x3d
 from hanim_tools.errors import HanimError
 from hanim_tools.files import READERS
-from hanim_tools.rebase import rebase
+from hanim_tools.rebase import RebaseOptions, rebase
 
 from .conftest import ANDYLOW, GOLDEN, NANCY
 
@@ -107,22 +108,98 @@ def test_reader_findings_are_one_line_errors_with_file_and_line(text, name, mess
         _read(text, name)
 
 
-def test_shared_groups_cannot_expand_without_bound():
-    """30 doubly-shared groups: 2^30 shapes if expanded; refused in well under a second instead of
-    running for minutes and gigabytes."""
-    import time
+def _placed_points(data: bytes) -> dict[str, np.ndarray]:
+    """Segment name -> the distinct world positions of its vertices in an X3D humanoid, through
+    joints, Transforms, Groups and USE (an oracle on lxml alone, each placement once)."""
+    from lxml import etree
 
+    from .conftest import _floats, _matrix
+
+    root = etree.fromstring(data)
+    defs = {el.get("DEF"): el for el in root.iter() if el.get("DEF")}
+    out: dict[str, set] = {}
+
+    def content(el, M, name, seen):
+        el = defs[el.get("USE")] if el.get("USE") else el
+        key = (id(el), M.tobytes())
+        if key in seen:
+            return
+        seen.add(key)
+        if el.tag in ("Transform", "Group"):
+            M = M @ _matrix(el) if el.tag == "Transform" else M
+            for c in el:
+                content(c, M, name, seen)
+        elif el.tag == "Shape":
+            for g in el:
+                g = defs[g.get("USE")] if g.get("USE") else g
+                coord = g.find("Coordinate")
+                if coord is not None:
+                    coord = defs[coord.get("USE")] if coord.get("USE") else coord
+                    p = _floats(coord.get("point"), ()).reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+                    out[name].update(map(tuple, p.round(9)))
+
+    def joint(el, M):
+        M = M @ _matrix(el)
+        for c in el:
+            if c.tag == "HAnimSegment":
+                out.setdefault(c.get("name"), set())
+                seen: set = set()
+                for cc in c:
+                    content(cc, M, c.get("name"), seen)
+            elif c.tag == "HAnimJoint" and not c.get("USE"):
+                joint(c, M)
+
+    hum = root.find(".//HAnimHumanoid")
+    for j in hum:
+        if j.tag == "HAnimJoint" and j.get("containerField") == "skeleton":
+            joint(j, _matrix(hum))
+    return {k: np.array(sorted(v)) for k, v in out.items()}
+
+
+def _bomb(levels: int, transforms: bool = False) -> str:
     lines = ["#VRML V2.0 utf8", _H11,
              "DEF G0 Shape { geometry IndexedFaceSet { coord Coordinate { point [0 0 0, 1 0 0, 0 1 0] } "
              "coordIndex [0 1 2 -1] } }"]
-    lines += [f"DEF G{k} Group {{ children [ USE G{k - 1} USE G{k - 1} ] }}" for k in range(1, 31)]
-    lines.append('Humanoid { humanoidBody [ Joint { name "HumanoidRoot" children [ Segment { name "pelvis" '
-                 'children [ USE G30 ] } ] } ] }')
+    for k in range(1, levels + 1):
+        # Offsets of 2^k mm: every subset sums to its own placement.
+        second = (f"Transform {{ translation 0 0 {0.001 * 2**k:.6f} children [ USE G{k - 1} ] }}" if transforms
+                  else f"USE G{k - 1}")
+        lines.append(f"DEF G{k} Group {{ children [ USE G{k - 1} {second} ] }}")
+    lines.append('Humanoid { humanoidBody [ Joint { name "HumanoidRoot" center 0 1 0 children [ Segment { '
+                 f'name "pelvis" children [ Transform {{ translation 0 1 0 children [ USE G{levels} ] }} ] }} ] }} ] }}')
+    return "\n".join(lines)
+
+
+def test_shared_groups_stay_shared():
+    """The finding: 30 doubly-shared groups (2^30 shapes if expanded) ran for minutes and gigabytes.
+    Now the shared content is kept as the scene has it: linear in the file, written back as DEF
+    and USE, and its vertices stand where they stood, in both layouts and through a round trip."""
+    import time
+
     t0 = time.perf_counter()
-    with pytest.raises(HanimError, match=f"expands the humanoid to more than {extract.MAX_SHAPES} shapes"):
-        _read("\n".join(lines), "bomb.wrl")
-    assert time.perf_counter() - t0 < 30  # bounded; measured well under a second
-    # Sharing within the bound still converts, written back shared.
-    small = [*lines[:3], *lines[3:3 + 6], lines[-1].replace("G30", "G6")]
-    out = x3d.to_x3d(rebase(_read("\n".join(small), "ok.wrl"))).decode()
-    assert out.count("<Coordinate") == 1 and out.count('<IndexedFaceSet USE="') == 63  # one geometry, 63 USEs
+    h = _read(_bomb(30), "bomb.wrl")
+    for layout in ("local", "centers"):
+        out = x3d.to_x3d(rebase(h, RebaseOptions(layout=layout)))
+        assert len(out) < 20_000 and out.count(b"<Shape") - out.count(b"<Shape USE=") == 1  # one shape, USEd
+        got = _placed_points(out)["pelvis"]
+        np.testing.assert_allclose(got, [[0, 1, 0], [0, 2, 0], [1, 1, 0]], atol=1e-9)
+        again = x3d.to_x3d(rebase(_read(out.decode(), "bomb.x3d"), RebaseOptions(layout=layout)))
+        assert again == out
+    assert time.perf_counter() - t0 < 10  # measured: well under a second
+
+
+def test_many_distinct_placements_of_a_shared_group():
+    """A shared group under 2^k distinct Transforms: kept, measured by its distinct placements, and
+    the rest pose reproduced placement for placement."""
+    h = _read(_bomb(12, transforms=True), "placed.wrl")
+    assert sum(len(j.segment.kept) for j in h.joints() if j.segment) >= 1
+    want = np.unique(h.joint("HumanoidRoot").segment.points.round(9), axis=0)
+    for layout in ("local", "centers"):
+        got = _placed_points(x3d.to_x3d(rebase(h, RebaseOptions(layout=layout))))["pelvis"]
+        np.testing.assert_allclose(got, want, atol=1e-9)
+    assert len(want) == 3 * 2**12  # every placement of the triangle
+
+
+def test_distinct_placements_past_the_bound_are_refused():
+    with pytest.raises(HanimError, match=f"more than {extract.MAX_SHAPES} distinct placements"):
+        _read(_bomb(19, transforms=True), "huge.wrl")
