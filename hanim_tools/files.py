@@ -56,7 +56,8 @@ def _gunzip(data: bytes, name: str, limit: int) -> bytes:
                 out += chunk
                 if len(out) > limit:
                     raise HanimError(f"{name}: decompresses to more than {limit} bytes; refused (raise the "
-                                     "limit with HANIM_MAX_DECOMPRESSED=bytes if the file is genuine)")
+                                     "limit with --max-decompressed or HANIM_MAX_DECOMPRESSED=bytes if the file "
+                                     "is genuine)")
                 rest = d.unconsumed_tail
                 if d.eof:
                     break
@@ -89,8 +90,9 @@ def read_bytes(path: str | Path, what: str = "") -> bytes:
         raise HanimError(f"{path}: cannot read{' the ' + what if what else ''}: {exc.strerror}") from exc
 
 
-def read_text(path: str | Path, what: str = "") -> str:
-    return decode(read_bytes(path, what), _display(path))
+def read_text(path: str | Path, what: str = "", limit: int | None = None) -> str:
+    """A file's text: read, decompressed (at most ``limit`` bytes, default MAX_DECOMPRESSED) and decoded."""
+    return decode(read_bytes(path, what), _display(path), limit)
 
 
 def _display(path: str | Path) -> str:
@@ -117,9 +119,9 @@ READERS: list[tuple[str, Callable[[str], bool], Callable]] = [
 ]
 
 
-def read_humanoid(path: str | Path):
+def read_humanoid(path: str | Path, *, max_decompressed: int | None = None):
     """Read a VRML97 (.wrl, .wrl.gz, .wrz) or X3D XML humanoid from a path, by its content."""
-    text = read_text(path)
+    text = read_text(path, limit=max_decompressed)
     head = text.lstrip("\ufeff \t\r\n")[:200]
     for fmt, test, reader in READERS:
         if test(head):

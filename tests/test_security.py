@@ -295,6 +295,9 @@ def test_a_hostile_gzip_is_refused_before_it_takes_the_memory(tmp_path):
                                                                          "PATH": "/usr/bin:/bin"})
     assert p.returncode == 2 and "decompresses to more than" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "o.x3d").exists()
+    p = subprocess.run([str(BIN / "hanim-rebase"), str(bomb), "-o", str(tmp_path / "o.x3d"), "--max-decompressed",
+                        str(1 << 20)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "more than 1048576 bytes" in p.stderr
 
 
 def test_the_viewer_answers_only_its_own_pages(tmp_path):

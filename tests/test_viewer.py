@@ -171,9 +171,20 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
             page.wait_for_function("window.hanimViewer.connected", timeout=20000)
             applied = page.evaluate("window.hanimViewer.applied")
             page.wait_for_function(f"window.hanimViewer.applied > {applied + 50}", timeout=20000)
+            # The page tells the truth: sensors silent, then the server gone.
+            stop(simp)
+            simp = None
+            page.wait_for_function("window.hanimViewer.status === 'no data: all sensors are stale'", timeout=10000)
+            stale = page.text_content("#stale")
+            serve.kill()
+            serve.wait()
+            page.wait_for_function("window.hanimViewer.status.startsWith('no data: no connection')", timeout=10000)
+            down = page.text_content("#connection")
             browser.close()
     finally:
         stop(view, simp, serve)
+    assert stale.startswith("stale: HumanoidRoot, l_hip, l_knee")  # named by joint, not by number
+    assert down == f"no data: no connection to the hanim-serve at 127.0.0.1:{port}"
     np.testing.assert_allclose(joint, sent, atol=1e-5)
     assert sent[3] > 0.0  # a real rotation, not the identity
     assert [c for c in console if c[0] == "pageerror"] == []

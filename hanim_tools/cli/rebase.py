@@ -58,6 +58,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-script", action="store_true", help="leave out the MotionUpdater Script and ROUTEs")
     p.add_argument("--pose", metavar="FILE.json",
                    help="USD output: pose the SkelAnimation, JSON {joint: [x, y, z, angle]} (default: rest pose)")
+    p.add_argument("--max-decompressed", type=int, metavar="BYTES",
+                   help="largest size a .wrl.gz may decompress to (default 512 MiB, or $HANIM_MAX_DECOMPRESSED)")
     p.add_argument("--report", action="store_true",
                    help="print one line per joint: number, name, parent, world position, translation, vertices")
     add_common(p)
@@ -103,7 +105,7 @@ def convert(args: argparse.Namespace) -> int:
     size = 0 if args.input == "-" else os.path.getsize(args.input) if os.path.exists(args.input) else 0
     progress = Progress(["read", "rebase", "write"], enabled=size > 4_000_000)
     progress.step("read")
-    source = files.read_humanoid(args.input)
+    source = files.read_humanoid(args.input, max_decompressed=args.max_decompressed)
     ratios = load_rig(files.read_text(args.rig, "rig file"), args.rig) if args.rig else {}
     for name, value in args.ratio:
         ratios[name] = parse_ratio(name, value, "--ratio")
