@@ -31,6 +31,7 @@ from .humanoid import (
     _apply,
     transform_matrix,
 )
+from .primitives import PRIMITIVES, tessellate
 from .quat import sfrotation_from_matrix
 
 __all__ = ["from_scene", "role", "MAX_SHAPES", "KEEP_SHAPES", "KEEP_TOTAL"]
@@ -38,7 +39,9 @@ __all__ = ["from_scene", "role", "MAX_SHAPES", "KEEP_SHAPES", "KEEP_TOTAL"]
 MAX_SHAPES = 200_000  # shape instances expanded into meshes, or distinct placements measured; more is refused
 KEEP_SHAPES = 1_000  # a shared (DEF/USE) group standing for more shape instances is kept, not expanded
 KEEP_TOTAL = 20_000  # in a segment whose content expands to more, every shared group is kept
-_GROUPS = ("Group", "Transform", "Billboard", "Collision", "Anchor")
+_GROUPS = ("Group", "Transform", "Billboard", "Collision", "Anchor")  # what measurement walks through
+_FLATTEN = ("Group", "Transform")  # what is expanded into meshes; other grouping nodes keep their behaviour
+_POINT_GEOMETRY = ("IndexedFaceSet", "IndexedLineSet", "PointSet")  # rebased as points; other geometry kept
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +100,9 @@ class _Extractor:
         self.expanded: dict[tuple, list[Mesh]] = {}  # (grouping node, transform) -> its meshes
         self.shapes = 0  # shape instances so far, DEF/USE expanded
         self.kept: list[Kept] = []  # the current segment's kept content (see geometry)
+        self.sites: list[Site] = []  # the current segment's sites found under its Transforms
         self.keep_shared = False  # the current segment expands past KEEP_TOTAL: keep all its shared groups
+        self.kept_kinds: dict[str, int] = {}  # node types kept as they are, with counts (for the report)
         self._refs: dict[int, int] | None = None  # references to each node in the scene
         self._instances: dict[int, int] = {}  # shape instances a node stands for
 
@@ -172,8 +177,8 @@ class _Extractor:
                     self.warn(node, "a skin shape does not use the humanoid's skinCoord; kept with its own points")
                 skin.meshes.append(m)
             if self.kept:
-                raise HumanoidError(f"{self.scene.filename}:{node.line}: the skin holds a shared group of "
-                                    f"{self.kept[0].shapes} shapes; a skin must be plain shapes")
+                raise HumanoidError(f"{self.scene.filename}:{node.line}: the skin holds a {self.kept[0].node.type} "
+                                    "that is not a shape of point geometry; a skin must be made of those")
         return skin
 
     def joint_roots(self, nodes, owner) -> list[scene.Node]:
@@ -236,6 +241,7 @@ class _Extractor:
         own = np.eye(4)
         loose: list[Mesh] = []
         loose_kept: list[Kept] = []
+        loose_sites: list[Site] = []
         for child in node.get("children") or []:
             r = role(child)
             if r == "Joint":
@@ -256,8 +262,12 @@ class _Extractor:
                     j.segment = Segment(f"{j.name}_segment")
                 j.segment.sites.append(self.site(child, own))
             else:
-                self.kept, self.keep_shared = loose_kept, False
+                self.kept, self.sites, self.keep_shared = loose_kept, loose_sites, False
                 loose.extend(self.geometry(child, own, j.name))
+        if loose_sites:
+            if j.segment is None:
+                j.segment = Segment(f"{j.name}_segment")
+            j.segment.sites.extend(loose_sites)
         if loose or loose_kept:
             self.warn(node, f"joint {j.name} holds geometry outside a segment; it is kept in its segment")
             if j.segment is None:
@@ -278,7 +288,7 @@ class _Extractor:
         seg.displacers = [d for d in (node.get("displacers") or []) if role(d) == "Displacer"]
         if seg.displacers and seg.coord is None:
             self.warn(node, f"segment {name} has displacers but no coord for them to move")
-        self.kept = seg.kept
+        self.kept, self.sites = seg.kept, seg.sites
         keep = self.keep_shared = sum(self.instances(c) for c in node.get("children") or []
                                       if isinstance(c, scene.Node) and role(c) is None) > KEEP_TOTAL
         for child in node.get("children") or []:
@@ -288,7 +298,7 @@ class _Extractor:
                 sub = self.joint_tree(child, joint)
                 if sub is not None:
                     joint.children.append(sub)
-                self.kept, self.keep_shared = seg.kept, keep
+                self.kept, self.sites, self.keep_shared = seg.kept, seg.sites, keep
             elif r == "Site":
                 seg.sites.append(self.site(child, own))
             else:
@@ -318,16 +328,23 @@ class _Extractor:
         return Site(f"{label}_view", children=[node])
 
     def geometry(self, node: scene.Node, M: np.ndarray, owner: str) -> list[Mesh]:
-        """Meshes of a Shape, Group or Transform, baked into the owner's frame.
+        """Meshes of a segment's child, baked into the owner's frame; what is not point geometry is kept.
+
+        Group and Transform are expanded, and shapes of point geometry
+        (IndexedFaceSet, IndexedLineSet, PointSet) become meshes, which the
+        rebase measures and shifts. Everything else stays as the scene has it,
+        placed by the transform above it (:class:`~hanim_tools.humanoid.Kept`):
+        primitives, Text and other geometry, Inline, Billboard, LOD, Switch,
+        Anchor, sensors, lights, sounds. So does a large DEF/USE group.
 
         A grouping node met again (DEF/USE) under the same transform gives the
         meshes it gave before, so shared content costs its size once; the shapes
         it expands to are counted against :data:`MAX_SHAPES`.
         """
         t = node.type
-        if t in _GROUPS:
+        if t in _FLATTEN:
             if self.references(node) > 1 and (self.keep_shared or self.instances(node) > KEEP_SHAPES):
-                self.kept.append(Kept(node, M.copy(), self.placed_points(node, M, owner), self.instances(node)))
+                self.keep(node, M, owner)
                 return []
             if t == "Transform":
                 M = M @ _node_matrix(node)
@@ -341,21 +358,23 @@ class _Extractor:
                 out.extend(self.geometry(c, M, owner))
             self.expanded[key] = out
             return out
-        if t == "Switch":
-            choice = node.get("choice") or []
-            which = int(node.get("whichChoice", -1))
-            return self.geometry(choice[which], M, owner) if 0 <= which < len(choice) else []
-        if t == "LOD":
-            levels = node.get("level") or []
-            return self.geometry(levels[0], M, owner) if levels else []
+        if role(node) == "Site":  # a Site under the segment's Transforms: a site of the segment, placed
+            self.sites.append(self.site(node, M))
+            return []
         if t == "Shape":
+            geom = node.get("geometry")
+            if isinstance(geom, scene.Node) and geom.type not in _POINT_GEOMETRY:
+                self.keep(node, M, owner)
+                return []
             self._count(node, 1)
             mesh = self.shape(node, M, owner)
             return [] if mesh is None else [mesh]
-        if t in ("WorldInfo",):
-            return []
-        self.warn(node, f"{t} in segment {owner} is not geometry and is not carried over")
+        self.keep(node, M, owner)
         return []
+
+    def keep(self, node: scene.Node, M: np.ndarray, owner: str) -> None:
+        self.kept.append(Kept(node, M.copy(), self.placed_points(node, M, owner), self.instances(node)))
+        self.kept_kinds[node.type] = self.kept_kinds.get(node.type, 0) + 1
 
     def references(self, node: scene.Node) -> int:
         """How many fields in the scene hold this node (DEF/USE sharing makes it more than one)."""
@@ -422,9 +441,18 @@ class _Extractor:
                 if levels:
                     stack.append((levels[0], m))
             elif t == "Shape":
-                mesh = self.shape(n, m, owner)
-                if mesh is not None:
-                    out.append(mesh.points)
+                geom = n.get("geometry")
+                if not isinstance(geom, scene.Node):
+                    continue
+                if geom.type in _POINT_GEOMETRY:
+                    mesh = self.shape(n, m, owner)
+                    if mesh is not None:
+                        out.append(mesh.points)
+                elif geom.type in PRIMITIVES:
+                    out.append(_apply(m, tessellate(geom)[0]))
+                elif isinstance(geom.get("coord"), scene.Node):
+                    coord = geom.get("coord")
+                    out.append(_apply(m, np.asarray(coord.get("point", np.zeros((0, 3))), float).reshape(-1, 3)))
         pts = np.concatenate(out) if out else np.zeros((0, 3))
         return np.unique(pts, axis=0) if len(pts) else pts
 
@@ -441,12 +469,7 @@ class _Extractor:
         if geom is None:
             return None
         kind = geom.type
-        if kind in ("Box", "Sphere", "Cylinder", "Cone"):
-            points, index = _primitive(geom)
-            fields: dict[str, Any] = {"solid": bool(geom.get("solid", True))}
-            kind = "IndexedFaceSet"
-            self.warn(geom, f"{geom.type} in segment {owner} is tessellated into an IndexedFaceSet")
-        elif kind in ("IndexedFaceSet", "IndexedLineSet", "PointSet"):
+        if kind in _POINT_GEOMETRY:
             coord = geom.get("coord")
             if coord is None:
                 return None
@@ -488,28 +511,6 @@ class _Extractor:
         if id(node) not in cache:
             cache[id(node)] = Appearance(node)
         return cache[id(node)]
-
-
-def _primitive(geom: scene.Node) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
-    if geom.type == "Box":
-        m = trimesh.creation.box(extents=geom.get("size", (2, 2, 2)))
-    elif geom.type == "Sphere":
-        m = trimesh.creation.uv_sphere(radius=float(geom.get("radius", 1.0)), count=(12, 12))
-    elif geom.type == "Cylinder":
-        m = trimesh.creation.cylinder(radius=float(geom.get("radius", 1.0)),
-                                      height=float(geom.get("height", 2.0)), sections=16)
-        m.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
-    else:
-        m = trimesh.creation.cone(radius=float(geom.get("bottomRadius", 1.0)),
-                                  height=float(geom.get("height", 2.0)), sections=16)
-        # trimesh's cone stands on z=0 along +z; VRML's is centred on the origin along +y.
-        m.apply_translation([0, 0, -float(geom.get("height", 2.0)) / 2])
-        m.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
-    faces = np.asarray(m.faces, dtype=np.int64)
-    index = np.hstack([faces, -np.ones((len(faces), 1), dtype=np.int64)]).reshape(-1)
-    return np.asarray(m.vertices, dtype=float), index
 
 
 def from_scene(scene: scene.Scene) -> Humanoid:

@@ -34,7 +34,8 @@ import numpy as np
 
 from . import scene
 from .errors import HanimError
-from .humanoid import Humanoid, Joint, Mesh
+from .humanoid import Appearance, Humanoid, Joint, Kept, Mesh
+from .primitives import PRIMITIVES, tessellate
 
 __all__ = ["to_usd", "joint_paths", "validate_stage", "stage_from_humanoid"]
 
@@ -229,18 +230,23 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
             UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
         return mesh
 
+    left_out: dict[str, list[int]] = {}  # what USD cannot carry, by kind, with source lines
     for j in joints:
         if j.segment is None:
             continue
         if j.segment.displacers:
             log.warning("segment %s: its displacers are not written to USD (they would be blend shapes)",
                         j.segment.name)
-        for kept in j.segment.kept:
-            log.warning("segment %s: the shared %s %s (%d shape instances) is not written to USD, which would "
-                        "need every instance as a mesh of its own", j.segment.name, kept.node.type,
-                        kept.node.def_name or "", kept.shapes)
         M = mats[j.name]
-        for k, m in enumerate(j.segment.meshes):
+        meshes = list(j.segment.meshes)
+        for kept in j.segment.kept:
+            m = _primitive_mesh(kept)
+            if m is None:
+                what = kept.node.fields.get("geometry").type if kept.node.type == "Shape" else kept.node.type
+                left_out.setdefault(what, []).append(kept.node.line)
+            else:
+                meshes.append(m)
+        for k, m in enumerate(meshes):
             pts = m.points @ M[:3, :3].T + M[:3, 3]
             mesh = define_mesh(j.segment.name if k == 0 else f"{j.segment.name}_{k}", m, pts)
             if mesh is None:
@@ -249,9 +255,24 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
             binding.CreateJointIndicesPrimvar(True, 1).Set(Vt.IntArray([index[id(j)]]))
             binding.CreateJointWeightsPrimvar(True, 1).Set(Vt.FloatArray([1.0]))
             binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+    for what, lines in sorted(left_out.items()):
+        log.warning("%s: %d %s not written to USD, which cannot bind it to a joint (lines %s)", h.source,
+                    len(lines), what, ", ".join(map(str, lines[:5])) + (", ..." if len(lines) > 5 else ""))
     if h.skin is not None:
         _skin(h, joints, index, define_mesh, UsdSkel, Gf, Vt)
     return stage
+
+
+def _primitive_mesh(kept: Kept) -> Mesh | None:
+    """A kept Shape of a primitive as a tessellated mesh in its segment's frame (with its flags), or None."""
+    geom = kept.node.fields.get("geometry") if kept.node.type == "Shape" else None
+    if not isinstance(geom, scene.Node) or geom.type not in PRIMITIVES:
+        return None
+    points, index = tessellate(geom)
+    app = kept.node.fields.get("appearance")
+    return Mesh("IndexedFaceSet", points @ kept.matrix[:3, :3].T + kept.matrix[:3, 3], index,
+                {"solid": bool(geom.get("solid", True))},
+                appearance=Appearance(app) if isinstance(app, scene.Node) else None, name=geom.def_name)
 
 
 def _normals(mesh, m: Mesh, counts: np.ndarray, UsdGeom, Vt) -> None:

@@ -53,6 +53,17 @@ class X3DOptions:
         self.title = title
 
 
+# VRML97 fields that X3D renamed (ISO/IEC 19775-1 keeps the nodes, renames the fields).
+_X3D_FIELDS = {("LOD", "level"): "children", ("Switch", "choice"): "children", ("Collision", "collide"): "enabled"}
+
+
+def _x3d_type(node: scene.Node) -> str:
+    """The X3D node type to write: H-Anim 1.1 PROTO instances become their HAnim nodes."""
+    if node.proto is not None and node.type in ("Site", "Joint", "Segment", "Displacer", "Humanoid"):
+        return "HAnim" + node.type
+    return node.type
+
+
 def joint_def(name: str) -> str:
     """The DEF name of a joint, segment or site: ``hanim_<name>``."""
     return "hanim_" + name
@@ -339,13 +350,18 @@ class _Writer:
             etree.SubElement(g, "Color", color=format_floats(m.colors, group=3))
 
     def generic(self, parent: etree._Element, node: scene.Node, container: str) -> None:
-        """Write a generic (non-H-Anim) node and its subtree, keeping DEF/USE sharing."""
+        """Write a scene node and its subtree as X3D, keeping DEF/USE sharing.
+
+        VRML97 field names that X3D renamed are written by their X3D names, and
+        an H-Anim 1.1 PROTO instance (a Site inside kept content) as its HAnim node.
+        """
+        tag = _x3d_type(node)
         if id(node) in self.node_defs:
-            el = etree.SubElement(parent, node.type, USE=self.node_defs[id(node)])
-            if scene.DEFAULT_CONTAINER.get(node.type, "children") != container:
+            el = etree.SubElement(parent, tag, USE=self.node_defs[id(node)])
+            if scene.DEFAULT_CONTAINER.get(tag, "children") != container:
                 el.set("containerField", container)
             return
-        el = etree.SubElement(parent, node.type)
+        el = etree.SubElement(parent, tag)
         if node.def_name:
             name = self.unique_id(node.def_name)
             el.set("DEF", name)
@@ -354,6 +370,7 @@ class _Writer:
         for key, value in node.fields.items():
             if isinstance(value, scene.IsLink) or value is None:
                 continue
+            key = _X3D_FIELDS.get((node.type, key), key)
             if isinstance(value, scene.Node):
                 children.append((key, value))
                 continue
@@ -363,7 +380,7 @@ class _Writer:
             text = _value_attr(value)
             if text is not None:
                 el.set(key, text)
-        if scene.DEFAULT_CONTAINER.get(node.type, "children") != container:
+        if scene.DEFAULT_CONTAINER.get(tag, "children") != container:
             el.set("containerField", container)
         for key, child in children:
             self.generic(el, child, key)

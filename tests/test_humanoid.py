@@ -76,14 +76,24 @@ def test_shared_geometry_stays_shared_where_it_can():
     np.testing.assert_allclose(world["a"], world["b"])
 
 
-def test_primitives_are_tessellated_with_a_warning(caplog):
+def test_primitives_and_other_content_are_kept_as_they_are():
+    """A primitive stays a primitive (measured by its tessellation, not replaced by it), and so do
+    Text, ElevationGrid, sensors and Switch; each keeps the placement the Transforms above gave it."""
     h = extract.from_scene(scene(
         'HAnimHumanoid { skeleton HAnimJoint { name "humanoid_root" children HAnimSegment { name "s"'
-        ' children Transform { translation 0 1 0 children Shape { geometry Sphere { radius 0.5 } } } } } }'))
-    pts = h.root.segment.points
-    assert len(pts) > 50
-    np.testing.assert_allclose(np.linalg.norm(pts - [0, 1, 0], axis=1), 0.5, atol=1e-9)
-    assert any("Sphere in segment s is tessellated" in w for w in h.warnings)
+        ' children [ Transform { translation 0 1 0 children Shape { geometry Sphere { radius 0.5 } } }'
+        ' Shape { geometry Text { string "hi" } } Shape { geometry ElevationGrid { xDimension 2 zDimension 2 } }'
+        ' TouchSensor { } Switch { whichChoice 0 choice Shape { geometry Box { } } } ] } } }'))
+    seg = h.root.segment
+    assert seg.meshes == [] and [k.node.type for k in seg.kept] == ["Shape", "Shape", "Shape", "TouchSensor", "Switch"]
+    sphere = seg.kept[0]
+    np.testing.assert_allclose(sphere.matrix[:3, 3], [0, 1, 0])
+    assert sphere.node.fields["geometry"].type == "Sphere"
+    np.testing.assert_allclose(np.linalg.norm(sphere.points - [0, 1, 0], axis=1), 0.5, atol=1e-9)
+    assert len(seg.kept[1].points) == 0  # Text has no vertices to measure
+    np.testing.assert_allclose(np.abs(seg.kept[4].points).max(axis=0), [1, 1, 1])  # the Box of the chosen child
+    out = x3d.to_x3d(rebase.rebase(h)).decode()
+    assert "<Sphere" in out and '<Text string="&quot;hi&quot;"/>' in out and "<TouchSensor" in out and "IndexedFaceSet" not in out
 
 
 def test_sites_and_viewpoints():
@@ -110,8 +120,6 @@ def test_sites_and_viewpoints():
     ('HAnimHumanoid { skeleton HAnimJoint { name "r" children HAnimSegment { name "s" children Shape {'
      ' geometry IndexedFaceSet { coord Coordinate { point [ 0 0 0 ] } coordIndex [ 0 5 -1 ] } } } } }',
      "refers to vertex 5 but Coordinate has 1 points"),
-    ('HAnimHumanoid { skeleton HAnimJoint { name "r" children HAnimSegment { name "s" children Shape {'
-     ' geometry ElevationGrid { } } } } }', "ElevationGrid geometry in segment s is not supported"),
 ])
 def test_unusable_humanoids_are_clear_errors(body, message):
     with pytest.raises(HumanoidError) as e:

@@ -194,3 +194,26 @@ def test_skinned_humanoid_to_usd_keeps_its_weights():
     np.testing.assert_allclose(skinned[fi], expect, atol=1e-6)
     ri = h.joint("r_wrist").skin_index
     np.testing.assert_allclose(skinned[ri], h.skin.points[ri], atol=1e-6)  # unposed joints: unchanged
+
+
+@pytest.mark.parametrize("layout", ["local", "centers"])
+def test_kept_primitives_are_tessellated_for_usd_with_their_flags(layout, caplog):
+    """X3D keeps the Cylinder a Cylinder; USD, which binds meshes to joints, gets it tessellated,
+    without the top it switched off, where it stood; Text, which USD cannot carry, is named."""
+    from hanim_tools import vrml
+
+    body = ('#VRML V2.0 utf8\nHAnimHumanoid { skeleton HAnimJoint { name "humanoid_root" center 0 1 0 children '
+            'HAnimSegment { name "pelvis" children [ Transform { translation 0.2 1 0 children Shape { geometry '
+            'Cylinder { radius 0.1 height 0.4 top FALSE } } } Shape { geometry Text { string "x" } } ] } } }\n')
+    h = rebase.rebase(extract.from_scene(vrml.parse(body, "cyl.wrl")), RebaseOptions(layout=layout))
+    stage = stage_from_humanoid(h)
+    (pts,) = skinned_points(stage).values()
+    assert len(pts) == 34  # two rings of 16 and the two cap centres
+    mesh = next(p for p in stage.Traverse() if p.GetTypeName() == "Mesh")
+    from pxr import UsdGeom
+
+    assert len(UsdGeom.Mesh(mesh).GetFaceVertexCountsAttr().Get()) == 48  # side and bottom, no top
+    radial = np.hypot(pts[:32, 0] - 0.2, pts[:32, 2])
+    np.testing.assert_allclose(radial, 0.1, atol=1e-6)
+    np.testing.assert_allclose(sorted(set(np.round(pts[:, 1], 6))), [0.8, 1.2], atol=1e-6)
+    assert any("1 Text not written to USD" in r.getMessage() for r in caplog.records)
