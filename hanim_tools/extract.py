@@ -101,6 +101,7 @@ class _Extractor:
         self.shapes = 0  # shape instances so far, DEF/USE expanded
         self.kept: list[Kept] = []  # the current segment's kept content (see geometry)
         self.sites: list[Site] = []  # the current segment's sites found under its Transforms
+        self.weight_mismatches: list[tuple[str, int, int, int]] = []  # joint, line, indices, weights
         self.keep_shared = False  # the current segment expands past KEEP_TOTAL: keep all its shared groups
         self.kept_kinds: dict[str, int] = {}  # node types kept as they are, with counts (for the report)
         self._refs: dict[int, int] | None = None  # references to each node in the scene
@@ -150,6 +151,13 @@ class _Extractor:
         for i, v in enumerate(h.get("viewpoints") or []):
             human.view_sites.append(self.view_site(v, i))
         human.skin = self.skin(h)
+        if self.weight_mismatches:
+            name, line, ni, nw = self.weight_mismatches[0]
+            self.warnings.append(
+                f"{self.scene.filename}:{line}: {len(self.weight_mismatches)} joint(s) have skinCoordIndex and "
+                f"skinCoordWeight of different lengths (first {name}: {ni} indices, {nw} weights); "
+                "their common length is used, as browsers do")
+            log.warning(self.warnings[-1])
         listed = {j.name for j in human.root.walk()}
         missing = [n for n in (human.order or []) if n not in listed]
         if missing:
@@ -232,8 +240,10 @@ class _Extractor:
             j.skin_weight = (np.ones(len(j.skin_index)) if weights is None
                              else np.asarray(weights, dtype=float).reshape(-1))
             if len(j.skin_weight) not in (len(j.skin_index), 1):
-                raise HumanoidError(f"{self.scene.filename}:{node.line}: joint {j.name} has "
-                                    f"{len(j.skin_index)} skinCoordIndex values but {len(j.skin_weight)} weights")
+                # Real exporters write this and browsers take the common length: so do we, and say so.
+                self.weight_mismatches.append((j.name, node.line, len(j.skin_index), len(j.skin_weight)))
+                n = min(len(j.skin_index), len(j.skin_weight))
+                j.skin_index, j.skin_weight = j.skin_index[:n], j.skin_weight[:n]
             if len(j.skin_weight) == 1:
                 j.skin_weight = np.full(len(j.skin_index), float(j.skin_weight[0]))
         # The model keeps the joint as authored and its geometry in the joint's own

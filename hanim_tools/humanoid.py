@@ -88,8 +88,8 @@ def transform_from_matrix(M: np.ndarray) -> tuple[np.ndarray, tuple, tuple, tupl
     if np.linalg.det(V) < 0:
         V[:, 2] = -V[:, 2]
         S[2] = -S[2]
-    if np.allclose(S, 1.0, rtol=0, atol=1e-12):
-        return t, sfrotation_from_matrix(L), (1.0, 1.0, 1.0), IDENTITY_SFROTATION
+    if np.allclose(S, S[0], rtol=1e-12, atol=0):  # uniform: no scaleOrientation (it would be arbitrary)
+        return t, sfrotation_from_matrix(U @ V.T), (float(S[0]),) * 3, IDENTITY_SFROTATION
     return (t, sfrotation_from_matrix(U @ V.T), tuple(float(v) for v in S), sfrotation_from_matrix(V))
 
 
@@ -362,7 +362,9 @@ def baked(h: Humanoid) -> Humanoid:
         new[id(j)] = Joint(
             name=j.name, center=(M @ np.append(j.center, 1.0))[:3], llimit=j.llimit, ulimit=j.ulimit,
             limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
-            has_center=j.has_center, skin_index=j.skin_index, skin_weight=j.skin_weight,
+            # A joint the file placed by its translation is placed as surely as by its center.
+            has_center=j.has_center or bool(np.any(j.translation != 0)),
+            skin_index=j.skin_index, skin_weight=j.skin_weight,
         )
     for j in h.root.walk():
         for c in j.children:

@@ -234,4 +234,11 @@ DEFAULT_CONTAINER = {
     "Cylinder": "geometry", "IndexedFaceSet": "geometry", "IndexedLineSet": "geometry",
     "PointSet": "geometry", "Text": "geometry", "ElevationGrid": "geometry", "Extrusion": "geometry",
     "AudioClip": "source", "HAnimDisplacer": "displacers",
+    **{g: "geometry" for g in (
+        "LineSet", "TriangleSet", "TriangleFanSet", "TriangleStripSet", "QuadSet", "IndexedTriangleSet",
+        "IndexedTriangleFanSet", "IndexedTriangleStripSet", "IndexedQuadSet", "Arc2D", "ArcClose2D", "Circle2D",
+        "Disk2D", "Polyline2D", "Polypoint2D", "Rectangle2D", "TriangleSet2D", "GeoElevationGrid",
+        "NurbsCurve", "NurbsPatchSurface", "NurbsTrimmedSurface", "NurbsSweptSurface", "NurbsSwungSurface")},
+    "ScreenFontStyle": "fontStyle", "TextureCoordinateGenerator": "texCoord", "MultiTextureCoordinate": "texCoord",
+    "FogCoordinate": "fogCoord", "TextureTransform3D": "textureTransform", "MultiTextureTransform": "textureTransform",
 }

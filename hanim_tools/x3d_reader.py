@@ -36,7 +36,7 @@ _WIDTH = {"Float": 1, "Time": 1, "Double": 1, "Int32": 1, "Vec2f": 2, "Vec2d": 2
 _MFSTRING = re.compile(r'"((?:[^"\\]|\\.)*)"', re.S)
 _UNESCAPE = re.compile(r"\\(.)", re.S)
 _SKIP_ATTRS = {"DEF", "USE", "containerField", "class", "id", "style"}
-_UNSUPPORTED = {"ProtoDeclare", "ExternProtoDeclare", "ProtoInstance", "Inline", "IMPORT", "EXPORT"}
+_UNSUPPORTED = {"ProtoDeclare", "ExternProtoDeclare", "ProtoInstance", "IMPORT", "EXPORT"}
 _POSE_ORDER = f"{SCRIPT_NAME}.set_pose order: "
 
 

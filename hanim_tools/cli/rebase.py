@@ -115,6 +115,8 @@ def convert(args: argparse.Namespace) -> int:
     result = rebase(source, options)
     from pathlib import Path
 
+    # One conversion entry: converting hanim-rebase's own output again replaces it, so the bytes repeat.
+    result.info = [i for i in result.info if not i.startswith("conversion=hanim-rebase ")]
     result.info.append(
         f"conversion=hanim-rebase {__version__} from {Path(source.source).name}: layout={args.layout} "
         f"pivot={args.pivot} joints={args.joints}")
