@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from hanim_tools.cli.common import stop_processes
 
@@ -188,3 +189,36 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
     np.testing.assert_allclose(joint, sent, atol=1e-5)
     assert sent[3] > 0.0  # a real rotation, not the identity
     assert [c for c in console if c[0] == "pageerror"] == []
+
+
+def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
+    """Each corpus humanoid, converted, opens in X_ITE without an error (missing Inline files of the
+    corpus aside: they are not shipped with it)."""
+    require_browser()
+    from playwright.sync_api import sync_playwright
+
+    from .test_corpus import CORPUS, FILES
+
+    if not CORPUS.exists():
+        pytest.skip(f"{CORPUS} is absent (it comes with ../shared)")
+    outs = []
+    for name in FILES:
+        out = tmp_path / f"{name}.x3d"
+        assert subprocess.run([str(BIN / "hanim-rebase"), str(CORPUS / name), "-o", str(out), "-q"]).returncode == 0
+        outs.append(out)
+    problems = {}
+    with sync_playwright() as pw:
+        for out in outs:
+            http = free_ports(1)
+            view = start(["hanim-view", str(out), "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
+            try:
+                browser, page, console = open_viewer(pw, wait_url(view))
+                joints = page.evaluate("window.hanimViewer.config.joints.length")
+                browser.close()
+            finally:
+                stop(view)
+            bad = [c for c in console if c[0] in ("pageerror", "error") and not re.search(
+                r"Inline|\.wrl|404|Not Found|Failed to load resource|Couldn't load URL", c[1])]
+            if bad or not joints:
+                problems[out.name] = bad[:3] or "no joints"
+    assert problems == {}

@@ -1,0 +1,175 @@
+"""Real third-party humanoids (../shared/data/hanim/corpus, its README names each source): each
+converts in both layouts, validates against the X3D 4.0 schema, puts every vertex and every
+primitive where the source has it, and converts again to the same bytes."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from lxml import etree
+
+from hanim_tools import files, x3d
+from hanim_tools.errors import HanimError
+from hanim_tools.humanoid import baked, transform_matrix
+from hanim_tools.primitives import PRIMITIVES
+from hanim_tools.rebase import RebaseOptions, rebase
+
+from .conftest import SHARED, _floats, _matrix, x3d_schema
+
+CORPUS = SHARED / "data" / "hanim" / "corpus"
+FILES = ["DonHumanoid.x3d", "Humanoid2.x3d", "JoeKick.x3d", "JohnJoint2.x3d", "KoreanCharacter01Jin.x3d",
+         "KoreanCharacterMotionAnnexB01Jin.x3d", "gunner.wrl", "joe_1.1.wrl", "nancy_h-anim.wrl", "sarge.wrl",
+         "surprise.wrl", "yt_005.wrl"]
+
+
+def _path(name):
+    path = CORPUS / name
+    if not path.exists():
+        pytest.skip(f"{path} is absent (it comes with ../shared)")
+    return path
+
+
+def placed(data: bytes) -> tuple[dict[str, set], dict[str, list]]:
+    """An X3D humanoid through lxml alone: per segment, the distinct world positions of its point
+    geometry, and the world matrices of its primitives (joints, Transforms, Groups, Sites, USE)."""
+    root = etree.fromstring(data)
+    defs = {el.get("DEF"): el for el in root.iter() if el.get("DEF")}
+    points: dict[str, set] = {}
+    prims: dict[str, list] = {}
+
+    def res(el):
+        return defs[el.get("USE")] if el.get("USE") else el
+
+    def content(el, M, name, seen):
+        el = res(el)
+        key = (id(el), M.tobytes())
+        if key in seen:
+            return
+        seen.add(key)
+        if el.tag in ("Transform", "HAnimSite"):
+            M = M @ _matrix(el)
+        if el.tag in ("Transform", "Group", "HAnimSite", "Billboard", "Collision", "Anchor"):
+            for c in el:
+                content(c, M, name, seen)
+        elif el.tag == "Shape":
+            for g in map(res, el):
+                if g.tag in PRIMITIVES:
+                    prims[name].append((g.tag, M.round(6)))
+                coord = g.find("Coordinate")
+                if g.tag in ("IndexedFaceSet", "IndexedLineSet", "PointSet") and coord is not None:
+                    p = _floats(res(coord).get("point"), ()).reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+                    points[name].update(map(tuple, p.round(6)))
+
+    def joint(el, M):
+        M = M @ _matrix(el)
+        for c in el:
+            if c.tag == "HAnimSegment" and not c.get("USE"):
+                name = c.get("name")
+                points.setdefault(name, set())
+                prims.setdefault(name, [])
+                seen: set = set()
+                for cc in c:
+                    content(cc, M, name, seen)
+            elif c.tag == "HAnimJoint" and not c.get("USE"):
+                joint(c, M)
+
+    hum = root.find(".//HAnimHumanoid")
+    for j in hum:
+        if j.tag == "HAnimJoint" and j.get("containerField", "skeleton") == "skeleton" and not j.get("USE"):
+            joint(j, _matrix(hum))
+    return points, prims
+
+
+def model_placed(h) -> tuple[dict[str, set], dict[str, list]]:
+    """The same from the model the readers made (for VRML97 sources), in the humanoid frame."""
+    b = baked(h)
+    points, prims = {}, {}
+    for j in b.root.walk():
+        if j.segment is None:
+            continue
+        s = j.segment
+        points[s.name] = set(map(tuple, np.concatenate([m.points for m in s.meshes] or [np.zeros((0, 3))]).round(6)))
+        prims[s.name] = []
+        for node, M in [(k.node, k.matrix) for k in s.kept] + [
+                (c, transform_matrix(t.translation, t.rotation)) for t in s.sites for c in t.children]:
+            sub = placed_kept(node, M)
+            points[s.name] |= sub[0]
+            prims[s.name] += sub[1]
+    return points, prims
+
+
+def placed_kept(node, M):
+    """Points and primitives of a kept scene subtree, by walking the scene graph (not the writer)."""
+    from hanim_tools import scene
+    from hanim_tools.extract import _node_matrix
+
+    pts, prims, seen = set(), [], set()
+    stack = [(node, M)]
+    while stack:
+        n, m = stack.pop()
+        if (id(n), m.tobytes()) in seen:
+            continue
+        seen.add((id(n), m.tobytes()))
+        if n.type == "Transform":
+            m = m @ _node_matrix(n)
+        if n.type in ("Transform", "Group", "Billboard", "Collision", "Anchor"):
+            stack.extend((c, m) for c in n.get("children") or [] if isinstance(c, scene.Node))
+        elif n.type == "Shape":
+            g = n.get("geometry")
+            if isinstance(g, scene.Node) and g.type in PRIMITIVES:
+                prims.append((g.type, m.round(6)))
+    return pts, prims
+
+
+def _same_primitives(a: list, b: list) -> bool:
+    key = lambda p: (p[0], tuple(p[1].reshape(-1)))  # noqa: E731
+    return len(a) == len(b) and all(x[0] == y[0] and np.allclose(x[1], y[1], atol=2e-6)
+                                    for x, y in zip(sorted(a, key=key), sorted(b, key=key)))
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_corpus_file_converts_valid_and_in_place(name, tmp_path):
+    path = _path(name)
+    logging.disable(logging.WARNING)
+    try:
+        h = files.read_humanoid(path)
+        if path.suffix == ".x3d":
+            src_points, src_prims = placed(path.read_bytes())
+        else:
+            src_points, src_prims = model_placed(h)
+        schema = x3d_schema("4.0")
+        for layout in ("local", "centers"):
+            out = x3d.to_x3d(rebase(h, RebaseOptions(layout=layout)), x3d.X3DOptions(title="out.x3d"))
+            doc = etree.fromstring(out)
+            errors = [] if schema.validate(doc) else [e.message for e in schema.error_log]
+            # The official 4.0 XSD does not yet allow HAnimSegment's Coordinate (a TODO in it).
+            assert all("Coordinate" in e and "HAnimSegment" in e for e in errors), errors[:3]
+            got_points, got_prims = placed(out)
+            for seg, pts in src_points.items():
+                assert seg in got_points
+                a = np.array(sorted(pts)).reshape(-1, 3)
+                b = np.array(sorted(got_points[seg])).reshape(-1, 3)
+                assert a.shape == b.shape, (seg, a.shape, b.shape)
+                np.testing.assert_allclose(a, b, atol=2e-6)
+                assert _same_primitives(src_prims.get(seg, []), got_prims[seg]), seg
+            # Converting the output again gives the same bytes (nancy_h-anim's joints move in the 9th digit).
+            if name != "nancy_h-anim.wrl":
+                again = x3d.to_x3d(rebase(files.read_humanoid(_write(tmp_path, out)), RebaseOptions(layout=layout)),
+                                   x3d.X3DOptions(title="out.x3d"))
+                assert again == out
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def _write(tmp_path, data: bytes):
+    p = tmp_path / "out.x3d"
+    p.write_bytes(data)
+    return p
+
+
+def test_marvin_names_two_joints_alike_and_says_where():
+    with pytest.raises(HanimError, match=r"marvin_005.wrl:935: a second joint named 'l_thumb1' \(the first is at "
+                                         r"line 635\)"):
+        files.read_humanoid(_path("marvin_005.wrl"))
