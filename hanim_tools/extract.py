@@ -123,6 +123,7 @@ class _Extractor:
         if len(found) > 1:
             self.warn(found[1], f"{len(found)} humanoids in the file; using the first")
         h = found[0]
+        before, after = self.scene_around(h)
         body = h.get("skeleton") or h.get("humanoidBody") or []
         roots = [self.joint_tree(n, None) for n in self.joint_roots(body, h)]
         roots = [r for r in roots if r is not None]
@@ -151,6 +152,7 @@ class _Extractor:
         for i, v in enumerate(h.get("viewpoints") or []):
             human.view_sites.append(self.view_site(v, i))
         human.skin = self.skin(h)
+        human.scene_before, human.scene_after = before, after
         if self.weight_mismatches:
             name, line, ni, nw = self.weight_mismatches[0]
             self.warnings.append(
@@ -164,6 +166,63 @@ class _Extractor:
             self.warn(h, f"joints list names joints not in the skeleton: {', '.join(missing)}")
         human.warnings = self.warnings
         return human
+
+    def scene_around(self, h: scene.Node) -> tuple[list[scene.Node], list[scene.Node]]:
+        """The scene's root nodes before and after the one holding the humanoid, carried as they are;
+        one warning per kind for what is not carried over yet (Scripts, PROTO instances other than
+        H-Anim's, the root that holds the humanoid, ROUTEs)."""
+        before: list[scene.Node] = []
+        after: list[scene.Node] = []
+        left: dict[str, list[scene.Node]] = {}
+        seen_humanoid = False
+        for n in self.scene.nodes:
+            if n is h or self._holds(n, h):
+                seen_humanoid = True
+                if n is not h:  # the humanoid is read out of it; the rest of it stays behind
+                    left.setdefault(f"{n.type} that holds the humanoid (its other content)", []).append(n)
+                continue
+            why = self._not_writable(n)
+            if why is not None:
+                left.setdefault(why, []).append(n)
+                continue
+            (after if seen_humanoid else before).append(n)
+        for kind, nodes in left.items():
+            self.warn(nodes[0], f"{len(nodes)} {kind} not carried over")
+        if self.scene.routes:
+            r = self.scene.routes[0]
+            self.warnings.append(f"{self.scene.filename}:{r.line}: {len(self.scene.routes)} ROUTE(s) not carried "
+                                 f"over (the first: {r.from_node}.{r.from_field} TO {r.to_node}.{r.to_field})")
+            log.warning(self.warnings[-1])
+        return before, after
+
+    def _not_writable(self, node: scene.Node) -> str | None:
+        """Why a subtree cannot be written as X3D yet (a Script, or a PROTO instance), or None."""
+        stack, seen = [node], set()
+        while stack:
+            n = stack.pop()
+            if id(n) in seen:
+                continue
+            seen.add(id(n))
+            if n.type == "Script":
+                return "Script (with what holds it)"
+            if n.proto is not None and role(n) is None:
+                return f"instance of PROTO {n.type} (with what holds it)"
+            for value in n.fields.values():
+                stack.extend(v for v in (value if isinstance(value, list) else [value]) if isinstance(v, scene.Node))
+        return None
+
+    def _holds(self, node: scene.Node, target: scene.Node) -> bool:
+        stack, seen = [node], set()
+        while stack:
+            n = stack.pop()
+            if n is target:
+                return True
+            if id(n) in seen:
+                continue
+            seen.add(id(n))
+            for value in n.fields.values():
+                stack.extend(v for v in (value if isinstance(value, list) else [value]) if isinstance(v, scene.Node))
+        return False
 
     def skin(self, h: scene.Node) -> Skin | None:
         """The skin of a skinned humanoid: skinCoord, the skin shapes that use it, skinNormal."""

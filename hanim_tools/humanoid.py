@@ -276,6 +276,8 @@ class Humanoid:
     skin: Skin | None = None
     motion_updater: bool = False  # the source has hanim-rebase's MotionUpdater Script and its ROUTEs
     source_format: str = ""  # the reader that made it: 'x3d' or 'vrml'
+    scene_before: list[scene.Node] = field(default_factory=list)  # the scene's root nodes before the humanoid
+    scene_after: list[scene.Node] = field(default_factory=list)  # and after it (written as they are)
 
     def joints(self) -> list[Joint]:
         """Every joint, in the order of the humanoid's ``joints`` list."""

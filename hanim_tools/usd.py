@@ -231,6 +231,8 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         return mesh
 
     left_out: dict[str, list[int]] = {}  # what USD cannot carry, by kind, with source lines
+    for n in h.scene_before + h.scene_after:
+        left_out.setdefault(f"{n.type} outside the humanoid", []).append(n.line)
     for j in joints:
         if j.segment is None:
             continue

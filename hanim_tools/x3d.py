@@ -176,7 +176,11 @@ class _Writer:
             if j.segment is not None:
                 self.used_ids.add(joint_def(j.segment.name))
         self.count_meshes()
+        for n in self.h.scene_before:
+            self.generic(scene, n, "children")
         self.humanoid(scene, joints)
+        for n in self.h.scene_after:
+            self.generic(scene, n, "children")
         if self.o.script:
             self.script(scene, joints)
         pub, sysid = _DOCTYPES[v]

@@ -197,21 +197,11 @@ def read_x3d(text: str, filename: str = "<x3d>") -> Humanoid:
     reader = _Reader(filename)
     nodes = [n for n in (reader.node(el) for el in scene_el) if n is not None]
     motion = [n for n in nodes if n.type == "Script" and n.def_name == SCRIPT_NAME]
-    for n in nodes:
-        if n.type == "Script" and n.def_name != SCRIPT_NAME:
-            msg = f"{filename}:{n.line}: Script {n.def_name or ''} is not carried over (only the MotionUpdater is)"
-            reader.warnings.append(msg)
-            log.warning(msg)
-        elif extract.role(n) is None and n.type not in ("Script", "WorldInfo"):
-            msg = f"{filename}:{n.line}: {n.type} {n.def_name or ''} outside the humanoid is not carried over"
-            reader.warnings.append(msg.replace("  ", " "))
-            log.warning(reader.warnings[-1])
-    for r in reader.routes:
-        if not (motion and r.from_node == SCRIPT_NAME):
-            msg = f"{filename}:{r.line}: ROUTE {r.from_node}.{r.from_field} TO {r.to_node}.{r.to_field} is not carried over"
-            reader.warnings.append(msg)
-            log.warning(msg)
-    graph = scene.Scene(header=f"X3D {version}", nodes=nodes, protos={}, routes=reader.routes, defs=reader.defs,
+    # hanim-rebase's own MotionUpdater and its ROUTEs are written anew; everything else outside the
+    # humanoid is counted by the extractor (one warning per kind).
+    nodes = [n for n in nodes if n not in motion]
+    routes = [r for r in reader.routes if not (motion and r.from_node == SCRIPT_NAME)]
+    graph = scene.Scene(header=f"X3D {version}", nodes=nodes, protos={}, routes=routes, defs=reader.defs,
                         filename=filename, warnings=reader.warnings)
     h = extract.from_scene(graph)
     h.motion_updater = bool(motion)

@@ -122,10 +122,11 @@ def test_hand_written_x3d_defaults_sharing_and_transforms(caplog):
     assert hum.get("translation") == "1 0 0" and hum.get("scale") == "2 2 2"
     assert len(out.findall(".//Material[@DEF='M']")) == 1 and len(out.findall(".//Material[@USE='M']")) == 1
     text = "\n".join(h.warnings)
-    for what in ("hand.x3d:28: ProtoDeclare Thing is not supported", "hand.x3d:29: Inline",
-                 "hand.x3d:30: Script Other is not carried over",
-                 "hand.x3d:31: ROUTE Other.x TO hanim_l_hip.set_rotation"):
+    for what in ("hand.x3d:28: ProtoDeclare Thing is not supported", "hand.x3d:30: 1 Script (with what holds it) "
+                 "not carried over", "hand.x3d:31: 1 ROUTE(s) not carried over (the first: Other.x TO "
+                 "hanim_l_hip.set_rotation)"):
         assert what in text, what
+    assert "Inline" not in text and out.find("Scene/Inline").get("url") == '"other.x3d"'  # carried, as it is
     assert "ProtoDeclare Thing" in caplog.text
 
 
