@@ -195,34 +195,30 @@ class _Extractor:
             log.warning(self.warnings[-1])
         return before, after
 
-    def _not_writable(self, node: scene.Node) -> str | None:
-        """Why a subtree cannot be written as X3D yet (a Script, or a PROTO instance), or None."""
+    @staticmethod
+    def _subtree(node: scene.Node):
+        """Every node reachable from ``node`` (itself included), each once."""
         stack, seen = [node], set()
         while stack:
             n = stack.pop()
             if id(n) in seen:
                 continue
             seen.add(id(n))
+            yield n
+            for value in n.fields.values():
+                stack.extend(v for v in (value if isinstance(value, list) else [value]) if isinstance(v, scene.Node))
+
+    def _holds(self, node: scene.Node, target: scene.Node) -> bool:
+        return any(n is target for n in self._subtree(node))
+
+    def _not_writable(self, node: scene.Node) -> str | None:
+        """Why a subtree cannot be written as X3D yet (a Script, or a PROTO instance), or None."""
+        for n in self._subtree(node):
             if n.type == "Script":
                 return "Script (with what holds it)"
             if n.proto is not None and role(n) is None:
                 return f"instance of PROTO {n.type} (with what holds it)"
-            for value in n.fields.values():
-                stack.extend(v for v in (value if isinstance(value, list) else [value]) if isinstance(v, scene.Node))
         return None
-
-    def _holds(self, node: scene.Node, target: scene.Node) -> bool:
-        stack, seen = [node], set()
-        while stack:
-            n = stack.pop()
-            if n is target:
-                return True
-            if id(n) in seen:
-                continue
-            seen.add(id(n))
-            for value in n.fields.values():
-                stack.extend(v for v in (value if isinstance(value, list) else [value]) if isinstance(v, scene.Node))
-        return False
 
     def skin(self, h: scene.Node) -> Skin | None:
         """The skin of a skinned humanoid: skinCoord, the skin shapes that use it, skinNormal."""
@@ -326,6 +322,7 @@ class _Extractor:
                               f"segment {seg.name} is merged into {j.segment.name}")
                     j.segment.meshes.extend(seg.meshes)
                     j.segment.sites.extend(seg.sites)
+                    j.segment.kept.extend(seg.kept)
             elif r == "Site":
                 if j.segment is None:
                     j.segment = Segment(f"{j.name}_segment")
@@ -333,16 +330,14 @@ class _Extractor:
             else:
                 self.kept, self.sites, self.keep_shared = loose_kept, loose_sites, False
                 loose.extend(self.geometry(child, own, j.name))
-        if loose_sites:
-            if j.segment is None:
-                j.segment = Segment(f"{j.name}_segment")
-            j.segment.sites.extend(loose_sites)
-        if loose or loose_kept:
-            self.warn(node, f"joint {j.name} holds geometry outside a segment; it is kept in its segment")
+        if loose or loose_kept or loose_sites:
+            if loose or loose_kept:
+                self.warn(node, f"joint {j.name} holds geometry outside a segment; it is kept in its segment")
             if j.segment is None:
                 j.segment = Segment(f"{j.name}_segment")
             j.segment.meshes.extend(loose)
             j.segment.kept.extend(loose_kept)
+            j.segment.sites.extend(loose_sites)
         return j
 
     def segment(self, node: scene.Node, joint: Joint) -> Segment:
