@@ -153,6 +153,7 @@ class _Extractor:
             human.view_sites.append(self.view_site(v, i))
         human.skin = self.skin(h)
         human.scene_before, human.scene_after = before, after
+        human.routes = list(self.scene.routes)
         if self.weight_mismatches:
             name, line, ni, nw = self.weight_mismatches[0]
             self.warnings.append(
@@ -188,11 +189,6 @@ class _Extractor:
             (after if seen_humanoid else before).append(n)
         for kind, nodes in left.items():
             self.warn(nodes[0], f"{len(nodes)} {kind} not carried over")
-        if self.scene.routes:
-            r = self.scene.routes[0]
-            self.warnings.append(f"{self.scene.filename}:{r.line}: {len(self.scene.routes)} ROUTE(s) not carried "
-                                 f"over (the first: {r.from_node}.{r.from_field} TO {r.to_node}.{r.to_field})")
-            log.warning(self.warnings[-1])
         return before, after
 
     @staticmethod
@@ -286,6 +282,7 @@ class _Extractor:
             limit_orientation=_rot(node.get("limitOrientation")),
             stiffness=_floats(node.get("stiffness")),
             parent=parent,
+            source_def=node.def_name,
             # A center of 0 0 0 is what 1.1 files such as AndyLow leave unset.
             has_center=bool(np.any(_vec3(node.get("center")) != 0.0)),
         )

@@ -241,6 +241,10 @@ class Joint:
     has_center: bool = False  # the source set a center (pivot=center uses it)
     skin_index: np.ndarray | None = None  # skinCoordIndex: skin vertices this joint moves
     skin_weight: np.ndarray | None = None  # skinCoordWeight: their weights
+    source_def: str | None = None  # the joint's DEF name in the source (ROUTEs name it)
+    # What an animated translation must add to the source's values to place the joint the same
+    # (the rebase moves the joint's position into its translation).
+    translation_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def matrix(self) -> np.ndarray:
         """This joint's local 4x4 transform in its parent's frame."""
@@ -278,6 +282,7 @@ class Humanoid:
     source_format: str = ""  # the reader that made it: 'x3d' or 'vrml'
     scene_before: list[scene.Node] = field(default_factory=list)  # the scene's root nodes before the humanoid
     scene_after: list[scene.Node] = field(default_factory=list)  # and after it (written as they are)
+    routes: list[scene.Route] = field(default_factory=list)  # the scene's ROUTEs, by source DEF names
 
     def joints(self) -> list[Joint]:
         """Every joint, in the order of the humanoid's ``joints`` list."""
@@ -366,7 +371,8 @@ def baked(h: Humanoid) -> Humanoid:
             limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
             # A joint the file placed by its translation is placed as surely as by its center.
             has_center=j.has_center or bool(np.any(j.translation != 0)),
-            skin_index=j.skin_index, skin_weight=j.skin_weight,
+            skin_index=j.skin_index, skin_weight=j.skin_weight, source_def=j.source_def,
+            translation_offset=j.translation_offset - j.translation,  # baking folds the translation in
         )
     for j in h.root.walk():
         for c in j.children:

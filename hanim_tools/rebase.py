@@ -190,7 +190,7 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
             new = Joint(name=name, center=src.center.copy(), has_center=src.has_center,
                         llimit=src.llimit, ulimit=src.ulimit, stiffness=src.stiffness,
                         limit_orientation=src.limit_orientation, parent=keeper,
-                        skin_index=src.skin_index, skin_weight=src.skin_weight)
+                        skin_index=src.skin_index, skin_weight=src.skin_weight, source_def=src.source_def)
             if src.segment is not None:
                 s = src.segment
                 new.segment = dataclasses.replace(s, name=specs[name].segment, meshes=list(s.meshes),
@@ -227,6 +227,11 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
     ``h`` may be as authored (:func:`~hanim_tools.extract.from_scene`,
     the X3D reader): it is :func:`~hanim_tools.humanoid.baked` first.
     """
+    options = options or RebaseOptions()
+    animated = {r.to_node for r in h.routes}
+    if options.pivot == "ratio" and any(j.source_def in animated and j.has_center for j in h.root.walk()):
+        log.warning("%s: the scene animates joints; with --pivot ratio they turn about the rebased joint "
+                    "positions, not the source's centers (--pivot center keeps the motion exact)", h.source)
     options = options or RebaseOptions()
     h = baked(h)
     if options.joints == "andy15":
@@ -283,6 +288,7 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
             scale_orientation=j.scale_orientation, llimit=j.llimit, ulimit=j.ulimit,
             limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
             has_center=options.layout == "centers", skin_index=j.skin_index, skin_weight=j.skin_weight,
+            source_def=j.source_def, translation_offset=translation + j.translation_offset,
         ))
     for i, j in enumerate(joints):
         for c in j.children:

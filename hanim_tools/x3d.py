@@ -16,6 +16,7 @@ The output is deterministic: no dates, fixed number formatting
 
 from __future__ import annotations
 
+import logging
 import re
 from typing import Any
 
@@ -26,6 +27,8 @@ from . import scene
 from .quat import sfrotation_canonical
 from .humanoid import SCRIPT_NAME, Humanoid, Joint, Kept, Mesh, Site, transform_from_matrix
 from .numfmt import format_float, format_floats, format_ints
+
+log = logging.getLogger(__name__)
 
 __all__ = ["to_x3d", "X3DOptions", "SCRIPT_NAME", "pose_order", "joint_def", "rotation_field"]
 
@@ -136,6 +139,7 @@ class _Writer:
         self.o = options
         self.used_ids: set[str] = set()
         self.node_defs: dict[int, str] = {}
+        self.source_defs: dict[str, str] = {}  # a scene node's DEF name in the source -> its DEF here
         self.mesh_defs: dict[tuple, str] = {}
         self.mesh_counts: dict[tuple, int] = {}
         self.site_defs: list[str] = []
@@ -181,6 +185,7 @@ class _Writer:
         self.humanoid(scene, joints)
         for n in self.h.scene_after:
             self.generic(scene, n, "children")
+        self.routes(scene, joints)
         if self.o.script:
             self.script(scene, joints)
         pub, sysid = _DOCTYPES[v]
@@ -370,6 +375,7 @@ class _Writer:
             name = self.unique_id(node.def_name)
             el.set("DEF", name)
             self.node_defs[id(node)] = name
+            self.source_defs.setdefault(node.def_name, name)
         children: list[tuple[str, scene.Node]] = []
         for key, value in node.fields.items():
             if isinstance(value, scene.IsLink) or value is None:
@@ -388,6 +394,41 @@ class _Writer:
             el.set("containerField", container)
         for key, child in children:
             self.generic(el, child, key)
+
+    def routes(self, scene_el: etree._Element, joints: list[Joint]) -> None:
+        """The source's ROUTEs, between the nodes written here: those into a joint re-pointed at its
+        HAnimJoint; an animated translation of a joint whose place the rebase moved into its
+        translation gets its PositionInterpolator's values moved by the same offset."""
+        by_def = {j.source_def: j for j in joints if j.source_def}
+        written = {el.get("DEF"): el for el in scene_el.iter() if el.get("DEF")}
+        offsets: dict[str, np.ndarray] = {}
+        dropped = []
+        for r in self.h.routes:
+            ends = []
+            for node, fieldname in ((r.from_node, r.from_field), (r.to_node, r.to_field)):
+                j = by_def.get(node)
+                ends.append(joint_def(j.name) if j is not None else self.source_defs.get(node))
+            if None in ends:
+                dropped.append(r)
+                continue
+            j = by_def.get(r.to_node)
+            if j is not None and r.to_field in ("translation", "set_translation") and np.any(j.translation_offset):
+                source = written.get(ends[0])
+                moved = offsets.get(ends[0])
+                if source is None or source.tag != "PositionInterpolator" or (
+                        moved is not None and not np.array_equal(moved, j.translation_offset)):
+                    dropped.append(r)
+                    continue
+                if moved is None:
+                    values = np.array(source.get("keyValue", "").replace(",", " ").split(), dtype=float).reshape(-1, 3)
+                    source.set("keyValue", format_floats(values + j.translation_offset, group=3))
+                    offsets[ends[0]] = j.translation_offset
+            etree.SubElement(scene_el, "ROUTE", fromNode=ends[0], fromField=r.from_field, toNode=ends[1],
+                             toField=r.to_field)
+        if dropped:
+            r = dropped[0]
+            log.warning("%s:%d: %d ROUTE(s) not carried over, their nodes not written (the first: %s.%s TO %s.%s)",
+                        self.h.source, r.line, len(dropped), r.from_node, r.from_field, r.to_node, r.to_field)
 
     def script(self, scene: etree._Element, joints: list[Joint]) -> None:
         names = [j.name for j in joints]

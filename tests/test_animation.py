@@ -1,0 +1,129 @@
+"""Nancy's behaviours play in the output exactly as in the input: for each TimeSensor, at several
+fractions of its cycle, the interpolators it drives are evaluated (by this test's own evaluator) and
+applied to the joints, and the world vertices of the converted humanoid equal the source's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from lxml import etree
+
+from hanim_tools import extract, quat, vrml, x3d
+from hanim_tools.rebase import RebaseOptions, rebase
+
+from .conftest import NANCY, _floats, _matrix
+
+
+def interpolate(kind: str, key: np.ndarray, values: np.ndarray, f: float) -> np.ndarray:
+    """VRML97/X3D interpolator semantics: piecewise linear (slerp for orientations) over ``key``."""
+    i = int(np.clip(np.searchsorted(key, f, side="right") - 1, 0, len(key) - 2))
+    t = 0.0 if key[i + 1] == key[i] else float(np.clip((f - key[i]) / (key[i + 1] - key[i]), 0, 1))
+    if kind == "OrientationInterpolator":
+        a, b = (quat.from_axis_angle(values[k, :3], values[k, 3]) for k in (i, i + 1))
+        return quat.to_axis_angle(quat.slerp(a, b, t))
+    return values[i] + t * (values[i + 1] - values[i])
+
+
+def source_pose(scene, timer: str, f: float):
+    """{joint DEF: {field: value}} that ``timer``'s interpolators give at fraction ``f`` (VRML scene)."""
+    interps = {r.to_node for r in scene.routes if r.from_node == timer and r.from_field == "fraction_changed"}
+    pose: dict[str, dict] = {}
+    for r in scene.routes:
+        if r.from_node in interps and r.from_field == "value_changed":
+            n = scene.defs[r.from_node]
+            width = 4 if n.type == "OrientationInterpolator" else 3
+            v = interpolate(n.type, np.asarray(n.get("key"), float), np.asarray(n.get("keyValue"), float)
+                            .reshape(-1, width), f)
+            pose.setdefault(r.to_node, {})[r.to_field.removeprefix("set_")] = v
+    return pose
+
+
+def output_pose(root, timer: str, f: float):
+    """The same from the written X3D, read with lxml alone."""
+    defs = {el.get("DEF"): el for el in root.iter() if el.get("DEF")}
+    routes = root.findall(".//ROUTE")
+    interps = {r.get("toNode") for r in routes if r.get("fromNode") == timer and r.get("fromField") == "fraction_changed"}
+    pose: dict[str, dict] = {}
+    for r in routes:
+        if r.get("fromNode") in interps and r.get("fromField") == "value_changed":
+            el = defs[r.get("fromNode")]
+            width = 4 if el.tag == "OrientationInterpolator" else 3
+            v = interpolate(el.tag, _floats(el.get("key"), ()), _floats(el.get("keyValue"), ()).reshape(-1, width), f)
+            pose.setdefault(r.get("toNode"), {})[r.get("toField").removeprefix("set_")] = v
+    return pose
+
+
+def model_points(h, pose: dict) -> dict[str, np.ndarray]:
+    """The source humanoid's world vertices with the pose applied (joints by their source DEF)."""
+    by_def = {j.source_def: j for j in h.joints()}
+    rotations = {}
+    saved = {}
+    for d, fields in pose.items():
+        j = by_def[d]
+        if "rotation" in fields:
+            rotations[j.name] = tuple(fields["rotation"])
+        if "translation" in fields:
+            saved[j.name] = j.translation
+            j.translation = np.asarray(fields["translation"], float)
+    try:
+        return {h.joint(k).segment.name: v for k, v in h.world_points(rotations).items()}
+    finally:
+        for name, t in saved.items():
+            h.joint(name).translation = t
+
+
+def x3d_points(root, pose: dict) -> dict[str, np.ndarray]:
+    """An X3D humanoid's world vertices with the pose applied to its HAnimJoints by DEF (lxml alone)."""
+    defs = {el.get("DEF"): el for el in root.iter() if el.get("DEF")}
+    hum = root.find(".//HAnimHumanoid")
+    out = {}
+
+    def walk(joint, M):
+        fields = pose.get(joint.get("DEF"), {})
+        el = etree.Element("HAnimJoint", {k: v for k, v in joint.attrib.items()})
+        if "rotation" in fields:
+            el.set("rotation", " ".join(map(str, fields["rotation"])))
+        if "translation" in fields:
+            el.set("translation", " ".join(map(str, fields["translation"])))
+        M = M @ _matrix(el)
+        for c in joint:
+            if c.tag == "HAnimSegment":
+                pts = []
+                for shape in c.iter("Shape"):
+                    for g in shape:
+                        g = defs[g.get("USE")] if g.get("USE") else g
+                        coord = g.find("Coordinate")
+                        if coord is not None:
+                            pts.append(_floats(coord.get("point"), ()).reshape(-1, 3))
+                p = np.concatenate(pts) if pts else np.zeros((0, 3))
+                out[c.get("name")] = p @ M[:3, :3].T + M[:3, 3]
+            elif c.tag == "HAnimJoint" and not c.get("USE"):
+                walk(c, M)
+
+    for j in hum:
+        if j.tag == "HAnimJoint" and j.get("containerField") == "skeleton":
+            walk(j, _matrix(hum))
+    return out
+
+
+@pytest.mark.parametrize("layout", ["local", "centers"])
+def test_nancys_behaviours_play_as_in_the_source(layout):
+    if not NANCY.exists():
+        pytest.skip(f"{NANCY} is absent (it comes with ../shared)")
+    scene = vrml.parse(NANCY.read_text(encoding="utf-8", errors="replace"), NANCY.name)
+    h = extract.from_scene(scene)
+    # The joints must turn about the source's own pivots for its rotations to mean the same.
+    out = x3d.to_x3d(rebase(h, RebaseOptions(layout=layout, pivot="center")))
+    root = etree.fromstring(out)
+    timers = [n.def_name for n in scene.defs.values() if n.type == "TimeSensor"]
+    assert sorted(timers) == ["Jump_Time", "Run_Time", "Stand_Time", "Walk_Time"]
+    checked = 0
+    for timer in timers:
+        for f in (0.0, 0.13, 0.5, 0.77, 1.0):
+            src_pose, out_pose = source_pose(scene, timer, f), output_pose(root, timer, f)
+            assert len(out_pose) == len(src_pose) > 10
+            want, got = model_points(h, src_pose), x3d_points(root, out_pose)
+            for seg, pts in want.items():
+                np.testing.assert_allclose(got[seg], pts, atol=1e-6, err_msg=f"{timer} at {f}: {seg}")
+                checked += 1
+    assert checked > 4 * 5 * 10
