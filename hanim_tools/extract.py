@@ -210,8 +210,6 @@ class _Extractor:
     def _not_writable(self, node: scene.Node) -> str | None:
         """Why a subtree cannot be written as X3D yet (a Script, or a PROTO instance), or None."""
         for n in self._subtree(node):
-            if n.type == "Script":
-                return "Script (with what holds it)"
             if n.proto is not None and role(n) is None:
                 return f"instance of PROTO {n.type} (with what holds it)"
         return None

@@ -56,6 +56,8 @@ class X3DOptions:
         self.title = title
 
 
+# VRML97 interface access types and their X3D names.
+_ACCESS = {"field": "initializeOnly", "exposedField": "inputOutput", "eventIn": "inputOnly", "eventOut": "outputOnly"}
 # VRML97 fields that X3D renamed (ISO/IEC 19775-1 keeps the nodes, renames the fields).
 _X3D_FIELDS = {("LOD", "level"): "children", ("Switch", "choice"): "children", ("Collision", "collide"): "enabled"}
 
@@ -376,6 +378,9 @@ class _Writer:
             el.set("DEF", name)
             self.node_defs[id(node)] = name
             self.source_defs.setdefault(node.def_name, name)
+        if tag == "Script":
+            self.script_node(el, node, container)
+            return
         children: list[tuple[str, scene.Node]] = []
         for key, value in node.fields.items():
             if isinstance(value, scene.IsLink) or value is None:
@@ -394,6 +399,35 @@ class _Writer:
             el.set("containerField", container)
         for key, child in children:
             self.generic(el, child, key)
+
+    def script_node(self, el: etree._Element, node: scene.Node, container: str) -> None:
+        """A Script of the source: its interface as X3D <field>s, inline code as ecmascript: in CDATA."""
+        for d in node.interface:
+            f = etree.SubElement(el, "field", accessType=_ACCESS.get(d.access, d.access), type=d.type, name=d.name)
+            value = d.default
+            nodes = value if isinstance(value, list) and value and all(isinstance(v, scene.Node) for v in value) \
+                else [value] if isinstance(value, scene.Node) else []
+            for v in nodes:
+                self.generic(f, v, "children")
+            if not nodes and value is not None and not isinstance(value, scene.IsLink):
+                text = value if isinstance(value, str) and d.type not in ("SFString", "MFString") \
+                    else _value_attr([value] if d.type == "SFString" else value)
+                if text is not None:
+                    f.set("value", text)
+        for key, value in node.fields.items():
+            if key == "url" or isinstance(value, (scene.Node, scene.IsLink)) or value is None:
+                continue
+            text = _value_attr(value)
+            if text is not None:
+                el.set(key, text)
+        urls = [u for u in node.fields.get("url") or [] if isinstance(u, str)]
+        code = [u for u in urls if re.match(r"\s*(java|ecma|vrml)script:", u)]
+        if code:
+            el.text = etree.CDATA("\n" + re.sub(r"^\s*(java|ecma|vrml)script:", "ecmascript:", code[0]) + "\n")
+        elif urls:
+            el.set("url", _mfstring(urls))
+        if scene.DEFAULT_CONTAINER.get("Script", "children") != container:
+            el.set("containerField", container)
 
     def routes(self, scene_el: etree._Element, joints: list[Joint]) -> None:
         """The source's ROUTEs, between the nodes written here: those into a joint re-pointed at its

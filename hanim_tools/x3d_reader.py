@@ -166,8 +166,12 @@ class _Reader:
 
     def script(self, el, node: scene.Node) -> None:
         for f in el.findall("field"):
+            value = f.get("value")
+            nodes = [n for n in (self.node(c) for c in f) if n is not None]
+            if nodes:  # an SFNode or MFNode field's value: its child nodes
+                value = nodes[0] if f.get("type") == "SFNode" else nodes
             node.interface.append(scene.FieldDecl(f.get("accessType", "initializeOnly"), f.get("type", ""),
-                                                 f.get("name", ""), f.get("value")))
+                                                 f.get("name", ""), value))
         if el.text and el.text.strip():
             node.fields.setdefault("url", [el.text.strip()])
 

@@ -145,3 +145,18 @@ def test_grouped_floats():
     assert numfmt.format_floats(np.array([[1, 2, 3], [4.5, -0.0, 6]]), group=3) == "1 2 3, 4.5 0 6"
     with pytest.raises(ValueError, match="non-finite"):
         numfmt.format_floats([1.0, float("nan")])
+
+
+def test_a_script_of_the_scene_is_written_with_its_interface_and_code():
+    from hanim_tools import extract, vrml
+    from hanim_tools.rebase import rebase as rebase_h
+
+    text = (ANDYLOW.read_text(encoding="utf-8") + '\nDEF Counter Script {\n  field SFInt32 n 3\n  eventIn SFTime tick\n'
+            '  eventOut SFBool done\n  url "javascript: function tick(t) { done = true; }"\n}\n')
+    out = etree.fromstring(x3d.to_x3d(rebase_h(extract.from_scene(vrml.parse(text, "a.wrl")))))
+    script = out.find(".//Script[@DEF='Counter']")
+    fields = [(f.get("accessType"), f.get("type"), f.get("name"), f.get("value")) for f in script.findall("field")]
+    assert fields == [("initializeOnly", "SFInt32", "n", "3"), ("inputOnly", "SFTime", "tick", None),
+                      ("outputOnly", "SFBool", "done", None)]
+    assert script.text.strip() == "ecmascript: function tick(t) { done = true; }"
+    x3d_schema("4.0").assertValid(out)

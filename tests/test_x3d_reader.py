@@ -122,12 +122,11 @@ def test_hand_written_x3d_defaults_sharing_and_transforms(caplog):
     assert hum.get("translation") == "1 0 0" and hum.get("scale") == "2 2 2"
     assert len(out.findall(".//Material[@DEF='M']")) == 1 and len(out.findall(".//Material[@USE='M']")) == 1
     text = "\n".join(h.warnings)
-    for what in ("hand.x3d:28: ProtoDeclare Thing is not supported", "hand.x3d:30: 1 Script (with what holds it) "
-                 "not carried over"):
-        assert what in text, what
-    # The ROUTE from the Script that is not written is named by the writer.
-    assert "hand.x3d:31: 1 ROUTE(s) not carried over, their nodes not written (the first: Other.x TO " \
-           "hanim_l_hip.set_rotation)" in caplog.text
+    assert "hand.x3d:28: ProtoDeclare Thing is not supported" in text
+    # The Script and its ROUTE into the joint are carried; the ROUTE is re-pointed at the HAnimJoint.
+    assert out.find("Scene/Script[@DEF='Other']").text.strip() == "ecmascript: function initialize() {}"
+    route = out.find("Scene/ROUTE[@fromNode='Other']")
+    assert (route.get("toNode"), route.get("toField")) == ("hanim_l_hip", "set_rotation")
     assert "Inline" not in text and out.find("Scene/Inline").get("url") == '"other.x3d"'  # carried, as it is
     assert "ProtoDeclare Thing" in caplog.text
 
