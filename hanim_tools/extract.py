@@ -123,7 +123,7 @@ class _Extractor:
         if len(found) > 1:
             self.warn(found[1], f"{len(found)} humanoids in the file; using the first")
         h = found[0]
-        before, after = self.scene_around(h)
+        before, holder, after = self.scene_around(h)
         body = h.get("skeleton") or h.get("humanoidBody") or []
         roots = [self.joint_tree(n, None) for n in self.joint_roots(body, h)]
         roots = [r for r in roots if r is not None]
@@ -153,6 +153,8 @@ class _Extractor:
             human.view_sites.append(self.view_site(v, i))
         human.skin = self.skin(h)
         human.scene_before, human.scene_after = before, after
+        human.scene_holder, human.source_node, human.source_def = holder, h, h.def_name
+        human.protos = [p for p in self.scene.protos.values() if p.name not in scene.HANIM_PROTOS]
         human.routes = list(self.scene.routes)
         if self.weight_mismatches:
             name, line, ni, nw = self.weight_mismatches[0]
@@ -168,28 +170,20 @@ class _Extractor:
         human.warnings = self.warnings
         return human
 
-    def scene_around(self, h: scene.Node) -> tuple[list[scene.Node], list[scene.Node]]:
-        """The scene's root nodes before and after the one holding the humanoid, carried as they are;
-        one warning per kind for what is not carried over yet (Scripts, PROTO instances other than
-        H-Anim's, the root that holds the humanoid, ROUTEs)."""
+    def scene_around(self, h: scene.Node) -> tuple[list[scene.Node], scene.Node | None, list[scene.Node]]:
+        """The scene's root nodes before the humanoid, the root that holds it (None when the humanoid
+        is a root itself) and those after it, all carried as they are."""
         before: list[scene.Node] = []
         after: list[scene.Node] = []
-        left: dict[str, list[scene.Node]] = {}
+        holder = None
         seen_humanoid = False
         for n in self.scene.nodes:
-            if n is h or self._holds(n, h):
+            if not seen_humanoid and (n is h or self._holds(n, h)):
                 seen_humanoid = True
-                if n is not h:  # the humanoid is read out of it; the rest of it stays behind
-                    left.setdefault(f"{n.type} that holds the humanoid (its other content)", []).append(n)
-                continue
-            why = self._not_writable(n)
-            if why is not None:
-                left.setdefault(why, []).append(n)
+                holder = None if n is h else n
                 continue
             (after if seen_humanoid else before).append(n)
-        for kind, nodes in left.items():
-            self.warn(nodes[0], f"{len(nodes)} {kind} not carried over")
-        return before, after
+        return before, holder, after
 
     @staticmethod
     def _subtree(node: scene.Node):
@@ -206,13 +200,6 @@ class _Extractor:
 
     def _holds(self, node: scene.Node, target: scene.Node) -> bool:
         return any(n is target for n in self._subtree(node))
-
-    def _not_writable(self, node: scene.Node) -> str | None:
-        """Why a subtree cannot be written as X3D yet (a Script, or a PROTO instance), or None."""
-        for n in self._subtree(node):
-            if n.proto is not None and role(n) is None:
-                return f"instance of PROTO {n.type} (with what holds it)"
-        return None
 
     def skin(self, h: scene.Node) -> Skin | None:
         """The skin of a skinned humanoid: skinCoord, the skin shapes that use it, skinNormal."""
@@ -296,6 +283,7 @@ class _Extractor:
                 j.skin_index, j.skin_weight = j.skin_index[:n], j.skin_weight[:n]
             if len(j.skin_weight) == 1:
                 j.skin_weight = np.full(len(j.skin_index), float(j.skin_weight[0]))
+        j.displacers = [d for d in (node.get("displacers") or []) if role(d) == "Displacer"]
         # The model keeps the joint as authored and its geometry in the joint's own
         # frame; baked() turns that into the humanoid frame when the rebase needs it.
         own = np.eye(4)
@@ -339,7 +327,8 @@ class _Extractor:
         """A segment, in its joint's frame."""
         own = np.eye(4)
         name = node.get("name") or node.def_name or f"{joint.name}_segment"
-        seg = Segment(str(name), mass=float(node.get("mass") or 0.0), center_of_mass=_vec3(node.get("centerOfMass")))
+        seg = Segment(str(name), mass=float(node.get("mass") or 0.0), center_of_mass=_vec3(node.get("centerOfMass")),
+                      source_def=node.def_name)
         coord = node.get("coord")
         if isinstance(coord, scene.Node):
             seg.coord = np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3)

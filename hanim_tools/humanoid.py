@@ -186,6 +186,7 @@ class Segment:
     coord_name: str | None = None
     displacers: list[scene.Node] = field(default_factory=list)
     kept: list[Kept] = field(default_factory=list)
+    source_def: str | None = None  # the segment's DEF name in the source (ROUTEs may name it)
 
     def moved(self, M: np.ndarray, meshes: list[Mesh], sites: list[Site]) -> Segment:
         """A copy with new meshes and sites, its coord points, center of mass and kept content moved by
@@ -242,6 +243,8 @@ class Joint:
     skin_index: np.ndarray | None = None  # skinCoordIndex: skin vertices this joint moves
     skin_weight: np.ndarray | None = None  # skinCoordWeight: their weights
     source_def: str | None = None  # the joint's DEF name in the source (ROUTEs name it)
+    # A skinned humanoid's HAnimDisplacers on the joint (morphs of the skin; the scene nodes as read).
+    displacers: list[scene.Node] = field(default_factory=list)
     # What an animated translation must add to the source's values to place the joint the same
     # (the rebase moves the joint's position into its translation).
     translation_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -282,6 +285,12 @@ class Humanoid:
     source_format: str = ""  # the reader that made it: 'x3d' or 'vrml'
     scene_before: list[scene.Node] = field(default_factory=list)  # the scene's root nodes before the humanoid
     scene_after: list[scene.Node] = field(default_factory=list)  # and after it (written as they are)
+    # The root node that holds the humanoid (a Group, a Transform...), written as it is with the
+    # humanoid in place of ``source_node``, the humanoid's own node in the source.
+    scene_holder: scene.Node | None = None
+    source_node: scene.Node | None = None
+    source_def: str | None = None  # the humanoid's DEF name in the source (ROUTEs may name it)
+    protos: list[scene.Proto] = field(default_factory=list)  # the scene's PROTOs other than H-Anim's
     routes: list[scene.Route] = field(default_factory=list)  # the scene's ROUTEs, by source DEF names
 
     def joints(self) -> list[Joint]:
@@ -372,7 +381,7 @@ def baked(h: Humanoid) -> Humanoid:
             # A joint the file placed by its translation is placed as surely as by its center.
             has_center=j.has_center or bool(np.any(j.translation != 0)),
             skin_index=j.skin_index, skin_weight=j.skin_weight, source_def=j.source_def,
-            translation_offset=j.translation_offset - j.translation,  # baking folds the translation in
+            displacers=list(j.displacers), translation_offset=j.translation_offset - j.translation,  # baking folds the translation in
         )
     for j in h.root.walk():
         for c in j.children:

@@ -190,7 +190,8 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
             new = Joint(name=name, center=src.center.copy(), has_center=src.has_center,
                         llimit=src.llimit, ulimit=src.ulimit, stiffness=src.stiffness,
                         limit_orientation=src.limit_orientation, parent=keeper,
-                        skin_index=src.skin_index, skin_weight=src.skin_weight, source_def=src.source_def)
+                        skin_index=src.skin_index, skin_weight=src.skin_weight, source_def=src.source_def,
+                        displacers=list(src.displacers))
             if src.segment is not None:
                 s = src.segment
                 new.segment = dataclasses.replace(s, name=specs[name].segment, meshes=list(s.meshes),
@@ -288,7 +289,8 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
             scale_orientation=j.scale_orientation, llimit=j.llimit, ulimit=j.ulimit,
             limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
             has_center=options.layout == "centers", skin_index=j.skin_index, skin_weight=j.skin_weight,
-            source_def=j.source_def, translation_offset=translation + j.translation_offset,
+            source_def=j.source_def, displacers=list(j.displacers),
+            translation_offset=translation + j.translation_offset,
         ))
     for i, j in enumerate(joints):
         for c in j.children:

@@ -113,6 +113,10 @@ def field_type(node_type: str, name: str) -> str | None:
 # Scene-graph data.
 
 
+# The H-Anim 1.1 PROTOs, whose instances are H-Anim nodes (written as the X3D HAnim nodes).
+HANIM_PROTOS = ("Site", "Joint", "Segment", "Displacer", "Humanoid")
+
+
 @dataclass(frozen=True)
 class IsLink:
     """A field inside a PROTO body bound to the PROTO's interface field ``name``."""
@@ -176,6 +180,7 @@ class Proto:
     external: bool = False
     urls: list[str] = field(default_factory=list)
     line: int = 0
+    routes: list[Route] = field(default_factory=list)  # the ROUTEs inside its body
 
     def decl(self, name: str) -> FieldDecl | None:
         for d in self.interface:

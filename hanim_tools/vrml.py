@@ -77,6 +77,7 @@ class _Parser(ValueParser):
         self.warnings: list[str] = []
         self.def_stack: list[dict[str, Node]] = [{}]
         self.proto_depth = 0
+        self.proto_stack: list[Proto] = []  # the PROTOs whose bodies are being read
         self.open_nodes: list[str | None] = []  # the DEF names (or None) of the nodes being parsed
         self.x3d = False
 
@@ -223,7 +224,8 @@ class _Parser(ValueParser):
         c = self.ident("a node name after TO")[1]
         self.expect(".", "'.' between node and field in ROUTE")
         d = self.ident("a field name")[1]
-        self.routes.append(Route(a, b, c, d, self.where(start)[0]))
+        route = Route(a, b, c, d, self.where(start)[0])
+        (self.proto_stack[-1].routes if self.proto_stack else self.routes).append(route)
 
     def interface(self, *, external: bool, script: bool = False) -> list[FieldDecl]:
         decls: list[FieldDecl] = []
@@ -260,6 +262,7 @@ class _Parser(ValueParser):
         self.expect("{", "'{' opening the PROTO body")
         self.def_stack.append({})
         self.proto_depth += 1
+        self.proto_stack.append(proto)
         self.protos[name] = proto  # a PROTO may instantiate itself only after it is declared
         try:
             body: list[Node] = []
@@ -272,6 +275,7 @@ class _Parser(ValueParser):
         finally:
             self.def_stack.pop()
             self.proto_depth -= 1
+            self.proto_stack.pop()
         proto.body = body
 
     def externproto(self) -> None:

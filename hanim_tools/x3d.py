@@ -17,14 +17,13 @@ The output is deterministic: no dates, fixed number formatting
 from __future__ import annotations
 
 import logging
-import re
-from typing import Any
 
 import numpy as np
 from lxml import etree
 
 from . import scene
 from .quat import sfrotation_canonical
+from .x3d_nodes import NCNAME_BAD, NodeWriter, mfstring, value_attr
 from .humanoid import SCRIPT_NAME, Humanoid, Joint, Kept, Mesh, Site, transform_from_matrix
 from .numfmt import format_float, format_floats, format_ints
 
@@ -39,9 +38,6 @@ _DOCTYPES = {
     "3.3": ("ISO//Web3D//DTD X3D 3.3//EN", "https://www.web3d.org/specifications/x3d-3.3.dtd"),
 }
 
-_NCNAME_BAD = re.compile(r"[^A-Za-z0-9_.\-]")
-
-
 class X3DOptions:
     """Writer options: X3D ``version`` ("4.0" or "3.3"), ``script`` on or off,
     and ``meta``: extra (name, content) pairs for the head."""
@@ -54,19 +50,6 @@ class X3DOptions:
         self.script = script
         self.meta = meta or []
         self.title = title
-
-
-# VRML97 interface access types and their X3D names.
-_ACCESS = {"field": "initializeOnly", "exposedField": "inputOutput", "eventIn": "inputOnly", "eventOut": "outputOnly"}
-# VRML97 fields that X3D renamed (ISO/IEC 19775-1 keeps the nodes, renames the fields).
-_X3D_FIELDS = {("LOD", "level"): "children", ("Switch", "choice"): "children", ("Collision", "collide"): "enabled"}
-
-
-def _x3d_type(node: scene.Node) -> str:
-    """The X3D node type to write: H-Anim 1.1 PROTO instances become their HAnim nodes."""
-    if node.proto is not None and node.type in ("Site", "Joint", "Segment", "Displacer", "Humanoid"):
-        return "HAnim" + node.type
-    return node.type
 
 
 def joint_def(name: str) -> str:
@@ -84,10 +67,6 @@ def pose_order(h: Humanoid) -> list[str]:
     return [j.name for j in h.joints()]
 
 
-def _mfstring(values: list[str]) -> str:
-    return " ".join('"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"' for v in values)
-
-
 def _rot_attr(rot) -> str | None:
     r = sfrotation_canonical(rot)
     return None if r is None else format_floats(list(r))
@@ -99,65 +78,26 @@ def _vec_attr(v, default=(0.0, 0.0, 0.0)) -> str | None:
     return None if text == format_floats(np.asarray(default, dtype=float)) else text
 
 
-def _value_attr(value: Any) -> str | None:
-    """An attribute string for a generic field value, or None for node values."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    if isinstance(value, (float, np.floating)):
-        return format_float(value)
-    if isinstance(value, str):
-        return value
-    if isinstance(value, tuple):
-        return format_floats(value)
-    if isinstance(value, np.ndarray):
-        if value.dtype.kind in "iu":
-            return format_ints(value)
-        return format_floats(value, group=value.shape[1] if value.ndim == 2 and value.shape[1] > 1 else 1)
-    if isinstance(value, list):
-        if not value:
-            return None
-        if all(isinstance(v, str) for v in value):
-            return _mfstring(value)
-        if all(isinstance(v, bool) for v in value):
-            return " ".join("true" if v else "false" for v in value)
-    return None
-
-
 def _geometry_attributes(g: etree._Element, m: Mesh) -> None:
     """coordIndex and the geometry's other fields, in a fixed order."""
     if m.kind != "PointSet":
         g.set("coordIndex", format_ints(m.coord_index))
     for key in sorted(m.fields):
-        text = _value_attr(m.fields[key])
+        text = value_attr(m.fields[key])
         if text is not None:
             g.set(key, text)
 
 
-class _Writer:
+class _Writer(NodeWriter):
     def __init__(self, h: Humanoid, options: X3DOptions) -> None:
+        super().__init__()
         self.h = h
         self.o = options
-        self.used_ids: set[str] = set()
-        self.node_defs: dict[int, str] = {}
-        self.source_defs: dict[str, str] = {}  # a scene node's DEF name in the source -> its DEF here
+        self.joint_list: list[Joint] = []
         self.mesh_defs: dict[tuple, str] = {}
         self.mesh_counts: dict[tuple, int] = {}
         self.site_defs: list[str] = []
         self.segment_coord: str | None = None
-
-    # -- names -------------------------------------------------------------
-    def unique_id(self, wanted: str) -> str:
-        base = _NCNAME_BAD.sub("_", wanted) or "node"
-        if not (base[0].isalpha() or base[0] == "_"):
-            base = "_" + base
-        name, k = base, 2
-        while name in self.used_ids:
-            name = f"{base}_{k}"
-            k += 1
-        self.used_ids.add(name)
-        return name
 
     # -- document ------------------------------------------------------------
     def document(self) -> bytes:
@@ -182,9 +122,14 @@ class _Writer:
             if j.segment is not None:
                 self.used_ids.add(joint_def(j.segment.name))
         self.count_meshes()
+        self.joint_list = joints
+        self.proto_declarations(scene, self.h.protos)
         for n in self.h.scene_before:
             self.generic(scene, n, "children")
-        self.humanoid(scene, joints)
+        if self.h.scene_holder is not None:
+            self.generic(scene, self.h.scene_holder, "children")  # the humanoid is written in its place
+        else:
+            self.humanoid(scene, joints)
         for n in self.h.scene_after:
             self.generic(scene, n, "children")
         self.routes(scene, joints)
@@ -203,17 +148,28 @@ class _Writer:
                     if m.key is not None:
                         self.mesh_counts[m.key] = self.mesh_counts.get(m.key, 0) + 1
 
-    def humanoid(self, scene: etree._Element, joints: list[Joint]) -> None:
+    def hook(self, parent: etree._Element, node: scene.Node, container: str | None) -> bool:
+        """The humanoid's source node, met in the root that holds it, is written as the humanoid."""
+        if node is not self.h.source_node:
+            return False
+        self.humanoid(parent, self.joint_list, container)
+        return True
+
+    def humanoid(self, scene: etree._Element, joints: list[Joint], container: str | None = None) -> None:
         h = self.h
         el = etree.SubElement(scene, "HAnimHumanoid")
         el.set("DEF", self.unique_id(h.name))
-        el.set("name", _NCNAME_BAD.sub("_", h.name))
+        if h.source_def:
+            self.source_defs.setdefault(h.source_def, el.get("DEF"))
+        if container not in (None, "children"):
+            el.set("containerField", container)
+        el.set("name", NCNAME_BAD.sub("_", h.name))
         el.set("version", "2.0")
         info = list(h.info)
         if self.o.script:
             info.append(f"{SCRIPT_NAME}.set_pose order: " + " ".join(j.name for j in joints))
         if info:
-            el.set("info", _mfstring(info))
+            el.set("info", mfstring(info))
         for attr, value, default in (
             ("translation", h.translation, (0, 0, 0)), ("center", h.center, (0, 0, 0)),
             ("scale", h.scale, (1, 1, 1)),
@@ -275,6 +231,8 @@ class _Writer:
             el.set("skinCoordWeight", format_floats(j.skin_weight))
         if container is not None:
             el.set("containerField", container)
+        for d in j.displacers:
+            self.generic(el, d, "displacers")
         if j.segment is not None:
             self.segment(el, j)
         for c in j.children:
@@ -285,6 +243,8 @@ class _Writer:
         assert s is not None
         el = etree.SubElement(parent, "HAnimSegment")
         el.set("DEF", joint_def(s.name))
+        if s.source_def:
+            self.source_defs.setdefault(s.source_def, joint_def(s.name))
         el.set("name", s.name)
         if s.mass:
             el.set("mass", format_float(s.mass))
@@ -321,7 +281,9 @@ class _Writer:
         el = etree.SubElement(parent, "HAnimSite")
         name = self.unique_id(joint_def(site.name))
         el.set("DEF", name)
-        el.set("name", _NCNAME_BAD.sub("_", site.name))
+        if site.def_name:
+            self.source_defs.setdefault(site.def_name, name)
+        el.set("name", NCNAME_BAD.sub("_", site.name))
         text = _vec_attr(site.translation)
         if text is not None:
             el.set("translation", text)
@@ -360,75 +322,6 @@ class _Writer:
         if m.colors is not None:
             etree.SubElement(g, "Color", color=format_floats(m.colors, group=3))
 
-    def generic(self, parent: etree._Element, node: scene.Node, container: str) -> None:
-        """Write a scene node and its subtree as X3D, keeping DEF/USE sharing.
-
-        VRML97 field names that X3D renamed are written by their X3D names, and
-        an H-Anim 1.1 PROTO instance (a Site inside kept content) as its HAnim node.
-        """
-        tag = _x3d_type(node)
-        if id(node) in self.node_defs:
-            el = etree.SubElement(parent, tag, USE=self.node_defs[id(node)])
-            if scene.DEFAULT_CONTAINER.get(tag, "children") != container:
-                el.set("containerField", container)
-            return
-        el = etree.SubElement(parent, tag)
-        if node.def_name:
-            name = self.unique_id(node.def_name)
-            el.set("DEF", name)
-            self.node_defs[id(node)] = name
-            self.source_defs.setdefault(node.def_name, name)
-        if tag == "Script":
-            self.script_node(el, node, container)
-            return
-        children: list[tuple[str, scene.Node]] = []
-        for key, value in node.fields.items():
-            if isinstance(value, scene.IsLink) or value is None:
-                continue
-            key = _X3D_FIELDS.get((node.type, key), key)
-            if isinstance(value, scene.Node):
-                children.append((key, value))
-                continue
-            if isinstance(value, list) and value and all(isinstance(v, scene.Node) for v in value):
-                children.extend((key, v) for v in value)
-                continue
-            text = _value_attr(value)
-            if text is not None:
-                el.set(key, text)
-        if scene.DEFAULT_CONTAINER.get(tag, "children") != container:
-            el.set("containerField", container)
-        for key, child in children:
-            self.generic(el, child, key)
-
-    def script_node(self, el: etree._Element, node: scene.Node, container: str) -> None:
-        """A Script of the source: its interface as X3D <field>s, inline code as ecmascript: in CDATA."""
-        for d in node.interface:
-            f = etree.SubElement(el, "field", accessType=_ACCESS.get(d.access, d.access), type=d.type, name=d.name)
-            value = d.default
-            nodes = value if isinstance(value, list) and value and all(isinstance(v, scene.Node) for v in value) \
-                else [value] if isinstance(value, scene.Node) else []
-            for v in nodes:
-                self.generic(f, v, "children")
-            if not nodes and value is not None and not isinstance(value, scene.IsLink):
-                text = value if isinstance(value, str) and d.type not in ("SFString", "MFString") \
-                    else _value_attr([value] if d.type == "SFString" else value)
-                if text is not None:
-                    f.set("value", text)
-        for key, value in node.fields.items():
-            if key == "url" or isinstance(value, (scene.Node, scene.IsLink)) or value is None:
-                continue
-            text = _value_attr(value)
-            if text is not None:
-                el.set(key, text)
-        urls = [u for u in node.fields.get("url") or [] if isinstance(u, str)]
-        code = [u for u in urls if re.match(r"\s*(java|ecma|vrml)script:", u)]
-        if code:
-            el.text = etree.CDATA("\n" + re.sub(r"^\s*(java|ecma|vrml)script:", "ecmascript:", code[0]) + "\n")
-        elif urls:
-            el.set("url", _mfstring(urls))
-        if scene.DEFAULT_CONTAINER.get("Script", "children") != container:
-            el.set("containerField", container)
-
     def routes(self, scene_el: etree._Element, joints: list[Joint]) -> None:
         """The source's ROUTEs, between the nodes written here: those into a joint re-pointed at its
         HAnimJoint; an animated translation of a joint whose place the rebase moved into its
@@ -449,14 +342,11 @@ class _Writer:
             if j is not None and r.to_field in ("translation", "set_translation") and np.any(j.translation_offset):
                 source = written.get(ends[0])
                 moved = offsets.get(ends[0])
-                if source is None or source.tag != "PositionInterpolator" or (
-                        moved is not None and not np.array_equal(moved, j.translation_offset)):
+                if source is None or (moved is not None and not np.array_equal(moved, j.translation_offset)) or (
+                        moved is None and not _shift_translations(source, j.translation_offset)):
                     dropped.append(r)
                     continue
-                if moved is None:
-                    values = np.array(source.get("keyValue", "").replace(",", " ").split(), dtype=float).reshape(-1, 3)
-                    source.set("keyValue", format_floats(values + j.translation_offset, group=3))
-                    offsets[ends[0]] = j.translation_offset
+                offsets[ends[0]] = j.translation_offset
             etree.SubElement(scene_el, "ROUTE", fromNode=ends[0], fromField=r.from_field, toNode=ends[1],
                              toField=r.to_field)
         if dropped:
@@ -488,6 +378,28 @@ class _Writer:
         for n in names:
             etree.SubElement(scene, "ROUTE", fromNode=SCRIPT_NAME, fromField=rotation_field(n),
                              toNode=joint_def(n), toField="set_rotation")
+
+
+def _floats_of(el: etree._Element, attr: str, default: str) -> np.ndarray:
+    return np.array(el.get(attr, default).replace(",", " ").split(), dtype=float)
+
+
+def _shift_translations(el: etree._Element, offset: np.ndarray) -> bool:
+    """Make the translations a node sends all ``offset`` larger (a PositionInterpolator's values; a
+    PlaneSensor's offset and, on the axes it clamps, its limits); False for any other node."""
+    if el.tag == "PositionInterpolator":
+        values = _floats_of(el, "keyValue", "").reshape(-1, 3)
+        el.set("keyValue", format_floats(values + offset, group=3))
+        return True
+    if el.tag == "PlaneSensor":
+        el.set("offset", format_floats(_floats_of(el, "offset", "0 0 0") + offset))
+        lo, hi = _floats_of(el, "minPosition", "0 0"), _floats_of(el, "maxPosition", "-1 -1")
+        clamped = lo <= hi
+        if clamped.any():
+            el.set("minPosition", format_floats(np.where(clamped, lo + offset[:2], lo)))
+            el.set("maxPosition", format_floats(np.where(clamped, hi + offset[:2], hi)))
+        return True
+    return False
 
 
 def to_x3d(h: Humanoid, options: X3DOptions | None = None) -> bytes:

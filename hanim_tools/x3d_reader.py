@@ -10,8 +10,7 @@ for byte.
 
 Recognised and regenerated on writing: the ``MotionUpdater`` Script and its
 ROUTEs, and the ``set_pose`` order line of the humanoid's info. Not carried
-over, each with a warning naming the node and line: ProtoDeclare,
-ProtoInstance, Inline, other Scripts, and scene content outside the humanoid.
+over, with a warning naming the node and line: IMPORT and EXPORT.
 """
 
 from __future__ import annotations
@@ -36,7 +35,7 @@ _WIDTH = {"Float": 1, "Time": 1, "Double": 1, "Int32": 1, "Vec2f": 2, "Vec2d": 2
 _MFSTRING = re.compile(r'"((?:[^"\\]|\\.)*)"', re.S)
 _UNESCAPE = re.compile(r"\\(.)", re.S)
 _SKIP_ATTRS = {"DEF", "USE", "containerField", "class", "id", "style"}
-_UNSUPPORTED = {"ProtoDeclare", "ExternProtoDeclare", "ProtoInstance", "IMPORT", "EXPORT"}
+_UNSUPPORTED = {"IMPORT", "EXPORT"}
 _POSE_ORDER = f"{SCRIPT_NAME}.set_pose order: "
 
 
@@ -99,6 +98,7 @@ class _Reader:
         self.warnings: list[str] = []
         self.routes: list[scene.Route] = []
         self.open: list[str | None] = []  # DEF names (or None) of the elements being read
+        self.protos: dict[str, scene.Proto] = {}
 
     def warn(self, el, message: str) -> None:
         text = f"{self.filename}:{el.sourceline}: {message}"
@@ -116,6 +116,12 @@ class _Reader:
             self.routes.append(scene.Route(el.get("fromNode", ""), el.get("fromField", ""), el.get("toNode", ""),
                                           el.get("toField", ""), el.sourceline or 0))
             return None
+        if tag == "ProtoDeclare":
+            self.proto_declare(el)
+            return None
+        if tag == "ExternProtoDeclare":
+            self.extern_proto(el)
+            return None
         if tag in _UNSUPPORTED:
             name = el.get("name") or el.get("DEF") or el.get("url") or ""
             self.warn(el, f"{tag} {name} is not supported and is not carried over".replace("  ", " "))
@@ -131,7 +137,14 @@ class _Reader:
             return self.defs[use]
         if len(self.open) >= MAX_DEPTH:
             raise self.error(el, f"nodes are nested too deeply (more than {MAX_DEPTH})")
-        node = scene.Node(tag, def_name=el.get("DEF"), line=el.sourceline or 0)
+        proto = None
+        if tag == "ProtoInstance":
+            tag = el.get("name", "")
+            proto = self.protos.get(tag)
+            if proto is None:
+                raise self.error(el, f"ProtoInstance of {tag!r}, which no ProtoDeclare or ExternProtoDeclare "
+                                     "before it declares")
+        node = scene.Node(tag, def_name=el.get("DEF"), line=el.sourceline or 0, proto=proto)
         if node.def_name:
             self.defs[node.def_name] = node
         self.open.append(node.def_name)
@@ -141,6 +154,8 @@ class _Reader:
             self.open.pop()
 
     def _fill(self, el, node: scene.Node, tag: str) -> scene.Node:
+        if node.proto is not None:
+            return self.instance(el, node)
         for attr, value in el.attrib.items():
             if attr in _SKIP_ATTRS or attr.startswith("{"):
                 continue
@@ -149,6 +164,7 @@ class _Reader:
             node.fields[attr] = parse_attribute(value, ftype, where) if ftype else value
         if tag == "Script":
             self.script(el, node)
+        self.is_links(el, node)
         for child in el:
             cn = self.node(child)
             if cn is None:
@@ -164,16 +180,73 @@ class _Reader:
                 node.fields.setdefault(cf, []).append(cn)
         return node
 
-    def script(self, el, node: scene.Node) -> None:
+    def value(self, el, ftype: str, what: str):
+        """The value of a <field> or <fieldValue>: its child nodes, or its value attribute by type."""
+        nodes = [n for n in (self.node(c) for c in el) if n is not None]
+        if ftype in ("SFNode", "MFNode"):
+            return (nodes[0] if nodes else None) if ftype == "SFNode" else nodes
+        value = el.get("value")
+        if value is None or not ftype:
+            return value
+        return parse_attribute(value, ftype, f"{self.filename}:{el.sourceline}: {what}")
+
+    def declarations(self, el, with_values: bool = True) -> list[scene.FieldDecl]:
+        out = []
         for f in el.findall("field"):
-            value = f.get("value")
-            nodes = [n for n in (self.node(c) for c in f) if n is not None]
-            if nodes:  # an SFNode or MFNode field's value: its child nodes
-                value = nodes[0] if f.get("type") == "SFNode" else nodes
-            node.interface.append(scene.FieldDecl(f.get("accessType", "initializeOnly"), f.get("type", ""),
-                                                 f.get("name", ""), value))
+            ftype, name = f.get("type", ""), f.get("name", "")
+            value = self.value(f, ftype, f"field {name!r}") if with_values else None
+            out.append(scene.FieldDecl(f.get("accessType", "initializeOnly"), ftype, name, value))
+        return out
+
+    def script(self, el, node: scene.Node) -> None:
+        node.interface.extend(self.declarations(el))
         if el.text and el.text.strip():
             node.fields.setdefault("url", [el.text.strip()])
+
+    def is_links(self, el, node: scene.Node) -> None:
+        """<IS><connect nodeField protoField/></IS> of a node in a ProtoBody."""
+        for c in el.findall("IS/connect"):
+            field, link = c.get("nodeField", ""), c.get("protoField", "")
+            decl = next((d for d in node.interface if d.name == field), None)
+            if decl is not None:
+                decl.is_link = link
+            else:
+                node.fields[field] = scene.IsLink(link)
+
+    def proto_declare(self, el) -> None:
+        name = el.get("name", "")
+        interface = el.find("ProtoInterface")
+        proto = scene.Proto(name, self.declarations(interface) if interface is not None else [],
+                            line=el.sourceline or 0)
+        self.protos[name] = proto  # its body may instantiate it
+        saved = self.defs, self.routes
+        self.defs, self.routes = {}, []
+        try:
+            body = el.find("ProtoBody")
+            proto.body = [n for n in (self.node(c) for c in (body if body is not None else [])) if n is not None]
+            proto.routes = self.routes
+        finally:
+            self.defs, self.routes = saved
+
+    def extern_proto(self, el) -> None:
+        name = el.get("name", "")
+        urls = parse_attribute(el.get("url", ""), "MFString", "url")
+        self.protos[name] = scene.Proto(name, self.declarations(el, with_values=False), external=True,
+                                        urls=urls, line=el.sourceline or 0)
+        self.warn(el, f"ExternProtoDeclare {name} is not fetched ({', '.join(urls) or 'no url'}); "
+                      "its instances are kept as they are")
+
+    def instance(self, el, node: scene.Node) -> scene.Node:
+        """A ProtoInstance: its fieldValues typed by the PROTO's interface."""
+        assert node.proto is not None
+        self.is_links(el, node)
+        for fv in el.findall("fieldValue"):
+            name = fv.get("name", "")
+            decl = node.proto.decl(name)
+            if decl is None and not node.proto.external:
+                raise self.error(fv, f"PROTO {node.type} declares no field {name!r}")
+            node.fields[name] = self.value(fv, decl.type if decl is not None else "", f"fieldValue {name!r}")
+        return node
 
 
 def read_x3d(text: str, filename: str = "<x3d>") -> Humanoid:
@@ -205,7 +278,7 @@ def read_x3d(text: str, filename: str = "<x3d>") -> Humanoid:
     # humanoid is counted by the extractor (one warning per kind).
     nodes = [n for n in nodes if n not in motion]
     routes = [r for r in reader.routes if not (motion and r.from_node == SCRIPT_NAME)]
-    graph = scene.Scene(header=f"X3D {version}", nodes=nodes, protos={}, routes=routes, defs=reader.defs,
+    graph = scene.Scene(header=f"X3D {version}", nodes=nodes, protos=reader.protos, routes=routes, defs=reader.defs,
                         filename=filename, warnings=reader.warnings)
     h = extract.from_scene(graph)
     h.motion_updater = bool(motion)

@@ -144,8 +144,9 @@ def test_corpus_file_converts_valid_and_in_place(name, tmp_path):
             out = x3d.to_x3d(rebase(h, RebaseOptions(layout=layout)), x3d.X3DOptions(title="out.x3d"))
             doc = etree.fromstring(out)
             errors = [] if schema.validate(doc) else [e.message for e in schema.error_log]
-            # The official 4.0 XSD does not yet allow HAnimSegment's Coordinate (a TODO in it).
-            assert all("Coordinate" in e and "HAnimSegment" in e for e in errors), errors[:3]
+            # The official 4.0 XSD does not yet allow HAnimSegment's Coordinate (a TODO in it), nor
+            # HAnimJoint's displacers (ISO/IEC 19775-1 26.3.2 has them; JoeKick's own source uses them).
+            assert all(_schema_gap(e) for e in errors), errors[:3]
             got_points, got_prims = placed(out)
             for seg, pts in src_points.items():
                 assert seg in got_points
@@ -161,6 +162,11 @@ def test_corpus_file_converts_valid_and_in_place(name, tmp_path):
                 assert again == out
     finally:
         logging.disable(logging.NOTSET)
+
+
+def _schema_gap(message: str) -> bool:
+    return ("Coordinate" in message and "HAnimSegment" in message) or (
+        message.startswith("Element 'HAnimDisplacer'") and "HAnimJoint, HAnimSegment" in message)
 
 
 def _write(tmp_path, data: bytes):

@@ -122,13 +122,15 @@ def test_hand_written_x3d_defaults_sharing_and_transforms(caplog):
     assert hum.get("translation") == "1 0 0" and hum.get("scale") == "2 2 2"
     assert len(out.findall(".//Material[@DEF='M']")) == 1 and len(out.findall(".//Material[@USE='M']")) == 1
     text = "\n".join(h.warnings)
-    assert "hand.x3d:28: ProtoDeclare Thing is not supported" in text
+    # The PROTO is declared again in the output, before anything else.
+    assert out.find("Scene")[0].tag == "ProtoDeclare" and out.find("Scene/ProtoDeclare").get("name") == "Thing"
+    assert out.find("Scene/ProtoDeclare/ProtoBody/Group") is not None
     # The Script and its ROUTE into the joint are carried; the ROUTE is re-pointed at the HAnimJoint.
     assert out.find("Scene/Script[@DEF='Other']").text.strip() == "ecmascript: function initialize() {}"
     route = out.find("Scene/ROUTE[@fromNode='Other']")
     assert (route.get("toNode"), route.get("toField")) == ("hanim_l_hip", "set_rotation")
     assert "Inline" not in text and out.find("Scene/Inline").get("url") == '"other.x3d"'  # carried, as it is
-    assert "ProtoDeclare Thing" in caplog.text
+    assert not [r for r in caplog.records if r.levelname == "WARNING" and "ProtoDeclare" in r.getMessage()]
 
 
 @pytest.mark.parametrize("text, error, message", [
