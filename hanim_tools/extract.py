@@ -102,10 +102,28 @@ class _Extractor:
         self.kept: list[Kept] = []  # the current segment's kept content (see geometry)
         self.sites: list[Site] = []  # the current segment's sites found under its Transforms
         self.weight_mismatches: list[tuple[str, int, int, int]] = []  # joint, line, indices, weights
+        self.segment_lines: dict[str, int] = {}  # segment name -> the line it was first defined on
+        self.renamed: dict[str, list[str]] = {}  # "joint"/"segment" -> what was said of each renaming
         self.keep_shared = False  # the current segment expands past KEEP_TOTAL: keep all its shared groups
         self.kept_kinds: dict[str, int] = {}  # node types kept as they are, with counts (for the report)
         self._refs: dict[int, int] | None = None  # references to each node in the scene
         self._instances: dict[int, int] = {}  # shape instances a node stands for
+
+    def unique_name(self, kind: str, name: str, node: scene.Node, lines: dict[str, int]) -> str:
+        """``name``, or when an earlier joint (segment) has it, the first free ``name_2``, ``name_3``...
+
+        Browsers take a file that names two joints alike (FreeWRL's marvin does); H-Anim names must
+        be unique, so the later one is renamed and the user told (one warning per kind, at the end).
+        """
+        if name not in lines:
+            return name
+        k = 2
+        while f"{name}_{k}" in lines:
+            k += 1
+        self.renamed.setdefault(kind, []).append(
+            f"{self.scene.filename}:{node.line}: a second {kind} named {name!r} (the first is at line "
+            f"{lines[name]}) is renamed {name + '_' + str(k)!r}")
+        return f"{name}_{k}"
 
     def warn(self, node: scene.Node | None, message: str) -> None:
         where = f"{self.scene.filename}:{node.line}: " if node is not None else f"{self.scene.filename}: "
@@ -156,6 +174,10 @@ class _Extractor:
         human.scene_holder, human.source_node, human.source_def = holder, h, h.def_name
         human.protos = [p for p in self.scene.protos.values() if p.name not in scene.HANIM_PROTOS]
         human.routes = list(self.scene.routes)
+        for kind, said in self.renamed.items():
+            more = f" (and {len(said) - 1} more {kind}s named alike)" if len(said) > 1 else ""
+            self.warnings.append(f"{said[0]}{more}; {kind} names must be unique")
+            log.warning(self.warnings[-1])
         if self.weight_mismatches:
             name, line, ni, nw = self.weight_mismatches[0]
             self.warnings.append(
@@ -251,9 +273,7 @@ class _Extractor:
             raise HumanoidError(f"{self.scene.filename}:{node.line}: Joint without a name")
         if isinstance(name, str) and name.startswith("hanim_") and not node.get("name"):
             name = name[6:]
-        if str(name) in self.joint_lines:
-            raise HumanoidError(f"{self.scene.filename}:{node.line}: a second joint named {name!r} "
-                                f"(the first is at line {self.joint_lines[str(name)]}); joint names must be unique")
+        name = self.unique_name("joint", str(name), node, self.joint_lines)
         self.joint_lines[str(name)] = node.line
         j = Joint(
             name=str(name),
@@ -327,6 +347,8 @@ class _Extractor:
         """A segment, in its joint's frame."""
         own = np.eye(4)
         name = node.get("name") or node.def_name or f"{joint.name}_segment"
+        name = self.unique_name("segment", str(name), node, self.segment_lines)
+        self.segment_lines[name] = node.line
         seg = Segment(str(name), mass=float(node.get("mass") or 0.0), center_of_mass=_vec3(node.get("centerOfMass")),
                       source_def=node.def_name)
         coord = node.get("coord")

@@ -112,15 +112,32 @@ def _read_vrml(text: str, name: str):
     return from_scene(parse(text, name))
 
 
+def _read_x3dv(text: str, name: str):
+    from .vrml import parse
+    from .x3d_reader import humanoid_of_x3d
+
+    return humanoid_of_x3d(parse(text, name))
+
+
+def _read_x3dj(text: str, name: str):
+    from .x3d_encodings import json_to_xml
+    from .x3d_reader import read_x3d
+
+    return read_x3d(json_to_xml(text, name).decode("utf-8"), name)
+
+
 # name, content test, reader(text, name) -> Humanoid
 READERS: list[tuple[str, Callable[[str], bool], Callable]] = [
     ("x3d", lambda head: head.startswith("<"), _read_x3d),
+    ("x3dj", lambda head: head.startswith("{"), _read_x3dj),
+    ("x3dv", lambda head: head.startswith("#X3D"), _read_x3dv),
     ("vrml", lambda head: True, _read_vrml),
 ]
 
 
 def read_humanoid(path: str | Path, *, max_decompressed: int | None = None):
-    """Read a VRML97 (.wrl, .wrl.gz, .wrz) or X3D XML humanoid from a path, by its content."""
+    """Read a VRML97 (.wrl, .wrl.gz, .wrz) or X3D (XML, ClassicVRML or JSON) humanoid from a path,
+    by its content."""
     text = read_text(path, limit=max_decompressed)
     head = text.lstrip("\ufeff \t\r\n")[:200]
     for fmt, test, reader in READERS:
@@ -138,6 +155,18 @@ def _write_x3d(h, path: str, *, x3d_version: str = "4.0", script: bool = True, p
     return to_x3d(h, X3DOptions(version=x3d_version, script=script, title=title))
 
 
+def _write_x3dv(h, path: str, **options) -> bytes:
+    from .x3d_encodings import xml_to_classic
+
+    return xml_to_classic(_write_x3d(h, path, **options))
+
+
+def _write_x3dj(h, path: str, **options) -> bytes:
+    from .x3d_encodings import xml_to_json
+
+    return xml_to_json(_write_x3d(h, path, **options))
+
+
 def _write_usd(h, path: str, *, pose=None, **_) -> bytes:
     from .usd import to_usd
 
@@ -147,6 +176,8 @@ def _write_usd(h, path: str, *, pose=None, **_) -> bytes:
 # extension -> (format name, writer(humanoid, path, **options) -> bytes)
 WRITERS: dict[str, tuple[str, Callable]] = {
     ".x3d": ("x3d", _write_x3d),
+    ".x3dv": ("x3dv", _write_x3dv),
+    ".x3dj": ("x3dj", _write_x3dj),
     ".usda": ("usd", _write_usd),
     ".usd": ("usd", _write_usd),
     ".usdc": ("usd", _write_usd),

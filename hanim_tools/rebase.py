@@ -222,6 +222,10 @@ def _copy_humanoid(h: Humanoid, root: Joint) -> Humanoid:
                                warnings=list(h.warnings))
 
 
+# How close (relative) a connection point must be to the joint's own place for the place to be kept.
+_SNAP = 1e-8
+
+
 def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
     """The rebased humanoid (a new model; ``h`` is not changed).
 
@@ -263,6 +267,10 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
             world[i] = j.center
         elif use_center:
             world[i] = world[index[id(j.parent)]]
+        elif j.has_center and np.all(np.abs(conn[i] - j.center) <= _SNAP * max(1.0, float(np.abs(hi[i]).max()))):
+            # The joint already sits at its connection point to the precision files are written in
+            # (an output of this rebase read again): keep it exactly, so converting again gives the same bytes.
+            world[i] = j.center
         else:
             world[i] = conn[i]
     new_joints: list[Joint] = []

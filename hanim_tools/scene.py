@@ -8,7 +8,9 @@ plus the X3D HAnim nodes) that tells a reader what type a field holds.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 __all__ = [
@@ -104,9 +106,22 @@ VALUE_WIDTH = {
 }
 
 
+def _x3d_table() -> dict[str, dict]:
+    """The X3D 4.0 node table (field types of attribute fields, default containerField), derived from
+    the official X3D XML Schema by tools/make_x3d_fields.py."""
+    path = Path(__file__).resolve().parent / "data" / "x3d_fields.json"
+    return json.loads(path.read_text(encoding="utf-8"))["nodes"]
+
+
+X3D_NODES: dict[str, dict] = _x3d_table()
+
+
 def field_type(node_type: str, name: str) -> str | None:
-    """The VRML type name ("SFVec3f", ...) of a built-in node's field, or None."""
-    return NODE_FIELDS.get(node_type, {}).get(name)
+    """The type name ("SFVec3f", ...) of a built-in node's field (VRML97 or X3D 4.0), or None."""
+    t = NODE_FIELDS.get(node_type, {}).get(name)
+    if t is None:
+        t = X3D_NODES.get(node_type, {}).get("fields", {}).get(name)
+    return t
 
 
 # --------------------------------------------------------------------------
@@ -209,6 +224,7 @@ class Scene:
     defs: dict[str, Node]
     filename: str = "<string>"
     warnings: list[str] = field(default_factory=list)
+    meta: list[tuple[str, str]] = field(default_factory=list)  # X3D META/meta (name, content) pairs
 
     def walk(self):
         """Every node reachable from the root nodes, each once, depth first."""
@@ -230,6 +246,7 @@ class Scene:
 # The containerField each node type takes by default (X3D XML encoding);
 # a child whose field differs gets an explicit containerField.
 DEFAULT_CONTAINER = {
+    **{name: spec["container"] for name, spec in X3D_NODES.items() if spec["container"] != "children"},
     "Material": "material", "TwoSidedMaterial": "material", "PhysicalMaterial": "material",
     "UnlitMaterial": "material", "ImageTexture": "texture", "PixelTexture": "texture",
     "MovieTexture": "texture", "MultiTexture": "texture", "TextureTransform": "textureTransform",
@@ -247,3 +264,32 @@ DEFAULT_CONTAINER = {
     "ScreenFontStyle": "fontStyle", "TextureCoordinateGenerator": "texCoord", "MultiTextureCoordinate": "texCoord",
     "FogCoordinate": "fogCoord", "TextureTransform3D": "textureTransform", "MultiTextureTransform": "textureTransform",
 }
+
+
+def default_container(child: str, parent: str, use: bool) -> str:
+    """The field a child element goes to when it names none (X3D XML encoding rules; in an
+    HAnimHumanoid a USEd joint, segment or site goes to its list, a new one to the skeleton)."""
+    if parent == "HAnimHumanoid":
+        return {
+            "HAnimJoint": "joints" if use else "skeleton", "HAnimSegment": "segments" if use else "skeleton",
+            "HAnimSite": "sites" if use else "skeleton", "Coordinate": "skinCoord", "CoordinateDouble": "skinCoord",
+            "Normal": "skinNormal", "HAnimMotion": "motions",
+        }.get(child, "skin")
+    return DEFAULT_CONTAINER.get(child, "children")
+
+
+# Node fields that hold one node, for nodes whose node fields the tables do not give (X3D's table
+# has the fields written as attributes only).
+SFNODE_FIELDS = {"appearance", "geometry", "material", "texture", "textureTransform", "coord", "normal", "color",
+                 "texCoord", "fontStyle", "source", "skinCoord", "skinNormal", "metadata", "fogCoord", "proxy",
+                 "backMaterial", "emissiveTexture", "normalTexture", "pointProperties", "lineProperties",
+                 "fillProperties", "tangent", "baseTexture", "metallicRoughnessTexture", "occlusionTexture",
+                 "diffuseTexture", "specularTexture", "shininessTexture", "ambientTexture"}
+
+
+def single_node_field(node_type: str, name: str) -> bool:
+    """Whether a node field holds one node (SFNode) rather than a list (MFNode)."""
+    t = field_type(node_type, name)
+    if t is not None:
+        return t == "SFNode"
+    return name in SFNODE_FIELDS

@@ -78,6 +78,7 @@ class _Parser(ValueParser):
         self.def_stack: list[dict[str, Node]] = [{}]
         self.proto_depth = 0
         self.proto_stack: list[Proto] = []  # the PROTOs whose bodies are being read
+        self.meta: list[tuple[str, str]] = []  # X3D META statements
         self.open_nodes: list[str | None] = []  # the DEF names (or None) of the nodes being parsed
         self.x3d = False
 
@@ -177,7 +178,7 @@ class _Parser(ValueParser):
             if node is not None:
                 nodes.append(node)
         return Scene(header=header, nodes=nodes, protos=self.protos, routes=self.routes,
-                     defs=self.def_stack[0], filename=self.filename, warnings=self.warnings)
+                     defs=self.def_stack[0], filename=self.filename, warnings=self.warnings, meta=self.meta)
 
     def statement(self) -> Node | None:
         tok = self.peek()
@@ -199,8 +200,10 @@ class _Parser(ValueParser):
 
     def x3d_statement(self, word: str) -> None:
         self.next()
-        counts = {"PROFILE": 1, "COMPONENT": 1, "META": 2, "UNIT": 3}
-        if word in counts:
+        counts = {"PROFILE": 1, "COMPONENT": 1, "UNIT": 3}
+        if word == "META":
+            self.meta.append((self.value("SFString", "META name"), self.value("SFString", "META content")))
+        elif word in counts:
             for _ in range(counts[word]):
                 tok = self.next()
                 if tok[0] == "eof":

@@ -26,7 +26,7 @@ from .humanoid import SCRIPT_NAME, Humanoid
 from .errors import X3DInputError
 from .vrml import MAX_DEPTH
 
-__all__ = ["read_x3d", "parse_attribute"]
+__all__ = ["read_x3d", "parse_attribute", "humanoid_of_x3d"]
 
 log = logging.getLogger(__name__)
 
@@ -79,16 +79,6 @@ def parse_attribute(value: str, ftype: str, where: str):
     if arr.size != width:
         raise X3DInputError(f"{where} expects {width} number{'s' if width > 1 else ''}, got {arr.size}")
     return (int(arr[0]) if integer else float(arr[0])) if width == 1 else tuple(float(v) for v in arr)
-
-
-def _default_container(child: str, parent: str, use: bool) -> str:
-    if parent == "HAnimHumanoid":
-        return {
-            "HAnimJoint": "joints" if use else "skeleton", "HAnimSegment": "segments" if use else "skeleton",
-            "HAnimSite": "sites" if use else "skeleton", "Coordinate": "skinCoord", "CoordinateDouble": "skinCoord",
-            "Normal": "skinNormal", "HAnimMotion": "motions",
-        }.get(child, "skin")
-    return scene.DEFAULT_CONTAINER.get(child, "children")
 
 
 class _Reader:
@@ -169,12 +159,12 @@ class _Reader:
             cn = self.node(child)
             if cn is None:
                 continue
-            cf = child.get("containerField") or _default_container(child.tag, tag, child.get("USE") is not None)
+            cf = child.get("containerField") or scene.default_container(child.tag, tag, child.get("USE") is not None)
             ftype = scene.field_type(tag, cf)
             if ftype is not None and ftype not in ("SFNode", "MFNode"):
                 raise self.error(child, f"containerField {cf!r} of {child.tag} names a field of {tag} that "
                                         f"holds no node ({ftype})")
-            if ftype == "SFNode":
+            if scene.single_node_field(tag, cf):
                 node.fields[cf] = cn
             else:
                 node.fields.setdefault(cf, []).append(cn)
@@ -273,20 +263,24 @@ def read_x3d(text: str, filename: str = "<x3d>") -> Humanoid:
         raise X3DInputError(f"{filename}: the X3D document has no <Scene>")
     reader = _Reader(filename)
     nodes = [n for n in (reader.node(el) for el in scene_el) if n is not None]
-    motion = [n for n in nodes if n.type == "Script" and n.def_name == SCRIPT_NAME]
-    # hanim-rebase's own MotionUpdater and its ROUTEs are written anew; everything else outside the
-    # humanoid is counted by the extractor (one warning per kind).
-    nodes = [n for n in nodes if n not in motion]
-    routes = [r for r in reader.routes if not (motion and r.from_node == SCRIPT_NAME)]
-    graph = scene.Scene(header=f"X3D {version}", nodes=nodes, protos=reader.protos, routes=routes, defs=reader.defs,
-                        filename=filename, warnings=reader.warnings)
+    head = root.find("head")
+    meta = [(m.get("name", ""), m.get("content", "")) for m in (head.findall("meta") if head is not None else [])]
+    graph = scene.Scene(header=f"X3D {version}", nodes=nodes, protos=reader.protos, routes=reader.routes,
+                        defs=reader.defs, filename=filename, warnings=reader.warnings, meta=meta)
+    return humanoid_of_x3d(graph)
+
+
+def humanoid_of_x3d(graph: scene.Scene) -> Humanoid:
+    """The humanoid of an X3D scene (any encoding): hanim-rebase's own MotionUpdater, its ROUTEs and
+    the pose order line of the info are left out (the writer makes them anew), the source meta kept."""
+    motion = [n for n in graph.nodes if n.type == "Script" and n.def_name == SCRIPT_NAME]
+    graph.nodes = [n for n in graph.nodes if n not in motion]
+    graph.routes = [r for r in graph.routes if not (motion and r.from_node == SCRIPT_NAME)]
     h = extract.from_scene(graph)
     h.motion_updater = bool(motion)
     h.info = [i for i in h.info if not i.startswith(_POSE_ORDER)]
-    head = root.find("head")
-    if head is not None:
-        for meta in head.findall("meta"):
-            if meta.get("name") == "source" and meta.get("content"):
-                h.source = meta.get("content")
-    h.warnings = reader.warnings + h.warnings
+    for name, content in graph.meta:
+        if name == "source" and content:
+            h.source = content
+    h.warnings = graph.warnings + h.warnings
     return h

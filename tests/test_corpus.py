@@ -21,7 +21,7 @@ from .conftest import SHARED, _floats, _matrix, x3d_schema
 CORPUS = SHARED / "data" / "hanim" / "corpus"
 FILES = ["DonHumanoid.x3d", "Humanoid2.x3d", "JoeKick.x3d", "JohnJoint2.x3d", "KoreanCharacter01Jin.x3d",
          "KoreanCharacterMotionAnnexB01Jin.x3d", "gunner.wrl", "joe_1.1.wrl", "nancy_h-anim.wrl", "sarge.wrl",
-         "surprise.wrl", "yt_005.wrl"]
+         "surprise.wrl", "yt_005.wrl", "marvin_005.wrl"]
 
 
 def _path(name):
@@ -175,7 +175,9 @@ def _write(tmp_path, data: bytes):
     return p
 
 
-def test_marvin_names_two_joints_alike_and_says_where():
-    with pytest.raises(HanimError, match=r"marvin_005.wrl:935: a second joint named 'l_thumb1' \(the first is at "
-                                         r"line 635\)"):
-        files.read_humanoid(_path("marvin_005.wrl"))
+def test_marvin_names_two_joints_alike_and_the_second_is_renamed(caplog):
+    h = files.read_humanoid(_path("marvin_005.wrl"))
+    names = [j.name for j in h.root.walk()]
+    assert names.count("l_thumb1") == 1 and names.count("l_thumb1_2") == 1
+    assert "marvin_005.wrl:935: a second joint named 'l_thumb1' (the first is at line 635) is renamed " \
+           "'l_thumb1_2'" in caplog.text

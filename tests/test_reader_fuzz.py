@@ -99,13 +99,19 @@ _TRI = '<Shape><IndexedFaceSet coordIndex="0 1 2 -1"><Coordinate point="0 0 0 1 
     (_X3D % '<Switch whichChoice="4294967296"/>', "int32.x3d", r"int32.x3d:3: .*outside the 32-bit integer range"),
     (_X3D % _TRI.replace("<Coordinate ", '<Coordinate containerField="ccw" '), "cf.x3d",
      r"cf.x3d:3: containerField 'ccw' of Coordinate names a field of IndexedFaceSet that holds no node \(SFBool\)"),
-    ("#VRML V2.0 utf8\n" + _H11 + 'Humanoid { humanoidBody [ Joint { name "HumanoidRoot" children [\n'
-     'Joint { name "HumanoidRoot" } ] } ] }\n', "dupe.wrl",
-     r"dupe.wrl:6: a second joint named 'HumanoidRoot' \(the first is at line 5\)"),
 ])
 def test_reader_findings_are_one_line_errors_with_file_and_line(text, name, message):
     with pytest.raises(HanimError, match=message):
         _read(text, name)
+
+
+def test_a_second_joint_of_one_name_is_renamed_with_a_warning(caplog):
+    text = ("#VRML V2.0 utf8\n" + _H11 + 'Humanoid { humanoidBody [ Joint { name "HumanoidRoot" children [\n'
+            'Joint { name "HumanoidRoot" children [ Joint { name "HumanoidRoot" } ] } ] } ] }\n')
+    h = _read(text, "dupe.wrl")
+    assert [j.name for j in h.root.walk()] == ["HumanoidRoot", "HumanoidRoot_2", "HumanoidRoot_3"]
+    assert "dupe.wrl:6: a second joint named 'HumanoidRoot' (the first is at line 5) is renamed " \
+           "'HumanoidRoot_2'" in caplog.text
 
 
 def _placed_points(data: bytes) -> dict[str, np.ndarray]:
