@@ -233,6 +233,9 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     left_out: dict[str, list[int]] = {}  # what USD cannot carry, by kind, with source lines
     for n in h.scene_before + h.scene_after:
         left_out.setdefault(f"{n.type} outside the humanoid", []).append(n.line)
+    if h.scene_holder is not None:  # the humanoid is written at the root; the rest of its holder is not
+        left_out.setdefault(f"{h.scene_holder.type} around the humanoid (its transform and other content)",
+                            []).append(h.scene_holder.line)
     for j in joints:
         if j.segment is None:
             continue

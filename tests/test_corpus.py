@@ -155,11 +155,10 @@ def test_corpus_file_converts_valid_and_in_place(name, tmp_path):
                 assert a.shape == b.shape, (seg, a.shape, b.shape)
                 np.testing.assert_allclose(a, b, atol=2e-6)
                 assert _same_primitives(src_prims.get(seg, []), got_prims[seg]), seg
-            # Converting the output again gives the same bytes (nancy_h-anim's joints move in the 9th digit).
-            if name != "nancy_h-anim.wrl":
-                again = x3d.to_x3d(rebase(files.read_humanoid(_write(tmp_path, out)), RebaseOptions(layout=layout)),
-                                   x3d.X3DOptions(title="out.x3d"))
-                assert again == out
+            # Converting the output again gives the same bytes.
+            again = x3d.to_x3d(rebase(files.read_humanoid(_write(tmp_path, out)), RebaseOptions(layout=layout)),
+                               x3d.X3DOptions(title="out.x3d"))
+            assert again == out
     finally:
         logging.disable(logging.NOTSET)
 
