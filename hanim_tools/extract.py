@@ -42,6 +42,20 @@ KEEP_TOTAL = 20_000  # in a segment whose content expands to more, every shared 
 _GROUPS = ("Group", "Transform", "Billboard", "Collision", "Anchor")  # what measurement walks through
 _FLATTEN = ("Group", "Transform")  # what is expanded into meshes; other grouping nodes keep their behaviour
 _POINT_GEOMETRY = ("IndexedFaceSet", "IndexedLineSet", "PointSet")  # rebased as points; other geometry kept
+# The fields of each H-Anim node that the model interprets; any other field the source sets is kept in
+# the node's ``extras`` and written back as it is (metadata, description, loa...). Bounding boxes of
+# joints, segments and sites are left out: the rebase moves what they bound and browsers compute them.
+_MODELED = {
+    "Humanoid": {"name", "version", "info", "translation", "rotation", "scale", "scaleOrientation", "center",
+                 "skeleton", "humanoidBody", "joints", "segments", "sites", "viewpoints", "skin", "skinCoord",
+                 "skinNormal"},
+    "Joint": {"name", "center", "translation", "rotation", "scale", "scaleOrientation", "llimit", "ulimit",
+              "limitOrientation", "stiffness", "children", "skinCoordIndex", "skinCoordWeight", "displacers",
+              "bboxCenter", "bboxSize"},
+    "Segment": {"name", "mass", "centerOfMass", "children", "coord", "displacers", "bboxCenter", "bboxSize"},
+    "Site": {"name", "translation", "rotation", "children", "center", "scale", "scaleOrientation", "bboxCenter",
+             "bboxSize"},
+}
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +118,7 @@ class _Extractor:
         self.weight_mismatches: list[tuple[str, int, int, int]] = []  # joint, line, indices, weights
         self.segment_lines: dict[str, int] = {}  # segment name -> the line it was first defined on
         self.renamed: dict[str, list[str]] = {}  # "joint"/"segment" -> what was said of each renaming
+        self.not_x3d: dict[str, list[int]] = {}  # "HAnimJoint.field" -> source lines: fields X3D does not have
         self.keep_shared = False  # the current segment expands past KEEP_TOTAL: keep all its shared groups
         self.kept_kinds: dict[str, int] = {}  # node types kept as they are, with counts (for the report)
         self._refs: dict[int, int] | None = None  # references to each node in the scene
@@ -124,6 +139,19 @@ class _Extractor:
             f"{self.scene.filename}:{node.line}: a second {kind} named {name!r} (the first is at line "
             f"{lines[name]}) is renamed {name + '_' + str(k)!r}")
         return f"{name}_{k}"
+
+    def extras(self, node: scene.Node, r: str) -> dict:
+        """The fields of an H-Anim node the model does not interpret, kept where X3D's HAnim node has
+        them; the others are counted for one warning per field."""
+        out = {}
+        for k, v in node.fields.items():
+            if k in _MODELED[r] or v is None or isinstance(v, scene.IsLink):
+                continue
+            if scene.field_type("HAnim" + r, k) is None and k != "metadata":
+                self.not_x3d.setdefault(f"HAnim{r}.{k}", []).append(node.line)
+                continue
+            out[k] = v
+        return out
 
     def warn(self, node: scene.Node | None, message: str) -> None:
         where = f"{self.scene.filename}:{node.line}: " if node is not None else f"{self.scene.filename}: "
@@ -173,6 +201,11 @@ class _Extractor:
         human.scene_before, human.scene_after = before, after
         human.scene_holder, human.source_node, human.source_def = holder, h, h.def_name
         human.protos = [p for p in self.scene.protos.values() if p.name not in scene.HANIM_PROTOS]
+        human.extras = self.extras(h, "Humanoid")
+        for what, lines in self.not_x3d.items():
+            self.warnings.append(f"{self.scene.filename}:{lines[0]}: {len(lines)} {what} field(s) not carried over: "
+                                 "X3D's H-Anim node has no such field")
+            log.warning(self.warnings[-1])
         human.routes = list(self.scene.routes)
         for kind, said in self.renamed.items():
             more = f" (and {len(said) - 1} more {kind}s named alike)" if len(said) > 1 else ""
@@ -304,6 +337,7 @@ class _Extractor:
             if len(j.skin_weight) == 1:
                 j.skin_weight = np.full(len(j.skin_index), float(j.skin_weight[0]))
         j.displacers = [d for d in (node.get("displacers") or []) if role(d) == "Displacer"]
+        j.extras = self.extras(node, "Joint")
         # The model keeps the joint as authored and its geometry in the joint's own
         # frame; baked() turns that into the humanoid frame when the rebase needs it.
         own = np.eye(4)
@@ -350,7 +384,7 @@ class _Extractor:
         name = self.unique_name("segment", str(name), node, self.segment_lines)
         self.segment_lines[name] = node.line
         seg = Segment(str(name), mass=float(node.get("mass") or 0.0), center_of_mass=_vec3(node.get("centerOfMass")),
-                      source_def=node.def_name)
+                      source_def=node.def_name, extras=self.extras(node, "Segment"))
         coord = node.get("coord")
         if isinstance(coord, scene.Node):
             seg.coord = np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
@@ -384,12 +418,14 @@ class _Extractor:
         if plain and np.array_equal(world, np.eye(4)):
             # Kept exactly as authored (a round trip must not pass it through a matrix).
             return Site(str(name), translation=_vec3(node.get("translation")), rotation=_rot(node.get("rotation")),
-                        children=list(node.get("children") or []), def_name=node.def_name)
+                        children=list(node.get("children") or []), def_name=node.def_name,
+                        extras=self.extras(node, "Site"))
         M = world @ _node_matrix(node)
         R = M[:3, :3]
         rot = sfrotation_from_matrix(R / np.cbrt(max(abs(np.linalg.det(R)), 1e-300)))
         return Site(str(name), translation=M[:3, 3].copy(), rotation=rot,
-                    children=list(node.get("children") or []), def_name=node.def_name)
+                    children=list(node.get("children") or []), def_name=node.def_name,
+                    extras=self.extras(node, "Site"))
 
     def view_site(self, node: scene.Node, index: int) -> Site:
         if role(node) == "Site":

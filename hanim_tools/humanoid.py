@@ -150,6 +150,7 @@ class Site:
     rotation: tuple = IDENTITY_ROTATION
     children: list[scene.Node] = field(default_factory=list)
     def_name: str | None = None
+    extras: dict[str, Any] = field(default_factory=dict)  # source fields the model does not interpret
 
 
 @dataclass(eq=False)
@@ -187,6 +188,7 @@ class Segment:
     displacers: list[scene.Node] = field(default_factory=list)
     kept: list[Kept] = field(default_factory=list)
     source_def: str | None = None  # the segment's DEF name in the source (ROUTEs may name it)
+    extras: dict[str, Any] = field(default_factory=dict)  # source fields the model does not interpret
 
     def moved(self, M: np.ndarray, meshes: list[Mesh], sites: list[Site]) -> Segment:
         """A copy with new meshes and sites, its coord points, center of mass and kept content moved by
@@ -245,6 +247,7 @@ class Joint:
     source_def: str | None = None  # the joint's DEF name in the source (ROUTEs name it)
     # A skinned humanoid's HAnimDisplacers on the joint (morphs of the skin; the scene nodes as read).
     displacers: list[scene.Node] = field(default_factory=list)
+    extras: dict[str, Any] = field(default_factory=dict)  # source fields the model does not interpret (metadata...)
     # What an animated translation must add to the source's values to place the joint the same
     # (the rebase moves the joint's position into its translation).
     translation_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -291,6 +294,7 @@ class Humanoid:
     source_node: scene.Node | None = None
     source_def: str | None = None  # the humanoid's DEF name in the source (ROUTEs may name it)
     protos: list[scene.Proto] = field(default_factory=list)  # the scene's PROTOs other than H-Anim's
+    extras: dict[str, Any] = field(default_factory=dict)  # source fields the model does not interpret (metadata...)
     routes: list[scene.Route] = field(default_factory=list)  # the scene's ROUTEs, by source DEF names
 
     def joints(self) -> list[Joint]:
@@ -370,7 +374,8 @@ def baked(h: Humanoid) -> Humanoid:
             sites = []
             for t in s.sites:
                 SM = M @ transform_matrix(t.translation, t.rotation)
-                sites.append(Site(t.name, SM[:3, 3].copy(), sfrotation_from_matrix(SM[:3, :3]), t.children, t.def_name))
+                sites.append(dataclasses.replace(t, translation=SM[:3, 3].copy(),
+                                                 rotation=sfrotation_from_matrix(SM[:3, :3])))
             if s.displacers and not np.allclose(M[:3, :3], np.eye(3)):
                 warnings.append(f"{h.source}: segment {s.name}: its displacements are not turned with "
                                 "the joint's authored rotation")
@@ -381,7 +386,8 @@ def baked(h: Humanoid) -> Humanoid:
             # A joint the file placed by its translation is placed as surely as by its center.
             has_center=j.has_center or bool(np.any(j.translation != 0)),
             skin_index=j.skin_index, skin_weight=j.skin_weight, source_def=j.source_def,
-            displacers=list(j.displacers), translation_offset=j.translation_offset - j.translation,  # baking folds the translation in
+            displacers=list(j.displacers), extras=dict(j.extras),
+            translation_offset=j.translation_offset - j.translation,  # baking folds the translation in
         )
     for j in h.root.walk():
         for c in j.children:

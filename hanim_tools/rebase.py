@@ -191,7 +191,7 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
                         llimit=src.llimit, ulimit=src.ulimit, stiffness=src.stiffness,
                         limit_orientation=src.limit_orientation, parent=keeper,
                         skin_index=src.skin_index, skin_weight=src.skin_weight, source_def=src.source_def,
-                        displacers=list(src.displacers))
+                        displacers=list(src.displacers), extras=dict(src.extras))
             if src.segment is not None:
                 s = src.segment
                 new.segment = dataclasses.replace(s, name=specs[name].segment, meshes=list(s.meshes),
@@ -286,7 +286,7 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
             T = np.eye(4)
             T[:3, 3] = shift
             seg = s.moved(T, [m.shifted(shift) if shift.any() else m for m in s.meshes],
-                          [Site(t.name, t.translation + shift, t.rotation, t.children, t.def_name) for t in s.sites])
+                          [dataclasses.replace(t, translation=t.translation + shift) for t in s.sites])
         name = j.name
         if options.names == "2.0":
             name = to_hanim20(name)
@@ -297,7 +297,7 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
             scale_orientation=j.scale_orientation, llimit=j.llimit, ulimit=j.ulimit,
             limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
             has_center=options.layout == "centers", skin_index=j.skin_index, skin_weight=j.skin_weight,
-            source_def=j.source_def, displacers=list(j.displacers),
+            source_def=j.source_def, displacers=list(j.displacers), extras=dict(j.extras),
             translation_offset=translation + j.translation_offset,
         ))
     for i, j in enumerate(joints):

@@ -23,7 +23,7 @@ from lxml import etree
 
 from . import scene
 from .quat import sfrotation_canonical
-from .x3d_nodes import NCNAME_BAD, NodeWriter, mfstring, value_attr
+from .x3d_nodes import NCNAME_BAD, NodeWriter, mfstring, typed_attr, value_attr
 from .humanoid import SCRIPT_NAME, Humanoid, Joint, Kept, Mesh, Site, transform_from_matrix
 from .numfmt import format_float, format_floats, format_ints
 
@@ -86,6 +86,16 @@ def _geometry_attributes(g: etree._Element, m: Mesh) -> None:
         text = value_attr(m.fields[key])
         if text is not None:
             g.set(key, text)
+
+
+def _vertex_data(g: etree._Element, m: Mesh) -> None:
+    """A mesh's normals, texture coordinates and colours, after its Coordinate."""
+    if m.normals is not None:
+        etree.SubElement(g, "Normal", vector=format_floats(m.normals, group=3))
+    if m.tex_coords is not None:
+        etree.SubElement(g, "TextureCoordinate", point=format_floats(m.tex_coords, group=2))
+    if m.colors is not None:
+        etree.SubElement(g, "Color", color=format_floats(m.colors, group=3))
 
 
 class _Writer(NodeWriter):
@@ -181,6 +191,7 @@ class _Writer(NodeWriter):
             text = _rot_attr(rot)
             if text is not None:
                 el.set(attr, text)
+        self.extras(el, h.extras)
         self.joint(el, h.root, "skeleton")
         for j in joints:
             etree.SubElement(el, "HAnimJoint", USE=joint_def(j.name), containerField="joints")
@@ -193,6 +204,20 @@ class _Writer(NodeWriter):
             self.site(el, site, "viewpoints")
         if h.skin is not None:
             self.skin(el, h.skin)
+
+    def extras(self, el: etree._Element, extras: dict) -> None:
+        """The source's fields of an H-Anim node that the model does not interpret, as they were."""
+        for key, value in extras.items():
+            nodes = value if isinstance(value, list) and value and all(isinstance(v, scene.Node) for v in value) \
+                else [value] if isinstance(value, scene.Node) else None
+            if nodes is not None:
+                for n in nodes:
+                    self.generic(el, n, key)
+                continue
+            ftype = scene.field_type(el.tag, key)
+            text = typed_attr(ftype, value) if ftype else value_attr(value)
+            if text is not None:
+                el.set(key, text)
 
     def skin(self, parent: etree._Element, skin) -> None:
         """skinCoord (shared by every skin shape), skinNormal and the skin shapes."""
@@ -208,6 +233,7 @@ class _Writer(NodeWriter):
             g = etree.SubElement(shape, m.kind)
             _geometry_attributes(g, m)
             etree.SubElement(g, "Coordinate", USE=name)
+            _vertex_data(g, m)
 
     def joint(self, parent: etree._Element, j: Joint, container: str | None) -> None:
         el = etree.SubElement(parent, "HAnimJoint")
@@ -231,6 +257,7 @@ class _Writer(NodeWriter):
             el.set("skinCoordWeight", format_floats(j.skin_weight))
         if container is not None:
             el.set("containerField", container)
+        self.extras(el, j.extras)
         for d in j.displacers:
             self.generic(el, d, "displacers")
         if j.segment is not None:
@@ -251,6 +278,7 @@ class _Writer(NodeWriter):
             text = _vec_attr(s.center_of_mass)
             if text is not None:
                 el.set("centerOfMass", text)
+        self.extras(el, s.extras)
         self.segment_coord = None
         if s.coord is not None:
             # Written first, so that shapes drawing it can USE it.
@@ -292,6 +320,7 @@ class _Writer(NodeWriter):
             el.set("rotation", text)
         if container is not None:
             el.set("containerField", container)
+        self.extras(el, site.extras)
         for c in site.children:
             self.generic(el, c, "children")
         return name
@@ -315,12 +344,7 @@ class _Writer(NodeWriter):
             etree.SubElement(g, "Coordinate", USE=self.segment_coord)
         else:
             etree.SubElement(g, "Coordinate", point=format_floats(m.points, group=3))
-        if m.normals is not None:
-            etree.SubElement(g, "Normal", vector=format_floats(m.normals, group=3))
-        if m.tex_coords is not None:
-            etree.SubElement(g, "TextureCoordinate", point=format_floats(m.tex_coords, group=2))
-        if m.colors is not None:
-            etree.SubElement(g, "Color", color=format_floats(m.colors, group=3))
+        _vertex_data(g, m)
 
     def routes(self, scene_el: etree._Element, joints: list[Joint]) -> None:
         """The source's ROUTEs, between the nodes written here: those into a joint re-pointed at its

@@ -180,3 +180,24 @@ def test_marvin_names_two_joints_alike_and_the_second_is_renamed(caplog):
     assert names.count("l_thumb1") == 1 and names.count("l_thumb1_2") == 1
     assert "marvin_005.wrl:935: a second joint named 'l_thumb1' (the first is at line 635) is renamed " \
            "'l_thumb1_2'" in caplog.text
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_no_node_of_the_source_is_lost_without_its_reason(name):
+    """Nodes counted by type in the source and the output (bench/bench_corpus.py counts them the
+    same way for docs/benchmarks.md): a type with fewer out than in is one the rebase folds, and
+    by no more than the source holds of it inside segments."""
+    from bench.bench_corpus import REASONS, _in_segments, _xml_counts, source_counts
+
+    path = _path(name)
+    logging.disable(logging.WARNING)
+    try:
+        out = x3d.to_x3d(rebase(files.read_humanoid(path)), x3d.X3DOptions(script=False))
+    finally:
+        logging.disable(logging.NOTSET)
+    cin, rin, pin = source_counts(path)
+    cout, rout, pout = _xml_counts(etree.fromstring(out, etree.XMLParser(huge_tree=True)))
+    assert (rout, pout) == (rin, pin)
+    inside = _in_segments(path)
+    lost = {k: cin[k] - cout[k] for k in cin if cout[k] < cin[k]}
+    assert all(k in REASONS and n <= inside[k] for k, n in lost.items()), lost
