@@ -29,7 +29,7 @@ from typing import BinaryIO, Callable, Iterator
 from .errors import HanimError
 
 __all__ = [
-    "read_bytes", "read_text", "decode", "read_humanoid", "write_bytes", "write_humanoid", "output_format",
+    "read_bytes", "read_text", "decode", "read_humanoid", "read_scene", "write_bytes", "write_humanoid", "output_format",
     "READERS", "WRITERS", "MAX_DECOMPRESSED", "bundled_model", "atomic_writer",
 ]
 
@@ -99,53 +99,70 @@ def _display(path: str | Path) -> str:
     return "<stdin>" if str(path) == "-" else Path(path).name
 
 
-def _read_x3d(text: str, name: str):
-    from .x3d_reader import read_x3d
+def _parse_x3d(text: str, name: str):
+    from .x3d_reader import parse_x3d
 
-    return read_x3d(text, name)
+    return parse_x3d(text, name)
 
 
-def _read_vrml(text: str, name: str):
-    from .extract import from_scene
+def _parse_x3dj(text: str, name: str):
+    from .x3d_encodings import json_to_xml
+    from .x3d_reader import parse_x3d
+
+    return parse_x3d(json_to_xml(text, name).decode("utf-8"), name)
+
+
+def _parse_vrml(text: str, name: str):
     from .vrml import parse
 
-    return from_scene(parse(text, name))
+    return parse(text, name)
 
 
-def _read_x3dv(text: str, name: str):
-    from .vrml import parse
+def _x3d_humanoid(graph):
     from .x3d_reader import humanoid_of_x3d
 
-    return humanoid_of_x3d(parse(text, name))
+    return humanoid_of_x3d(graph)
 
 
-def _read_x3dj(text: str, name: str):
-    from .x3d_encodings import json_to_xml
-    from .x3d_reader import read_x3d
+def _vrml_humanoid(graph):
+    from .extract import from_scene
 
-    return read_x3d(json_to_xml(text, name).decode("utf-8"), name)
+    return from_scene(graph)
 
 
-# name, content test, reader(text, name) -> Humanoid
-READERS: list[tuple[str, Callable[[str], bool], Callable]] = [
-    ("x3d", lambda head: head.startswith("<"), _read_x3d),
-    ("x3dj", lambda head: head.startswith("{"), _read_x3dj),
-    ("x3dv", lambda head: head.startswith("#X3D"), _read_x3dv),
-    ("vrml", lambda head: True, _read_vrml),
+# name, content test, parser(text, name) -> Scene, humanoid(Scene) -> Humanoid
+READERS: list[tuple[str, Callable[[str], bool], Callable, Callable]] = [
+    ("x3d", lambda head: head.startswith("<"), _parse_x3d, _x3d_humanoid),
+    ("x3dj", lambda head: head.startswith("{"), _parse_x3dj, _x3d_humanoid),
+    ("x3dv", lambda head: head.startswith("#X3D"), _parse_vrml, _x3d_humanoid),
+    ("vrml", lambda head: True, _parse_vrml, _vrml_humanoid),
 ]
 
 
-def read_humanoid(path: str | Path, *, max_decompressed: int | None = None):
-    """Read a VRML97 (.wrl, .wrl.gz, .wrz) or X3D (XML, ClassicVRML or JSON) humanoid from a path,
-    by its content."""
+def read_scene(path: str | Path, *, max_decompressed: int | None = None):
+    """A scene file (VRML97, or X3D in any of its three encodings, by its content) as the generic
+    scene graph, with the name of its format."""
     text = read_text(path, limit=max_decompressed)
     head = text.lstrip("\ufeff \t\r\n")[:200]
-    for fmt, test, reader in READERS:
+    for fmt, test, parse, _ in READERS:
         if test(head):
-            h = reader(text, _display(path))
-            h.source_format = fmt
-            return h
+            return fmt, parse(text, _display(path))
     raise AssertionError("the last reader takes everything")  # pragma: no cover
+
+
+def read_humanoid(path: str | Path, *, max_decompressed: int | None = None, inline: str = "keep"):
+    """Read a VRML97 (.wrl, .wrl.gz, .wrz) or X3D (XML, ClassicVRML or JSON) humanoid from a path,
+    by its content. ``inline="embed"`` puts the content of local Inline files in place of the
+    Inline nodes first (:mod:`.inline`), so it is rebased with its segment."""
+    fmt, graph = read_scene(path, max_decompressed=max_decompressed)
+    if inline == "embed":
+        from .inline import embed
+
+        embed(graph, Path(path) if str(path) != "-" else Path.cwd() / "<stdin>", max_decompressed=max_decompressed)
+    finish = next(f for name, _, _, f in READERS if name == fmt)
+    h = finish(graph)
+    h.source_format = fmt
+    return h
 
 
 def _write_x3d(h, path: str, *, x3d_version: str = "4.0", script: bool = True, pose=None, **_) -> bytes:

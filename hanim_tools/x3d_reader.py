@@ -26,7 +26,7 @@ from .humanoid import SCRIPT_NAME, Humanoid
 from .errors import X3DInputError
 from .vrml import MAX_DEPTH
 
-__all__ = ["read_x3d", "parse_attribute", "humanoid_of_x3d"]
+__all__ = ["read_x3d", "parse_x3d", "parse_attribute", "humanoid_of_x3d"]
 
 log = logging.getLogger(__name__)
 
@@ -246,6 +246,11 @@ def read_x3d(text: str, filename: str = "<x3d>") -> Humanoid:
     well formed or not X3D, and :class:`~hanim_tools.errors.HumanoidError`
     when it holds no usable humanoid.
     """
+    return humanoid_of_x3d(parse_x3d(text, filename))
+
+
+def parse_x3d(text: str, filename: str = "<x3d>") -> scene.Scene:
+    """An X3D XML document as the generic scene graph (nodes, PROTOs, ROUTEs, DEF names, meta)."""
     parser = etree.XMLParser(resolve_entities=False, no_network=True, huge_tree=True, remove_comments=True,
                              load_dtd=False)
     try:
@@ -265,9 +270,8 @@ def read_x3d(text: str, filename: str = "<x3d>") -> Humanoid:
     nodes = [n for n in (reader.node(el) for el in scene_el) if n is not None]
     head = root.find("head")
     meta = [(m.get("name", ""), m.get("content", "")) for m in (head.findall("meta") if head is not None else [])]
-    graph = scene.Scene(header=f"X3D {version}", nodes=nodes, protos=reader.protos, routes=reader.routes,
-                        defs=reader.defs, filename=filename, warnings=reader.warnings, meta=meta)
-    return humanoid_of_x3d(graph)
+    return scene.Scene(header=f"X3D {version}", nodes=nodes, protos=reader.protos, routes=reader.routes,
+                       defs=reader.defs, filename=filename, warnings=reader.warnings, meta=meta)
 
 
 def humanoid_of_x3d(graph: scene.Scene) -> Humanoid:

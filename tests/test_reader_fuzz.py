@@ -24,9 +24,9 @@ _TOKENS = ["USE", "DEF A", "DEF A Group { children [ USE A ] }", "[", "]", "{", 
 
 def _read(text: str, name: str):
     head = text.lstrip("\ufeff \t\r\n")[:200]
-    for _, test, reader in READERS:
+    for _, test, parse, finish in READERS:
         if test(head):
-            return reader(text, name)
+            return finish(parse(text, name))
     raise AssertionError("unreachable")
 
 

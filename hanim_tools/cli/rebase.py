@@ -37,9 +37,10 @@ def parser() -> argparse.ArgumentParser:
         "HAnim humanoid whose segments rotate about their own joints, or a UsdSkel character.",
         epilog="Example: hanim-rebase models/AndyLow.wrl -o Andy.x3d --report",
     )
-    p.add_argument("input", help="input humanoid: VRML97 (.wrl, .wrl.gz, .wrz) or X3D XML (.x3d), by content")
+    p.add_argument("input", help="input humanoid: VRML97 (.wrl, .wrl.gz, .wrz) or X3D (.x3d, .x3dv, .x3dj), "
+                   "by content")
     p.add_argument("-o", "--output", required=True,
-                   help="output file: .x3d, .usda, .usd or .usdc; - for X3D on stdout")
+                   help="output file: .x3d, .x3dv, .x3dj, .usda, .usd or .usdc; - for X3D on stdout")
     p.add_argument("--layout", choices=("local", "centers"), default="local",
                    help="local: vertices relative to their joint, nested translations (the thesis's "
                    "Andy, default); centers: vertices in the humanoid frame, joint centers set")
@@ -60,6 +61,9 @@ def parser() -> argparse.ArgumentParser:
                    help="USD output: pose the SkelAnimation, JSON {joint: [x, y, z, angle]} (default: rest pose)")
     p.add_argument("--max-decompressed", type=int, metavar="BYTES",
                    help="largest size a .wrl.gz may decompress to (default 512 MiB, or $HANIM_MAX_DECOMPRESSED)")
+    p.add_argument("--inline", choices=("keep", "embed"), default="keep",
+                   help="keep Inline nodes as they are (default), or embed the content of local Inline files "
+                   "(.wrl, .wrl.gz, .x3d, .x3dv, .x3dj; nested, cycle-safe) so it is rebased with its segment")
     p.add_argument("--report", action="store_true",
                    help="print one line per joint: number, name, parent, world position, translation, vertices")
     add_common(p)
@@ -105,7 +109,7 @@ def convert(args: argparse.Namespace) -> int:
     size = 0 if args.input == "-" else os.path.getsize(args.input) if os.path.exists(args.input) else 0
     progress = Progress(["read", "rebase", "write"], enabled=size > 4_000_000)
     progress.step("read")
-    source = files.read_humanoid(args.input, max_decompressed=args.max_decompressed)
+    source = files.read_humanoid(args.input, max_decompressed=args.max_decompressed, inline=args.inline)
     ratios = load_rig(files.read_text(args.rig, "rig file"), args.rig) if args.rig else {}
     for name, value in args.ratio:
         ratios[name] = parse_ratio(name, value, "--ratio")

@@ -1,0 +1,134 @@
+"""--inline embed: local Inline files (.wrl, .wrl.gz, .x3d) are read in place of their Inline nodes and
+their geometry rebased with the segment's; cycles, depth, missing and remote files stay Inlines with
+one warning per kind; --inline keep (the default) leaves every Inline as it is."""
+
+from __future__ import annotations
+
+import gzip
+import logging
+import subprocess
+from pathlib import Path
+
+import numpy as np
+from lxml import etree
+
+from hanim_tools import files, inline, x3d
+from hanim_tools.rebase import RebaseOptions, rebase
+
+from .conftest import _floats, _matrix
+from .test_scene_content import H11
+
+BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
+
+MAIN = H11 + """DEF H Humanoid { name "h" humanoidBody [
+  DEF HR Joint { name "HumanoidRoot" center 0 1 0 children [
+    Segment { name "sacrum" children [
+      Transform { translation 0 1 0 children Inline { url [ "http://example.org/x.wrl" "parts/hips.wrl" ] } }
+    ] }
+    DEF LH Joint { name "l_hip" center 0.1 0.9 0 children [
+      Segment { name "l_thigh" children [ Inline { url "parts/thigh.x3d" } Inline { url "gone.wrl" } ] } ] }
+  ] } ] }
+"""
+HIPS = """#VRML V2.0 utf8
+Shape { geometry IndexedFaceSet { coord Coordinate { point [ -0.1 0 0, 0.1 0 0, 0 0.1 0 ] } coordIndex [ 0 1 2 -1 ] } }
+Transform { translation 0 -0.05 0 children Inline { url "deeper/belt.wrl.gz" } }
+Inline { url "../main.wrl" }
+"""
+BELT = """#VRML V2.0 utf8
+Shape { geometry IndexedFaceSet { coord Coordinate { point [ -0.15 0 0, 0.15 0 0, 0 0 0.05 ] } coordIndex [ 0 1 2 -1 ] } }
+"""
+THIGH = """<X3D version="4.0"><Scene>
+  <Shape><IndexedFaceSet coordIndex="0 1 2 -1"><Coordinate point="0.05 0.9 0 0.15 0.9 0 0.1 0.5 0"/></IndexedFaceSet></Shape>
+</Scene></X3D>"""
+
+
+def _tree(tmp_path: Path) -> Path:
+    (tmp_path / "parts" / "deeper").mkdir(parents=True)
+    main = tmp_path / "main.wrl"
+    main.write_text(MAIN, encoding="utf-8")
+    (tmp_path / "parts" / "hips.wrl").write_text(HIPS, encoding="utf-8")
+    (tmp_path / "parts" / "deeper" / "belt.wrl.gz").write_bytes(gzip.compress(BELT.encode()))
+    (tmp_path / "parts" / "thigh.x3d").write_text(THIGH, encoding="utf-8")
+    return main
+
+
+def _segment_points(data: bytes) -> dict[str, np.ndarray]:
+    """Per segment, the world vertices of its IndexedFaceSets through joints and Transforms (lxml alone)."""
+    root = etree.fromstring(data)
+    out: dict[str, list] = {}
+
+    def content(el, M, name):
+        if el.tag == "Transform":
+            M = M @ _matrix(el)
+        if el.tag in ("Transform", "Group"):
+            for c in el:
+                content(c, M, name)
+        elif el.tag == "Shape":
+            for g in el:
+                c = g.find("Coordinate")
+                if c is not None:
+                    p = _floats(c.get("point"), ()).reshape(-1, 3)
+                    out[name].append(p @ M[:3, :3].T + M[:3, 3])
+
+    def joint(el, M):
+        M = M @ _matrix(el)
+        for c in el:
+            if c.tag == "HAnimSegment":
+                out.setdefault(c.get("name"), [])
+                for cc in c:
+                    content(cc, M, c.get("name"))
+            elif c.tag == "HAnimJoint" and not c.get("USE"):
+                joint(c, M)
+
+    hum = root.find(".//HAnimHumanoid")
+    for j in hum:
+        if j.tag == "HAnimJoint" and j.get("containerField") == "skeleton":
+            joint(j, np.eye(4))
+    return {k: np.concatenate(v) if v else np.zeros((0, 3)) for k, v in out.items()}
+
+
+def test_embed_reads_local_inlines_and_rebases_their_geometry(tmp_path, caplog):
+    main = _tree(tmp_path)
+    with caplog.at_level(logging.WARNING):
+        h = files.read_humanoid(main, inline="embed")
+    for layout in ("local", "centers"):
+        out = x3d.to_x3d(rebase(h, RebaseOptions(layout=layout)))
+        assert b"<Inline" in out  # gone.wrl and the cycle back to main.wrl stay Inlines
+        pts = _segment_points(out)
+        # hips.wrl under the Transform (0 1 0), belt.wrl.gz under a further (0 -0.05 0), thigh.x3d as is.
+        want_sacrum = np.array([[-0.1, 1, 0], [0.1, 1, 0], [0, 1.1, 0], [-0.15, 0.95, 0], [0.15, 0.95, 0],
+                                [0, 0.95, 0.05]])
+        np.testing.assert_allclose(np.sort(pts["sacrum"], axis=0), np.sort(want_sacrum, axis=0), atol=1e-9)
+        np.testing.assert_allclose(pts["l_thigh"], [[0.05, 0.9, 0], [0.15, 0.9, 0], [0.1, 0.5, 0]], atol=1e-9)
+    # The rebase measures the embedded geometry: the thigh's joint moves to its connection point.
+    assert not np.allclose(rebase(h).joint("l_hip").translation, [0.1, -0.1, 0])
+    text = caplog.text
+    assert "1 Inline(s) that include themselves (a cycle) kept as Inline" in text and "main.wrl" in text
+    assert "1 Inline(s) whose file is missing kept as Inline (the first: main.wrl:14 (gone.wrl))" in text
+
+
+def test_keep_is_the_default_and_leaves_every_inline(tmp_path):
+    main = _tree(tmp_path)
+    out = x3d.to_x3d(rebase(files.read_humanoid(main)))
+    urls = [el.get("url") for el in etree.fromstring(out).iter("Inline")]
+    assert urls == ['"http://example.org/x.wrl" "parts/hips.wrl"', '"parts/thigh.x3d"', '"gone.wrl"']
+
+
+def test_embed_is_depth_limited(tmp_path, caplog):
+    main = tmp_path / "main.wrl"
+    main.write_text(MAIN.replace('"parts/hips.wrl"', '"n0.wrl"'), encoding="utf-8")
+    for k in range(inline.MAX_DEPTH + 3):
+        (tmp_path / f"n{k}.wrl").write_text(f'#VRML V2.0 utf8\nInline {{ url "n{k + 1}.wrl" }}\n', encoding="utf-8")
+    with caplog.at_level(logging.WARNING):
+        files.read_humanoid(main, inline="embed")
+    assert f"Inline(s) nested deeper than {inline.MAX_DEPTH} kept as Inline" in caplog.text
+
+
+def test_hanim_rebase_inline_embed_on_the_command_line(tmp_path):
+    main = _tree(tmp_path)
+    out = tmp_path / "out.x3d"
+    r = subprocess.run([str(BIN / "hanim-rebase"), str(main), "-o", str(out), "--inline", "embed"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "cycle" in r.stderr and "Traceback" not in r.stderr
+    assert len(_segment_points(out.read_bytes())["sacrum"]) == 6
