@@ -1,0 +1,96 @@
+"""hanim-export: a recording (or hanim-sim ground truth) as motion on a humanoid: BVH, X3D, USD, glTF."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+from .common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+
+__all__ = ["parser", "main", "load_clip"]
+
+log = logging.getLogger("hanim_tools")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-export",
+        description="Turn a recording (hanim-record's .mcap) or hanim-sim ground truth (.npz) into motion on a "
+        "humanoid, in the format the output's extension names: .bvh, .x3d, .usda/.usdc/.usd, .glb/.gltf.",
+        epilog="Example: hanim-export session.mcap -o session.bvh --unit cm",
+    )
+    p.add_argument("input", help="a frame recording (.mcap) or hanim-sim --out ground truth (.npz)")
+    p.add_argument("-o", "--output", required=True, help="the motion file: .bvh, .x3d, .usda, .usdc, .usd, .glb, .gltf")
+    p.add_argument("--humanoid", metavar="FILE", help="the humanoid to move (any file hanim-rebase reads; "
+                   "default the bundled AndyLow, rebased: Andy)")
+    p.add_argument("--map", action="append", default=[], metavar="JOINT=CLIP_JOINT",
+                   help="drive a humanoid joint by a joint of the recording of another name (repeatable); "
+                   "joints are matched by name otherwise")
+    p.add_argument("--rate", type=float, help="resample to this rate in Hz (default: the recording's)")
+    p.add_argument("--start", type=float, help="from this many seconds into the recording")
+    p.add_argument("--end", type=float, help="up to this many seconds into the recording")
+    p.add_argument("--tolerance", type=float, default=0.0, metavar="DEG",
+                   help="keyframe reduction: keep only the samples needed to stay within DEG degrees of every "
+                   "sample (X3D 3.3, USD, glTF; BVH and HAnimMotion keep every frame); default 0, every sample")
+    p.add_argument("--unit", choices=("m", "cm"), default="m", help="BVH: offsets and positions in m or cm")
+    p.add_argument("--x3d-version", choices=("4.0", "3.3"), default="4.0",
+                   help="X3D: 4.0 writes an HAnimMotion, 3.3 a TimeSensor and OrientationInterpolators")
+    add_common(p)
+    return p
+
+
+def load_clip(path: str):
+    """A recording or ground truth file as a clip."""
+    from .. import files
+    from ..errors import HanimError
+    from ..motion import Clip
+    from ..recording import clip_of, read
+
+    data = files.read_bytes(path, "recording")
+    if data[:8] == b"\x89MCAP0\r\n":
+        return clip_of(read(path))
+    if data[:2] == b"PK":
+        import io
+
+        import numpy as np
+
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+                return Clip.from_truth({k: npz[k] for k in npz.files})
+        except ValueError as exc:
+            raise HanimError(f"{path}: not readable ground truth: {exc}") from None
+    raise HanimError(f"{path}: neither an MCAP recording nor hanim-sim ground truth (.npz)")
+
+
+def _export(args) -> int:
+    from .. import files
+    from ..errors import HanimError
+    from ..export import EXPORTERS, ExportOptions, export_clip
+    from ..rebase import RebaseOptions, rebase
+    from pathlib import Path
+
+    if Path(args.output).suffix.lower() not in EXPORTERS:
+        raise HanimError(f"{args.output}: unknown motion format; expected one of {', '.join(sorted(EXPORTERS))}")
+    mapping = {}
+    for item in args.map:
+        a, sep, b = item.partition("=")
+        if not sep or not a or not b:
+            raise HanimError(f"--map expects JOINT=CLIP_JOINT, got {item!r}")
+        mapping[a] = b
+    t0 = time.perf_counter()
+    clip = load_clip(args.input)
+    h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
+    options = ExportOptions(rate=args.rate, start=args.start, end=args.end, tolerance_deg=args.tolerance,
+                            unit=args.unit, x3d_version=args.x3d_version, mapping=mapping)
+    files.write_bytes(args.output, export_clip(clip, h, args.output, options))
+    log.info("%s: %d frames (%.1f s at %g Hz) in %.2f s", args.output, clip.frames, clip.duration, clip.rate,
+             time.perf_counter() - t0)
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-export FILE -o OUT [--humanoid H] [--rate HZ] [--start S] [--end S] [--tolerance DEG]."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args))
+    return run_command("hanim-export", lambda: _export(args))

@@ -1,0 +1,160 @@
+"""hanim-record: record a live session from a hanim-serve into an MCAP file (docs/recording.md)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import EXIT_OK, add_common, add_secret, on_signals, run_command, secret_of, setup_logging, verbosity
+
+__all__ = ["parser", "main"]
+
+log = logging.getLogger("hanim_tools")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-record",
+        description="Record a live session as a client of a hanim-serve: the welcome's skeleton and sensor "
+        "layout, every frame (sensor orientations with their status) and every reset, into one MCAP file "
+        "(readable in Foxglove and by the mcap tools; see docs/recording.md).",
+        epilog="Example: hanim-record --server 127.0.0.1 -o session.mcap --duration 60",
+    )
+    p.add_argument("--server", required=True, help="host of the hanim-serve, HOST or HOST:PORT")
+    p.add_argument("--port", type=int, default=7000, help="its port (default 7000)")
+    p.add_argument("--name", default="hanim-record", help="client name shown by the server")
+    add_secret(p, "if the server asks for one")
+    p.add_argument("-o", "--output", required=True, help="the recording (.mcap)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds of recording")
+    p.add_argument("--split-size", type=float, metavar="MB", help="start a new file after this many MB")
+    p.add_argument("--split-time", type=float, metavar="S", help="start a new file after this many seconds")
+    p.add_argument("--no-reconnect", action="store_true", help="stop when the server goes away")
+    p.add_argument("--status", choices=("auto", "on", "off"), default="auto",
+                   help="a status line on stderr every second (auto: when stderr is a terminal)")
+    add_common(p)
+    return p
+
+
+def _part(path: Path, k: int, split: bool) -> Path:
+    return path if not split else path.with_name(f"{path.stem}-{k:03d}{path.suffix or '.mcap'}")
+
+
+class _Output:
+    """The current MCAP file, split by size or time; each part starts with the layout."""
+
+    def __init__(self, args) -> None:
+        self.path = Path(args.output)
+        self.split = bool(args.split_size or args.split_time)
+        self.max_bytes = int(args.split_size * 1e6) if args.split_size else None
+        self.max_s = args.split_time
+        self.k = 0
+        self.file = None
+        self.rec = None
+        self.opened = 0.0
+        self.parts: list[Path] = []
+        self.total_bytes = 0
+
+    def open(self, layout) -> None:
+        from ..recording import FrameRecorder
+
+        self.close()
+        self.k += 1
+        part = _part(self.path, self.k, self.split)
+        try:
+            self.file = open(part, "wb")
+        except OSError as exc:
+            from ..errors import HanimError
+
+            raise HanimError(f"{part}: cannot write: {exc.strerror}") from exc
+        self.rec = FrameRecorder(self.file)
+        self.parts.append(part)
+        self.opened = time.monotonic()
+        if layout is not None:
+            self.rec.write_layout(layout)
+
+    def size(self) -> int:
+        return self.file.tell() if self.file is not None else 0
+
+    def due(self) -> bool:
+        return self.split and ((self.max_bytes is not None and self.size() >= self.max_bytes)
+                               or (self.max_s is not None and time.monotonic() - self.opened >= self.max_s))
+
+    def flush(self) -> None:
+        if self.file is not None:
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.finish()
+            self.total_bytes += self.size()
+            self.file.close()
+            self.rec = self.file = None
+
+
+async def _record(args) -> int:
+    from ..mutup import datagrams as D
+    from ..mutup.client import MutupClient
+
+    host, _, port = args.server.partition(":")
+    client = MutupClient(host, int(port) if port else args.port, name=args.name, secret=secret_of(args),
+                         reconnect=not args.no_reconnect)
+    out = _Output(args)
+    show = args.status == "on" or (args.status == "auto" and sys.stderr.isatty())
+    start = None
+    last = time.monotonic()
+    layout = None
+    on_signals(asyncio.current_task().cancel)
+    try:
+        async for f in client.frames():
+            now = time.monotonic()
+            if client.layout is not None and client.layout != layout:
+                layout = client.layout
+                if out.rec is None:
+                    out.open(layout)
+                else:
+                    out.rec.write_layout(layout)
+            if start is None:
+                start = now
+            for r in client.take_resets():
+                out.rec.write_reset(r.seq, r.by, r.kind)
+            mask = int(np.sum(np.left_shift(1, np.flatnonzero(f.present)))) if f.present.any() else 0
+            out.rec.write_frame(D.encode_frame(f.seq, f.counter, f.timestamp_us, f.quats, f.status, mask, f.flags),
+                                f.timestamp_us)
+            if now - last >= 0.5:
+                out.flush()  # what a SIGKILL may lose: the chunk being filled and half a second
+                if show:
+                    r = client.receiver
+                    seen = r.received + r.gaps
+                    loss = 100.0 * r.gaps / seen if seen else 0.0
+                    sys.stderr.write(f"\rrecording {now - start:7.1f} s | {out.rec.frames} frames | "
+                                     f"{(out.total_bytes + out.size()) / 1e6:7.2f} MB | loss {loss:.2f}%   ")
+                last = now
+            if out.due():
+                out.open(layout)
+            if args.duration and now - start >= args.duration:
+                break
+    except asyncio.CancelledError:
+        pass
+    finally:
+        await client.close()
+        out.close()
+        if show:
+            sys.stderr.write("\n")
+    if not out.parts:
+        log.warning("no frames arrived; nothing was recorded")
+    for p in out.parts:
+        log.info("wrote %s", p)
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-record --server HOST[:PORT] -o FILE.mcap [--duration S] [--split-size MB | --split-time S]."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args, 1))
+    return run_command("hanim-record", lambda: asyncio.run(_record(args)))

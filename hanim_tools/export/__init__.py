@@ -1,0 +1,96 @@
+"""Motion out: a clip (:class:`~hanim_tools.motion.Clip`) on a humanoid, to the tools people animate with.
+
+One writer module per format, chosen by the output's extension (:data:`EXPORTERS`):
+``.bvh`` (:mod:`.bvh`), ``.x3d`` (:mod:`.x3d_anim`: X3D 4.0 HAnimMotion, or for 3.3 a TimeSensor
+with an OrientationInterpolator per joint), ``.usda``/``.usdc``/``.usd`` (:mod:`.usd_anim`: a
+UsdSkel SkelAnimation of time samples) and ``.glb``/``.gltf`` (:mod:`.gltf`: a skinned mesh, its
+skeleton and one animation). Each takes the rebased humanoid (``local`` layout: every joint's place
+is its translation, no rest rotations, so a joint-local rotation means the same in every format)
+and the clip already on its joints (:func:`prepare`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..errors import HanimError
+from ..humanoid import Humanoid
+from ..motion import Clip
+
+__all__ = ["EXPORTERS", "ExportOptions", "prepare", "export_clip", "skeleton_of"]
+
+
+@dataclass
+class ExportOptions:
+    rate: float | None = None  # resample to this rate (Hz)
+    start: float | None = None  # seconds of the clip
+    end: float | None = None
+    tolerance_deg: float = 0.0  # keyframe reduction bound (0: every sample), where the format has keys
+    unit: str = "m"  # BVH: m or cm
+    x3d_version: str = "4.0"
+    mapping: dict[str, str] | None = None  # humanoid joint -> clip joint
+
+
+def skeleton_of(h: Humanoid) -> tuple[list[str], list[int], np.ndarray]:
+    """Joint names (parents first), parent numbers and each joint's offset from its parent (J, 3),
+    of a humanoid in the ``local`` layout."""
+    joints = list(h.root.walk())
+    index = {id(j): k for k, j in enumerate(joints)}
+    if any(np.any(j.center != 0) for j in joints):
+        raise HanimError("motion export needs the humanoid in the local layout (joint places as translations)")
+    parents = [index[id(j.parent)] if j.parent is not None else -1 for j in joints]
+    return [j.name for j in joints], parents, np.array([j.translation for j in joints], dtype=float)
+
+
+def prepare(clip: Clip, h: Humanoid, options: ExportOptions) -> Clip:
+    """The clip cut, resampled and put on the humanoid's joints."""
+    if options.start is not None or options.end is not None:
+        clip = clip.between(options.start, options.end)
+    if options.rate:
+        clip = clip.resampled(options.rate)
+    names, parents, _ = skeleton_of(h)
+    return clip.on(names, parents, options.mapping)
+
+
+def _bvh(clip, h, path, o):
+    from .bvh import to_bvh
+
+    return to_bvh(clip, h, unit=o.unit)
+
+
+def _x3d(clip, h, path, o):
+    from .x3d_anim import to_x3d_motion
+
+    return to_x3d_motion(clip, h, version=o.x3d_version, tolerance=np.radians(o.tolerance_deg),
+                         title=Path(path).name)
+
+
+def _usd(clip, h, path, o):
+    from .usd_anim import to_usd_motion
+
+    return to_usd_motion(clip, h, Path(path).suffix.lower().lstrip("."), tolerance=np.radians(o.tolerance_deg))
+
+
+def _gltf(clip, h, path, o):
+    from .gltf import to_gltf
+
+    return to_gltf(clip, h, binary=Path(path).suffix.lower() == ".glb", tolerance=np.radians(o.tolerance_deg))
+
+
+# extension -> writer(clip on the humanoid, humanoid, path, options) -> bytes
+EXPORTERS: dict[str, Callable] = {".bvh": _bvh, ".x3d": _x3d, ".usda": _usd, ".usdc": _usd, ".usd": _usd,
+                                  ".glb": _gltf, ".gltf": _gltf}
+
+
+def export_clip(clip: Clip, h: Humanoid, path: str, options: ExportOptions | None = None) -> bytes:
+    """The bytes of ``path``'s format for the clip on the (rebased, local layout) humanoid."""
+    options = options or ExportOptions()
+    ext = Path(path).suffix.lower()
+    if ext not in EXPORTERS:
+        raise HanimError(f"{path}: unknown motion format {ext or '(no extension)'!r}; expected one of "
+                         f"{', '.join(sorted(EXPORTERS))}")
+    return EXPORTERS[ext](prepare(clip, h, options), h, path, options)

@@ -1,0 +1,95 @@
+"""BVH (Biovision Hierarchy) out: the humanoid's skeleton as HIERARCHY, the clip as MOTION.
+
+Offsets are the rebased joint translations (``unit`` m or cm); the root has six channels
+``Xposition Yposition Zposition Zrotation Xrotation Yrotation`` (its absolute position, then its
+rotation), every other joint three, ``Zrotation Xrotation Yrotation``: a joint's rotation is
+``Rz(z) · Rx(x) · Ry(y)`` in degrees, applied in its parent's frame after its offset, which is
+what an H-Anim joint with no rest rotation does with its ``rotation``. A leaf joint ends in an
+``End Site`` along its segment (or 5 cm up when it has none). One frame per sample at the clip's
+rate (resample first for uneven times). Y is up, as in X3D; Blender's importer reads it as is.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..humanoid import Humanoid
+from ..motion import Clip
+from . import skeleton_of
+
+__all__ = ["to_bvh", "ROTATION_ORDER"]
+
+ROTATION_ORDER = "ZXY"  # the channel order, and scipy's intrinsic sequence for it
+
+
+def _num(v: float) -> str:
+    text = f"{v:.6f}".rstrip("0").rstrip(".")
+    return "0" if text in ("-0", "") else text
+
+
+def euler_degrees(q: np.ndarray) -> np.ndarray:
+    """(..., 4) w, x, y, z quaternions as (..., 3) Z, X, Y angles in degrees (intrinsic Z-X-Y)."""
+    flat = np.asarray(q, dtype=float).reshape(-1, 4)
+    e = Rotation.from_quat(flat[:, [1, 2, 3, 0]]).as_euler(ROTATION_ORDER, degrees=True)
+    return e.reshape(*np.shape(q)[:-1], 3)
+
+
+def to_bvh(clip: Clip, h: Humanoid, *, unit: str = "m") -> bytes:
+    names, parents, offsets = skeleton_of(h)
+    scale = {"m": 1.0, "cm": 100.0}[unit]
+    children: dict[int, list[int]] = {k: [] for k in range(len(names))}
+    for k, p in enumerate(parents):
+        if p >= 0:
+            children[p].append(k)
+    joints = list(h.root.walk())
+    lines: list[str] = ["HIERARCHY"]
+
+    def end_site(k: int) -> np.ndarray:
+        seg = joints[k].segment
+        if seg is not None and seg.vertex_count:
+            pts = seg.points
+            far = pts[np.argmax(np.linalg.norm(pts, axis=1))]
+            if np.linalg.norm(far) > 1e-6:
+                return far
+        return np.array([0.0, 0.05, 0.0])
+
+    def emit(k: int, depth: int) -> None:
+        pad = "  " * depth
+        head = "ROOT" if parents[k] < 0 else "JOINT"
+        lines.append(f"{pad}{head} {names[k]}")
+        lines.append(f"{pad}{{")
+        lines.append(f"{pad}  OFFSET {' '.join(_num(v * scale) for v in offsets[k])}")
+        if parents[k] < 0:
+            lines.append(f"{pad}  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation")
+        else:
+            lines.append(f"{pad}  CHANNELS 3 Zrotation Xrotation Yrotation")
+        for c in children[k]:
+            emit(c, depth + 1)
+        if not children[k]:
+            lines.append(f"{pad}  End Site")
+            lines.append(f"{pad}  {{")
+            lines.append(f"{pad}    OFFSET {' '.join(_num(v * scale) for v in end_site(k))}")
+            lines.append(f"{pad}  }}")
+        lines.append(f"{pad}}}")
+
+    order: list[int] = []
+
+    def visit(k: int) -> None:
+        order.append(k)
+        for c in children[k]:
+            visit(c)
+
+    emit(0, 0)
+    visit(0)
+    angles = euler_degrees(clip.rotations)  # (T, J, 3)
+    root_pos = np.tile(offsets[0], (clip.frames, 1))
+    if clip.translation is not None:
+        root_pos = root_pos + clip.translation
+    lines += ["MOTION", f"Frames: {clip.frames}", f"Frame Time: {1.0 / clip.rate:.6f}"]
+    for i in range(clip.frames):
+        row = [_num(v * scale) for v in root_pos[i]]
+        for k in order:
+            row.extend(_num(v) for v in angles[i, k])
+        lines.append(" ".join(row))
+    return ("\n".join(lines) + "\n").encode("ascii")

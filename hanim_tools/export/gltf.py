@@ -1,0 +1,174 @@
+"""glTF 2.0 out: the humanoid as a skinned mesh with its skeleton, and the clip as one animation.
+
+Nodes: one per joint (its ``translation`` the rebased offset, children as the skeleton nests),
+then the mesh's node. The mesh has one primitive per segment shape (IndexedFaceSets fanned into
+triangles, primitives tessellated), its vertices in the bind pose (the rest pose, humanoid
+frame), each rigidly skinned to its joint (``JOINTS_0`` one joint, ``WEIGHTS_0`` 1);
+``inverseBindMatrices`` undo each joint's rest place. The animation has one ``rotation``
+channel per animated joint (LINEAR, which glTF defines as slerp for rotations), keys reduced to
+the ``tolerance``, and a ``translation`` channel for the root when the clip moves it. Materials
+are metallic-roughness from each shape's Material (diffuse colour, transparency). X3D and glTF
+are both Y-up, right-handed, in metres, so nothing is converted. ``.glb``: one binary file;
+``.gltf``: JSON with the buffer as a base64 data URI.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+
+import numpy as np
+
+from ..humanoid import Humanoid, Mesh
+from ..motion import Clip, keyframes
+from . import skeleton_of
+
+__all__ = ["to_gltf"]
+
+_FLOAT, _USHORT, _UINT = 5126, 5123, 5125
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+
+
+class _Buffer:
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def add(self, array: np.ndarray, ctype: int, kind: str, target: int | None = None,
+            minmax: bool = False) -> int:
+        while len(self.data) % 4:
+            self.data.append(0)
+        raw = np.ascontiguousarray(array).tobytes()
+        view = {"buffer": 0, "byteOffset": len(self.data), "byteLength": len(raw)}
+        if target is not None:
+            view["target"] = target
+        self.data += raw
+        self.views.append(view)
+        acc = {"bufferView": len(self.views) - 1, "componentType": ctype, "count": int(len(array)), "type": kind}
+        if minmax:
+            flat = np.asarray(array).reshape(len(array), -1)
+            acc["min"] = [float(v) for v in flat.min(axis=0)]
+            acc["max"] = [float(v) for v in flat.max(axis=0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+
+def _triangles(m: Mesh) -> np.ndarray:
+    """Fan triangulation of an IndexedFaceSet's faces (indices into its points), (F, 3)."""
+    out = []
+    face: list[int] = []
+    ccw = bool(m.fields.get("ccw", True))
+    for i in list(np.asarray(m.coord_index).reshape(-1)) + [-1]:
+        if i < 0:
+            for k in range(1, len(face) - 1):
+                out.append((face[0], face[k], face[k + 1]) if ccw else (face[0], face[k + 1], face[k]))
+            face = []
+        else:
+            face.append(int(i))
+    return np.array(out, dtype=np.uint32).reshape(-1, 3)
+
+
+def _material(m: Mesh, cache: dict, materials: list) -> int:
+    from ..usd import _material_values
+
+    key = id(m.appearance.node) if m.appearance is not None else None
+    if key not in cache:
+        values = _material_values(m.appearance.node if m.appearance is not None else None)
+        r, g, b = values.get("diffuseColor", (0.8, 0.8, 0.8))
+        mat = {"pbrMetallicRoughness": {"baseColorFactor": [float(r), float(g), float(b),
+                                                             float(values.get("opacity", 1.0))],
+                                        "metallicFactor": 0.0,
+                                        "roughnessFactor": float(values.get("roughness", 0.8))},
+               "doubleSided": not bool(m.fields.get("solid", True))}
+        if values.get("opacity", 1.0) < 1.0:
+            mat["alphaMode"] = "BLEND"
+        materials.append(mat)
+        cache[key] = len(materials) - 1
+    return cache[key]
+
+
+def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 0.0) -> bytes:
+    from ..usd import _primitive_mesh
+
+    names, parents, offsets = skeleton_of(h)
+    joints = list(h.root.walk())
+    J = len(names)
+    world = np.zeros((J, 3))
+    for k, p in enumerate(parents):
+        world[k] = offsets[k] + (world[p] if p >= 0 else 0.0)
+    buf = _Buffer()
+    nodes: list[dict] = []
+    for k, n in enumerate(names):
+        node: dict = {"name": n}
+        if np.any(offsets[k]):
+            node["translation"] = [float(v) for v in offsets[k]]
+        kids = [c for c, p in enumerate(parents) if p == k]
+        if kids:
+            node["children"] = kids
+        nodes.append(node)
+    primitives, materials, cache = [], [], {}
+    for k, j in enumerate(joints):
+        if j.segment is None:
+            continue
+        meshes = [m for m in j.segment.meshes if m.kind == "IndexedFaceSet"]
+        meshes += [pm for pm in (_primitive_mesh(kept) for kept in j.segment.kept) if pm is not None]
+        for m in meshes:
+            tris = _triangles(m)
+            if not len(tris):
+                continue
+            used = np.unique(tris)
+            remap = np.full(len(m.points), -1, dtype=np.int64)
+            remap[used] = np.arange(len(used))
+            pos = (m.points[used] + world[k]).astype(np.float32)  # segment frame -> bind pose (humanoid frame)
+            attrs = {"POSITION": buf.add(pos, _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True),
+                     "JOINTS_0": buf.add(np.tile(np.array([k, 0, 0, 0], np.uint16), (len(used), 1)), _USHORT,
+                                         "VEC4", _ARRAY_BUFFER),
+                     "WEIGHTS_0": buf.add(np.tile(np.array([1, 0, 0, 0], np.float32), (len(used), 1)), _FLOAT,
+                                          "VEC4", _ARRAY_BUFFER)}
+            idx = buf.add(remap[tris].astype(np.uint32).reshape(-1), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER)
+            primitives.append({"attributes": attrs, "indices": idx, "material": _material(m, cache, materials)})
+    inverse_bind = np.tile(np.eye(4, dtype=np.float32), (J, 1, 1))
+    inverse_bind[:, :3, 3] = -world
+    ibm = buf.add(inverse_bind.transpose(0, 2, 1).reshape(J, 16), _FLOAT, "MAT4")  # column-major
+    doc: dict = {"asset": {"version": "2.0", "generator": "hanim-tools"}, "scene": 0}
+    scene_nodes = [0]
+    if primitives:
+        nodes.append({"name": f"{h.name}_mesh", "mesh": 0, "skin": 0})
+        scene_nodes.append(len(nodes) - 1)
+        doc["meshes"] = [{"name": h.name, "primitives": primitives}]
+        doc["materials"] = materials
+    doc["skins"] = [{"name": h.name, "joints": list(range(J)), "inverseBindMatrices": ibm, "skeleton": 0}]
+    samplers, channels = [], []
+    for k in range(J):
+        q = clip.rotations[:, k]
+        if np.allclose(np.abs(q[:, 0]), 1.0, atol=1e-12):
+            continue  # never turns
+        keep = keyframes(q, clip.times, tolerance)
+        t = buf.add(clip.times[keep].astype(np.float32), _FLOAT, "SCALAR", minmax=True)
+        v = buf.add(q[keep][:, [1, 2, 3, 0]].astype(np.float32), _FLOAT, "VEC4")  # glTF: x, y, z, w
+        samplers.append({"input": t, "output": v, "interpolation": "LINEAR"})
+        channels.append({"sampler": len(samplers) - 1, "target": {"node": k, "path": "rotation"}})
+    if clip.translation is not None:
+        t = buf.add(clip.times.astype(np.float32), _FLOAT, "SCALAR", minmax=True)
+        v = buf.add((clip.translation + offsets[0]).astype(np.float32), _FLOAT, "VEC3")
+        samplers.append({"input": t, "output": v, "interpolation": "LINEAR"})
+        channels.append({"sampler": len(samplers) - 1, "target": {"node": 0, "path": "translation"}})
+    if channels:
+        doc["animations"] = [{"name": "motion", "samplers": samplers, "channels": channels}]
+    doc["nodes"] = nodes
+    doc["scenes"] = [{"name": h.name, "nodes": scene_nodes}]
+    doc["accessors"] = buf.accessors
+    doc["bufferViews"] = buf.views
+    while len(buf.data) % 4:
+        buf.data.append(0)
+    if not binary:
+        doc["buffers"] = [{"byteLength": len(buf.data),
+                           "uri": "data:application/octet-stream;base64," + base64.b64encode(bytes(buf.data)).decode()}]
+        return (json.dumps(doc, indent=1) + "\n").encode("utf-8")
+    doc["buffers"] = [{"byteLength": len(buf.data)}]
+    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(buf.data), 0x004E4942) + bytes(buf.data)
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body

@@ -1,0 +1,24 @@
+"""USD out with the motion: the UsdSkel character with a SkelAnimation of time samples.
+
+``timeCodesPerSecond`` is the clip's rate, so time code ``t * rate`` is the sample at ``t``
+seconds; with a ``tolerance`` (radians) only the samples some joint needs are written (usd-core
+interpolates rotations between them, as slerp does)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..humanoid import Humanoid
+from ..motion import Clip, keyframes
+from ..usd import to_usd
+
+__all__ = ["to_usd_motion"]
+
+
+def to_usd_motion(clip: Clip, h: Humanoid, fmt: str = "usda", *, tolerance: float = 0.0) -> bytes:
+    keep = np.arange(clip.frames)
+    if tolerance > 0:
+        keep = np.unique(np.concatenate([keyframes(clip.rotations[:, k], clip.times, tolerance)
+                                         for k in range(len(clip.names))]))
+    return to_usd(h, "usda" if fmt == "usda" else "usdc", motion=(clip.times[keep], clip.rotations[keep]),
+                  fps=clip.rate)

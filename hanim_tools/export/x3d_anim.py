@@ -1,0 +1,89 @@
+"""X3D out with the motion in it: the humanoid (as hanim-rebase writes it) and its animation.
+
+X3D 4.0: an ``HAnimMotion`` (ISO/IEC 19775-1 26.3.x, H-Anim 2.0 motion data) in the humanoid's
+``motions``: ``joints`` names the animated joints, ``channels`` gives each ``3 Zrotation Xrotation
+Yrotation`` (the root ``6 Xposition Yposition Zposition ...`` when the clip moves it), ``values``
+holds one frame after another in degrees (as BVH does), ``frameDuration`` is one sample
+period; the clip is resampled to an even rate first. X3D 3.3: a ``TimeSensor`` (``cycleInterval``
+the clip's duration, looping) with one ``OrientationInterpolator`` per animated joint, its keys
+reduced to the ``tolerance`` (radians, 0: every sample), each ROUTEd to ``hanim_<joint>.set_rotation``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from lxml import etree
+
+from .. import quat
+from ..humanoid import Humanoid
+from ..motion import Clip, keyframes
+from ..numfmt import format_floats
+from ..x3d import X3DOptions, joint_def, to_x3d
+from .bvh import euler_degrees
+
+__all__ = ["to_x3d_motion", "CLOCK"]
+
+CLOCK = "hanim_motion_clock"
+
+
+def _animated(clip: Clip) -> list[int]:
+    ident = quat.identity()
+    return [k for k in range(len(clip.names))
+            if not np.allclose(np.abs(clip.rotations[:, k] @ ident), 1.0, atol=1e-12)] or [0]
+
+
+def to_x3d_motion(clip: Clip, h: Humanoid, *, version: str = "4.0", tolerance: float = 0.0,
+                  title: str | None = None) -> bytes:
+    doc = etree.fromstring(to_x3d(h, X3DOptions(version=version, title=title)))
+    scene = doc.find("Scene")
+    hum = scene.find(".//HAnimHumanoid")
+    animated = _animated(clip)
+    if version == "4.0":
+        if not np.allclose(np.diff(clip.times), 1.0 / clip.rate, rtol=1e-6, atol=1e-9):
+            clip = clip.resampled(clip.rate)
+        angles = euler_degrees(clip.rotations)  # (T, J, 3) Z, X, Y
+        channels, cols = [], []
+        for k in animated:
+            if k == 0 and clip.translation is not None:
+                channels.append("6 Xposition Yposition Zposition Zrotation Xrotation Yrotation")
+                cols.append(np.concatenate([clip.translation + h.root.translation, angles[:, k]], axis=1))
+            else:
+                channels.append("3 Zrotation Xrotation Yrotation")
+                cols.append(angles[:, k])
+        values = np.concatenate(cols, axis=1)
+        motion = etree.Element("HAnimMotion", DEF="hanim_motion", description="motion", containerField="motions")
+        motion.set("joints", " ".join(clip.names[k] for k in animated))
+        motion.set("channels", " ".join(channels))
+        motion.set("values", format_floats(values.reshape(-1)))
+        motion.set("frameDuration", format_floats([1.0 / clip.rate]))
+        motion.set("loop", "true")
+        motion.set("enabled", "true")
+        # After the skeleton and the lists (the schema puts motions among the humanoid's node fields).
+        hum.append(motion)
+        return etree.tostring(doc.getroottree(), xml_declaration=True, encoding="UTF-8", pretty_print=True)
+    duration = max(clip.duration, 1.0 / clip.rate)
+    clock = etree.Element("TimeSensor", DEF=CLOCK, cycleInterval=format_floats([duration]), loop="true")
+    script = scene.find("Script")
+    at = list(scene).index(script) if script is not None else len(scene)
+    scene.insert(at, clock)
+    at += 1
+    routes = []
+    for k in animated:
+        keep = keyframes(clip.rotations[:, k], clip.times, tolerance)
+        interp = etree.Element("OrientationInterpolator", DEF=f"{joint_def(clip.names[k])}_motion")
+        interp.set("key", format_floats(clip.times[keep] / duration))
+        interp.set("keyValue", format_floats(quat.to_axis_angle(clip.rotations[keep, k]), group=4))
+        scene.insert(at, interp)
+        at += 1
+        routes.append((CLOCK, "fraction_changed", interp.get("DEF"), "set_fraction"))
+        routes.append((interp.get("DEF"), "value_changed", joint_def(clip.names[k]), "set_rotation"))
+    if clip.translation is not None:
+        pos = etree.Element("PositionInterpolator", DEF=f"{joint_def(clip.names[0])}_motion_position")
+        pos.set("key", format_floats(clip.times / duration))
+        pos.set("keyValue", format_floats(clip.translation + h.root.translation, group=3))
+        scene.insert(at, pos)
+        routes.append((CLOCK, "fraction_changed", pos.get("DEF"), "set_fraction"))
+        routes.append((pos.get("DEF"), "value_changed", joint_def(clip.names[0]), "set_translation"))
+    for a, b, c, d in routes:
+        etree.SubElement(scene, "ROUTE", fromNode=a, fromField=b, toNode=c, toField=d)
+    return etree.tostring(doc.getroottree(), xml_declaration=True, encoding="UTF-8", pretty_print=True)

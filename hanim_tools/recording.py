@@ -1,0 +1,188 @@
+"""Recordings of a live session in MCAP (https://mcap.dev), and reading them back as frames or a clip.
+
+A frame recording (``hanim-record --server``) has three channels (docs/recording.md):
+
+``/hanim/layout``  (JSON, schema ``hanim.Layout``)
+    the welcome's skeleton and sensor layout: joint names, parents, rate, estimator; written
+    first and again whenever the server's layout changes.
+``/hanim/frames``  (message encoding ``hanim-mutup-frame``, schema ``hanim.Frame``)
+    each data datagram exactly as the server sent it (docs/protocol.md, "Data datagrams"):
+    sequence number, sensor counter, timestamp, and per sensor w, x, y, z and a status byte.
+    The log time is when it arrived (ns, Unix), the publish time the frame's own timestamp.
+``/hanim/resets``  (JSON, schema ``hanim.Reset``)
+    pose calibrations: the frame sequence number they take effect at, who asked, the kind.
+
+Chunks are small (:data:`CHUNK_BYTES`, about a second of 15 sensors at 100 Hz) and compressed
+with zstd, so a recording killed mid-way (SIGKILL, a full disk) stays readable up to its last
+complete chunk: :func:`read` stops at the damage, says so, and returns what came before.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+
+from . import quat
+from .errors import HanimError, RemoteProtocolError
+from .motion import Clip
+from .mutup import datagrams as D
+from .mutup.events import Layout
+
+__all__ = ["FrameRecorder", "Recording", "read", "clip_of", "CHUNK_BYTES", "PROFILE"]
+
+log = logging.getLogger(__name__)
+
+CHUNK_BYTES = 32 * 1024
+PROFILE = "hanim"
+LAYOUT_TOPIC, FRAMES_TOPIC, RESETS_TOPIC = "/hanim/layout", "/hanim/frames", "/hanim/resets"
+
+_LAYOUT_SCHEMA = {
+    "title": "hanim.Layout", "type": "object", "required": ["names", "parents", "rate"],
+    "properties": {"names": {"type": "array", "items": {"type": "string"}},
+                   "parents": {"type": "array", "items": {"type": "integer"}},
+                   "rate": {"type": "number"}, "estimator": {"type": "string"}, "sensors": {"type": "integer"}},
+}
+_RESET_SCHEMA = {
+    "title": "hanim.Reset", "type": "object", "required": ["seq", "kind"],
+    "properties": {"seq": {"type": "integer"}, "by": {"type": "string"}, "kind": {"type": "string"}},
+}
+_FRAME_SCHEMA = (b"hanim.Frame: a MUTUP data datagram (docs/protocol.md, Data datagrams), little-endian: magic "
+                 b"'MUTD', version u8, flags u8, seq u32, sample counter u32, timestamp u64 (us), sensor mask u16; "
+                 b"then for each sensor in the mask w, x, y, z float32 (sensor-to-earth, ENU) and a status u8.")
+
+
+class FrameRecorder:
+    """Writes a frame recording to a binary stream, chunk by chunk."""
+
+    def __init__(self, out: BinaryIO, *, chunk_size: int = CHUNK_BYTES) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.writer.start(profile=PROFILE, library="hanim-tools")
+        w = self.writer
+        layout_schema = w.register_schema("hanim.Layout", "jsonschema", json.dumps(_LAYOUT_SCHEMA).encode())
+        reset_schema = w.register_schema("hanim.Reset", "jsonschema", json.dumps(_RESET_SCHEMA).encode())
+        frame_schema = w.register_schema("hanim.Frame", "hanim-mutup-frame", _FRAME_SCHEMA)
+        self.layout_channel = w.register_channel(LAYOUT_TOPIC, "json", layout_schema)
+        self.frames_channel = w.register_channel(FRAMES_TOPIC, "hanim-mutup-frame", frame_schema)
+        self.resets_channel = w.register_channel(RESETS_TOPIC, "json", reset_schema)
+        self.frames = 0
+        self.layout: Layout | None = None
+        self._seq = 0
+
+    def _next(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def write_layout(self, layout: Layout, when_ns: int | None = None) -> None:
+        t = time.time_ns() if when_ns is None else when_ns
+        self.layout = layout
+        self.writer.add_message(self.layout_channel, t, json.dumps(layout.to_json()).encode(), t, self._next())
+
+    def write_frame(self, datagram: bytes, timestamp_us: int, when_ns: int | None = None) -> None:
+        t = time.time_ns() if when_ns is None else when_ns
+        self.writer.add_message(self.frames_channel, t, datagram, int(timestamp_us) * 1000, self._next())
+        self.frames += 1
+
+    def write_reset(self, seq: int, by: str, kind: str, when_ns: int | None = None) -> None:
+        t = time.time_ns() if when_ns is None else when_ns
+        msg = json.dumps({"seq": int(seq), "by": by, "kind": kind}).encode()
+        self.writer.add_message(self.resets_channel, t, msg, t, self._next())
+
+    def finish(self) -> None:
+        self.writer.finish()
+
+
+@dataclass
+class Recording:
+    """A frame recording read back: its layout, frames (in order) with their receive times, resets."""
+
+    layout: Layout
+    frames: list[D.Frame] = field(default_factory=list)
+    received_ns: list[int] = field(default_factory=list)
+    resets: list[dict] = field(default_factory=list)
+    complete: bool = True  # False: the file ends in a damaged or unfinished chunk
+    bad_frames: int = 0
+
+
+def read(path: str | Path) -> Recording:
+    """A frame recording; a truncated file is read up to its last complete chunk (``complete`` False)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
+
+    layout = None
+    frames: list[D.Frame] = []
+    received: list[int] = []
+    resets: list[dict] = []
+    complete = True
+    bad = 0
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise HanimError(f"{path}: cannot read the recording: {exc.strerror}") from exc
+    with f:
+        try:
+            # In file order, not sorted by time: sorting would read the whole file before the first
+            # message, and a killed recording has no end to read.
+            for schema, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(
+                    log_time_order=False):
+                if channel.topic == LAYOUT_TOPIC:
+                    try:
+                        layout = Layout.from_json(json.loads(message.data))
+                    except (ValueError, RemoteProtocolError) as exc:
+                        raise HanimError(f"{path}: its layout is not usable: {exc}") from None
+                elif channel.topic == FRAMES_TOPIC and layout is not None:
+                    try:
+                        frames.append(D.decode_frame(message.data, layout.sensors))
+                        received.append(message.log_time)
+                    except RemoteProtocolError:
+                        bad += 1
+                elif channel.topic == RESETS_TOPIC:
+                    try:
+                        r = json.loads(message.data)
+                        resets.append({"seq": int(r["seq"]), "by": str(r.get("by", "")), "kind": str(r["kind"])})
+                    except (ValueError, KeyError, TypeError):
+                        bad += 1
+        except (McapError, EOFError, ValueError, OSError) as exc:
+            complete = False
+            log.warning("%s: the recording ends early (%s); read up to its last complete chunk: %d frames",
+                        Path(path).name, type(exc).__name__, len(frames))
+    if layout is None:
+        raise HanimError(f"{path}: not a frame recording of hanim-record (no {LAYOUT_TOPIC} message)")
+    return Recording(layout, frames, received, resets, complete, bad)
+
+
+def clip_of(rec: Recording) -> Clip:
+    """The joint rotations a client would have shown: the frames through the pose solver, each reset
+    taking effect at its frame, times from the sensors' sample counter."""
+    from .stream import PoseSolver
+
+    if not rec.frames:
+        raise HanimError("the recording holds no frames")
+    solver = PoseSolver(rec.layout.parents)
+    resets = sorted(rec.resets, key=lambda r: r["seq"])
+    k = 0
+    rot = np.empty((len(rec.frames), rec.layout.sensors, 4))
+    for i, f in enumerate(rec.frames):
+        while k < len(resets) and resets[k]["seq"] <= f.seq:
+            solver.reset(f.quats, f.present)
+            k += 1
+        rot[i] = solver.solve(f).local
+    # Sample times from the sensors' sample counter (16 bits, wrapping) at the layout's rate: the
+    # frames' timestamps are when the server received a packet, shared by the samples it carried.
+    # A jump of more than 10 s (a restarted sender) takes the timestamps' difference instead.
+    counters = np.array([f.counter for f in rec.frames], dtype=np.int64)
+    stamps = np.array([f.timestamp_us for f in rec.frames], dtype=np.int64)
+    steps = (np.diff(counters) % 65536) / rec.layout.rate
+    jumps = steps > 10.0
+    steps[jumps] = np.maximum(np.diff(stamps)[jumps] * 1e-6, 1.0 / rec.layout.rate)
+    times = np.concatenate([[0.0], np.cumsum(steps)])
+    keep = np.concatenate([[True], np.diff(times) > 0])  # one sample instant sent twice keeps the first
+    return Clip(list(rec.layout.names), list(rec.layout.parents), rec.layout.rate, times[keep],
+                quat.canonical(rot[keep]))

@@ -1,0 +1,127 @@
+"""hanim-record against a real hanim-serve fed by hanim-sim: the recording holds the welcome's layout,
+every frame as the server sent it and the resets; it survives SIGKILL up to its last complete chunk;
+it splits by time; and it exports (the clip a client would have shown)."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hanim_tools import recording
+from hanim_tools.cli.export import load_clip
+from hanim_tools.errors import HanimError
+from hanim_tools.motion import angle_between
+from hanim_tools.skeleton import ANDY15_NAMES
+
+from .test_mutup import free_ports
+
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture
+def live(tmp_path):
+    """A hanim-serve on free ports with hanim-sim streaming the arm raise into it."""
+    base = free_ports(16)
+    port = base + 15
+    cal = tmp_path / "cal.json"
+    assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
+    serve = subprocess.Popen([str(BIN / "hanim-serve"), "--port", str(port), "--sensor-port", str(base),
+                              "--calibration", str(cal), "-q"])
+    time.sleep(1.0)
+    sim = subprocess.Popen([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--loop", "--port", str(base), "-q"])
+    try:
+        yield port
+    finally:
+        for p in (sim, serve):
+            p.send_signal(signal.SIGINT)
+        for p in (sim, serve):
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def _record(port: int, out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([str(BIN / "hanim-record"), "--server", f"127.0.0.1:{port}", "-o", str(out), "-q",
+                             *extra], stderr=subprocess.PIPE, text=True)
+
+
+def test_a_recording_holds_layout_frames_and_exports(live, tmp_path):
+    out = tmp_path / "session.mcap"
+    rec = _record(live, out, "--duration", "3")
+    _, err = rec.communicate(timeout=30)
+    assert rec.returncode == 0, err
+    r = recording.read(out)
+    assert r.complete and r.bad_frames == 0
+    assert list(r.layout.names) == list(ANDY15_NAMES) and r.layout.rate == 100.0
+    assert 200 <= len(r.frames) <= 400, len(r.frames)
+    seqs = np.array([f.seq for f in r.frames])
+    assert np.all(np.diff(seqs) > 0)  # in order, none twice
+    # Each frame as the server sent it: unit quaternions, every sensor present.
+    q = np.array([f.quats for f in r.frames])
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-5)
+    assert all(f.present.all() for f in r.frames)
+    clip = load_clip(str(out))
+    # One sample per sensor sample instant: a frame that repeats the previous one's counter (the
+    # server's frames before every sensor is seen) adds none; times follow the counter at 100 Hz.
+    counters = np.array([f.counter for f in r.frames])
+    distinct = np.concatenate([[True], np.diff(counters) != 0])
+    assert clip.names == list(ANDY15_NAMES) and clip.frames == distinct.sum() >= len(r.frames) - 5
+    np.testing.assert_allclose(clip.times, (counters[distinct] - counters[0]) / 100.0)
+    assert 2.5 <= clip.duration <= 3.5
+    # The exported motion is what the pose solver gives for those frames (here: uncalibrated).
+    from hanim_tools.stream import PoseSolver
+
+    solver = PoseSolver(r.layout.parents)
+    k = len(r.frames) // 2
+    assert np.all(angle_between(solver.solve(r.frames[k]).local, clip.rotations[np.cumsum(distinct)[k] - 1]) < 1e-9)
+    bvh = tmp_path / "session.bvh"
+    assert subprocess.run([str(BIN / "hanim-export"), str(out), "-o", str(bvh), "-q"]).returncode == 0
+    assert f"Frames: {clip.frames}" in bvh.read_text()
+
+
+def test_a_killed_recording_stays_readable_up_to_its_last_chunk(live, tmp_path):
+    out = tmp_path / "killed.mcap"
+    rec = _record(live, out)
+    deadline = time.time() + 20
+    while time.time() < deadline and (not out.exists() or out.stat().st_size < 3 * recording.CHUNK_BYTES):
+        time.sleep(0.1)
+    rec.send_signal(signal.SIGKILL)
+    rec.communicate(timeout=10)
+    assert out.stat().st_size >= 3 * recording.CHUNK_BYTES
+    r = recording.read(out)
+    assert not r.complete  # no summary, no footer: it was killed
+    assert len(r.frames) > 100 and r.bad_frames == 0
+    assert np.all(np.diff([f.seq for f in r.frames]) > 0)
+    assert len(r.frames) - 5 <= load_clip(str(out)).frames <= len(r.frames)
+
+
+def test_split_by_time_gives_parts_that_each_start_with_the_layout(live, tmp_path):
+    out = tmp_path / "long.mcap"
+    rec = _record(live, out, "--duration", "3.2", "--split-time", "1")
+    _, err = rec.communicate(timeout=30)
+    assert rec.returncode == 0, err
+    parts = sorted(tmp_path.glob("long-*.mcap"))
+    assert len(parts) >= 3, parts
+    counts = []
+    for p in parts:
+        r = recording.read(p)
+        assert r.complete and list(r.layout.names) == list(ANDY15_NAMES)
+        counts.append(len(r.frames))
+    assert sum(counts) >= 250 and min(counts[:-1]) >= 50
+
+
+def test_what_is_not_a_recording_is_one_clear_error(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    with pytest.raises(HanimError, match="not a frame recording"):
+        recording.read(junk)
+    with pytest.raises(HanimError, match="cannot read the recording"):
+        recording.read(tmp_path / "absent.mcap")
