@@ -114,7 +114,9 @@ def test_x3d_40_hanim_motion_holds_every_frame():
     assert m.get("containerField") == "motions" and float(m.get("frameDuration")) == pytest.approx(1 / clip.rate)
     joints = m.get("joints").split()
     groups = [g.split() for g in __import__("re").split(r"\s*\b\d+\b\s*", m.get("channels")) if g.strip()]
-    assert joints == clip.names and all(g == ["Zrotation", "Xrotation", "Yrotation"] for g in groups)
+    assert joints == ["humanoid_root"] + clip.names[1:] and clip.names[0] == "HumanoidRoot"  # its H-Anim 2.0 name
+    assert all(g == ["Zrotation", "Xrotation", "Yrotation"] for g in groups)
+    assert root.find(".//HAnimJoint[@name='humanoid_root']").get("DEF") == "hanim_humanoid_root"
     values = _floats(m.get("values"), ()).reshape(clip.frames, len(joints), 3)
     for i in range(0, clip.frames, 11):
         for k in range(len(joints)):
@@ -243,3 +245,64 @@ def test_hanim_export_from_ground_truth_on_the_command_line(tmp_path):
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "neither an MCAP recording" in bad.stderr
     logging.getLogger(__name__).info("exported")
+
+
+_SAMPLE_JS = """async ([url, joints, frames, mode, duration]) => {
+  const browser = X3D.getBrowser(document.querySelector("x3d-canvas"));
+  await browser.loadURL(new X3D.MFString(url));
+  const scene = browser.currentScene;
+  const tick = () => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
+  const out = [];
+  const motion = mode === "4.0" ? scene.getNamedNode("hanim_motion") : null;
+  if (motion) motion.enabled = false;
+  else scene.getNamedNode("hanim_motion_clock").enabled = false;
+  await tick();
+  for (const [k, t] of frames) {
+    if (motion) motion.frameIndex = k;
+    else for (const j of joints) scene.getNamedNode("hanim_" + j + "_motion").set_fraction = t / duration;
+    await tick();
+    out.push(joints.map(j => { const r = scene.getNamedNode("hanim_" + j).rotation; return [r.x, r.y, r.z, r.angle]; }));
+  }
+  return out;
+}"""
+
+
+@pytest.mark.parametrize("version", ["4.0", "3.3"])
+def test_x_ite_plays_the_exported_x3d_as_the_clip(tmp_path, version):
+    """The exported X3D in X_ITE: at several frames, the joints' rotations read through its scripting
+    interface equal the clip's (HAnimMotion driven by frameIndex; interpolators by set_fraction)."""
+    from .browser import launch, require_browser
+
+    require_browser()
+    from playwright.sync_api import sync_playwright
+
+    from hanim_tools.viewer.server import xite_dir
+
+    clip = _clip(40, 20.0)
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "x_ite").symlink_to(Path(xite_dir()).resolve())
+    (site / "index.html").write_text('<!DOCTYPE html><html><head><script src="x_ite/x_ite.min.js"></script></head>'
+                                     '<body><x3d-canvas style="width:320px;height:240px"></x3d-canvas></body></html>')
+    (site / "motion.x3d").write_bytes(export_clip(clip, andy(), "motion.x3d", ExportOptions(x3d_version=version)))
+    base = "http://x3d.test"
+    frames = [(k, float(clip.times[k])) for k in (0, 7, 19, 33, 39)]
+    # In 4.0 the root has its H-Anim 2.0 name (how an HAnimMotion reaches it).
+    joints = ["l_shoulder", "l_elbow", "r_knee", "skullbase", "humanoid_root" if version == "4.0" else "HumanoidRoot"]
+    with sync_playwright() as pw:
+        browser = launch(pw)
+        page = browser.new_page()
+        page.route(base + "/**", lambda route: route.fulfill(path=str((site / route.request.url[len(base) + 1:])
+                                                                      .resolve())))
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(base + "/index.html")
+        page.wait_for_function("window.X3D && document.querySelector('x3d-canvas').browser", timeout=60000)
+        got = page.evaluate(_SAMPLE_JS, [f"{base}/motion.x3d", joints, frames, version, clip.duration])
+        browser.close()
+    assert errors == []
+    for (k, _), row in zip(frames, got):
+        for j, r in zip(joints, row):
+            q = quat.from_axis_angle(np.array(r[:3], dtype=float), float(r[3]))
+            src = "HumanoidRoot" if j == "humanoid_root" else j
+            assert angle_between(q, clip.rotations[k, clip.names.index(src)]) < 2e-4, (version, k, j)

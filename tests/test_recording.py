@@ -125,3 +125,35 @@ def test_what_is_not_a_recording_is_one_clear_error(tmp_path):
         recording.read(junk)
     with pytest.raises(HanimError, match="cannot read the recording"):
         recording.read(tmp_path / "absent.mcap")
+
+
+def test_replay_serves_a_recording_to_clients_as_it_was(live, tmp_path):
+    """A recording replayed by hanim-replay and recorded again by a client holds the same frames
+    (orientations, status, sample counters, in order), at the recorded pace."""
+    first = tmp_path / "first.mcap"
+    rec = _record(live, first, "--duration", "2")
+    _, err = rec.communicate(timeout=30)
+    assert rec.returncode == 0, err
+    port = free_ports(1)
+    replay = subprocess.Popen([str(BIN / "hanim-replay"), str(first), "--port", str(port), "--loop", "-q"])
+    try:
+        time.sleep(1.0)
+        second = tmp_path / "second.mcap"
+        t0 = time.monotonic()
+        rec = _record(port, second, "--duration", "4")
+        _, err = rec.communicate(timeout=30)
+        assert rec.returncode == 0, err
+        assert time.monotonic() - t0 >= 3.5  # real time, not as fast as possible
+    finally:
+        replay.send_signal(signal.SIGINT)
+        assert replay.wait(10) == 0
+    a, b = recording.read(first), recording.read(second)
+    assert b.layout.names == a.layout.names
+
+    def payload(f):  # the datagram but its sequence number and timestamp, which a replay sets anew
+        return f.raw[:6] + f.raw[10:14] + f.raw[22:]
+
+    recorded = {payload(f) for f in a.frames}
+    matched = sum(payload(f) in recorded for f in b.frames)
+    assert matched == len(b.frames) and len(b.frames) >= 300, (matched, len(b.frames))
+    assert np.all(np.diff([f.seq for f in b.frames]) > 0)

@@ -123,9 +123,12 @@ async def _record(args) -> int:
                 start = now
             for r in client.take_resets():
                 out.rec.write_reset(r.seq, r.by, r.kind)
-            mask = int(np.sum(np.left_shift(1, np.flatnonzero(f.present)))) if f.present.any() else 0
-            out.rec.write_frame(D.encode_frame(f.seq, f.counter, f.timestamp_us, f.quats, f.status, mask, f.flags),
-                                f.timestamp_us)
+            if f.raw is not None:  # as the server sent it
+                data = f.raw
+            else:
+                mask = int(np.sum(np.left_shift(1, np.flatnonzero(f.present)))) if f.present.any() else 0
+                data = D.encode_frame(f.seq, f.counter, f.timestamp_us, f.quats, f.status, mask, f.flags)
+            out.rec.write_frame(data, f.timestamp_us)
             if now - last >= 0.5:
                 out.flush()  # what a SIGKILL may lose: the chunk being filled and half a second
                 if show:

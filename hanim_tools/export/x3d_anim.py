@@ -4,12 +4,16 @@ X3D 4.0: an ``HAnimMotion`` (ISO/IEC 19775-1 26.3.x, H-Anim 2.0 motion data) in 
 ``motions``: ``joints`` names the animated joints, ``channels`` gives each ``3 Zrotation Xrotation
 Yrotation`` (the root ``6 Xposition Yposition Zposition ...`` when the clip moves it), ``values``
 holds one frame after another in degrees (as BVH does), ``frameDuration`` is one sample
-period; the clip is resampled to an even rate first. X3D 3.3: a ``TimeSensor`` (``cycleInterval``
+period; the clip is resampled to an even rate first. The root is named ``humanoid_root``, its
+H-Anim 2.0 name, which is how an HAnimMotion can reach it. X3D 3.3: a ``TimeSensor`` (``cycleInterval``
 the clip's duration, looping) with one ``OrientationInterpolator`` per animated joint, its keys
 reduced to the ``tolerance`` (radians, 0: every sample), each ROUTEd to ``hanim_<joint>.set_rotation``.
 """
 
 from __future__ import annotations
+
+import copy
+import dataclasses
 
 import numpy as np
 from lxml import etree
@@ -34,6 +38,13 @@ def _animated(clip: Clip) -> list[int]:
 
 def to_x3d_motion(clip: Clip, h: Humanoid, *, version: str = "4.0", tolerance: float = 0.0,
                   title: str | None = None) -> bytes:
+    if version == "4.0" and h.root.name == "HumanoidRoot":
+        # H-Anim 2.0 (X3D 4.0) names the root humanoid_root, and an HAnimMotion addresses joints by
+        # name: browsers take the 1.1 name HumanoidRoot as that one (X_ITE maps it so), which leaves
+        # a root actually named HumanoidRoot unreachable. The 4.0 file names it as H-Anim 2.0 does.
+        h = copy.deepcopy(h)
+        h.root.name = "humanoid_root"
+        clip = dataclasses.replace(clip, names=["humanoid_root" if n == "HumanoidRoot" else n for n in clip.names])
     doc = etree.fromstring(to_x3d(h, X3DOptions(version=version, title=title)))
     scene = doc.find("Scene")
     hum = scene.find(".//HAnimHumanoid")

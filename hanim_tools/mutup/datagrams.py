@@ -25,7 +25,7 @@ import numpy as np
 from ..errors import LocalProtocolError, RemoteProtocolError
 
 __all__ = [
-    "FRAME_VERSION", "FRAME_MAGIC", "PROBE_MAGIC", "TOKEN_MAGIC", "KEY_SIZE", "PROBE_SIZE", "TOKEN_SIZE",
+    "restamp", "FRAME_VERSION", "FRAME_MAGIC", "PROBE_MAGIC", "TOKEN_MAGIC", "KEY_SIZE", "PROBE_SIZE", "TOKEN_SIZE",
     "STATUS_STALE", "STATUS_SATURATED", "STATUS_NOT_SEEN", "STATUS_INVALID", "MAX_SENSORS",
     "Frame", "encode_frame", "decode_frame", "FrameReceiver",
     "encode_probe", "decode_probe", "encode_token", "decode_token",
@@ -61,6 +61,7 @@ class Frame:
     status: np.ndarray  # (n,) uint8 status bits
     present: np.ndarray  # (n,) bool: in the datagram's mask
     flags: int = 0
+    raw: bytes | None = None  # the datagram it was decoded from (recordings keep it as it came)
 
 
 def encode_frame(seq: int, counter: int, timestamp_us: int, quats: np.ndarray, status: np.ndarray,
@@ -116,7 +117,15 @@ def decode_frame(data: bytes, n_sensors: int = 15) -> Frame:
     quats[idx] = q / norms[:, None]
     status[idx] = rec["s"]
     present[idx] = True
-    return Frame(seq, counter, ts, quats, status, present, flags)
+    return Frame(seq, counter, ts, quats, status, present, flags, bytes(data))
+
+
+def restamp(data: bytes, seq: int, timestamp_us: int) -> bytes:
+    """A data datagram with a new sequence number and timestamp, every other byte as it was."""
+    out = bytearray(data)
+    struct.pack_into("<I", out, 6, seq & 0xFFFFFFFF)
+    struct.pack_into("<Q", out, 14, timestamp_us)
+    return bytes(out)
 
 
 class FrameReceiver:

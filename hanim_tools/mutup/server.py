@@ -42,7 +42,7 @@ class ServerConfig:
     bind: str = "127.0.0.1"
     port: int = 7000  # TCP control and UDP data
     sensor_port: int = 8000  # first sensor port (layout 'sensor': one per sensor)
-    layout: str = "sensor"
+    layout: str = "sensor"  # 'sensor' (a port per sensor), 'frame' (one port), 'none' (frames via publish())
     sensor_sources: tuple[str, ...] = ("127.0.0.1", "::1")
     sensor_bind: str = "0.0.0.0"
     calibration: Calibration | None = None
@@ -153,7 +153,9 @@ class MutupServer:
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         cfg = self.cfg
-        ports = [cfg.sensor_port + k for k in range(cfg.n_sensors)] if cfg.layout == "sensor" else [cfg.sensor_port]
+        # layout 'none': no sensor ports; the frames come through publish() (a replay, an edge).
+        ports = ([cfg.sensor_port + k for k in range(cfg.n_sensors)] if cfg.layout == "sensor"
+                 else [] if cfg.layout == "none" else [cfg.sensor_port])
         for port in ports:
             # Sensor sockets are read straight from the selector, all queued datagrams per
             # wake-up: at 1,500 datagrams a second the transport layer's cost shows.
@@ -179,7 +181,7 @@ class MutupServer:
         self._schedule()
         log.info("listening on %s:%d (TCP control, UDP data); sensors on UDP %s %s, from %s",
                  cfg.bind, cfg.port, ",".join(map(str, ports)), cfg.layout, ", ".join(sorted(self._sources)))
-        if self.bank.nominal:
+        if self.bank.nominal and cfg.layout != "none":
             log.warning("no calibration file: the sensors run on their converters' nominal scale, so "
                         "orientations may drift or be off (make one with hanim-calibrate, or hanim-sim "
                         "--calibration-out for simulated sensors)")
@@ -233,6 +235,8 @@ class MutupServer:
     def _schedule(self) -> None:
         """Arm the one timer at the hub's next deadline, unless it is armed for earlier already
         (an early wake-up finds nothing due and re-arms)."""
+        if self.cfg.layout == "none":
+            return  # no sensors: no stale sensors to report, no heartbeat frames of its own
         when = self.hub.next_deadline()
         if self._timer is not None:
             if self._timer_when <= when:
@@ -248,6 +252,17 @@ class MutupServer:
             return
         self._send_frames(self.hub.tick(time.monotonic(), time.time_ns() // 1000))
         self._schedule()
+
+    def publish(self, frames: list[bytes]) -> None:
+        """Send frames made elsewhere (data datagrams, encoded) to every streaming client."""
+        self._send_frames(frames)
+
+    def relay_reset(self, seq: int, by: str, kind: str = "full") -> None:
+        """Tell every client of a reset (pose calibration) that takes effect at frame ``seq``."""
+        self.stats.resets += 1
+        for c in list(self.clients.values()):
+            c.conn.reset(seq, by, kind)
+            self._write(c)
 
     def _send_frames(self, frames: list[bytes]) -> None:
         """Send each frame, encoded once by the hub, to every streaming client."""

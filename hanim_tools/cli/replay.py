@@ -1,0 +1,114 @@
+"""hanim-replay: play a frame recording back as a hanim-serve, so clients and the viewer work on it."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import time
+
+import numpy as np
+
+from .common import EXIT_OK, add_common, add_secret, run_command, secret_of, setup_logging, until_signalled, verbosity
+
+__all__ = ["parser", "main", "Replayer"]
+
+log = logging.getLogger("hanim_tools")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hanim-replay",
+        description="Play a frame recording (hanim-record's .mcap) back as a server: MUTUP clients "
+        "(hanim-stream, the viewer, another hanim-record) get its frames and resets at the pace they were "
+        "recorded, as from a live hanim-serve, with no sensors at all.",
+        epilog="Example: hanim-replay session.mcap --port 7000 --loop",
+    )
+    p.add_argument("input", help="a frame recording (.mcap)")
+    p.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=7000, help="TCP control and UDP data port (default 7000)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed (default 1: real time)")
+    p.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
+    p.add_argument("--start", type=float, help="from this many seconds into the recording")
+    p.add_argument("--end", type=float, help="up to this many seconds into the recording")
+    p.add_argument("--max-clients", type=int, default=64, help="most clients at once (default 64)")
+    add_secret(p, "that clients must prove")
+    add_common(p)
+    return p
+
+
+class Replayer:
+    """The frames of a recording, re-sent with fresh sequence numbers and timestamps at their pace."""
+
+    def __init__(self, rec, *, speed: float = 1.0, start: float | None = None, end: float | None = None) -> None:
+        from ..errors import HanimError
+
+        if not speed > 0:
+            raise HanimError(f"--speed must be positive, got {speed}")
+        counters = np.array([f.counter for f in rec.frames], dtype=np.int64)
+        # Frame times from the sensors' sample counter (as the exporter takes them).
+        steps = (np.diff(counters) % 65536) / rec.layout.rate
+        t = np.concatenate([[0.0], np.cumsum(np.minimum(steps, 1.0))])
+        keep = (t >= (start or 0.0) - 1e-9) & (t <= (np.inf if end is None else end) + 1e-9)
+        if not keep.any():
+            raise HanimError(f"no frames between {start} s and {end} s of the recording")
+        self.frames = [f for f, k in zip(rec.frames, keep) if k]
+        self.times = (t[keep] - t[keep][0]) / speed
+        self.resets = {r["seq"]: r for r in rec.resets}
+        self.seq = 0
+        self.plays = 0
+
+    async def play(self, server, loop_forever: bool = False) -> None:
+        from ..mutup import datagrams as D
+
+        while True:
+            t0 = time.monotonic()
+            for f, t in zip(self.frames, self.times):
+                delay = t0 + t - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                self.seq += 1
+                r = self.resets.get(f.seq)
+                if r is not None:
+                    server.relay_reset(self.seq, r["by"] or "hanim-replay", r["kind"])
+                server.publish([D.restamp(f.raw, self.seq, time.time_ns() // 1000)])
+            self.plays += 1
+            if not loop_forever:
+                return
+
+
+async def _replay(args) -> int:
+    from ..errors import HanimError
+    from ..mutup.server import MutupServer, ServerConfig
+    from ..recording import read
+
+    rec = read(args.input)
+    if not rec.frames:
+        raise HanimError(f"{args.input}: the recording holds no frames")
+    replayer = Replayer(rec, speed=args.speed, start=args.start, end=args.end)
+    cfg = ServerConfig(bind=args.bind, port=args.port, layout="none", names=rec.layout.names,
+                       parents=rec.layout.parents, rate_hz=rec.layout.rate, estimator=rec.layout.estimator,
+                       max_clients=args.max_clients, secret=secret_of(args))
+    server = MutupServer(cfg)
+    try:
+        await server.start()
+    except OSError as exc:
+        raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
+    log.info("replaying %s: %d frames, %.1f s%s", args.input, len(replayer.frames), replayer.times[-1],
+             ", looping" if args.loop else "")
+    player = asyncio.ensure_future(replayer.play(server, args.loop))
+    stop = asyncio.ensure_future(until_signalled())
+    await asyncio.wait({player, stop}, return_when=asyncio.FIRST_COMPLETED)
+    for task in (player, stop):
+        task.cancel()
+    if player.done() and not player.cancelled() and player.exception() is None:
+        await asyncio.sleep(0.2)  # the last frames leave before the clients are told goodbye
+    await server.close()
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-replay FILE.mcap [--port 7000] [--speed X] [--loop] [--start S] [--end S]."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args, 1))
+    return run_command("hanim-replay", lambda: asyncio.run(_replay(args)))
