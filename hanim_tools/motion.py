@@ -173,34 +173,36 @@ def keyframes(values: np.ndarray, times: np.ndarray, tolerance: float) -> np.nda
     """Indices of the samples to keep so that slerp between kept samples stays within ``tolerance``
     radians of every sample of one joint's rotations ``values`` (T, 4); the first and last are kept.
 
-    Greedy: from each kept sample, the longest run whose inner samples all lie within the bound
-    (found by doubling, then halving, with the checks vectorised); O(T log T) per joint.
+    Removal in passes, every step vectorised over the whole take: in each pass every other inner
+    kept sample is a candidate (so a candidate's neighbours stay kept during the pass), and it goes
+    when slerp between its neighbours stays within the bound at every sample between them. Passes
+    repeat until none goes: about twice the log of the longest run, O(T) each.
     """
+    values = np.asarray(values, dtype=float)
+    times = np.asarray(times, dtype=float)
     T = len(values)
     if T <= 2 or tolerance <= 0:
         return np.arange(T)
-
-    def fits(a: int, b: int) -> bool:
-        if b - a < 2:
-            return True
-        inner = np.arange(a + 1, b)
-        u = (times[inner] - times[a]) / (times[b] - times[a])
-        approx = slerp(values[a], values[b], u)
-        return bool(np.all(angle_between(approx, values[inner]) <= tolerance))
-
-    keep = [0]
-    a = 0
-    while a < T - 1:
-        step = 1
-        while a + step * 2 <= T - 1 and fits(a, a + step * 2):
-            step *= 2
-        lo, hi = a + step, min(a + step * 2, T - 1)  # lo fits; find the furthest b in [lo, hi] that fits
-        while lo < hi:
-            mid = (lo + hi + 1) // 2
-            if fits(a, mid):
-                lo = mid
-            else:
-                hi = mid - 1
-        a = lo
-        keep.append(a)
-    return np.array(keep)
+    kept = np.arange(T)
+    while True:
+        removed = False
+        for first in (1, 2):
+            if len(kept) <= 2:
+                return kept
+            cand = np.arange(first, len(kept) - 1, 2)  # positions in ``kept``, never adjacent
+            if not len(cand):
+                continue
+            a, b = kept[cand - 1], kept[cand + 1]
+            lengths = b - a - 1  # samples strictly between the neighbours (the candidate among them)
+            starts = np.cumsum(lengths) - lengths
+            idx = np.arange(lengths.sum()) - np.repeat(starts, lengths) + np.repeat(a, lengths) + 1
+            owner = np.repeat(np.arange(len(cand)), lengths)
+            u = (times[idx] - times[a[owner]]) / (times[b[owner]] - times[a[owner]])
+            err = angle_between(slerp(values[a[owner]], values[b[owner]], u), values[idx])
+            worst = np.maximum.reduceat(err, starts)  # every length is at least 1: the candidate
+            drop = cand[worst <= tolerance]
+            if len(drop):
+                kept = np.delete(kept, drop)
+                removed = True
+        if not removed:
+            return kept

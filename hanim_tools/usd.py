@@ -151,8 +151,10 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         stage.SetTimeCodesPerSecond(fps)
         stage.SetStartTimeCode(float(times[0] * fps))
         stage.SetEndTimeCode(float(times[-1] * fps))
-        for t, q in zip(times, qs):
-            rot_attr.Set(Vt.QuatfArray([Gf.Quatf(*map(float, r)) for r in quat.normalize(q)]), float(t * fps))
+        # Vt takes quaternions as (x, y, z, w) rows straight from numpy: an hour is 360,000 samples.
+        xyzw = np.ascontiguousarray(quat.normalize(qs)[..., [1, 2, 3, 0]], dtype=np.float32)
+        for t, q in zip(times, xyzw):
+            rot_attr.Set(Vt.QuatfArray.FromNumpy(q), float(t * fps))
     else:
         pose = pose or {}
         unknown = set(pose) - {j.name for j in joints}

@@ -11,6 +11,8 @@ rate (resample first for uneven times). Y is up, as in X3D; Blender's importer r
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -87,9 +89,11 @@ def to_bvh(clip: Clip, h: Humanoid, *, unit: str = "m") -> bytes:
     if clip.translation is not None:
         root_pos = root_pos + clip.translation
     lines += ["MOTION", f"Frames: {clip.frames}", f"Frame Time: {1.0 / clip.rate:.6f}"]
-    for i in range(clip.frames):
-        row = [_num(v * scale) for v in root_pos[i]]
-        for k in order:
-            row.extend(_num(v) for v in angles[i, k])
-        lines.append(" ".join(row))
-    return ("\n".join(lines) + "\n").encode("ascii")
+    # One row per frame: the root's position, then each joint's Z, X, Y angles in hierarchy order;
+    # written by numpy (an hour at 100 Hz is 35 million numbers).
+    table = np.concatenate([root_pos * scale, angles[:, order].reshape(clip.frames, -1)], axis=1)
+    table[np.abs(table) < 5e-7] = 0.0  # no "-0.000000"
+    out = io.BytesIO()
+    out.write(("\n".join(lines) + "\n").encode("ascii"))
+    np.savetxt(out, table, fmt="%.6f", delimiter=" ")
+    return out.getvalue()

@@ -91,19 +91,17 @@ class MutupClient:
     async def frames(self) -> AsyncIterator[D.Frame]:
         """Frames as they arrive, across reconnections, until :meth:`close`."""
         runner = asyncio.ensure_future(self._run())
+        runner.add_done_callback(lambda _: self._end_queue())
         try:
             while True:
-                getter = asyncio.ensure_future(self._queue.get())
-                done, _ = await asyncio.wait({getter, runner}, return_when=asyncio.FIRST_COMPLETED)
-                if getter in done:
-                    item = getter.result()
-                    if item is None:
-                        return
-                    yield item
-                else:
-                    getter.cancel()
-                    runner.result()  # re-raise what ended the connection for good
+                # One await per frame, no task or future of its own: at 100 frames a second the
+                # per-frame cost of the event loop is most of what a client spends.
+                item = await self._queue.get()
+                if item is None:
+                    if runner.done() and not runner.cancelled():
+                        runner.result()  # re-raise what ended the connection for good
                     return
+                yield item
         finally:
             self._closing = True
             runner.cancel()
@@ -111,6 +109,15 @@ class MutupClient:
                 await runner
             except (asyncio.CancelledError, Exception):  # noqa: BLE001 - shutting down
                 pass
+
+    def _end_queue(self) -> None:
+        """The end marker, always delivered: the oldest frame makes room for it."""
+        if self._queue.full():
+            try:
+                self._queue.get_nowait()
+            except asyncio.QueueEmpty:
+                pass
+        self._queue.put_nowait(None)
 
     def take_resets(self) -> list[E.ResetNotice]:
         """Reset (pose calibration) notices that arrived since the last call."""
