@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from struct import error as struct_error
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -34,13 +35,15 @@ from .motion import Clip
 from .mutup import datagrams as D
 from .mutup.events import Layout
 
-__all__ = ["FrameRecorder", "Recording", "read", "clip_of", "CHUNK_BYTES", "PROFILE"]
+__all__ = ["FrameRecorder", "SensorRecorder", "Recording", "SensorRecording", "read", "read_sensors", "clip_of",
+           "CHUNK_BYTES", "PROFILE"]
 
 log = logging.getLogger(__name__)
 
 CHUNK_BYTES = 32 * 1024
 PROFILE = "hanim"
 LAYOUT_TOPIC, FRAMES_TOPIC, RESETS_TOPIC = "/hanim/layout", "/hanim/frames", "/hanim/resets"
+SENSORS_TOPIC, SENSOR_TOPIC = "/hanim/sensors", "/hanim/sensor/"  # raw recordings: the set-up, then per port
 
 _LAYOUT_SCHEMA = {
     "title": "hanim.Layout", "type": "object", "required": ["names", "parents", "rate"],
@@ -99,6 +102,115 @@ class FrameRecorder:
         self.writer.finish()
 
 
+class SensorRecorder:
+    """Writes a raw sensor recording: every datagram that reached the sensor ports, with its arrival time.
+
+    ``/hanim/sensors`` (JSON) says how the ports were laid out (``layout`` 'sensor' or 'frame',
+    ``ports``: how many, ``base_port``, ``rate``); ``/hanim/sensor/<k>`` (message encoding
+    ``hanim-marg-datagram``: the bytes as they came, docs/marg.md) holds what port ``base + k`` got.
+    """
+
+    def __init__(self, out: BinaryIO, setup: dict, *, chunk_size: int = CHUNK_BYTES) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.writer.start(profile=PROFILE, library="hanim-tools")
+        w = self.writer
+        setup_schema = w.register_schema("hanim.SensorSetup", "jsonschema", json.dumps({
+            "title": "hanim.SensorSetup", "type": "object", "required": ["layout", "ports", "base_port"]}).encode())
+        raw_schema = w.register_schema("hanim.SensorDatagram", "hanim-marg-datagram",
+                                       b"hanim.SensorDatagram: one UDP datagram as it reached a sensor port "
+                                       b"(docs/marg.md); the log time is its arrival (ns, Unix)")
+        setup_channel = w.register_channel(SENSORS_TOPIC, "json", setup_schema)
+        self.channels = [w.register_channel(f"{SENSOR_TOPIC}{k}", "hanim-marg-datagram", raw_schema)
+                         for k in range(int(setup["ports"]))]
+        t = time.time_ns()
+        w.add_message(setup_channel, t, json.dumps(setup).encode(), t, 0)
+        self.datagrams = 0
+
+    def write(self, k: int, data: bytes, when_ns: int | None = None) -> None:
+        t = time.time_ns() if when_ns is None else when_ns
+        self.datagrams += 1
+        self.writer.add_message(self.channels[k], t, data, t, self.datagrams)
+
+    def finish(self) -> None:
+        self.writer.finish()
+
+
+@dataclass
+class SensorRecording:
+    """A raw sensor recording read back: the set-up and (port offset, arrival ns, bytes) in file order."""
+
+    setup: dict
+    datagrams: list[tuple[int, int, bytes]] = field(default_factory=list)
+    complete: bool = True
+
+
+def _messages(path: str | Path):
+    """(channel topic, message) of an MCAP file in file order; stops quietly at a truncated end and
+    yields ``None`` last if it did."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
+
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise HanimError(f"{path}: cannot read the recording: {exc.strerror}") from exc
+    with f:
+        try:
+            # In file order, not sorted by time: sorting would read the whole file before the first
+            # message, and a killed recording has no end to read.
+            for _, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
+                yield channel.topic, message
+        except (McapError, EOFError, ValueError, OSError, struct_error) as exc:
+            log.warning("%s: the recording ends early (%s); read up to its last complete chunk",
+                        Path(path).name, type(exc).__name__)
+            yield None
+
+
+def read_sensors(path: str | Path) -> SensorRecording:
+    """A raw sensor recording (``hanim-record --sensor-port``)."""
+    rec = None
+    complete = True
+    for item in _messages(path):
+        if item is None:
+            complete = False
+            break
+        topic, message = item
+        if topic == SENSORS_TOPIC:
+            try:
+                setup = json.loads(message.data)
+                ports = int(setup["ports"])
+                if not 1 <= ports <= D.MAX_SENSORS:
+                    raise ValueError(ports)
+            except (ValueError, KeyError, TypeError):
+                raise HanimError(f"{path}: its sensor set-up is not usable") from None
+            rec = SensorRecording(setup)
+        elif topic.startswith(SENSOR_TOPIC) and rec is not None:
+            try:
+                k = int(topic[len(SENSOR_TOPIC):])
+            except ValueError:
+                continue
+            if 0 <= k < int(rec.setup["ports"]):
+                rec.datagrams.append((k, message.log_time, bytes(message.data)))
+    if rec is None:
+        raise HanimError(f"{path}: not a raw sensor recording of hanim-record (no {SENSORS_TOPIC} message)")
+    rec.complete = complete
+    return rec
+
+
+def kind_of(path: str | Path) -> str:
+    """'frames' or 'sensors': what a recording holds, from its first messages."""
+    for item in _messages(path):
+        if item is None:
+            break
+        if item[0] == LAYOUT_TOPIC:
+            return "frames"
+        if item[0] == SENSORS_TOPIC:
+            return "sensors"
+    raise HanimError(f"{path}: not a recording of hanim-record (neither {LAYOUT_TOPIC} nor {SENSORS_TOPIC})")
+
+
 @dataclass
 class Recording:
     """A frame recording read back: its layout, frames (in order) with their receive times, resets."""
@@ -113,46 +225,42 @@ class Recording:
 
 def read(path: str | Path) -> Recording:
     """A frame recording; a truncated file is read up to its last complete chunk (``complete`` False)."""
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader
-
     layout = None
     frames: list[D.Frame] = []
     received: list[int] = []
     resets: list[dict] = []
     complete = True
     bad = 0
-    try:
-        f = open(path, "rb")
-    except OSError as exc:
-        raise HanimError(f"{path}: cannot read the recording: {exc.strerror}") from exc
-    with f:
-        try:
-            # In file order, not sorted by time: sorting would read the whole file before the first
-            # message, and a killed recording has no end to read.
-            for schema, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(
-                    log_time_order=False):
-                if channel.topic == LAYOUT_TOPIC:
-                    try:
-                        layout = Layout.from_json(json.loads(message.data))
-                    except (ValueError, RemoteProtocolError) as exc:
-                        raise HanimError(f"{path}: its layout is not usable: {exc}") from None
-                elif channel.topic == FRAMES_TOPIC and layout is not None:
-                    try:
-                        frames.append(D.decode_frame(message.data, layout.sensors))
-                        received.append(message.log_time)
-                    except RemoteProtocolError:
-                        bad += 1
-                elif channel.topic == RESETS_TOPIC:
-                    try:
-                        r = json.loads(message.data)
-                        resets.append({"seq": int(r["seq"]), "by": str(r.get("by", "")), "kind": str(r["kind"])})
-                    except (ValueError, KeyError, TypeError):
-                        bad += 1
-        except (McapError, EOFError, ValueError, OSError) as exc:
+    raw = False
+    for item in _messages(path):
+        if item is None:
             complete = False
-            log.warning("%s: the recording ends early (%s); read up to its last complete chunk: %d frames",
-                        Path(path).name, type(exc).__name__, len(frames))
+            log.warning("%s: %d frames before the damage", Path(path).name, len(frames))
+            break
+        topic, message = item
+        if topic == LAYOUT_TOPIC:
+            try:
+                layout = Layout.from_json(json.loads(message.data))
+            except (ValueError, RemoteProtocolError) as exc:
+                raise HanimError(f"{path}: its layout is not usable: {exc}") from None
+        elif topic == FRAMES_TOPIC and layout is not None:
+            try:
+                frames.append(D.decode_frame(message.data, layout.sensors))
+                received.append(message.log_time)
+            except RemoteProtocolError:
+                bad += 1
+        elif topic == RESETS_TOPIC:
+            try:
+                r = json.loads(message.data)
+                resets.append({"seq": int(r["seq"]), "by": str(r.get("by", "")), "kind": str(r["kind"])})
+            except (ValueError, KeyError, TypeError):
+                bad += 1
+        elif topic == SENSORS_TOPIC:
+            raw = True
+            break
+    if raw:
+        raise HanimError(f"{path}: a raw sensor recording (replay it into a hanim-serve with hanim-replay "
+                         "--sensor-port, and record the frames that gives)")
     if layout is None:
         raise HanimError(f"{path}: not a frame recording of hanim-record (no {LAYOUT_TOPIC} message)")
     return Recording(layout, frames, received, resets, complete, bad)

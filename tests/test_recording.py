@@ -157,3 +157,70 @@ def test_replay_serves_a_recording_to_clients_as_it_was(live, tmp_path):
     matched = sum(payload(f) in recorded for f in b.frames)
     assert matched == len(b.frames) and len(b.frames) >= 300, (matched, len(b.frames))
     assert np.all(np.diff([f.seq for f in b.frames]) > 0)
+
+
+def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
+    """hanim-sim live into a hanim-serve, and the same samples captured raw then replayed into another:
+    the orientations the two servers send for each sample instant and sensor are the same bytes."""
+    base = free_ports(47)
+    cal = tmp_path / "cal.json"
+    assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
+
+    def serve(sensor_port: int, port: int) -> subprocess.Popen:
+        return subprocess.Popen([str(BIN / "hanim-serve"), "--port", str(port), "--sensor-port", str(sensor_port),
+                                 "--calibration", str(cal), "-q"])
+
+    def sim(port: int) -> None:
+        assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--count", "300", "--port",
+                               str(port), "-q"], timeout=60).returncode == 0
+
+    def stop(p: subprocess.Popen) -> None:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=15)
+
+    # A: live.
+    a_serve = serve(base, base + 15)
+    try:
+        time.sleep(1.0)
+        a_rec = _record(base + 15, tmp_path / "a.mcap")
+        time.sleep(1.0)
+        sim(base)
+        time.sleep(0.5)
+        stop(a_rec)
+    finally:
+        stop(a_serve)
+    # B: the same samples, captured raw from the sensor ports.
+    raw = tmp_path / "raw.mcap"
+    b_rec = subprocess.Popen([str(BIN / "hanim-record"), "--sensor-port", str(base + 16), "-o", str(raw), "-q"])
+    time.sleep(1.0)
+    sim(base + 16)
+    time.sleep(0.3)
+    stop(b_rec)
+    captured = recording.read_sensors(raw)
+    assert captured.complete and len(captured.datagrams) >= 300
+    # C: the raw recording replayed into a second server.
+    c_serve = serve(base + 31, base + 46)
+    try:
+        time.sleep(1.0)
+        c_rec = _record(base + 46, tmp_path / "c.mcap")
+        time.sleep(1.0)
+        r = subprocess.run([str(BIN / "hanim-replay"), str(raw), "--sensor-port", str(base + 31), "-q"], timeout=60)
+        assert r.returncode == 0
+        time.sleep(0.5)
+        stop(c_rec)
+    finally:
+        stop(c_serve)
+
+    def estimates(path):
+        out = {}
+        for f in recording.read(path).frames:
+            for k in np.flatnonzero(f.present):
+                out[(f.counter, int(k))] = f.quats[k].astype(np.float32).tobytes()
+        return out
+
+    a, c = estimates(tmp_path / "a.mcap"), estimates(tmp_path / "c.mcap")
+    common = set(a) & set(c)
+    assert len(common) >= 0.9 * 300 * 15, len(common)
+    assert all(a[key] == c[key] for key in common)
+    with pytest.raises(HanimError, match="a raw sensor recording"):
+        recording.read(raw)

@@ -26,8 +26,19 @@ def parser() -> argparse.ArgumentParser:
         "(readable in Foxglove and by the mcap tools; see docs/recording.md).",
         epilog="Example: hanim-record --server 127.0.0.1 -o session.mcap --duration 60",
     )
-    p.add_argument("--server", required=True, help="host of the hanim-serve, HOST or HOST:PORT")
-    p.add_argument("--port", type=int, default=7000, help="its port (default 7000)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--server", help="record the frames of this hanim-serve, HOST or HOST:PORT")
+    src.add_argument("--sensor-port", type=int, metavar="PORT",
+                     help="record the raw sensor datagrams instead, listening on the sensor ports from PORT "
+                     "(as hanim-serve would; replay them into one with hanim-replay --sensor-port)")
+    p.add_argument("--layout", choices=("sensor", "frame"), default="sensor",
+                   help="with --sensor-port: one port per sensor (default) or one port for all")
+    p.add_argument("--sensors", type=int, default=15, help="with --sensor-port: how many sensors (default 15)")
+    p.add_argument("--sensor-bind", default="0.0.0.0", help="with --sensor-port: address to listen on")
+    p.add_argument("--sensor-source", action="append", default=[], metavar="ADDR",
+                   help="with --sensor-port: accept sensor datagrams from this address (repeatable; default "
+                   "loopback only)")
+    p.add_argument("--port", type=int, default=7000, help="the hanim-serve's port (default 7000)")
     p.add_argument("--name", default="hanim-record", help="client name shown by the server")
     add_secret(p, "if the server asks for one")
     p.add_argument("-o", "--output", required=True, help="the recording (.mcap)")
@@ -156,8 +167,74 @@ async def _record(args) -> int:
     return EXIT_OK
 
 
+async def _record_sensors(args) -> int:
+    """Every datagram that reaches the sensor ports, with its arrival time (raw recording)."""
+    from ..errors import HanimError
+    from ..mutup.server import _udp_socket
+    from ..recording import SensorRecorder
+
+    ports = args.sensors if args.layout == "sensor" else 1
+    sources = set(args.sensor_source) or {"127.0.0.1", "::1"}
+    try:
+        f = open(args.output, "wb")
+    except OSError as exc:
+        raise HanimError(f"{args.output}: cannot write: {exc.strerror}") from exc
+    rec = SensorRecorder(f, {"layout": args.layout, "ports": ports, "base_port": args.sensor_port,
+                             "sensors": args.sensors, "rate": 100.0})
+    loop = asyncio.get_running_loop()
+    socks = []
+    rejected = 0
+
+    def readable(sock, k: int) -> None:
+        nonlocal rejected
+        for _ in range(64):
+            try:
+                data, addr = sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            if addr[0] not in sources:
+                rejected += 1
+                continue
+            rec.write(k, data)
+
+    try:
+        for k in range(ports):
+            sock = _udp_socket(args.sensor_bind, args.sensor_port + k, __import__("socket").SO_RCVBUF, 1 << 20)
+            socks.append(sock)
+            loop.add_reader(sock.fileno(), readable, sock, k)
+    except OSError as exc:
+        for sock in socks:
+            sock.close()
+        f.close()
+        raise HanimError(f"cannot listen on the sensor ports: {exc.strerror or exc}") from exc
+    stop = asyncio.Event()
+    on_signals(stop.set)
+    start = time.monotonic()
+    try:
+        while not stop.is_set():
+            try:
+                await asyncio.wait_for(stop.wait(), 0.5)
+            except asyncio.TimeoutError:
+                pass
+            f.flush()
+            if args.duration and time.monotonic() - start >= args.duration:
+                break
+    finally:
+        for sock in socks:
+            loop.remove_reader(sock.fileno())
+            sock.close()
+        rec.finish()
+        f.close()
+    log.info("wrote %s: %d sensor datagrams%s", args.output, rec.datagrams,
+             f" ({rejected} from other addresses refused)" if rejected else "")
+    return EXIT_OK
+
+
 def main(argv: list[str] | None = None) -> int:
-    """hanim-record --server HOST[:PORT] -o FILE.mcap [--duration S] [--split-size MB | --split-time S]."""
+    """hanim-record --server HOST[:PORT] | --sensor-port PORT -o FILE.mcap [--duration S] [--split-...]."""
     args = parser().parse_args(argv)
     setup_logging(verbosity(args, 1))
-    return run_command("hanim-record", lambda: asyncio.run(_record(args)))
+    body = _record_sensors if args.sensor_port is not None else _record
+    return run_command("hanim-record", lambda: asyncio.run(body(args)))

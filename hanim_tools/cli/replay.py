@@ -24,7 +24,11 @@ def parser() -> argparse.ArgumentParser:
         "recorded, as from a live hanim-serve, with no sensors at all.",
         epilog="Example: hanim-replay session.mcap --port 7000 --loop",
     )
-    p.add_argument("input", help="a frame recording (.mcap)")
+    p.add_argument("input", help="a recording (.mcap): of frames (served to clients) or of raw sensor "
+                   "datagrams (sent to a hanim-serve's sensor ports: --sensor-port)")
+    p.add_argument("--to", default="127.0.0.1", help="raw recordings: the host of the hanim-serve (default 127.0.0.1)")
+    p.add_argument("--sensor-port", type=int, default=8000,
+                   help="raw recordings: its first sensor port (default 8000)")
     p.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=7000, help="TCP control and UDP data port (default 7000)")
     p.add_argument("--speed", type=float, default=1.0, help="playback speed (default 1: real time)")
@@ -77,11 +81,60 @@ class Replayer:
                 return
 
 
+async def _replay_sensors(args) -> int:
+    """Send a raw recording's datagrams to a hanim-serve's sensor ports at their recorded pace."""
+    import socket
+
+    from ..errors import HanimError
+    from ..recording import read_sensors
+
+    rec = read_sensors(args.input)
+    if not rec.datagrams:
+        raise HanimError(f"{args.input}: the recording holds no sensor datagrams")
+    if not args.speed > 0:
+        raise HanimError(f"--speed must be positive, got {args.speed}")
+    t = (np.array([d[1] for d in rec.datagrams], dtype=np.int64) - rec.datagrams[0][1]) * 1e-9
+    keep = (t >= (args.start or 0.0) - 1e-9) & (t <= (np.inf if args.end is None else args.end) + 1e-9)
+    items = [d for d, k in zip(rec.datagrams, keep) if k]
+    times = (t[keep] - t[keep][0]) / args.speed if keep.any() else np.zeros(0)
+    if not items:
+        raise HanimError(f"no datagrams between {args.start} s and {args.end} s of the recording")
+    sock = socket.socket(socket.AF_INET6 if ":" in args.to else socket.AF_INET, socket.SOCK_DGRAM)
+    sent = errors = 0
+    stopped = asyncio.Event()
+    from .common import on_signals
+
+    on_signals(stopped.set)
+    try:
+        while not stopped.is_set():
+            t0 = time.monotonic()
+            for (k, _, data), when in zip(items, times):
+                delay = t0 + when - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                if stopped.is_set():
+                    break
+                try:
+                    sock.sendto(data, (args.to, args.sensor_port + k))
+                    sent += 1
+                except OSError:
+                    errors += 1
+            if not args.loop:
+                break
+    finally:
+        sock.close()
+    log.info("sent %d sensor datagrams to %s:%d%s", sent, args.to, args.sensor_port,
+             f" ({errors} could not be sent)" if errors else "")
+    return EXIT_OK
+
+
 async def _replay(args) -> int:
     from ..errors import HanimError
     from ..mutup.server import MutupServer, ServerConfig
-    from ..recording import read
+    from ..recording import kind_of, read
 
+    if kind_of(args.input) == "sensors":
+        return await _replay_sensors(args)
     rec = read(args.input)
     if not rec.frames:
         raise HanimError(f"{args.input}: the recording holds no frames")
