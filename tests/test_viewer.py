@@ -222,3 +222,45 @@ def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
             if bad or not joints:
                 problems[out.name] = bad[:3] or "no joints"
     assert problems == {}
+
+
+def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
+    """hanim-view on hanim-sim ground truth: the page shows a timeline; setting a time puts the joints
+    where the motion has them at that time; play moves the time on; the speed and slider exist."""
+    require_browser()
+    from playwright.sync_api import sync_playwright
+
+    from hanim_tools.motion import Clip, angle_between
+    from hanim_tools import quat
+
+    truth = tmp_path / "truth.npz"
+    assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--duration", "3", "--no-send",
+                           "--out", str(truth), "-q"]).returncode == 0
+    with np.load(truth) as npz:
+        clip = Clip.from_truth({k: npz[k] for k in npz.files})
+    http = free_ports(1)
+    view = start(["hanim-view", str(truth), "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
+    try:
+        with sync_playwright() as pw:
+            browser, page, console = open_viewer(pw, wait_url(view))
+            page.wait_for_function("window.hanimViewer.timeline !== undefined", timeout=20000)
+            tl = page.evaluate("({d: window.hanimViewer.timeline.duration, n: window.hanimViewer.timeline.frames})")
+            got = {}
+            for t in (0.5, 1.2, 2.0):
+                page.evaluate(f"window.hanimViewer.timeline.setTime({t})")
+                page.wait_for_timeout(150)
+                got[t] = page.evaluate("window.hanimViewer.rotationOf('l_shoulder')")
+            visible = page.is_visible("#timeline") and page.is_visible("#scrub") and page.is_visible("#speed")
+            page.click("#play")
+            page.wait_for_timeout(600)
+            moved = page.evaluate("window.hanimViewer.timeline.t")
+            browser.close()
+    finally:
+        stop(view)
+    assert visible and tl["n"] == clip.frames and abs(tl["d"] - clip.duration) < 1e-6
+    k = clip.names.index("l_shoulder")
+    for t, r in got.items():
+        q = quat.from_axis_angle(np.array(r[:3], dtype=float), float(r[3]))
+        assert angle_between(q, clip.rotations[int(round(t * clip.rate)), k]) < 2e-4, t
+    assert 2.1 < moved <= clip.duration  # 0.6 s of playing from 2.0 s (rendering may run it slower)
+    assert [c for c in console if c[0] in ("error", "pageerror")] == []

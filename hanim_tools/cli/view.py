@@ -36,21 +36,47 @@ def parser() -> argparse.ArgumentParser:
         "for checking a converted humanoid by eye.",
         epilog="Example: hanim-view Andy.x3d   (then open the printed URL)",
     )
-    p.add_argument("file", nargs="?", help="the humanoid: .x3d, or .wrl converted on the fly (default the bundled Andy)")
+    p.add_argument("file", nargs="?", help="the humanoid: .x3d, or .wrl converted on the fly (default the bundled "
+                   "Andy); or a recording (.mcap) or hanim-sim ground truth (.npz) to play on a timeline")
+    p.add_argument("--humanoid", metavar="FILE", help="with a recording: the humanoid to play it on (default Andy)")
     add_http(p)
     add_common(p, quiet=False)
     return p
 
 
 async def _view(args) -> int:
-    viewer = await start_viewer(args.file, "view", args)
-    await until_signalled()
-    await viewer.close()
+    import tempfile
+
+    from .. import files
+
+    model = args.file
+    tmp = None
+    if args.file and Path(args.file).suffix.lower() in (".mcap", ".npz"):
+        # A recording plays as the X3D hanim-export makes of it (an HAnimMotion), on the page's timeline.
+        from ..export import export_clip
+        from ..rebase import RebaseOptions, rebase
+        from .export import load_clip
+
+        clip = load_clip(args.file)
+        h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
+        fd, tmp = tempfile.mkstemp(suffix=".x3d", prefix=Path(args.file).stem + ".")
+        with open(fd, "wb") as f:
+            f.write(export_clip(clip, h, tmp))
+        model = tmp
+    elif args.humanoid:
+        raise HanimError("--humanoid goes with a recording (.mcap or .npz)")
+    try:
+        viewer = await start_viewer(model, "view", args)
+        await until_signalled()
+        await viewer.close()
+    finally:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
     return EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:
-    """hanim-view [FILE.x3d|FILE.wrl] [--http-port P]."""
+    """hanim-view [FILE.x3d|FILE.wrl|REC.mcap|TRUTH.npz] [--humanoid H] [--http-port P]."""
     args = parser().parse_args(argv)
     setup_logging(verbosity(args))
     return run_command("hanim-view", lambda: asyncio.run(_view(args)))

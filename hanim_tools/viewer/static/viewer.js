@@ -78,6 +78,7 @@ async function main() {
     $("reset").disabled = true;
     $("pause").disabled = true;
     buildJointControls(config.joints, state.setJoint);
+    setupTimeline(scene, named);
     return;
   }
 
@@ -161,6 +162,48 @@ function tuneForRenderer(browser) {
   if (ms !== null) browser.setBrowserOption("Multisampling", Number(ms));
   if (fps !== null) browser.setBrowserOption("MaximumFrameRate", Number(fps));
   state.software = software;
+}
+
+// A humanoid with its motion (hanim-export's X3D, or a recording hanim-view turned into one): the
+// page plays it itself, with play/pause, a speed and a time slider. An HAnimMotion is driven by its
+// frameIndex, a TimeSensor's interpolators by set_fraction; their own clocks are stopped.
+function setupTimeline(scene, named) {
+  const motion = named("hanim_motion");
+  const clock = motion ? null : named("hanim_motion_clock");
+  if (!motion && !clock) return;
+  let duration, frames = 0, interps = [];
+  if (motion) {
+    motion.enabled = false;
+    frames = motion.frameCount;
+    duration = Math.max(frames - 1, 1) * motion.frameDuration;
+  } else {
+    clock.enabled = false;
+    duration = clock.cycleInterval;
+    interps = state.config.joints.map((n) => named(`hanim_${n}_motion`)).filter((x) => x);
+  }
+  const tl = state.timeline = { duration, frames, t: 0, playing: false, speed: 1 };
+  tl.setTime = (t) => {
+    tl.t = Math.min(Math.max(t, 0), duration);
+    if (motion) motion.frameIndex = Math.round(tl.t / motion.frameDuration);
+    else interps.forEach((i) => { i.set_fraction = duration > 0 ? tl.t / duration : 0; });
+    $("scrub").value = String(Math.round(1000 * tl.t / (duration || 1)));
+    $("time").textContent = `${tl.t.toFixed(2)} / ${duration.toFixed(2)} s`;
+  };
+  tl.play = () => { tl.playing = true; $("play").textContent = "pause"; };
+  tl.pause = () => { tl.playing = false; $("play").textContent = "play"; };
+  $("timeline").hidden = false;
+  $("play").onclick = () => (tl.playing ? tl.pause() : tl.play());
+  $("speed").onchange = () => { tl.speed = parseFloat($("speed").value) || 1; };
+  $("scrub").oninput = () => { tl.pause(); tl.setTime(duration * parseInt($("scrub").value, 10) / 1000); };
+  let last = performance.now();
+  const step = (now) => {
+    const dt = (now - last) / 1000;
+    last = now;
+    if (tl.playing) tl.setTime(tl.t + dt * tl.speed >= duration ? 0 : tl.t + dt * tl.speed);
+    requestAnimationFrame(step);
+  };
+  tl.setTime(0);
+  requestAnimationFrame(step);
 }
 
 function buildJointControls(names, setJoint) {
