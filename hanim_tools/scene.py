@@ -87,7 +87,7 @@ _NODE_SPEC = {
     "VisibilitySensor": "center SFVec3f, enabled SFBool, size SFVec3f",
     "WorldInfo": "info MFString, title SFString",
     # X3D HAnim nodes (ISO/IEC 19775-1 clause 26) written in the classic encoding.
-    "HAnimHumanoid": f"center SFVec3f, info MFString, joints MFNode, name SFString, rotation SFRotation, scale SFVec3f, scaleOrientation SFRotation, segments MFNode, sites MFNode, skeleton MFNode, skin MFNode, skinCoord SFNode, skinNormal SFNode, translation SFVec3f, version SFString, viewpoints MFNode, loa SFInt32, skeletalConfiguration SFString, description SFString, {_BBOX}",
+    "HAnimHumanoid": f"center SFVec3f, info MFString, joints MFNode, motions MFNode, motionsEnabled MFBool, name SFString, rotation SFRotation, scale SFVec3f, scaleOrientation SFRotation, segments MFNode, sites MFNode, skeleton MFNode, skin MFNode, skinCoord SFNode, skinNormal SFNode, translation SFVec3f, version SFString, viewpoints MFNode, loa SFInt32, skeletalConfiguration SFString, description SFString, {_BBOX}",
     "HAnimJoint": f"center SFVec3f, children MFNode, displacers MFNode, limitOrientation SFRotation, llimit MFFloat, name SFString, rotation SFRotation, scale SFVec3f, scaleOrientation SFRotation, skinCoordIndex MFInt32, skinCoordWeight MFFloat, stiffness MFFloat, translation SFVec3f, ulimit MFFloat, description SFString, {_BBOX}",
     "HAnimSegment": f"centerOfMass SFVec3f, children MFNode, coord SFNode, displacers MFNode, mass SFFloat, momentsOfInertia MFFloat, name SFString, description SFString, {_BBOX}",
     "HAnimSite": f"center SFVec3f, children MFNode, name SFString, rotation SFRotation, scale SFVec3f, scaleOrientation SFRotation, translation SFVec3f, description SFString, {_BBOX}",

@@ -161,7 +161,8 @@ def test_replay_serves_a_recording_to_clients_as_it_was(live, tmp_path):
 
 def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
     """hanim-sim live into a hanim-serve, and the same samples captured raw then replayed into another:
-    the orientations the two servers send for each sample instant and sensor are the same bytes."""
+    both servers send, bit for bit, the estimates the raw samples give (computed here, offline);
+    which instant's estimate a frame carries can differ by a sample's lateness, nothing else."""
     base = free_ports(47)
     cal = tmp_path / "cal.json"
     assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
@@ -211,16 +212,42 @@ def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
     finally:
         stop(c_serve)
 
-    def estimates(path):
-        out = {}
-        for f in recording.read(path).frames:
-            for k in np.flatnonzero(f.present):
-                out[(f.counter, int(k))] = f.quats[k].astype(np.float32).tobytes()
-        return out
+    # The estimates themselves, computed here from the raw capture: each sample through a decoder
+    # and a sensor bank with the server's calibration and estimator, one sample at a time.
+    from hanim_tools.marg.bank import SensorBank
+    from hanim_tools.marg.calibration import loads
+    from hanim_tools.marg.frames import Decoder
 
-    a, c = estimates(tmp_path / "a.mcap"), estimates(tmp_path / "c.mcap")
-    common = set(a) & set(c)
-    assert len(common) >= 0.9 * 300 * 15, len(common)
-    assert all(a[key] == c[key] for key in common)
+    bank = SensorBank(loads(cal.read_text()), 100.0, n_sensors=15)
+    decoders = {}
+    truth: dict[tuple[int, int], bytes] = {}
+    for k, _, data in captured.datagrams:
+        for smp in decoders.setdefault(k, Decoder()).feed(data):
+            q = bank.update([smp.sensor], [smp.counts])[0]
+            truth[(smp.counter, smp.sensor)] = np.asarray(q, dtype=np.float32).tobytes()
+
+    def check(path) -> float:
+        """Every orientation a server sent is an estimate of that sensor at that instant or, for a
+        sample that came after its instant's frame had gone, at one of the three before; the share
+        sent at their own instant is returned."""
+        on_time = total = 0
+        record = np.dtype([("q", "<f4", 4), ("s", "u1")])
+        for f in recording.read(path).frames:
+            sent = np.frombuffer(f.raw, dtype=record, offset=24)  # the float32 values as the server sent them
+            for i, k in enumerate(np.flatnonzero(f.present)):
+                if f.status[k] & 0x0D:  # stale, not seen yet or invalid: no fresh estimate of a sample
+                    continue
+                value = sent["q"][i].tobytes()
+                if truth.get((f.counter, int(k))) == value:
+                    on_time += 1
+                else:
+                    assert any(truth.get(((f.counter - d) & 0xFFFF, int(k))) == value for d in (1, 2, 3)), \
+                        (path.name, f.counter, k)
+                total += 1
+        assert total >= 0.9 * 300 * 15, total
+        return on_time / total
+
+    assert check(tmp_path / "a.mcap") > 0.8  # the live run
+    assert check(tmp_path / "c.mcap") > 0.8  # the replay
     with pytest.raises(HanimError, match="a raw sensor recording"):
         recording.read(raw)

@@ -247,13 +247,17 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
             tl = page.evaluate("({d: window.hanimViewer.timeline.duration, n: window.hanimViewer.timeline.frames})")
             got = {}
             for t in (0.5, 1.2, 2.0):
-                page.evaluate(f"window.hanimViewer.timeline.setTime({t})")
-                page.wait_for_timeout(150)
-                got[t] = page.evaluate("window.hanimViewer.rotationOf('l_shoulder')")
+                # Set the time, let the browser render twice (events reach the joints), read the joint.
+                got[t] = page.evaluate(f"""async () => {{
+                    window.hanimViewer.timeline.setTime({t});
+                    await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
+                    return window.hanimViewer.rotationOf('l_shoulder');
+                }}""")
             visible = page.is_visible("#timeline") and page.is_visible("#scrub") and page.is_visible("#speed")
             page.click("#play")
-            page.wait_for_timeout(600)
-            moved = page.evaluate("window.hanimViewer.timeline.t")
+            page.wait_for_function("window.hanimViewer.timeline.t > 2.1", timeout=15000)  # playing moves on
+            page.click("#play")
+            moved = page.evaluate("window.hanimViewer.timeline.playing ? -1 : window.hanimViewer.timeline.t")
             browser.close()
     finally:
         stop(view)
@@ -262,5 +266,5 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     for t, r in got.items():
         q = quat.from_axis_angle(np.array(r[:3], dtype=float), float(r[3]))
         assert angle_between(q, clip.rotations[int(round(t * clip.rate)), k]) < 2e-4, t
-    assert 2.1 < moved <= clip.duration  # 0.6 s of playing from 2.0 s (rendering may run it slower)
+    assert 2.1 < moved <= clip.duration  # played on from 2.0 s, then paused by the same button
     assert [c for c in console if c[0] in ("error", "pageerror")] == []
