@@ -234,6 +234,17 @@ def test_a_welcome_carries_any_skeleton():
     assert welcome.layout == layout and welcome.layout.sensors == 4
 
 
+def test_a_welcome_says_whether_the_sensors_are_calibrated():
+    for calibrated in (True, False):
+        layout = E.Layout(("root", "spine"), (-1, 0), extra={"calibrated": calibrated})
+        server, client, _ = handshake()
+        server.welcome(7000, layout)
+        (welcome,) = client.receive(server.data_to_send())
+        assert welcome.layout.extra == {"calibrated": calibrated}
+    # A value that is not a boolean is not taken.
+    assert E.Layout.from_json({"names": ["a"], "parents": [-1], "calibrated": "yes"}).extra == {}
+
+
 def test_frames_round_trip_and_status():
     rng = np.random.default_rng(0)
     q = quat.normalize(rng.normal(size=(15, 4)))

@@ -268,3 +268,40 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
         assert angle_between(q, clip.rotations[int(round(t * clip.rate)), k]) < 2e-4, t
     assert 2.1 < moved <= clip.duration  # played on from 2.0 s, then paused by the same button
     assert [c for c in console if c[0] in ("error", "pageerror")] == []
+
+
+def test_the_page_says_when_the_server_runs_on_nominal_calibration(tmp_path):
+    """hanim-serve without a calibration file: hanim-stream warns and the page shows the red badge;
+    with one, the badge stays hidden."""
+    require_browser()
+    from playwright.sync_api import sync_playwright
+
+    cal = tmp_path / "cal.json"
+    assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
+    seen = {}
+    for name, extra in (("nominal", []), ("file", ["--calibration", str(cal)])):
+        base = free_ports(17)
+        port, http = base + 15, base + 16
+        serve = start(["hanim-serve", "--port", str(port), "--sensor-port", str(base), "-q", *extra])
+        simp = view = None
+        try:
+            time.sleep(1.0)
+            simp = start(["hanim-sim", "--motion", "still", "--loop", "--port", str(base), "-q"])
+            view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port",
+                          str(http)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            url = wait_url(view)
+            with sync_playwright() as pw:
+                browser, page, console = open_viewer(pw, url)
+                page.wait_for_function("!!window.hanimViewer.sensorCalibration", timeout=20000)
+                seen[name] = (page.is_visible("#sensorcal"), page.evaluate("window.hanimViewer.sensorCalibration"))
+                browser.close()
+        finally:
+            stop(simp, serve)
+            if view is not None:
+                stop_processes([view])
+                err = view.stderr.read()
+                view.stdout.close()
+                view.stderr.close()
+                seen[name + "_warned"] = "nominal sensor calibration" in err
+    assert seen["nominal"] == (True, "nominal") and seen["nominal_warned"]
+    assert seen["file"] == (False, "file") and not seen["file_warned"]

@@ -116,8 +116,13 @@ async def _run(args, client, out) -> int:
                 names = layout.names
                 if out is not None:
                     writer = EventWriter(out, args.format, list(names))
+                if layout.extra.get("calibrated") is False:
+                    log.warning("the hanim-serve runs on nominal sensor calibration: orientations may drift "
+                                "or be off (start it with --calibration FILE)")
                 if viewer is not None:
                     viewer.config["frame_joints"] = list(names)
+                    viewer.config["sensor_calibration"] = ("nominal" if layout.extra.get("calibrated") is False
+                                                           else "file")
                     viewer.broadcast({"type": "hello", **viewer.config})
             if writer is not None:
                 writer.write(f)

@@ -94,7 +94,8 @@ class Layout:
         if mc is not None and not (isinstance(mc, dict) and isinstance(mc.get("group"), str)
                                    and is_port(mc.get("port"))):
             raise RemoteProtocolError("welcome's multicast offer is malformed")
-        return cls(tuple(names), tuple(parents), float(rate), str(msg.get("estimator", ""))[:32], mc)
+        extra = {"calibrated": msg["calibrated"]} if isinstance(msg.get("calibrated"), bool) else {}
+        return cls(tuple(names), tuple(parents), float(rate), str(msg.get("estimator", ""))[:32], mc, extra)
 
 
 @dataclass(frozen=True)

@@ -94,7 +94,14 @@ async function main() {
     };
     ws.onmessage = (ev) => {
       const msg = JSON.parse(ev.data);
-      if (msg.type === "hello") { state.frameJoints = msg.frame_joints; frameIndex = null; return; }
+      if (msg.type === "hello") {
+        state.frameJoints = msg.frame_joints;
+        frameIndex = null;
+        // The server runs on its converters' nominal scale (no calibration file): say so, always.
+        state.sensorCalibration = msg.sensor_calibration || "";
+        $("sensorcal").hidden = msg.sensor_calibration !== "nominal";
+        return;
+      }
       if (msg.type === "status") { state.upstream = msg; showConnection(); return; }
       if (msg.type !== "frame") return;
       state.frames += 1;
