@@ -240,21 +240,8 @@ class _Extractor:
             (after if seen_humanoid else before).append(n)
         return before, holder, after
 
-    @staticmethod
-    def _subtree(node: scene.Node):
-        """Every node reachable from ``node`` (itself included), each once."""
-        stack, seen = [node], set()
-        while stack:
-            n = stack.pop()
-            if id(n) in seen:
-                continue
-            seen.add(id(n))
-            yield n
-            for value in n.fields.values():
-                stack.extend(v for v in (value if isinstance(value, list) else [value]) if isinstance(v, scene.Node))
-
     def _holds(self, node: scene.Node, target: scene.Node) -> bool:
-        return any(n is target for n in self._subtree(node))
+        return any(n is target for n in scene.walk_nodes([node]))
 
     def skin(self, h: scene.Node) -> Skin | None:
         """The skin of a skinned humanoid: skinCoord, the skin shapes that use it, skinNormal."""

@@ -85,6 +85,10 @@ class Clip:
     def frames(self) -> int:
         return len(self.times)
 
+    def turning(self) -> list[int]:
+        """The joints whose rotation is not the identity at some sample."""
+        return [k for k in range(len(self.names)) if not np.allclose(np.abs(self.rotations[:, k, 0]), 1.0, atol=1e-12)]
+
     @property
     def duration(self) -> float:
         return float(self.times[-1] - self.times[0]) if len(self.times) else 0.0

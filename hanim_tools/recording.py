@@ -36,6 +36,7 @@ from .mutup import datagrams as D
 from .mutup.events import Layout
 
 __all__ = ["FrameRecorder", "SensorRecorder", "Recording", "SensorRecording", "read", "read_sensors", "clip_of",
+           "sample_times",
            "CHUNK_BYTES", "PROFILE"]
 
 log = logging.getLogger(__name__)
@@ -266,6 +267,19 @@ def read(path: str | Path) -> Recording:
     return Recording(layout, frames, received, resets, complete, bad)
 
 
+def sample_times(rec: Recording) -> np.ndarray:
+    """Each frame's time (s from the first) by the sensors' sample counter (16 bits, wrapping) at the
+    layout's rate: the frames' timestamps are when the server received a packet, shared by the
+    samples it carried. A jump of more than 10 s (a restarted sender) takes the timestamps'
+    difference instead, at least one sample period. A frame repeating its instant gets its time."""
+    counters = np.array([f.counter for f in rec.frames], dtype=np.int64)
+    stamps = np.array([f.timestamp_us for f in rec.frames], dtype=np.int64)
+    steps = (np.diff(counters) % 65536) / rec.layout.rate
+    jumps = steps > 10.0
+    steps[jumps] = np.maximum(np.diff(stamps)[jumps] * 1e-6, 1.0 / rec.layout.rate)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
 def clip_of(rec: Recording) -> Clip:
     """The joint rotations a client would have shown: the frames through the pose solver, each reset
     taking effect at its frame, times from the sensors' sample counter."""
@@ -282,15 +296,7 @@ def clip_of(rec: Recording) -> Clip:
             solver.reset(f.quats, f.present)
             k += 1
         rot[i] = solver.solve(f).local
-    # Sample times from the sensors' sample counter (16 bits, wrapping) at the layout's rate: the
-    # frames' timestamps are when the server received a packet, shared by the samples it carried.
-    # A jump of more than 10 s (a restarted sender) takes the timestamps' difference instead.
-    counters = np.array([f.counter for f in rec.frames], dtype=np.int64)
-    stamps = np.array([f.timestamp_us for f in rec.frames], dtype=np.int64)
-    steps = (np.diff(counters) % 65536) / rec.layout.rate
-    jumps = steps > 10.0
-    steps[jumps] = np.maximum(np.diff(stamps)[jumps] * 1e-6, 1.0 / rec.layout.rate)
-    times = np.concatenate([[0.0], np.cumsum(steps)])
+    times = sample_times(rec)
     keep = np.concatenate([[True], np.diff(times) > 0])  # one sample instant sent twice keeps the first
     return Clip(list(rec.layout.names), list(rec.layout.parents), rec.layout.rate, times[keep],
                 quat.canonical(rot[keep]))

@@ -24,6 +24,7 @@ __all__ = [
     "NODE_FIELDS",
     "VALUE_WIDTH",
     "DEFAULT_CONTAINER",
+    "walk_nodes",
 ]
 
 # --------------------------------------------------------------------------
@@ -228,19 +229,24 @@ class Scene:
 
     def walk(self):
         """Every node reachable from the root nodes, each once, depth first."""
-        seen: set[int] = set()
-        stack = list(reversed(self.nodes))
-        while stack:
-            node = stack.pop()
-            if id(node) in seen:
-                continue
-            seen.add(id(node))
-            yield node
-            for value in reversed(list(node.fields.values())):
-                if isinstance(value, Node):
-                    stack.append(value)
-                elif isinstance(value, list):
-                    stack.extend(v for v in reversed(value) if isinstance(v, Node))
+        return walk_nodes(self.nodes)
+
+
+def walk_nodes(roots):
+    """Every node reachable from ``roots`` (themselves included), each once, depth first in field order."""
+    seen: set[int] = set()
+    stack = list(reversed(roots))
+    while stack:
+        node = stack.pop()
+        if id(node) in seen:
+            continue
+        seen.add(id(node))
+        yield node
+        for value in reversed(list(node.fields.values())):
+            if isinstance(value, Node):
+                stack.append(value)
+            elif isinstance(value, list):
+                stack.extend(v for v in reversed(value) if isinstance(v, Node))
 
 
 # The containerField each node type takes by default (X3D XML encoding);

@@ -23,7 +23,7 @@ from lxml import etree
 
 from . import scene
 from .quat import sfrotation_canonical
-from .x3d_nodes import NCNAME_BAD, NodeWriter, mfstring, typed_attr, value_attr
+from .x3d_nodes import NCNAME_BAD, NodeWriter, mfstring, value_attr
 from .humanoid import SCRIPT_NAME, Humanoid, Joint, Kept, Mesh, Site, transform_from_matrix
 from .numfmt import format_float, format_floats, format_ints
 
@@ -208,16 +208,7 @@ class _Writer(NodeWriter):
     def extras(self, el: etree._Element, extras: dict) -> None:
         """The source's fields of an H-Anim node that the model does not interpret, as they were."""
         for key, value in extras.items():
-            nodes = value if isinstance(value, list) and value and all(isinstance(v, scene.Node) for v in value) \
-                else [value] if isinstance(value, scene.Node) else None
-            if nodes is not None:
-                for n in nodes:
-                    self.generic(el, n, key)
-                continue
-            ftype = scene.field_type(el.tag, key)
-            text = typed_attr(ftype, value) if ftype else value_attr(value)
-            if text is not None:
-                el.set(key, text)
+            self.write_field(el, key, value)
 
     def skin(self, parent: etree._Element, skin) -> None:
         """skinCoord (shared by every skin shape), skinNormal and the skin shapes."""

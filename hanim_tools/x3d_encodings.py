@@ -28,8 +28,6 @@ __all__ = ["xml_to_classic", "xml_to_json", "json_to_xml"]
 _SPECIAL = {"ROUTE", "IS", "connect", "field", "fieldValue", "ProtoInterface", "ProtoBody", "meta", "head",
             "component", "unit", "Scene", "X3D", "IMPORT", "EXPORT"}
 _SKIP = {"DEF", "USE", "containerField"}
-_MFSTRING = re.compile(r'"((?:[^"\\]|\\.)*)"', re.S)
-_UNESCAPE = re.compile(r"\\(.)", re.S)
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 _ACCESS_CLASSIC = {"initializeOnly": "initializeOnly", "inputOutput": "inputOutput", "inputOnly": "inputOnly",
                    "outputOnly": "outputOnly", "field": "initializeOnly", "exposedField": "inputOutput",
@@ -37,10 +35,9 @@ _ACCESS_CLASSIC = {"initializeOnly": "initializeOnly", "inputOutput": "inputOutp
 
 
 def _strings(text: str) -> list[str]:
-    found = _MFSTRING.findall(text)
-    if not found and text.strip():
-        return [text.strip()]
-    return [_UNESCAPE.sub(r"\1", s) for s in found]
+    from .x3d_reader import parse_attribute
+
+    return parse_attribute(text, "MFString", "MFString")
 
 
 def _quote(s: str) -> str:

@@ -162,22 +162,22 @@ class NodeWriter:
             self.script_node(el, node, container)
             return
         self.is_connects(el, [(k, v.name) for k, v in node.fields.items() if isinstance(v, scene.IsLink)])
-        children: list[tuple[str, scene.Node]] = []
         for key, value in node.fields.items():
-            if isinstance(value, scene.IsLink) or value is None:
-                continue
-            key = X3D_FIELDS.get((node.type, key), key)
-            nodes = _nodes_of(value)
-            if nodes is not None:
-                children.extend((key, v) for v in nodes)
-                continue
-            ftype = scene.field_type(tag, key)
-            text = typed_attr(ftype, value) if ftype else value_attr(value)
-            if text is not None:
-                el.set(key, text)
+            if not isinstance(value, scene.IsLink) and value is not None:
+                self.write_field(el, X3D_FIELDS.get((node.type, key), key), value)
         self._container(el, tag, container)
-        for key, child in children:
-            self.generic(el, child, key)
+
+    def write_field(self, el: etree._Element, key: str, value: Any) -> None:
+        """One field of a node: its nodes as child elements, anything else as an attribute by its type."""
+        nodes = _nodes_of(value)
+        if nodes is not None:
+            for n in nodes:
+                self.generic(el, n, key)
+            return
+        ftype = scene.field_type(el.tag, key)
+        text = typed_attr(ftype, value) if ftype else value_attr(value)
+        if text is not None:
+            el.set(key, text)
 
     def is_connects(self, el: etree._Element, links: list[tuple[str, str]]) -> None:
         """``<IS>`` with one ``<connect>`` per (node field, PROTO field) of a node in a PROTO body."""

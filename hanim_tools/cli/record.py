@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import socket
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 from .common import EXIT_OK, add_common, add_secret, on_signals, run_command, secret_of, setup_logging, verbosity
 
@@ -109,7 +108,6 @@ class _Output:
 
 
 async def _record(args) -> int:
-    from ..mutup import datagrams as D
     from ..mutup.client import MutupClient
 
     host, _, port = args.server.partition(":")
@@ -134,12 +132,7 @@ async def _record(args) -> int:
                 start = now
             for r in client.take_resets():
                 out.rec.write_reset(r.seq, r.by, r.kind)
-            if f.raw is not None:  # as the server sent it
-                data = f.raw
-            else:
-                mask = int(np.sum(np.left_shift(1, np.flatnonzero(f.present)))) if f.present.any() else 0
-                data = D.encode_frame(f.seq, f.counter, f.timestamp_us, f.quats, f.status, mask, f.flags)
-            out.rec.write_frame(data, f.timestamp_us)
+            out.rec.write_frame(f.raw, f.timestamp_us)  # the datagram as the server sent it
             if now - last >= 0.5:
                 out.flush()  # what a SIGKILL may lose: the chunk being filled and half a second
                 if show:
@@ -201,7 +194,7 @@ async def _record_sensors(args) -> int:
 
     try:
         for k in range(ports):
-            sock = _udp_socket(args.sensor_bind, args.sensor_port + k, __import__("socket").SO_RCVBUF, 1 << 20)
+            sock = _udp_socket(args.sensor_bind, args.sensor_port + k, socket.SO_RCVBUF, 1 << 20)
             socks.append(sock)
             loop.add_reader(sock.fileno(), readable, sock, k)
     except OSError as exc:

@@ -41,6 +41,11 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _window(t: np.ndarray, start: float | None, end: float | None) -> np.ndarray:
+    """Which times (s) lie from ``start`` to ``end`` (either open when None)."""
+    return (t >= (start or 0.0) - 1e-9) & (t <= (np.inf if end is None else end) + 1e-9)
+
+
 class Replayer:
     """The frames of a recording, re-sent with fresh sequence numbers and timestamps at their pace."""
 
@@ -49,11 +54,10 @@ class Replayer:
 
         if not speed > 0:
             raise HanimError(f"--speed must be positive, got {speed}")
-        counters = np.array([f.counter for f in rec.frames], dtype=np.int64)
-        # Frame times from the sensors' sample counter (as the exporter takes them).
-        steps = (np.diff(counters) % 65536) / rec.layout.rate
-        t = np.concatenate([[0.0], np.cumsum(np.minimum(steps, 1.0))])
-        keep = (t >= (start or 0.0) - 1e-9) & (t <= (np.inf if end is None else end) + 1e-9)
+        from ..recording import sample_times
+
+        t = sample_times(rec)  # as the exporter takes them
+        keep = _window(t, start, end)
         if not keep.any():
             raise HanimError(f"no frames between {start} s and {end} s of the recording")
         self.frames = [f for f, k in zip(rec.frames, keep) if k]
@@ -94,7 +98,7 @@ async def _replay_sensors(args) -> int:
     if not args.speed > 0:
         raise HanimError(f"--speed must be positive, got {args.speed}")
     t = (np.array([d[1] for d in rec.datagrams], dtype=np.int64) - rec.datagrams[0][1]) * 1e-9
-    keep = (t >= (args.start or 0.0) - 1e-9) & (t <= (np.inf if args.end is None else args.end) + 1e-9)
+    keep = _window(t, args.start, args.end)
     items = [d for d, k in zip(rec.datagrams, keep) if k]
     times = (t[keep] - t[keep][0]) / args.speed if keep.any() else np.zeros(0)
     if not items:

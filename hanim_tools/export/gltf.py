@@ -141,10 +141,8 @@ def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 
         doc["materials"] = materials
     doc["skins"] = [{"name": h.name, "joints": list(range(J)), "inverseBindMatrices": ibm, "skeleton": 0}]
     samplers, channels = [], []
-    for k in range(J):
+    for k in clip.turning():
         q = clip.rotations[:, k]
-        if np.allclose(np.abs(q[:, 0]), 1.0, atol=1e-12):
-            continue  # never turns
         keep = keyframes(q, clip.times, tolerance)
         t = buf.add(clip.times[keep].astype(np.float32), _FLOAT, "SCALAR", minmax=True)
         v = buf.add(q[keep][:, [1, 2, 3, 0]].astype(np.float32), _FLOAT, "VEC4")  # glTF: x, y, z, w

@@ -30,12 +30,6 @@ __all__ = ["to_x3d_motion", "CLOCK"]
 CLOCK = "hanim_motion_clock"
 
 
-def _animated(clip: Clip) -> list[int]:
-    ident = quat.identity()
-    return [k for k in range(len(clip.names))
-            if not np.allclose(np.abs(clip.rotations[:, k] @ ident), 1.0, atol=1e-12)] or [0]
-
-
 def to_x3d_motion(clip: Clip, h: Humanoid, *, version: str = "4.0", tolerance: float = 0.0,
                   title: str | None = None) -> bytes:
     if version == "4.0" and h.root.name == "HumanoidRoot":
@@ -48,7 +42,7 @@ def to_x3d_motion(clip: Clip, h: Humanoid, *, version: str = "4.0", tolerance: f
     doc = etree.fromstring(to_x3d(h, X3DOptions(version=version, title=title)))
     scene = doc.find("Scene")
     hum = scene.find(".//HAnimHumanoid")
-    animated = _animated(clip)
+    animated = clip.turning() or [0]  # an HAnimMotion needs one joint at least
     if version == "4.0":
         if not np.allclose(np.diff(clip.times), 1.0 / clip.rate, rtol=1e-6, atol=1e-9):
             clip = clip.resampled(clip.rate)
