@@ -23,9 +23,11 @@ from lxml import etree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import ROOT, machine, median_time, write_section  # noqa: E402
-from hanim_tools import files, scene, vrml, x3d  # noqa: E402
-from hanim_tools.humanoid import SCRIPT_NAME  # noqa: E402
-from hanim_tools.rebase import rebase  # noqa: E402
+from hanim_tools import files, scene  # noqa: E402
+from hanim_tools.exchange import x3d_writer as x3d  # noqa: E402
+from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.humanoid.model import SCRIPT_NAME  # noqa: E402
+from hanim_tools.humanoid.rebase import rebase  # noqa: E402
 
 CORPUS = ROOT.parent / "shared" / "data" / "hanim" / "corpus"
 NANCY = ROOT.parent / "shared" / "data" / "hanim" / "nancy.wrl"

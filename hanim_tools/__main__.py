@@ -2,7 +2,7 @@
 
 import sys
 
-from .cli.rebase import main as rebase_main
+from hanim_tools.cli.rebase import main as rebase_main
 
 if __name__ == "__main__":
     sys.exit(rebase_main())

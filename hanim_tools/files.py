@@ -26,7 +26,15 @@ import zlib
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
 
-from .errors import HanimError
+from hanim_tools.errors import HanimError
+from hanim_tools.exchange.classic_writer import xml_to_classic
+from hanim_tools.exchange.inline import embed
+from hanim_tools.exchange.json_reader import json_to_xml
+from hanim_tools.exchange.json_writer import xml_to_json
+from hanim_tools.exchange.vrml_reader import parse as parse_vrml
+from hanim_tools.exchange.x3d_reader import humanoid_of_x3d, parse_x3d
+from hanim_tools.exchange.x3d_writer import X3DOptions, to_x3d
+from hanim_tools.humanoid.extract import from_scene
 
 __all__ = [
     "read_bytes", "read_text", "decode", "read_humanoid", "read_scene", "write_bytes", "write_humanoid", "output_format",
@@ -99,43 +107,16 @@ def _display(path: str | Path) -> str:
     return "<stdin>" if str(path) == "-" else Path(path).name
 
 
-def _parse_x3d(text: str, name: str):
-    from .x3d_reader import parse_x3d
-
-    return parse_x3d(text, name)
-
-
 def _parse_x3dj(text: str, name: str):
-    from .x3d_encodings import json_to_xml
-    from .x3d_reader import parse_x3d
-
     return parse_x3d(json_to_xml(text, name).decode("utf-8"), name)
-
-
-def _parse_vrml(text: str, name: str):
-    from .vrml import parse
-
-    return parse(text, name)
-
-
-def _x3d_humanoid(graph):
-    from .x3d_reader import humanoid_of_x3d
-
-    return humanoid_of_x3d(graph)
-
-
-def _vrml_humanoid(graph):
-    from .extract import from_scene
-
-    return from_scene(graph)
 
 
 # name, content test, parser(text, name) -> Scene, humanoid(Scene) -> Humanoid
 READERS: list[tuple[str, Callable[[str], bool], Callable, Callable]] = [
-    ("x3d", lambda head: head.startswith("<"), _parse_x3d, _x3d_humanoid),
-    ("x3dj", lambda head: head.startswith("{"), _parse_x3dj, _x3d_humanoid),
-    ("x3dv", lambda head: head.startswith("#X3D"), _parse_vrml, _x3d_humanoid),
-    ("vrml", lambda head: True, _parse_vrml, _vrml_humanoid),
+    ("x3d", lambda head: head.startswith("<"), parse_x3d, humanoid_of_x3d),
+    ("x3dj", lambda head: head.startswith("{"), _parse_x3dj, humanoid_of_x3d),
+    ("x3dv", lambda head: head.startswith("#X3D"), parse_vrml, humanoid_of_x3d),
+    ("vrml", lambda head: True, parse_vrml, from_scene),
 ]
 
 
@@ -156,9 +137,8 @@ def read_humanoid(path: str | Path, *, max_decompressed: int | None = None, inli
     Inline nodes first (:mod:`.inline`), so it is rebased with its segment."""
     fmt, graph = read_scene(path, max_decompressed=max_decompressed)
     if inline == "embed":
-        from .inline import embed
-
-        embed(graph, Path(path) if str(path) != "-" else Path.cwd() / "<stdin>", max_decompressed=max_decompressed)
+        embed(graph, Path(path) if str(path) != "-" else Path.cwd() / "<stdin>", read_scene,
+              max_decompressed=max_decompressed)
     finish = next(f for name, _, _, f in READERS if name == fmt)
     h = finish(graph)
     h.source_format = fmt
@@ -166,26 +146,21 @@ def read_humanoid(path: str | Path, *, max_decompressed: int | None = None, inli
 
 
 def _write_x3d(h, path: str, *, x3d_version: str = "4.0", script: bool = True, pose=None, **_) -> bytes:
-    from .x3d import X3DOptions, to_x3d
-
     title = Path(path).name if path != "-" else f"{h.name}.x3d"
     return to_x3d(h, X3DOptions(version=x3d_version, script=script, title=title))
 
 
 def _write_x3dv(h, path: str, **options) -> bytes:
-    from .x3d_encodings import xml_to_classic
-
     return xml_to_classic(_write_x3d(h, path, **options))
 
 
 def _write_x3dj(h, path: str, **options) -> bytes:
-    from .x3d_encodings import xml_to_json
-
     return xml_to_json(_write_x3d(h, path, **options))
 
 
 def _write_usd(h, path: str, *, pose=None, **_) -> bytes:
-    from .usd import to_usd
+    # usd-core (pxr) takes about a second to import: only a USD output pays for it.
+    from hanim_tools.exchange.usd_writer import to_usd
 
     return to_usd(h, Path(path).suffix.lower().lstrip(".") or "usda", pose=pose)
 

@@ -7,11 +7,9 @@ rotations: ``rotate(q, v)`` turns the vector ``v``. A sensor's orientation
 Arrays have shape ``(..., 4)`` for quaternions and ``(..., 3)`` for vectors;
 the functions broadcast over the leading axes.
 
-Most of the work is scipy's ``Rotation`` (scalar-first); :func:`multiply`,
-:func:`conjugate`, :func:`normalize` and :func:`to_axis_angle` stay in numpy
-because the pose solver calls them for every frame of every client, where
-building ``Rotation`` objects costs about three times as much (measured: 22
-against 61 µs for 15 products). The X3D SFRotation conversions live here too.
+Everything is numpy, with no scipy: the conversion path (``hanim-rebase``) imports this module,
+and scipy's import alone cost a fifth of its start-up. The tests check every function against
+scipy's ``Rotation``. The X3D SFRotation conversions live here too.
 
 The earth frame for sensor fusion is ENU (x east, y north, z up); the X3D
 world and the H-Anim default pose are Y-up with the humanoid facing +Z and
@@ -88,21 +86,15 @@ def canonical(q: np.ndarray) -> np.ndarray:
     return np.where(q[..., :1] < 0, -q, q)
 
 
-def _rotations(q: np.ndarray):
-    """scipy Rotations of (..., 4) scalar-first quaternions, and the leading shape."""
-    from scipy.spatial.transform import Rotation
-
-    q = np.asarray(q, dtype=float)
-    return Rotation.from_quat(np.array(q.reshape(-1, 4)), scalar_first=True), q.shape[:-1]
-
-
 def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4) (scipy's Rotation.apply)."""
-    q = np.asarray(q, dtype=float)
+    """Rotate vectors ``v`` (..., 3) by quaternions ``q`` (..., 4), normalised first:
+    ``v + 2w (u × v) + 2 u × (u × v)`` with ``q = (w, u)``."""
+    q = normalize(q)
     v = np.asarray(v, dtype=float)
-    shape = np.broadcast_shapes(q.shape[:-1], v.shape[:-1])
-    r, _ = _rotations(np.broadcast_to(q, (*shape, 4)))
-    return r.apply(np.array(np.broadcast_to(v, (*shape, 3)).reshape(-1, 3))).reshape(*shape, 3)
+    w = q[..., :1]
+    u = q[..., 1:]
+    c = np.cross(u, v)
+    return v + 2.0 * (w * c + np.cross(u, c))
 
 
 def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -135,37 +127,77 @@ def to_axis_angle(q: np.ndarray) -> np.ndarray:
 
 def from_rotvec(r: np.ndarray) -> np.ndarray:
     """Quaternions of rotation vectors (axis times angle, radians), (..., 3) -> (..., 4)."""
-    from scipy.spatial.transform import Rotation
-
     r = np.asarray(r, dtype=float)
-    return Rotation.from_rotvec(r.reshape(-1, 3)).as_quat(scalar_first=True).reshape(*r.shape[:-1], 4)
+    angle = np.linalg.norm(r, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    small = angle < 1e-6
+    # sin(a/2)/a, by its series near 0 (1/2 - a²/48), so tiny vectors keep their direction
+    scale = np.where(small, 0.5 - angle * angle / 48.0, np.sin(half) / np.where(small, 1.0, angle))
+    return np.concatenate([np.cos(half), scale * r], axis=-1)
 
 
 def to_rotvec(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (axis times angle in [0, pi]) of unit quaternions, (..., 3)."""
-    r, shape = _rotations(q)
-    return r.as_rotvec().reshape(*shape, 3)
+    """Rotation vectors (axis times angle in [0, pi]) of quaternions (normalised first), (..., 3)."""
+    q = canonical(normalize(q))
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., :1])
+    small = s < 1e-9
+    # angle/s, by its series near 0 (2/w (1 + s²/(3w²))) where s is tiny
+    w = np.where(small, q[..., :1], 1.0)
+    scale = np.where(small, 2.0 / w * (1.0 + s * s / (3.0 * w * w)), angle / np.where(small, 1.0, s))
+    return scale * v
 
 
 def to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4)."""
-    r, shape = _rotations(q)
-    return r.as_matrix().reshape(*shape, 3, 3)
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4), normalised first."""
+    w, x, y, z = np.moveaxis(normalize(q), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=-2)
 
 
 def from_matrix(m: np.ndarray) -> np.ndarray:
-    """Unit quaternions (w >= 0) of rotation matrices (..., 3, 3)."""
-    from scipy.spatial.transform import Rotation
-
+    """Unit quaternions (w >= 0) of rotation matrices (..., 3, 3), by the largest of the four
+    diagonal combinations (Shepperd 1978), which keeps the square root away from zero."""
     m = np.asarray(m, dtype=float)
-    q = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat(canonical=False, scalar_first=True)
-    return canonical(q).reshape(*m.shape[:-2], 4)
+    shape = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    tr = np.trace(m, axis1=1, axis2=2)
+    d = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    k = np.argmax(d, axis=1)
+    q = np.empty((len(m), 4))
+    for case in range(4):
+        sel = k == case
+        if not sel.any():
+            continue
+        a = m[sel]
+        if case == 0:
+            s = 2.0 * np.sqrt(1.0 + tr[sel])
+            q[sel] = np.stack([0.25 * s, (a[:, 2, 1] - a[:, 1, 2]) / s, (a[:, 0, 2] - a[:, 2, 0]) / s,
+                               (a[:, 1, 0] - a[:, 0, 1]) / s], axis=1)
+        else:
+            i = case - 1
+            j, l = (i + 1) % 3, (i + 2) % 3
+            s = 2.0 * np.sqrt(np.maximum(1.0 + a[:, i, i] - a[:, j, j] - a[:, l, l], 1e-300))
+            out = np.empty((len(a), 4))
+            out[:, 0] = (a[:, l, j] - a[:, j, l]) / s
+            out[:, 1 + i] = 0.25 * s
+            out[:, 1 + j] = (a[:, j, i] + a[:, i, j]) / s
+            out[:, 1 + l] = (a[:, l, i] + a[:, i, l]) / s
+            q[sel] = out
+    return canonical(normalize(q)).reshape(*shape, 4)
 
 
 def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """The rotation angle (radians, [0, pi]) taking ``q`` to ``p``, (...)."""
-    d = np.abs(np.sum(normalize(p) * normalize(q), axis=-1))
-    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+    """The rotation angle (radians, [0, pi]) between quaternions (normalised first), (...): accurate
+    for small angles too, as ``4 atan2(|p - q|, |p + q|)`` with q on p's side, not an arccos of the dot."""
+    p = normalize(p)
+    q = normalize(q)
+    q = np.where(np.sum(p * q, axis=-1, keepdims=True) < 0, -q, q)
+    return 4.0 * np.arctan2(np.linalg.norm(p - q, axis=-1), np.linalg.norm(p + q, axis=-1))
 
 
 def slerp(p: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 from lxml import etree
 
-from hanim_tools import extract, quat, vrml, x3d
-from hanim_tools.rebase import RebaseOptions, rebase
+from hanim_tools import quat
+from hanim_tools.humanoid import extract
+from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
 from .conftest import NANCY, _floats, _matrix
 

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 from lxml import etree
 
-from hanim_tools import files, x3d
+from hanim_tools import files
+from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.errors import HanimError
-from hanim_tools.humanoid import baked, transform_matrix
-from hanim_tools.primitives import PRIMITIVES
-from hanim_tools.rebase import RebaseOptions, rebase
+from hanim_tools.humanoid.model import baked, transform_matrix
+from hanim_tools.humanoid.primitives import PRIMITIVES
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
 from .conftest import SHARED, _floats, _matrix, x3d_schema
 
@@ -103,7 +104,7 @@ def model_placed(h) -> tuple[dict[str, set], dict[str, list]]:
 def placed_kept(node, M):
     """Points and primitives of a kept scene subtree, by walking the scene graph (not the writer)."""
     from hanim_tools import scene
-    from hanim_tools.extract import _node_matrix
+    from hanim_tools.humanoid.extract import _node_matrix
 
     pts, prims, seen = set(), [], set()
     stack = [(node, M)]

@@ -12,9 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from hanim_tools import files, x3d
-from hanim_tools.rebase import rebase
-from hanim_tools.x3d_encodings import json_to_xml, xml_to_classic, xml_to_json
+from hanim_tools import files
+from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid.rebase import rebase
+from hanim_tools.exchange.classic_writer import xml_to_classic
+from hanim_tools.exchange.json_reader import json_to_xml
+from hanim_tools.exchange.json_writer import xml_to_json
 
 from .browser import launch, require_browser
 from .conftest import ANDYLOW, NANCY

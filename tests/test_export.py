@@ -19,8 +19,8 @@ from lxml import etree
 from scipy.spatial.transform import Rotation
 
 from hanim_tools import quat
-from hanim_tools.export import ExportOptions, export_clip, skeleton_of
-from hanim_tools.motion import Clip, angle_between, keyframes, slerp
+from hanim_tools.motion.export import ExportOptions, export_clip, skeleton_of
+from hanim_tools.motion.clip import Clip, angle_between, keyframes, slerp
 
 from .conftest import ROOT, _floats, x3d_schema, x3d_world_points
 from .test_usd import andy

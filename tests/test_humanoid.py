@@ -6,9 +6,14 @@ import numpy as np
 import pytest
 from lxml import etree
 
-from hanim_tools import extract, humanoid, rebase, scene, vrml, x3d
+from hanim_tools import scene
+from hanim_tools.humanoid import extract
+from hanim_tools.humanoid import model as humanoid
+from hanim_tools.humanoid import rebase
+from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.errors import HumanoidError
-from hanim_tools.rebase import RebaseOptions
+from hanim_tools.humanoid.rebase import RebaseOptions
 
 from .conftest import x3d_world_points
 

@@ -12,8 +12,10 @@ from pathlib import Path
 import numpy as np
 from lxml import etree
 
-from hanim_tools import files, inline, x3d
-from hanim_tools.rebase import RebaseOptions, rebase
+from hanim_tools import files
+from hanim_tools.exchange import inline
+from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
 from .conftest import _floats, _matrix
 from .test_scene_content import H11

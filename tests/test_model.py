@@ -7,7 +7,10 @@ import importlib.util
 import numpy as np
 import trimesh
 
-from hanim_tools import extract, humanoid, scene, vrml
+from hanim_tools import scene
+from hanim_tools.humanoid import extract
+from hanim_tools.humanoid import model as humanoid
+from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.skeleton import ANDY15
 
 from .conftest import ANDYLOW, ROOT

@@ -159,7 +159,7 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
 
 
 def test_a_recording_of_two_performers_exports_each(tmp_path):
-    from hanim_tools import recording
+    from hanim_tools.recording import mcap_io as recording
 
     from .test_viewer import start, stop
 

@@ -58,3 +58,20 @@ def test_slerp_ends_and_middle():
     assert quat.angle_between(quat.slerp(a, b, 0.0), a) < 1e-7
     assert quat.angle_between(quat.slerp(a, b, 1.0), b) < 1e-7
     assert quat.angle_between(quat.slerp(a, b, 0.5), quat.from_axis_angle([0, 1, 0], 0.5)) < 1e-7
+
+
+@given(st.lists(unit_q, min_size=1, max_size=8), st.lists(st.floats(-3, 3, allow_nan=False), min_size=3, max_size=3))
+def test_every_conversion_agrees_with_scipy(qs, v):
+    """quat.py is numpy alone (the conversion path must not import scipy); scipy's Rotation is the oracle."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.array(qs)
+    r = Rotation.from_quat(q, scalar_first=True)
+    np.testing.assert_allclose(quat.rotate(q, v), r.apply(v), atol=1e-12)
+    np.testing.assert_allclose(quat.to_matrix(q), r.as_matrix(), atol=1e-12)
+    assert np.all(quat.angle_between(quat.from_rotvec(quat.to_rotvec(q)), q) < 1e-6)
+    np.testing.assert_allclose(quat.from_rotvec(r.as_rotvec()), r.as_quat(scalar_first=True, canonical=True)
+                               * np.sign(r.as_quat(scalar_first=True, canonical=True)[:, :1] + 1e-300), atol=1e-12)
+    assert np.all(quat.angle_between(quat.from_matrix(r.as_matrix()), q) < 1e-7)
+    small = np.array([[1e-10, -2e-10, 3e-11]])
+    np.testing.assert_allclose(quat.to_rotvec(quat.from_rotvec(small)), small, rtol=1e-6)

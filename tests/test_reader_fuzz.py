@@ -9,10 +9,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hanim_tools import extract, vrml, x3d
+from hanim_tools.humanoid import extract
+from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.errors import HanimError
 from hanim_tools.files import READERS
-from hanim_tools.rebase import RebaseOptions, rebase
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
 from .conftest import ANDYLOW, GOLDEN, NANCY
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hanim_tools import recording
+from hanim_tools.recording import mcap_io as recording
 from hanim_tools.cli.export import load_clip
 from hanim_tools.errors import HanimError
-from hanim_tools.motion import angle_between
+from hanim_tools.motion.clip import angle_between
 from hanim_tools.skeleton import ANDY15_NAMES
 
 from .test_mutup import free_ports
@@ -53,11 +53,12 @@ def test_a_recording_holds_layout_frames_and_exports(live, tmp_path):
     np.testing.assert_allclose(clip.times, (counters[distinct] - counters[0]) / 100.0)
     assert 2.5 <= clip.duration <= 3.5
     # The exported motion is what the pose solver gives for those frames (here: uncalibrated).
-    from hanim_tools.stream import PoseSolver
+    from hanim_tools.motion.body import PoseSolver
+    from hanim_tools.stream import solve
 
     solver = PoseSolver(r.layout.parents)
     k = len(r.frames) // 2
-    assert np.all(angle_between(solver.solve(r.frames[k]).local, clip.rotations[np.cumsum(distinct)[k] - 1]) < 1e-9)
+    assert np.all(angle_between(solve(solver, r.frames[k]).local, clip.rotations[np.cumsum(distinct)[k] - 1]) < 1e-9)
     bvh = tmp_path / "session.bvh"
     assert subprocess.run([str(BIN / "hanim-export"), str(out), "-o", str(bvh), "-q"]).returncode == 0
     assert f"Frames: {clip.frames}" in bvh.read_text()

@@ -7,8 +7,11 @@ from __future__ import annotations
 import numpy as np
 from lxml import etree
 
-from hanim_tools import extract, files, vrml, x3d
-from hanim_tools.rebase import RebaseOptions, rebase
+from hanim_tools import files
+from hanim_tools.humanoid import extract
+from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
 from .conftest import _floats, _matrix, x3d_schema
 

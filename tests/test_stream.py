@@ -11,7 +11,8 @@ from hanim_tools import quat
 from hanim_tools.marg import sim
 from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, Frame
 from hanim_tools.skeleton import ANDY15
-from hanim_tools.stream import EventWriter, PoseSolver
+from hanim_tools.motion.body import PoseSolver
+from hanim_tools.stream import EventWriter, solve
 
 
 def frame(q, present=None, seq=1):
@@ -24,7 +25,7 @@ def test_uncalibrated_sensors_are_taken_as_aligned_and_facing_north():
     rec = sim.simulate(sim.builtin_motion("arm-raise"), duration=8.0, model=sim.SensorModel(mount="none"))
     solver = PoseSolver()
     i = 400  # arm held up
-    f = solver.solve(frame(rec.q_sensor[i]))
+    f = solve(solver, frame(rec.q_sensor[i]))
     assert quat.angle_between(f.local, rec.q_local[i]).max() < 1e-9
     np.testing.assert_allclose(f.world, rec.q_segment[i], atol=1e-9)
     assert not f.calibrated
@@ -39,11 +40,11 @@ def test_reset_removes_mounting_and_heading():
     solver = PoseSolver()
     solver.reset(quat.multiply(heading, still.q_sensor[0]))
     for i in (50, 120, 250):
-        f = solver.solve(frame(quat.multiply(heading, rec.q_sensor[i])))
+        f = solve(solver, frame(quat.multiply(heading, rec.q_sensor[i])))
         assert np.degrees(quat.angle_between(f.local, rec.q_local[i])).max() < 1e-6
         assert f.calibrated
     # Without the reset the mounts show up as tens of degrees of error.
-    raw = PoseSolver().solve(frame(quat.multiply(heading, rec.q_sensor[50])))
+    raw = solve(PoseSolver(), frame(quat.multiply(heading, rec.q_sensor[50])))
     assert np.degrees(quat.angle_between(raw.local, rec.q_local[50])).max() > 20
 
 
@@ -52,7 +53,7 @@ def test_sfrotations_and_missing_sensors():
     world[10] = quat.from_axis_angle([1.0, 0.0, 0.0], 0.5)  # the left forearm turned at the elbow
     present = np.ones(15, bool)
     present[11] = False  # no sensor on the left hand: it follows the forearm
-    f = PoseSolver().solve(frame(quat.enu_from_x3d(world), present))
+    f = solve(PoseSolver(), frame(quat.enu_from_x3d(world), present))
     np.testing.assert_allclose(f.rotations[10], [1, 0, 0, 0.5], atol=1e-9)
     np.testing.assert_allclose(f.rotations[11], [0, 0, 1, 0], atol=1e-9)  # identity relative to its parent
     np.testing.assert_allclose(f.world[11], f.world[10], atol=1e-12)
@@ -63,7 +64,7 @@ def test_sfrotations_and_missing_sensors():
 
 def test_event_writer_text_and_jsonl():
     rot = np.tile([0.0, 0.0, 1.0, 0.0], (15, 1))
-    f = PoseSolver().solve(frame(quat.Q_ENU_FROM_X3D[None].repeat(15, 0)))
+    f = solve(PoseSolver(), frame(quat.Q_ENU_FROM_X3D[None].repeat(15, 0)))
     out = io.StringIO()
     w = EventWriter(out, "text")
     assert w.write(f) == 15  # everything is new on the first frame
@@ -94,12 +95,12 @@ def test_yaw_reset_removes_heading_drift_and_keeps_the_mounting():
     solver = PoseSolver()
     solver.reset(still.q_sensor[0])
     drift = quat.normalize(np.array([_yaw_enu(d) for d in np.linspace(-40, 35, 15)]))
-    before = solver.solve(frame(quat.multiply(drift, rec.q_sensor[120])))
+    before = solve(solver, frame(quat.multiply(drift, rec.q_sensor[120])))
     assert np.degrees(quat.angle_between(before.local, rec.q_local[120])).max() > 10
     changed = solver.reset(quat.multiply(drift, still.q_sensor[0]), kind="yaw")
     assert changed == list(range(15))
     for i in (50, 120, 250):
-        f = solver.solve(frame(quat.multiply(drift, rec.q_sensor[i])))
+        f = solve(solver, frame(quat.multiply(drift, rec.q_sensor[i])))
         assert np.degrees(quat.angle_between(f.local, rec.q_local[i])).max() < 1e-5  # the arccos floor
     assert f.calibrated
 

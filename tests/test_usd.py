@@ -7,17 +7,21 @@ import json
 import numpy as np
 import pytest
 
-from hanim_tools import extract, humanoid, rebase, vrml, x3d
+from hanim_tools.humanoid import extract
+from hanim_tools.humanoid import model as humanoid
+from hanim_tools.humanoid import rebase
+from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.cli import rebase as rebase_cli
-from hanim_tools.humanoid import Skin
-from hanim_tools.rebase import RebaseOptions
+from hanim_tools.humanoid.model import Skin
+from hanim_tools.humanoid.rebase import RebaseOptions
 
 from .conftest import ANDYLOW, GOLDEN, x3d_world_points
 
 pxr = pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdValidation  # noqa: E402
 
-from hanim_tools.usd import stage_from_humanoid, validate_stage  # noqa: E402
+from hanim_tools.exchange.usd_writer import stage_from_humanoid, validate_stage  # noqa: E402
 
 POSE = {  # several joints, nested ones included (shoulder -> elbow -> wrist, hip -> knee)
     "l_shoulder": (-1.0, 0.0, 0.0, np.pi / 2),
@@ -200,7 +204,7 @@ def test_skinned_humanoid_to_usd_keeps_its_weights():
 def test_kept_primitives_are_tessellated_for_usd_with_their_flags(layout, caplog):
     """X3D keeps the Cylinder a Cylinder; USD, which binds meshes to joints, gets it tessellated,
     without the top it switched off, where it stood; Text, which USD cannot carry, is named."""
-    from hanim_tools import vrml
+    from hanim_tools.exchange import vrml_reader as vrml
 
     body = ('#VRML V2.0 utf8\nHAnimHumanoid { skeleton HAnimJoint { name "humanoid_root" center 0 1 0 children '
             'HAnimSegment { name "pelvis" children [ Transform { translation 0.2 1 0 children Shape { geometry '

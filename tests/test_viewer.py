@@ -255,7 +255,7 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     require_browser()
     from playwright.sync_api import sync_playwright
 
-    from hanim_tools.motion import Clip, angle_between
+    from hanim_tools.motion.clip import Clip, angle_between
     from hanim_tools import quat
 
     truth = tmp_path / "truth.npz"

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from hanim_tools import files
 from hanim_tools.adapters.vmc import UNITY_BONES, VmcEncoder, joint_places
-from hanim_tools.rebase import rebase
+from hanim_tools.humanoid.rebase import rebase
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
 from .conftest import BIN

@@ -10,7 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hanim_tools import scene, vrml
+from hanim_tools import scene
+from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.errors import HanimError, VRMLSyntaxError
 from hanim_tools.files import decode
 
@@ -120,7 +121,7 @@ def test_proto_field_type_drives_the_value():
 
 
 def test_externproto_is_kept_with_a_warning(caplog):
-    with caplog.at_level(logging.WARNING, logger="hanim_tools.vrml"):
+    with caplog.at_level(logging.WARNING, logger="hanim_tools.exchange.vrml_reader"):
         s = parse('EXTERNPROTO Joint [ exposedField SFString name exposedField MFNode children ]'
                   ' [ "joint.wrl#Joint", "http://example.org/joint.wrl" ]\nJoint { name "l_hip" }')
     assert s.protos["Joint"].external

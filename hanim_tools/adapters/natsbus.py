@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import HanimError, RemoteProtocolError
-from ..mutup import datagrams as D
-from ..mutup import events as E
-from . import cancel_and_wait
+from hanim_tools.errors import HanimError, RemoteProtocolError
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
+from hanim_tools.adapters import cancel_and_wait
 
 __all__ = ["NatsOptions", "connect", "Publisher", "Edge", "NatsClient", "subjects"]
 

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import HanimError
+from hanim_tools.errors import HanimError
 
 __all__ = [
     "PORT", "HANDSHAKE_REPLY", "Handshake", "Rotation", "Accel", "Battery", "SensorInfo", "Ping", "Heartbeat",

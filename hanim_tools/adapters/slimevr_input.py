@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import files
-from ..errors import HanimError
-from . import cancel_and_wait
-from ..mutup import datagrams as D
-from .slimevr import PORT, TrackerSet, dump_assignments, parse_tracker_id
+from hanim_tools import files
+from hanim_tools.errors import HanimError
+from hanim_tools.adapters import cancel_and_wait
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.adapters.slimevr import PORT, TrackerSet, dump_assignments, parse_tracker_id
 
 __all__ = ["SlimeVRInput"]
 

@@ -32,8 +32,8 @@ from typing import Mapping, Sequence
 import numpy as np
 from pythonosc import osc_bundle_builder, osc_message_builder
 
-from .. import quat
-from ..skeleton import to_hanim11
+from hanim_tools import quat
+from hanim_tools.skeleton import to_hanim11
 
 __all__ = ["UNITY_BONES", "VmcEncoder", "VmcSender", "joint_places", "to_unity_points", "to_unity_quats"]
 
@@ -91,7 +91,7 @@ def to_unity_quats(q: np.ndarray) -> np.ndarray:
 
 
 def joint_places(h) -> dict[str, np.ndarray]:
-    """Each joint's place (3,) in a :class:`~hanim_tools.humanoid.Humanoid`'s default pose, humanoid frame."""
+    """Each joint's place (3,) in a :class:`~hanim_tools.humanoid.model.Humanoid`'s default pose, humanoid frame."""
     mats = h.world_matrices()
     return {j.name: mats[j.name][:3, :3] @ j.center + mats[j.name][:3, 3] for j in h.root.walk()}
 

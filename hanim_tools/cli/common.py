@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from .. import __version__
-from ..errors import HanimError
+from hanim_tools import __version__
+from hanim_tools.errors import HanimError
 
 __all__ = [
     "EXIT_OK", "EXIT_USAGE", "run_command", "setup_logging", "add_common", "add_secret", "secret_of",
@@ -42,7 +42,7 @@ def add_secret(p: argparse.ArgumentParser, who: str) -> None:
 
 def secret_of(args) -> bytes | None:
     if getattr(args, "secret_file", None):
-        from ..files import read_bytes
+        from hanim_tools.files import read_bytes
 
         return read_bytes(args.secret_file, "secret").strip()
     return args.secret.encode() if getattr(args, "secret", None) else None
@@ -66,7 +66,7 @@ def nats_options(args, url: str, name: str):
     """NatsOptions from the command line: ``url`` may list several servers, comma-separated."""
     import os
 
-    from ..adapters.natsbus import NatsOptions
+    from hanim_tools.adapters.natsbus import NatsOptions
 
     servers = [u.strip() for u in url.split(",") if u.strip()]
     for u in servers:

@@ -6,7 +6,7 @@ import argparse
 import logging
 import time
 
-from .common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
 
 __all__ = ["parser", "main", "load_clip"]
 
@@ -44,10 +44,10 @@ def parser() -> argparse.ArgumentParser:
 
 def load_clip(path: str, performer: str | None = None):
     """A recording (of one performer: ``performer``, default the first) or ground truth file as a clip."""
-    from .. import files
-    from ..errors import HanimError
-    from ..motion import Clip
-    from ..recording import clip_of, read
+    from hanim_tools import files
+    from hanim_tools.errors import HanimError
+    from hanim_tools.motion.clip import Clip
+    from hanim_tools.recording.mcap_io import clip_of, read
 
     data = files.read_bytes(path, "recording")
     if data[:8] == b"\x89MCAP0\r\n":
@@ -66,10 +66,10 @@ def load_clip(path: str, performer: str | None = None):
 
 
 def _export(args) -> int:
-    from .. import files
-    from ..errors import HanimError
-    from ..export import EXPORTERS, ExportOptions, export_clip
-    from ..rebase import RebaseOptions, rebase
+    from hanim_tools import files
+    from hanim_tools.errors import HanimError
+    from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip
+    from hanim_tools.humanoid.rebase import RebaseOptions, rebase
     from pathlib import Path
 
     if Path(args.output).suffix.lower() not in EXPORTERS:

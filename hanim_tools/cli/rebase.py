@@ -7,9 +7,9 @@ import json
 import os
 import sys
 
-from .. import __version__
-from ..errors import HanimError
-from .common import EXIT_OK, Progress, add_common, run_command, setup_logging, verbosity
+from hanim_tools import __version__
+from hanim_tools.errors import HanimError
+from hanim_tools.cli.common import EXIT_OK, Progress, add_common, run_command, setup_logging, verbosity
 
 __all__ = ["parser", "main", "convert"]
 
@@ -71,7 +71,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _report(h, stream) -> None:
-    from ..numfmt import format_floats
+    from hanim_tools.exchange.numfmt import format_floats
 
     mats = h.world_matrices()
     stream.write(f"{'#':>3} {'joint':<16} {'parent':<16} {'world position':<30} {'translation':<30} vertices\n")
@@ -85,7 +85,7 @@ def _report(h, stream) -> None:
 
 def read_pose(path: str) -> dict:
     """A pose file: JSON {joint name: [x, y, z, angle]} (SFRotation, radians)."""
-    from ..files import read_text
+    from hanim_tools.files import read_text
 
     try:
         data = json.loads(read_text(path, "pose"))
@@ -102,8 +102,8 @@ def read_pose(path: str) -> dict:
 
 
 def convert(args: argparse.Namespace) -> int:
-    from .. import files
-    from ..rebase import RebaseOptions, load_rig, parse_ratio, rebase
+    from hanim_tools import files
+    from hanim_tools.humanoid.rebase import RebaseOptions, load_rig, parse_ratio, rebase
 
     files.output_format(args.output)
     size = 0 if args.input == "-" else os.path.getsize(args.input) if os.path.exists(args.input) else 0

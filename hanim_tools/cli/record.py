@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import EXIT_OK, add_common, add_secret, on_signals, run_command, secret_of, setup_logging, verbosity
+from hanim_tools.cli.common import EXIT_OK, add_common, add_secret, on_signals, run_command, secret_of, setup_logging, verbosity
 
 __all__ = ["parser", "main"]
 
@@ -71,7 +71,7 @@ class _Output:
         self.total_bytes = 0
 
     def open(self, layout) -> None:
-        from ..recording import FrameRecorder
+        from hanim_tools.recording.mcap_io import FrameRecorder
 
         self.close()
         self.k += 1
@@ -79,7 +79,7 @@ class _Output:
         try:
             self.file = open(part, "wb")
         except OSError as exc:
-            from ..errors import HanimError
+            from hanim_tools.errors import HanimError
 
             raise HanimError(f"{part}: cannot write: {exc.strerror}") from exc
         self.rec = FrameRecorder(self.file)
@@ -108,7 +108,7 @@ class _Output:
 
 
 async def _record(args) -> int:
-    from ..mutup.client import MutupClient
+    from hanim_tools.mutup.client import MutupClient
 
     host, _, port = args.server.partition(":")
     client = MutupClient(host, int(port) if port else args.port, name=args.name, secret=secret_of(args),
@@ -162,9 +162,9 @@ async def _record(args) -> int:
 
 async def _record_sensors(args) -> int:
     """Every datagram that reaches the sensor ports, with its arrival time (raw recording)."""
-    from ..errors import HanimError
-    from ..mutup.server import _udp_socket
-    from ..recording import SensorRecorder
+    from hanim_tools.errors import HanimError
+    from hanim_tools.mutup.server import _udp_socket
+    from hanim_tools.recording.mcap_io import SensorRecorder
 
     ports = args.sensors if args.layout in ("sensor", "compact") else 1
     sources = set(args.sensor_source) or {"127.0.0.1", "::1"}

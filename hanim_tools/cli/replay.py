@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from .common import EXIT_OK, add_common, add_secret, run_command, secret_of, setup_logging, until_signalled, verbosity
+from hanim_tools.cli.common import EXIT_OK, add_common, add_secret, run_command, secret_of, setup_logging, until_signalled, verbosity
 
 __all__ = ["parser", "main", "Replayer"]
 
@@ -50,11 +50,11 @@ class Replayer:
     """The frames of a recording, re-sent with fresh sequence numbers and timestamps at their pace."""
 
     def __init__(self, rec, *, speed: float = 1.0, start: float | None = None, end: float | None = None) -> None:
-        from ..errors import HanimError
+        from hanim_tools.errors import HanimError
 
         if not speed > 0:
             raise HanimError(f"--speed must be positive, got {speed}")
-        from ..recording import sample_times
+        from hanim_tools.recording.mcap_io import sample_times
 
         t = sample_times(rec)  # as the exporter takes them
         keep = _window(t, start, end)
@@ -68,7 +68,7 @@ class Replayer:
         self.plays = 0
 
     async def play(self, server, loop_forever: bool = False) -> None:
-        from ..mutup import datagrams as D
+        from hanim_tools.mutup import datagrams as D
 
         while True:
             t0 = time.monotonic()
@@ -91,8 +91,8 @@ async def _replay_sensors(args) -> int:
     """Send a raw recording's datagrams to a hanim-serve's sensor ports at their recorded pace."""
     import socket
 
-    from ..errors import HanimError
-    from ..recording import read_sensors
+    from hanim_tools.errors import HanimError
+    from hanim_tools.recording.mcap_io import read_sensors
 
     rec = read_sensors(args.input)
     if not rec.datagrams:
@@ -108,7 +108,7 @@ async def _replay_sensors(args) -> int:
     sock = socket.socket(socket.AF_INET6 if ":" in args.to else socket.AF_INET, socket.SOCK_DGRAM)
     sent = errors = 0
     stopped = asyncio.Event()
-    from .common import on_signals
+    from hanim_tools.cli.common import on_signals
 
     on_signals(stopped.set)
     try:
@@ -135,9 +135,9 @@ async def _replay_sensors(args) -> int:
 
 
 async def _replay(args) -> int:
-    from ..errors import HanimError
-    from ..mutup.server import MutupServer, ServerConfig
-    from ..recording import kind_of, read
+    from hanim_tools.errors import HanimError
+    from hanim_tools.mutup.server import MutupServer, ServerConfig
+    from hanim_tools.recording.mcap_io import kind_of, read
 
     if kind_of(args.input) == "sensors":
         return await _replay_sensors(args)

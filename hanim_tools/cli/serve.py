@@ -7,8 +7,8 @@ import asyncio
 import logging
 from pathlib import Path
 
-from ..errors import HanimError
-from .common import (
+from hanim_tools.errors import HanimError
+from hanim_tools.cli.common import (
     EXIT_OK,
     add_common,
     add_nats,
@@ -102,9 +102,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 async def _serve(args) -> int:
-    from .. import files
-    from ..marg.calibration import loads
-    from ..mutup.server import MutupServer, ServerConfig
+    from hanim_tools import files
+    from hanim_tools.marg.calibration import loads
+    from hanim_tools.mutup.server import MutupServer, ServerConfig
 
     if args.source:
         return await _edge(args)
@@ -136,8 +136,8 @@ async def _serve(args) -> int:
     server = MutupServer(cfg)
     source = None
     if trackers:
-        from ..adapters.slimevr import load_assignments
-        from ..adapters.slimevr_input import SlimeVRInput
+        from hanim_tools.adapters.slimevr import load_assignments
+        from hanim_tools.adapters.slimevr_input import SlimeVRInput
 
         assignments = None
         if args.trackers and Path(args.trackers).exists():
@@ -150,7 +150,7 @@ async def _serve(args) -> int:
         if source is not None:
             await source.start()
         if args.publish:
-            from ..adapters.natsbus import Publisher, connect
+            from hanim_tools.adapters.natsbus import Publisher, connect
 
             nc = await connect(nats_options(args, args.publish, "hanim-serve"))
             publisher = Publisher(server, nc, args.nats_prefix)
@@ -175,8 +175,8 @@ async def _serve(args) -> int:
 
 async def _edge(args) -> int:
     """hanim-serve --source NATS: a MUTUP server fed from NATS."""
-    from ..adapters.natsbus import Edge, connect, fetch_layout
-    from ..mutup.server import MutupServer, ServerConfig
+    from hanim_tools.adapters.natsbus import Edge, connect, fetch_layout
+    from hanim_tools.mutup.server import MutupServer, ServerConfig
 
     if args.publish or args.input != "marg" or args.calibration:
         raise HanimError("--source (an edge) takes no sensors: no --publish, --input or --calibration")

@@ -8,8 +8,8 @@ import json
 import logging
 from pathlib import Path
 
-from ..errors import HanimError
-from .common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.errors import HanimError
+from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
 
 __all__ = ["parser", "main"]
 
@@ -84,8 +84,8 @@ def parser() -> argparse.ArgumentParser:
 
 
 def load_motion(spec: str):
-    from .. import files
-    from ..marg import sim
+    from hanim_tools import files
+    from hanim_tools.marg import sim
 
     if spec in sim.MOTIONS:
         return sim.builtin_motion(spec)
@@ -110,10 +110,10 @@ def simulate_and_send(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from .. import files
-    from ..marg import sim
-    from ..marg.calibration import Calibration, dumps
-    from ..marg.sender import UdpSender, run_simulation
+    from hanim_tools import files
+    from hanim_tools.marg import sim
+    from hanim_tools.marg.calibration import Calibration, dumps
+    from hanim_tools.marg.sender import UdpSender, run_simulation
 
     motion = load_motion(args.motion)
     if args.hold > 0:

@@ -10,8 +10,8 @@ import logging
 import sys
 import time
 
-from ..errors import HanimError
-from .common import (
+from hanim_tools.errors import HanimError
+from hanim_tools.cli.common import (
     EXIT_OK,
     add_common,
     add_http,
@@ -101,12 +101,12 @@ async def _watch_upstream(client, viewer, where: str) -> None:
 
 
 async def _stream(args) -> int:
-    from .. import files
-    from ..mutup.client import MutupClient
+    from hanim_tools import files
+    from hanim_tools.mutup.client import MutupClient
 
     performers = None if args.performer == "all" else [p for p in args.performer.split(",") if p]
     if args.nats:
-        from ..adapters.natsbus import NatsClient
+        from hanim_tools.adapters.natsbus import NatsClient
 
         if performers is not None and len(performers) > 1:
             raise HanimError("--nats reads one performer (--performer NAME)")
@@ -130,10 +130,10 @@ async def _stream(args) -> int:
 
 
 async def _run(args, client, out, where: str) -> int:
-    from ..mutup.events import PERFORMER_NAME
-    from ..stream import EventWriter, stream
-    from ..viewer.server import frame_message
-    from .view import start_viewer
+    from hanim_tools.mutup.events import PERFORMER_NAME
+    from hanim_tools.stream import EventWriter, stream
+    from hanim_tools.viewer.server import frame_message
+    from hanim_tools.cli.view import start_viewer
 
     viewer = None
     if args.view:
@@ -244,9 +244,9 @@ def _say_pending(p, viewer) -> None:
 
 
 def _vmc_sender(args, names, parents):
-    from .. import files
-    from ..adapters.vmc import VmcEncoder, VmcSender, joint_places
-    from ..rebase import rebase
+    from hanim_tools import files
+    from hanim_tools.adapters.vmc import VmcEncoder, VmcSender, joint_places
+    from hanim_tools.humanoid.rebase import rebase
 
     h = files.read_humanoid(args.x3d or files.bundled_model())
     if h.source_format != "x3d":

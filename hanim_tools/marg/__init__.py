@@ -4,7 +4,7 @@ Conventions: quaternions (w, x, y, z), Hamilton product, sensor-to-earth,
 earth frame ENU (x east, y north, z up); units rad/s, m/s², µT.
 """
 
-from .estimators import (
+from hanim_tools.marg.estimators import (
     DEFAULT_ESTIMATOR,
     QuestEstimator,
     QuestParams,
@@ -13,7 +13,7 @@ from .estimators import (
     estimate_orientation,
     make_estimator,
 )
-from .quest import quest, reference_vectors
+from hanim_tools.marg.quest import quest, reference_vectors
 
 __all__ = [
     "estimate_orientation",

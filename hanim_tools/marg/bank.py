@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .calibration import Calibration
-from .estimators import DEFAULT_ESTIMATOR, make_estimator
+from hanim_tools.marg.calibration import Calibration
+from hanim_tools.marg.estimators import DEFAULT_ESTIMATOR, make_estimator
 
 __all__ = ["SensorBank"]
 

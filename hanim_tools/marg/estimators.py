@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .quest import quest
+from hanim_tools.marg.quest import quest
 
 __all__ = [
     "QuestParams",

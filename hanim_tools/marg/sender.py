@@ -66,7 +66,7 @@ def run_simulation(motion, model, *, rate_hz: float, speed: float, samples: int 
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from . import sim
+    from hanim_tools.marg import sim
 
     adapters = sim.Adapters(layout, packet_size, sensors)
     period = 0.0 if speed == 0 or sender is None else 1.0 / (rate_hz * speed)

@@ -28,11 +28,11 @@ from typing import Callable
 
 import numpy as np
 
-from .. import quat
-from ..errors import HanimError
-from ..skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS
-from .calibration import FULL_SCALE, GRAVITY, MIDSCALE, Calibration, SensorCalibration, Triad
-from .frames import LAYOUTS, encode_compact, encode_frame, encode_sample
+from hanim_tools import quat
+from hanim_tools.errors import HanimError
+from hanim_tools.skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS
+from hanim_tools.marg.calibration import FULL_SCALE, GRAVITY, MIDSCALE, Calibration, SensorCalibration, Triad
+from hanim_tools.marg.frames import LAYOUTS, encode_compact, encode_frame, encode_sample
 
 __all__ = [
     "Motion",
@@ -313,7 +313,7 @@ class Recording:
 
     def save(self) -> dict[str, np.ndarray]:
         """Arrays for ``np.savez`` (the truth file)."""
-        from .calibration import dumps
+        from hanim_tools.marg.calibration import dumps
 
         cal = dumps(Calibration(self.calibration.sensors, created="simulated", source=self.calibration.source))
         return {

@@ -19,10 +19,10 @@ import struct
 from dataclasses import dataclass
 from typing import AsyncIterator
 
-from ..errors import HanimError, ProtocolError, RefusedError
-from . import datagrams as D
-from . import events as E
-from . import protocol as P
+from hanim_tools.errors import HanimError, ProtocolError, RefusedError
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
+from hanim_tools.mutup import protocol as P
 
 __all__ = ["MutupClient", "ClientStats"]
 

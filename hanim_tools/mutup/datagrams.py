@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import LocalProtocolError, RemoteProtocolError
+from hanim_tools.errors import LocalProtocolError, RemoteProtocolError
 
 __all__ = [
     "restamp", "FRAME_VERSION", "FRAME_MAGIC", "PROBE_MAGIC", "TOKEN_MAGIC", "KEY_SIZE", "PROBE_SIZE", "TOKEN_SIZE",

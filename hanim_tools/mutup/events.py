@@ -10,8 +10,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 
-from ..errors import RemoteProtocolError
-from . import datagrams as D
+from hanim_tools.errors import RemoteProtocolError
+from hanim_tools.mutup import datagrams as D
 
 __all__ = ["is_port", "PERFORMER_NAME", "MAX_PERFORMERS", "Hello", "Proved", "StatusRequest", "ResetRequest", "Bye", "Pong", "Layout", "Welcome", "Ready", "Refused", "ServerBye", "StatusReport", "ResetNotice", "ResetPending", "AssignRequest", "SensorPanel", "PANEL_STATES", "MAX_PANEL", "RESET_KINDS", "PENDING_STATES", "MAX_NAME"]
 

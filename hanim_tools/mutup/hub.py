@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..marg.bank import SensorBank
-from ..marg.frames import Sample
-from . import datagrams as D
+from hanim_tools.marg.bank import SensorBank
+from hanim_tools.marg.frames import Sample
+from hanim_tools.mutup import datagrams as D
 
 __all__ = ["HubConfig", "Hub", "SensorChange"]
 

@@ -13,8 +13,8 @@ import logging
 import socket
 import time
 
-from ..errors import HanimError, ProtocolError
-from . import protocol as P
+from hanim_tools.errors import HanimError, ProtocolError
+from hanim_tools.mutup import protocol as P
 
 __all__ = ["ControlLinks", "SourceFilter"]
 

@@ -29,9 +29,9 @@ import secrets
 import struct
 from dataclasses import dataclass
 
-from ..errors import LocalProtocolError, RemoteProtocolError
-from . import datagrams as D
-from .events import (
+from hanim_tools.errors import LocalProtocolError, RemoteProtocolError
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup.events import (
     MAX_NAME,
     MAX_PERFORMERS,
     PERFORMER_NAME,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .events import ResetPending
+from hanim_tools.mutup.events import ResetPending
 
 __all__ = ["ResetScheduler", "Take"]
 

@@ -22,15 +22,15 @@ import socket
 import time
 from dataclasses import dataclass
 
-from ..errors import HanimError
-from ..marg.calibration import Calibration
-from ..skeleton import ANDY15_NAMES, ANDY15_PARENTS
-from . import datagrams as D
-from . import events as E
-from . import protocol as P
-from .fanout import Fanout
-from .links import ControlLinks, SourceFilter, _Client, _udp_socket
-from .suit import Suit
+from hanim_tools.errors import HanimError
+from hanim_tools.marg.calibration import Calibration
+from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
+from hanim_tools.mutup import protocol as P
+from hanim_tools.mutup.fanout import Fanout
+from hanim_tools.mutup.links import ControlLinks, SourceFilter, _Client, _udp_socket
+from hanim_tools.mutup.suit import Suit
 
 __all__ = ["ServerConfig", "MutupServer", "ServerStats"]
 

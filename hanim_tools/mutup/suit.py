@@ -18,11 +18,11 @@ import time
 
 import numpy as np
 
-from ..marg.bank import SensorBank
-from ..marg.calibration import Calibration
-from ..marg.frames import CounterClock, Decoder
-from .hub import Hub, HubConfig
-from .resets import ResetScheduler, Take
+from hanim_tools.marg.bank import SensorBank
+from hanim_tools.marg.calibration import Calibration
+from hanim_tools.marg.frames import CounterClock, Decoder
+from hanim_tools.mutup.hub import Hub, HubConfig
+from hanim_tools.mutup.resets import ResetScheduler, Take
 
 __all__ = ["Suit", "PERFORMER_BYTE"]
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import HanimError
+from hanim_tools.errors import HanimError
 
 __all__ = ["ViewerServer", "xite_dir", "load_model", "frame_message", "XITE_HINT"]
 
@@ -62,8 +62,9 @@ def load_model(path: str | None) -> tuple[bytes, list[str], bool, list]:
     is; anything else (VRML97) is rebased with the default options. ``None``
     means the bundled Andy.
     """
-    from .. import files, x3d
-    from ..rebase import rebase
+    from hanim_tools import files
+    from hanim_tools.exchange import x3d_writer as x3d
+    from hanim_tools.humanoid.rebase import rebase
 
     src = Path(path) if path else files.bundled_model()
     h = files.read_humanoid(src)
@@ -75,7 +76,7 @@ def load_model(path: str | None) -> tuple[bytes, list[str], bool, list]:
 
 def model_bounds(h) -> list:
     """The humanoid's box in its default pose: segment vertices, or joint places when it has none."""
-    from ..humanoid import baked
+    from hanim_tools.humanoid.model import baked
 
     b = baked(h)
     pts = [j.segment.points for j in b.root.walk() if j.segment is not None and j.segment.vertex_count]

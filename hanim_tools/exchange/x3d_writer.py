@@ -1,6 +1,6 @@
 """X3D XML writer for H-Anim humanoids (ISO/IEC 19775-1 clause 26, 19776-1).
 
-:func:`to_x3d` takes a :class:`~hanim_tools.humanoid.Humanoid` and returns
+:func:`to_x3d` takes a :class:`~hanim_tools.humanoid.model.Humanoid` and returns
 the bytes of an X3D 4.0 (or 3.3) document: an ``HAnimHumanoid`` whose root
 joint goes into ``skeleton``, ``HAnimJoint``/``HAnimSegment``/``HAnimSite``
 nodes named ``hanim_<name>``, complete ``joints``, ``segments`` and
@@ -11,7 +11,7 @@ each ROUTEd to its joint's ``set_rotation``, so setting ``set_pose`` alone
 drives the whole humanoid.
 
 The output is deterministic: no dates, fixed number formatting
-(:mod:`hanim_tools.numfmt`), attributes in a fixed order.
+(:mod:`hanim_tools.exchange.numfmt`), attributes in a fixed order.
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ import logging
 import numpy as np
 from lxml import etree
 
-from . import scene
-from .quat import sfrotation_canonical
-from .x3d_nodes import NCNAME_BAD, NodeWriter, mfstring, value_attr
-from .humanoid import SCRIPT_NAME, Humanoid, Joint, Kept, Mesh, Site, transform_from_matrix
-from .numfmt import format_float, format_floats, format_ints
+from hanim_tools import scene
+from hanim_tools.quat import sfrotation_canonical
+from hanim_tools.exchange.x3d_nodes import NCNAME_BAD, NodeWriter, mfstring, value_attr
+from hanim_tools.humanoid.model import SCRIPT_NAME, Humanoid, Joint, Kept, Mesh, Site, transform_from_matrix
+from hanim_tools.exchange.numfmt import format_float, format_floats, format_ints
 
 log = logging.getLogger(__name__)
 

@@ -27,9 +27,9 @@ import logging
 import re
 
 
-from .errors import VRMLSyntaxError
-from .scene import NODE_FIELDS, VALUE_WIDTH, FieldDecl, IsLink, Node, Proto, Route, Scene, field_type
-from .vrml_values import ValueParser, describe_token
+from hanim_tools.errors import VRMLSyntaxError
+from hanim_tools.scene import NODE_FIELDS, VALUE_WIDTH, FieldDecl, IsLink, Node, Proto, Route, Scene, field_type
+from hanim_tools.exchange.vrml_values import ValueParser, describe_token
 
 __all__ = ["parse", "MAX_DEPTH"]
 

@@ -17,19 +17,11 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from . import quat
-from .errors import HanimError
+from hanim_tools import quat
+from hanim_tools.quat import angle_between
+from hanim_tools.errors import HanimError
 
 __all__ = ["Clip", "slerp", "keyframes", "angle_between"]
-
-
-def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The rotation angle (radians) between unit quaternions, along the last axis (accurate for small
-    angles too: 4 atan2(|a - b|, |a + b|) with b on a's side, not arccos of the dot product)."""
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    b = np.where(np.sum(a * b, axis=-1, keepdims=True) < 0, -b, b)
-    return 4.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
 
 
 def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -113,7 +105,7 @@ class Clip:
     @classmethod
     def from_truth(cls, data: Mapping[str, np.ndarray]) -> Clip:
         """From ``hanim-sim --out`` ground truth (the npz arrays): its joint-local orientations."""
-        from .skeleton import ANDY15_PARENTS
+        from hanim_tools.skeleton import ANDY15_PARENTS
 
         try:
             names = [str(n) for n in data["joints"]]

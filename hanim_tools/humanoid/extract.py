@@ -3,10 +3,10 @@
 :func:`from_scene` finds the humanoid in a parsed scene — H-Anim 1.1 PROTO
 instances (``Humanoid``/``Joint``/``Segment``/``Site``, also with an
 ``HAnim`` prefix) or X3D ``HAnim*`` nodes — walks ``humanoidBody`` (1.1) or
-``skeleton`` (2.0), and returns a :class:`~hanim_tools.humanoid.Humanoid`
+``skeleton`` (2.0), and returns a :class:`~hanim_tools.humanoid.model.Humanoid`
 *as authored*: each joint's center, translation and rotation as the file set
 them, and each segment's geometry in its joint's frame (Transforms inside a
-segment are applied to the vertices). The model's :func:`~hanim_tools.humanoid.baked`
+segment are applied to the vertices). The model's :func:`~hanim_tools.humanoid.model.baked`
 turns that into the humanoid frame.
 """
 
@@ -16,9 +16,9 @@ import logging
 
 import numpy as np
 
-from . import scene
-from .errors import HumanoidError
-from .humanoid import (
+from hanim_tools import scene
+from hanim_tools.errors import HumanoidError
+from hanim_tools.humanoid.model import (
     IDENTITY_ROTATION,
     Appearance,
     Humanoid,
@@ -31,8 +31,8 @@ from .humanoid import (
     _apply,
     transform_matrix,
 )
-from .primitives import PRIMITIVES, tessellate
-from .quat import sfrotation_from_matrix
+from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
+from hanim_tools.quat import sfrotation_from_matrix
 
 __all__ = ["from_scene", "role", "MAX_SHAPES", "KEEP_SHAPES", "KEEP_TOTAL"]
 
@@ -426,7 +426,7 @@ class _Extractor:
         Group and Transform are expanded, and shapes of point geometry
         (IndexedFaceSet, IndexedLineSet, PointSet) become meshes, which the
         rebase measures and shifts. Everything else stays as the scene has it,
-        placed by the transform above it (:class:`~hanim_tools.humanoid.Kept`):
+        placed by the transform above it (:class:`~hanim_tools.humanoid.model.Kept`):
         primitives, Text and other geometry, Inline, Billboard, LOD, Switch,
         Anchor, sensors, lights, sounds. So does a large DEF/USE group.
 

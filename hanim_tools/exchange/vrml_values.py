@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .scene import VALUE_WIDTH, Node
+from hanim_tools.scene import VALUE_WIDTH, Node
 
 __all__ = ["ValueParser", "describe_token"]
 

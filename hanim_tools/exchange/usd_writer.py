@@ -32,10 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from . import scene
-from .errors import HanimError
-from .humanoid import Appearance, Humanoid, Joint, Kept, Mesh
-from .primitives import PRIMITIVES, tessellate
+from hanim_tools import scene
+from hanim_tools.errors import HanimError
+from hanim_tools.humanoid.model import Appearance, Humanoid, Joint, Kept, Mesh
+from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
 
 __all__ = ["to_usd", "joint_paths", "validate_stage", "stage_from_humanoid"]
 
@@ -112,7 +112,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     root = UsdSkel.Root.Define(stage, root_path)
     stage.SetDefaultPrim(root.GetPrim())
     if h.translation.any() or h.rotation[3] != 0 or tuple(h.scale) != (1.0, 1.0, 1.0):
-        from .humanoid import transform_matrix
+        from hanim_tools.humanoid.model import transform_matrix
 
         M = transform_matrix(h.translation, h.rotation, h.scale, h.scale_orientation, h.center)
         root.AddTransformOp().Set(Gf.Matrix4d(M.T.tolist()))
@@ -141,7 +141,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     anim.CreateTranslationsAttr(Vt.Vec3fArray.FromNumpy(local.astype(np.float32)))
     anim.CreateScalesAttr(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * len(joints)))
     rot_attr = anim.CreateRotationsAttr()
-    from . import quat
+    from hanim_tools import quat
 
     if motion is not None:
         times, qs = motion

@@ -20,9 +20,9 @@ import struct
 
 import numpy as np
 
-from ..humanoid import Humanoid, Mesh
-from ..motion import Clip, keyframes
-from . import skeleton_of
+from hanim_tools.humanoid.model import Humanoid, Mesh
+from hanim_tools.motion.clip import Clip, keyframes
+from hanim_tools.motion.export import skeleton_of
 
 __all__ = ["to_gltf"]
 
@@ -71,7 +71,7 @@ def _triangles(m: Mesh) -> np.ndarray:
 
 
 def _material(m: Mesh, cache: dict, materials: list) -> int:
-    from ..usd import _material_values
+    from hanim_tools.exchange.usd_writer import _material_values
 
     key = id(m.appearance.node) if m.appearance is not None else None
     if key not in cache:
@@ -90,7 +90,7 @@ def _material(m: Mesh, cache: dict, materials: list) -> int:
 
 
 def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 0.0) -> bytes:
-    from ..usd import _primitive_mesh
+    from hanim_tools.exchange.usd_writer import _primitive_mesh
 
     names, parents, offsets = skeleton_of(h)
     joints = list(h.root.walk())

@@ -1,4 +1,4 @@
-"""Motion out: a clip (:class:`~hanim_tools.motion.Clip`) on a humanoid, to the tools people animate with.
+"""Motion out: a clip (:class:`~hanim_tools.motion.clip.Clip`) on a humanoid, to the tools people animate with.
 
 One writer module per format, chosen by the output's extension (:data:`EXPORTERS`):
 ``.bvh`` (:mod:`.bvh`), ``.x3d`` (:mod:`.x3d_anim`: X3D 4.0 HAnimMotion, or for 3.3 a TimeSensor
@@ -17,9 +17,9 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import HanimError
-from ..humanoid import Humanoid
-from ..motion import Clip
+from hanim_tools.errors import HanimError
+from hanim_tools.humanoid.model import Humanoid
+from hanim_tools.motion.clip import Clip
 
 __all__ = ["EXPORTERS", "ExportOptions", "prepare", "export_clip", "skeleton_of"]
 
@@ -57,26 +57,26 @@ def prepare(clip: Clip, h: Humanoid, options: ExportOptions) -> Clip:
 
 
 def _bvh(clip, h, path, o):
-    from .bvh import to_bvh
+    from hanim_tools.motion.export.bvh import to_bvh
 
     return to_bvh(clip, h, unit=o.unit)
 
 
 def _x3d(clip, h, path, o):
-    from .x3d_anim import to_x3d_motion
+    from hanim_tools.motion.export.x3d_anim import to_x3d_motion
 
     return to_x3d_motion(clip, h, version=o.x3d_version, tolerance=np.radians(o.tolerance_deg),
                          title=Path(path).name)
 
 
 def _usd(clip, h, path, o):
-    from .usd_anim import to_usd_motion
+    from hanim_tools.motion.export.usd import to_usd_motion
 
     return to_usd_motion(clip, h, Path(path).suffix.lower().lstrip("."), tolerance=np.radians(o.tolerance_deg))
 
 
 def _gltf(clip, h, path, o):
-    from .gltf import to_gltf
+    from hanim_tools.motion.export.gltf import to_gltf
 
     return to_gltf(clip, h, binary=Path(path).suffix.lower() == ".glb", tolerance=np.radians(o.tolerance_deg))
 

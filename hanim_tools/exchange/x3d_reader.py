@@ -4,7 +4,7 @@
 the VRML97 parser builds (:class:`~hanim_tools.scene.Node`: DEF/USE give the
 same object, attribute values typed by the node's field table), resolving
 each child's field from its ``containerField`` or the X3D default, and hands
-it to :func:`~hanim_tools.extract.from_scene`. The model keeps the humanoid
+it to :func:`~hanim_tools.humanoid.extract.from_scene`. The model keeps the humanoid
 as authored, so X3D written by hanim-rebase reads back and writes again byte
 for byte.
 
@@ -21,10 +21,11 @@ import re
 import numpy as np
 from lxml import etree
 
-from . import extract, scene
-from .humanoid import SCRIPT_NAME, Humanoid
-from .errors import X3DInputError
-from .vrml import MAX_DEPTH
+from hanim_tools import scene
+from hanim_tools.humanoid import extract
+from hanim_tools.humanoid.model import SCRIPT_NAME, Humanoid
+from hanim_tools.errors import X3DInputError
+from hanim_tools.exchange.vrml_reader import MAX_DEPTH
 
 __all__ = ["read_x3d", "parse_x3d", "parse_attribute", "humanoid_of_x3d"]
 

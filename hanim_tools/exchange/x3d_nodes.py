@@ -18,9 +18,9 @@ from typing import Any, Iterator
 import numpy as np
 from lxml import etree
 
-from . import scene
-from .scene import HANIM_PROTOS
-from .numfmt import format_float, format_floats, format_ints
+from hanim_tools import scene
+from hanim_tools.scene import HANIM_PROTOS
+from hanim_tools.exchange.numfmt import format_float, format_floats, format_ints
 
 __all__ = ["NodeWriter", "HANIM_PROTOS", "x3d_type", "mfstring", "value_attr", "typed_attr"]
 

@@ -16,9 +16,9 @@ import io
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..humanoid import Humanoid
-from ..motion import Clip
-from . import skeleton_of
+from hanim_tools.humanoid.model import Humanoid
+from hanim_tools.motion.clip import Clip
+from hanim_tools.motion.export import skeleton_of
 
 __all__ = ["to_bvh", "ROTATION_ORDER"]
 

@@ -35,10 +35,10 @@ from typing import Literal
 
 import numpy as np
 
-from . import scene
-from .errors import RebaseError
-from .humanoid import Humanoid, Joint, Segment, Site, baked
-from .skeleton import ANDY15, ANDY15_CANDIDATES, default_ratio, to_hanim11, to_hanim20
+from hanim_tools import scene
+from hanim_tools.errors import RebaseError
+from hanim_tools.humanoid.model import Humanoid, Joint, Segment, Site, baked
+from hanim_tools.skeleton import ANDY15, ANDY15_CANDIDATES, default_ratio, to_hanim11, to_hanim20
 
 __all__ = ["RebaseOptions", "rebase", "connection_points", "reduce_to_andy15", "load_rig"]
 
@@ -137,7 +137,7 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
     has (matched by 1.1 or 2.0 name); it takes the table's joint and segment
     names. Every other joint is dropped and its segment's meshes and sites
     are merged into the segment of its nearest kept ancestor. Works on a
-    humanoid-frame model (as :func:`~hanim_tools.extract.from_scene` gives).
+    humanoid-frame model (as :func:`~hanim_tools.humanoid.extract.from_scene` gives).
     """
     present = {to_hanim11(j.name): j for j in h.root.walk()}
     chosen: dict[int, str] = {}
@@ -229,8 +229,8 @@ _SNAP = 1e-8
 def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
     """The rebased humanoid (a new model; ``h`` is not changed).
 
-    ``h`` may be as authored (:func:`~hanim_tools.extract.from_scene`,
-    the X3D reader): it is :func:`~hanim_tools.humanoid.baked` first.
+    ``h`` may be as authored (:func:`~hanim_tools.humanoid.extract.from_scene`,
+    the X3D reader): it is :func:`~hanim_tools.humanoid.model.baked` first.
     """
     options = options or RebaseOptions()
     animated = {r.to_node for r in h.routes}

@@ -20,8 +20,8 @@ import re
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
-from . import scene
-from .errors import HanimError
+from hanim_tools import scene
+from hanim_tools.errors import HanimError
 
 __all__ = ["embed", "MAX_DEPTH"]
 
@@ -44,7 +44,8 @@ def _local_path(url: str, base: Path) -> Path | None:
 
 
 class _Embedder:
-    def __init__(self, max_decompressed: int | None) -> None:
+    def __init__(self, read_scene, max_decompressed: int | None) -> None:
+        self.read_scene = read_scene
         self.max_decompressed = max_decompressed
         self.left: dict[str, list[str]] = {}  # why an Inline stays -> "file:line" of each
         self.routes_left = 0
@@ -105,10 +106,9 @@ class _Embedder:
         if len(chain) > MAX_DEPTH:
             self.keep(f"nested deeper than {MAX_DEPTH}", f"{where} ({path.name})")
             return None
-        from .files import read_scene
 
         try:
-            _, sub = read_scene(path, max_decompressed=self.max_decompressed)
+            _, sub = self.read_scene(path, max_decompressed=self.max_decompressed)
         except HanimError as exc:
             self.keep("whose file cannot be read", f"{where} ({exc})")
             return None
@@ -137,11 +137,13 @@ class _Embedder:
         graph.warnings.extend(sub.warnings)
 
 
-def embed(graph: scene.Scene, path: Path, *, max_decompressed: int | None = None) -> int:
+def embed(graph: scene.Scene, path: Path, read_scene, *, max_decompressed: int | None = None) -> int:
     """Put the content of local Inline files in place of the Inline nodes of ``graph`` (in place);
-    ``path`` is the file it was read from (relative urls start from its folder). Returns how many
+    ``path`` is the file it was read from (relative urls start from its folder), ``read_scene(path,
+    max_decompressed=...)`` the function that reads a file into (format, scene), as
+    :func:`hanim_tools.files.read_scene` does (this module opens no path itself). Returns how many
     Inlines were embedded."""
-    e = _Embedder(max_decompressed)
+    e = _Embedder(read_scene, max_decompressed)
     path = Path(path).resolve()
     e.walk(graph, path.parent, (path,))
     for why, where in e.left.items():

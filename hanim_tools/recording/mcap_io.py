@@ -29,11 +29,12 @@ from typing import BinaryIO
 
 import numpy as np
 
-from . import quat
-from .errors import HanimError, RemoteProtocolError
-from .motion import Clip
-from .mutup import datagrams as D
-from .mutup.events import Layout
+from hanim_tools import quat
+from hanim_tools.errors import HanimError, RemoteProtocolError
+from hanim_tools.motion.body import PoseSolver
+from hanim_tools.motion.clip import Clip
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup.events import Layout
 
 __all__ = ["FrameRecorder", "SensorRecorder", "Recording", "SensorRecording", "read", "read_sensors", "clip_of",
            "sample_times",
@@ -289,8 +290,6 @@ def clip_of(rec: Recording, performer: str | None = None) -> Clip:
     """The joint rotations a client would have shown: the frames through the pose solver, each reset
     taking effect at its frame, times from the sensors' sample counter. With several performers in the
     recording, ``performer`` names one (default: the first)."""
-    from .stream import PoseSolver
-
     perf = rec.layout.performers
     name = perf[0]["name"] if performer is None else performer
     pid = rec.layout.performer_id(name) if len(perf) > 1 or performer is not None else perf[0]["id"]
@@ -311,7 +310,7 @@ def clip_of(rec: Recording, performer: str | None = None) -> Clip:
         while k < len(resets) and resets[k]["seq"] <= f.seq:
             solver.reset(f.quats, f.present, resets[k]["kind"])
             k += 1
-        rot[i] = solver.solve(f).local
+        rot[i] = solver.pose(f.quats, f.present & ((f.status & D.STATUS_NOT_SEEN) == 0))[1]
     times = sample_times(rec)
     keep = np.concatenate([[True], np.diff(times) > 0])  # one sample instant sent twice keeps the first
     return Clip(list(rec.layout.names), list(rec.layout.parents), rec.layout.rate, times[keep],

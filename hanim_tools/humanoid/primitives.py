@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import scene
+from hanim_tools import scene
 
 __all__ = ["PRIMITIVES", "tessellate"]
 

@@ -24,8 +24,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from . import scene
-from .quat import IDENTITY_SFROTATION, sfrotation_from_matrix, sfrotation_matrix
+from hanim_tools import scene
+from hanim_tools.quat import IDENTITY_SFROTATION, sfrotation_from_matrix, sfrotation_matrix
 
 __all__ = [
     "baked",

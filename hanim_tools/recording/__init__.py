@@ -1,0 +1,1 @@
+"""Recordings of live sessions in MCAP: writing and reading them (``mcap_io``)."""
