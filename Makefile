@@ -22,8 +22,9 @@ node_modules/.package-lock.json: package.json package-lock.json
 live: $(VENV)/.installed node_modules/.package-lock.json
 	$(VENV)/bin/hanim-demo
 
+# Two workers (pytest-xdist): most tests wait on sockets and processes, so two cores share them well.
 test: $(VENV)/.installed node_modules/.package-lock.json
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2
 
 # Regenerate the bundled model and the golden files after a deliberate change.
 model: $(VENV)/.installed

@@ -37,7 +37,7 @@ from hanim_tools.exchange.x3d_writer import X3DOptions, to_x3d
 from hanim_tools.humanoid.extract import from_scene
 
 __all__ = [
-    "read_bytes", "read_text", "decode", "read_humanoid", "read_scene", "write_bytes", "write_humanoid", "output_format",
+    "read_bytes", "open_binary", "create_binary", "read_text", "decode", "read_humanoid", "read_scene", "write_bytes", "write_humanoid", "output_format",
     "READERS", "WRITERS", "MAX_DECOMPRESSED", "bundled_model", "atomic_writer",
 ]
 
@@ -96,6 +96,23 @@ def read_bytes(path: str | Path, what: str = "") -> bytes:
         return sys.stdin.buffer.read() if str(path) == "-" else Path(path).read_bytes()
     except OSError as exc:
         raise HanimError(f"{path}: cannot read{' the ' + what if what else ''}: {exc.strerror}") from exc
+
+
+def open_binary(path: str | Path, what: str = "") -> BinaryIO:
+    """A file opened for reading bytes; one clear error when it cannot be."""
+    try:
+        return open(path, "rb")
+    except OSError as exc:
+        raise HanimError(f"{path}: cannot read{' the ' + what if what else ''}: {exc.strerror}") from exc
+
+
+def create_binary(path: str | Path, what: str = "") -> BinaryIO:
+    """A new file written in place as it grows (a recording, readable up to its last complete chunk
+    while it is written, unlike :func:`atomic_writer`'s); one clear error when it cannot be made."""
+    try:
+        return open(path, "wb")
+    except OSError as exc:
+        raise HanimError(f"{path}: cannot write{' the ' + what if what else ''}: {exc.strerror}") from exc
 
 
 def read_text(path: str | Path, what: str = "", limit: int | None = None) -> str:

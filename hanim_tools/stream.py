@@ -23,20 +23,25 @@ with its segment and the wearer to face north: ``W = Q_ENU_FROM_X3D^-1 ⊗ S``.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import AsyncIterator, TextIO
 
 import numpy as np
 
 from hanim_tools import quat
+from hanim_tools.errors import HanimError
+from hanim_tools.motion.body import PoseSolver
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, STATUS_STALE, Frame
-from hanim_tools.motion.body import PoseSolver
+from hanim_tools.mutup.events import Layout, ResetPending, SensorPanel
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
-__all__ = ["StreamFrame", "EventWriter", "stream", "solve"]
+__all__ = ["StreamFrame", "EventWriter", "stream", "solve", "server_address", "Sink", "EventSink", "CountdownSink",
+           "StatusLogSink", "run", "POSES"]
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +59,7 @@ class StreamFrame:
     stale: list[int]
     calibrated: bool
     resets: list = field(default_factory=list)  # the reset notices (events.ResetNotice) taken at this frame
-    performer: int = 0  # whose frame (the server's performer id; 0 for a server of one)
+    performer: int = 0  # whose frame (its id in the layout's roster)
 
 
 def solve(solver: PoseSolver, frame: Frame) -> StreamFrame:
@@ -110,16 +115,34 @@ class EventWriter:
         return len(changed)
 
 
+def server_address(text: str, default_port: int = 7000) -> tuple[str, int]:
+    """``HOST``, ``HOST:PORT`` or ``[v6]:PORT`` (a bare IPv6 address too) as (host, port)."""
+    text = text.strip()
+    if text.startswith("["):
+        host, sep, rest = text[1:].partition("]")
+        if not sep or (rest and not (rest.startswith(":") and rest[1:].isdigit())):
+            raise HanimError(f"{text!r} is not HOST, HOST:PORT or [IPv6]:PORT")
+        port = int(rest[1:]) if rest else default_port
+    elif text.count(":") == 1:
+        host, _, port_text = text.partition(":")
+        if not port_text.isdigit():
+            raise HanimError(f"{text!r} is not HOST, HOST:PORT or [IPv6]:PORT")
+        port = int(port_text)
+    else:  # a host name, an IPv4 address or a bare IPv6 address
+        host, port = text, default_port
+    if not host or not 0 < port < 65536:
+        raise HanimError(f"{text!r} is not HOST, HOST:PORT or [IPv6]:PORT")
+    return host, port
+
+
 def _client(source, name: str, secret: bytes | None) -> MutupClient:
     if isinstance(source, MutupClient) or hasattr(source, "frames"):  # or a NATS subscriber, alike
         return source
     if isinstance(source, tuple):
         host, port = source
         return MutupClient(host, int(port), name=name, secret=secret)
-    host, sep, port = str(source).rpartition(":")
-    if sep and port.isdigit() and "]" not in port:
-        return MutupClient(host.strip("[]"), int(port), name=name, secret=secret)
-    return MutupClient(str(source), name=name, secret=secret)
+    host, port = server_address(str(source))
+    return MutupClient(host, port, name=name, secret=secret)
 
 
 async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "hanim-stream",
@@ -127,7 +150,7 @@ async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "ha
     """Joint rotations from a hanim-serve, frame by frame: ``async for f in stream("host"): ...``.
 
     ``source`` is a :class:`MutupClient` (connected or not), ``"host"``,
-    ``"host:port"`` or ``(host, port)``. The pose solver is built for the
+    ``"host:port"``, ``"[v6]:port"`` or ``(host, port)``. The pose solver is built for the
     skeleton the server's welcome names. ``reset``: ask for a full reset as
     soon as frames carry every sensor (none stale or unseen); the server takes
     it after its countdown (``reset_delay``). Resets from the
@@ -135,6 +158,7 @@ async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "ha
     """
     client = _client(source, name, secret)
     solvers: dict[int, PoseSolver] = {}  # one per performer
+    pending: dict[int, list] = {}  # per performer: reset notices to take at its next frame
     parents: tuple | None = None
     asked = not reset
     frames = client.frames()
@@ -144,7 +168,7 @@ async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "ha
             if layout is not None and layout.parents != parents:
                 parents = layout.parents
                 solvers.clear()
-            pid = frame.flags
+            pid = frame.performer
             solver = solvers.get(pid)
             if solver is None:
                 solver = solvers[pid] = PoseSolver(parents or ANDY15_PARENTS)
@@ -152,23 +176,177 @@ async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "ha
                 asked = True
                 await client.request_reset()
             for notice in client.take_resets():
-                target = layout.performer_id(notice.performer) if (layout and notice.performer) else None
-                for s in (solvers.values() if target is None else [solvers.get(target)]):
-                    if s is not None:
-                        s.pending_reset = notice
-            out = None
-            if solver.pending_reset is not None:
-                notice, solver.pending_reset = solver.pending_reset, None
+                target = layout.roster.id_of(notice.performer) if layout is not None else None
+                pending.setdefault(pid if target is None else target, []).append(notice)
+            notices = pending.pop(pid, [])
+            for notice in notices:
                 live = frame.present & ((frame.status & STATUS_NOT_SEEN) == 0)
                 changed = solver.reset(frame.quats, live, notice.kind)
                 log.info("%s reset by %s at frame %d (%d sensors)", notice.kind, notice.by or "?", frame.seq,
                          len(changed))
-                out = solve(solver, frame)
-                out.resets = [notice]
-            if out is None:
-                out = solve(solver, frame)
+            out = solve(solver, frame)
+            out.resets = notices
             out.performer = pid
             yield out
     finally:
         await client.close()
         await frames.aclose()
+
+
+class Sink:
+    """One output of the stream (the events on stdout, VMC, the page): a method per event, each a
+    no-op here. :func:`run` calls them in order, every frame after the layout it belongs to."""
+
+    def on_layout(self, layout: Layout) -> None:
+        """The server's layout: at the first frame, and again whenever it changes."""
+
+    def on_frame(self, f: StreamFrame) -> None:
+        """A frame, with the resets taken at it (``f.resets``)."""
+
+    def on_pending(self, pending: ResetPending) -> None:
+        """A reset asked for, waiting for the body to keep still, or cancelled."""
+
+    def on_panel(self, panel: SensorPanel | None) -> None:
+        """The server's sensor (tracker) panel changed."""
+
+    def on_upstream(self, state: str, reason: str) -> None:
+        """Whether the server, and where its frames come from, are there ('connected', 'down')."""
+
+    async def close(self) -> None:
+        """The stream ended."""
+
+
+class EventSink(Sink):
+    """The joint updates as ROUTE events, one :class:`EventWriter` per performer (lines of several
+    performers are named)."""
+
+    def __init__(self, out: TextIO, fmt: str = "text") -> None:
+        self.out = out
+        self.fmt = fmt
+        self.writers: dict[int, EventWriter] = {}
+
+    def on_layout(self, layout: Layout) -> None:
+        roster = layout.roster
+        self.writers = {pid: EventWriter(self.out, self.fmt, list(layout.names), "" if roster.single else name)
+                        for pid, name in roster.members}
+
+    def on_frame(self, f: StreamFrame) -> None:
+        w = self.writers.get(f.performer)
+        if w is not None:
+            w.write(f)
+
+
+POSES = {"full": "stand in the default pose (arms at the sides, facing forward)",
+         "yaw": "face forward", "mounting": "bend forward at hips and knees, arms hanging (the skiing pose)"}
+
+
+class CountdownSink(Sink):
+    """What the wearer must do and when, on a terminal (stderr), whatever else the stream writes: the
+    countdown of each reset and its result."""
+
+    def __init__(self, out: TextIO) -> None:
+        self.out = out
+
+    def on_pending(self, p: ResetPending) -> None:
+        if p.state == "counting":
+            text = f"{p.kind} reset by {p.by or '?'} in {p.delay:g} s: {POSES[p.kind]}"
+        elif p.state == "waiting":
+            text = f"{p.kind} reset by {p.by or '?'}: waiting for the body to keep still"
+        else:
+            text = f"{p.kind} reset by {p.by or '?'} cancelled: {p.reason}"
+        self.out.write(text + "\n")
+        self.out.flush()
+
+    def on_frame(self, f: StreamFrame) -> None:
+        for r in f.resets:
+            self.out.write(f"{r.kind} reset by {r.by or '?'} taken at frame {f.seq}\n")
+            self.out.flush()
+
+
+class StatusLogSink(Sink):
+    """A line every ``every`` seconds in the log: frames, gaps, stale sensors, calibration."""
+
+    def __init__(self, receiver, every: float = 5.0) -> None:
+        self.receiver = receiver
+        self.every = every
+        self.names: tuple[str, ...] = ()
+        self._last = time.monotonic()
+
+    def on_layout(self, layout: Layout) -> None:
+        self.names = layout.names
+        if layout.calibrated is False:
+            log.warning("the hanim-serve runs on nominal sensor calibration: orientations may drift "
+                        "or be off (start it with --calibration FILE)")
+
+    def on_frame(self, f: StreamFrame) -> None:
+        now = time.monotonic()
+        if now - self._last < self.every:
+            return
+        self._last = now
+        r = self.receiver()
+        log.info("frames %d | gaps %d | old %d | bad %d | stale %s | %s", r.received, r.gaps, r.old, r.bad,
+                 ",".join(self.names[k] for k in f.stale if k < len(self.names)) or "none",
+                 "calibrated" if f.calibrated else "uncalibrated")
+
+
+def _upstream_of(client, where: str) -> tuple[str, str]:
+    up = getattr(client, "upstream", None)
+    if not client.connected.is_set():
+        return "down", f"no connection to the hanim-serve at {where}"
+    if up is not None and up.state != "connected":
+        return "down", f"the hanim-serve at {where} has lost its source: {up.reason}"
+    return "connected", ""
+
+
+async def run(client, sinks: list[Sink], *, reset: bool = False, count: int | None = None,
+              duration: float | None = None, where: str = "") -> int:
+    """Stream from ``client`` into every sink until it ends, ``count`` frames or ``duration`` seconds;
+    returns the frames streamed. The server's presence (and its source's) is watched and told to the
+    sinks as it changes; a lost source is logged."""
+    where = where or f"{getattr(client, 'host', '?')}:{getattr(client, 'port', '?')}"
+    state: tuple | None = None
+
+    def watch() -> None:
+        nonlocal state
+        now = _upstream_of(client, where)
+        if now != state:
+            up = getattr(client, "upstream", None)
+            if state is not None and ((up is not None and up.state != "connected")
+                                      or state[1].startswith("the hanim-serve")):
+                (log.warning if now[0] != "connected" else log.info)("%s", now[1] or f"streaming from {where} again")
+            state = now
+            for s in sinks:
+                s.on_upstream(*now)
+
+    async def watcher() -> None:
+        while True:
+            watch()
+            await asyncio.sleep(0.2)
+
+    task = asyncio.ensure_future(watcher())
+    layout = panel = None
+    n = 0
+    start = time.monotonic()
+    try:
+        async for f in stream(client, reset=reset):
+            n += 1
+            if client.layout is not None and client.layout != layout:
+                layout = client.layout
+                for s in sinks:
+                    s.on_layout(layout)
+            for p in client.take_pending():
+                for s in sinks:
+                    s.on_pending(p)
+            if client.panel is not panel:
+                panel = client.panel
+                for s in sinks:
+                    s.on_panel(panel)
+            for s in sinks:
+                s.on_frame(f)
+            if (count and n >= count) or (duration and time.monotonic() - start >= duration):
+                break
+    finally:
+        task.cancel()
+        for s in sinks:
+            await s.close()
+    return n

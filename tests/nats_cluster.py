@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from .test_mutup import free_ports
+from .helpers import free_ports
 
 BIN = Path(sys.executable).parent
 

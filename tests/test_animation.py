@@ -9,12 +9,12 @@ import pytest
 from lxml import etree
 
 from hanim_tools import quat
-from hanim_tools.humanoid import extract
 from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid import extract
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .conftest import NANCY, _floats, _matrix
+from .helpers import NANCY, floats, element_matrix
 
 
 def interpolate(kind: str, key: np.ndarray, values: np.ndarray, f: float) -> np.ndarray:
@@ -62,7 +62,7 @@ def output_pose(root, timer: str, f: float):
         if r.get("fromNode") in interps and r.get("fromField") == "value_changed":
             el = defs[r.get("fromNode")]
             width = 4 if el.tag == "OrientationInterpolator" else 3
-            v = interpolate(el.tag, _floats(el.get("key"), ()), _rows(_floats(el.get("keyValue"), ()), width), f)
+            v = interpolate(el.tag, floats(el.get("key"), ()), _rows(floats(el.get("keyValue"), ()), width), f)
             pose.setdefault(r.get("toNode"), {})[r.get("toField").removeprefix("set_")] = v
     return pose
 
@@ -116,8 +116,8 @@ def x3d_points(root, pose: dict) -> dict[str, np.ndarray]:
                 el.set("rotation", " ".join(map(str, fields["rotation"])))
             if "translation" in fields:
                 el.set("translation", " ".join(map(str, fields["translation"])))
-            M = M @ _matrix(el)
-            mats[joint.get("name")] = (M, _floats(joint.get("center"), (0, 0, 0)))
+            M = M @ element_matrix(el)
+            mats[joint.get("name")] = (M, floats(joint.get("center"), (0, 0, 0)))
             for c in joint:
                 if c.tag == "HAnimSegment":
                     found = []
@@ -126,7 +126,7 @@ def x3d_points(root, pose: dict) -> dict[str, np.ndarray]:
                             g = defs[g.get("USE")] if g.get("USE") else g
                             coord = g.find("Coordinate")
                             if coord is not None and shape.getparent() is c:
-                                found.append(_floats(coord.get("point"), ()).reshape(-1, 3))
+                                found.append(floats(coord.get("point"), ()).reshape(-1, 3))
                     p_ = np.concatenate(found) if found else np.zeros((0, 3))
                     pts[c.get("name")] = p_ @ M[:3, :3].T + M[:3, 3]
                 elif c.tag == "HAnimJoint" and not c.get("USE"):
@@ -181,7 +181,7 @@ def test_the_animated_corpus_plays_as_in_the_source(name):
 
     from hanim_tools import files
 
-    from .test_corpus import CORPUS
+    from .helpers import CORPUS
 
     path = CORPUS / name
     if not path.exists():

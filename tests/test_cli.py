@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 from lxml import etree
 
-from hanim_tools.cli import rebase as rebase_cli
 from hanim_tools.cli import common
+from hanim_tools.cli import rebase as rebase_cli
 from hanim_tools.skeleton import ANDY15
 
-from .conftest import ANDYLOW, ROOT, x3d_schema
+from .helpers import ANDYLOW, ROOT, x3d_schema
 
 BIN = Path(sys.executable).parent
 

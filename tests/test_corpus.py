@@ -12,17 +12,11 @@ from lxml import etree
 
 from hanim_tools import files
 from hanim_tools.exchange import x3d_writer as x3d
-from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.model import baked, transform_matrix
 from hanim_tools.humanoid.primitives import PRIMITIVES
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .conftest import SHARED, _floats, _matrix, x3d_schema
-
-CORPUS = SHARED / "data" / "hanim" / "corpus"
-FILES = ["DonHumanoid.x3d", "Humanoid2.x3d", "JoeKick.x3d", "JohnJoint2.x3d", "KoreanCharacter01Jin.x3d",
-         "KoreanCharacterMotionAnnexB01Jin.x3d", "gunner.wrl", "joe_1.1.wrl", "nancy_h-anim.wrl", "sarge.wrl",
-         "surprise.wrl", "yt_005.wrl", "marvin_005.wrl"]
+from .helpers import CORPUS, FILES, floats, element_matrix, x3d_schema
 
 
 def _path(name):
@@ -50,7 +44,7 @@ def placed(data: bytes) -> tuple[dict[str, set], dict[str, list]]:
             return
         seen.add(key)
         if el.tag in ("Transform", "HAnimSite"):
-            M = M @ _matrix(el)
+            M = M @ element_matrix(el)
         if el.tag in ("Transform", "Group", "HAnimSite", "Billboard", "Collision", "Anchor"):
             for c in el:
                 content(c, M, name, seen)
@@ -60,11 +54,11 @@ def placed(data: bytes) -> tuple[dict[str, set], dict[str, list]]:
                     prims[name].append((g.tag, M.round(6)))
                 coord = g.find("Coordinate")
                 if g.tag in ("IndexedFaceSet", "IndexedLineSet", "PointSet") and coord is not None:
-                    p = _floats(res(coord).get("point"), ()).reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+                    p = floats(res(coord).get("point"), ()).reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
                     points[name].update(map(tuple, p.round(6)))
 
     def joint(el, M):
-        M = M @ _matrix(el)
+        M = M @ element_matrix(el)
         for c in el:
             if c.tag == "HAnimSegment" and not c.get("USE"):
                 name = c.get("name")
@@ -79,7 +73,7 @@ def placed(data: bytes) -> tuple[dict[str, set], dict[str, list]]:
     hum = root.find(".//HAnimHumanoid")
     for j in hum:
         if j.tag == "HAnimJoint" and j.get("containerField", "skeleton") == "skeleton" and not j.get("USE"):
-            joint(j, _matrix(hum))
+            joint(j, element_matrix(hum))
     return points, prims
 
 

@@ -14,15 +14,13 @@ import pytest
 
 from hanim_tools import files
 from hanim_tools.exchange import x3d_writer as x3d
-from hanim_tools.humanoid.rebase import rebase
 from hanim_tools.exchange.classic_writer import xml_to_classic
 from hanim_tools.exchange.json_reader import json_to_xml
 from hanim_tools.exchange.json_writer import xml_to_json
+from hanim_tools.humanoid.rebase import rebase
 
 from .browser import launch, require_browser
-from .conftest import ANDYLOW, NANCY
-from .test_scene_content import PROTOS
-from .test_corpus import CORPUS, FILES
+from .helpers import ANDYLOW, CORPUS, FILES, NANCY, PROTOS
 
 BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
 

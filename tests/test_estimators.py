@@ -18,7 +18,7 @@ from hanim_tools.marg import (
 )
 from hanim_tools.marg.estimators import valid_samples
 
-from .conftest import SHARED
+from .helpers import SHARED
 
 
 @pytest.fixture(scope="module")

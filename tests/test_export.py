@@ -19,11 +19,10 @@ from lxml import etree
 from scipy.spatial.transform import Rotation
 
 from hanim_tools import quat
-from hanim_tools.motion.export import ExportOptions, export_clip, skeleton_of
 from hanim_tools.motion.clip import Clip, angle_between, keyframes, slerp
+from hanim_tools.motion.export import ExportOptions, export_clip, skeleton_of
 
-from .conftest import ROOT, _floats, x3d_schema, x3d_world_points
-from .test_usd import andy
+from .helpers import ROOT, andy, floats, x3d_schema, x3d_world_points
 
 BIN = Path(sys.executable).parent
 
@@ -95,8 +94,8 @@ def test_x3d_33_interpolators_play_the_clip_within_the_tolerance():
         interp = root.find(f".//OrientationInterpolator[@DEF='hanim_{n}_motion']")
         assert routes[("hanim_motion_clock", interp.get("DEF"))] == "set_fraction"
         assert routes[(interp.get("DEF"), f"hanim_{n}")] == "set_rotation"
-        key = _floats(interp.get("key"), ())
-        values = _floats(interp.get("keyValue"), ()).reshape(-1, 4)
+        key = floats(interp.get("key"), ())
+        values = floats(interp.get("keyValue"), ()).reshape(-1, 4)
         keys += len(key)
         for i in range(clip.frames):
             got = _interp(key, values, clip.times[i] / duration)
@@ -117,7 +116,7 @@ def test_x3d_40_hanim_motion_holds_every_frame():
     assert joints == ["humanoid_root"] + clip.names[1:] and clip.names[0] == "HumanoidRoot"  # its H-Anim 2.0 name
     assert all(g == ["Zrotation", "Xrotation", "Yrotation"] for g in groups)
     assert root.find(".//HAnimJoint[@name='humanoid_root']").get("DEF") == "hanim_humanoid_root"
-    values = _floats(m.get("values"), ()).reshape(clip.frames, len(joints), 3)
+    values = floats(m.get("values"), ()).reshape(clip.frames, len(joints), 3)
     for i in range(0, clip.frames, 11):
         for k in range(len(joints)):
             assert angle_between(_q_from_bvh(*values[i, k]), clip.rotations[i, k]) < 1e-6

@@ -7,15 +7,14 @@ import pytest
 from lxml import etree
 
 from hanim_tools import scene
-from hanim_tools.humanoid import extract
-from hanim_tools.humanoid import model as humanoid
-from hanim_tools.humanoid import rebase
+from hanim_tools.errors import HumanoidError
 from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.exchange import x3d_writer as x3d
-from hanim_tools.errors import HumanoidError
+from hanim_tools.humanoid import extract, rebase
+from hanim_tools.humanoid import model as humanoid
 from hanim_tools.humanoid.rebase import RebaseOptions
 
-from .conftest import x3d_world_points
+from .helpers import x3d_world_points
 
 BOX = "IndexedFaceSet { coord Coordinate { point [ 0 0 0, 1 0 0, 0 1 0, 0 0 1 ] } coordIndex [ 0 1 2 -1 0 2 3 -1 ] }"
 

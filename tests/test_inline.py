@@ -17,8 +17,7 @@ from hanim_tools.exchange import inline
 from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .conftest import _floats, _matrix
-from .test_scene_content import H11
+from .helpers import H11, floats, element_matrix
 
 BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
 
@@ -61,7 +60,7 @@ def _segment_points(data: bytes) -> dict[str, np.ndarray]:
 
     def content(el, M, name):
         if el.tag == "Transform":
-            M = M @ _matrix(el)
+            M = M @ element_matrix(el)
         if el.tag in ("Transform", "Group"):
             for c in el:
                 content(c, M, name)
@@ -69,11 +68,11 @@ def _segment_points(data: bytes) -> dict[str, np.ndarray]:
             for g in el:
                 c = g.find("Coordinate")
                 if c is not None:
-                    p = _floats(c.get("point"), ()).reshape(-1, 3)
+                    p = floats(c.get("point"), ()).reshape(-1, 3)
                     out[name].append(p @ M[:3, :3].T + M[:3, 3])
 
     def joint(el, M):
-        M = M @ _matrix(el)
+        M = M @ element_matrix(el)
         for c in el:
             if c.tag == "HAnimSegment":
                 out.setdefault(c.get("name"), [])

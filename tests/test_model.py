@@ -7,13 +7,11 @@ import importlib.util
 import numpy as np
 import trimesh
 
-from hanim_tools import scene
-from hanim_tools.humanoid import extract
-from hanim_tools.humanoid import model as humanoid
 from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.humanoid import extract
 from hanim_tools.skeleton import ANDY15
 
-from .conftest import ANDYLOW, ROOT
+from .helpers import ANDYLOW, ROOT
 
 
 def test_committed_model_is_what_the_generator_writes(tmp_path):

@@ -13,15 +13,14 @@ import time
 import numpy as np
 import pytest
 
-from hanim_tools.adapters.natsbus import Edge, NatsClient, NatsOptions, Publisher, connect, fetch_layout
+from hanim_tools.adapters.natsbus import Edge, NatsOptions, Publisher, connect, fetch_layout
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.datagrams import STATUS_STALE
 from hanim_tools.mutup.server import MutupServer, ServerConfig
 
-from .conftest import BIN
+from .helpers import BIN, Sensors, free_ports, until, wait_port
 from .nats_cluster import Cluster, self_signed
-from .test_mutup import Sensors, free_ports
 
 
 @pytest.fixture
@@ -52,12 +51,11 @@ async def _edge(nats_urls, performers=("alice",)):
     layouts = [await fetch_layout(nc, "hanim", p) for p in performers]
     port = free_ports(1)
     lay = layouts[0]
+    edge = Edge(nc, list(performers), watchers=watchers)
     server = MutupServer(ServerConfig(port=port, layout="none", names=lay.names, parents=lay.parents,
-                                      rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.extra.get("calibrated"),
-                                      performers=tuple((p, 0) for p in performers), status_interval=60))
+                                      rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.calibrated,
+                                      performers=tuple((p, 0) for p in performers), status_interval=60), [edge])
     await server.start()
-    edge = Edge(server, nc, list(performers), watchers=watchers)
-    await edge.start()
     return server, edge, port
 
 
@@ -80,9 +78,10 @@ def test_the_origin_publishes_every_frame_unchanged_and_its_layout(cluster):
         direct = MutupClient("127.0.0.1", server.ports[0], name="direct")
         mutup = []
         task = asyncio.ensure_future(_collect(direct, mutup, stamp=False))
-        feed = asyncio.ensure_future(sensors[0].run(2.5))
-        await feed
-        await asyncio.sleep(0.3)
+        sensors[0].start()
+        await until(lambda: len(mutup) > 220, what="frames on MUTUP")
+        await sensors[0].stop()
+        await until(lambda: len({f.raw for f in mutup} - set(on_nats)) <= 5, 5, "the same frames on NATS")
         task.cancel()
         await direct.close()
         await sub_nc.close()
@@ -92,7 +91,7 @@ def test_the_origin_publishes_every_frame_unchanged_and_its_layout(cluster):
         return layout, on_nats, mutup
 
     layout, on_nats, mutup = asyncio.run(asyncio.wait_for(main(), 40))
-    assert layout.names == server_names() and [p["name"] for p in layout.performers] == ["alice"]
+    assert layout.names == server_names() and layout.roster.names == ["alice"]
     assert len(on_nats) > 200
     # Byte for byte the datagrams the origin's own MUTUP clients get.
     raw = {f.raw for f in mutup}
@@ -113,22 +112,31 @@ def test_edges_keep_streaming_when_a_cluster_node_dies_and_see_the_origin_restar
         clients = [MutupClient("127.0.0.1", port, name=f"viewer{k}") for k, (_, _, port) in enumerate(edges)]
         got = [[] for _ in clients]
         tasks = [asyncio.ensure_future(_collect(c, g)) for c, g in zip(clients, got)]
-        feed = asyncio.ensure_future(sensors[0].run(9.0))
-        await asyncio.sleep(2.0)
+        sensors[0].start()
+        await until(lambda: all(len(g) > 100 for g in got), what="both edges streaming")
         t_kill = time.monotonic()
         cluster.nodes[1].kill()  # edge 0's node; edge 1 is on node 2
-        await asyncio.sleep(2.5)
+
+        def live_since(g, t0, n):
+            return sum(1 for t, f in g if t > t0 and not np.any(f.status & STATUS_STALE)) >= n
+
+        await until(lambda: all(live_since(g, t_kill + 0.5, 100) for g in got), 10, "live frames after the kill")
         # The origin restarts: its publisher and server go, then come back (new frame numbers).
         t_down = time.monotonic()
         await pub.close()
+        await sensors[0].stop()
         sensors[0].close()
         await server.close()
-        feed.cancel()
-        await asyncio.sleep(1.0)
+
+        def stale_since(g, t0):
+            return any(t > t0 + 0.5 and np.all(f.status[f.present] & STATUS_STALE) for t, f in g)
+
+        await until(lambda: all(stale_since(g, t_down) for g in got), 5, "stale frames from every edge")
         server2, pub2, sensors2 = await _origin([cluster.urls[0]])
         t_up = time.monotonic()
-        feed2 = asyncio.ensure_future(sensors2[0].run(2.5))
-        await feed2
+        sensors2[0].start()
+        await until(lambda: all(live_since(g, t_up, 101) for g in got), 10, "live frames after the restart")
+        await sensors2[0].stop()
         for t in tasks:
             t.cancel()
         for c in clients:
@@ -153,7 +161,7 @@ def test_edges_keep_streaming_when_a_cluster_node_dies_and_see_the_origin_restar
         assert gone and all(np.all(f.status[f.present] & STATUS_STALE) for f in gone)
         assert sum(1 for t, _ in live if t > t_up) > 100
         # The edge numbers frames itself: no jump back at the restart for its clients.
-        assert len(times) > 500
+        assert np.all(np.diff([f.seq for _, f in frames]) > 0) and len(times) > 300
 
 
 def test_an_edge_that_loses_nats_tells_its_clients_and_recovers(cluster):
@@ -163,22 +171,27 @@ def test_an_edge_that_loses_nats_tells_its_clients_and_recovers(cluster):
         client = MutupClient("127.0.0.1", port, name="viewer")
         got = []
         task = asyncio.ensure_future(_collect(client, got))
-        feed = asyncio.ensure_future(sensors[0].run(12.0))
-        await asyncio.sleep(2.0)
+        sensors[0].start()
+        await until(lambda: len(got) > 100, what="the edge streaming")
         states = []
+
+        def upstream(want: str) -> bool:
+            states.append((time.monotonic(), client.upstream.state))
+            return states[-1][1] == want
+
         t_kill = time.monotonic()
         for node in cluster.nodes:  # NATS is gone (a client fails over to any node it learnt of: all go)
             node.kill()
-        for _ in range(40):
-            await asyncio.sleep(0.1)
-            states.append((time.monotonic(), client.upstream["upstream"]))
+        await until(lambda: upstream("down"), 6, "the client told NATS is down")
+        await until(lambda: any(t > states[-1][0] + 0.3 and np.all(f.status[f.present] & STATUS_STALE)
+                                for t, f in got), 5, "stale frames while NATS is gone")
         for node in cluster.nodes:
             node.start()
         t_back = time.monotonic()
-        for _ in range(80):
-            await asyncio.sleep(0.1)
-            states.append((time.monotonic(), client.upstream["upstream"]))
-        await feed
+        await until(lambda: upstream("connected"), 15, "the client told NATS is back")
+        await until(lambda: sum(1 for t, f in got if t > t_back and not np.any(f.status & STATUS_STALE)) > 100,
+                    10, "live frames again")
+        await sensors[0].stop()
         task.cancel()
         await client.close()
         await edge.close()
@@ -199,7 +212,7 @@ def test_an_edge_that_loses_nats_tells_its_clients_and_recovers(cluster):
 
 
 def test_the_command_line_origin_edge_and_direct_subscriber(cluster, tmp_path):
-    from .test_viewer import start, stop
+    from .helpers import start, stop
 
     base = free_ports(18)
     origin_port, edge_port = base + 15, base + 16
@@ -209,11 +222,11 @@ def test_the_command_line_origin_edge_and_direct_subscriber(cluster, tmp_path):
                     "--publish", cluster.urls[0], "--reset-delay", "0.5", "-q"])
     edge = sim = None
     try:
-        time.sleep(1.5)
+        wait_port(origin_port)
         sim = start(["hanim-sim", "--motion", "arm-raise", "--loop", "--port", str(base), "-q"])
         edge = start(["hanim-serve", "--source", f"{cluster.urls[1]},{cluster.urls[2]}", "--port", str(edge_port),
                       "-q"])
-        time.sleep(2.0)
+        wait_port(edge_port)
         via_edge = subprocess.Popen([str(BIN / "hanim-stream"), "--server", "127.0.0.1", "--port", str(edge_port),
                                      "--events", "--format", "jsonl", "--count", "300", "--reset", "--no-reconnect",
                                      "-o", str(tmp_path / "edge.jsonl"), "-q"], stderr=subprocess.PIPE, text=True)
@@ -268,7 +281,7 @@ def test_tls_and_token_logins_from_the_command_line(tmp_path):
                                "--publish", url, "--nats-tls-ca", str(cert), "--nats-token", "t0ken", "-q"],
                               stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(2.0)
+        wait_port(base + 15)
         assert origin.poll() is None, origin.communicate()[1]
         ok = subprocess.run([str(BIN / "hanim-stream"), "--nats", url, "--nats-tls-ca", str(cert), "--nats-token",
                              "t0ken", "--events", "--format", "jsonl", "--count", "5", "-q"],
@@ -290,7 +303,7 @@ def test_tls_and_token_logins_from_the_command_line(tmp_path):
 
 def test_the_page_streams_a_performer_read_straight_from_nats(tmp_path):
     from .browser import open_viewer, require_browser
-    from .test_viewer import start, stop, wait_url
+    from .helpers import start, stop, wait_url
 
     require_browser()
     from playwright.sync_api import sync_playwright
@@ -301,7 +314,7 @@ def test_the_page_streams_a_performer_read_straight_from_nats(tmp_path):
                     "-q"])
     sim = view = None
     try:
-        time.sleep(1.5)
+        wait_port(base + 15)
         sim = start(["hanim-sim", "--motion", "arm-raise", "--loop", "--port", str(base), "-q"])
         view = start(["hanim-stream", "--nats", c.urls[0], "--view", "--http-port", str(base + 16), "-q"],
                      stdout=subprocess.PIPE, text=True)

@@ -15,8 +15,7 @@ from hanim_tools.mutup.server import MutupServer, ServerConfig
 from hanim_tools.stream import stream
 
 from .browser import open_viewer, require_browser
-from .conftest import BIN
-from .test_mutup import Sensors, collect, free_ports
+from .helpers import BIN, Frames, Process, Sensors, free_ports, until
 
 
 def test_two_suits_each_with_its_frames_its_followers_and_its_resets():
@@ -26,29 +25,32 @@ def test_two_suits_each_with_its_frames_its_followers_and_its_resets():
                                           status_interval=60, reset_delay=0))
         await server.start()
         alice, bob = Sensors(base, motion="arm-raise"), Sensors(base + 20, sensors=range(4), motion="walk")
-        feeds = [asyncio.ensure_future(s.run(4.0)) for s in (alice, bob)]
+        alice.start()
+        bob.start()
         everyone = MutupClient("127.0.0.1", base + 40, name="all")
         only_bob = MutupClient("127.0.0.1", base + 40, name="bob-fan", performers=["bob"])
-        tasks = [asyncio.ensure_future(collect(everyone, 3.0)), asyncio.ensure_future(collect(only_bob, 3.0))]
-        await asyncio.sleep(1.5)
+        got = [Frames(everyone), Frames(only_bob)]
+        await got[1].until(50)
         await only_bob.request_reset("full")  # bob's client resets: only bob's frames are calibrated anew
-        got_all, got_bob = await asyncio.gather(*tasks)
-        await asyncio.gather(*feeds)
+        await until(lambda: bool(only_bob._resets), what="the reset notice")
+        await got[0].until(lambda fs: sum(1 for f in fs if f.performer == 0) > 150
+                           and sum(1 for f in fs if f.performer == 1) > 150)
+        await got[1].until(151)
         for s in (alice, bob):
+            await s.stop()
             s.close()
         layout = everyone.layout
         resets_all, resets_bob = everyone.take_resets(), only_bob.take_resets()
         stats = (everyone.receiver.gaps, everyone.receiver.old, only_bob.receiver.gaps)
-        await everyone.close()
-        await only_bob.close()
+        got_all, got_bob = await got[0].close(), await got[1].close()
         await server.close()
         return layout, got_all, got_bob, resets_all, resets_bob, stats, alice, bob
 
     layout, got_all, got_bob, resets_all, resets_bob, stats, alice, bob = asyncio.run(asyncio.wait_for(main(), 40))
-    assert layout.performers == [{"id": 0, "name": "alice"}, {"id": 1, "name": "bob"}]
-    by = {0: [f for f in got_all if f.flags == 0], 1: [f for f in got_all if f.flags == 1]}
+    assert layout.roster.to_json() == [{"id": 0, "name": "alice"}, {"id": 1, "name": "bob"}]
+    by = {0: [f for f in got_all if f.performer == 0], 1: [f for f in got_all if f.performer == 1]}
     assert len(by[0]) > 150 and len(by[1]) > 150  # both suits, about 100 frames a second each
-    assert {f.flags for f in got_bob} == {1} and len(got_bob) > 150  # the follower of bob gets bob only
+    assert {f.performer for f in got_bob} == {1} and len(got_bob) > 150  # the follower of bob gets bob only
     assert stats == (0, 0, 0)  # each performer numbers its own frames: no gaps counted across them
     # Each performer's frames come from its own suit: bob wears 4 sensors, alice all 15.
     from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN
@@ -67,28 +69,19 @@ def test_stream_keeps_a_pose_solver_per_performer():
         server = MutupServer(ServerConfig(port=base + 40, performers=(("alice", base, None), ("bob", base + 20, None)),
                                           status_interval=60, reset_delay=0))
         await server.start()
-        feeds = [Sensors(base), Sensors(base + 20)]
-        tasks = [asyncio.ensure_future(s.run(3.5)) for s in feeds]
+        feeds = [Sensors(base).start(), Sensors(base + 20).start()]
         out = []
         client = MutupClient("127.0.0.1", base + 40, name="solver")
-
-        async def run():
-            asked = False
-            async for f in stream(client):
-                out.append((f.performer, f.calibrated))
-                if not asked and len(out) > 100:
-                    asked = True
-                    await client.request_reset("full", "alice")
-
-        task = asyncio.ensure_future(run())
-        await asyncio.sleep(3.0)
-        task.cancel()
-        try:
-            await task
-        except asyncio.CancelledError:
-            pass
-        await asyncio.gather(*tasks)
+        asked = None
+        async for f in stream(client):
+            out.append((f.performer, f.calibrated))
+            if asked is None and len(out) > 100:
+                asked = len(out)
+                await client.request_reset("full", "alice")
+            if f.calibrated and len(out) > asked + 50:
+                break
         for s in feeds:
+            await s.stop()
             s.close()
         await server.close()
         return out
@@ -102,6 +95,10 @@ def test_stream_keeps_a_pose_solver_per_performer():
 def test_bad_performers_on_the_command_line_are_one_clear_error():
     done = subprocess.run([str(BIN / "hanim-serve"), "--performer", "a b", "--port", str(free_ports(1))],
                           capture_output=True, text=True, timeout=30)
+    assert done.returncode == 2 and "--performer 'a b': a name of letters" in done.stderr
+    assert "Traceback" not in done.stderr
+    done = subprocess.run([str(BIN / "hanim-serve"), "--performer", "a", "--performer", "a", "--port", str(free_ports(1))],
+                          capture_output=True, text=True, timeout=30)
     assert done.returncode == 2 and "performers need distinct names" in done.stderr and "Traceback" not in done.stderr
     done = subprocess.run([str(BIN / "hanim-stream"), "--server", "127.0.0.1", "--port", "1", "--no-reconnect",
                            "--performer", "zed", "--count", "1"], capture_output=True, text=True, timeout=30)
@@ -112,20 +109,21 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
     require_browser()
     from playwright.sync_api import sync_playwright
 
-    from .test_viewer import start, stop, wait_url
+    from .helpers import start, stop, wait_url
 
     base = free_ports(43)
     port, http = base + 40, base + 41
     cal = tmp_path / "cal.json"
     assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
-    serve = start(["hanim-serve", "--port", str(port), "--calibration", str(cal), "--performer", f"alice:{base}",
-                   "--performer", f"bob:{base + 20}", "--reset-delay", "0", "-q"])
+    serve = Process("hanim-serve", "--port", port, "--calibration", cal, "--performer", f"alice:{base}",
+                    "--performer", f"bob:{base + 20}", "--reset-delay", "0")
     sims = view = None
     events = tmp_path / "bob.jsonl"
     try:
-        time.sleep(1.0)
+        serve.wait_line("listening on")
         sims = [start(["hanim-sim", "--motion", m, "--loop", "--port", str(p), "-q"])
                 for m, p in (("arm-raise", base), ("walk", base + 20))]
+        serve.wait_line(r"\(bob\): sensor 14 \(r_wrist\) is live")
         follow = subprocess.run([str(BIN / "hanim-stream"), "--server", "127.0.0.1", "--port", str(port),
                                  "--performer", "bob", "--events", "--format", "jsonl", "-o", str(events),
                                  "--count", "100", "--no-reconnect", "-q"], capture_output=True, text=True,
@@ -150,7 +148,8 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
             alice_seen = page.evaluate("window.hanimViewer.applied")
             browser.close()
     finally:
-        stop(view, *(sims or []), serve)
+        stop(view, *(sims or []))
+        serve.stop()
     lines = [json.loads(x) for x in events.read_text().splitlines()]
     assert len(lines) == 100 and {x["performer"] for x in lines} == {"bob"}
     assert names == ["alice", "bob"] and legend == "performers, left to right: alice, bob"
@@ -161,27 +160,28 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
 def test_a_recording_of_two_performers_exports_each(tmp_path):
     from hanim_tools.recording import mcap_io as recording
 
-    from .test_viewer import start, stop
+    from .helpers import start, stop
 
     base = free_ports(41)
     port = base + 40
-    serve = start(["hanim-serve", "--port", str(port), "--performer", f"alice:{base}", "--performer",
-                   f"bob:{base + 20}", "-q"])
+    serve = Process("hanim-serve", "--port", port, "--performer", f"alice:{base}", "--performer", f"bob:{base + 20}")
     sims = []
     try:
-        time.sleep(1.0)
+        serve.wait_line("listening on")
         sims = [start(["hanim-sim", "--motion", m, "--loop", "--port", str(p), "-q"])
                 for m, p in (("arm-raise", base), ("walk", base + 20))]
-        time.sleep(1.0)
+        serve.wait_line(r"\(alice\): sensor 14 \(r_wrist\) is live")
+        serve.wait_line(r"\(bob\): sensor 14 \(r_wrist\) is live")
         out = tmp_path / "two.mcap"
         done = subprocess.run([str(BIN / "hanim-record"), "--server", f"127.0.0.1:{port}", "-o", str(out),
                                "--duration", "2", "-q"], capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stderr
     finally:
-        stop(*sims, serve)
+        stop(*sims)
+        serve.stop()
     rec = recording.read(out)
-    assert [p["name"] for p in rec.layout.performers] == ["alice", "bob"]
-    counts = {pid: sum(1 for f in rec.frames if f.flags == pid) for pid in (0, 1)}
+    assert rec.layout.roster.names == ["alice", "bob"]
+    counts = {pid: sum(1 for f in rec.frames if f.performer == pid) for pid in (0, 1)}
     assert min(counts.values()) > 150
     for name, pid in (("alice", 0), ("bob", 1)):
         bvh = tmp_path / f"{name}.bvh"

@@ -45,7 +45,7 @@ def streaming(now: float = 0.2):
 
 
 def test_control_framing_round_trip_and_limits():
-    msgs = [{"type": "status"}, {"type": "hello", "name": "é" * 10, "version": 2}]
+    msgs = [{"type": "status"}, {"type": "hello", "name": "é" * 10, "version": P.VERSION}]
     wire = b"".join(P.encode_control(m) for m in msgs)
     dec = P.ControlDecoder()
     got = []
@@ -131,7 +131,7 @@ def test_auth_challenge_response_never_sends_the_secret():
     # A non-ASCII digest is a refusal too, not an exception from hmac.
     server3 = P.ServerConnection(secret=secret, now=0.0)
     with pytest.raises(RemoteProtocolError, match="authentication failed"):
-        server3.receive(P.encode_control({"type": "hello", "version": 2, "name": "v", "auth": "é" * 64}), 0.0)
+        server3.receive(P.encode_control({"type": "hello", "version": P.VERSION, "name": "v", "auth": "é" * 64}), 0.0)
     # No secret at all, when the server asks for one, is a clear client-side error.
     with pytest.raises(RemoteProtocolError, match="requires a shared secret") as info:
         P.ClientConnection(name="x").receive(P.ServerConnection(secret=secret, now=0.0).data_to_send())
@@ -152,12 +152,12 @@ def test_a_replayed_digest_does_not_work_with_a_new_nonce():
 
 def test_a_version_1_client_is_refused_with_the_code_version():
     server = P.ServerConnection(secret=None, now=0.0)
-    with pytest.raises(RemoteProtocolError, match="version 1 is not supported.*speaks version 2") as info:
+    with pytest.raises(RemoteProtocolError, match=f"version 1 is not supported.*speaks version {P.VERSION}") as info:
         server.receive(P.encode_control({"type": "hello", "version": 1, "name": "old"}), now=0.0)
     assert info.value.code == "version"
     server.error(info.value.code, str(info.value))
     (refused,) = P.ClientConnection(name="reader").receive(server.data_to_send())
-    assert refused.code == "version" and "speaks version 2" in refused.reason
+    assert refused.code == "version" and f"speaks version {P.VERSION}" in refused.reason
     old = P.ClientConnection(name="new")
     with pytest.raises(RemoteProtocolError, match="speaks protocol 1") as info:
         old.receive(P.encode_control({"type": "challenge", "version": 1, "nonce": "n", "auth": False}))
@@ -184,7 +184,7 @@ def test_illegal_transitions_raise_and_leave_the_state():
     assert server.state is P.State.CHALLENGED
     s, c, _ = handshake()
     with pytest.raises(RemoteProtocolError, match="hello after the handshake"):
-        s.receive(P.encode_control({"type": "hello", "version": 2, "name": "x"}), now=0.0)
+        s.receive(P.encode_control({"type": "hello", "version": P.VERSION, "name": "x"}), now=0.0)
     assert s.state is P.State.WELCOMED
     with pytest.raises(RemoteProtocolError, match="unknown control message"):
         s.receive(P.encode_control({"type": "format_disk"}), now=0.0)
@@ -220,7 +220,7 @@ def test_hostile_welcomes_are_peer_errors():
                       ({"names": ["a"] * 40, "parents": [-1] + [0] * 39}, "joints"),
                       ({"parents": [-1, 5] + [0] * 13}, "parents"), ({"rate": "fast"}, "rate")]:
         client = P.ClientConnection(name="x")
-        client.receive(P.encode_control({"type": "challenge", "version": 2, "nonce": "n", "auth": False}))
+        client.receive(P.encode_control({"type": "challenge", "version": P.VERSION, "nonce": "n", "auth": False}))
         with pytest.raises(RemoteProtocolError, match=what):
             client.receive(P.encode_control({**good, **bad}))
         assert client.state is P.State.HELLO_SENT
@@ -236,13 +236,13 @@ def test_a_welcome_carries_any_skeleton():
 
 def test_a_welcome_says_whether_the_sensors_are_calibrated():
     for calibrated in (True, False):
-        layout = E.Layout(("root", "spine"), (-1, 0), extra={"calibrated": calibrated})
+        layout = E.Layout(("root", "spine"), (-1, 0), calibrated=calibrated)
         server, client, _ = handshake()
         server.welcome(7000, layout)
         (welcome,) = client.receive(server.data_to_send())
-        assert welcome.layout.extra == {"calibrated": calibrated}
+        assert welcome.layout.calibrated is calibrated
     # A value that is not a boolean is not taken.
-    assert E.Layout.from_json({"names": ["a"], "parents": [-1], "calibrated": "yes"}).extra == {}
+    assert E.Layout.from_json({"names": ["a"], "parents": [-1], "calibrated": "yes"}).calibrated is None
 
 
 def test_frames_round_trip_and_status():
@@ -323,7 +323,7 @@ def test_fuzz_frame_decoders(data):
 
 
 _VALID = [P.encode_control(m) for m in (
-    {"type": "hello", "version": 2, "name": "x"}, {"type": "status"}, {"type": "reset"}, {"type": "pong"},
+    {"type": "hello", "version": P.VERSION, "name": "x"}, {"type": "status"}, {"type": "reset"}, {"type": "pong"},
     {"type": "bye"}, {"type": "prove", "token": "00" * 16})]
 
 

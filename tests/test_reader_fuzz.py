@@ -9,14 +9,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hanim_tools.humanoid import extract
+from hanim_tools.errors import HanimError
 from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.exchange import x3d_writer as x3d
-from hanim_tools.errors import HanimError
 from hanim_tools.files import READERS
+from hanim_tools.humanoid import extract
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .conftest import ANDYLOW, GOLDEN, NANCY
+from .helpers import ANDYLOW, GOLDEN, NANCY
 
 _TOKENS = ["USE", "DEF A", "DEF A Group { children [ USE A ] }", "[", "]", "{", "}", "1e400", "-1e999",
            "99999999999", "0x7FFFFFFFFFFF", '"', "\\", "\x00", "NULL", "IS x", "PROTO", "ROUTE a.b TO c.d",
@@ -121,7 +121,7 @@ def _placed_points(data: bytes) -> dict[str, np.ndarray]:
     joints, Transforms, Groups and USE (an oracle on lxml alone, each placement once)."""
     from lxml import etree
 
-    from .conftest import _floats, _matrix
+    from .helpers import element_matrix, floats
 
     root = etree.fromstring(data)
     defs = {el.get("DEF"): el for el in root.iter() if el.get("DEF")}
@@ -134,7 +134,7 @@ def _placed_points(data: bytes) -> dict[str, np.ndarray]:
             return
         seen.add(key)
         if el.tag in ("Transform", "Group"):
-            M = M @ _matrix(el) if el.tag == "Transform" else M
+            M = M @ element_matrix(el) if el.tag == "Transform" else M
             for c in el:
                 content(c, M, name, seen)
         elif el.tag == "Shape":
@@ -143,11 +143,11 @@ def _placed_points(data: bytes) -> dict[str, np.ndarray]:
                 coord = g.find("Coordinate")
                 if coord is not None:
                     coord = defs[coord.get("USE")] if coord.get("USE") else coord
-                    p = _floats(coord.get("point"), ()).reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+                    p = floats(coord.get("point"), ()).reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
                     out[name].update(map(tuple, p.round(9)))
 
     def joint(el, M):
-        M = M @ _matrix(el)
+        M = M @ element_matrix(el)
         for c in el:
             if c.tag == "HAnimSegment":
                 out.setdefault(c.get("name"), set())
@@ -160,7 +160,7 @@ def _placed_points(data: bytes) -> dict[str, np.ndarray]:
     hum = root.find(".//HAnimHumanoid")
     for j in hum:
         if j.tag == "HAnimJoint" and j.get("containerField") == "skeleton":
-            joint(j, _matrix(hum))
+            joint(j, element_matrix(hum))
     return {k: np.array(sorted(v)) for k, v in out.items()}
 
 

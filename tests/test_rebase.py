@@ -5,17 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hanim_tools import scene
-from hanim_tools.humanoid import extract
-from hanim_tools.humanoid import model as humanoid
-from hanim_tools.humanoid import rebase
+from hanim_tools.errors import RebaseError
 from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.exchange import x3d_writer as x3d
-from hanim_tools.errors import RebaseError
+from hanim_tools.humanoid import extract, rebase
+from hanim_tools.humanoid import model as humanoid
 from hanim_tools.humanoid.rebase import RebaseOptions, connection_points, load_rig
 from hanim_tools.skeleton import ANDY15, default_ratio
 
-from .conftest import ANDYLOW, x3d_joint_positions, x3d_world_points
+from .helpers import ANDYLOW, x3d_joint_positions, x3d_world_points
 
 
 def load(path) -> humanoid.Humanoid:

@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hanim_tools.recording import mcap_io as recording
 from hanim_tools.cli.export import load_clip
 from hanim_tools.errors import HanimError
 from hanim_tools.motion.clip import angle_between
+from hanim_tools.recording import mcap_io as recording
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .test_mutup import free_ports
+from .helpers import free_ports
 
 BIN = Path(sys.executable).parent
 

@@ -10,11 +10,10 @@ import time
 import numpy as np
 
 from hanim_tools import quat
-from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.events import ResetPending
 from hanim_tools.mutup.resets import ResetScheduler, Take
 
-from .test_mutup import Sensors, collect, make_server
+from .helpers import Frames, Sensors, client, serving, until
 
 
 def test_a_reset_is_taken_after_its_countdown():
@@ -80,36 +79,33 @@ def test_when_still_waits_for_the_body_and_gives_up_after_its_timeout():
 
 def test_the_server_counts_down_tells_every_client_and_logs_who(caplog):
     async def main():
-        server, base, port = make_server(reset_delay=0.6)
-        await server.start()
-        sensors = Sensors(base)
-        feed = asyncio.ensure_future(sensors.run(4.0))
-        asker = MutupClient("127.0.0.1", port, name="alice")
-        watcher = MutupClient("127.0.0.1", port, name="watcher")
-        tasks = [asyncio.ensure_future(collect(c, 3.0)) for c in (asker, watcher)]
-        await asyncio.sleep(1.0)
-        seq_asked = server.hub.seq
-        t_asked = time.monotonic()
-        await asker.request_reset("yaw")
-        pending, notices = [], []
-        while time.monotonic() - t_asked < 1.5:
-            pending += watcher.take_pending()
-            for n in watcher.take_resets():
-                notices.append((n, time.monotonic() - t_asked))
-            await asyncio.sleep(0.01)
-        frames = await tasks[1]
-        await tasks[0]
-        await feed
-        sensors.close()
-        await server.close()
-        return seq_asked, pending, notices, frames
+        async with serving(reset_delay=0.6) as (server, base, port), Sensors(base):
+            asker, watcher = client(port, name="alice"), client(port, name="watcher")
+            got = [Frames(asker), Frames(watcher)]
+            await got[0].until(10)
+            await got[1].until(10)
+            seq_asked = server.core.performers[0].seq
+            t_asked = time.monotonic()
+            await asker.request_reset("yaw")
+            pending, notices = [], []
+
+            def heard() -> bool:
+                pending.extend(watcher.take_pending())
+                notices.extend((n, time.monotonic() - t_asked) for n in watcher.take_resets())
+                return bool(notices)
+
+            await until(heard, 5, "the reset notice")
+            await got[1].until(lambda fs: fs[-1].seq >= notices[0][0].seq)
+            frames = await got[1].close()
+            await got[0].close()
+            return seq_asked, pending, notices, frames
 
     with caplog.at_level(logging.INFO, logger="hanim_tools"):
         seq_asked, pending, notices, frames = asyncio.run(asyncio.wait_for(main(), 30))
     assert pending == [ResetPending("yaw", "alice", 0.6, "counting")]
     assert len(notices) == 1
     notice, after = notices[0]
-    assert notice.kind == "yaw" and notice.by == "alice"
+    assert notice.kind == "yaw" and notice.by == "alice" and notice.performer == "default"
     assert 0.55 <= after <= 1.2, after  # after the countdown, not at once
     assert notice.seq >= seq_asked + 40  # at 100 frames a second, 0.6 s of frames later
     assert any(f.seq == notice.seq for f in frames)

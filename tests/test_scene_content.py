@@ -8,46 +8,12 @@ import numpy as np
 from lxml import etree
 
 from hanim_tools import files
-from hanim_tools.humanoid import extract
 from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid import extract
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .conftest import _floats, _matrix, x3d_schema
-
-H11 = """#VRML V2.0 utf8
-PROTO Joint [ exposedField SFString name "" exposedField SFVec3f center 0 0 0
-  exposedField SFVec3f translation 0 0 0 exposedField SFRotation rotation 0 0 1 0 exposedField MFNode children [] ]
-  { Transform { center IS center translation IS translation rotation IS rotation children IS children } }
-PROTO Segment [ exposedField SFString name "" exposedField MFNode children [] ] { Group { children IS children } }
-PROTO Humanoid [ exposedField SFString name "" exposedField SFVec3f translation 0 0 0
-  exposedField MFNode humanoidBody [] ] { Transform { translation IS translation children IS humanoidBody } }
-"""
-
-BODY = """DEF H Humanoid { name "h" humanoidBody [
-  DEF HR Joint { name "HumanoidRoot" center 0 1 0 children [
-    DEF SACRUM Segment { name "sacrum" children [
-      Shape { geometry IndexedFaceSet { coord Coordinate { point [0 1 0, 1 1 0, 0 2 0] } coordIndex [0 1 2 -1] } }
-      %s ] }
-  ] } ] }
-"""
-
-PROTOS = H11 + """PROTO Blinker [ exposedField SFColor color 1 0 0 field SFTime period 2 eventIn SFBool set_on
-    exposedField MFString label [ "a b" "c" ] field SFNode look Material { diffuseColor 0 1 0 } ] {
-  DEF T TimeSensor { cycleInterval IS period loop TRUE }
-  DEF CI ColorInterpolator { key [ 0 1 ] keyValue [ 1 0 0 0 0 1 ] }
-  Shape { appearance Appearance { material DEF M Material { diffuseColor IS color } } geometry Text { string IS label } }
-  ROUTE T.fraction_changed TO CI.set_fraction
-  ROUTE CI.value_changed TO M.set_diffuseColor
-}
-EXTERNPROTO Far [ exposedField SFVec3f where eventIn SFBool go ] [ "far.wrl#Far" "http://example.org/far.wrl#Far" ]
-DEF B1 Blinker { color 0 0 1 label [ "hello" ] }
-DEF F1 Far { where 1 2 3 }
-""" + BODY % "DEF B2 Blinker { period 3 }" + """
-DEF TS TouchSensor {}
-ROUTE TS.isActive TO B2.set_on
-ROUTE TS.isOver TO F1.go
-"""
+from .helpers import BODY, H11, PROTOS, floats, element_matrix, x3d_schema
 
 
 def _convert(text: str, name: str = "a.wrl", **options) -> bytes:
@@ -119,8 +85,8 @@ def test_a_plane_sensor_drags_a_moved_joint_to_the_same_place():
     root = etree.fromstring(_convert(text, pivot="center"))
     el = root.find(".//PlaneSensor[@DEF='Drag']")
     joint = root.find(".//HAnimJoint[@name='HumanoidRoot']")
-    offset = _floats(el.get("offset"), (0, 0, 0))
-    lo, hi = _floats(el.get("minPosition"), (0, 0)), _floats(el.get("maxPosition"), (-1, -1))
+    offset = floats(el.get("offset"), (0, 0, 0))
+    lo, hi = floats(el.get("minPosition"), (0, 0)), floats(el.get("maxPosition"), (-1, -1))
     for drag in (np.zeros(3), np.array([0.4, 0.2, 0.0]), np.array([-3.0, 0.5, 0.0])):
         # PlaneSensor: translation = offset + drag, x and y clamped where min <= max (ISO/IEC 14772-1 6.34).
         src = np.array([np.clip(drag[0], -1, 1), drag[1], drag[2]])
@@ -133,6 +99,6 @@ def test_a_plane_sensor_drags_a_moved_joint_to_the_same_place():
         # The source joint: center 0 1 0, translation = the sensor's value; a point of the segment.
         p = np.array([1.0, 1.0, 0.0])
         want = p + src
-        M = _matrix(moved)
-        seg_pts = _floats(joint.find(".//Coordinate").get("point"), ()).reshape(-1, 3)
+        M = element_matrix(moved)
+        seg_pts = floats(joint.find(".//Coordinate").get("point"), ()).reshape(-1, 3)
         np.testing.assert_allclose(seg_pts[1] @ M[:3, :3].T + M[:3, 3], want, atol=1e-9)

@@ -8,9 +8,7 @@ import json
 import socket
 import struct
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -22,9 +20,7 @@ from hanim_tools.mutup import protocol as P
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.server import MutupServer
 
-from .test_mutup import Sensors, collect, free_ports, make_server, run
-
-BIN = Path(sys.executable).parent
+from .helpers import BIN, Frames, Sensors, collect, collect_for, make_server, run, until
 
 
 async def tcp_handshake(port: int, name: str = "attacker", secret: bytes | None = None):
@@ -52,7 +48,7 @@ def test_no_udp_reflection_to_an_address_that_never_asked():
         await server.start()
         feeder = Sensors(base)
         feed = asyncio.ensure_future(feeder.run(3.0))
-        honest = asyncio.ensure_future(collect(MutupClient("127.0.0.1", port, name="honest"), 2.5))
+        honest = asyncio.ensure_future(collect_for(MutupClient("127.0.0.1", port, name="honest"), 2.5))
         reader, writer, conn, welcome = await tcp_handshake(port)
         victim = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         victim.bind(("127.0.0.1", 0))
@@ -99,7 +95,7 @@ def test_the_pre_login_pool_keeps_a_real_client_getting_in():
         server, base, port = make_server(secret=b"k3y", max_clients=8, pending_per_address=4, max_pending=32)
         await server.start()
         feeder = Sensors(base)
-        feed = asyncio.ensure_future(feeder.run(6.0))
+        feeder.start()
         stop = asyncio.Event()
 
         async def hog(ip: str) -> None:
@@ -116,7 +112,7 @@ def test_the_pre_login_pool_keeps_a_real_client_getting_in():
                         w.transport.abort()
 
         hogs = [asyncio.ensure_future(hog(f"127.0.0.{a}")) for a in (2, 3, 4, 5) for _ in range(16)]
-        await asyncio.sleep(1.0)
+        await until(lambda: server.stats.busy > 20, what="the hogs filling the pool")
         times = []
         for _ in range(3):
             t0 = time.monotonic()
@@ -130,7 +126,7 @@ def test_the_pre_login_pool_keeps_a_real_client_getting_in():
         for h in hogs:
             h.cancel()
         await asyncio.gather(*hogs, return_exceptions=True)
-        await feed
+        await feeder.stop()
         feeder.close()
         stats = server.stats
         await server.close()
@@ -149,8 +145,7 @@ def test_a_client_that_never_reads_loses_its_slot_within_the_write_deadline():
         # 30,000 status requests, and then never read again.
         writer.write(P.encode_control({"type": "status"}) * 30000)
         t0 = time.monotonic()
-        while server.status()["connections"] and time.monotonic() - t0 < 10:
-            await asyncio.sleep(0.1)
+        await until(lambda: not server.status().connections, 10, "the flooding client dropped")
         gone = time.monotonic() - t0
         writer.transport.abort()
         stats = server.stats
@@ -171,13 +166,13 @@ def test_deep_json_and_a_non_ascii_digest_get_an_error_and_are_counted(payload, 
         await server.start()
         r, w = await asyncio.open_connection("127.0.0.1", port)
         await r.read(4096)  # the challenge
-        msg = payload if payload else json.dumps({"type": "hello", "version": 2, "name": "x",
+        msg = payload if payload else json.dumps({"type": "hello", "version": P.VERSION, "name": "x",
                                                   "auth": "é" * 64}).encode()
         w.write(struct.pack(">H", len(msg)) + msg)
         await w.drain()
         reply = await asyncio.wait_for(r.read(4096), 5)
         w.close()
-        ok = await collect(MutupClient("127.0.0.1", port, secret=None if payload else b"s"), 0.8)
+        ok = await collect(MutupClient("127.0.0.1", port, secret=None if payload else b"s"), 1)
         errors = server.stats.protocol_errors
         await server.close()
         return reply, errors, ok
@@ -196,7 +191,7 @@ def _fake_server(welcome: bytes):
 
     def serve():
         conn, _ = sock.accept()
-        conn.sendall(P.encode_control({"type": "challenge", "version": 2, "nonce": "n", "auth": False}))
+        conn.sendall(P.encode_control({"type": "challenge", "version": P.VERSION, "nonce": "n", "auth": False}))
         conn.recv(4096)
         conn.sendall(welcome)
         time.sleep(2)
@@ -240,20 +235,16 @@ def test_the_client_is_back_within_two_seconds_after_each_of_five_restarts():
                 arrivals.append(time.monotonic())
 
         task = asyncio.ensure_future(consume())
-        await asyncio.sleep(1.0)
+        await until(lambda: len(arrivals) > 10, what="the first frames")
         recover = []
         for _ in range(5):
             await server.close()
-            await asyncio.sleep(1.0)  # a one-second outage
+            await asyncio.sleep(0.5)  # the outage: half a second without a server
             server = MutupServer(cfg)
             await server.start()
             back = time.monotonic()
-            while not arrivals or arrivals[-1] < back:
-                await asyncio.sleep(0.02)
-                if time.monotonic() - back > 10:
-                    break
+            await until(lambda: arrivals and arrivals[-1] >= back, 10, "the first frame of the new server")
             recover.append(arrivals[-1] - back)
-            await asyncio.sleep(0.5)
         await client.close()
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
@@ -367,15 +358,16 @@ def test_resets_are_rate_limited_at_the_server_per_client():
         await server.start()
         reader, writer, conn, _ = await tcp_handshake(port, "spammer")
         other = MutupClient("127.0.0.1", port, name="other")
-        task = asyncio.ensure_future(collect(other, 1.5))
-        await asyncio.sleep(0.5)
+        got = Frames(other)
+        await got.until(1)
         for _ in range(5000):
             conn.request_reset()
         writer.write(conn.data_to_send())
         await writer.drain()
-        await asyncio.sleep(0.5)
-        await task
+        await until(lambda: server.stats.resets_limited >= 4990, what="the 5,000 requests read")
+        await got.until(len(got.items) + 20)  # frames after the flood: any relayed reset has arrived
         relayed = len(other.take_resets())
+        await got.close()
         stats = server.stats
         writer.close()
         await server.close()
@@ -387,7 +379,7 @@ def test_resets_are_rate_limited_at_the_server_per_client():
 
 def test_sensor_sources_may_be_networks_and_nothing_else_gets_in():
     from hanim_tools.errors import HanimError
-    from hanim_tools.mutup.links import SourceFilter
+    from hanim_tools.mutup.udp import SourceFilter
 
     f = SourceFilter(["192.168.1.0/24", "::1", "10.0.0.7"])
     assert "192.168.1.40" in f and "10.0.0.7" in f and "::1" in f

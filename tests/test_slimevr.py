@@ -22,9 +22,8 @@ from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, STATUS_STALE
 from hanim_tools.mutup.server import MutupServer, ServerConfig
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .conftest import BIN
+from .helpers import BIN, free_ports
 from .slimevr_emulator import EmulatedTracker
-from .test_mutup import free_ports
 
 MAC_A = bytes.fromhex("AABBCC000001")
 MAC_B = bytes.fromhex("AABBCC000002")
@@ -101,12 +100,11 @@ def test_trackers_drive_the_skeleton_through_the_server_and_survive_loss_and_rec
 
     async def main():
         base = free_ports(2)
-        server = MutupServer(ServerConfig(port=base, layout="none", calibrated=True, estimator="slimevr",
-                                          status_interval=60, panel_interval=0.2, reset_delay=0.3))
-        source = SlimeVRInput(server, bind="127.0.0.1", port=base + 1,
+        source = SlimeVRInput(bind="127.0.0.1", port=base + 1,
                               assignments={("AA:BB:CC:00:00:01", 0): "l_shoulder"}, save_path=saved)
+        server = MutupServer(ServerConfig(port=base, layout="none", calibrated=True, estimator="slimevr",
+                                          status_interval=60, panel_interval=0.2, reset_delay=0.3), [source])
         await server.start()
-        await source.start()
         a = EmulatedTracker(MAC_A, 2, ("127.0.0.1", base + 1))  # one board, two IMUs (an extension)
         b = EmulatedTracker(MAC_B, 1, ("127.0.0.1", base + 1))
         client = MutupClient("127.0.0.1", base, name="page")
@@ -153,7 +151,7 @@ def test_trackers_drive_the_skeleton_through_the_server_and_survive_loss_and_rec
 
     out, frames = asyncio.run(asyncio.wait_for(main(), 40))
     lay = out["welcome"]
-    assert lay.names == ANDY15_NAMES and lay.extra["calibrated"] is True and lay.estimator == "slimevr"
+    assert lay.names == ANDY15_NAMES and lay.calibrated is True and lay.estimator == "slimevr"
     ks, ke, kh = (ANDY15_NAMES.index(n) for n in ("l_shoulder", "l_elbow", "skullbase"))
     # Before the client's assignment: only the file's tracker drives a joint; the others are listed unassigned.
     early = frames[50]
@@ -193,11 +191,10 @@ async def _collect(client, frames):
 def test_hostile_datagrams_are_counted_and_survived():
     async def main():
         base = free_ports(2)
+        source = SlimeVRInput(bind="127.0.0.1", port=base + 1)
         server = MutupServer(ServerConfig(port=base, layout="none", calibrated=True, status_interval=60,
-                                          sensor_sources=("127.0.0.1",)))
-        source = SlimeVRInput(server, bind="127.0.0.1", port=base + 1)
+                                          sensor_sources=("127.0.0.1",)), [source])
         await server.start()
-        await source.start()
         import socket
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         rng = np.random.default_rng(1)
@@ -249,7 +246,7 @@ def test_hanim_serve_input_slimevr_from_the_command_line(tmp_path):
     k = ANDY15_NAMES.index("r_elbow")
     live = [f for f in frames if f.status[k] == 0]
     assert len(live) > 50 and np.allclose(live[-1].quats[k], _q((0, 1, 0), 0.3), atol=1e-6)
-    assert layout.extra["calibrated"] is True
+    assert layout.calibrated is True
     assert serve.returncode == 0 and "Traceback" not in err
     assert "SlimeVR tracker AA:BB:CC:00:00:01 (firmware 0.6.1) connected" in err
     assert "nominal" not in err.lower()
@@ -261,13 +258,12 @@ def test_two_tracker_sets_on_one_port_each_a_performer():
 
     async def main():
         base = free_ports(2)
-        server = MutupServer(ServerConfig(port=base, layout="none", calibrated=True, status_interval=60,
-                                          performers=(("alice", 0), ("bob", 0)), reset_delay=0))
-        source = SlimeVRInput(server, bind="127.0.0.1", port=base + 1,
+        source = SlimeVRInput(bind="127.0.0.1", port=base + 1,
                               assignments={("AA:BB:CC:00:00:01", 0): "alice/l_elbow",
                                            ("AA:BB:CC:00:00:02", 0): "bob/l_elbow"})
+        server = MutupServer(ServerConfig(port=base, layout="none", calibrated=True, status_interval=60,
+                                          performers=(("alice", 0), ("bob", 0)), reset_delay=0), [source])
         await server.start()
-        await source.start()
         a = EmulatedTracker(MAC_A, 1, ("127.0.0.1", base + 1))
         b = EmulatedTracker(MAC_B, 1, ("127.0.0.1", base + 1))
         client = MutupClient("127.0.0.1", base, name="both")
@@ -291,7 +287,7 @@ def test_two_tracker_sets_on_one_port_each_a_performer():
 
     frames, resets, panel = asyncio.run(asyncio.wait_for(main(), 30))
     k = ANDY15_NAMES.index("l_elbow")
-    last = {f.flags: f for f in frames}
+    last = {f.performer: f for f in frames}
     assert set(last) == {0, 1}
     assert np.allclose(last[0].quats[k], _q((1, 0, 0), 0.5), atol=1e-6) and last[0].status[k] == 0
     assert np.allclose(last[1].quats[k], _q((0, 0, 1), 1.0), atol=1e-6) and last[1].status[k] == 0

@@ -9,9 +9,9 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.marg import sim
+from hanim_tools.motion.body import PoseSolver
 from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, Frame
 from hanim_tools.skeleton import ANDY15
-from hanim_tools.motion.body import PoseSolver
 from hanim_tools.stream import EventWriter, solve
 
 

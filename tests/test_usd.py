@@ -7,16 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from hanim_tools.humanoid import extract
-from hanim_tools.humanoid import model as humanoid
-from hanim_tools.humanoid import rebase
-from hanim_tools.exchange import vrml_reader as vrml
-from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.cli import rebase as rebase_cli
-from hanim_tools.humanoid.model import Skin
+from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid import extract, rebase
 from hanim_tools.humanoid.rebase import RebaseOptions
 
-from .conftest import ANDYLOW, GOLDEN, x3d_world_points
+from .helpers import ANDYLOW, GOLDEN, andy, make_skinned, x3d_world_points
 
 pxr = pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdSkel, UsdValidation  # noqa: E402
@@ -34,9 +30,6 @@ POSE = {  # several joints, nested ones included (shoulder -> elbow -> wrist, hi
 }
 
 
-def andy(layout="local") -> humanoid.Humanoid:
-    h = extract.from_scene(vrml.parse(ANDYLOW.read_text(), "AndyLow.wrl"))
-    return rebase.rebase(h, RebaseOptions(layout=layout))
 
 
 def skinned_points(stage) -> dict[str, np.ndarray]:
@@ -152,29 +145,6 @@ def test_motion_as_time_samples():
     assert validate_stage(stage) == []
 
 
-def make_skinned() -> humanoid.Humanoid:
-    """Andy with one skin: every segment's vertices, weighted to their joint, the forearm
-    blended half and half with the upper arm."""
-    h = andy("centers")
-    pts, faces, offset = [], [], 0
-    for j in h.root.walk():
-        m = j.segment.meshes[0]
-        pts.append(m.points)
-        idx = m.coord_index.copy()
-        idx[idx >= 0] += offset
-        faces.append(idx)
-        n = len(m.points)
-        j.skin_index = np.arange(offset, offset + n)
-        j.skin_weight = np.ones(n)
-        offset += n
-    shoulder, elbow = h.joint("l_shoulder"), h.joint("l_elbow")
-    elbow.skin_weight = np.full(len(elbow.skin_index), 0.5)
-    shoulder.skin_index = np.concatenate([shoulder.skin_index, elbow.skin_index])
-    shoulder.skin_weight = np.concatenate([shoulder.skin_weight, np.full(len(elbow.skin_index), 0.5)])
-    first = h.root.segment.meshes[0]
-    skin_mesh = humanoid.Mesh("IndexedFaceSet", np.concatenate(pts), np.concatenate(faces), {}, appearance=first.appearance)
-    h.skin = Skin(np.concatenate(pts), [skin_mesh], name="andy_skin")
-    return h
 
 
 def test_skinned_humanoid_to_usd_keeps_its_weights():

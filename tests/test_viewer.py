@@ -7,9 +7,7 @@ import json
 import os
 import re
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,39 +16,13 @@ from hanim_tools.cli.common import stop_processes
 from hanim_tools.skeleton import ANDY15_NAMES
 
 from .browser import open_viewer, require_browser
-from .conftest import ROOT
-from .test_mutup import free_ports
-
-BIN = Path(sys.executable).parent
+from .helpers import BIN, ROOT, free_ports, start, stop, wait_url
 
 
 def png_array(data: bytes) -> np.ndarray:
     from PIL import Image
 
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), dtype=np.int16)
-
-
-def start(cmd, **kw) -> subprocess.Popen:
-    return subprocess.Popen([str(BIN / cmd[0]), *cmd[1:]], **kw)
-
-
-def stop(*procs) -> None:
-    stop_processes(procs)
-    for p in procs:
-        if p is not None and p.stdout is not None:
-            p.stdout.close()
-
-
-def wait_url(proc: subprocess.Popen, timeout: float = 20.0) -> str:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        line = proc.stdout.readline()
-        m = re.search(r"viewer: (http://\S+)", line or "")
-        if m:
-            return m.group(1)
-        if proc.poll() is not None:
-            break
-    raise AssertionError("the viewer did not print its URL")
 
 
 def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
@@ -222,7 +194,7 @@ def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
     require_browser()
     from playwright.sync_api import sync_playwright
 
-    from .test_corpus import CORPUS, FILES
+    from .helpers import CORPUS, FILES
 
     if not CORPUS.exists():
         pytest.skip(f"{CORPUS} is absent (it comes with ../shared)")
@@ -255,8 +227,8 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     require_browser()
     from playwright.sync_api import sync_playwright
 
-    from hanim_tools.motion.clip import Clip, angle_between
     from hanim_tools import quat
+    from hanim_tools.motion.clip import Clip, angle_between
 
     truth = tmp_path / "truth.npz"
     assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--duration", "3", "--no-send",

@@ -16,7 +16,7 @@ from hanim_tools.adapters.vmc import UNITY_BONES, VmcEncoder, joint_places
 from hanim_tools.humanoid.rebase import rebase
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
-from .conftest import BIN
+from .helpers import BIN
 
 # -- an OSC 1.0 decoder: strings are NUL-terminated and padded to 4 bytes, numbers big-endian --------------
 

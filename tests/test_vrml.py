@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hanim_tools import scene
-from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.errors import HanimError, VRMLSyntaxError
+from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.files import decode
 
 H = "#VRML V2.0 utf8\n"

@@ -8,17 +8,15 @@ from hypothesis import given
 from hypothesis import strategies as st
 from lxml import etree
 
-from hanim_tools.humanoid import extract
-from hanim_tools.humanoid import model as humanoid
+from hanim_tools.cli import rebase as rebase_cli
 from hanim_tools.exchange import numfmt
-from hanim_tools.humanoid import rebase
 from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.exchange import x3d_writer as x3d
-from hanim_tools.cli import rebase as rebase_cli
+from hanim_tools.humanoid import extract, rebase
 from hanim_tools.humanoid.rebase import RebaseOptions
 from hanim_tools.skeleton import ANDY15, LOA1_JOINTS, to_hanim20
 
-from .conftest import ANDYLOW, GOLDEN, x3d_schema
+from .helpers import ANDYLOW, GOLDEN, x3d_schema
 
 
 def andy(**opts) -> bytes:
@@ -153,8 +151,8 @@ def test_grouped_floats():
 
 
 def test_a_script_of_the_scene_is_written_with_its_interface_and_code():
-    from hanim_tools.humanoid import extract
     from hanim_tools.exchange import vrml_reader as vrml
+    from hanim_tools.humanoid import extract
     from hanim_tools.humanoid.rebase import rebase as rebase_h
 
     text = (ANDYLOW.read_text(encoding="utf-8") + '\nDEF Counter Script {\n  field SFInt32 n 3\n  eventIn SFTime tick\n'

@@ -8,18 +8,15 @@ import numpy as np
 import pytest
 from lxml import etree
 
-from hanim_tools.humanoid import extract
-from hanim_tools.humanoid import model as humanoid
-from hanim_tools.humanoid import rebase
-from hanim_tools.exchange import vrml_reader as vrml
-from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.cli import rebase as rebase_cli
 from hanim_tools.errors import HumanoidError, X3DInputError
-from hanim_tools.humanoid.rebase import RebaseOptions
+from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.exchange.x3d_reader import read_x3d
+from hanim_tools.humanoid import extract, rebase
+from hanim_tools.humanoid.rebase import RebaseOptions
 
-from .conftest import ANDYLOW, GOLDEN, ROOT, x3d_schema, x3d_world_points
-from .test_usd import make_skinned
+from .helpers import ANDYLOW, GOLDEN, ROOT, make_skinned, x3d_schema, x3d_world_points
 
 
 def write(h, **kw) -> bytes:

@@ -26,12 +26,13 @@ import ssl
 import time
 from dataclasses import dataclass
 
+import nats
 import numpy as np
 
+from hanim_tools.adapters import cancel_and_wait
 from hanim_tools.errors import HanimError, RemoteProtocolError
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup import events as E
-from hanim_tools.adapters import cancel_and_wait
 
 __all__ = ["NatsOptions", "connect", "Publisher", "Edge", "NatsClient", "subjects"]
 
@@ -91,7 +92,6 @@ async def connect(opts: NatsOptions, *, watchers: list | None = None, on_down=No
     refused login, is one clear HanimError. ``watchers``: objects (an :class:`Edge`) whose ``nats_down()``
     and ``nats_up()`` are called as the connection goes and comes back; the list may be filled later."""
     watchers = watchers if watchers is not None else []
-    import nats
 
     async def disconnected():
         log.warning("NATS: disconnected")
@@ -163,14 +163,17 @@ class Publisher:
 
     It listens to the server (``server.listeners``); frames go into a queue that one task publishes,
     so the server's data path never waits on NATS. A full queue drops the oldest (counted): NATS
-    being slow must not hold the sensors.
+    being slow must not hold the sensors. Resets asked for on ``.control`` go to the server's feed,
+    whose countdown decides, as for any client.
     """
 
     def __init__(self, server, nc, prefix: str = "hanim", queue_size: int = 4096) -> None:
-        self.server = server
         self.nc = nc
         self.prefix = prefix
-        self.subjects = {s.pid: subjects(prefix, s.name) for s in server.suits}
+        self._server = server
+        self._feed = server.feed
+        self.roster = server.roster
+        self.subjects = {pid: subjects(prefix, name) for pid, name in self.roster.members}
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=queue_size)
         self._tasks: list[asyncio.Task] = []
         self._subs: list = []
@@ -179,18 +182,18 @@ class Publisher:
         self.errors = 0
 
     async def start(self) -> None:
-        self.server.listeners.append(self)
-        for suit in self.server.suits:
-            subj = self.subjects[suit.pid]
+        self._server.listeners.append(self)
+        for pid, _ in self.roster.members:
+            subj = self.subjects[pid]
             self._subs.append(await self.nc.subscribe(subj["layout"], cb=self._layout_request))
-            self._subs.append(await self.nc.subscribe(subj["control"], cb=self._control(suit)))
+            self._subs.append(await self.nc.subscribe(subj["control"], cb=self._control(pid)))
         self._tasks.append(asyncio.ensure_future(self._publish_loop()))
         self._tasks.append(asyncio.ensure_future(self._layout_loop()))
         log.info("publishing to NATS: %s", ", ".join(f"{s['frames']}" for s in self.subjects.values()))
 
     async def close(self) -> None:
-        if self in self.server.listeners:
-            self.server.listeners.remove(self)
+        if self in self._server.listeners:
+            self._server.listeners.remove(self)
         await cancel_and_wait(*self._tasks)
         try:
             await self.nc.drain()
@@ -198,20 +201,19 @@ class Publisher:
             pass
 
     # -- the server's listener ---------------------------------------------------------------------
-    def on_frames(self, frames: list[bytes], pid: int) -> None:
+    def on_frames(self, frames, pid: int) -> None:
         subject = self.subjects[pid]["frames"]
         for f in frames:
-            if self._queue.full():
-                self._queue.get_nowait()
-                self.dropped += 1
-            self._queue.put_nowait((subject, f))
+            self._put(subject, f)
 
-    def on_event(self, event: dict, pid: int) -> None:
-        subject = self.subjects[pid]["events"]
+    def on_event(self, event: E.ResetNotice | E.ResetPending, pid: int) -> None:
+        self._put(self.subjects[pid]["events"], json.dumps(event.to_json(), separators=(",", ":")).encode())
+
+    def _put(self, subject: str, data: bytes) -> None:
         if self._queue.full():
             self._queue.get_nowait()
             self.dropped += 1
-        self._queue.put_nowait((subject, json.dumps(event, separators=(",", ":")).encode()))
+        self._queue.put_nowait((subject, data))
 
     # -- NATS ----------------------------------------------------------------------------------------
     async def _publish_loop(self) -> None:
@@ -227,30 +229,33 @@ class Publisher:
 
     async def _layout_loop(self) -> None:
         while True:
-            for suit in self.server.suits:
-                self.on_event(json.loads(self._layout_bytes()), suit.pid)
+            data = self._layout_bytes()
+            for pid in self.roster.ids:
+                self._put(self.subjects[pid]["events"], data)
             await asyncio.sleep(LAYOUT_EVERY)
 
     def _layout_bytes(self) -> bytes:
-        return _layout_json(self.server.layout())
+        return _layout_json(self._feed.layout())
 
     async def _layout_request(self, msg) -> None:
         if msg.reply:
             await msg.respond(self._layout_bytes())
 
-    def _control(self, suit):
+    def _control(self, pid: int):
+        name = self.roster.name_of(pid)
+
         async def handle(msg) -> None:
             try:
                 req = json.loads(msg.data)
                 kind, by = req.get("kind", "full"), str(req.get("by", "nats"))[:E.MAX_NAME]
                 if req.get("type") != "reset" or kind not in E.RESET_KINDS:
                     raise ValueError("expected {type: reset, kind: full|yaw|mounting}")
-            except (ValueError, AttributeError) as exc:
+            except (ValueError, AttributeError, RecursionError) as exc:
                 if msg.reply:
-                    await msg.respond(json.dumps({"ok": False, "error": str(exc)}).encode())
+                    await msg.respond(json.dumps({"ok": False, "error": str(exc)[:200]}).encode())
                 return
-            log.info("%s reset of %s asked for over NATS by %s", kind, suit.name, by)
-            suit.request_reset(kind, by)
+            log.info("%s reset of %s asked for over NATS by %s", kind, name, by)
+            self._feed.request_reset(pid, kind, by)
             if msg.reply:
                 await msg.respond(b'{"ok":true}')
 
@@ -297,37 +302,44 @@ async def fetch_layout(nc, prefix: str, performer: str, timeout: float = 3.0) ->
 
 
 class Edge:
-    """A MUTUP server fed from NATS: it serves its own clients what an origin publishes.
+    """The source of a MUTUP server fed from NATS: it serves its own clients what an origin publishes.
 
     The server is made with ``layout="none"`` and the performers asked for (their layouts fetched
-    from the origin). Each performer's frames are numbered anew here, so an origin's restart is not
-    a jump back for the clients; when no frame came for ``stale_after`` the edge sends the last one
-    every 0.1 s with every sensor marked stale, until the origin is back.
+    from the origin). The server numbers each performer's frames anew, so an origin's restart is not
+    a jump back for its clients; when no frame came for ``stale_after`` the edge sends the last one
+    every 0.1 s with every sensor marked stale, until the origin is back. Resets are the origin's:
+    a client's request goes to it over NATS, and its resets and countdowns come back on ``.events``.
     """
 
-    def __init__(self, server, nc, performers: list[str], prefix: str = "hanim", watchers: list | None = None) -> None:
-        self.server = server
+    decides_resets = True
+
+    def __init__(self, nc, performers: list[str], prefix: str = "hanim", watchers: list | None = None) -> None:
         self.nc = nc
         if watchers is not None:
             watchers.append(self)  # told when NATS goes and comes back (connect's watchers)
         self.prefix = prefix
         self.names = performers
         self.subjects = {name: subjects(prefix, name) for name in performers}
-        self._seq = {s.pid: 0 for s in server.suits}
+        self._feed = None
+        self._n = 0
+        self._stale_after = 0.2
         self._last: dict[int, bytes] = {}
-        self._heard = {s.pid: -float("inf") for s in server.suits}
+        self._heard: dict[int, float] = {}
         self._subs: list = []
         self._task: asyncio.Task | None = None
         self.frames = 0
         self.bad = 0
         self.stale_frames = 0
 
-    async def start(self) -> None:
-        for suit in self.server.suits:
-            subj = self.subjects[suit.name]
-            self._subs.append(await self.nc.subscribe(subj["frames"], cb=self._frames(suit.pid)))
-            self._subs.append(await self.nc.subscribe(subj["events"], cb=self._events(suit.pid)))
-            suit.source = _EdgeSource(self, suit)
+    async def start(self, feed) -> None:
+        self._feed = feed
+        self._n = feed.config.n_sensors
+        self._stale_after = feed.config.stale_after
+        for pid, name in feed.roster.members:
+            subj = self.subjects[name]
+            self._heard[pid] = -float("inf")
+            self._subs.append(await self.nc.subscribe(subj["frames"], cb=self._frames(pid)))
+            self._subs.append(await self.nc.subscribe(subj["events"], cb=self._events(pid)))
         self._task = asyncio.ensure_future(self._watch())
         log.info("edge: serving %s from NATS", ", ".join(s["frames"] for s in self.subjects.values()))
 
@@ -339,31 +351,27 @@ class Edge:
             pass
 
     def nats_down(self) -> None:
-        self.server.set_upstream("down", "the edge lost its NATS connection; reconnecting")
+        if self._feed is not None:
+            self._feed.upstream("down", "the edge lost its NATS connection; reconnecting")
 
     def nats_up(self) -> None:
-        self.server.set_upstream("connected", "")
+        if self._feed is not None:
+            self._feed.upstream("connected", "")
 
     def _frames(self, pid: int):
-        n = self.server.cfg.n_sensors
-
         async def on(msg) -> None:
             data = msg.data
             try:
-                D.decode_frame(data, n)  # what goes to the clients is a frame, or nothing
+                D.decode_frame(data, self._n)  # what goes to the clients is a frame, or nothing
             except RemoteProtocolError:
                 self.bad += 1
                 return
             self._heard[pid] = time.monotonic()
             self._last[pid] = data
-            self._send(pid, data)
+            self._feed.frames(pid, [data], renumber=True)  # the origin's timestamp kept
             self.frames += 1
 
         return on
-
-    def _send(self, pid: int, data: bytes) -> None:
-        self._seq[pid] = seq = (self._seq[pid] + 1) & 0xFFFFFFFF
-        self.server.suits[pid].publish([D.restamp(data, seq)])  # the origin's timestamp kept
 
     def _events(self, pid: int):
         async def on(msg) -> None:
@@ -372,64 +380,43 @@ class Edge:
                 self.bad += 1
                 return
             kind = ev["type"]
-            if kind == "reset" and ev.get("kind") in E.RESET_KINDS:
-                # The origin's frame number: the edge renumbers, so the reset is taken at its next frame.
-                self.server.relay_reset(self._seq[pid] + 1, str(ev.get("by", ""))[:E.MAX_NAME], ev["kind"], pid)
+            if kind == "reset":
+                notice = E.ResetNotice.from_json(ev)
+                if notice is not None:
+                    # The origin's frame number: the edge renumbers, so the reset is taken at its next frame.
+                    self._feed.relay_reset(pid, notice.kind, notice.by)
             elif kind == "reset_pending":
                 pending = E.ResetPending.from_json(ev)
                 if pending is not None:
-                    self.server.tell_pending(pending, pid)
+                    self._feed.relay_pending(pid, pending)
 
         return on
 
     async def _watch(self) -> None:
-        stale_after = self.server.cfg.stale_after
         while True:
             await asyncio.sleep(0.1)
             now = time.monotonic()
             for pid, heard in self._heard.items():
                 last = self._last.get(pid)
-                if last is None or now - heard <= stale_after:
+                if last is None or now - heard <= self._stale_after:
                     continue
-                frame = D.decode_frame(last, self.server.cfg.n_sensors)
+                frame = D.decode_frame(last, self._n)
                 status = frame.status | np.where(frame.present, D.STATUS_STALE, 0).astype(np.uint8)
-                self._send(pid, D.encode_frame(0, frame.counter, time.time_ns() // 1000, frame.quats, status,
-                                               flags=pid))
+                self._feed.frames(pid, [D.encode_frame(0, frame.counter, time.time_ns() // 1000, frame.quats, status,
+                                                       performer=pid)], renumber=True)
                 self.stale_frames += 1
 
-    async def request_reset(self, pid: int, kind: str, by: str) -> None:
+    def reset(self, pid: int, kind: str, by: str) -> None:
         """A reset asked for by one of this edge's clients goes to the origin, whose countdown decides."""
-        subj = self.subjects[self.server.suits[pid].name]["control"]
+        asyncio.ensure_future(self._request_reset(pid, kind, by))
+
+    async def _request_reset(self, pid: int, kind: str, by: str) -> None:
+        name = self._feed.roster.name_of(pid)
         try:
-            await self.nc.request(subj, json.dumps({"type": "reset", "kind": kind, "by": by}).encode(), timeout=1.0)
+            await self.nc.request(self.subjects[name]["control"],
+                                  json.dumps({"type": "reset", "kind": kind, "by": by}).encode(), timeout=1.0)
         except Exception as exc:  # noqa: BLE001 - the origin is away: say so, do not fail the client
-            log.warning("edge: reset of %s not passed to the origin: %s", self.names[pid], exc)
-
-
-class _EdgeSource:
-    """What the server asks of a performer's input, answered by an edge."""
-
-    def __init__(self, edge: Edge, suit) -> None:
-        self.edge, self.suit = edge, suit
-
-    def latest(self):
-        last = self.edge._last.get(self.suit.pid)
-        n = self.edge.server.cfg.n_sensors
-        if last is None:
-            return np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), np.zeros(n, dtype=bool)
-        f = D.decode_frame(last, n)
-        live = f.present & ((f.status & (D.STATUS_STALE | D.STATUS_NOT_SEEN)) == 0)
-        if time.monotonic() - self.edge._heard[self.suit.pid] > self.edge.server.cfg.stale_after:
-            live = np.zeros(n, dtype=bool)
-        return f.quats, live
-
-    def panel(self) -> list[dict]:
-        q, live = self.latest()
-        return [{"id": f"sensor {k}", "joint": j, "state": "live" if live[k] else "stale", "assigned": True,
-                 "battery": None} for k, j in enumerate(self.edge.server.cfg.names)]
-
-    def reset(self, kind: str, by: str) -> None:
-        asyncio.ensure_future(self.edge.request_reset(self.suit.pid, kind, by))
+            log.warning("edge: reset of %s not passed to the origin: %s", name, exc)
 
 
 class NatsClient:
@@ -445,6 +432,7 @@ class NatsClient:
         self.receiver = D.FrameReceiver()
         self.connected = asyncio.Event()
         self.panel = None
+        self.upstream = E.Upstream("connected")
         self.multicast_joined = False
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=256)
         self._resets: list[E.ResetNotice] = []
@@ -456,7 +444,7 @@ class NatsClient:
     async def start(self) -> None:
         self.nc = await connect(self.opts, on_down=self.connected.clear, on_up=self.connected.set)
         self.layout = await fetch_layout(self.nc, self.opts.prefix, self.performer)
-        self._pid = self.layout.performer_id(self.performer) or 0
+        self._pid = self.layout.roster.id_of(self.performer) or 0
         self.receiver = D.FrameReceiver(self.layout.sensors)
         await self.nc.subscribe(self.subjects["frames"], cb=self._on_frame)
         await self.nc.subscribe(self.subjects["events"], cb=self._on_event)
@@ -475,9 +463,11 @@ class NatsClient:
         ev = parse_event(msg.data)
         if ev is None:
             return
-        if ev["type"] == "reset" and ev.get("kind") in E.RESET_KINDS and type(ev.get("seq")) is int:
-            self._resets.append(E.ResetNotice(ev["seq"], str(ev.get("by", ""))[:E.MAX_NAME], ev["kind"]))
-            del self._resets[:-16]
+        if ev["type"] == "reset":
+            notice = E.ResetNotice.from_json(ev)
+            if notice is not None:
+                self._resets.append(notice)
+                del self._resets[:-16]
         elif ev["type"] == "reset_pending":
             pending = E.ResetPending.from_json(ev)
             if pending is not None:
@@ -494,7 +484,7 @@ class NatsClient:
             await self.start()
         while True:
             f = await self._queue.get()
-            if f.flags == self._pid:
+            if f.performer == self._pid:
                 yield f
 
     def take_resets(self) -> list[E.ResetNotice]:

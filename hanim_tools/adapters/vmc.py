@@ -34,8 +34,9 @@ from pythonosc import osc_bundle_builder, osc_message_builder
 
 from hanim_tools import quat
 from hanim_tools.skeleton import to_hanim11
+from hanim_tools.stream import Sink
 
-__all__ = ["UNITY_BONES", "VmcEncoder", "VmcSender", "joint_places", "to_unity_points", "to_unity_quats"]
+__all__ = ["UNITY_BONES", "VmcEncoder", "VmcSender", "VmcSink", "joint_places", "to_unity_points", "to_unity_quats"]
 
 log = logging.getLogger(__name__)
 
@@ -211,7 +212,6 @@ def _message(address: str, strings: list[str], floats) -> object:
 class VmcSender:
     """Sends each frame's bundle to a VMC receiver over UDP; send errors are counted, never raised."""
 
-
     def __init__(self, host: str, port: int, encoder: VmcEncoder) -> None:
         self.encoder = encoder
         self.addr = (host, port)
@@ -237,3 +237,35 @@ class VmcSender:
 
     def close(self) -> None:
         self.sock.close()
+
+
+class VmcSink(Sink):
+    """The stream's VMC output: one performer's pose (the one followed, else the first) to a receiver.
+    The encoder is made anew whenever the layout changes; ``places`` are the humanoid's joint
+    positions (:func:`joint_places`) that give the bones' positions."""
+
+    def __init__(self, host: str, port: int, places: Mapping[str, np.ndarray], rest: str = "tpose",
+                 follows: list[str] | None = None) -> None:
+        self.addr = (host, port)
+        self.places = places
+        self.rest = rest
+        self.follows = follows
+        self.sender: VmcSender | None = None
+        self.performer = 0
+
+    def on_layout(self, layout) -> None:
+        if self.sender is not None:
+            self.sender.close()
+        self.sender = VmcSender(*self.addr, VmcEncoder(layout.names, layout.parents, self.places, self.rest))
+        self.performer = (layout.roster.ids[0] if not self.follows else
+                          layout.roster.id_of(self.follows[0]) or 0)  # VMC carries one avatar
+
+    def on_frame(self, f) -> None:
+        if self.sender is not None and f.performer == self.performer:
+            self.sender.send(f.world, f.timestamp_us, f.calibrated)
+
+    async def close(self) -> None:
+        if self.sender is not None:
+            log.info("VMC: %d bundles sent to %s:%d, %d send errors", self.sender.sent, *self.addr,
+                     self.sender.errors)
+            self.sender.close()

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from hanim_tools import files
 from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.marg.calibration import dumps, fit_recording
 
 __all__ = ["parser", "main"]
 
@@ -31,9 +33,6 @@ def parser() -> argparse.ArgumentParser:
 
 
 def calibrate(args: argparse.Namespace) -> int:
-    from hanim_tools import files
-    from hanim_tools.marg.calibration import dumps, fit_recording
-
     cal, fits = fit_recording(files.read_bytes(args.recording, "recording"), args.rate, field_ut=args.field_ut,
                               gravity=args.gravity, still_seconds=args.still_seconds, where=args.recording)
     if not args.quiet:

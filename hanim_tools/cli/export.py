@@ -5,10 +5,16 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from pathlib import Path
 
+from hanim_tools import files
 from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.errors import HanimError
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
+from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip
+from hanim_tools.recording.load import load_clip
 
-__all__ = ["parser", "main", "load_clip"]
+__all__ = ["parser", "main"]
 
 log = logging.getLogger("hanim_tools")
 
@@ -42,36 +48,7 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_clip(path: str, performer: str | None = None):
-    """A recording (of one performer: ``performer``, default the first) or ground truth file as a clip."""
-    from hanim_tools import files
-    from hanim_tools.errors import HanimError
-    from hanim_tools.motion.clip import Clip
-    from hanim_tools.recording.mcap_io import clip_of, read
-
-    data = files.read_bytes(path, "recording")
-    if data[:8] == b"\x89MCAP0\r\n":
-        return clip_of(read(path), performer)
-    if data[:2] == b"PK":
-        import io
-
-        import numpy as np
-
-        try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-                return Clip.from_truth({k: npz[k] for k in npz.files})
-        except ValueError as exc:
-            raise HanimError(f"{path}: not readable ground truth: {exc}") from None
-    raise HanimError(f"{path}: neither an MCAP recording nor hanim-sim ground truth (.npz)")
-
-
 def _export(args) -> int:
-    from hanim_tools import files
-    from hanim_tools.errors import HanimError
-    from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip
-    from hanim_tools.humanoid.rebase import RebaseOptions, rebase
-    from pathlib import Path
-
     if Path(args.output).suffix.lower() not in EXPORTERS:
         raise HanimError(f"{args.output}: unknown motion format; expected one of {', '.join(sorted(EXPORTERS))}")
     mapping = {}

@@ -6,10 +6,14 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
-from hanim_tools import __version__
-from hanim_tools.errors import HanimError
+from hanim_tools import __version__, files
 from hanim_tools.cli.common import EXIT_OK, Progress, add_common, run_command, setup_logging, verbosity
+from hanim_tools.errors import HanimError
+from hanim_tools.exchange.numfmt import format_floats
+from hanim_tools.files import read_text
+from hanim_tools.humanoid.rebase import RebaseOptions, load_rig, parse_ratio, rebase
 
 __all__ = ["parser", "main", "convert"]
 
@@ -71,8 +75,6 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _report(h, stream) -> None:
-    from hanim_tools.exchange.numfmt import format_floats
-
     mats = h.world_matrices()
     stream.write(f"{'#':>3} {'joint':<16} {'parent':<16} {'world position':<30} {'translation':<30} vertices\n")
     for i, j in enumerate(h.joints()):
@@ -85,7 +87,6 @@ def _report(h, stream) -> None:
 
 def read_pose(path: str) -> dict:
     """A pose file: JSON {joint name: [x, y, z, angle]} (SFRotation, radians)."""
-    from hanim_tools.files import read_text
 
     try:
         data = json.loads(read_text(path, "pose"))
@@ -102,9 +103,6 @@ def read_pose(path: str) -> dict:
 
 
 def convert(args: argparse.Namespace) -> int:
-    from hanim_tools import files
-    from hanim_tools.humanoid.rebase import RebaseOptions, load_rig, parse_ratio, rebase
-
     files.output_format(args.output)
     size = 0 if args.input == "-" else os.path.getsize(args.input) if os.path.exists(args.input) else 0
     progress = Progress(["read", "rebase", "write"], enabled=size > 4_000_000)
@@ -117,7 +115,6 @@ def convert(args: argparse.Namespace) -> int:
                             names=args.names)
     progress.step("rebase")
     result = rebase(source, options)
-    from pathlib import Path
 
     # One conversion entry: converting hanim-rebase's own output again replaces it, so the bytes repeat.
     result.info = [i for i in result.info if not i.startswith("conversion=hanim-rebase ")]

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
-import socket
 import sys
-import time
-from pathlib import Path
 
-from hanim_tools.cli.common import EXIT_OK, add_common, add_secret, on_signals, run_command, secret_of, setup_logging, verbosity
+from hanim_tools import files
+from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.network import add_secret, on_signals, secret_of
+from hanim_tools.mutup.client import MutupClient
+from hanim_tools.recording.recorder import PartedOutput, SensorCapture, record_frames
+from hanim_tools.stream import server_address
 
 __all__ = ["parser", "main"]
 
@@ -26,7 +28,8 @@ def parser() -> argparse.ArgumentParser:
         epilog="Example: hanim-record --server 127.0.0.1 -o session.mcap --duration 60",
     )
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--server", help="record the frames of this hanim-serve, HOST or HOST:PORT")
+    src.add_argument("--server", metavar="HOST[:PORT]", help="record the frames of this hanim-serve: HOST, HOST:PORT or "
+                     "[IPv6]:PORT")
     src.add_argument("--sensor-port", type=int, metavar="PORT",
                      help="record the raw sensor datagrams instead, listening on the sensor ports from PORT "
                      "(as hanim-serve would; replay them into one with hanim-replay --sensor-port)")
@@ -35,8 +38,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", type=int, default=15, help="with --sensor-port: how many sensors (default 15)")
     p.add_argument("--sensor-bind", default="0.0.0.0", help="with --sensor-port: address to listen on")
     p.add_argument("--sensor-source", action="append", default=[], metavar="ADDR",
-                   help="with --sensor-port: accept sensor datagrams from this address (repeatable; default "
-                   "loopback only)")
+                   help="with --sensor-port: accept sensor datagrams from this address or network, e.g. "
+                   "192.168.1.0/24 (repeatable; default loopback only)")
     p.add_argument("--port", type=int, default=7000, help="the hanim-serve's port (default 7000)")
     p.add_argument("--name", default="hanim-record", help="client name shown by the server")
     add_secret(p, "if the server asks for one")
@@ -51,101 +54,20 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _part(path: Path, k: int, split: bool) -> Path:
-    return path if not split else path.with_name(f"{path.stem}-{k:03d}{path.suffix or '.mcap'}")
-
-
-class _Output:
-    """The current MCAP file, split by size or time; each part starts with the layout."""
-
-    def __init__(self, args) -> None:
-        self.path = Path(args.output)
-        self.split = bool(args.split_size or args.split_time)
-        self.max_bytes = int(args.split_size * 1e6) if args.split_size else None
-        self.max_s = args.split_time
-        self.k = 0
-        self.file = None
-        self.rec = None
-        self.opened = 0.0
-        self.parts: list[Path] = []
-        self.total_bytes = 0
-
-    def open(self, layout) -> None:
-        from hanim_tools.recording.mcap_io import FrameRecorder
-
-        self.close()
-        self.k += 1
-        part = _part(self.path, self.k, self.split)
-        try:
-            self.file = open(part, "wb")
-        except OSError as exc:
-            from hanim_tools.errors import HanimError
-
-            raise HanimError(f"{part}: cannot write: {exc.strerror}") from exc
-        self.rec = FrameRecorder(self.file)
-        self.parts.append(part)
-        self.opened = time.monotonic()
-        if layout is not None:
-            self.rec.write_layout(layout)
-
-    def size(self) -> int:
-        return self.file.tell() if self.file is not None else 0
-
-    def due(self) -> bool:
-        return self.split and ((self.max_bytes is not None and self.size() >= self.max_bytes)
-                               or (self.max_s is not None and time.monotonic() - self.opened >= self.max_s))
-
-    def flush(self) -> None:
-        if self.file is not None:
-            self.file.flush()
-
-    def close(self) -> None:
-        if self.rec is not None:
-            self.rec.finish()
-            self.total_bytes += self.size()
-            self.file.close()
-            self.rec = self.file = None
-
-
 async def _record(args) -> int:
-    from hanim_tools.mutup.client import MutupClient
-
-    host, _, port = args.server.partition(":")
-    client = MutupClient(host, int(port) if port else args.port, name=args.name, secret=secret_of(args),
-                         reconnect=not args.no_reconnect)
-    out = _Output(args)
+    host, port = server_address(args.server, args.port)
+    client = MutupClient(host, port, name=args.name, secret=secret_of(args), reconnect=not args.no_reconnect)
+    out = PartedOutput(args.output, max_bytes=int(args.split_size * 1e6) if args.split_size else None,
+                       max_seconds=args.split_time)
     show = args.status == "on" or (args.status == "auto" and sys.stderr.isatty())
-    start = None
-    last = time.monotonic()
-    layout = None
+
+    def progress(seconds: float, frames: int, size: int, loss: float) -> None:
+        sys.stderr.write(f"\rrecording {seconds:7.1f} s | {frames} frames | {size / 1e6:7.2f} MB | "
+                         f"loss {loss:.2f}%   ")
+
     on_signals(asyncio.current_task().cancel)
     try:
-        async for f in client.frames():
-            now = time.monotonic()
-            if client.layout is not None and client.layout != layout:
-                layout = client.layout
-                if out.rec is None:
-                    out.open(layout)
-                else:
-                    out.rec.write_layout(layout)
-            if start is None:
-                start = now
-            for r in client.take_resets():
-                out.rec.write_reset(r.seq, r.by, r.kind, performer=r.performer)
-            out.rec.write_frame(f.raw, f.timestamp_us)  # the datagram as the server sent it
-            if now - last >= 0.5:
-                out.flush()  # what a SIGKILL may lose: the chunk being filled and half a second
-                if show:
-                    r = client.receiver
-                    seen = r.received + r.gaps
-                    loss = 100.0 * r.gaps / seen if seen else 0.0
-                    sys.stderr.write(f"\rrecording {now - start:7.1f} s | {out.rec.frames} frames | "
-                                     f"{(out.total_bytes + out.size()) / 1e6:7.2f} MB | loss {loss:.2f}%   ")
-                last = now
-            if out.due():
-                out.open(layout)
-            if args.duration and now - start >= args.duration:
-                break
+        await record_frames(client, out, duration=args.duration, progress=progress if show else None)
     except asyncio.CancelledError:
         pass
     finally:
@@ -162,66 +84,22 @@ async def _record(args) -> int:
 
 async def _record_sensors(args) -> int:
     """Every datagram that reaches the sensor ports, with its arrival time (raw recording)."""
-    from hanim_tools.errors import HanimError
-    from hanim_tools.mutup.server import _udp_socket
-    from hanim_tools.recording.mcap_io import SensorRecorder
-
-    ports = args.sensors if args.layout in ("sensor", "compact") else 1
-    sources = set(args.sensor_source) or {"127.0.0.1", "::1"}
+    f = files.create_binary(args.output, "recording")
+    capture = SensorCapture(f, layout=args.layout, base_port=args.sensor_port, sensors=args.sensors,
+                            bind=args.sensor_bind, sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"))
     try:
-        f = open(args.output, "wb")
-    except OSError as exc:
-        raise HanimError(f"{args.output}: cannot write: {exc.strerror}") from exc
-    rec = SensorRecorder(f, {"layout": args.layout, "ports": ports, "base_port": args.sensor_port,
-                             "sensors": args.sensors, "rate": 100.0})
-    loop = asyncio.get_running_loop()
-    socks = []
-    rejected = 0
-
-    def readable(sock, k: int) -> None:
-        nonlocal rejected
-        for _ in range(64):
-            try:
-                data, addr = sock.recvfrom(4096)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                break
-            if addr[0] not in sources:
-                rejected += 1
-                continue
-            rec.write(k, data)
-
-    try:
-        for k in range(ports):
-            sock = _udp_socket(args.sensor_bind, args.sensor_port + k, socket.SO_RCVBUF, 1 << 20)
-            socks.append(sock)
-            loop.add_reader(sock.fileno(), readable, sock, k)
-    except OSError as exc:
-        for sock in socks:
-            sock.close()
-        f.close()
-        raise HanimError(f"cannot listen on the sensor ports: {exc.strerror or exc}") from exc
-    stop = asyncio.Event()
-    on_signals(stop.set)
-    start = time.monotonic()
-    try:
-        while not stop.is_set():
-            try:
-                await asyncio.wait_for(stop.wait(), 0.5)
-            except asyncio.TimeoutError:
-                pass
-            f.flush()
-            if args.duration and time.monotonic() - start >= args.duration:
-                break
+        capture.start()
+        stop = asyncio.Event()
+        on_signals(stop.set)
+        try:
+            await asyncio.wait_for(stop.wait(), args.duration)
+        except asyncio.TimeoutError:
+            pass
     finally:
-        for sock in socks:
-            loop.remove_reader(sock.fileno())
-            sock.close()
-        rec.finish()
+        capture.finish()
         f.close()
-    log.info("wrote %s: %d sensor datagrams%s", args.output, rec.datagrams,
-             f" ({rejected} from other addresses refused)" if rejected else "")
+    log.info("wrote %s: %d sensor datagrams%s", args.output, capture.datagrams,
+             f" ({capture.rejected} from other addresses refused)" if capture.rejected else "")
     return EXIT_OK
 
 

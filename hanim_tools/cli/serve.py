@@ -5,21 +5,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import resource
 from pathlib import Path
 
+from hanim_tools import files
+from hanim_tools.adapters.natsbus import Edge, Publisher, connect, fetch_layout
+from hanim_tools.adapters.slimevr import load_assignments
+from hanim_tools.adapters.slimevr_input import SlimeVRInput
+from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.network import add_nats, add_secret, nats_options, secret_of, until_signalled
 from hanim_tools.errors import HanimError
-from hanim_tools.cli.common import (
-    EXIT_OK,
-    add_common,
-    add_nats,
-    add_secret,
-    nats_options,
-    run_command,
-    secret_of,
-    setup_logging,
-    until_signalled,
-    verbosity,
-)
+from hanim_tools.marg.calibration import loads
+from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
 
 __all__ = ["parser", "main"]
 
@@ -29,8 +26,6 @@ log = logging.getLogger("hanim_tools")
 def _raise_file_limit(want: int) -> None:
     """Each client holds a TCP socket; raise the soft descriptor limit toward what --max-clients needs."""
     try:
-        import resource
-
         soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
         target = want if hard == resource.RLIM_INFINITY else min(want, hard)
         if soft != resource.RLIM_INFINITY and soft < target:
@@ -101,116 +96,91 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-async def _serve(args) -> int:
-    from hanim_tools import files
-    from hanim_tools.marg.calibration import loads
-    from hanim_tools.mutup.server import MutupServer, ServerConfig
+def _calibration(path: str):
+    return loads(files.read_text(path, "calibration"), path) if path else None
 
+
+async def _serve(args) -> int:
     if args.source:
         return await _edge(args)
-    cal = loads(files.read_text(args.calibration, "calibration"), args.calibration) if args.calibration else None
     trackers = args.input == "slimevr"
     if not trackers and args.trackers:
         raise HanimError("--trackers goes with --input slimevr")
     performers = []
     for k, spec in enumerate(args.performer):
-        name, _, rest = spec.partition(":")
-        port_text, _, cal_file = rest.partition(":")
-        if port_text and not port_text.isdigit():
-            raise HanimError(f"--performer {spec!r}: expected NAME[:PORT[:CALIBRATION]]")
-        pcal = loads(files.read_text(cal_file, "calibration"), cal_file) if cal_file else None
-        performers.append((name, int(port_text) if port_text else args.sensor_port + 20 * k, pcal))
-    if trackers:  # tracker sets: a name each (no sensor ports); trackers go on "performer/joint"
-        performers = [(name, 0, None) for name, _, _ in performers]
+        name, port, cal_file = PerformerSpec.parse(spec, k, args.sensor_port)
+        # tracker sets: a name each (no sensor ports); trackers go on "performer/joint"
+        performers.append(PerformerSpec(name) if trackers else PerformerSpec(name, port, _calibration(cal_file)))
     cfg = ServerConfig(
         bind=args.bind, port=args.port, sensor_port=args.sensor_port, layout="none" if trackers else args.layout,
         calibrated=True if trackers else None,
-        sensor_sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"), calibration=cal,
-        estimator="slimevr" if trackers else args.estimator, rate_hz=args.rate, max_clients=args.max_clients, per_address=args.per_address,
-        max_pending=args.max_pending, pending_per_address=args.pending_per_address,
+        sensor_sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"), calibration=_calibration(args.calibration),
+        estimator="slimevr" if trackers else args.estimator, rate_hz=args.rate, max_clients=args.max_clients,
+        per_address=args.per_address, max_pending=args.max_pending, pending_per_address=args.pending_per_address,
         handshake_timeout=args.handshake_timeout, secret=secret_of(args), status_interval=args.status_interval,
         multicast=args.multicast, reset_delay=args.reset_delay, reset_when_still=args.reset_when_still,
         reset_still_timeout=args.reset_still_timeout, performers=tuple(performers),
     )
     _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
-    server = MutupServer(cfg)
-    source = None
+    sources = []
     if trackers:
-        from hanim_tools.adapters.slimevr import load_assignments
-        from hanim_tools.adapters.slimevr_input import SlimeVRInput
-
         assignments = None
         if args.trackers and Path(args.trackers).exists():
             assignments = load_assignments(files.read_text(args.trackers, "trackers file"), args.trackers)
-        source = SlimeVRInput(server, bind=cfg.sensor_bind, port=args.tracker_port, assignments=assignments,
-                              save_path=args.trackers)
-    publisher = None
+        sources.append(SlimeVRInput(bind=cfg.sensor_bind, port=args.tracker_port, assignments=assignments,
+                                    save_path=args.trackers))
+    server = MutupServer(cfg, sources)
     try:
         await server.start()
-        if source is not None:
-            await source.start()
+    except OSError as exc:
+        raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
+    publisher = None
+    try:
         if args.publish:
-            from hanim_tools.adapters.natsbus import Publisher, connect
-
             nc = await connect(nats_options(args, args.publish, "hanim-serve"))
             publisher = Publisher(server, nc, args.nats_prefix)
             await publisher.start()
-    except OSError as exc:
+        await until_signalled()
+        log.info("shutting down")
+    finally:
+        if publisher is not None:
+            await publisher.close()
         await server.close()
-        raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
-    except HanimError:
-        if source is not None:
-            await source.close()
-        await server.close()
-        raise
-    await until_signalled()
-    log.info("shutting down")
-    if publisher is not None:
-        await publisher.close()
-    if source is not None:
-        await source.close()
-    await server.close()
     return EXIT_OK
 
 
 async def _edge(args) -> int:
     """hanim-serve --source NATS: a MUTUP server fed from NATS."""
-    from hanim_tools.adapters.natsbus import Edge, connect, fetch_layout
-    from hanim_tools.mutup.server import MutupServer, ServerConfig
-
     if args.publish or args.input != "marg" or args.calibration:
         raise HanimError("--source (an edge) takes no sensors: no --publish, --input or --calibration")
-    names = [spec.partition(":")[0] for spec in args.performer] or ["default"]
+    names = [PerformerSpec.parse(spec, k, 0)[0] for k, spec in enumerate(args.performer)] or ["default"]
     watchers: list = []
     nc = await connect(nats_options(args, args.source, "hanim-serve edge"), watchers=watchers)
     try:
         layouts = [await fetch_layout(nc, args.nats_prefix, n) for n in names]
+        lay = layouts[0]
+        if any(la.names != lay.names or la.parents != lay.parents for la in layouts):
+            raise HanimError("an edge serves performers of one skeleton; these differ: " + ", ".join(names))
     except HanimError:
         await nc.close()
         raise
-    lay = layouts[0]
-    if any(la.names != lay.names or la.parents != lay.parents for la in layouts):
-        await nc.close()
-        raise HanimError("an edge serves performers of one skeleton; these differ: " + ", ".join(names))
     cfg = ServerConfig(bind=args.bind, port=args.port, layout="none", names=lay.names, parents=lay.parents,
-                       rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.extra.get("calibrated"),
-                       performers=tuple((n, 0) for n in names), max_clients=args.max_clients,
+                       rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.calibrated,
+                       performers=tuple(PerformerSpec(n) for n in names), max_clients=args.max_clients,
                        per_address=args.per_address, max_pending=args.max_pending,
                        pending_per_address=args.pending_per_address, handshake_timeout=args.handshake_timeout,
                        secret=secret_of(args), status_interval=args.status_interval, multicast=args.multicast)
     _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
-    server = MutupServer(cfg)
-    edge = Edge(server, nc, names, args.nats_prefix, watchers)
+    server = MutupServer(cfg, [Edge(nc, names, args.nats_prefix, watchers)])
     try:
         await server.start()
     except OSError as exc:
-        await nc.close()
         raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
-    await edge.start()
-    await until_signalled()
-    log.info("shutting down")
-    await edge.close()
-    await server.close()
+    try:
+        await until_signalled()
+        log.info("shutting down")
+    finally:
+        await server.close()
     return EXIT_OK
 
 

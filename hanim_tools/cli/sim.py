@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import io
 import json
 import logging
 from pathlib import Path
 
-from hanim_tools.errors import HanimError
+import numpy as np
+
+from hanim_tools import files
 from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.errors import HanimError
+from hanim_tools.marg import sim
+from hanim_tools.marg.calibration import Calibration, dumps
+from hanim_tools.marg.sender import UdpSender, run_simulation
 
 __all__ = ["parser", "main"]
 
@@ -84,9 +91,6 @@ def parser() -> argparse.ArgumentParser:
 
 
 def load_motion(spec: str):
-    from hanim_tools import files
-    from hanim_tools.marg import sim
-
     if spec in sim.MOTIONS:
         return sim.builtin_motion(spec)
     path = Path(spec)
@@ -94,10 +98,6 @@ def load_motion(spec: str):
         raise HanimError(f"{spec}: no such motion (built in: {', '.join(sim.MOTIONS)}) and no such file")
     try:
         if path.suffix == ".npz":
-            import io
-
-            import numpy as np
-
             with np.load(io.BytesIO(files.read_bytes(path, "motion"))) as data:
                 return sim.motion_from_file({k: data[k] for k in data.files}, path.name)
         return sim.motion_from_file(json.loads(files.read_text(path, "motion")), path.name)
@@ -106,15 +106,6 @@ def load_motion(spec: str):
 
 
 def simulate_and_send(args: argparse.Namespace) -> int:
-    import io
-
-    import numpy as np
-
-    from hanim_tools import files
-    from hanim_tools.marg import sim
-    from hanim_tools.marg.calibration import Calibration, dumps
-    from hanim_tools.marg.sender import UdpSender, run_simulation
-
     motion = load_motion(args.motion)
     if args.hold > 0:
         motion = sim.held(motion, args.hold)

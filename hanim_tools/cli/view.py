@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import tempfile
 from pathlib import Path
 
+from hanim_tools import files
+from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
-from hanim_tools.cli.common import EXIT_OK, add_common, add_http, run_command, setup_logging, until_signalled, verbosity
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
+from hanim_tools.motion.export import export_clip
+from hanim_tools.recording.load import load_clip
+from hanim_tools.viewer.server import ViewerServer, load_model
 
 __all__ = ["parser", "main", "start_viewer"]
 
 
 async def start_viewer(model_path: str | None, mode: str, args, on_message=None, frame_joints=None):
     """Load the humanoid, serve the viewer on ``args.http_host``/``http_port`` and print its URL."""
-    from hanim_tools.viewer.server import ViewerServer, load_model
-
     data, joints, has_script, bounds = load_model(model_path)
     viewer = ViewerServer(data, joints, has_script, mode=mode, host=args.http_host, port=args.http_port,
                           bounds=bounds,
@@ -46,18 +51,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 async def _view(args) -> int:
-    import tempfile
-
-    from hanim_tools import files
-
     model = args.file
     tmp = None
     if args.file and Path(args.file).suffix.lower() in (".mcap", ".npz"):
         # A recording plays as the X3D hanim-export makes of it (an HAnimMotion), on the page's timeline.
-        from hanim_tools.motion.export import export_clip
-        from hanim_tools.humanoid.rebase import RebaseOptions, rebase
-        from hanim_tools.cli.export import load_clip
-
         clip = load_clip(args.file)
         h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
         fd, tmp = tempfile.mkstemp(suffix=".x3d", prefix=Path(args.file).stem + ".")

@@ -32,10 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from hanim_tools import scene
+from hanim_tools import quat, scene
 from hanim_tools.errors import HanimError
-from hanim_tools.humanoid.model import Appearance, Humanoid, Joint, Kept, Mesh
-from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
+from hanim_tools.exchange.appearance import material_values
+from hanim_tools.humanoid.model import Humanoid, Joint, Mesh, transform_matrix
+from hanim_tools.humanoid.primitives import kept_mesh
 
 __all__ = ["to_usd", "joint_paths", "validate_stage", "stage_from_humanoid"]
 
@@ -78,23 +79,6 @@ def _faces(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
     return counts.astype(np.int32), verts.astype(np.int32)
 
 
-def _material_values(node: scene.Node | None) -> dict[str, Any]:
-    mat = node.get("material") if node is not None else None
-    if mat is None or not isinstance(mat, scene.Node):
-        return {}
-    values = {
-        "diffuseColor": tuple(mat.get("diffuseColor", (0.8, 0.8, 0.8))),
-        "emissiveColor": tuple(mat.get("emissiveColor", (0.0, 0.0, 0.0))),
-        "opacity": 1.0 - float(mat.get("transparency", 0.0)),
-        # VRML shininess (0..1, 1 = sharp highlight) as a roughness.
-        "roughness": float(np.clip(1.0 - float(mat.get("shininess", 0.2)), 0.0, 1.0)),
-    }
-    if mat.get("specularColor") is not None:
-        values["specularColor"] = tuple(mat.get("specularColor"))
-        values["useSpecularWorkflow"] = 1
-    return values
-
-
 def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
                         motion: tuple[np.ndarray, np.ndarray] | None = None, fps: float = 100.0):
     """Build the in-memory ``Usd.Stage`` of a (rebased) humanoid.
@@ -103,6 +87,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     SkelAnimation; ``motion`` is (times in s (T,), joint-local quaternions
     (T, J, 4) w, x, y, z in skeleton order) for a recorded one.
     """
+    # usd-core (pxr) takes 0.3 s or more to import: only what writes USD pays for it.
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
     stage = Usd.Stage.CreateInMemory()
@@ -112,8 +97,6 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     root = UsdSkel.Root.Define(stage, root_path)
     stage.SetDefaultPrim(root.GetPrim())
     if h.translation.any() or h.rotation[3] != 0 or tuple(h.scale) != (1.0, 1.0, 1.0):
-        from hanim_tools.humanoid.model import transform_matrix
-
         M = transform_matrix(h.translation, h.rotation, h.scale, h.scale_orientation, h.center)
         root.AddTransformOp().Set(Gf.Matrix4d(M.T.tolist()))
     joints = list(h.root.walk())
@@ -141,8 +124,6 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     anim.CreateTranslationsAttr(Vt.Vec3fArray.FromNumpy(local.astype(np.float32)))
     anim.CreateScalesAttr(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * len(joints)))
     rot_attr = anim.CreateRotationsAttr()
-    from hanim_tools import quat
-
     if motion is not None:
         times, qs = motion
         qs = np.asarray(qs, dtype=float)
@@ -188,7 +169,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         key = id(m.appearance.node)
         if key in materials:
             return materials[key]
-        values = _material_values(m.appearance.node)
+        values = material_values(m.appearance.node)
         if m.appearance.node.get("texture") is not None:
             log.warning("textures are not written to USD (appearance %s)", m.appearance.node.def_name or "")
         if not materials:
@@ -247,7 +228,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         M = mats[j.name]
         meshes = list(j.segment.meshes)
         for kept in j.segment.kept:
-            m = _primitive_mesh(kept)
+            m = kept_mesh(kept)
             if m is None:
                 what = kept.node.fields.get("geometry").type if kept.node.type == "Shape" else kept.node.type
                 left_out.setdefault(what, []).append(kept.node.line)
@@ -268,18 +249,6 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     if h.skin is not None:
         _skin(h, joints, index, define_mesh, UsdSkel, Gf, Vt)
     return stage
-
-
-def _primitive_mesh(kept: Kept) -> Mesh | None:
-    """A kept Shape of a primitive as a tessellated mesh in its segment's frame (with its flags), or None."""
-    geom = kept.node.fields.get("geometry") if kept.node.type == "Shape" else None
-    if not isinstance(geom, scene.Node) or geom.type not in PRIMITIVES:
-        return None
-    points, index = tessellate(geom)
-    app = kept.node.fields.get("appearance")
-    return Mesh("IndexedFaceSet", points @ kept.matrix[:3, :3].T + kept.matrix[:3, 3], index,
-                {"solid": bool(geom.get("solid", True))},
-                appearance=Appearance(app) if isinstance(app, scene.Node) else None, name=geom.def_name)
 
 
 def _normals(mesh, m: Mesh, counts: np.ndarray, UsdGeom, Vt) -> None:
@@ -339,7 +308,7 @@ def _skin(h: Humanoid, joints: list[Joint], index: dict[int, int], define_mesh, 
 
 def validate_stage(stage) -> list[str]:
     """Messages of every validator usd-core registers, run on the stage (empty: valid)."""
-    from pxr import UsdValidation
+    from pxr import UsdValidation  # deferred as above
 
     reg = UsdValidation.ValidationRegistry()
     ctx = UsdValidation.ValidationContext(reg.GetOrLoadAllValidators())

@@ -26,10 +26,9 @@ from __future__ import annotations
 import logging
 import re
 
-
 from hanim_tools.errors import VRMLSyntaxError
-from hanim_tools.scene import NODE_FIELDS, VALUE_WIDTH, FieldDecl, IsLink, Node, Proto, Route, Scene, field_type
 from hanim_tools.exchange.vrml_values import ValueParser, describe_token
+from hanim_tools.scene import NODE_FIELDS, VALUE_WIDTH, FieldDecl, IsLink, Node, Proto, Route, Scene, field_type
 
 __all__ = ["parse", "MAX_DEPTH"]
 

@@ -19,8 +19,8 @@ import numpy as np
 from lxml import etree
 
 from hanim_tools import scene
-from hanim_tools.scene import HANIM_PROTOS
 from hanim_tools.exchange.numfmt import format_float, format_floats, format_ints
+from hanim_tools.scene import HANIM_PROTOS
 
 __all__ = ["NodeWriter", "HANIM_PROTOS", "x3d_type", "mfstring", "value_attr", "typed_attr"]
 

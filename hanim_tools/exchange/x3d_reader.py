@@ -22,10 +22,10 @@ import numpy as np
 from lxml import etree
 
 from hanim_tools import scene
-from hanim_tools.humanoid import extract
-from hanim_tools.humanoid.model import SCRIPT_NAME, Humanoid
 from hanim_tools.errors import X3DInputError
 from hanim_tools.exchange.vrml_reader import MAX_DEPTH
+from hanim_tools.humanoid import extract
+from hanim_tools.humanoid.model import SCRIPT_NAME, Humanoid
 
 __all__ = ["read_x3d", "parse_x3d", "parse_attribute", "humanoid_of_x3d"]
 

@@ -22,10 +22,10 @@ import numpy as np
 from lxml import etree
 
 from hanim_tools import scene
-from hanim_tools.quat import sfrotation_canonical
+from hanim_tools.exchange.numfmt import format_float, format_floats, format_ints
 from hanim_tools.exchange.x3d_nodes import NCNAME_BAD, NodeWriter, mfstring, value_attr
 from hanim_tools.humanoid.model import SCRIPT_NAME, Humanoid, Joint, Kept, Mesh, Site, transform_from_matrix
-from hanim_tools.exchange.numfmt import format_float, format_floats, format_ints
+from hanim_tools.quat import sfrotation_canonical
 
 log = logging.getLogger(__name__)
 

@@ -12,8 +12,9 @@ from __future__ import annotations
 import numpy as np
 
 from hanim_tools import scene
+from hanim_tools.humanoid.model import Appearance, Kept, Mesh
 
-__all__ = ["PRIMITIVES", "tessellate"]
+__all__ = ["PRIMITIVES", "tessellate", "kept_mesh"]
 
 PRIMITIVES = ("Box", "Sphere", "Cylinder", "Cone")
 _SECTIONS = 16
@@ -38,12 +39,12 @@ def tessellate(node: scene.Node) -> tuple[np.ndarray, np.ndarray]:
     k = np.arange(_SECTIONS)
     k1 = (k + 1) % _SECTIONS
     if t == "Box":
-        import trimesh
+        import trimesh  # trimesh takes 0.7 s to import: only a Box or Sphere tessellated pays for it
 
         m = trimesh.creation.box(extents=node.get("size", (2, 2, 2)))
         return np.asarray(m.vertices, dtype=float), _faces_index([np.asarray(m.faces)])
     if t == "Sphere":
-        import trimesh
+        import trimesh  # as above
 
         m = trimesh.creation.uv_sphere(radius=float(node.get("radius", 1.0)), count=(12, 12))
         return np.asarray(m.vertices, dtype=float), _faces_index([np.asarray(m.faces)])
@@ -73,3 +74,15 @@ def tessellate(node: scene.Node) -> tuple[np.ndarray, np.ndarray]:
             faces.append(np.stack([np.full(n, n + 1), k1, k], 1))
         return pts, _faces_index(faces)
     raise ValueError(f"{t} is not a primitive")
+
+
+def kept_mesh(kept: Kept) -> Mesh | None:
+    """A kept Shape of a primitive as a tessellated mesh in its segment's frame (with its flags), or None."""
+    geom = kept.node.fields.get("geometry") if kept.node.type == "Shape" else None
+    if not isinstance(geom, scene.Node) or geom.type not in PRIMITIVES:
+        return None
+    points, index = tessellate(geom)
+    app = kept.node.fields.get("appearance")
+    return Mesh("IndexedFaceSet", points @ kept.matrix[:3, :3].T + kept.matrix[:3, 3], index,
+                {"solid": bool(geom.get("solid", True))},
+                appearance=Appearance(app) if isinstance(app, scene.Node) else None, name=geom.def_name)

@@ -37,7 +37,7 @@ import numpy as np
 
 from hanim_tools import scene
 from hanim_tools.errors import RebaseError
-from hanim_tools.humanoid.model import Humanoid, Joint, Segment, Site, baked
+from hanim_tools.humanoid.model import Humanoid, Joint, Segment, baked
 from hanim_tools.skeleton import ANDY15, ANDY15_CANDIDATES, default_ratio, to_hanim11, to_hanim20
 
 __all__ = ["RebaseOptions", "rebase", "connection_points", "reduce_to_andy15", "load_rig"]

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hanim_tools.errors import CalibrationError
+from hanim_tools.marg.frames import Decoder
 
 __all__ = [
     "Triad",
@@ -223,7 +224,6 @@ class SensorFit:
 def fit_recording(data: bytes, rate_hz: float, *, field_ut: float = 50.0, gravity: float = GRAVITY,
                   still_seconds: float = 1.0, where: str = "<recording>") -> tuple[Calibration, list[SensorFit]]:
     """Fit every sensor of a raw MARG byte stream (either layout): the calibration and a summary per sensor."""
-    from hanim_tools.marg.frames import Decoder
 
     dec = Decoder()
     by_sensor: dict[int, list] = {}

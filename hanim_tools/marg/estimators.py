@@ -38,6 +38,7 @@ import copy
 from dataclasses import dataclass, field
 
 import numpy as np
+from vqf import VQF
 
 from hanim_tools.marg.quest import quest
 
@@ -286,8 +287,6 @@ class VQFEstimator(_Filter):
         self._filters = [self._make() for _ in range(self.n)]
 
     def _make(self):
-        from vqf import VQF
-
         p = self.params
         kw = dict(p.extra)
         for key, value in (("tauAcc", p.tau_acc), ("tauMag", p.tau_mag),

@@ -37,6 +37,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hanim_tools.quat import conjugate, multiply
+
 __all__ = ["quest", "reference_vectors", "GRAVITY_REF"]
 
 GRAVITY_REF = np.array([0.0, 0.0, 1.0])
@@ -180,7 +182,6 @@ def _sequential(b1, b2, r1, r2, a1, a2, iterations):
     ``R(q') = F R(q)``, so ``q = q_F^* ⊗ q'``. The best frame is the one where
     ``|gamma'|`` is largest relative to its norm: the attitude furthest from 180°.
     """
-    from hanim_tools.quat import conjugate, multiply
 
     cands, scores, norms = [], [], []
     for F, qF in zip(_FLIPS, _FLIP_Q):

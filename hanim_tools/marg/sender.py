@@ -5,7 +5,10 @@ from __future__ import annotations
 import logging
 import socket
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Iterable
+
+from hanim_tools.marg import sim
 
 __all__ = ["UdpSender", "pace", "run_simulation"]
 
@@ -64,9 +67,6 @@ def run_simulation(motion, model, *, rate_hz: float, speed: float, samples: int 
     matters only to a listener: with no ``sender`` (or ``speed`` 0) it runs as
     fast as it can. ``first``, the first chunk if the caller simulated it already.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
-    from hanim_tools.marg import sim
 
     adapters = sim.Adapters(layout, packet_size, sensors)
     period = 0.0 if speed == 0 or sender is None else 1.0 / (rate_hz * speed)

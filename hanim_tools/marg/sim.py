@@ -30,9 +30,9 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
-from hanim_tools.skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS
-from hanim_tools.marg.calibration import FULL_SCALE, GRAVITY, MIDSCALE, Calibration, SensorCalibration, Triad
+from hanim_tools.marg.calibration import FULL_SCALE, GRAVITY, MIDSCALE, Calibration, SensorCalibration, Triad, dumps
 from hanim_tools.marg.frames import LAYOUTS, encode_compact, encode_frame, encode_sample
+from hanim_tools.skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS
 
 __all__ = [
     "Motion",
@@ -313,7 +313,6 @@ class Recording:
 
     def save(self) -> dict[str, np.ndarray]:
         """Arrays for ``np.savez`` (the truth file)."""
-        from hanim_tools.marg.calibration import dumps
 
         cal = dumps(Calibration(self.calibration.sensors, created="simulated", source=self.calibration.source))
         return {

@@ -18,8 +18,9 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from hanim_tools import quat
-from hanim_tools.quat import angle_between
 from hanim_tools.errors import HanimError
+from hanim_tools.quat import angle_between
+from hanim_tools.skeleton import ANDY15_PARENTS
 
 __all__ = ["Clip", "slerp", "keyframes", "angle_between"]
 
@@ -105,7 +106,6 @@ class Clip:
     @classmethod
     def from_truth(cls, data: Mapping[str, np.ndarray]) -> Clip:
         """From ``hanim-sim --out`` ground truth (the npz arrays): its joint-local orientations."""
-        from hanim_tools.skeleton import ANDY15_PARENTS
 
         try:
             names = [str(n) for n in data["joints"]]

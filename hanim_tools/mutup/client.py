@@ -84,7 +84,7 @@ class MutupClient:
         self._resets: list[E.ResetNotice] = []
         self._pending: list[E.ResetPending] = []
         self.panel: E.SensorPanel | None = None  # the server's latest sensor (tracker) panel
-        self.upstream = {"upstream": "connected", "reason": ""}  # an edge's own source, as it says
+        self.upstream = E.Upstream("connected")  # the server's own source (an edge's NATS), as it says
         self._closing = False
         self._status_waiters: list[asyncio.Future] = []
 
@@ -142,7 +142,7 @@ class MutupClient:
         every client of that performer (this one included)."""
         await self._send(lambda c: c.request_reset(kind, performer))
 
-    async def request_status(self, timeout: float = 2.0) -> dict:
+    async def request_status(self, timeout: float = 2.0) -> E.ServerStatus:
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._status_waiters.append(fut)
         await self._send(lambda c: c.request_status())
@@ -253,7 +253,7 @@ class MutupClient:
                         keep = asyncio.ensure_future(self._probe(transport, conn))
                     elif isinstance(ev, E.Ready):
                         self.stats.connects += 1
-                        self.receiver.newest = None  # a (re)started server numbers frames anew
+                        self.receiver.forget()  # a (re)started server numbers frames anew
                         self.connected.set()
                         log.info("streaming from %s:%d (session %s)", self.host, self.port, self.session)
                     elif isinstance(ev, E.Refused):
@@ -269,14 +269,12 @@ class MutupClient:
                     elif isinstance(ev, E.ResetPending):
                         self._pending.append(ev)
                         del self._pending[:-16]  # a client that never looks keeps only the latest
+                    elif isinstance(ev, E.Upstream):
+                        self.upstream = ev
                     elif isinstance(ev, E.StatusReport):
-                        if "upstream" in ev.data and len(ev.data) <= 2:  # pushed: the server's own source
-                            self.upstream = {"upstream": str(ev.data["upstream"])[:32],
-                                             "reason": str(ev.data.get("reason", ""))[:200]}
-                            continue
                         for fut in self._status_waiters:
                             if not fut.done():
-                                fut.set_result(ev.data)
+                                fut.set_result(ev.status)
                         self._status_waiters.clear()
                 await asyncio.wait_for(writer.drain(), 5.0)
         finally:

@@ -46,7 +46,7 @@ STATUS_SATURATED = 2  # the raw sample hit the end of a converter's range
 STATUS_NOT_SEEN = 4  # no sample from this sensor yet (its quaternion is the identity)
 STATUS_INVALID = 8  # its last samples were degenerate or its estimate went bad; estimator reset
 
-_HEAD = struct.Struct("<4sBBIIQH")  # magic, version, flags, seq, sample counter, timestamp us, mask
+_HEAD = struct.Struct("<4sBBIIQH")  # magic, version, performer, seq, sample counter, timestamp us, mask
 _RECORD = np.dtype([("q", "<f4", 4), ("s", "u1")])
 
 
@@ -60,12 +60,12 @@ class Frame:
     quats: np.ndarray  # (n, 4) w, x, y, z, sensor-to-earth ENU; identity where absent
     status: np.ndarray  # (n,) uint8 status bits
     present: np.ndarray  # (n,) bool: in the datagram's mask
-    flags: int = 0  # byte 5: the performer the frame is of (0 for a server of one)
+    performer: int = 0  # byte 5: the performer the frame is of (its id in the welcome's roster)
     raw: bytes | None = None  # the datagram it was decoded from (recordings keep it as it came)
 
 
 def encode_frame(seq: int, counter: int, timestamp_us: int, quats: np.ndarray, status: np.ndarray,
-                 mask: int | None = None, flags: int = 0) -> bytes:
+                 mask: int | None = None, performer: int = 0) -> bytes:
     """A data datagram: 24-byte header, then (w, x, y, z float32, status u8) per sensor in ``mask``.
 
     Raises :class:`LocalProtocolError` for a quaternion that is not finite:
@@ -79,7 +79,7 @@ def encode_frame(seq: int, counter: int, timestamp_us: int, quats: np.ndarray, s
     q = np.asarray(quats, dtype=np.float32)
     if not np.isfinite(q).all():
         raise LocalProtocolError("a frame may not carry a quaternion that is not finite")
-    head = _HEAD.pack(FRAME_MAGIC, FRAME_VERSION, flags, seq & 0xFFFFFFFF, counter & 0xFFFFFFFF,
+    head = _HEAD.pack(FRAME_MAGIC, FRAME_VERSION, performer, seq & 0xFFFFFFFF, counter & 0xFFFFFFFF,
                       timestamp_us & 0xFFFFFFFFFFFFFFFF, mask)
     sel = [k for k in range(n) if mask >> k & 1]
     rec = np.zeros(len(sel), dtype=_RECORD)
@@ -92,7 +92,7 @@ def decode_frame(data: bytes, n_sensors: int = 15) -> Frame:
     """Parse a data datagram; raises :class:`RemoteProtocolError` for anything malformed."""
     if len(data) < _HEAD.size:
         raise RemoteProtocolError(f"datagram of {len(data)} bytes is shorter than a frame header")
-    magic, version, flags, seq, counter, ts, mask = _HEAD.unpack_from(data)
+    magic, version, performer, seq, counter, ts, mask = _HEAD.unpack_from(data)
     if magic != FRAME_MAGIC:
         raise RemoteProtocolError("datagram does not start with the MUTD magic")
     if version != FRAME_VERSION:
@@ -117,7 +117,7 @@ def decode_frame(data: bytes, n_sensors: int = 15) -> Frame:
     quats[idx] = q / norms[:, None]
     status[idx] = rec["s"]
     present[idx] = True
-    return Frame(seq, counter, ts, quats, status, present, flags, bytes(data))
+    return Frame(seq, counter, ts, quats, status, present, performer, bytes(data))
 
 
 def restamp(data: bytes, seq: int, timestamp_us: int | None = None) -> bytes:
@@ -146,17 +146,9 @@ class FrameReceiver:
         self.old = 0  # dropped: older than the newest
         self.bad = 0  # dropped: malformed
 
-    @property
-    def newest(self) -> int | None:
-        return self._newest.get(0)
-
-    @newest.setter
-    def newest(self, value: int | None) -> None:
-        """``None`` forgets every performer's numbering (a restarted server numbers frames anew)."""
-        if value is None:
-            self._newest.clear()
-        else:
-            self._newest[0] = value
+    def forget(self) -> None:
+        """Forget every performer's numbering (a restarted server numbers its frames anew)."""
+        self._newest.clear()
 
     def feed(self, data: bytes) -> Frame | None:
         try:
@@ -164,7 +156,7 @@ class FrameReceiver:
         except RemoteProtocolError:
             self.bad += 1
             return None
-        newest = self._newest.get(frame.flags)
+        newest = self._newest.get(frame.performer)
         if newest is not None:
             delta = (frame.seq - newest) & 0xFFFFFFFF
             if delta == 0 or (delta >= 0x80000000 and (0x100000000 - delta) <= self.restart_gap):
@@ -172,7 +164,7 @@ class FrameReceiver:
                 return None
             if delta < 0x80000000:
                 self.gaps += delta - 1
-        self._newest[frame.flags] = frame.seq
+        self._newest[frame.performer] = frame.seq
         self.received += 1
         return frame
 

@@ -7,16 +7,23 @@ hostile) server sends.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass, field
 
 from hanim_tools.errors import RemoteProtocolError
 from hanim_tools.mutup import datagrams as D
 
-__all__ = ["is_port", "PERFORMER_NAME", "MAX_PERFORMERS", "Hello", "Proved", "StatusRequest", "ResetRequest", "Bye", "Pong", "Layout", "Welcome", "Ready", "Refused", "ServerBye", "StatusReport", "ResetNotice", "ResetPending", "AssignRequest", "SensorPanel", "PANEL_STATES", "MAX_PANEL", "RESET_KINDS", "PENDING_STATES", "MAX_NAME"]
+__all__ = [
+    "is_port", "PERFORMER_NAME", "MAX_PERFORMERS", "DEFAULT_PERFORMER", "Hello", "Proved", "StatusRequest",
+    "ResetRequest", "Bye", "Pong", "Roster", "Layout", "Welcome", "Ready", "Refused", "ServerBye", "ServerStatus",
+    "StatusReport", "Upstream", "ResetNotice", "ResetPending", "AssignRequest", "SensorPanel", "PANEL_STATES",
+    "MAX_PANEL", "RESET_KINDS", "PENDING_STATES", "MAX_NAME",
+]
 
 MAX_NAME = 64
 MAX_PERFORMERS = 16
+DEFAULT_PERFORMER = "default"  # the name of a server's performer when it has one
 PERFORMER_NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # also a NATS subject token
 RESET_KINDS = ("full", "yaw", "mounting")
 PENDING_STATES = ("counting", "waiting", "cancelled")
@@ -61,11 +68,51 @@ class Pong:
 
 
 @dataclass(frozen=True)
+class Roster:
+    """The performers a server streams: (id, name) pairs, the id being a frame's byte 5. The one place
+    that maps performer ids and names."""
+
+    members: tuple[tuple[int, str], ...] = ((0, DEFAULT_PERFORMER),)
+
+    @property
+    def single(self) -> bool:
+        return len(self.members) == 1
+
+    @property
+    def names(self) -> list[str]:
+        return [name for _, name in self.members]
+
+    @property
+    def ids(self) -> list[int]:
+        return [pid for pid, _ in self.members]
+
+    def id_of(self, name: str) -> int | None:
+        """The id of a performer by name (None: not one of them)."""
+        return next((pid for pid, n in self.members if n == name), None)
+
+    def name_of(self, pid: int) -> str | None:
+        return next((n for p, n in self.members if p == pid), None)
+
+    def to_json(self) -> list[dict]:
+        return [{"id": pid, "name": name} for pid, name in self.members]
+
+    @classmethod
+    def from_json(cls, perf) -> Roster:
+        if not isinstance(perf, list) or not 1 <= len(perf) <= MAX_PERFORMERS or not all(
+                isinstance(p, dict) and type(p.get("id")) is int and 0 <= p["id"] < 256
+                and isinstance(p.get("name"), str) and PERFORMER_NAME.match(p["name"]) for p in perf) \
+                or len({p["id"] for p in perf}) != len(perf) or len({p["name"] for p in perf}) != len(perf):
+            raise RemoteProtocolError("welcome's performers must be distinct ids (0..255) and names")
+        return cls(tuple((p["id"], p["name"]) for p in perf))
+
+
+@dataclass(frozen=True)
 class Layout:
-    """What the server streams: the skeleton (joint names, parent numbers) and the sensors.
+    """What the server streams: the skeleton (joint names, parent numbers), the sensors and the performers.
 
     Sensor k drives joint k; ``parents[k]`` is -1 for the root and smaller
-    than ``k`` otherwise (parents first).
+    than ``k`` otherwise (parents first). ``calibrated``: whether the sensors run on a calibration
+    (None: the server does not say).
     """
 
     names: tuple[str, ...]
@@ -73,33 +120,28 @@ class Layout:
     rate: float = 100.0
     estimator: str = ""
     multicast: dict | None = None
-    extra: dict = field(default_factory=dict, compare=False)
+    calibrated: bool | None = None
+    roster: Roster = field(default_factory=Roster)
 
     @property
     def sensors(self) -> int:
         return len(self.names)
 
-    @property
-    def performers(self) -> list[dict]:
-        """[{"id": 0, "name": ...}, ...]: one performer unless the server says more."""
-        return self.extra.get("performers") or [{"id": 0, "name": ""}]
-
-    def performer_id(self, name: str) -> int | None:
-        return next((p["id"] for p in self.performers if p["name"] == name), None)
-
-    def performer_name(self, pid: int) -> str:
-        return next((p["name"] for p in self.performers if p["id"] == pid), "")
-
     def to_json(self) -> dict:
         out = {"sensors": self.sensors, "names": list(self.names), "parents": list(self.parents),
-               "rate": self.rate, "estimator": self.estimator, **self.extra}
+               "rate": self.rate, "estimator": self.estimator, "performers": self.roster.to_json()}
+        if self.calibrated is not None:
+            out["calibrated"] = self.calibrated
         if self.multicast:
             out["multicast"] = self.multicast
         return out
 
     @classmethod
     def from_json(cls, msg: dict) -> Layout:
-        """Validate a welcome's layout; a hostile or broken server gets a RemoteProtocolError."""
+        """Validate a welcome's layout; a hostile or broken server gets a RemoteProtocolError. A layout
+        without performers (a recording of an older server) has one, named ``default``."""
+        if not isinstance(msg, dict):
+            raise RemoteProtocolError("a layout must be a JSON object")
         names, parents, rate = msg.get("names"), msg.get("parents"), msg.get("rate", 100.0)
         if not isinstance(names, list) or not 1 <= len(names) <= D.MAX_SENSORS \
                 or not all(isinstance(n, str) and 0 < len(n) <= MAX_NAME for n in names):
@@ -107,22 +149,18 @@ class Layout:
         if not isinstance(parents, list) or len(parents) != len(names) or not all(
                 type(p) is int and (p == -1 if k == 0 else -1 <= p < k) for k, p in enumerate(parents)):
             raise RemoteProtocolError("welcome's parents must list one parent per joint, parents first")
-        if type(rate) not in (int, float) or not 0 < rate <= 10000:
-            raise RemoteProtocolError(f"welcome's rate {rate!r} is not a rate in Hz")
+        if type(rate) not in (int, float) or not 1e-3 <= rate <= 10000:
+            raise RemoteProtocolError(f"welcome's rate {rate!r} is not a rate in Hz (0.001 to 10000)")
         mc = msg.get("multicast")
         if mc is not None and not (isinstance(mc, dict) and isinstance(mc.get("group"), str)
-                                   and is_port(mc.get("port"))):
+                                   and len(mc["group"]) <= 64 and is_port(mc.get("port"))):
             raise RemoteProtocolError("welcome's multicast offer is malformed")
-        extra = {"calibrated": msg["calibrated"]} if isinstance(msg.get("calibrated"), bool) else {}
+        calibrated = msg["calibrated"] if isinstance(msg.get("calibrated"), bool) else None
         perf = msg.get("performers")
-        if perf is not None:
-            if not isinstance(perf, list) or not 1 <= len(perf) <= MAX_PERFORMERS or not all(
-                    isinstance(p, dict) and type(p.get("id")) is int and 0 <= p["id"] < 256
-                    and isinstance(p.get("name"), str) and PERFORMER_NAME.match(p["name"]) for p in perf) \
-                    or len({p["id"] for p in perf}) != len(perf) or len({p["name"] for p in perf}) != len(perf):
-                raise RemoteProtocolError("welcome's performers must be distinct ids (0..255) and names")
-            extra["performers"] = [{"id": p["id"], "name": p["name"]} for p in perf]
-        return cls(tuple(names), tuple(parents), float(rate), str(msg.get("estimator", ""))[:32], mc, extra)
+        roster = Roster.from_json(perf) if perf is not None else Roster()
+        estimator = msg.get("estimator", "")
+        return cls(tuple(names), tuple(parents), float(rate), estimator[:32] if isinstance(estimator, str) else "",
+                   mc, calibrated, roster)
 
 
 @dataclass(frozen=True)
@@ -151,16 +189,89 @@ class ServerBye:
 
 
 @dataclass(frozen=True)
+class ServerStatus:
+    """What the server says of itself when asked (a ``status`` reply): clients, rates, the sensors'
+    losses and which sensors of each performer are stale."""
+
+    clients: int = 0
+    connections: int = 0
+    samples_per_s: float = 0.0
+    frames_per_s: float = 0.0
+    samples: int = 0
+    frames: int = 0
+    lost_samples: int = 0
+    crc_errors: int = 0
+    duplicate_samples: int = 0
+    late_samples: int = 0
+    bytes_skipped: int = 0
+    rejected_samples: int = 0
+    estimator_resets: int = 0
+    rejected_sensor_datagrams: int = 0
+    bad_data_datagrams: int = 0
+    protocol_errors: int = 0
+    send_drops: int = 0
+    busy: int = 0
+    slow_dropped: int = 0
+    stale: dict = field(default_factory=dict)  # performer name -> stale sensor numbers
+    calibrated: bool = True
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, msg: dict) -> ServerStatus:
+        """A (possibly hostile) server's status: numbers where numbers belong, the rest left out."""
+        kw: dict = {}
+        for f in dataclasses.fields(cls):
+            v = msg.get(f.name)
+            if f.name == "stale":
+                if isinstance(v, dict) and len(v) <= MAX_PERFORMERS:
+                    kw["stale"] = {str(k)[:32]: [s for s in x if type(s) is int][:D.MAX_SENSORS]
+                                   for k, x in v.items() if isinstance(x, list)}
+            elif f.name == "calibrated":
+                if isinstance(v, bool):
+                    kw["calibrated"] = v
+            elif type(v) in (int, float) and v == v and abs(v) < 1e18:
+                kw[f.name] = type(f.default)(v) if isinstance(f.default, int) and type(v) is int else v
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
 class StatusReport:
-    data: dict
+    """The server's reply to a status request."""
+
+    status: ServerStatus
+
+
+@dataclass(frozen=True)
+class Upstream:
+    """Pushed by the server when where its frames come from goes or comes back (an edge's NATS):
+    ``state`` 'connected' or 'down', and why."""
+
+    state: str
+    reason: str = ""
 
 
 @dataclass(frozen=True)
 class ResetNotice:
+    """A reset taken at frame ``seq`` of ``performer``'s frames."""
+
     seq: int
     by: str
     kind: str = "full"
-    performer: str = ""  # whose frames ``seq`` counts ("" from a server of one performer)
+    performer: str = DEFAULT_PERFORMER
+
+    def to_json(self) -> dict:
+        return {"type": "reset", "seq": self.seq, "by": self.by, "kind": self.kind, "performer": self.performer}
+
+    @classmethod
+    def from_json(cls, msg: dict) -> ResetNotice | None:
+        """A (possibly hostile) reset message, or None when it is malformed."""
+        seq, kind, who = msg.get("seq"), msg.get("kind", "full"), msg.get("performer", DEFAULT_PERFORMER)
+        if type(seq) is not int or not 0 <= seq < 2 ** 32 or kind not in RESET_KINDS:
+            return None
+        return cls(seq, str(msg.get("by", ""))[:MAX_NAME], kind,
+                   who if isinstance(who, str) and PERFORMER_NAME.match(who) else DEFAULT_PERFORMER)
 
 
 def is_port(v) -> bool:
@@ -177,17 +288,22 @@ class ResetPending:
     delay: float
     state: str
     reason: str = ""
-    performer: str = ""
+    performer: str = DEFAULT_PERFORMER
+
+    def to_json(self) -> dict:
+        return {"type": "reset_pending", "kind": self.kind, "by": self.by, "delay": round(self.delay, 3),
+                "state": self.state, "reason": self.reason, "performer": self.performer}
 
     @classmethod
     def from_json(cls, msg: dict) -> ResetPending | None:
         """A (possibly hostile) ``reset_pending`` message, or None when it is malformed."""
-        what, state, delay, who = msg.get("kind"), msg.get("state"), msg.get("delay", 0), msg.get("performer", "")
+        what, state, delay = msg.get("kind"), msg.get("state"), msg.get("delay", 0)
+        who = msg.get("performer", DEFAULT_PERFORMER)
         if what not in RESET_KINDS or state not in PENDING_STATES or type(delay) not in (int, float) \
                 or not 0 <= delay <= 3600:
             return None
         return cls(what, str(msg.get("by", ""))[:MAX_NAME], float(delay), state, str(msg.get("reason", ""))[:200],
-                   who if isinstance(who, str) and PERFORMER_NAME.match(who) else "")
+                   who if isinstance(who, str) and PERFORMER_NAME.match(who) else DEFAULT_PERFORMER)
 
 
 @dataclass(frozen=True)

@@ -164,7 +164,7 @@ class Hub:
         self._last_frame = now
         bits = self.status_bits(now)
         self._note_states(bits)
-        frame = D.encode_frame(self.seq, self.counter, self._pending_us, self.quats, bits, flags=self.cfg.performer)
+        frame = D.encode_frame(self.seq, self.counter, self._pending_us, self.quats, bits, performer=self.cfg.performer)
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         self.frames += 1
         return frame

@@ -17,6 +17,9 @@ Protocol version 2 proves the data link's address the other way round from
 version 1: the client probes from its UDP socket, the server answers that
 address with a fresh token, and only a client that returns the token over
 its TCP link gets frames there (no UDP reflection, see docs/security.md).
+Version 3 names the performer in every reset notice, pushes the state of the
+server's own source as an ``upstream`` message (no longer a status reply), and
+carries the performers in every welcome.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from hanim_tools.mutup.events import (
     MAX_PERFORMERS,
     PERFORMER_NAME,
     RESET_KINDS,
+    AssignRequest,
     Bye,
     Hello,
     Layout,
@@ -43,14 +47,15 @@ from hanim_tools.mutup.events import (
     Proved,
     Ready,
     Refused,
-    AssignRequest,
     ResetNotice,
     ResetPending,
     ResetRequest,
     SensorPanel,
     ServerBye,
+    ServerStatus,
     StatusReport,
     StatusRequest,
+    Upstream,
     Welcome,
     is_port,
 )
@@ -60,7 +65,7 @@ __all__ = [
     "ServerConnection", "ClientConnection",
 ]
 
-VERSION = 2
+VERSION = 3
 MAX_CONTROL = 4096
 _LEN = struct.Struct(">H")
 
@@ -311,19 +316,21 @@ class ServerConnection(_Connection):
         self._send({"type": "ping", "t": round(now, 3)})
 
     def status(self, data: dict) -> None:
+        """The reply to a status request."""
         self._send({"type": "status", **data})
 
-    def reset(self, seq: int, by: str, kind: str = "full", performer: str = "") -> None:
+    def upstream(self, up: Upstream) -> None:
+        """Push the state of where the server's frames come from."""
+        if self.state is State.STREAMING:
+            self._send({"type": "upstream", "state": up.state, "reason": up.reason})
+
+    def reset(self, notice: ResetNotice) -> None:
         if self.state in (State.WELCOMED, State.STREAMING):
-            msg = {"type": "reset", "seq": seq, "by": by, "kind": kind}
-            if performer:
-                msg["performer"] = performer
-            self._send(msg)
+            self._send(notice.to_json())
 
     def reset_pending(self, p: ResetPending) -> None:
         if self.state in (State.WELCOMED, State.STREAMING):
-            self._send({"type": "reset_pending", "kind": p.kind, "by": p.by, "delay": round(p.delay, 3),
-                        "state": p.state, "reason": p.reason, "performer": p.performer})
+            self._send(p.to_json())
 
     def panel(self, rows: list[dict]) -> None:
         if self.state is State.STREAMING:
@@ -433,13 +440,17 @@ class ClientConnection(_Connection):
         if kind == "bye":
             return ServerBye(str(msg.get("reason", ""))[:500])
         if kind == "status":
-            return StatusReport({k: v for k, v in msg.items() if k != "type"})
+            return StatusReport(ServerStatus.from_json(msg))
+        if kind == "upstream":
+            state = msg.get("state")
+            if state not in ("connected", "down"):
+                raise RemoteProtocolError(f"upstream state {str(state)[:32]!r} is neither connected nor down")
+            return Upstream(state, str(msg.get("reason", ""))[:200])
         if kind == "reset":
-            seq, what = msg.get("seq", 0), msg.get("kind", "full")
-            who = msg.get("performer", "")
-            return ResetNotice(seq if type(seq) is int else 0, str(msg.get("by", ""))[:MAX_NAME],
-                               what if what in RESET_KINDS else "full",
-                               who if isinstance(who, str) and PERFORMER_NAME.match(who) else "")
+            notice = ResetNotice.from_json(msg)
+            if notice is None:
+                raise RemoteProtocolError("malformed reset message")
+            return notice
         if kind == "sensors":
             return SensorPanel.from_json(msg.get("rows"))
         if kind == "reset_pending":

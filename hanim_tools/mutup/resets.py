@@ -30,7 +30,7 @@ class Take:
 
 class ResetScheduler:
     def __init__(self, delay: float = 3.0, when_still: bool = False, still_timeout: float = 10.0,
-                 still_degrees: float = 3.0, still_window: float = 0.5) -> None:
+                 still_degrees: float = 3.0, still_window: float = 0.5, poll_interval: float = 0.05) -> None:
         self.delay = max(0.0, delay)
         self.when_still = when_still
         self.still_timeout = still_timeout
@@ -41,6 +41,8 @@ class ResetScheduler:
         self._due = 0.0
         self._waiting_since: float | None = None
         self._history: deque = deque()
+        self.poll_interval = poll_interval
+        self.next_poll = 0.0  # while pending: when to call poll() next
 
     @property
     def pending(self) -> bool:
@@ -55,6 +57,7 @@ class ResetScheduler:
             self._kind = None
             return out + [Take(kind, by)]
         self._kind, self._by, self._due = kind, by, now + self.delay
+        self.next_poll = now + min(self.poll_interval, self.delay)
         self._waiting_since = None
         self._history.clear()
         return out + [ResetPending(kind, by, self.delay, "counting")]
@@ -63,6 +66,7 @@ class ResetScheduler:
         """Called often while :attr:`pending`: the sensors' latest orientations (n, 4) and which are live."""
         if self._kind is None:
             return []
+        self.next_poll = now + self.poll_interval
         if quats is not None and self.when_still:
             self._history.append((now, np.array(quats, dtype=float), np.asarray(live, dtype=bool)))
             while self._history and now - self._history[0][0] > 2 * self.still_window:

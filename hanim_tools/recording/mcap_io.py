@@ -22,19 +22,22 @@ from __future__ import annotations
 import json
 import logging
 import time
-from struct import error as struct_error
 from dataclasses import dataclass, field
 from pathlib import Path
+from struct import error as struct_error
 from typing import BinaryIO
 
 import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
 
-from hanim_tools import quat
+from hanim_tools import files, quat
 from hanim_tools.errors import HanimError, RemoteProtocolError
 from hanim_tools.motion.body import PoseSolver
 from hanim_tools.motion.clip import Clip
 from hanim_tools.mutup import datagrams as D
-from hanim_tools.mutup.events import Layout
+from hanim_tools.mutup.events import Layout, ResetNotice
 
 __all__ = ["FrameRecorder", "SensorRecorder", "Recording", "SensorRecording", "read", "read_sensors", "clip_of",
            "sample_times",
@@ -67,8 +70,6 @@ class FrameRecorder:
     """Writes a frame recording to a binary stream, chunk by chunk."""
 
     def __init__(self, out: BinaryIO, *, chunk_size: int = CHUNK_BYTES) -> None:
-        from mcap.writer import CompressionType, Writer
-
         self.writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile=PROFILE, library="hanim-tools")
         w = self.writer
@@ -96,13 +97,10 @@ class FrameRecorder:
         self.writer.add_message(self.frames_channel, t, datagram, int(timestamp_us) * 1000, self._next())
         self.frames += 1
 
-    def write_reset(self, seq: int, by: str, kind: str, when_ns: int | None = None, performer: str = "") -> None:
+    def write_reset(self, notice: ResetNotice, when_ns: int | None = None) -> None:
         t = time.time_ns() if when_ns is None else when_ns
-        body = {"seq": int(seq), "by": by, "kind": kind}
-        if performer:
-            body["performer"] = performer
-        msg = json.dumps(body).encode()
-        self.writer.add_message(self.resets_channel, t, msg, t, self._next())
+        body = {"seq": int(notice.seq), "by": notice.by, "kind": notice.kind, "performer": notice.performer}
+        self.writer.add_message(self.resets_channel, t, json.dumps(body).encode(), t, self._next())
 
     def finish(self) -> None:
         self.writer.finish()
@@ -117,8 +115,6 @@ class SensorRecorder:
     """
 
     def __init__(self, out: BinaryIO, setup: dict, *, chunk_size: int = CHUNK_BYTES) -> None:
-        from mcap.writer import CompressionType, Writer
-
         self.writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile=PROFILE, library="hanim-tools")
         w = self.writer
@@ -155,14 +151,7 @@ class SensorRecording:
 def _messages(path: str | Path):
     """(channel topic, message) of an MCAP file in file order; stops quietly at a truncated end and
     yields ``None`` last if it did."""
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader
-
-    try:
-        f = open(path, "rb")
-    except OSError as exc:
-        raise HanimError(f"{path}: cannot read the recording: {exc.strerror}") from exc
-    with f:
+    with files.open_binary(path, "recording") as f:
         try:
             # In file order, not sorted by time: sorting would read the whole file before the first
             # message, and a killed recording has no end to read.
@@ -224,7 +213,7 @@ class Recording:
     layout: Layout
     frames: list[D.Frame] = field(default_factory=list)
     received_ns: list[int] = field(default_factory=list)
-    resets: list[dict] = field(default_factory=list)
+    resets: list[ResetNotice] = field(default_factory=list)
     complete: bool = True  # False: the file ends in a damaged or unfinished chunk
     bad_frames: int = 0
 
@@ -234,7 +223,7 @@ def read(path: str | Path) -> Recording:
     layout = None
     frames: list[D.Frame] = []
     received: list[int] = []
-    resets: list[dict] = []
+    resets: list[ResetNotice] = []
     complete = True
     bad = 0
     raw = False
@@ -256,12 +245,11 @@ def read(path: str | Path) -> Recording:
             except RemoteProtocolError:
                 bad += 1
         elif topic == RESETS_TOPIC:
-            try:
-                r = json.loads(message.data)
-                resets.append({"seq": int(r["seq"]), "by": str(r.get("by", "")), "kind": str(r["kind"]),
-                               "performer": str(r.get("performer", ""))})
-            except (ValueError, KeyError, TypeError):
+            notice = _reset(message.data)
+            if notice is None:
                 bad += 1
+            else:
+                resets.append(notice)
         elif topic == SENSORS_TOPIC:
             raw = True
             break
@@ -271,6 +259,15 @@ def read(path: str | Path) -> Recording:
     if layout is None:
         raise HanimError(f"{path}: not a frame recording of hanim-record (no {LAYOUT_TOPIC} message)")
     return Recording(layout, frames, received, resets, complete, bad)
+
+
+def _reset(data: bytes) -> ResetNotice | None:
+    """A recorded reset (an older recording's names no performer: its one performer's)."""
+    try:
+        msg = json.loads(data)
+    except (ValueError, RecursionError):
+        return None
+    return ResetNotice.from_json(msg) if isinstance(msg, dict) else None
 
 
 def sample_times(rec: Recording) -> np.ndarray:
@@ -290,25 +287,24 @@ def clip_of(rec: Recording, performer: str | None = None) -> Clip:
     """The joint rotations a client would have shown: the frames through the pose solver, each reset
     taking effect at its frame, times from the sensors' sample counter. With several performers in the
     recording, ``performer`` names one (default: the first)."""
-    perf = rec.layout.performers
-    name = perf[0]["name"] if performer is None else performer
-    pid = rec.layout.performer_id(name) if len(perf) > 1 or performer is not None else perf[0]["id"]
+    roster = rec.layout.roster
+    name = roster.names[0] if performer is None else performer
+    pid = roster.id_of(name)
     if pid is None:
-        raise HanimError(f"no performer {name!r} in the recording (it has: "
-                         f"{', '.join(p['name'] for p in perf)})")
-    if len(perf) > 1:
-        rec = Recording(rec.layout, [f for f in rec.frames if f.flags == pid],
-                        [t for f, t in zip(rec.frames, rec.received_ns) if f.flags == pid],
-                        [r for r in rec.resets if r.get("performer", "") in ("", name)], rec.complete, rec.bad_frames)
+        raise HanimError(f"no performer {name!r} in the recording (it has: {', '.join(roster.names)})")
+    if not roster.single:
+        rec = Recording(rec.layout, [f for f in rec.frames if f.performer == pid],
+                        [t for f, t in zip(rec.frames, rec.received_ns) if f.performer == pid],
+                        [r for r in rec.resets if r.performer == name], rec.complete, rec.bad_frames)
     if not rec.frames:
-        raise HanimError("the recording holds no frames" + (f" of {name}" if len(perf) > 1 else ""))
+        raise HanimError("the recording holds no frames" + ("" if roster.single else f" of {name}"))
     solver = PoseSolver(rec.layout.parents)
-    resets = sorted(rec.resets, key=lambda r: r["seq"])
+    resets = sorted(rec.resets, key=lambda r: r.seq)
     k = 0
     rot = np.empty((len(rec.frames), rec.layout.sensors, 4))
     for i, f in enumerate(rec.frames):
-        while k < len(resets) and resets[k]["seq"] <= f.seq:
-            solver.reset(f.quats, f.present, resets[k]["kind"])
+        while k < len(resets) and resets[k].seq <= f.seq:
+            solver.reset(f.quats, f.present, resets[k].kind)
             k += 1
         rot[i] = solver.pose(f.quats, f.present & ((f.status & D.STATUS_NOT_SEEN) == 0))[1]
     times = sample_times(rec)

@@ -22,8 +22,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from websockets.asyncio.server import serve
+from websockets.datastructures import Headers
+from websockets.http11 import Response
 
+from hanim_tools import files
 from hanim_tools.errors import HanimError
+from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid.model import baked
+from hanim_tools.humanoid.rebase import rebase
 
 __all__ = ["ViewerServer", "xite_dir", "load_model", "frame_message", "XITE_HINT"]
 
@@ -62,9 +69,6 @@ def load_model(path: str | None) -> tuple[bytes, list[str], bool, list]:
     is; anything else (VRML97) is rebased with the default options. ``None``
     means the bundled Andy.
     """
-    from hanim_tools import files
-    from hanim_tools.exchange import x3d_writer as x3d
-    from hanim_tools.humanoid.rebase import rebase
 
     src = Path(path) if path else files.bundled_model()
     h = files.read_humanoid(src)
@@ -76,7 +80,6 @@ def load_model(path: str | None) -> tuple[bytes, list[str], bool, list]:
 
 def model_bounds(h) -> list:
     """The humanoid's box in its default pose: segment vertices, or joint places when it has none."""
-    from hanim_tools.humanoid.model import baked
 
     b = baked(h)
     pts = [j.segment.points for j in b.root.walk() if j.segment is not None and j.segment.vertex_count]
@@ -124,8 +127,6 @@ class ViewerServer:
         return f"http://{self.host}:{self.port}/"
 
     async def start(self) -> None:
-        from websockets.asyncio.server import serve
-
         self._server = await serve(self._ws, self.host, self.port, process_request=self._http,
                                    compression=None, max_size=65536, ping_interval=10, ping_timeout=20)
         self.port = self._server.sockets[0].getsockname()[1] if self.port == 0 else self.port
@@ -165,9 +166,6 @@ class ViewerServer:
             return connection.respond(400, "bad request\n")
 
     def _route(self, connection, request):
-        from websockets.datastructures import Headers
-        from websockets.http11 import Response
-
         host = request.headers.get("Host")
         if not self._host_ok(host):
             self.refused += 1

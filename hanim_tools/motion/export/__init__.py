@@ -20,6 +20,11 @@ import numpy as np
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
+from hanim_tools.motion.export.bvh import to_bvh
+from hanim_tools.motion.export.gltf import to_gltf
+from hanim_tools.motion.export.skeleton import skeleton_of
+from hanim_tools.motion.export.usd import to_usd_motion
+from hanim_tools.motion.export.x3d_anim import to_x3d_motion
 
 __all__ = ["EXPORTERS", "ExportOptions", "prepare", "export_clip", "skeleton_of"]
 
@@ -35,17 +40,6 @@ class ExportOptions:
     mapping: dict[str, str] | None = None  # humanoid joint -> clip joint
 
 
-def skeleton_of(h: Humanoid) -> tuple[list[str], list[int], np.ndarray]:
-    """Joint names (parents first), parent numbers and each joint's offset from its parent (J, 3),
-    of a humanoid in the ``local`` layout."""
-    joints = list(h.root.walk())
-    index = {id(j): k for k, j in enumerate(joints)}
-    if any(np.any(j.center != 0) for j in joints):
-        raise HanimError("motion export needs the humanoid in the local layout (joint places as translations)")
-    parents = [index[id(j.parent)] if j.parent is not None else -1 for j in joints]
-    return [j.name for j in joints], parents, np.array([j.translation for j in joints], dtype=float)
-
-
 def prepare(clip: Clip, h: Humanoid, options: ExportOptions) -> Clip:
     """The clip cut, resampled and put on the humanoid's joints."""
     if options.start is not None or options.end is not None:
@@ -57,27 +51,19 @@ def prepare(clip: Clip, h: Humanoid, options: ExportOptions) -> Clip:
 
 
 def _bvh(clip, h, path, o):
-    from hanim_tools.motion.export.bvh import to_bvh
-
     return to_bvh(clip, h, unit=o.unit)
 
 
 def _x3d(clip, h, path, o):
-    from hanim_tools.motion.export.x3d_anim import to_x3d_motion
-
     return to_x3d_motion(clip, h, version=o.x3d_version, tolerance=np.radians(o.tolerance_deg),
                          title=Path(path).name)
 
 
 def _usd(clip, h, path, o):
-    from hanim_tools.motion.export.usd import to_usd_motion
-
     return to_usd_motion(clip, h, Path(path).suffix.lower().lstrip("."), tolerance=np.radians(o.tolerance_deg))
 
 
 def _gltf(clip, h, path, o):
-    from hanim_tools.motion.export.gltf import to_gltf
-
     return to_gltf(clip, h, binary=Path(path).suffix.lower() == ".glb", tolerance=np.radians(o.tolerance_deg))
 
 

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
-from hanim_tools.motion.export import skeleton_of
+from hanim_tools.motion.export.skeleton import skeleton_of
 
 __all__ = ["to_bvh", "ROTATION_ORDER"]
 

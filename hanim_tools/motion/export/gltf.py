@@ -20,9 +20,11 @@ import struct
 
 import numpy as np
 
+from hanim_tools.exchange.appearance import material_values
 from hanim_tools.humanoid.model import Humanoid, Mesh
+from hanim_tools.humanoid.primitives import kept_mesh
 from hanim_tools.motion.clip import Clip, keyframes
-from hanim_tools.motion.export import skeleton_of
+from hanim_tools.motion.export.skeleton import skeleton_of
 
 __all__ = ["to_gltf"]
 
@@ -71,11 +73,9 @@ def _triangles(m: Mesh) -> np.ndarray:
 
 
 def _material(m: Mesh, cache: dict, materials: list) -> int:
-    from hanim_tools.exchange.usd_writer import _material_values
-
     key = id(m.appearance.node) if m.appearance is not None else None
     if key not in cache:
-        values = _material_values(m.appearance.node if m.appearance is not None else None)
+        values = material_values(m.appearance.node if m.appearance is not None else None)
         r, g, b = values.get("diffuseColor", (0.8, 0.8, 0.8))
         mat = {"pbrMetallicRoughness": {"baseColorFactor": [float(r), float(g), float(b),
                                                              float(values.get("opacity", 1.0))],
@@ -90,8 +90,6 @@ def _material(m: Mesh, cache: dict, materials: list) -> int:
 
 
 def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 0.0) -> bytes:
-    from hanim_tools.exchange.usd_writer import _primitive_mesh
-
     names, parents, offsets = skeleton_of(h)
     joints = list(h.root.walk())
     J = len(names)
@@ -113,7 +111,7 @@ def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 
         if j.segment is None:
             continue
         meshes = [m for m in j.segment.meshes if m.kind == "IndexedFaceSet"]
-        meshes += [pm for pm in (_primitive_mesh(kept) for kept in j.segment.kept) if pm is not None]
+        meshes += [pm for pm in (kept_mesh(kept) for kept in j.segment.kept) if pm is not None]
         for m in meshes:
             tris = _triangles(m)
             if not len(tris):

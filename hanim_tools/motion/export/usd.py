@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from hanim_tools.exchange.usd_writer import to_usd
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip, keyframes
-from hanim_tools.exchange.usd_writer import to_usd
 
 __all__ = ["to_usd_motion"]
 

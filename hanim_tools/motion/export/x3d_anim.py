@@ -19,10 +19,10 @@ import numpy as np
 from lxml import etree
 
 from hanim_tools import quat
-from hanim_tools.humanoid.model import Humanoid
-from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.exchange.numfmt import format_floats
 from hanim_tools.exchange.x3d_writer import X3DOptions, joint_def, to_x3d
+from hanim_tools.humanoid.model import Humanoid
+from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.motion.export.bvh import euler_degrees
 
 __all__ = ["to_x3d_motion", "CLOCK"]

@@ -1,0 +1,92 @@
+"""Options and signals of the commands that connect: secrets, NATS, the page's HTTP address, SIGINT/SIGTERM.
+
+Apart from :mod:`.common` so that the conversion commands import no asyncio or network library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import signal
+
+from hanim_tools.adapters.natsbus import NatsOptions
+from hanim_tools.errors import HanimError
+from hanim_tools.files import read_bytes
+
+__all__ = ["add_secret", "secret_of", "add_nats", "nats_options", "add_http", "host_port", "on_signals",
+           "until_signalled"]
+
+
+def add_secret(p: argparse.ArgumentParser, who: str) -> None:
+    p.add_argument("--secret", help=f"shared secret: {who} (HMAC challenge-response; never sent)")
+    p.add_argument("--secret-file", help="read the shared secret from a file")
+
+
+def secret_of(args) -> bytes | None:
+    if getattr(args, "secret_file", None):
+        return read_bytes(args.secret_file, "secret").strip()
+    return args.secret.encode() if getattr(args, "secret", None) else None
+
+
+def add_nats(p: argparse.ArgumentParser) -> None:
+    """NATS logins and TLS, for every command that connects to NATS."""
+    g = p.add_argument_group("NATS", "credentials and TLS for --publish, --source and --nats (docs/scaling.md)")
+    g.add_argument("--nats-user", help="NATS user name")
+    g.add_argument("--nats-password", help="NATS password (or $HANIM_NATS_PASSWORD)")
+    g.add_argument("--nats-token", help="NATS token (or $HANIM_NATS_TOKEN)")
+    g.add_argument("--nats-nkey", metavar="SEED_FILE", help="NKey seed file")
+    g.add_argument("--nats-creds", metavar="CREDS_FILE", help="credentials file (user JWT and NKey seed)")
+    g.add_argument("--nats-tls-ca", metavar="FILE", help="CA certificates that sign the NATS servers' certificates")
+    g.add_argument("--nats-tls-cert", metavar="FILE", help="client certificate, for servers that verify clients")
+    g.add_argument("--nats-tls-key", metavar="FILE", help="the client certificate's key")
+    g.add_argument("--nats-prefix", default="hanim", help="subject prefix (default hanim: hanim.<performer>.frames)")
+
+
+def nats_options(args, url: str, name: str):
+    """NatsOptions from the command line: ``url`` may list several servers, comma-separated."""
+    servers = [u.strip() for u in url.split(",") if u.strip()]
+    for u in servers:
+        if not u.startswith(("nats://", "tls://", "ws://", "wss://")):
+            raise HanimError(f"{u!r} is not a NATS URL (nats://HOST:PORT, tls://HOST:PORT)")
+    for f in (args.nats_nkey, args.nats_creds, args.nats_tls_ca, args.nats_tls_cert, args.nats_tls_key):
+        if f and not os.path.exists(f):
+            raise HanimError(f"{f}: no such file")
+    return NatsOptions(servers, user=args.nats_user,
+                       password=args.nats_password or os.environ.get("HANIM_NATS_PASSWORD"),
+                       token=args.nats_token or os.environ.get("HANIM_NATS_TOKEN"), nkey_seed=args.nats_nkey,
+                       creds=args.nats_creds, tls_ca=args.nats_tls_ca, tls_cert=args.nats_tls_cert,
+                       tls_key=args.nats_tls_key, prefix=args.nats_prefix, name=name)
+
+
+def add_http(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """--http-host and --http-port of the viewer page."""
+    p.add_argument("--http-host", default="127.0.0.1", help=f"{prefix}address of the page (default 127.0.0.1)")
+    p.add_argument("--http-port", type=int, default=8080, help=f"{prefix}port of the page (default 8080)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help=f"{prefix}also accept the page's WebSocket from this origin, e.g. https://example.org "
+                   "(repeatable; by default only the page's own origin)")
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """argparse type for HOST:PORT (IPv6 as [addr]:port)."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not 0 < int(port) < 65536 or not host:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host.strip("[]"), int(port)
+
+
+def on_signals(callback) -> None:
+    """Call ``callback`` on SIGINT and SIGTERM (where the loop supports signal handlers)."""
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, callback)
+        except (NotImplementedError, RuntimeError):
+            pass
+
+
+async def until_signalled() -> None:
+    stop = asyncio.Event()
+    on_signals(stop.set)
+    await stop.wait()

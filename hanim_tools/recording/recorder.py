@@ -1,0 +1,167 @@
+"""Recording a live session: a client's frames into MCAP files split by size or time, or every raw
+sensor datagram that reaches a set of ports.
+
+:class:`PartedOutput` is the current file of a recording split into parts (each part starts with
+the layout, so each exports on its own). :func:`record_frames` writes what a client receives;
+:class:`SensorCapture` listens on sensor ports as a hanim-serve would (the allowed sources may be
+networks) and writes each datagram with its arrival time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+import time
+from pathlib import Path
+from typing import Callable
+
+from hanim_tools import files
+from hanim_tools.errors import HanimError
+from hanim_tools.mutup.udp import SourceFilter, drain, udp_socket
+from hanim_tools.recording.mcap_io import FrameRecorder, SensorRecorder
+
+__all__ = ["PartedOutput", "record_frames", "SensorCapture", "part_path"]
+
+log = logging.getLogger(__name__)
+
+
+def part_path(path: Path, k: int, split: bool) -> Path:
+    """The path of part ``k`` (from 1) of a recording split into parts."""
+    return path if not split else path.with_name(f"{path.stem}-{k:03d}{path.suffix or '.mcap'}")
+
+
+class PartedOutput:
+    """The current MCAP file of a recording, split after ``max_bytes`` or ``max_seconds``; each part
+    starts with the layout."""
+
+    def __init__(self, path: str | Path, *, max_bytes: int | None = None, max_seconds: float | None = None) -> None:
+        self.path = Path(path)
+        self.split = bool(max_bytes or max_seconds)
+        self.max_bytes = max_bytes
+        self.max_s = max_seconds
+        self.k = 0
+        self.file = None
+        self.rec: FrameRecorder | None = None
+        self.opened = 0.0
+        self.parts: list[Path] = []
+        self.total_bytes = 0
+
+    def open(self, layout) -> None:
+        self.close()
+        self.k += 1
+        part = part_path(self.path, self.k, self.split)
+        self.file = files.create_binary(part, "recording")
+        self.rec = FrameRecorder(self.file)
+        self.parts.append(part)
+        self.opened = time.monotonic()
+        if layout is not None:
+            self.rec.write_layout(layout)
+
+    def size(self) -> int:
+        return self.file.tell() if self.file is not None else 0
+
+    def due(self) -> bool:
+        return self.split and ((self.max_bytes is not None and self.size() >= self.max_bytes)
+                               or (self.max_s is not None and time.monotonic() - self.opened >= self.max_s))
+
+    def flush(self) -> None:
+        if self.file is not None:
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.finish()
+            self.total_bytes += self.size()
+            self.file.close()
+            self.rec = self.file = None
+
+
+async def record_frames(client, out: PartedOutput, *, duration: float | None = None,
+                        progress: Callable[[float, int, int, float], None] | None = None) -> int:
+    """Write every frame ``client`` receives (the datagram as the server sent it), every layout and
+    reset, into ``out`` until the client ends or ``duration`` seconds have been recorded; returns the
+    frames written. ``progress(seconds, frames, bytes, loss %)`` is called twice a second."""
+    start = None
+    last = time.monotonic()
+    layout = None
+    frames = 0
+    async for f in client.frames():
+        now = time.monotonic()
+        if client.layout is not None and client.layout != layout:
+            layout = client.layout
+            if out.rec is None:
+                out.open(layout)
+            else:
+                out.rec.write_layout(layout)
+        if start is None:
+            start = now
+        for r in client.take_resets():
+            out.rec.write_reset(r)
+        out.rec.write_frame(f.raw, f.timestamp_us)
+        frames += 1
+        if now - last >= 0.5:
+            out.flush()  # what a SIGKILL may lose: the chunk being filled and half a second
+            if progress is not None:
+                r = client.receiver
+                seen = r.received + r.gaps
+                progress(now - start, out.rec.frames, out.total_bytes + out.size(),
+                         100.0 * r.gaps / seen if seen else 0.0)
+            last = now
+        if out.due():
+            out.open(layout)
+        if duration and now - start >= duration:
+            break
+    return frames
+
+
+class SensorCapture:
+    """Every datagram that reaches the sensor ports, with its arrival time (a raw recording): ``ports``
+    ports from ``base_port`` on ``bind``, from the allowed ``sources`` (addresses or networks)."""
+
+    def __init__(self, out, *, layout: str, base_port: int, sensors: int = 15, bind: str = "0.0.0.0",
+                 sources=("127.0.0.1", "::1"), rate: float = 100.0) -> None:
+        self.ports = sensors if layout in ("sensor", "compact") else 1
+        self.base_port = base_port
+        self.bind = bind
+        self.sources = SourceFilter(sources)
+        self.rec = SensorRecorder(out, {"layout": layout, "ports": self.ports, "base_port": base_port,
+                                        "sensors": sensors, "rate": rate})
+        self.rejected = 0
+        self._socks: list[socket.socket] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        try:
+            for k in range(self.ports):
+                sock = udp_socket(self.bind, self.base_port + k)
+                self._socks.append(sock)
+                self._loop.add_reader(sock.fileno(), self._readable, sock, k)
+        except OSError as exc:
+            self.close()
+            raise HanimError(f"cannot listen on the sensor ports: {exc.strerror or exc}") from exc
+
+    def _readable(self, sock: socket.socket, k: int) -> None:
+        drain(sock, lambda data, addr: self._datagram(k, data, addr))
+
+    def _datagram(self, k: int, data: bytes, addr: tuple) -> None:
+        if addr[0] not in self.sources:
+            self.rejected += 1
+            return
+        self.rec.write(k, data)
+
+    @property
+    def datagrams(self) -> int:
+        return self.rec.datagrams
+
+    def close(self) -> None:
+        for sock in self._socks:
+            if self._loop is not None:
+                self._loop.remove_reader(sock.fileno())
+            sock.close()
+        self._socks.clear()
+
+    def finish(self) -> None:
+        self.close()
+        self.rec.finish()

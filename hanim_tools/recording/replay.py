@@ -1,0 +1,126 @@
+"""Recordings played back: a frame recording as the source of a MUTUP server, a raw one into a server's
+sensor ports, each at the pace it was recorded.
+
+:class:`ReplaySource` hands the server every frame of a recording with fresh sequence numbers and
+timestamps (every other byte as recorded), and each recorded reset at the frame it was taken at, so
+clients see what the live server's clients saw. :func:`send_sensor_datagrams` sends a raw
+recording's datagrams to a hanim-serve's sensor ports, where they become the same frames again.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+import time
+
+import numpy as np
+
+from hanim_tools.errors import HanimError
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.recording.mcap_io import Recording, SensorRecording, sample_times
+
+__all__ = ["ReplaySource", "send_sensor_datagrams", "window"]
+
+log = logging.getLogger(__name__)
+
+
+def window(t: np.ndarray, start: float | None, end: float | None) -> np.ndarray:
+    """Which times (s) lie from ``start`` to ``end`` (either open when None)."""
+    return (t >= (start or 0.0) - 1e-9) & (t <= (np.inf if end is None else end) + 1e-9)
+
+
+def _check_speed(speed: float) -> None:
+    if not speed > 0 or speed != speed or speed == float("inf"):
+        raise HanimError(f"--speed must be a positive number, got {speed}")
+
+
+class ReplaySource:
+    """The frames of a recording as a server's source, re-sent at their pace; ``done`` is set when a
+    replay that does not loop has sent its last frame."""
+
+    def __init__(self, rec: Recording, *, speed: float = 1.0, start: float | None = None, end: float | None = None,
+                 loop: bool = False) -> None:
+        _check_speed(speed)
+        t = sample_times(rec)  # as the exporter takes them
+        keep = window(t, start, end)
+        if not keep.any():
+            raise HanimError(f"no frames between {start} s and {end} s of the recording")
+        self.frames = [f for f, k in zip(rec.frames, keep) if k]
+        self.times = (t[keep] - t[keep][0]) / speed
+        roster = rec.layout.roster
+        self.resets = {(roster.id_of(r.performer) or 0, r.seq): r for r in rec.resets}
+        self.loop = loop
+        self.plays = 0
+        self.done = asyncio.Event()
+        self._task: asyncio.Task | None = None
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+    async def start(self, feed) -> None:
+        self._task = asyncio.ensure_future(self._play(feed))
+        self._task.add_done_callback(lambda _: self.done.set())
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+
+    async def _play(self, feed) -> None:
+        while True:
+            t0 = time.monotonic()
+            for f, t in zip(self.frames, self.times):
+                delay = t0 + t - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                pid = f.performer
+                r = self.resets.get((pid, f.seq))
+                if r is not None:
+                    feed.relay_reset(pid, r.kind, r.by or "hanim-replay")  # taken at the frame sent next
+                feed.frames(pid, [D.restamp(f.raw, 0, time.time_ns() // 1000)], renumber=True)
+            self.plays += 1
+            if not self.loop:
+                return
+
+
+async def send_sensor_datagrams(rec: SensorRecording, host: str, base_port: int, *, speed: float = 1.0,
+                                start: float | None = None, end: float | None = None, loop: bool = False,
+                                stop: asyncio.Event | None = None) -> tuple[int, int]:
+    """Send a raw recording's datagrams to ``host``'s sensor ports from ``base_port`` at their recorded
+    pace, until done (or ``stop`` is set); (datagrams sent, datagrams that could not be sent)."""
+    if not rec.datagrams:
+        raise HanimError("the recording holds no sensor datagrams")
+    _check_speed(speed)
+    t = (np.array([d[1] for d in rec.datagrams], dtype=np.int64) - rec.datagrams[0][1]) * 1e-9
+    keep = window(t, start, end)
+    items = [d for d, k in zip(rec.datagrams, keep) if k]
+    if not items:
+        raise HanimError(f"no datagrams between {start} s and {end} s of the recording")
+    times = (t[keep] - t[keep][0]) / speed
+    stop = stop or asyncio.Event()
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
+    sent = errors = 0
+    try:
+        while not stop.is_set():
+            t0 = time.monotonic()
+            for (k, _, data), when in zip(items, times):
+                delay = t0 + when - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                if stop.is_set():
+                    break
+                try:
+                    sock.sendto(data, (host, base_port + k))
+                    sent += 1
+                except OSError:
+                    errors += 1
+            if not loop:
+                break
+    finally:
+        sock.close()
+    return sent, errors

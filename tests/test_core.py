@@ -1,0 +1,222 @@
+"""The server's sans-I/O core, without a socket: admission, routing, resets, rates and status, as the
+actions it returns for the time it is given."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hanim_tools.marg import sim
+from hanim_tools.marg.frames import encode_sample
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
+from hanim_tools.mutup import protocol as P
+from hanim_tools.mutup.core import (
+    Assign,
+    Close,
+    ForwardReset,
+    Notify,
+    PerformerSpec,
+    Refuse,
+    SendControl,
+    SendDatagram,
+    SendFrames,
+    ServerConfig,
+    ServerCore,
+)
+
+REC = sim.simulate(sim.builtin_motion("arm-raise"), duration=2.0)
+
+
+def core(**kw) -> ServerCore:
+    kw.setdefault("reset_delay", 1.0)
+    c = ServerCore(ServerConfig(**kw))
+    c.udp_port = 7000
+    return c
+
+
+def control(actions, session) -> list[dict]:
+    """The control messages the actions write to one session."""
+    dec = P.ControlDecoder()
+    return [m for a in actions if isinstance(a, SendControl) and a.session == session for m in dec.feed(a.data)]
+
+
+class Peer:
+    """A client driven through the core: its ClientConnection and what the core sent it."""
+
+    def __init__(self, c: ServerCore, now: float, ip: str = "10.0.0.1", port: int = 40000, performers=None) -> None:
+        self.core, self.addr = c, (ip, port)
+        self.conn = P.ClientConnection(name=f"peer{port}", performers=performers)
+        self.session, actions = c.accept(ip, now)
+        self.events: list = []
+        self.feed(actions)
+
+    def feed(self, actions) -> list:
+        for a in actions:
+            if isinstance(a, SendControl) and a.session == self.session:
+                self.events += self.conn.receive(a.data)
+            elif isinstance(a, SendDatagram) and a.addr == self.addr:
+                self.conn.token(a.data)
+        return actions
+
+    def send(self, now: float) -> list:
+        return self.feed(self.core.receive(self.session, self.conn.data_to_send(), now))
+
+    def stream(self, now: float) -> Peer:
+        self.send(now)  # hello -> welcome
+        self.feed(self.core.datagram(self.conn.probe_datagram(), self.addr, now))  # probe -> token
+        self.send(now)  # prove -> ready
+        assert self.conn.state is P.State.STREAMING
+        return self
+
+
+def samples(c: ServerCore, pid: int, i: int, now: float, sensors=range(15)) -> list:
+    """Sample instant ``i`` of every sensor of performer ``pid``'s suit, as datagrams reach it."""
+    out = []
+    for j in sensors:
+        out += c.sensor_datagram(pid, j, encode_sample(j, i, REC.counts[i % len(REC.t), j]), ("127.0.0.1", 9000),
+                                 now, int(now * 1e6))
+    return out
+
+
+def test_admission_the_pool_the_limits_and_drops():
+    c = core(max_clients=3, per_address=1, pending_per_address=2, max_pending=3)
+    a = Peer(c, 0.0, "10.0.0.1").stream(0.1)
+    b = Peer(c, 0.0, "10.0.0.2").stream(0.1)
+    assert a.conn.layout.roster.names == ["default"]
+    # per address: a second client from a's address is refused once it says hello
+    third = Peer(c, 0.2, "10.0.0.1")
+    actions = third.send(0.3)
+    assert any(isinstance(x, E.Refused) and x.code == "busy" for x in third.events)
+    assert Close(third.session, "too many clients from 10.0.0.1 (limit 1)") in actions
+    # the pre-login pool: per address, and the oldest member evicted when it is full
+    p1, p2 = Peer(c, 1.0, "10.0.0.9"), Peer(c, 1.1, "10.0.0.9")
+    session, refused = c.accept("10.0.0.9", 1.2)
+    assert session is None and isinstance(refused[0], Refuse) and b"too many connections" in refused[0].data
+    p3 = Peer(c, 1.3, "10.0.0.8")
+    assert c.has(p1.session) and c.has(p3.session)
+    p4 = Peer(c, 1.4, "10.0.0.7")
+    assert not c.has(p1.session) and c.has(p4.session) and c.stats.pending_evicted == 1
+    # a silent pre-login connection times out at its login deadline
+    assert c.expire(p2.session, 1.1 + c.cfg.login_timeout + 0.01)[-1] == Close(p2.session, "handshake timeout")
+    # the server full: max_clients logged in
+    Peer(c, 5.0, "10.0.0.3").stream(5.0)
+    full = Peer(c, 5.0, "10.0.0.5")
+    full.send(5.0)
+    assert any(isinstance(x, E.Refused) and "full (3 clients)" in x.reason for x in full.events)
+    assert c.status(5.0).clients == 3
+
+
+def test_frames_go_to_the_proven_addresses_of_the_followers_of_their_performer():
+    c = core(performers=(PerformerSpec("alice", 8000), PerformerSpec("bob", 8020)))
+    everyone = Peer(c, 0.0, port=1).stream(0.0)
+    bob_fan = Peer(c, 0.0, port=2, performers=["bob"]).stream(0.0)
+    welcome_only = Peer(c, 0.0, port=3)
+    welcome_only.send(0.0)  # welcomed, never proven: gets no frames
+    sent = {0: [], 1: []}
+    for i in range(5):
+        for a in samples(c, 0, i, 0.01 * i) + samples(c, 1, i, 0.01 * i):
+            if isinstance(a, SendFrames):
+                sent[a.performer].append(a)
+    assert sent[0] and sent[1]
+    assert all(set(a.targets) == {everyone.addr} for a in sent[0])
+    assert all(set(a.targets) == {everyone.addr, bob_fan.addr} for a in sent[1])
+    assert all(D.decode_frame(f).performer == pid for pid in (0, 1) for a in sent[pid] for f in a.frames)
+    # an unknown performer in the hello is refused with the names there are
+    stranger = Peer(c, 1.0, port=4, performers=["carol"])
+    stranger.send(1.0)
+    assert any(isinstance(x, E.Refused) and "no performer carol here (there are: alice, bob)" in x.reason
+               for x in stranger.events)
+
+
+def test_status_is_right_for_several_performers():
+    c = core(performers=(PerformerSpec("alice", 8000), PerformerSpec("bob", 8020)), status_interval=1.0)
+    c.tick(0.0, 0)  # the rates count from here
+    for i in range(100):
+        samples(c, 0, i, 0.01 * i)
+        samples(c, 1, i, 0.01 * i, sensors=[s for s in range(15) if s != 4])  # bob's sensor 4 never speaks
+        c.tick(0.01 * i + 0.005, 0)  # past the coalescing wait: bob's instants go without sensor 4
+    st = c.status(1.0)
+    # 15 + 14 sensors at 100 Hz for one second: every sample counted, whoever sent it
+    assert st.samples_per_s == pytest.approx(2900, rel=0.02) and st.samples == 2900
+    assert st.frames_per_s == pytest.approx(200, rel=0.05)
+    assert st.stale == {"alice": [], "bob": [4]}
+    back = E.ServerStatus.from_json(st.to_json())
+    assert back == st
+
+
+def test_resets_count_down_are_taken_at_a_frame_and_rate_limited():
+    c = core(reset_interval=0.5, reset_delay=1.0)
+    a = Peer(c, 0.0, port=1).stream(0.0)
+    b = Peer(c, 0.0, port=2).stream(0.0)
+    samples(c, 0, 0, 0.0)
+    a.conn.request_reset("yaw")
+    b.feed(a.send(0.1))
+    pending = [e for e in b.events if isinstance(e, E.ResetPending)]
+    assert pending == [E.ResetPending("yaw", a.conn.name, 1.0, "counting", "", "default")]
+    # a second request within the interval is dropped and counted
+    a.conn.request_reset("full")
+    a.send(0.2)
+    assert c.stats.resets_limited == 1
+    notices = []
+    now = 0.1
+    while now < 1.3:
+        now += 0.05
+        samples(c, 0, int(now * 100), now)
+        acts = c.tick(now, int(now * 1e6))
+        b.feed(acts)
+        notices += [(x.event, c.performers[0].seq, now) for x in acts if isinstance(x, Notify)
+                    and isinstance(x.event, E.ResetNotice)]
+    taken = [e for e in b.events if isinstance(e, E.ResetNotice)]
+    assert len(taken) == 1 and taken[0].kind == "yaw" and taken[0].performer == "default"
+    # taken at the newest frame when the countdown ends (1 s after the request), and heard by the listeners
+    (notice, seq, when), = notices
+    assert notice == taken[0] and notice.seq == seq and 1.1 <= when <= 1.16
+
+
+def test_an_edge_forwards_resets_and_relays_its_origins():
+    c = core(layout="none")
+    c.performers[0].upstream_resets = True
+    a = Peer(c, 0.0).stream(0.0)
+    a.conn.request_reset("full")
+    assert ForwardReset(0, "full", a.conn.name) in a.send(0.1)
+    frame = D.encode_frame(77, 5, 1, REC.q_sensor[0], np.zeros(15, np.uint8))
+    sent = c.frames(0, [frame, frame], 0.2, renumber=True)
+    seqs = [D.decode_frame(f).seq for f in sent[0].frames]
+    assert seqs == [1, 2]  # this server's numbering, whatever the origin's
+    a.feed(c.relay_reset(0, "full", "origin-user"))
+    assert [e for e in a.events if isinstance(e, E.ResetNotice)] == [E.ResetNotice(3, "origin-user", "full", "default")]
+
+
+def test_tokens_are_rate_limited_and_bad_datagrams_counted():
+    c = core(token_rate=2.0)
+    peers = [Peer(c, 0.0, f"10.0.1.{k}", port=k) for k in range(5)]
+    for p in peers:
+        p.send(0.0)
+    tokens = [c.datagram(p.conn.probe_datagram(), p.addr, 0.0) for p in peers]
+    assert sum(1 for t in tokens if t) == 2 and c.stats.tokens_limited == 3
+    assert c.datagram(b"junk", ("10.0.0.1", 1), 0.0) == [] and c.stats.bad_data_datagrams == 1
+
+
+def test_sensor_datagrams_from_other_sources_are_refused():
+    c = core(sensor_sources=("192.168.1.0/24",))
+    data = encode_sample(0, 0, REC.counts[0, 0])
+    assert c.sensor_datagram(0, 0, data, ("10.0.0.1", 9), 0.0, 0) == []
+    assert c.stats.rejected_sensor_datagrams == 1
+    c.sensor_datagram(0, 0, data, ("192.168.1.20", 9), 0.0, 0)
+    assert c.performers[0].hub.samples == 1
+
+
+def test_assignments_are_rate_limited_and_the_upstream_is_pushed():
+    c = core(layout="none")
+    a = Peer(c, 0.0).stream(0.0)
+    a.conn.request_assign("aa:bb/0", "l_knee")
+    assert Assign(a.session, "aa:bb/0", "l_knee") in a.send(0.0)
+    a.conn.request_assign("aa:bb/0", "r_knee")
+    assert not any(isinstance(x, Assign) for x in a.send(0.05)) and c.stats.assigns_limited == 1
+    a.feed(c.set_upstream("down", "NATS is gone"))
+    assert E.Upstream("down", "NATS is gone") in a.events
+    # a shut-down server says bye to everyone and closes them
+    actions = c.shutdown()
+    a.feed(actions)
+    assert any(isinstance(x, E.ServerBye) for x in a.events) and Close(a.session, "server shutting down") in actions
