@@ -7,9 +7,11 @@ PY := $(VENV)/bin/python
 
 .PHONY: demo live test model golden bench clean
 
+# editable_mode=compat: a path entry instead of an import hook, which cost 20 ms of every command's start-up.
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
-	$(PY) -m pip install --quiet -e '.[test,bench]'
+	$(PY) -m pip install --quiet -e '.[test,bench]' --config-settings editable_mode=compat
+	$(PY) -m compileall -q hanim_tools
 	touch $@
 
 demo: $(VENV)/.installed
@@ -24,6 +26,7 @@ live: $(VENV)/.installed node_modules/.package-lock.json
 
 # Two workers (pytest-xdist): most tests wait on sockets and processes, so two cores share them well.
 test: $(VENV)/.installed node_modules/.package-lock.json
+	$(PY) -m compileall -q hanim_tools
 	$(PY) -m pytest -n 2
 
 # Regenerate the bundled model and the golden files after a deliberate change.

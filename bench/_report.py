@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import re
 import statistics
-import os
 import time
 from pathlib import Path
 

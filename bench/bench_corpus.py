@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import ROOT, machine, median_time, write_section  # noqa: E402
 from hanim_tools import files, scene  # noqa: E402
-from hanim_tools.exchange import x3d_writer as x3d  # noqa: E402
 from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.exchange import x3d_writer as x3d  # noqa: E402
 from hanim_tools.humanoid.model import SCRIPT_NAME  # noqa: E402
 from hanim_tools.humanoid.rebase import rebase  # noqa: E402
 

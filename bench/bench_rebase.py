@@ -23,14 +23,11 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import ROOT, machine, median_time, write_section  # noqa: E402
-from hanim_tools import scene  # noqa: E402
-from hanim_tools.exchange import x3d_writer as x3d  # noqa: E402
-from hanim_tools.humanoid import extract
-from hanim_tools.humanoid import model as humanoid
-from hanim_tools.humanoid import rebase
-from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.cli import rebase as rebase_cli
+from hanim_tools.exchange import vrml_reader as vrml
+from hanim_tools.exchange import x3d_writer as x3d  # noqa: E402
 from hanim_tools.exchange.numfmt import format_floats, format_ints  # noqa: E402
+from hanim_tools.humanoid import extract, rebase
 
 ANDYLOW = ROOT / "models" / "AndyLow.wrl"
 NANCY = ROOT.parent / "shared" / "data" / "hanim" / "nancy.wrl"

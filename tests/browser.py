@@ -57,3 +57,37 @@ def open_viewer(playwright, url: str, viewport: dict | None = None):
     page.goto(url)
     page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=60000)
     return browser, page, console
+
+
+SITE_BASE = "http://x3d.test"  # served by Playwright from a folder: no socket of the test's own
+
+
+def x_ite_site(folder: Path) -> Path:
+    """A folder with X_ITE and a page holding one x3d-canvas, for :func:`open_site`."""
+    from hanim_tools.viewer.server import xite_dir
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "x_ite").symlink_to(Path(xite_dir()).resolve())
+    (folder / "index.html").write_text(
+        '<!DOCTYPE html><html><head><script src="x_ite/x_ite.min.js"></script></head>'
+        '<body><x3d-canvas style="width:320px;height:240px"></x3d-canvas></body></html>', encoding="utf-8")
+    return folder
+
+
+def serve_site(page, folder: Path) -> None:
+    """Answer the page's requests under SITE_BASE from ``folder`` (404 for what is not there)."""
+    def serve(route) -> None:
+        path = (folder / route.request.url[len(SITE_BASE) + 1:].split("?")[0].split("#")[0]).resolve()
+        if path.is_file():
+            route.fulfill(path=str(path))
+        else:
+            route.fulfill(status=404, body="File not found", headers={"Content-Type": "text/plain"})
+
+    page.route(SITE_BASE + "/**", serve)
+
+
+def open_site(page) -> None:
+    """Load the site's page and wait until X_ITE's browser is up."""
+    page.goto(SITE_BASE + "/index.html")
+    page.wait_for_function("window.X3D && document.querySelector('x3d-canvas').browser", timeout=60000)
+

@@ -34,14 +34,20 @@ from hanim_tools.mutup.server import MutupServer, ServerConfig
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
-_next_base = [20000 + (os.getpid() % 400) * 97]
+# Each pytest-xdist worker takes ports from its own range, below the kernel's ephemeral ports (32768 on):
+# two workers never probe the same port, and a port probed free is not handed out for a connection.
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0) % 2
+_RANGE = (10000 + 11000 * _WORKER, 21000 + 11000 * _WORKER)
+_next_base = [_RANGE[0] + (os.getpid() % 50) * 100]
 
 
 def free_ports(n: int) -> int:
     """A base port with n consecutive free UDP (and TCP) ports; each call starts past the last, so two
     test processes (pytest-xdist) and two calls in one test do not collide."""
     base = _next_base[0]
-    while base + n < 60000:
+    if base + n >= _RANGE[1]:
+        base = _RANGE[0]
+    while base + n < _RANGE[1]:
         socks = []
         try:
             for k in range(n):
@@ -56,7 +62,7 @@ def free_ports(n: int) -> int:
         finally:
             for s in socks:
                 s.close()
-    _next_base[0] = 20000
+    _next_base[0] = _RANGE[0]
     raise RuntimeError("no free ports")
 
 

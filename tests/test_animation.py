@@ -14,7 +14,7 @@ from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.humanoid import extract
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .helpers import NANCY, floats, element_matrix
+from .helpers import NANCY, element_matrix, floats
 
 
 def interpolate(kind: str, key: np.ndarray, values: np.ndarray, f: float) -> np.ndarray:

@@ -31,7 +31,7 @@ REC = sim.simulate(sim.builtin_motion("arm-raise"), duration=2.0)
 def core(**kw) -> ServerCore:
     kw.setdefault("reset_delay", 1.0)
     c = ServerCore(ServerConfig(**kw))
-    c.udp_port = 7000
+    c.links.udp_port = 7000
     return c
 
 

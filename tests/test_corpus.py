@@ -16,7 +16,7 @@ from hanim_tools.humanoid.model import baked, transform_matrix
 from hanim_tools.humanoid.primitives import PRIMITIVES
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .helpers import CORPUS, FILES, floats, element_matrix, x3d_schema
+from .helpers import CORPUS, FILES, element_matrix, floats, x3d_schema
 
 
 def _path(name):

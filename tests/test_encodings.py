@@ -19,7 +19,7 @@ from hanim_tools.exchange.json_reader import json_to_xml
 from hanim_tools.exchange.json_writer import xml_to_json
 from hanim_tools.humanoid.rebase import rebase
 
-from .browser import launch, require_browser
+from .browser import SITE_BASE, launch, open_site, require_browser, serve_site, x_ite_site
 from .helpers import ANDYLOW, CORPUS, FILES, NANCY, PROTOS
 
 BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
@@ -133,14 +133,7 @@ def test_x_ite_loads_the_three_encodings_into_the_same_scene(tmp_path):
     require_browser()
     from playwright.sync_api import sync_playwright
 
-    from hanim_tools.viewer.server import xite_dir
-
-    site = tmp_path / "site"
-    site.mkdir()
-    (site / "x_ite").symlink_to(Path(xite_dir()).resolve())
-    (site / "index.html").write_text(
-        '<!DOCTYPE html><html><head><script src="x_ite/x_ite.min.js"></script></head>'
-        '<body><x3d-canvas style="width:320px;height:240px"></x3d-canvas></body></html>', encoding="utf-8")
+    site = x_ite_site(tmp_path / "site")
     logging.disable(logging.WARNING)
     try:
         names = []
@@ -155,11 +148,11 @@ def test_x_ite_loads_the_three_encodings_into_the_same_scene(tmp_path):
             names.append(src.stem)
     finally:
         logging.disable(logging.NOTSET)
-    base = "http://x3d.test"  # served by Playwright from the site folder: no socket of the test's own
+    base = SITE_BASE
     with sync_playwright() as pw:
         browser = launch(pw)
         page = browser.new_page()
-        page.route(base + "/**", lambda route: _serve(route, site, base))
+        serve_site(page, site)
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
@@ -168,10 +161,9 @@ def test_x_ite_loads_the_three_encodings_into_the_same_scene(tmp_path):
         page.set_default_timeout(30000)
 
         def signature(name: str) -> dict:
-            # A fresh page for each file: X_ITE remembers an EXTERNPROTO it could not fetch.
-            page.goto(base + "/index.html")
-            page.wait_for_function("window.X3D && document.querySelector('x3d-canvas').browser",
-                                   timeout=60000)
+            # A fresh page for each file with an EXTERNPROTO: X_ITE remembers one it could not fetch.
+            if name.startswith("protos") or not page.evaluate("!!window.X3D"):
+                open_site(page)
             return page.evaluate(_SIGNATURE_JS, f"{base}/{name}")
 
         for stem in names:
@@ -188,11 +180,3 @@ def test_x_ite_loads_the_three_encodings_into_the_same_scene(tmp_path):
     bad = [e for e in errors if not re.search(r"far\.wrl|example\.org|Failed to fetch|Not Found|File not found|"
                                               r"Failed to load resource|web3d\.org", e)]
     assert bad == []
-
-
-def _serve(route, site: Path, base: str) -> None:
-    path = (site / route.request.url[len(base) + 1:].split("?")[0].split("#")[0]).resolve()
-    if path.is_file():
-        route.fulfill(path=str(path))
-    else:
-        route.fulfill(status=404, body="File not found", headers={"Content-Type": "text/plain"})

@@ -17,7 +17,7 @@ from hanim_tools.exchange import inline
 from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .helpers import H11, floats, element_matrix
+from .helpers import H11, element_matrix, floats
 
 BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
 

@@ -29,12 +29,12 @@ def test_full_pipeline_with_the_command_line_tools(tmp_path, layout):
     base = free_ports(16)
     port = base + 15
     truth, cal = tmp_path / "truth.npz", tmp_path / "cal.json"
-    # The wearer stands 4 s in the default pose: hanim-stream --reset asks once all sensors are live, and
-    # the server takes the reset after its 3 s countdown.
-    assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--hold", "4", "--no-send", "--out",
+    # The wearer stands 2 s in the default pose: hanim-stream --reset asks once all sensors are live, and
+    # the server takes the reset after its 1 s countdown.
+    assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--hold", "2", "--no-send", "--out",
                            str(truth), "--calibration-out", str(cal)], timeout=60).returncode == 0
     serve = Process("hanim-serve", "--port", port, "--sensor-port", base, "--calibration", cal, "--status-interval",
-                    "1", "--layout", layout)
+                    "1", "--layout", layout, "--reset-delay", "1")
     streams = []
     try:
         serve.wait_line("listening on")
@@ -43,7 +43,7 @@ def test_full_pipeline_with_the_command_line_tools(tmp_path, layout):
             args = ["--server", f"127.0.0.1:{port}", "--events", "--format", "jsonl", "-o", out, "--name", f"client{k}"]
             streams.append((Process("hanim-stream", *args, *(["--reset"] if k == 0 else [])), out))
             serve.wait_line(rf"client \d+ \(client{k}, .*\) streaming to")
-        simp = subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--hold", "4", "--port", str(base),
+        simp = subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--hold", "2", "--port", str(base),
                                "--layout", layout], timeout=60)
         assert simp.returncode == 0
         serve.wait_line(r"sensor \d+ \(\w+\) is stale")  # every frame of the motion has gone out
@@ -67,7 +67,7 @@ def test_full_pipeline_with_the_command_line_tools(tmp_path, layout):
             errs.append(np.degrees(quat.angle_between(q, q_local[obj["counter"] % len(q_local), 9])))
             angles.append(np.degrees(r[3]))
         errs = np.array(errs)
-        assert len(errs) > 700  # most of the 1200 frames: calibrated from about 3 s on
+        assert len(errs) > 700  # most of the 1000 frames: calibrated from about 1 s on
         assert np.sqrt(np.mean(errs**2)) < 4.0 and errs.max() < 10.0
         assert 85.0 < max(angles) < 95.0  # the arm really went up, by 90 degrees
 

@@ -13,7 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from hanim_tools.adapters.natsbus import Edge, NatsOptions, Publisher, connect, fetch_layout
+from hanim_tools.adapters.nats_edge import Edge
+from hanim_tools.adapters.natsbus import NatsOptions, Publisher, connect, fetch_layout
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.datagrams import STATUS_STALE

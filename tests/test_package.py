@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from .helpers import ANDYLOW
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ["hanim-rebase", "hanim-sim", "hanim-calibrate", "hanim-serve", "hanim-stream", "hanim-view", "hanim-demo"]
 
@@ -75,3 +77,23 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
         p = run(py, "-c", code, env={"HANIM_XITE_DIR": str(ROOT / "node_modules" / "x_ite" / "dist")})
         assert p.returncode == 0 and "x_ite" in p.stdout, p.stderr
     assert os.listdir(work)  # everything was written here, not in the checkout
+
+
+def test_the_conversion_path_imports_no_scipy_asyncio_or_network_library(tmp_path):
+    """hanim-rebase starts fast: converting (VRML97 to X3D, and X3D to its other encodings) imports neither
+    scipy nor asyncio nor any network or recording library."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys
+from hanim_tools.cli.rebase import main
+assert main([{str(ANDYLOW)!r}, "-o", {str(tmp_path / 'a.x3d')!r}, "-q"]) == 0
+assert main([{str(tmp_path / 'a.x3d')!r}, "-o", {str(tmp_path / 'a.x3dj')!r}, "-q"]) == 0
+assert main([{str(tmp_path / 'a.x3dj')!r}, "-o", {str(tmp_path / 'b.x3dv')!r}, "-q"]) == 0
+print(" ".join(sorted(m for m in sys.modules if m.split(".")[0] in {{
+    "scipy", "asyncio", "socket", "ssl", "nats", "websockets", "mcap", "pythonosc", "vqf", "trimesh", "pxr"}})))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""

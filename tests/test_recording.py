@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -19,9 +18,7 @@ from hanim_tools.motion.clip import angle_between
 from hanim_tools.recording import mcap_io as recording
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .helpers import free_ports
-
-BIN = Path(sys.executable).parent
+from .helpers import BIN, Process, free_ports, wait_port
 
 
 def _record(port: int, out: Path, *extra: str) -> subprocess.Popen:
@@ -114,7 +111,7 @@ def test_replay_serves_a_recording_to_clients_as_it_was(live, tmp_path):
     port = free_ports(1)
     replay = subprocess.Popen([str(BIN / "hanim-replay"), str(first), "--port", str(port), "--loop", "-q"])
     try:
-        time.sleep(1.0)
+        wait_port(port)
         second = tmp_path / "second.mcap"
         t0 = time.monotonic()
         rec = _record(port, second, "--duration", "4")
@@ -144,50 +141,48 @@ def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
     cal = tmp_path / "cal.json"
     assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
 
-    def serve(sensor_port: int, port: int) -> subprocess.Popen:
-        return subprocess.Popen([str(BIN / "hanim-serve"), "--port", str(port), "--sensor-port", str(sensor_port),
-                                 "--calibration", str(cal), "-q"])
+    def serve(sensor_port: int, port: int) -> Process:
+        p = Process("hanim-serve", "--port", port, "--sensor-port", sensor_port, "--calibration", cal)
+        p.wait_line("listening on")
+        return p
 
     def sim(port: int) -> None:
         assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--count", "300", "--port",
                                str(port), "-q"], timeout=60).returncode == 0
 
-    def stop(p: subprocess.Popen) -> None:
-        p.send_signal(signal.SIGINT)
-        p.communicate(timeout=15)
+    def record(server: Process, port: int, out: Path) -> Process:
+        rec = Process("hanim-record", "--server", f"127.0.0.1:{port}", "-o", out)
+        rec.wait_line("streaming from")
+        return rec
 
     # A: live.
     a_serve = serve(base, base + 15)
     try:
-        time.sleep(1.0)
-        a_rec = _record(base + 15, tmp_path / "a.mcap")
-        time.sleep(1.0)
+        a_rec = record(a_serve, base + 15, tmp_path / "a.mcap")
         sim(base)
-        time.sleep(0.5)
-        stop(a_rec)
+        a_serve.wait_line(r"sensor \d+ \(\w+\) is stale")  # every frame of the samples has gone out
+        assert a_rec.stop()[0] == 0
     finally:
-        stop(a_serve)
+        a_serve.stop()
     # B: the same samples, captured raw from the sensor ports.
     raw = tmp_path / "raw.mcap"
-    b_rec = subprocess.Popen([str(BIN / "hanim-record"), "--sensor-port", str(base + 16), "-o", str(raw), "-q"])
-    time.sleep(1.0)
+    b_rec = Process("hanim-record", "--sensor-port", base + 16, "-o", raw)
+    b_rec.wait_line("recording sensor datagrams on UDP")
     sim(base + 16)
-    time.sleep(0.3)
-    stop(b_rec)
+    b_rec.wait_line(" 2250 sensor datagrams recorded")  # 300 instants of 15 sensors, two samples a datagram
+    assert b_rec.stop()[0] == 0
     captured = recording.read_sensors(raw)
     assert captured.complete and len(captured.datagrams) >= 300
     # C: the raw recording replayed into a second server.
     c_serve = serve(base + 31, base + 46)
     try:
-        time.sleep(1.0)
-        c_rec = _record(base + 46, tmp_path / "c.mcap")
-        time.sleep(1.0)
+        c_rec = record(c_serve, base + 46, tmp_path / "c.mcap")
         r = subprocess.run([str(BIN / "hanim-replay"), str(raw), "--sensor-port", str(base + 31), "-q"], timeout=60)
         assert r.returncode == 0
-        time.sleep(0.5)
-        stop(c_rec)
+        c_serve.wait_line(r"sensor \d+ \(\w+\) is stale")
+        assert c_rec.stop()[0] == 0
     finally:
-        stop(c_serve)
+        c_serve.stop()
 
     # The estimates themselves, computed here from the raw capture: each sample through a decoder
     # and a sensor bank with the server's calibration and estimator, one sample at a time.

@@ -13,7 +13,7 @@ from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.humanoid import extract
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .helpers import BODY, H11, PROTOS, floats, element_matrix, x3d_schema
+from .helpers import BODY, H11, PROTOS, element_matrix, floats, x3d_schema
 
 
 def _convert(text: str, name: str = "a.wrl", **options) -> bytes:

@@ -15,8 +15,8 @@ import pytest
 from hanim_tools.cli.common import stop_processes
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .browser import open_viewer, require_browser
-from .helpers import BIN, ROOT, free_ports, start, stop, wait_url
+from .browser import launch, open_viewer, require_browser
+from .helpers import BIN, ROOT, free_ports, start, stop, wait_port, wait_url
 
 
 def png_array(data: bytes) -> np.ndarray:
@@ -36,7 +36,7 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
     serve = start(["hanim-serve", "--port", str(port), "--sensor-port", str(base), "--calibration", str(cal), "-q"])
     simp = view = None
     try:
-        time.sleep(1.0)
+        wait_port(port)
         simp = start(["hanim-sim", "--motion", "arm-raise", "--loop", "--port", str(base), "-q"])
         view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port", str(http),
                       "-q"], stdout=subprocess.PIPE, text=True)
@@ -71,7 +71,8 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
             down = png_array(page.screenshot())
             angles, up = [], None
             t0 = time.time()
-            while time.time() - t0 < 9.0:
+            # Watch the arm go up, until it is up and the picture taken (at most one 8 s cycle and a bit).
+            while time.time() - t0 < 9.0 and not (up is not None and max(angles) >= 84.0):
                 r = page.evaluate("window.hanimViewer.rotationOf('l_shoulder')")
                 angles.append(np.degrees(r[3]))
                 if up is None and 380 <= counter() <= 440:
@@ -151,7 +152,7 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
     view_cmd = ["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--x3d", str(plain),
                 "--http-port", str(http), "-q"]
     try:
-        time.sleep(1.0)
+        wait_port(port)
         simp = start(["hanim-sim", "--motion", "arm-raise", "--loop", "--mount", "none", "--port", str(base), "-q"])
         view = start(view_cmd, stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
@@ -190,34 +191,55 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
 
 def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
     """Each corpus humanoid, converted, opens in X_ITE without an error (missing Inline files of the
-    corpus aside: they are not shipped with it)."""
+    corpus aside: they are not shipped with it), with its humanoid and joints: one page loads each."""
     require_browser()
     from playwright.sync_api import sync_playwright
 
+    from hanim_tools import files
+    from hanim_tools.humanoid.rebase import rebase
+
+    from .browser import SITE_BASE, open_site, serve_site, x_ite_site
     from .helpers import CORPUS, FILES
 
     if not CORPUS.exists():
         pytest.skip(f"{CORPUS} is absent (it comes with ../shared)")
-    outs = []
+    site = x_ite_site(tmp_path / "site")
     for name in FILES:
-        out = tmp_path / f"{name}.x3d"
-        assert subprocess.run([str(BIN / "hanim-rebase"), str(CORPUS / name), "-o", str(out), "-q"]).returncode == 0
-        outs.append(out)
+        files.write_humanoid(rebase(files.read_humanoid(CORPUS / name)), str(site / f"{name}.x3d"))
     problems = {}
     with sync_playwright() as pw:
-        for out in outs:
-            http = free_ports(1)
-            view = start(["hanim-view", str(out), "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
-            try:
-                browser, page, console = open_viewer(pw, wait_url(view))
-                joints = page.evaluate("window.hanimViewer.config.joints.length")
-                browser.close()
-            finally:
-                stop(view)
+        browser = launch(pw)
+        page = browser.new_page()
+        serve_site(page, site)
+        console: list = []
+        page.on("console", lambda m: console.append((m.type, m.text)))
+        page.on("pageerror", lambda e: console.append(("pageerror", str(e))))
+        open_site(page)
+        for name in FILES:
+            del console[:]
+            joints = page.evaluate("""async (url) => {
+                const browser = X3D.getBrowser(document.querySelector("x3d-canvas"));
+                await browser.loadURL(new X3D.MFString(url));
+                let n = 0;
+                const seen = new Set();
+                const walk = (node) => {
+                    if (!node || seen.has(node)) return;
+                    seen.add(node);
+                    if (node.getNodeTypeName() === "HAnimHumanoid") n += node.joints.length;
+                    for (const fd of node.getFieldDefinitions()) {
+                        const v = node[fd.name];
+                        if (fd.dataType === X3D.X3DConstants.SFNode) walk(v);
+                        else if (fd.dataType === X3D.X3DConstants.MFNode && v) for (const c of v) walk(c);
+                    }
+                };
+                for (const r of browser.currentScene.rootNodes) walk(r);
+                return n;
+            }""", f"{SITE_BASE}/{name}.x3d")
             bad = [c for c in console if c[0] in ("pageerror", "error") and not re.search(
-                r"Inline|\.wrl|404|Not Found|Failed to load resource|Couldn't load URL", c[1])]
+                r"Inline|\.wrl|404|Not Found|Failed to load resource|Couldn't load URL|File not found", c[1])]
             if bad or not joints:
-                problems[out.name] = bad[:3] or "no joints"
+                problems[name] = bad[:3] or "no joints"
+        browser.close()
     assert problems == {}
 
 
@@ -282,7 +304,7 @@ def test_the_page_says_when_the_server_runs_on_nominal_calibration(tmp_path):
         serve = start(["hanim-serve", "--port", str(port), "--sensor-port", str(base), "-q", *extra])
         simp = view = None
         try:
-            time.sleep(1.0)
+            wait_port(port)
             simp = start(["hanim-sim", "--motion", "still", "--loop", "--port", str(base), "-q"])
             view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port",
                           str(http)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -325,10 +347,20 @@ def test_the_stage_camera_presets_grid_skeleton_and_joint_names_on_hover(tmp_pat
             browser, page, console = open_viewer(pw, url, {"width": 960, "height": 720})
             active = "X3D.getBrowser(document.querySelector('x3d-canvas')).activeViewpoint.description"
 
+            def still():
+                """The canvas once two shots in a row are alike: the viewpoint transition is over."""
+                last = None
+                for _ in range(60):
+                    shot = page.locator("x3d-canvas").screenshot()
+                    if shot == last:
+                        return png_array(shot)
+                    last = shot
+                    page.wait_for_timeout(100)
+                raise AssertionError("the picture did not settle within 6 s")
+
             def settled(name: str):
                 page.wait_for_function(f"{active} === '{name}'", timeout=5000)
-                time.sleep(1.5)  # the viewpoint transition (1 s) and a rendered frame
-                return png_array(page.locator("x3d-canvas").screenshot())
+                return still()
 
             shots = {"default": settled("default")}
             for name in ("front", "side", "top"):
@@ -337,11 +369,11 @@ def test_the_stage_camera_presets_grid_skeleton_and_joint_names_on_hover(tmp_pat
             page.click("#view-reset")
             shots["reset"] = settled("default")
             page.click("#show-grid")
-            shots["no grid"] = png_array(page.locator("x3d-canvas").screenshot())
+            shots["no grid"] = still()
             page.click("#show-grid")
             page.click("#show-skeleton")
-            time.sleep(0.5)
-            shots["skeleton"] = png_array(page.locator("x3d-canvas").screenshot())
+            page.wait_for_function("window.hanimViewer.skeletonShown()", timeout=5000)
+            shots["skeleton"] = still()
             shown = page.evaluate("window.hanimViewer.skeletonShown()")
             bones = page.evaluate("window.hanimViewer.bones")
             # The pointer over the middle of the canvas (the trunk in the default view) names its joint.
@@ -349,13 +381,15 @@ def test_the_stage_camera_presets_grid_skeleton_and_joint_names_on_hover(tmp_pat
             hovered = None
             for dx, dy in ((0, 0), (0, -30), (0, 30), (5, 10)):
                 page.mouse.move(box["x"] + box["width"] / 2 + dx, box["y"] + box["height"] / 2 + dy)
-                time.sleep(0.4)
+                try:
+                    page.wait_for_function("window.hanimViewer.hover", timeout=1500)
+                except Exception:  # noqa: BLE001 - not over a joint here: the next point
+                    continue
                 hovered = page.evaluate("window.hanimViewer.hover")
-                if hovered:
-                    break
+                break
             label = page.text_content("#hover")
             page.mouse.move(box["x"] + 5, box["y"] + 5)  # off the body: the name goes
-            time.sleep(0.4)
+            page.wait_for_selector("#hover", state="hidden", timeout=3000)
             gone = page.is_hidden("#hover")
             joints = page.evaluate("window.hanimViewer.config.joints")
             browser.close()
@@ -398,7 +432,7 @@ def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(t
     feeder = threading.Thread(target=run_trackers, args=([tracker], 60.0, lambda tr, t: {0: q}),
                               kwargs={"stop": stop_flag.is_set}, daemon=True)
     try:
-        time.sleep(1.0)
+        wait_port(port)
         feeder.start()
         view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port",
                       str(http), "-q"], stdout=subprocess.PIPE, text=True)

@@ -20,11 +20,10 @@ __all__ = ["EXIT_OK", "EXIT_USAGE", "run_command", "setup_logging", "add_common"
 EXIT_OK, EXIT_USAGE = 0, 2
 
 
-def add_common(p: argparse.ArgumentParser, *, quiet: bool = True) -> None:
+def add_common(p: argparse.ArgumentParser) -> None:
     """-v/--verbose, -q/--quiet and --version."""
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
-    if quiet:
-        p.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    p.add_argument("-q", "--quiet", action="store_true", help="only errors")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
 
 

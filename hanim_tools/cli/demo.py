@@ -26,7 +26,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor-port", type=int, default=8000, help="first sensor port (default 8000)")
     p.add_argument("--http-port", type=int, default=8080, help="port of the page (default 8080)")
     p.add_argument("--x3d", metavar="FILE", help="the humanoid to show (default the bundled Andy)")
-    add_common(p, quiet=False)
+    add_common(p)
     return p
 
 
@@ -56,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
                            "--http-port", str(args.http_port)]
             if args.x3d:
                 stream_args += ["--x3d", args.x3d]
+            if args.quiet:
+                stream_args.append("-q")
             print("hanim-demo: open the viewer URL below; Ctrl-C stops everything", flush=True)
             return stream_main(stream_args)
         finally:

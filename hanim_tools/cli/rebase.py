@@ -8,12 +8,16 @@ import os
 import sys
 from pathlib import Path
 
-from hanim_tools import __version__, files
-from hanim_tools.cli.common import EXIT_OK, Progress, add_common, run_command, setup_logging, verbosity
-from hanim_tools.errors import HanimError
-from hanim_tools.exchange.numfmt import format_floats
-from hanim_tools.files import read_text
-from hanim_tools.humanoid.rebase import RebaseOptions, load_rig, parse_ratio, rebase
+# The conversion does no heavy linear algebra: OpenBLAS's thread pool, made when numpy is imported,
+# would only cost start-up (a third of the CPU of a small conversion). Set before numpy is imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from hanim_tools import __version__, files  # noqa: E402
+from hanim_tools.cli.common import EXIT_OK, Progress, add_common, run_command, setup_logging, verbosity  # noqa: E402
+from hanim_tools.errors import HanimError  # noqa: E402
+from hanim_tools.exchange.numfmt import format_floats  # noqa: E402
+from hanim_tools.files import read_text  # noqa: E402
+from hanim_tools.humanoid.rebase import RebaseOptions, load_rig, parse_ratio, rebase  # noqa: E402
 
 __all__ = ["parser", "main", "convert"]
 

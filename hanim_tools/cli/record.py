@@ -89,12 +89,21 @@ async def _record_sensors(args) -> int:
                             bind=args.sensor_bind, sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"))
     try:
         capture.start()
+        log.info("recording sensor datagrams on UDP %s:%d-%d", args.sensor_bind, args.sensor_port,
+                 args.sensor_port + capture.ports - 1)
         stop = asyncio.Event()
         on_signals(stop.set)
-        try:
-            await asyncio.wait_for(stop.wait(), args.duration)
-        except asyncio.TimeoutError:
-            pass
+        start, said = asyncio.get_running_loop().time(), 0
+        while not stop.is_set():
+            try:
+                await asyncio.wait_for(stop.wait(), 1.0)
+            except asyncio.TimeoutError:
+                pass
+            if capture.datagrams != said:  # once a second while datagrams come
+                said = capture.datagrams
+                log.info("%d sensor datagrams recorded", said)
+            if args.duration and asyncio.get_running_loop().time() - start >= args.duration:
+                break
     finally:
         capture.finish()
         f.close()

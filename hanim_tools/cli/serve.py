@@ -9,7 +9,8 @@ import resource
 from pathlib import Path
 
 from hanim_tools import files
-from hanim_tools.adapters.natsbus import Edge, Publisher, connect, fetch_layout
+from hanim_tools.adapters.nats_edge import Edge
+from hanim_tools.adapters.natsbus import Publisher, connect, fetch_layout
 from hanim_tools.adapters.slimevr import load_assignments
 from hanim_tools.adapters.slimevr_input import SlimeVRInput
 from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity

@@ -10,7 +10,7 @@ import logging
 import sys
 
 from hanim_tools import files
-from hanim_tools.adapters.natsbus import NatsClient
+from hanim_tools.adapters.nats_edge import NatsClient
 from hanim_tools.adapters.vmc import VmcSink, joint_places
 from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
 from hanim_tools.cli.network import (

@@ -46,7 +46,7 @@ def parser() -> argparse.ArgumentParser:
                    "Andy); or a recording (.mcap) or hanim-sim ground truth (.npz) to play on a timeline")
     p.add_argument("--humanoid", metavar="FILE", help="with a recording: the humanoid to play it on (default Andy)")
     add_http(p)
-    add_common(p, quiet=False)
+    add_common(p)
     return p
 
 

@@ -18,9 +18,9 @@ import numpy as np
 
 from hanim_tools import scene
 from hanim_tools.errors import HumanoidError
+from hanim_tools.humanoid.content import KEEP_SHAPES, KEEP_TOTAL, MAX_SHAPES, SegmentContent, node_matrix, role
 from hanim_tools.humanoid.model import (
     IDENTITY_ROTATION,
-    Appearance,
     Humanoid,
     Joint,
     Kept,
@@ -28,20 +28,11 @@ from hanim_tools.humanoid.model import (
     Segment,
     Site,
     Skin,
-    _apply,
-    transform_matrix,
 )
-from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
 from hanim_tools.quat import sfrotation_from_matrix
 
 __all__ = ["from_scene", "role", "MAX_SHAPES", "KEEP_SHAPES", "KEEP_TOTAL"]
 
-MAX_SHAPES = 200_000  # shape instances expanded into meshes, or distinct placements measured; more is refused
-KEEP_SHAPES = 1_000  # a shared (DEF/USE) group standing for more shape instances is kept, not expanded
-KEEP_TOTAL = 20_000  # in a segment whose content expands to more, every shared group is kept
-_GROUPS = ("Group", "Transform", "Billboard", "Collision", "Anchor")  # what measurement walks through
-_FLATTEN = ("Group", "Transform")  # what is expanded into meshes; other grouping nodes keep their behaviour
-_POINT_GEOMETRY = ("IndexedFaceSet", "IndexedLineSet", "PointSet")  # rebased as points; other geometry kept
 # The fields of each H-Anim node that the model interprets; any other field the source sets is kept in
 # the node's ``extras`` and written back as it is (metadata, description, loa...). Bounding boxes of
 # joints, segments and sites are left out: the rebase moves what they bound and browsers compute them.
@@ -61,21 +52,6 @@ log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------
 # Extraction from a VRML97 scene.
-
-_ROLES = {"Humanoid", "Joint", "Segment", "Site", "Displacer"}
-
-
-def role(node: scene.Node) -> str | None:
-    """'Humanoid', 'Joint', 'Segment', 'Site' or 'Displacer' for H-Anim nodes, else None.
-
-    Recognises H-Anim 1.1 PROTO names, ``HAnim``-prefixed PROTO names and
-    the native X3D ``HAnim*`` node types.
-    """
-    t = node.type
-    if t.startswith("HAnim"):
-        t = t[5:]
-    return t if t in _ROLES else None
-
 
 def _vec3(value, default=(0.0, 0.0, 0.0)) -> np.ndarray:
     if value is None or isinstance(value, scene.IsLink):
@@ -98,11 +74,7 @@ def _floats(value) -> list[float]:
     return [float(v) for v in np.asarray(value, dtype=float).reshape(-1)]
 
 
-def _node_matrix(node: scene.Node) -> np.ndarray:
-    return transform_matrix(
-        node.get("translation", (0, 0, 0)), _rot(node.get("rotation")), node.get("scale", (1, 1, 1)),
-        _rot(node.get("scaleOrientation")), node.get("center", (0, 0, 0)),
-    )
+_node_matrix = node_matrix
 
 
 class _Extractor:
@@ -111,18 +83,11 @@ class _Extractor:
         self.warnings: list[str] = []
         self.seen_joints: set[int] = set()
         self.joint_lines: dict[str, int] = {}  # joint name -> the line it was first defined on
-        self.expanded: dict[tuple, list[Mesh]] = {}  # (grouping node, transform) -> its meshes
-        self.shapes = 0  # shape instances so far, DEF/USE expanded
-        self.kept: list[Kept] = []  # the current segment's kept content (see geometry)
-        self.sites: list[Site] = []  # the current segment's sites found under its Transforms
+        self.content = SegmentContent(scene, self.site)
         self.weight_mismatches: list[tuple[str, int, int, int]] = []  # joint, line, indices, weights
         self.segment_lines: dict[str, int] = {}  # segment name -> the line it was first defined on
         self.renamed: dict[str, list[str]] = {}  # "joint"/"segment" -> what was said of each renaming
         self.not_x3d: dict[str, list[int]] = {}  # "HAnimJoint.field" -> source lines: fields X3D does not have
-        self.keep_shared = False  # the current segment expands past KEEP_TOTAL: keep all its shared groups
-        self.kept_kinds: dict[str, int] = {}  # node types kept as they are, with counts (for the report)
-        self._refs: dict[int, int] | None = None  # references to each node in the scene
-        self._instances: dict[int, int] = {}  # shape instances a node stands for
 
     def unique_name(self, kind: str, name: str, node: scene.Node, lines: dict[str, int]) -> str:
         """``name``, or when an earlier joint (segment) has it, the first free ``name_2``, ``name_3``...
@@ -257,13 +222,13 @@ class _Extractor:
         skin = Skin(points, name=coord.def_name,
                     normals=None if normal is None else np.asarray(normal.get("vector"), dtype=float).reshape(-1, 3))
         for node in shapes:
-            self.kept = []
-            for m in self.geometry(node, np.eye(4), "skin"):
+            self.content.kept = []
+            for m in self.content.geometry(node, np.eye(4), "skin"):
                 if m.points.shape != points.shape or not np.array_equal(m.points, points):
                     self.warn(node, "a skin shape does not use the humanoid's skinCoord; kept with its own points")
                 skin.meshes.append(m)
-            if self.kept:
-                raise HumanoidError(f"{self.scene.filename}:{node.line}: the skin holds a {self.kept[0].node.type} "
+            if self.content.kept:
+                raise HumanoidError(f"{self.scene.filename}:{node.line}: the skin holds a {self.content.kept[0].node.type} "
                                     "that is not a shape of point geometry; a skin must be made of those")
         return skin
 
@@ -352,8 +317,8 @@ class _Extractor:
                     j.segment = Segment(f"{j.name}_segment")
                 j.segment.sites.append(self.site(child, own))
             else:
-                self.kept, self.sites, self.keep_shared = loose_kept, loose_sites, False
-                loose.extend(self.geometry(child, own, j.name))
+                self.content.into(loose_kept, loose_sites, False)
+                loose.extend(self.content.geometry(child, own, j.name))
         if loose or loose_kept or loose_sites:
             if loose or loose_kept:
                 self.warn(node, f"joint {j.name} holds geometry outside a segment; it is kept in its segment")
@@ -379,9 +344,9 @@ class _Extractor:
         seg.displacers = [d for d in (node.get("displacers") or []) if role(d) == "Displacer"]
         if seg.displacers and seg.coord is None:
             self.warn(node, f"segment {name} has displacers but no coord for them to move")
-        self.kept, self.sites = seg.kept, seg.sites
-        keep = self.keep_shared = sum(self.instances(c) for c in node.get("children") or []
-                                      if isinstance(c, scene.Node) and role(c) is None) > KEEP_TOTAL
+        keep = sum(self.content.instances(c) for c in node.get("children") or []
+                   if isinstance(c, scene.Node) and role(c) is None) > KEEP_TOTAL
+        self.content.into(seg.kept, seg.sites, keep)
         for child in node.get("children") or []:
             r = role(child)
             if r == "Joint":
@@ -389,11 +354,11 @@ class _Extractor:
                 sub = self.joint_tree(child, joint)
                 if sub is not None:
                     joint.children.append(sub)
-                self.kept, self.sites, self.keep_shared = seg.kept, seg.sites, keep
+                self.content.into(seg.kept, seg.sites, keep)
             elif r == "Site":
                 seg.sites.append(self.site(child, own))
             else:
-                seg.meshes.extend(self.geometry(child, own, str(name)))
+                seg.meshes.extend(self.content.geometry(child, own, str(name)))
         if isinstance(coord, scene.Node):
             for m in seg.meshes:  # shapes drawing the segment's own coord, which the displacers move
                 m.shares_coord = m.coord_id == id(coord) and np.array_equal(m.points, seg.coord)
@@ -419,192 +384,6 @@ class _Extractor:
             return self.site(node, np.eye(4))
         label = node.def_name or f"viewpoint{index}"
         return Site(f"{label}_view", children=[node])
-
-    def geometry(self, node: scene.Node, M: np.ndarray, owner: str) -> list[Mesh]:
-        """Meshes of a segment's child, baked into the owner's frame; what is not point geometry is kept.
-
-        Group and Transform are expanded, and shapes of point geometry
-        (IndexedFaceSet, IndexedLineSet, PointSet) become meshes, which the
-        rebase measures and shifts. Everything else stays as the scene has it,
-        placed by the transform above it (:class:`~hanim_tools.humanoid.model.Kept`):
-        primitives, Text and other geometry, Inline, Billboard, LOD, Switch,
-        Anchor, sensors, lights, sounds. So does a large DEF/USE group.
-
-        A grouping node met again (DEF/USE) under the same transform gives the
-        meshes it gave before, so shared content costs its size once; the shapes
-        it expands to are counted against :data:`MAX_SHAPES`.
-        """
-        t = node.type
-        if t in _FLATTEN:
-            if self.references(node) > 1 and (self.keep_shared or self.instances(node) > KEEP_SHAPES):
-                self.keep(node, M, owner)
-                return []
-            if t == "Transform":
-                M = M @ _node_matrix(node)
-            key = (id(node), M.tobytes())
-            out = self.expanded.get(key)
-            if out is not None:  # met again: its shapes count once more
-                self._count(node, len(out))
-                return out
-            out = []
-            for c in node.get("children") or []:
-                out.extend(self.geometry(c, M, owner))
-            self.expanded[key] = out
-            return out
-        if role(node) == "Site":  # a Site under the segment's Transforms: a site of the segment, placed
-            self.sites.append(self.site(node, M))
-            return []
-        if t == "Shape":
-            geom = node.get("geometry")
-            if isinstance(geom, scene.Node) and geom.type not in _POINT_GEOMETRY:
-                self.keep(node, M, owner)
-                return []
-            self._count(node, 1)
-            mesh = self.shape(node, M, owner)
-            return [] if mesh is None else [mesh]
-        self.keep(node, M, owner)
-        return []
-
-    def keep(self, node: scene.Node, M: np.ndarray, owner: str) -> None:
-        self.kept.append(Kept(node, M.copy(), self.placed_points(node, M, owner), self.instances(node)))
-        self.kept_kinds[node.type] = self.kept_kinds.get(node.type, 0) + 1
-
-    def references(self, node: scene.Node) -> int:
-        """How many fields in the scene hold this node (DEF/USE sharing makes it more than one)."""
-        if self._refs is None:
-            refs: dict[int, int] = {}
-            for n in self.scene.walk():
-                for value in n.fields.values():
-                    for v in (value if isinstance(value, list) else [value]):
-                        if isinstance(v, scene.Node):
-                            refs[id(v)] = refs.get(id(v), 0) + 1
-            self._refs = refs
-        return self._refs.get(id(node), 0)
-
-    def instances(self, node: scene.Node) -> int:
-        """The shape instances ``node`` stands for, DEF/USE expanded (memoized: linear in the scene)."""
-        got = self._instances.get(id(node))
-        if got is None:
-            t = node.type
-            if t == "Shape":
-                got = 1
-            elif t in _GROUPS:
-                got = sum(self.instances(c) for c in node.get("children") or [] if isinstance(c, scene.Node))
-            elif t == "Switch":
-                choice, which = node.get("choice") or [], int(node.get("whichChoice", -1))
-                got = self.instances(choice[which]) if 0 <= which < len(choice) else 0
-            elif t == "LOD":
-                levels = node.get("level") or []
-                got = self.instances(levels[0]) if levels else 0
-            else:
-                got = 0
-            self._instances[id(node)] = got
-        return got
-
-    def placed_points(self, node: scene.Node, M: np.ndarray, owner: str) -> np.ndarray:
-        """The vertex positions of ``node``'s geometry under ``M``, each distinct placement once.
-
-        A shared subtree met again under the same transform adds nothing, so
-        this is linear in the distinct placements; more than MAX_SHAPES of them
-        is refused.
-        """
-        seen: set[tuple] = set()
-        out: list[np.ndarray] = []
-        stack = [(node, M)]
-        while stack:
-            n, m = stack.pop()
-            key = (id(n), m.tobytes())
-            if key in seen:
-                continue
-            seen.add(key)
-            if len(seen) > MAX_SHAPES:
-                raise HumanoidError(f"{self.scene.filename}:{node.line}: {node.type} {node.def_name or ''} has "
-                                    f"more than {MAX_SHAPES} distinct placements of its shapes; refused")
-            t = n.type
-            if t in _GROUPS:
-                if t == "Transform":
-                    m = m @ _node_matrix(n)
-                stack.extend((c, m) for c in n.get("children") or [] if isinstance(c, scene.Node))
-            elif t == "Switch":
-                choice, which = n.get("choice") or [], int(n.get("whichChoice", -1))
-                if 0 <= which < len(choice):
-                    stack.append((choice[which], m))
-            elif t == "LOD":
-                levels = n.get("level") or []
-                if levels:
-                    stack.append((levels[0], m))
-            elif t == "Shape":
-                geom = n.get("geometry")
-                if not isinstance(geom, scene.Node):
-                    continue
-                if geom.type in _POINT_GEOMETRY:
-                    mesh = self.shape(n, m, owner)
-                    if mesh is not None:
-                        out.append(mesh.points)
-                elif geom.type in PRIMITIVES:
-                    out.append(_apply(m, tessellate(geom)[0]))
-                elif isinstance(geom.get("coord"), scene.Node):
-                    coord = geom.get("coord")
-                    out.append(_apply(m, np.asarray(coord.get("point", np.zeros((0, 3))), float).reshape(-1, 3)))
-        pts = np.concatenate(out) if out else np.zeros((0, 3))
-        return np.unique(pts, axis=0) if len(pts) else pts
-
-    def _count(self, node: scene.Node, n: int) -> None:
-        self.shapes += n
-        if self.shapes > MAX_SHAPES:
-            raise HumanoidError(f"{self.scene.filename}:{node.line}: DEF/USE sharing expands the humanoid to "
-                                f"more than {MAX_SHAPES} shapes; refused")
-
-    def shape(self, node: scene.Node, M: np.ndarray, owner: str) -> Mesh | None:
-        geom = node.get("geometry")
-        app = node.get("appearance")
-        appearance = self.appearance(app) if isinstance(app, scene.Node) else None
-        if geom is None:
-            return None
-        kind = geom.type
-        if kind in _POINT_GEOMETRY:
-            coord = geom.get("coord")
-            if coord is None:
-                return None
-            points = np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
-            index = np.asarray(geom.get("coordIndex", np.zeros(0, dtype=np.int64)), dtype=np.int64).reshape(-1)
-            if index.size and (index.max() >= len(points) or index.min() < -1):
-                raise HumanoidError(
-                    f"{self.scene.filename}:{geom.line}: coordIndex of {kind} in segment {owner} "
-                    f"refers to vertex {int(index.max())} but Coordinate has {len(points)} points")
-            fields = {k: v for k, v in geom.fields.items()
-                      if k not in ("coord", "coordIndex", "normal", "texCoord", "color")}
-        else:
-            raise HumanoidError(
-                f"{self.scene.filename}:{geom.line}: {kind} geometry in segment {owner} "
-                "is not supported (use IndexedFaceSet, IndexedLineSet, PointSet or a primitive)")
-        pts = _apply(M, points)
-        normals = tex = colors = None
-        if geom.type == kind:
-            nnode = geom.get("normal")
-            if isinstance(nnode, scene.Node):
-                normals = np.asarray(nnode.get("vector", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
-                if not np.array_equal(M, np.eye(4)):
-                    normals = normals @ np.linalg.inv(M[:3, :3])
-                    lengths = np.linalg.norm(normals, axis=1, keepdims=True)
-                    normals = normals / np.where(lengths == 0, 1, lengths)
-            tnode = geom.get("texCoord")
-            if isinstance(tnode, scene.Node):
-                tex = np.asarray(tnode.get("point", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
-            cnode = geom.get("color")
-            if isinstance(cnode, scene.Node):
-                colors = np.asarray(cnode.get("color", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
-        coord = geom.get("coord")
-        return Mesh(kind, pts, index, fields, normals, tex, colors, appearance,
-                    name=geom.def_name, key=(id(geom), M.tobytes()),
-                    coord_id=id(coord) if isinstance(coord, scene.Node) and np.array_equal(M, np.eye(4)) else None)
-
-    def appearance(self, node: scene.Node) -> Appearance:
-        cache = self.__dict__.setdefault("_appearances", {})
-        if id(node) not in cache:
-            cache[id(node)] = Appearance(node)
-        return cache[id(node)]
-
 
 def from_scene(scene: scene.Scene) -> Humanoid:
     """The first H-Anim humanoid of a parsed VRML97 scene, in the humanoid frame.

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Iterable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -87,22 +87,6 @@ class Clip:
         return float(self.times[-1] - self.times[0]) if len(self.times) else 0.0
 
     # -- construction ---------------------------------------------------------
-    @classmethod
-    def from_poses(cls, names: Sequence[str], parents: Sequence[int], poses: Iterable, rate: float) -> Clip:
-        """From poses (each (J, 4) w, x, y, z, or {joint: (w, x, y, z)}) at ``rate`` Hz."""
-        rows = []
-        for pose in poses:
-            if isinstance(pose, Mapping):
-                row = np.tile(quat.identity(), (len(names), 1))
-                for k, n in enumerate(names):
-                    if n in pose:
-                        row[k] = pose[n]
-                rows.append(row)
-            else:
-                rows.append(np.asarray(pose, dtype=float))
-        rot = np.array(rows).reshape(-1, len(names), 4)
-        return cls(list(names), list(parents), rate, np.arange(len(rot)) / rate, rot)
-
     @classmethod
     def from_truth(cls, data: Mapping[str, np.ndarray]) -> Clip:
         """From ``hanim-sim --out`` ground truth (the npz arrays): its joint-local orientations."""

@@ -165,7 +165,7 @@ class MutupServer:
                 if cfg.bind not in ("", "0.0.0.0"):
                     # Send the group's datagrams out of the interface the server is bound to.
                     sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(cfg.bind))
-            self.core.udp_port = sock.getsockname()[1]
+            self.core.links.udp_port = sock.getsockname()[1]
             for source in self.sources:
                 if getattr(source, "decides_resets", False):
                     for pid in self.roster.ids:
@@ -195,7 +195,7 @@ class MutupServer:
     def ports(self) -> tuple[int, int]:
         """(TCP control port, UDP data port) actually bound (useful with port 0)."""
         tcp = self._tcp.sockets[0].getsockname()[1] if self._tcp else 0
-        return tcp, self.core.udp_port
+        return tcp, self.core.links.udp_port
 
     async def serve_forever(self) -> None:
         await self._closed.wait()

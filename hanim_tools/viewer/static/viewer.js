@@ -122,7 +122,7 @@ async function main() {
       state.connected = false;
       showConnection();
       setTimeout(connect, backoff);
-      backoff = Math.min(backoff * 2, 5000);
+      backoff = Math.min(backoff * 2, 2000);  // a local viewer comes back within seconds: try every 2 s at most
     };
     ws.onmessage = (ev) => {
       const msg = JSON.parse(ev.data);

@@ -1,0 +1,238 @@
+"""What reads from NATS: an edge (a MUTUP server's source, fed by an origin's subjects) and a direct
+subscriber (a performer's frames straight from NATS, with a MutupClient's interface).
+
+Edges validate what they take: a frame is a frame of the layout they serve, or nothing; events are
+parsed with the control link's bounds (docs/scaling.md says what NATS permissions must still guard).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+
+import numpy as np
+
+from hanim_tools.adapters import cancel_and_wait
+from hanim_tools.adapters.natsbus import NatsOptions, connect, fetch_layout, parse_event, subjects
+from hanim_tools.errors import RemoteProtocolError
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
+
+__all__ = ["Edge", "NatsClient"]
+
+log = logging.getLogger(__name__)
+
+
+class Edge:
+    """The source of a MUTUP server fed from NATS: it serves its own clients what an origin publishes.
+
+    The server is made with ``layout="none"`` and the performers asked for (their layouts fetched
+    from the origin). The server numbers each performer's frames anew, so an origin's restart is not
+    a jump back for its clients; when no frame came for ``stale_after`` the edge sends the last one
+    every 0.1 s with every sensor marked stale, until the origin is back. Resets are the origin's:
+    a client's request goes to it over NATS, and its resets and countdowns come back on ``.events``.
+    """
+
+    decides_resets = True
+
+    def __init__(self, nc, performers: list[str], prefix: str = "hanim", watchers: list | None = None) -> None:
+        self.nc = nc
+        if watchers is not None:
+            watchers.append(self)  # told when NATS goes and comes back (connect's watchers)
+        self.prefix = prefix
+        self.names = performers
+        self.subjects = {name: subjects(prefix, name) for name in performers}
+        self._feed = None
+        self._n = 0
+        self._stale_after = 0.2
+        self._last: dict[int, bytes] = {}
+        self._heard: dict[int, float] = {}
+        self._subs: list = []
+        self._task: asyncio.Task | None = None
+        self.frames = 0
+        self.bad = 0
+        self.stale_frames = 0
+
+    async def start(self, feed) -> None:
+        self._feed = feed
+        self._n = feed.config.n_sensors
+        self._stale_after = feed.config.stale_after
+        for pid, name in feed.roster.members:
+            subj = self.subjects[name]
+            self._heard[pid] = -float("inf")
+            self._subs.append(await self.nc.subscribe(subj["frames"], cb=self._frames(pid)))
+            self._subs.append(await self.nc.subscribe(subj["events"], cb=self._events(pid)))
+        self._task = asyncio.ensure_future(self._watch())
+        log.info("edge: serving %s from NATS", ", ".join(s["frames"] for s in self.subjects.values()))
+
+    async def close(self) -> None:
+        await cancel_and_wait(self._task)
+        try:
+            await self.nc.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def nats_down(self) -> None:
+        if self._feed is not None:
+            self._feed.upstream("down", "the edge lost its NATS connection; reconnecting")
+
+    def nats_up(self) -> None:
+        if self._feed is not None:
+            self._feed.upstream("connected", "")
+
+    def _frames(self, pid: int):
+        async def on(msg) -> None:
+            data = msg.data
+            try:
+                D.decode_frame(data, self._n)  # what goes to the clients is a frame, or nothing
+            except RemoteProtocolError:
+                self.bad += 1
+                return
+            self._heard[pid] = time.monotonic()
+            self._last[pid] = data
+            self._feed.frames(pid, [data], renumber=True)  # the origin's timestamp kept
+            self.frames += 1
+
+        return on
+
+    def _events(self, pid: int):
+        async def on(msg) -> None:
+            ev = parse_event(msg.data)
+            if ev is None:
+                self.bad += 1
+                return
+            kind = ev["type"]
+            if kind == "reset":
+                notice = E.ResetNotice.from_json(ev)
+                if notice is not None:
+                    # The origin's frame number: the edge renumbers, so the reset is taken at its next frame.
+                    self._feed.relay_reset(pid, notice.kind, notice.by)
+            elif kind == "reset_pending":
+                pending = E.ResetPending.from_json(ev)
+                if pending is not None:
+                    self._feed.relay_pending(pid, pending)
+
+        return on
+
+    async def _watch(self) -> None:
+        while True:
+            await asyncio.sleep(0.1)
+            now = time.monotonic()
+            for pid, heard in self._heard.items():
+                last = self._last.get(pid)
+                if last is None or now - heard <= self._stale_after:
+                    continue
+                frame = D.decode_frame(last, self._n)
+                status = frame.status | np.where(frame.present, D.STATUS_STALE, 0).astype(np.uint8)
+                self._feed.frames(pid, [D.encode_frame(0, frame.counter, time.time_ns() // 1000, frame.quats, status,
+                                                       performer=pid)], renumber=True)
+                self.stale_frames += 1
+
+    def reset(self, pid: int, kind: str, by: str) -> None:
+        """A reset asked for by one of this edge's clients goes to the origin, whose countdown decides."""
+        asyncio.ensure_future(self._request_reset(pid, kind, by))
+
+    async def _request_reset(self, pid: int, kind: str, by: str) -> None:
+        name = self._feed.roster.name_of(pid)
+        try:
+            await self.nc.request(self.subjects[name]["control"],
+                                  json.dumps({"type": "reset", "kind": kind, "by": by}).encode(), timeout=1.0)
+        except Exception as exc:  # noqa: BLE001 - the origin is away: say so, do not fail the client
+            log.warning("edge: reset of %s not passed to the origin: %s", name, exc)
+
+
+class NatsClient:
+    """A direct subscriber: frames of one performer straight from NATS, with the interface of a
+    :class:`~hanim_tools.mutup.client.MutupClient` that :func:`hanim_tools.stream.stream` uses."""
+
+    def __init__(self, opts: NatsOptions, performer: str) -> None:
+        self.opts = opts
+        self.performer = performer
+        self.performers = [performer]
+        self.subjects = subjects(opts.prefix, performer)
+        self.layout: E.Layout | None = None
+        self.receiver = D.FrameReceiver()
+        self.connected = asyncio.Event()
+        self.panel = None
+        self.upstream = E.Upstream("connected")
+        self.multicast_joined = False
+        self._queue: asyncio.Queue = asyncio.Queue(maxsize=256)
+        self._resets: list[E.ResetNotice] = []
+        self._pending: list[E.ResetPending] = []
+        self._pid = 0
+        self._last_seq = 0
+        self.nc = None
+
+    async def start(self) -> None:
+        self.nc = await connect(self.opts, on_down=self.connected.clear, on_up=self.connected.set)
+        self.layout = await fetch_layout(self.nc, self.opts.prefix, self.performer)
+        self._pid = self.layout.roster.id_of(self.performer) or 0
+        self.receiver = D.FrameReceiver(self.layout.sensors)
+        await self.nc.subscribe(self.subjects["frames"], cb=self._on_frame)
+        await self.nc.subscribe(self.subjects["events"], cb=self._on_event)
+        self.connected.set()
+
+    async def _on_frame(self, msg) -> None:
+        f = self.receiver.feed(msg.data)
+        if f is None:
+            return
+        self._last_seq = f.seq
+        if self._queue.full():
+            self._queue.get_nowait()
+        self._queue.put_nowait(f)
+
+    async def _on_event(self, msg) -> None:
+        ev = parse_event(msg.data)
+        if ev is None:
+            return
+        if ev["type"] == "reset":
+            notice = E.ResetNotice.from_json(ev)
+            if notice is not None:
+                self._resets.append(notice)
+                del self._resets[:-16]
+        elif ev["type"] == "reset_pending":
+            pending = E.ResetPending.from_json(ev)
+            if pending is not None:
+                self._pending.append(pending)
+                del self._pending[:-16]
+        elif ev["type"] == "layout":
+            try:
+                self.layout = E.Layout.from_json(ev)
+            except RemoteProtocolError:
+                pass
+
+    async def frames(self):
+        if self.nc is None:
+            await self.start()
+        while True:
+            f = await self._queue.get()
+            if f.performer == self._pid:
+                yield f
+
+    def take_resets(self) -> list[E.ResetNotice]:
+        out, self._resets = self._resets, []
+        return out
+
+    def take_pending(self) -> list[E.ResetPending]:
+        out, self._pending = self._pending, []
+        return out
+
+    async def request_reset(self, kind: str = "full", performer: str = "") -> None:
+        try:
+            await self.nc.request(self.subjects["control"],
+                                  json.dumps({"type": "reset", "kind": kind, "by": self.opts.name}).encode(),
+                                  timeout=1.0)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("NATS: reset not passed to the origin: %s", exc)
+
+    async def request_assign(self, tracker: str, joint: str) -> None:
+        log.warning("NATS: trackers are assigned at the origin's hanim-serve")
+
+    async def close(self) -> None:
+        if self.nc is not None:
+            try:
+                await self.nc.close()
+            except Exception:  # noqa: BLE001
+                pass

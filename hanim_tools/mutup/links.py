@@ -1,0 +1,271 @@
+"""The clients' links, sans-I/O: who is connected, logged in and streaming, and where their frames go.
+
+:class:`ClientLinks` is the part of the server's core (:mod:`.core`) that owns the control links
+(one :class:`~.protocol.ServerConnection` each) and the proven data addresses: admission (the
+pre-login pool, per address, the oldest evicted when full; login against the client limit, per
+address), deadlines, drops and their reasons, tokens to unproven addresses (one bucket for all),
+and the routing of each performer's frames to the clients that follow it. What a logged-in client
+asks for (the status, a reset, an assignment) is handed back to the core, which decides.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+from hanim_tools.errors import ProtocolError
+from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
+from hanim_tools.mutup import protocol as P
+from hanim_tools.mutup.actions import Close, Refuse, SendControl, SendDatagram
+from hanim_tools.mutup.config import ServerConfig, ServerStats
+
+__all__ = ["ClientLinks", "Client"]
+
+log = logging.getLogger("hanim_tools.mutup.server")
+
+_REQUESTS = (E.StatusRequest, E.ResetRequest, E.AssignRequest)
+
+
+class Client:
+    """One client's state in the core: its control link, address, the performers it follows, its rates."""
+
+    __slots__ = ("conn", "peer", "logged_in", "performers", "last_reset", "resets_dropped", "last_assign")
+
+    def __init__(self, conn: P.ServerConnection, peer: str) -> None:
+        self.conn = conn
+        self.peer = peer
+        self.logged_in = False
+        self.performers: set[int] | None = None  # the performers it follows (None: all)
+        self.last_reset = -float("inf")
+        self.resets_dropped = 0
+        self.last_assign = -float("inf")
+
+
+class ClientLinks:
+    """Every client of the server. ``layout()`` gives the welcome's layout; ``roster`` names the
+    performers a client may follow."""
+
+    def __init__(self, config: ServerConfig, stats: ServerStats, roster: E.Roster,
+                 layout: Callable[[], E.Layout]) -> None:
+        c = self.cfg = config
+        self.stats = stats
+        self.roster = roster
+        self.layout = layout
+        self.udp_port = 0
+        self.timeouts = P.Timeouts(login=c.login_timeout, handshake=c.handshake_timeout, keepalive=c.keepalive,
+                                   client=c.client_timeout)
+        self._clients: dict[int, Client] = {}
+        self._pending_by_ip: dict[str, int] = {}
+        self._sessions = 0
+        self._targets: dict[int, tuple] = {}
+        self._token_budget = c.token_rate
+        self._token_time = -float("inf")
+
+    # -- who is here --------------------------------------------------------------------------------
+    def has(self, session: int) -> bool:
+        return session in self._clients
+
+    def __len__(self) -> int:
+        return len(self._clients)
+
+    def follows(self, client: Client, pid: int) -> bool:
+        return client.performers is None or pid in client.performers
+
+    def streaming(self) -> list[Client]:
+        return [c for c in self._clients.values() if c.conn.state is P.State.STREAMING]
+
+    def followers(self, pid: int) -> list[Client]:
+        """The clients past the welcome that follow performer ``pid``."""
+        return [c for c in self._clients.values() if self.follows(c, pid)]
+
+    def flush(self, session: int) -> list:
+        client = self._clients.get(session)
+        return self._flush(client) if client is not None else []
+
+    def _flush(self, client: Client) -> list:
+        data = client.conn.data_to_send()
+        return [SendControl(client.conn.session, data)] if data else []
+
+    def tell(self, clients, say: Callable[[P.ServerConnection], None]) -> list:
+        """``say(conn)`` to each of ``clients``, and what that has them send."""
+        out: list = []
+        for c in clients:
+            say(c.conn)
+            out += self._flush(c)
+        return out
+
+    # -- control links ------------------------------------------------------------------------------
+    def accept(self, peer: str, now: float) -> tuple[int | None, list]:
+        """A new TCP connection from ``peer``: its session (None: refused) and the actions."""
+        cfg = self.cfg
+        if self._pending_by_ip.get(peer, 0) >= cfg.pending_per_address:
+            self.stats.busy += 1
+            return None, [Refuse(P.encode_control({"type": "error", "code": "busy",
+                                                   "reason": f"too many connections logging in from {peer}"}))]
+        out: list = []
+        pending = [cl for cl in self._clients.values() if not cl.logged_in]
+        if len(pending) >= cfg.max_pending:
+            # A full pool makes room by dropping its oldest member: an attacker must then open
+            # connections faster than a real client logs in to keep it out.
+            oldest = min(pending, key=lambda cl: cl.conn.created)
+            self.stats.pending_evicted += 1
+            out += self._drop(oldest, "pre-login pool full; oldest dropped", code="busy")
+        self._sessions = (self._sessions + 1) & 0xFFFFFFFF or 1
+        conn = P.ServerConnection(secret=cfg.secret, now=now, session=self._sessions, timeouts=self.timeouts)
+        client = Client(conn, peer)
+        self._clients[conn.session] = client
+        self._pending_by_ip[peer] = self._pending_by_ip.get(peer, 0) + 1
+        self.stats.clients_total += 1
+        return conn.session, out + self._flush(client)
+
+    def deadline(self, session: int) -> float:
+        client = self._clients.get(session)
+        return client.conn.next_deadline() if client is not None else 0.0
+
+    def receive(self, session: int, data: bytes, now: float) -> tuple[list, list]:
+        """Bytes from a client's control link: (actions, [(client, request)] for the core to decide)."""
+        client = self._clients.get(session)
+        if client is None:
+            return [], []
+        try:
+            events = client.conn.receive(data, now)
+        except ProtocolError as exc:
+            self.stats.protocol_errors += 1
+            return self._drop(client, str(exc), code=exc.code), []
+        out: list = []
+        requests: list = []
+        for ev in events:
+            if isinstance(ev, _REQUESTS):
+                requests.append((client, ev))
+            else:
+                out += self._event(client, ev)
+            if session not in self._clients:
+                return out, []
+        return out, requests
+
+    def _event(self, client: Client, ev) -> list:
+        conn = client.conn
+        if isinstance(ev, E.Hello):
+            if ev.performers is not None:
+                unknown = [n for n in ev.performers if self.roster.id_of(n) is None]
+                if unknown:
+                    return self._drop(client, f"no performer {', '.join(unknown)} here (there are: "
+                                      f"{', '.join(self.roster.names)})", code="protocol")
+                client.performers = {self.roster.id_of(n) for n in ev.performers}
+            return self._login(client, ev.name)
+        if isinstance(ev, E.Proved):
+            self._targets = {}
+            log.info("client %d (%s, %s) %s %s:%d", conn.session, conn.name, client.peer,
+                     "streaming to" if ev.first else "moved to", ev.addr[0], ev.addr[1])
+            return []
+        if isinstance(ev, E.Bye):
+            return self._drop(client, "said bye")
+        return []
+
+    def _login(self, client: Client, name: str) -> list:
+        """Hello accepted: move from the pre-login pool to the clients, if there is room."""
+        cfg = self.cfg
+        ip = client.peer
+        self._unpend(client)
+        client.logged_in = True
+        logged = [c for c in self._clients.values() if c.logged_in and c is not client]
+        if len(logged) >= cfg.max_clients:
+            reason = f"the server is full ({cfg.max_clients} clients)"
+        elif sum(1 for c in logged if c.peer == ip) >= cfg.per_address:
+            reason = f"too many clients from {ip} (limit {cfg.per_address})"
+        else:
+            client.conn.welcome(self.udp_port, self.layout())
+            log.info("client %d (%s, %s) joined", client.conn.session, name, ip)
+            return []
+        self.stats.busy += 1
+        return self._drop(client, reason, code="busy")
+
+    def expire(self, session: int, now: float) -> list:
+        """The client's deadline passed: a ping, or a drop for a link that timed out."""
+        client = self._clients.get(session)
+        if client is None:
+            return []
+        code = client.conn.tick(now)
+        if code is None:
+            return self._flush(client)
+        if client.conn.state is P.State.STREAMING:
+            self.stats.timed_out += 1
+            return self._drop(client, "client stopped answering", code="timeout")
+        self.stats.handshake_timeouts += 1
+        return self._drop(client, "handshake timeout", code="timeout")
+
+    def lost(self, session: int, reason: str) -> list:
+        client = self._clients.get(session)
+        return self._drop(client, reason) if client is not None else []
+
+    def slow(self, session: int, reason: str) -> list:
+        client = self._clients.get(session)
+        if client is None:
+            return []
+        self.stats.slow_dropped += 1
+        return self._drop(client, reason, code="slow", say=False)
+
+    def shutdown(self) -> list:
+        out: list = []
+        for client in list(self._clients.values()):
+            out += self._drop(client, "server shutting down", code="shutdown")
+        return out
+
+    def _drop(self, client: Client, reason: str, *, code: str | None = None, say: bool = True) -> list:
+        """Forget a client; with ``code``, tell it why (error, or bye for a shutdown) when ``say``."""
+        if self._clients.pop(client.conn.session, None) is None:
+            return []
+        if not client.logged_in:
+            self._unpend(client)
+        self._targets = {}
+        out: list = []
+        if say and code is not None and client.conn.state is not P.State.CLOSED:
+            if code == "shutdown":
+                client.conn.bye(reason)
+            else:
+                client.conn.error(code, reason)
+        data = client.conn.data_to_send()
+        if data and say:
+            out.append(SendControl(client.conn.session, data))
+        client.conn.close()
+        log.info("client %d (%s) left: %s", client.conn.session, client.peer, reason)
+        return out + [Close(client.conn.session, reason)]
+
+    def _unpend(self, client: Client) -> None:
+        n = self._pending_by_ip.get(client.peer, 0) - 1
+        if n > 0:
+            self._pending_by_ip[client.peer] = n
+        else:
+            self._pending_by_ip.pop(client.peer, None)
+
+    # -- data links -----------------------------------------------------------------------------------
+    def datagram(self, data: bytes, addr: tuple, now: float) -> list:
+        """A datagram on the data port: a client's probe gets a token for its source address."""
+        probe = D.decode_probe(data)
+        client = self._clients.get(probe[0]) if probe is not None else None
+        if client is None:
+            self.stats.bad_data_datagrams += 1
+            return []
+        token = client.conn.probe(probe[1], addr, now)
+        if token is None:
+            return []
+        # Tokens go to unproven addresses: no larger than the probe (both 24 bytes), and rate-limited.
+        rate = self.cfg.token_rate
+        self._token_budget = min(rate, self._token_budget + (now - self._token_time) * rate)
+        self._token_time = now
+        if self._token_budget < 1.0:
+            self.stats.tokens_limited += 1
+            return []
+        self._token_budget -= 1.0
+        self.stats.tokens_sent += 1
+        return [SendDatagram(addr, token)]
+
+    def targets(self, pid: int) -> tuple:
+        """The proven data addresses of the streaming clients that follow performer ``pid``, rebuilt only
+        when a client comes, goes or moves."""
+        cached = self._targets.get(pid)
+        if cached is None:
+            cached = self._targets[pid] = tuple(
+                c.conn.addr for c in self.streaming() if c.conn.addr is not None and self.follows(c, pid))
+        return cached
