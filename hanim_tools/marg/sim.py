@@ -32,6 +32,7 @@ from hanim_tools import quat
 from hanim_tools.errors import HanimError
 from hanim_tools.marg.calibration import FULL_SCALE, GRAVITY, MIDSCALE, Calibration, SensorCalibration, Triad, dumps
 from hanim_tools.marg.frames import LAYOUTS, encode_compact, encode_frame, encode_sample
+from hanim_tools.marg import gait
 from hanim_tools.skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS
 
 __all__ = [
@@ -81,11 +82,16 @@ class Motion:
     ``local`` are joint-local rotations (w, x, y, z) in the X3D frame
     relative to the parent, identity = the H-Anim default pose; ``root`` is
     the root joint's translation from its default position, metres.
+    ``offsets`` (15, 3) is the skeleton it moves (default Andy's);
+    ``contact(t) -> (N, 2)`` says when the left and the right foot stand on the floor (the motions
+    that move the root say it; the others stand still).
     """
 
     name: str
     duration: float
     fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+    offsets: np.ndarray = field(default_factory=lambda: np.array(ANDY15_OFFSETS))
+    contact: Callable[[np.ndarray], np.ndarray] | None = None
 
 
 def _smooth(x: np.ndarray) -> np.ndarray:
@@ -109,31 +115,6 @@ def _arm_raise(t: np.ndarray):
     tt = np.mod(t, 8.0)
     up = _smooth((tt - 1.0) / 2.0) - _smooth((tt - 5.0) / 2.0)
     local[:, _NUM["l_shoulder"]] = _rot((-1.0, 0.0, 0.0), up * np.pi / 2)
-    return local, root
-
-
-def _walk(t: np.ndarray):
-    """A walking cycle (1.1 s stride), walking forward (+Z) at 1.2 m/s."""
-    local, root = _still(t)
-    w = 2 * np.pi / 1.1
-    ph = w * t
-    hip = np.deg2rad(25) * np.sin(ph)
-    knee_l = np.deg2rad(30) * (1 - np.cos(ph + 0.6))
-    knee_r = np.deg2rad(30) * (1 - np.cos(ph + np.pi + 0.6))
-    local[:, _NUM["l_hip"]] = _rot((1, 0, 0), -hip)
-    local[:, _NUM["r_hip"]] = _rot((1, 0, 0), hip)
-    local[:, _NUM["l_knee"]] = _rot((1, 0, 0), knee_l)
-    local[:, _NUM["r_knee"]] = _rot((1, 0, 0), knee_r)
-    local[:, _NUM["l_ankle"]] = _rot((1, 0, 0), np.deg2rad(10) * np.sin(ph - 0.5))
-    local[:, _NUM["r_ankle"]] = _rot((1, 0, 0), np.deg2rad(10) * np.sin(ph + np.pi - 0.5))
-    local[:, _NUM["l_shoulder"]] = _rot((1, 0, 0), np.deg2rad(20) * np.sin(ph))
-    local[:, _NUM["r_shoulder"]] = _rot((1, 0, 0), -np.deg2rad(20) * np.sin(ph))
-    local[:, _NUM["l_elbow"]] = _rot((1, 0, 0), -np.deg2rad(15) * (1.2 + np.sin(ph)))
-    local[:, _NUM["r_elbow"]] = _rot((1, 0, 0), -np.deg2rad(15) * (1.2 - np.sin(ph)))
-    local[:, _NUM["HumanoidRoot"]] = _rot((0, 1, 0), np.deg2rad(5) * np.sin(ph))
-    local[:, _NUM["vl5"]] = _rot((0, 1, 0), -np.deg2rad(7) * np.sin(ph))
-    root[:, 2] = 1.2 * t
-    root[:, 1] = 0.025 * np.cos(2 * ph)
     return local, root
 
 
@@ -172,10 +153,32 @@ def _calibration(t: np.ndarray):
 MOTIONS: dict[str, tuple[Callable, float]] = {
     "still": (_still, 10.0),
     "arm-raise": (_arm_raise, 8.0),
-    "walk": (_walk, 11.0),
+    "walk": (None, 17.0),  # 12 m straight (marg.gait)
+    "walk-turns": (None, 19.0),  # 3 m, a left turn, 3 m, a right turn, 3 m
+    "crouch": (None, 8.0),
+    "jump": (None, 6.0),
     "fast": (_fast, 10.0),
     "calibration": (_calibration, 50.0),
 }
+TURNS = gait.Path((("line", 3.0), ("arc", 1.5, 90.0), ("line", 3.0), ("arc", 1.5, -90.0), ("line", 3.0)))
+
+
+def _gait_motion(name: str, duration: float, offsets: np.ndarray) -> Motion:
+    """The motions that move the root, built for the skeleton ``offsets`` (:mod:`.gait`)."""
+    if name == "walk":
+        def make(t):
+            return gait.walk(t, offsets)
+    elif name == "walk-turns":
+        def make(t):
+            return gait.walk(t, offsets, path=TURNS)
+    elif name == "crouch":
+        def make(t):
+            return gait.crouch(t, offsets)
+    else:
+        def make(t):
+            return gait.jump(t, offsets)
+    return Motion(name, duration, lambda t: make(np.asarray(t, dtype=float))[:2], np.asarray(offsets, float),
+                  lambda t: make(np.asarray(t, dtype=float))[2])
 
 
 def held(motion: Motion, hold: float) -> Motion:
@@ -183,15 +186,24 @@ def held(motion: Motion, hold: float) -> Motion:
     def fn(t: np.ndarray):
         return motion.fn(np.maximum(np.asarray(t, dtype=float) - hold, 0.0))
 
-    return Motion(motion.name, motion.duration + hold, fn)
+    contact = None
+    if motion.contact is not None:
+        def contact(t):
+            return motion.contact(np.maximum(np.asarray(t, dtype=float) - hold, 0.0))
+
+    return Motion(motion.name, motion.duration + hold, fn, motion.offsets, contact)
 
 
-def builtin_motion(name: str) -> Motion:
+def builtin_motion(name: str, offsets=None) -> Motion:
+    """A built-in motion (:data:`MOTIONS`) on Andy's skeleton or the one ``offsets`` (15, 3) gives."""
     try:
         fn, duration = MOTIONS[name]
     except KeyError:
         raise HanimError(f"unknown motion {name!r}; built in: {', '.join(MOTIONS)}") from None
-    return Motion(name, duration, fn)
+    off = np.array(ANDY15_OFFSETS if offsets is None else offsets, dtype=float)
+    if fn is None:
+        return _gait_motion(name, duration, off)
+    return Motion(name, duration, fn, off)
 
 
 def motion_from_file(text_or_npz, where: str) -> Motion:
@@ -233,18 +245,20 @@ def motion_from_file(text_or_npz, where: str) -> Motion:
     return Motion(where, float(t[-1] - t[0]), lambda tq: fn(tq + t[0]))
 
 
-def forward_kinematics(local: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World orientations (N, 15, 4) and joint positions (N, 15, 3), X3D frame."""
+def forward_kinematics(local: np.ndarray, root: np.ndarray, offsets=None) -> tuple[np.ndarray, np.ndarray]:
+    """World orientations (N, 15, 4) and joint positions (N, 15, 3), X3D frame, for the skeleton's
+    ``offsets`` (default Andy's)."""
+    off = _OFFSETS if offsets is None else np.asarray(offsets, dtype=float)
     n = len(local)
     world = np.empty_like(local)
     pos = np.empty((n, N_SENSORS, 3))
     for j, parent in enumerate(ANDY15_PARENTS):  # parents come first
         if parent < 0:
             world[:, j] = local[:, j]
-            pos[:, j] = _OFFSETS[j] + root
+            pos[:, j] = off[j] + root
         else:
             world[:, j] = quat.multiply(world[:, parent], local[:, j])
-            pos[:, j] = pos[:, parent] + quat.rotate(world[:, parent], _OFFSETS[j])
+            pos[:, j] = pos[:, parent] + quat.rotate(world[:, parent], off[j])
     return world, pos
 
 
@@ -310,6 +324,9 @@ class Recording:
     calibration: Calibration
     motion: str = ""
     meta: dict = field(default_factory=dict)
+    positions: np.ndarray | None = None  # (N, 15, 3) each joint's place in the world, metres (the floor y = 0)
+    contact: np.ndarray | None = None  # (N, 2) the left and the right foot standing on the floor
+    offsets: np.ndarray | None = None  # (15, 3) the skeleton's default-pose joint offsets
 
     def save(self) -> dict[str, np.ndarray]:
         """Arrays for ``np.savez`` (the truth file)."""
@@ -321,6 +338,7 @@ class Recording:
             "mag": self.mag, "counts": self.counts, "mounts": self.mounts,
             "joints": np.array([s.joint for s in ANDY15]), "motion": np.array(self.motion),
             "calibration": np.array(cal), "meta": np.array(json.dumps(self.meta)),
+            "positions": self.positions, "contact": self.contact, "offsets": self.offsets,
         }
 
 
@@ -340,7 +358,7 @@ def simulate(motion: Motion, *, rate_hz: float = 100.0, duration: float | None =
 
     def sample(tt):
         local, root = motion.fn(tt)
-        world, pos = forward_kinematics(local, root)
+        world, pos = forward_kinematics(local, root, motion.offsets)
         return local, world, pos
 
     local, world, pos = sample(t)
@@ -383,8 +401,9 @@ def simulate(motion: Motion, *, rate_hz: float = 100.0, duration: float | None =
     counts = np.clip(counts, 0, 4095).astype(np.int64)
     meta = {"field_ut": field_ut, "dip_deg": dip_deg, "disturbance": disturbance, "start": start,
             "sensor_model": model.__dict__}
+    contact = motion.contact(t) if motion.contact is not None else np.ones((n, 2), dtype=bool)
     return Recording(t, float(rate_hz), q, world, local, gyr, acc, mag, counts, saturated, mounts, cal,
-                     motion.name, meta)
+                     motion.name, meta, pos, contact, np.asarray(motion.offsets, dtype=float))
 
 
 def _split(stream: bytes, buffered: bytearray, packet_size: int) -> list[bytes]:
