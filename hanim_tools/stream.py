@@ -36,7 +36,7 @@ from hanim_tools import quat
 from hanim_tools.errors import HanimError
 from hanim_tools.motion.body import PoseSolver
 from hanim_tools.mutup.client import MutupClient
-from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, STATUS_STALE, Frame
+from hanim_tools.mutup.datagrams import STATUS_CONTACT, STATUS_INFERRED, STATUS_NOT_SEEN, STATUS_STALE, Frame
 from hanim_tools.mutup.events import Layout, ResetPending, SensorPanel
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
@@ -60,15 +60,38 @@ class StreamFrame:
     calibrated: bool
     resets: list = field(default_factory=list)  # the reset notices (events.ResetNotice) taken at this frame
     performer: int = 0  # whose frame (its id in the layout's roster)
+    root: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the root joint's place, metres (floor y = 0)
+    inferred: list[int] = field(default_factory=list)  # joints without a sensor, following the body's rules
+    contact: list[int] = field(default_factory=list)  # ankle joints whose foot stands on the floor
 
 
 def solve(solver: PoseSolver, frame: Frame) -> StreamFrame:
-    """One frame through the three layers."""
+    """One frame of an older server (sensor orientations alone) through the three layers, here."""
     present = frame.present & ((frame.status & STATUS_NOT_SEEN) == 0)
     w, loc = solver.pose(frame.quats, present)
     stale = [int(k) for k in np.flatnonzero(frame.status & (STATUS_STALE | STATUS_NOT_SEEN))]
     return StreamFrame(frame.seq, frame.timestamp_us, frame.counter, frame.quats, w, loc,
                        quat.to_axis_angle(loc), stale, solver.calibrated)
+
+
+def world_of(local: np.ndarray, parents) -> np.ndarray:
+    """Segment world orientations (n, 4) from joint-local rotations (parents first)."""
+    w = np.array(local, dtype=float)
+    for j, p in enumerate(parents):
+        if p >= 0:
+            w[j] = quat.multiply(w[p], w[j])
+    return w
+
+
+def posed(frame: Frame, parents) -> StreamFrame:
+    """A frame that carries the body's pose (the server solved it) as the stream's frame."""
+    status = frame.status
+    stale = [int(k) for k in np.flatnonzero((status & (STATUS_STALE | STATUS_NOT_SEEN)) & ~(status & STATUS_INFERRED))]
+    return StreamFrame(frame.seq, frame.timestamp_us, frame.counter, frame.quats, world_of(frame.local, parents),
+                       frame.local, quat.to_axis_angle(frame.local), stale, frame.calibrated,
+                       root=np.asarray(frame.root, dtype=float),
+                       inferred=[int(k) for k in np.flatnonzero(status & STATUS_INFERRED)],
+                       contact=[int(k) for k in np.flatnonzero(status & STATUS_CONTACT)])
 
 
 def _fmt(v: float) -> str:
@@ -80,9 +103,10 @@ class EventWriter:
     """ROUTE updates as text: per frame, one line per changed joint.
 
     ``text``: ``hanim_l_elbow set_rotation 1 0 0 1.570796`` (DEF name,
-    field, x y z angle, six decimals); ``jsonl``: one JSON object per frame
-    with the changed joints, the sequence number, the timestamp and the
-    stale sensors. A value is "changed" when its six-decimal text differs.
+    field, x y z angle, six decimals), and ``hanim_HumanoidRoot set_translation x y z`` (the root's
+    place in metres, to the millimetre) when it moves; ``jsonl``: one JSON object per frame with the changed joints,
+    the root's place, the sequence number, the timestamp and the stale sensors. A value is "changed"
+    when its text differs.
     """
 
     def __init__(self, out: TextIO, fmt: str = "text", names: list[str] | None = None, performer: str = "") -> None:
@@ -93,6 +117,7 @@ class EventWriter:
         self.performer = performer  # with several performers: text lines start "NAME: ", JSON has "performer"
         self.defs = ["hanim_" + n for n in (names or ANDY15_NAMES)]
         self._last: list[str | None] = [None] * len(self.defs)
+        self._root: str | None = None
 
     def write(self, f: StreamFrame) -> int:
         changed = {}
@@ -101,14 +126,20 @@ class EventWriter:
             if text != self._last[j]:
                 self._last[j] = text
                 changed[self.defs[j]] = text
+        root = " ".join(f"{v:.3f}" for v in f.root)
+        moved = root != self._root
+        self._root = root
         if self.fmt == "text":
             lead = f"{self.performer}: " if self.performer else ""
             for name, text in changed.items():
                 self.out.write(f"{lead}{name} set_rotation {text}\n")
+            if moved:
+                self.out.write(f"{lead}{self.defs[0]} set_translation {root}\n")
         else:
             extra = {"performer": self.performer} if self.performer else {}
             self.out.write(json.dumps({**extra, "seq": f.seq, "counter": f.counter, "time_us": f.timestamp_us,
                                        "calibrated": f.calibrated, "stale": f.stale,
+                                       "root": [round(float(v), 4) for v in f.root],
                                        "set_rotation": {k: [float(x) for x in v.split()] for k, v in changed.items()}},
                                       separators=(",", ":")) + "\n")
         self.out.flush()
@@ -145,22 +176,44 @@ def _client(source, name: str, secret: bytes | None) -> MutupClient:
     return MutupClient(host, port, name=name, secret=secret)
 
 
+class _Ready:
+    """Whether the sensors are all there: none stale, and the ones heard from the same for half a second
+    (a suit's sensors start at slightly different times; a tracker set has joints with no tracker)."""
+
+    def __init__(self) -> None:
+        self.seen: frozenset = frozenset()
+        self.since = 0
+
+    def see(self, frame: Frame) -> bool:
+        status = frame.status
+        if np.any(status & STATUS_STALE):
+            self.seen, self.since = frozenset(), 0
+            return False
+        live = frozenset(int(k) for k in np.flatnonzero((status & STATUS_NOT_SEEN) == 0))
+        if not live or live != self.seen:
+            self.seen, self.since = live, 0
+            return False
+        self.since += 1
+        return self.since >= 50 or len(live) == len(status)
+
+
 async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "hanim-stream",
                  secret: bytes | None = None, reset: bool = False) -> AsyncIterator[StreamFrame]:
     """Joint rotations from a hanim-serve, frame by frame: ``async for f in stream("host"): ...``.
 
     ``source`` is a :class:`MutupClient` (connected or not), ``"host"``,
     ``"host:port"``, ``"[v6]:port"`` or ``(host, port)``. The pose solver is built for the
-    skeleton the server's welcome names. ``reset``: ask for a full reset as
-    soon as frames carry every sensor (none stale or unseen); the server takes
-    it after its countdown (``reset_delay``). Resets from the
-    server (any client may ask) are applied to the next frame.
+    skeleton the server's welcome names. The server solves the body (its resets, the joints, the root's
+    place) and every frame carries it; an older server's frames (sensor orientations alone) are solved
+    here, each reset applied at its frame. ``reset``: ask for a full reset as soon as the sensors are
+    all there (none stale); the server takes it after its countdown (``reset_delay``).
     """
     client = _client(source, name, secret)
     solvers: dict[int, PoseSolver] = {}  # one per performer
     pending: dict[int, list] = {}  # per performer: reset notices to take at its next frame
     parents: tuple | None = None
     asked = not reset
+    ready = _Ready()
     frames = client.frames()
     try:
         async for frame in frames:
@@ -172,19 +225,22 @@ async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "ha
             solver = solvers.get(pid)
             if solver is None:
                 solver = solvers[pid] = PoseSolver(parents or ANDY15_PARENTS)
-            if not asked and not np.any(frame.status & (STATUS_STALE | STATUS_NOT_SEEN)):
+            if not asked and ready.see(frame):
                 asked = True
                 await client.request_reset()
             for notice in client.take_resets():
                 target = layout.roster.id_of(notice.performer) if layout is not None else None
                 pending.setdefault(pid if target is None else target, []).append(notice)
             notices = pending.pop(pid, [])
-            for notice in notices:
-                live = frame.present & ((frame.status & STATUS_NOT_SEEN) == 0)
-                changed = solver.reset(frame.quats, live, notice.kind)
-                log.info("%s reset by %s at frame %d (%d sensors)", notice.kind, notice.by or "?", frame.seq,
-                         len(changed))
-            out = solve(solver, frame)
+            if frame.local is not None:  # the server solved the body: every client sees the same pose
+                out = posed(frame, parents or ANDY15_PARENTS)
+            else:
+                for notice in notices:
+                    live = frame.present & ((frame.status & STATUS_NOT_SEEN) == 0)
+                    changed = solver.reset(frame.quats, live, notice.kind)
+                    log.info("%s reset by %s at frame %d (%d sensors)", notice.kind, notice.by or "?", frame.seq,
+                             len(changed))
+                out = solve(solver, frame)
             out.resets = notices
             out.performer = pid
             yield out

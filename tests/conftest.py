@@ -24,12 +24,13 @@ def nancy_path() -> Path:
 
 @pytest.fixture
 def live(tmp_path):
-    """A hanim-serve on free ports with hanim-sim streaming the arm raise into it (every sensor live)."""
+    """A hanim-serve on free ports with hanim-sim streaming the arm raise into it (every sensor live);
+    its resets are taken 0.2 s after they are asked for."""
     base = free_ports(16)
     port = base + 15
     cal = tmp_path / "cal.json"
     assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
-    serve = Process("hanim-serve", "--port", port, "--sensor-port", base, "--calibration", cal)
+    serve = Process("hanim-serve", "--port", port, "--sensor-port", base, "--calibration", cal, "--reset-delay", 0.2)
     sim = None
     try:
         serve.wait_line("listening on")

@@ -191,6 +191,25 @@ def client(port: int, **kw) -> MutupClient:
     return MutupClient("127.0.0.1", port, **kw)
 
 
+def reset_over(port: int, kind: str = "full", performer: str = "", timeout: float = 30.0):
+    """Ask the hanim-serve on ``port`` for a reset (as a client named "tester") and return its notice
+    once the server has taken it."""
+
+    async def main():
+        c = client(port, name="tester")
+        got = Frames(c)
+        try:
+            await got.until(1, timeout)
+            await c.request_reset(kind, performer)
+            notices: list = []
+            await until(lambda: bool(notices.extend(c.take_resets()) or notices), timeout, "the reset notice")
+            return notices[0]
+        finally:
+            await got.close()
+
+    return run(main(), timeout + 10)
+
+
 class Process:
     """A console script with its stderr read line by line in a thread: ``wait_line(regex)``; ``stop()``
     ends it with SIGINT and returns (exit status, all of stderr)."""

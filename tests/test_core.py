@@ -158,20 +158,44 @@ def test_resets_count_down_are_taken_at_a_frame_and_rate_limited():
     a.conn.request_reset("full")
     a.send(0.2)
     assert c.stats.resets_limited == 1
-    notices = []
+    notices, frames = [], []
     now = 0.1
     while now < 1.3:
         now += 0.05
-        samples(c, 0, int(now * 100), now)
-        acts = c.tick(now, int(now * 1e6))
+        acts = samples(c, 0, int(now * 100), now) + c.tick(now, int(now * 1e6))
         b.feed(acts)
-        notices += [(x.event, c.performers[0].seq, now) for x in acts if isinstance(x, Notify)
-                    and isinstance(x.event, E.ResetNotice)]
+        notices += [(x.event, now) for x in acts if isinstance(x, Notify) and isinstance(x.event, E.ResetNotice)]
+        frames += [D.decode_frame(f) for x in acts if isinstance(x, SendFrames) for f in x.frames]
     taken = [e for e in b.events if isinstance(e, E.ResetNotice)]
     assert len(taken) == 1 and taken[0].kind == "yaw" and taken[0].performer == "default"
-    # taken at the newest frame when the countdown ends (1 s after the request), and heard by the listeners
-    (notice, seq, when), = notices
-    assert notice == taken[0] and notice.seq == seq and 1.1 <= when <= 1.16
+    # taken when the countdown ends (1 s after the request), and heard by the listeners
+    (notice, when), = notices
+    assert notice == taken[0] and 1.1 <= when <= 1.16
+    # The body took it in the core: every frame carries the pose, and the frames from the notice's on are the
+    # ones it changed (a yaw reset before a full one leaves them uncalibrated, but turned).
+    assert all(f.local is not None and f.root is not None for f in frames)
+    first = next(f for f in frames if f.seq == notice.seq)
+    before = [f for f in frames if f.seq < notice.seq][-1]
+    assert not before.calibrated and not first.calibrated
+
+
+def test_a_full_reset_calibrates_every_frame_after_it_for_every_client():
+    c = core(reset_delay=0.0)
+    early = Peer(c, 0.0, port=1).stream(0.0)
+    for i in range(10):
+        samples(c, 0, i, 0.01 * i)
+    early.conn.request_reset("full")
+    acts = early.send(0.1)
+    (notice,) = [x.event for x in acts if isinstance(x, Notify)]
+    late = Peer(c, 0.2, port=2).stream(0.2)  # joins after the reset
+    sent = []
+    for i in range(10, 20):
+        sent += [f for a in samples(c, 0, i, 0.1 + 0.01 * i) if isinstance(a, SendFrames) and late.addr in a.targets
+                 for f in a.frames]
+    frames = [D.decode_frame(f) for f in sent]
+    assert frames and all(f.calibrated for f in frames) and frames[0].seq >= notice.seq
+    # the pose of the default pose at the reset: the sensors' mounting gone, the joints near the identity
+    assert max(np.degrees(np.max(np.abs(2 * np.arccos(np.clip(np.abs(f.local[:, 0]), 0, 1))))) for f in frames[:3]) < 5
 
 
 def test_an_edge_forwards_resets_and_relays_its_origins():

@@ -13,14 +13,15 @@ import time
 import numpy as np
 import pytest
 
+from hanim_tools import quat
 from hanim_tools.adapters.nats_edge import Edge
 from hanim_tools.adapters.natsbus import NatsOptions, Publisher, connect, fetch_layout
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.datagrams import STATUS_STALE
-from hanim_tools.mutup.server import MutupServer, ServerConfig
+from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
 
-from .helpers import BIN, Sensors, free_ports, until, wait_port
+from .helpers import BIN, Frames, Sensors, free_ports, until, wait_port
 from .nats_cluster import Cluster, self_signed
 
 
@@ -55,7 +56,9 @@ async def _edge(nats_urls, performers=("alice",)):
     edge = Edge(nc, list(performers), watchers=watchers)
     server = MutupServer(ServerConfig(port=port, layout="none", names=lay.names, parents=lay.parents,
                                       rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.calibrated,
-                                      performers=tuple((p, 0) for p in performers), status_interval=60), [edge])
+                                      performers=tuple(PerformerSpec(p, shape=la.body_of(p))
+                                                       for p, la in zip(performers, layouts)),
+                                      status_interval=60), [edge])
     await server.start()
     return server, edge, port
 
@@ -163,6 +166,40 @@ def test_edges_keep_streaming_when_a_cluster_node_dies_and_see_the_origin_restar
         assert sum(1 for t, _ in live if t > t_up) > 100
         # The edge numbers frames itself: no jump back at the restart for its clients.
         assert np.all(np.diff([f.seq for _, f in frames]) > 0) and len(times) > 300
+
+
+def test_an_edge_client_that_joins_after_a_reset_gets_the_calibrated_pose(cluster):
+    """The origin solves the body: an edge's client present at a full reset (asked for through the edge)
+    and one that connects to the edge after it get the same rotations on the same frames."""
+    async def main():
+        server, pub, sensors = await _origin([cluster.urls[0]])
+        eserver, edge, port = await _edge([cluster.urls[1]])
+        sensors[0].start()
+        early = Frames(MutupClient("127.0.0.1", port, name="early"))
+        await early.until(30)
+        await early.client.request_reset("full")
+        notices: list = []
+        await until(lambda: bool(notices.extend(early.client.take_resets()) or notices), 10, "the reset")
+        late = Frames(MutupClient("127.0.0.1", port, name="late"))
+        await late.until(100)
+        await sensors[0].stop()
+        got = await early.close(), await late.close()
+        await edge.close()
+        await eserver.close()
+        await pub.close()
+        sensors[0].close()
+        await server.close()
+        return notices[0], *got
+
+    notice, early, late = asyncio.run(asyncio.wait_for(main(), 60))
+    assert notice.kind == "full" and notice.by == "early"
+    assert all(f.calibrated for f in late) and not any(f.calibrated for f in early if f.seq < notice.seq)
+    a = {f.seq: f for f in early}
+    common = [f for f in late if f.seq in a]
+    assert len(common) >= 50
+    for f in common:
+        assert np.degrees(quat.angle_between(a[f.seq].local, f.local)).max() < 0.1
+        np.testing.assert_allclose(a[f.seq].root, f.root, atol=1e-4)
 
 
 def test_an_edge_that_loses_nats_tells_its_clients_and_recovers(cluster):

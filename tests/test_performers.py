@@ -15,7 +15,7 @@ from hanim_tools.mutup.server import MutupServer, ServerConfig
 from hanim_tools.stream import stream
 
 from .browser import open_viewer, require_browser
-from .helpers import BIN, Frames, Process, Sensors, free_ports, until
+from .helpers import BIN, Frames, Process, Sensors, free_ports, reset_over, until
 
 
 def test_two_suits_each_with_its_frames_its_followers_and_its_resets():
@@ -164,7 +164,8 @@ def test_a_recording_of_two_performers_exports_each(tmp_path):
 
     base = free_ports(41)
     port = base + 40
-    serve = Process("hanim-serve", "--port", port, "--performer", f"alice:{base}", "--performer", f"bob:{base + 20}")
+    serve = Process("hanim-serve", "--port", port, "--performer", f"alice:{base}", "--performer", f"bob:{base + 20}",
+                    "--reset-delay", 0.2)
     sims = []
     try:
         serve.wait_line("listening on")
@@ -172,6 +173,8 @@ def test_a_recording_of_two_performers_exports_each(tmp_path):
                 for m, p in (("arm-raise", base), ("walk", base + 20))]
         serve.wait_line(r"\(alice\): sensor 14 \(r_wrist\) is live")
         serve.wait_line(r"\(bob\): sensor 14 \(r_wrist\) is live")
+        for name in ("alice", "bob"):  # each calibrated before the recorder joins: it records the calibrated pose
+            assert reset_over(port, performer=name).performer == name
         out = tmp_path / "two.mcap"
         done = subprocess.run([str(BIN / "hanim-record"), "--server", f"127.0.0.1:{port}", "-o", str(out),
                                "--duration", "2", "-q"], capture_output=True, text=True, timeout=60)
@@ -180,7 +183,7 @@ def test_a_recording_of_two_performers_exports_each(tmp_path):
         stop(*sims)
         serve.stop()
     rec = recording.read(out)
-    assert rec.layout.roster.names == ["alice", "bob"]
+    assert rec.layout.roster.names == ["alice", "bob"] and all(f.calibrated for f in rec.frames)
     counts = {pid: sum(1 for f in rec.frames if f.performer == pid) for pid in (0, 1)}
     assert min(counts.values()) > 150
     for name, pid in (("alice", 0), ("bob", 1)):

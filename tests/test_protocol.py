@@ -258,9 +258,34 @@ def test_frames_round_trip_and_status():
     assert g.present.tolist() == [True, False, True] + [False] * 12
     np.testing.assert_array_equal(g.quats[1], [1, 0, 0, 0])
     assert g.status[1] == D.STATUS_NOT_SEEN
-    assert len(D.encode_frame(0, 0, 0, q, status)) == 24 + 15 * 17
+    assert len(D.encode_frame(0, 0, 0, q, status)) == 24 + 4 + 15 * 17
     h = D.decode_frame(D.encode_frame(0, 0, 0, q[:4], status[:4]), n_sensors=4)
     assert len(h.quats) == 4
+    # With the body's pose: the root's place and each joint's local rotation beside its sensor's.
+    local = quat.normalize(rng.normal(size=(15, 4)))
+    f = D.decode_frame(D.encode_frame(7, 8, 9, q, status, local=local, root=(0.5, 0.9, -2.0), calibrated=True))
+    assert len(f.raw) == 24 + 4 + 12 + 15 * 33 and f.calibrated and f.version == 2
+    np.testing.assert_allclose(f.local, local, atol=1e-6)
+    np.testing.assert_allclose(f.root, [0.5, 0.9, -2.0], atol=1e-6)
+    np.testing.assert_allclose(f.quats, q, atol=1e-6)
+    pose_only = D.decode_frame(D.encode_frame(7, 8, 9, None, status, local=local))
+    assert len(pose_only.raw) == 24 + 4 + 12 + 15 * 17 and not pose_only.calibrated
+    np.testing.assert_array_equal(pose_only.quats, quat.identity((15,)))
+    stale = D.decode_frame(D.with_status(f.raw, D.STATUS_STALE))
+    assert np.all(stale.status & D.STATUS_STALE) and np.array_equal(stale.status & 0xFE, status & 0xFE)
+
+
+def test_an_older_recordings_version_1_frames_are_read():
+    """Version 1 frames (sensor orientations alone, no flags byte) as recordings of an older server hold."""
+    import struct
+
+    q = quat.normalize(np.random.default_rng(3).normal(size=(15, 4)))
+    rec = np.zeros(15, dtype=[("q", "<f4", 4), ("s", "u1")])
+    rec["q"], rec["s"] = q, 0
+    v1 = struct.pack("<4sBBIIQH", b"MUTD", 1, 0, 4, 5, 6, 0x7FFF) + rec.tobytes()
+    f = D.decode_frame(v1)
+    assert f.version == 1 and f.local is None and f.root is None and not f.calibrated
+    np.testing.assert_allclose(f.quats, q, atol=1e-6)
 
 
 def test_a_frame_never_carries_a_non_finite_quaternion():
@@ -273,10 +298,11 @@ def test_a_frame_never_carries_a_non_finite_quaternion():
 @pytest.mark.parametrize("mutate, message", [
     (lambda b: b[:10], "shorter than a frame header"),
     (lambda b: b"XXXX" + b[4:], "MUTD magic"),
-    (lambda b: b[:4] + b"\x02" + b[5:], "version 2"),
-    (lambda b: b[:-1], "expected 279"),
-    (lambda b: b[:24] + np.array([np.nan, 0, 0, 0], "<f4").tobytes() + b[40:], "not finite"),
-    (lambda b: b[:24] + np.array([2, 0, 0, 0], "<f4").tobytes() + b[40:], "not of unit length"),
+    (lambda b: b[:4] + b"\x03" + b[5:], "version 3"),
+    (lambda b: b[:-1], "expected 283"),
+    (lambda b: b[:24] + b"\x80" + b[25:], "flags 0x80"),
+    (lambda b: b[:29] + np.array([np.nan, 0, 0, 0], "<f4").tobytes() + b[45:], "not finite"),
+    (lambda b: b[:29] + np.array([2, 0, 0, 0], "<f4").tobytes() + b[45:], "not of unit length"),
 ])
 def test_malformed_frames(mutate, message):
     good = D.encode_frame(1, 1, 1, quat.identity((15,)), np.zeros(15, np.uint8))

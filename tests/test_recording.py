@@ -15,10 +15,11 @@ import pytest
 from hanim_tools.cli.export import load_clip
 from hanim_tools.errors import HanimError
 from hanim_tools.motion.clip import angle_between
+from hanim_tools.mutup.datagrams import records
 from hanim_tools.recording import mcap_io as recording
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .helpers import BIN, Process, free_ports, wait_port
+from .helpers import BIN, Process, free_ports, reset_over, wait_port
 
 
 def _record(port: int, out: Path, *extra: str) -> subprocess.Popen:
@@ -28,37 +29,44 @@ def _record(port: int, out: Path, *extra: str) -> subprocess.Popen:
 
 def test_a_recording_holds_layout_frames_and_exports(live, tmp_path):
     out = tmp_path / "session.mcap"
-    rec = _record(live, out, "--duration", "3")
-    _, err = rec.communicate(timeout=30)
-    assert rec.returncode == 0, err
+    rec = Process("hanim-record", "--server", f"127.0.0.1:{live}", "-o", out, "--duration", "3")
+    rec.wait_line("recording into")
+    notice = reset_over(live)  # a full reset while it records: the frames before it are uncalibrated
+    assert rec.wait(30)[0] == 0, rec.log
     r = recording.read(out)
     assert r.complete and r.bad_frames == 0
     assert list(r.layout.names) == list(ANDY15_NAMES) and r.layout.rate == 100.0
     assert 200 <= len(r.frames) <= 400, len(r.frames)
+    assert [x.seq for x in r.resets] == [notice.seq] and r.resets[0].kind == "full"
     seqs = np.array([f.seq for f in r.frames])
     assert np.all(np.diff(seqs) > 0)  # in order, none twice
-    # Each frame as the server sent it: unit quaternions, every sensor present.
-    q = np.array([f.quats for f in r.frames])
+    # Each frame as the server sent it: the body's pose (unit rotations), and every sensor present.
+    q = np.array([f.local for f in r.frames])
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-5)
     assert all(f.present.all() for f in r.frames)
+    assert [f.calibrated for f in r.frames] == [bool(f.seq >= notice.seq) for f in r.frames]
+    before = sum(not f.calibrated for f in r.frames)
+    assert before > 10
     clip = load_clip(str(out))
     # One sample per sensor sample instant: a frame that repeats the previous one's counter (the
-    # server's frames before every sensor is seen) adds none; times follow the counter at 100 Hz.
-    counters = np.array([f.counter for f in r.frames])
+    # server's frames before every sensor is seen) adds none; times follow the counter at 100 Hz; the
+    # frames before the reset are left out (they are the uncalibrated pose).
+    calibrated = [f for f in r.frames if f.calibrated]
+    counters = np.array([f.counter for f in calibrated])
     distinct = np.concatenate([[True], np.diff(counters) != 0])
-    assert clip.names == list(ANDY15_NAMES) and clip.frames == distinct.sum() >= len(r.frames) - 5
+    assert clip.names == list(ANDY15_NAMES) and clip.frames == distinct.sum() >= len(calibrated) - 5
     np.testing.assert_allclose(clip.times, (counters[distinct] - counters[0]) / 100.0)
-    assert 2.5 <= clip.duration <= 3.5
-    # The exported motion is what the pose solver gives for those frames (here: uncalibrated).
-    from hanim_tools.motion.body import PoseSolver
-    from hanim_tools.stream import solve
-
-    solver = PoseSolver(r.layout.parents)
-    k = len(r.frames) // 2
-    assert np.all(angle_between(solve(solver, r.frames[k]).local, clip.rotations[np.cumsum(distinct)[k] - 1]) < 1e-9)
+    # The exported motion is the pose the server solved and sent, frame for frame.
+    sent = np.array([f.local for f in calibrated])[distinct]
+    assert np.degrees(angle_between(sent, clip.rotations)).max() < 1e-3
+    everything = load_clip(str(out), uncalibrated=True)
+    assert everything.frames >= clip.frames + before - 5
     bvh = tmp_path / "session.bvh"
-    assert subprocess.run([str(BIN / "hanim-export"), str(out), "-o", str(bvh), "-q"]).returncode == 0
+    done = subprocess.run([str(BIN / "hanim-export"), str(out), "-o", str(bvh)], capture_output=True, text=True)
+    assert done.returncode == 0 and f"{before} frames before the first full reset left out" in done.stderr
     assert f"Frames: {clip.frames}" in bvh.read_text()
+    done = subprocess.run([str(BIN / "hanim-export"), str(out), "-o", str(bvh), "--uncalibrated", "-q"])
+    assert done.returncode == 0 and f"Frames: {everything.frames}" in bvh.read_text()
 
 
 def test_a_killed_recording_stays_readable_up_to_its_last_chunk(live, tmp_path):
@@ -74,7 +82,7 @@ def test_a_killed_recording_stays_readable_up_to_its_last_chunk(live, tmp_path):
     assert not r.complete  # no summary, no footer: it was killed
     assert len(r.frames) > 100 and r.bad_frames == 0
     assert np.all(np.diff([f.seq for f in r.frames]) > 0)
-    assert len(r.frames) - 5 <= load_clip(str(out)).frames <= len(r.frames)
+    assert len(r.frames) - 5 <= load_clip(str(out), uncalibrated=True).frames <= len(r.frames)
 
 
 def test_split_by_time_gives_parts_that_each_start_with_the_layout(live, tmp_path):
@@ -206,10 +214,9 @@ def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
         from there for that sensor, so each sensor is checked up to its first divergence. Returns
         the share of what was checked that rode on its own instant."""
         on_time = total = 0
-        record = np.dtype([("q", "<f4", 4), ("s", "u1")])
         diverged: set[int] = set()
         for f in recording.read(path).frames:
-            sent = np.frombuffer(f.raw, dtype=record, offset=24)  # the float32 values as the server sent them
+            sent = records(f.raw)  # the float32 values as the server sent them
             for i, k in enumerate(np.flatnonzero(f.present)):
                 if f.status[k] & 0x0D or int(k) in diverged:  # stale, not seen yet or invalid: no fresh estimate
                     continue

@@ -84,7 +84,7 @@ def test_the_server_counts_down_tells_every_client_and_logs_who(caplog):
             got = [Frames(asker), Frames(watcher)]
             await got[0].until(10)
             await got[1].until(10)
-            seq_asked = server.core.performers[0].seq
+            seq_asked = server.core.performers[0].next_seq
             t_asked = time.monotonic()
             await asker.request_reset("yaw")
             pending, notices = [], []

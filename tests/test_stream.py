@@ -70,8 +70,13 @@ def test_event_writer_text_and_jsonl():
     assert w.write(f) == 15  # everything is new on the first frame
     lines = out.getvalue().splitlines()
     assert lines[0] == "hanim_HumanoidRoot set_rotation 0 0 1 0"
-    assert [ln.split()[0] for ln in lines] == [f"hanim_{s.joint}" for s in ANDY15]
+    assert [ln.split()[0] for ln in lines[:-1]] == [f"hanim_{s.joint}" for s in ANDY15]
+    assert lines[-1] == "hanim_HumanoidRoot set_translation 0.000 0.000 0.000"  # the root's place, once
     assert w.write(f) == 0  # nothing changed
+    assert len(out.getvalue().splitlines()) == 16
+    f.root = np.array([0.5, 0.9, -1.25])
+    assert w.write(f) == 0  # no joint turned; the root moved
+    assert out.getvalue().splitlines()[-1] == "hanim_HumanoidRoot set_translation 0.500 0.900 -1.250"
     f.rotations = rot.copy()
     f.rotations[10] = (1, 0, 0, 0.25)
     assert w.write(f) == 1
@@ -80,7 +85,7 @@ def test_event_writer_text_and_jsonl():
     EventWriter(js, "jsonl").write(f)
     obj = json.loads(js.getvalue())
     assert obj["seq"] == 1 and obj["set_rotation"]["hanim_l_elbow"] == [1, 0, 0, 0.25] and obj["stale"] == []
-    assert obj["counter"] == 0 and obj["calibrated"] is False
+    assert obj["counter"] == 0 and obj["calibrated"] is False and obj["root"] == [0.5, 0.9, -1.25]
 
 
 def _yaw_enu(deg):

@@ -12,7 +12,6 @@ import json
 import logging
 import time
 
-import numpy as np
 
 from hanim_tools.adapters import cancel_and_wait
 from hanim_tools.adapters.natsbus import NatsOptions, connect, fetch_layout, parse_event, subjects
@@ -86,8 +85,11 @@ class Edge:
         async def on(msg) -> None:
             data = msg.data
             try:
-                D.decode_frame(data, self._n)  # what goes to the clients is a frame, or nothing
+                f = D.decode_frame(data, self._n)  # what goes to the clients is a frame of a body, or nothing
             except RemoteProtocolError:
+                self.bad += 1
+                return
+            if f.local is None:
                 self.bad += 1
                 return
             self._heard[pid] = time.monotonic()
@@ -124,10 +126,8 @@ class Edge:
                 last = self._last.get(pid)
                 if last is None or now - heard <= self._stale_after:
                     continue
-                frame = D.decode_frame(last, self._n)
-                status = frame.status | np.where(frame.present, D.STATUS_STALE, 0).astype(np.uint8)
-                self._feed.frames(pid, [D.encode_frame(0, frame.counter, time.time_ns() // 1000, frame.quats, status,
-                                                       performer=pid)], renumber=True)
+                stale = D.restamp(D.with_status(last, D.STATUS_STALE), 0, time.time_ns() // 1000)
+                self._feed.frames(pid, [stale], renumber=True)
                 self.stale_frames += 1
 
     def reset(self, pid: int, kind: str, by: str) -> None:

@@ -1,9 +1,10 @@
 """The asyncio side of SlimeVR input: a UDP socket on port 6969, a source of a MUTUP server.
 
 The trackers' orientations are fused already, so the server's estimator is skipped: this input
-keeps a :class:`~.slimevr.TrackerSet`, answers the trackers, and hands the server one MUTUP frame
-per tick (the server's rate) for each performer, with each assigned joint's latest orientation. A
-joint whose tracker fell silent is stale, one without a tracker not seen. Buttons on a tracker ask
+keeps a :class:`~.slimevr.TrackerSet`, answers the trackers, and hands the server each assigned
+joint's latest orientation per tick (the server's rate) for each performer; the server's body solves
+the pose (joints without a tracker follow its rules). A joint whose tracker fell silent is stale, one
+without a tracker not seen. Buttons on a tracker ask
 for its performer's resets; a client's ``assign`` puts a tracker on a joint, and the assignments
 are written back to the trackers file.
 """
@@ -44,7 +45,6 @@ class SlimeVRInput:
         self._feed = None
         self._sources: SourceFilter | None = None
         self._task: asyncio.Task | None = None
-        self.seq: dict[int, int] = {}
         self.counter = 0
         self.sent_errors = 0
 
@@ -55,7 +55,6 @@ class SlimeVRInput:
         self.rate = cfg.rate_hz
         self.trackers = TrackerSet(cfg.names, self.assignments, stale_after=cfg.stale_after,
                                    performers=feed.roster.names)
-        self.seq = {pid: 0 for pid in feed.roster.ids}
         try:
             sock = udp_socket(self.bind, self.port)
         except OSError as exc:
@@ -129,12 +128,9 @@ class SlimeVRInput:
             if idle and idle % max(1, int(self.rate / 10)):
                 continue  # nothing live: a frame every 0.1 s says so
             self.counter = (self.counter + 1) & 0xFFFF
-            stamp = time.time_ns() // 1000
             for pid, (q, seen, live) in states.items():
                 status = np.where(~seen, D.STATUS_NOT_SEEN, np.where(live, 0, D.STATUS_STALE)).astype(np.uint8)
-                self.seq[pid] = (self.seq[pid] + 1) & 0xFFFFFFFF
-                self._feed.frames(pid, [D.encode_frame(self.seq[pid], self.counter, stamp, q, status,
-                                                       performer=pid)])
+                self._feed.orientations(pid, q, status, self.counter)  # the body is solved by the server
 
     # -- what the server asks ---------------------------------------------------------------------
     def panel(self) -> list[dict]:

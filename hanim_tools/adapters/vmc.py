@@ -3,7 +3,9 @@
 The VMC protocol (Performer to Marionette) carries a Unity humanoid's pose: one OSC bundle per
 frame with
 
-* ``/VMC/Ext/Root/Pos (s)"root" (f)px py pz (f)qx qy qz qw``: the avatar's root transform;
+* ``/VMC/Ext/Root/Pos (s)"root" (f)px py pz (f)qx qy qz qw``: the avatar's root transform: how far
+  the performer's root has moved from where it stands in the default pose (walking, crouching,
+  jumping), in Unity's frame;
 * ``/VMC/Ext/Bone/Pos (s)name (f)px py pz (f)qx qy qz qw`` per bone: the bone's local position
   and local rotation, named by Unity's ``HumanBodyBones`` (:data:`UNITY_BONES` maps H-Anim joints);
 * ``/VMC/Ext/OK (i)loaded (i)calibration_state (i)calibration_mode (i)tracking_status``;
@@ -181,11 +183,13 @@ class VmcEncoder:
         vp = np.where((self._p >= 0)[:, None], v[np.maximum(self._p, 0)], quat.identity())
         return to_unity_quats(quat.canonical(quat.multiply(quat.conjugate(vp), vk)))
 
-    def encode(self, world: np.ndarray, time_s: float, calibrated: bool = True) -> bytes:
-        """One frame's bundle: Root/Pos, a Bone/Pos per bone (parents first), OK, T."""
+    def encode(self, world: np.ndarray, time_s: float, calibrated: bool = True, moved=(0.0, 0.0, 0.0)) -> bytes:
+        """One frame's bundle: Root/Pos (``moved``: the root's displacement from its rest place, metres,
+        X3D frame), a Bone/Pos per bone (parents first), OK, T."""
         rot = self.local_rotations(world)
         bundle = osc_bundle_builder.OscBundleBuilder(osc_bundle_builder.IMMEDIATELY)
-        bundle.add_content(_message("/VMC/Ext/Root/Pos", ["root"], (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)))
+        mx, my, mz = to_unity_points(np.asarray(moved, dtype=float))
+        bundle.add_content(_message("/VMC/Ext/Root/Pos", ["root"], (mx, my, mz, 0.0, 0.0, 0.0, 1.0)))
         for i, (_, bone, _) in enumerate(self.bones):
             w, x, y, z = rot[i]
             px, py, pz = self.positions[i]
@@ -222,11 +226,11 @@ class VmcSender:
         self.errors = 0
         self._t0: int | None = None
 
-    def send(self, world: np.ndarray, timestamp_us: int, calibrated: bool = True) -> None:
+    def send(self, world: np.ndarray, timestamp_us: int, calibrated: bool = True, moved=(0.0, 0.0, 0.0)) -> None:
         """Send one frame; ``/VMC/Ext/T`` counts seconds from the first frame sent (float32 keeps ms over hours)."""
         if self._t0 is None:
             self._t0 = timestamp_us
-        data = self.encoder.encode(world, (timestamp_us - self._t0) / 1e6, calibrated)
+        data = self.encoder.encode(world, (timestamp_us - self._t0) / 1e6, calibrated, moved)
         try:
             self.sock.sendto(data, self.addr)
             self.sent += 1
@@ -248,21 +252,23 @@ class VmcSink(Sink):
                  follows: list[str] | None = None) -> None:
         self.addr = (host, port)
         self.places = places
-        self.rest = rest
+        self.rest_pose = rest
         self.follows = follows
         self.sender: VmcSender | None = None
         self.performer = 0
+        self.rest = np.zeros(3)
 
     def on_layout(self, layout) -> None:
         if self.sender is not None:
             self.sender.close()
-        self.sender = VmcSender(*self.addr, VmcEncoder(layout.names, layout.parents, self.places, self.rest))
+        self.sender = VmcSender(*self.addr, VmcEncoder(layout.names, layout.parents, self.places, self.rest_pose))
         self.performer = (layout.roster.ids[0] if not self.follows else
                           layout.roster.id_of(self.follows[0]) or 0)  # VMC carries one avatar
+        self.rest = np.asarray(layout.rest_root(self.performer), dtype=float)
 
     def on_frame(self, f) -> None:
         if self.sender is not None and f.performer == self.performer:
-            self.sender.send(f.world, f.timestamp_us, f.calibrated)
+            self.sender.send(f.world, f.timestamp_us, f.calibrated, f.root - self.rest)
 
     async def close(self) -> None:
         if self.sender is not None:

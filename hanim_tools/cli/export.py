@@ -30,6 +30,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="the motion file: .bvh, .x3d, .usda, .usdc, .usd, .glb, .gltf")
     p.add_argument("--performer", metavar="NAME", help="a recording of several performers: whose motion (default "
                    "the first)")
+    p.add_argument("--uncalibrated", action="store_true",
+                   help="keep the frames recorded before the first full reset (the uncalibrated pose; left out "
+                   "by default)")
     p.add_argument("--humanoid", metavar="FILE", help="the humanoid to move (any file hanim-rebase reads; "
                    "default the bundled AndyLow, rebased: Andy)")
     p.add_argument("--map", action="append", default=[], metavar="JOINT=CLIP_JOINT",
@@ -58,7 +61,7 @@ def _export(args) -> int:
             raise HanimError(f"--map expects JOINT=CLIP_JOINT, got {item!r}")
         mapping[a] = b
     t0 = time.perf_counter()
-    clip = load_clip(args.input, args.performer)
+    clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated)
     h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
     options = ExportOptions(rate=args.rate, start=args.start, end=args.end, tolerance_deg=args.tolerance,
                             unit=args.unit, x3d_version=args.x3d_version, mapping=mapping)

@@ -65,7 +65,7 @@ async def _replay(args) -> int:
     cfg = ServerConfig(bind=args.bind, port=args.port, layout="none", names=lay.names, parents=lay.parents,
                        rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.calibrated,
                        max_clients=args.max_clients, secret=secret_of(args),
-                       performers=tuple(PerformerSpec(name) for name in lay.roster.names))
+                       performers=tuple(PerformerSpec(name, shape=lay.body_of(name)) for name in lay.roster.names))
     server = MutupServer(cfg, [source])
     try:
         await server.start()

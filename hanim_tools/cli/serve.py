@@ -167,8 +167,8 @@ async def _edge(args) -> int:
         raise
     cfg = ServerConfig(bind=args.bind, port=args.port, layout="none", names=lay.names, parents=lay.parents,
                        rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.calibrated,
-                       performers=tuple(PerformerSpec(n) for n in names), max_clients=args.max_clients,
-                       per_address=args.per_address, max_pending=args.max_pending,
+                       performers=tuple(PerformerSpec(n, shape=la.body_of(n)) for n, la in zip(names, layouts)),
+                       max_clients=args.max_clients, per_address=args.per_address, max_pending=args.max_pending,
                        pending_per_address=args.pending_per_address, handshake_timeout=args.handshake_timeout,
                        secret=secret_of(args), status_interval=args.status_interval, multicast=args.multicast)
     _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)

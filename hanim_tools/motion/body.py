@@ -22,12 +22,15 @@ with its segment and the wearer to face north: ``W = Q_ENU_FROM_X3D^-1 ⊗ S``.
 
 from __future__ import annotations
 
+import re
+from dataclasses import dataclass
+
 import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.skeleton import ANDY15_PARENTS
 
-__all__ = ["PoseSolver", "heading_of"]
+__all__ = ["PoseSolver", "heading_of", "Body", "Pose", "PoseFilter", "FilterParams", "yaw_of"]
 
 _FORWARD = np.array([0.0, 0.0, 1.0])  # the avatar's forward (+Z) in a segment (= sensor) frame
 
@@ -144,3 +147,209 @@ class PoseSolver:
         """(segment world orientations, joint-local rotations), each (n, 4), of the sensors' orientations."""
         w = self.world(sensors, present)
         return w, self.local(w)
+
+
+# -- the whole body: resets, the rules for joints without a sensor, smoothing, the root -----------------
+
+_Y = np.array([0.0, 1.0, 0.0])
+_SPINE = re.compile(r"^v[ltc]\d+$")
+_ANKLES = {"l": ("l_ankle", "l_talocrural"), "r": ("r_ankle", "r_talocrural")}
+
+
+def yaw_of(world: np.ndarray) -> np.ndarray:
+    """The rotation (w, x, y, z) about the X3D world's vertical (+Y) that turns +Z to where the segment
+    faces, its forward (+Z) axis projected on the floor (its side axis when it faces up or down)."""
+    f = quat.rotate(world, np.array([0.0, 0.0, 1.0]))
+    if np.hypot(f[0], f[2]) < 0.3:
+        side = quat.rotate(world, np.array([1.0, 0.0, 0.0]))
+        f = np.array([-side[2], 0.0, side[0]])
+    return quat.from_axis_angle(_Y, np.arctan2(f[0], f[2]))
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """Smoothing and prediction of the body's pose, as SlimeVR offers: ``smoothing`` in [0, 1) is the
+    weight of the past in an exponential filter of every segment's orientation and of the root (a
+    delay of about smoothing / (1 - smoothing) frames); ``prediction`` (seconds) turns each segment on
+    by its angular velocity and moves the root on by its velocity, that far ahead."""
+
+    smoothing: float = 0.0
+    prediction: float = 0.0
+
+
+class PoseFilter:
+    """The smoothing and prediction of :class:`FilterParams`, one update per frame."""
+
+    def __init__(self, params: FilterParams | None = None) -> None:
+        self.params = params or FilterParams()
+        if not 0.0 <= self.params.smoothing < 1.0:
+            raise ValueError(f"smoothing must be in [0, 1), got {self.params.smoothing}")
+        if not 0.0 <= self.params.prediction <= 0.5:
+            raise ValueError(f"prediction must be 0 to 0.5 s, got {self.params.prediction}")
+        self._world: np.ndarray | None = None
+        self._root: np.ndarray | None = None
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def active(self) -> bool:
+        return self.params.smoothing > 0 or self.params.prediction > 0
+
+    def reset(self) -> None:
+        """Forget the past (after a full reset the pose jumps: no smoothing across it)."""
+        self._world = self._root = self._prev = None
+
+    def update(self, world: np.ndarray, root: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        p = self.params
+        if self._world is None:
+            self._world, self._root = world.copy(), root.copy()
+        else:
+            a = 1.0 - p.smoothing
+            self._world = quat.slerp(self._world, world, np.full(len(world), a))
+            self._root = self._root + a * (root - self._root)
+        out_w, out_r = self._world, self._root
+        if p.prediction > 0 and self._prev is not None and dt > 0:
+            pw, pr = self._prev
+            omega = quat.to_rotvec(quat.multiply(self._world, quat.conjugate(pw))) / dt  # world frame
+            out_w = quat.multiply(quat.from_rotvec(omega * p.prediction), self._world)
+            out_r = self._root + (self._root - pr) / dt * p.prediction
+        self._prev = (self._world.copy(), self._root.copy())
+        return out_w, out_r
+
+
+@dataclass
+class Pose:
+    """One solved frame of a body: segment world orientations and joint-local rotations (n, 4), X3D
+    frame; the root joint's place (3,), metres, the floor at y = 0; which joints were inferred (n,);
+    which feet stand ([left, right]); whether a full reset calibrated it."""
+
+    world: np.ndarray
+    local: np.ndarray
+    root: np.ndarray
+    inferred: np.ndarray
+    contact: list
+    calibrated: bool
+
+
+class Body:
+    """One performer's body: the sensors' orientations in, the pose out (:meth:`solve`).
+
+    ``names`` and ``parents`` give the skeleton (parents first); ``offsets`` (J, 3) each joint's
+    default-pose offset from its parent (metres), which the root's motion needs: without them, or
+    without two ankle joints, the root stays at its rest place. ``soles`` (k, 3): the contact points of
+    a foot from its ankle, in the foot's frame. Joints without a sensor follow these rules, and are
+    marked inferred:
+
+    * a spine joint (``vl*``, ``vt*``, ``vc*``) between two joints with sensors: the turn between them
+      shared evenly along the spine (slerp of their world orientations);
+    * a shoulder, the skull base, an ankle: level, turned as its parent faces (an arm hangs at rest, the
+      head looks ahead, a foot stands flat facing where the shin faces);
+    * any other: its parent's orientation (a straight joint).
+    """
+
+    def __init__(self, names, parents, offsets=None, *, rate: float = 100.0, soles=None,
+                 filter: FilterParams | None = None, root_options=None) -> None:
+        from hanim_tools.motion.root import RootOptions, RootTracker
+
+        self.names = tuple(names)
+        self.parents = tuple(parents)
+        self.n = len(self.parents)
+        self.rate = rate
+        self.solver = PoseSolver(self.parents)
+        self.filter = PoseFilter(filter)
+        index = {n: k for k, n in enumerate(self.names)}
+        feet = [next((index[a] for a in _ANKLES[s] if a in index), None) for s in ("l", "r")]
+        self.ankles = feet
+        self.offsets = None if offsets is None else np.asarray(offsets, dtype=float)
+        self.tracker = None
+        if self.offsets is not None and None not in feet:
+            pts = np.asarray(soles, dtype=float) if soles is not None else None
+            if pts is None:
+                from hanim_tools.marg.gait import SOLE, ankle_height
+
+                pts = SOLE + np.array([0.0, -ankle_height(self.offsets), 0.0])
+            self.tracker = RootTracker(self.parents, self.offsets, [(a, pts) for a in feet], rate,
+                                       root_options or RootOptions())
+        self.rest_root = self.offsets[0].copy() if self.offsets is not None else np.zeros(3)
+        self._rules = self._rule_table()
+        self._last_world = quat.identity((self.n,))
+
+    @property
+    def calibrated(self) -> bool:
+        return self.solver.calibrated
+
+    def reset(self, sensors: np.ndarray, present: np.ndarray | None = None, kind: str = "full") -> list[int]:
+        """A reset (:meth:`PoseSolver.reset`) on the sensors' current orientations; a full one also puts
+        the body back at the room's origin, standing (where the performer stands is where the avatar is)."""
+        changed = self.solver.reset(sensors, present, kind)
+        if kind == "full":
+            if self.tracker is not None:
+                self.tracker.reset_place()
+            self.filter.reset()
+        return changed
+
+    def _rule_table(self) -> list[str]:
+        rules = []
+        for j, name in enumerate(self.names):
+            base = name[2:] if name[:2] in ("l_", "r_") else name
+            if _SPINE.match(name):
+                rules.append("spine")
+            elif base in ("shoulder", "ankle", "talocrural") or name == "skullbase":
+                rules.append("level")
+            else:
+                rules.append("follow")
+        return rules
+
+    def _infer(self, w: np.ndarray, present: np.ndarray) -> np.ndarray:
+        """Fill in the joints without a sensor (parents first), by the rules; returns which were."""
+        inferred = ~present.copy()
+        children: dict[int, list[int]] = {}
+        for j, p in enumerate(self.parents):
+            children.setdefault(p, []).append(j)
+        for j in range(self.n):
+            if present[j]:
+                continue
+            p = self.parents[j]
+            rule = self._rules[j]
+            parent_w = w[p] if p >= 0 else quat.identity()
+            if rule == "spine":
+                # the turn between the parent and the next joint with a sensor up the spine, shared
+                # evenly by the sensorless spine joints between them (this one and those above it)
+                k, between = j, 1
+                target = None
+                while target is None:
+                    up = [c for c in children.get(k, []) if self._rules[c] == "spine" or self.names[c] == "skullbase"]
+                    if not up:
+                        break
+                    k = up[0]
+                    if present[k]:
+                        target = k
+                    elif self._rules[k] == "spine":
+                        between += 1
+                    else:
+                        break
+                w[j] = parent_w if target is None else quat.slerp(parent_w, w[target], 1.0 / (between + 1))
+            elif rule == "level":
+                w[j] = yaw_of(parent_w)
+            else:
+                w[j] = parent_w
+        return inferred
+
+    def solve(self, sensors: np.ndarray, present: np.ndarray | None = None, dt: float | None = None,
+              gyr: np.ndarray | None = None, force: np.ndarray | None = None) -> Pose:
+        """The pose of one frame: the sensors' orientations (n, 4) (sensor-to-earth, ENU), which joints
+        have a sensor (n,); optionally each sensor's angular speed and specific-force magnitude (n,)
+        (NaN where unknown) for the root's stance and flight."""
+        live = np.ones(self.n, dtype=bool) if present is None else np.asarray(present, dtype=bool)
+        w = self.solver._world(quat.normalize(np.asarray(sensors, dtype=float)))
+        inferred = self._infer(w, live) if not live.all() else np.zeros(self.n, dtype=bool)
+        dt = 1.0 / self.rate if dt is None else dt
+        root = self.rest_root.copy() if self.tracker is None else self.tracker.root.copy()
+        contact = [False, False]
+        if self.tracker is not None:
+            if dt > 0:  # a new instant (a heartbeat of the same one moves nothing)
+                pelvis_force = None if force is None or np.isnan(force[0]) else float(force[0])
+                root = self.tracker.update(w, dt, gyr, force, pelvis_force)
+            contact = self.tracker.contact
+        if self.filter.active and dt > 0:
+            w, root = self.filter.update(w, root, dt)
+        return Pose(w, self.solver.local(w), root, inferred, contact, self.calibrated)

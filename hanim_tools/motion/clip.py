@@ -98,7 +98,11 @@ class Clip:
             rate = float(data["rate_hz"])
         except KeyError as exc:
             raise HanimError(f"not hanim-sim ground truth: no {exc.args[0]!r} array") from None
-        return cls(names, list(ANDY15_PARENTS), rate, t - t[0], rot)
+        translation = None
+        pos, off = data.get("positions"), data.get("offsets")
+        if pos is not None and off is not None and np.shape(pos) == (len(t), len(names), 3):
+            translation = np.asarray(pos, dtype=float)[:, 0] - np.asarray(off, dtype=float)[0]
+        return cls(names, list(ANDY15_PARENTS), rate, t - t[0], rot, translation)
 
     # -- operations -----------------------------------------------------------
     def sample(self, t: np.ndarray) -> np.ndarray:

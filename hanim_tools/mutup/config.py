@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from hanim_tools.errors import HanimError
 from hanim_tools.marg.calibration import Calibration
+from hanim_tools.motion.proportions import BodyDescription
 from hanim_tools.mutup import events as E
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
@@ -19,6 +20,8 @@ class PerformerSpec:
     name: str
     sensor_port: int = 8000
     calibration: Calibration | None = None
+    body: BodyDescription | None = None  # the performer's proportions (None: the server's, else Andy's)
+    shape: E.BodyShape | None = None  # frames made elsewhere (an edge, a replay): the body as their origin states it
 
     SUIT_SPACING = 20  # the default first sensor port of performer k: the base port + 20 k
 
@@ -61,6 +64,10 @@ class ServerConfig:
     reset_when_still: bool = False  # ... and only once every live sensor keeps still
     reset_still_timeout: float = 10.0  # give the reset up when the body does not keep still this long
     calibrated: bool | None = None  # what the welcome says of the sensors' calibration (None: the banks')
+    body: BodyDescription | None = None  # the performers' proportions, unless a performer has its own
+    smoothing: float = 0.0  # the body's pose filter (motion.body.FilterParams)
+    prediction: float = 0.0
+    root_motion: bool = True  # the root moves through the room with the feet (motion.root)
     panel_interval: float = 1.0  # seconds between sensor panel messages to clients
     # Several performers (PerformerSpec or (name, port[, calibration]) each); empty: one, "default", on sensor_port.
     performers: tuple = ()

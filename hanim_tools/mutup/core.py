@@ -185,6 +185,13 @@ class ServerCore:
         out = self.performers[pid].take_frames(frames, now, renumber)
         return [SendFrames(pid, tuple(out), self.targets(pid))] if out else []
 
+    def orientations(self, pid: int, quats: np.ndarray, status: np.ndarray, counter: int, now: float,
+                     now_us: int) -> list:
+        """Orientations fused elsewhere (SlimeVR trackers; an older recording's frames): performer
+        ``pid``'s body solves its pose from them here, and its frame goes to its followers."""
+        frame = self.performers[pid].take_orientations(quats, status, counter, now_us, now)
+        return [SendFrames(pid, (frame,), self.targets(pid))]
+
     def set_panel(self, rows: list[dict], now: float, push: bool = False) -> list:
         """The panel rows of a source (its trackers), sent with the next panel, or at once (``push``:
         an assignment changed them)."""
@@ -221,23 +228,31 @@ class ServerCore:
         p = self.performers[pid]
         if p.upstream_resets:
             return [ForwardReset(pid, kind, by)]
-        return self._reset_actions(p, p.resets.request(kind, by, now))
+        return self._reset_actions(p, p.resets.request(kind, by, now), now)
+
+    def take_reset(self, pid: int, kind: str, by: str, now: float) -> list:
+        """A reset taken now, with no countdown (a recording's, replayed at the frame it was taken at)."""
+        return self._reset_actions(self.performers[pid], [Take(kind, by)], now)
 
     def relay_reset(self, pid: int, kind: str, by: str) -> list:
         """A reset taken where this performer's frames come from (an edge's origin): told to its clients,
         taken at the performer's next frame here."""
         p = self.performers[pid]
-        return self._take(p, E.ResetNotice(p.seq + 1, by, kind, p.name))
+        return self._take(p, E.ResetNotice(p.next_seq, by, kind, p.name))
 
     def relay_pending(self, pid: int, pending: E.ResetPending) -> list:
         return self._tell_pending(self.performers[pid], pending)
 
-    def _reset_actions(self, p: Performer, actions: list) -> list:
+    def _reset_actions(self, p: Performer, actions: list, now: float) -> list:
         out: list = []
         for a in actions:
             if isinstance(a, Take):
-                log.info("%s reset%s by %s taken at frame %d", a.kind, self._of(p), a.by, p.seq)
-                out += self._take(p, E.ResetNotice(p.seq, a.by, a.kind, p.name))
+                # The body takes it now: the performer's next frame is the first it calibrates, for every client.
+                quats, live = p.latest(now)
+                changed = p.body.reset(quats, live, a.kind)
+                log.info("%s reset%s by %s taken at frame %d (%d sensors)", a.kind, self._of(p), a.by, p.next_seq,
+                         len(changed))
+                out += self._take(p, E.ResetNotice(p.next_seq, a.by, a.kind, p.name))
                 continue
             if a.state == "cancelled":
                 log.info("%s reset%s by %s cancelled: %s", a.kind, self._of(p), a.by, a.reason)
@@ -281,7 +296,7 @@ class ServerCore:
                 out += self._hub_frames(p, p.hub.tick(now, now_us))
             if p.resets.pending and now >= p.resets.next_poll:
                 quats, live = self.latest(p.pid, now)
-                out += self._reset_actions(p, p.resets.poll(now, quats, live))
+                out += self._reset_actions(p, p.resets.poll(now, quats, live), now)
         if now >= self._next_panel:
             out += self._panels(now)
         if now >= self._next_status:
@@ -320,7 +335,7 @@ class ServerCore:
         calibrated = (self.cfg.calibrated if self.cfg.calibrated is not None
                       else all(p.calibrated for p in self.performers))
         return E.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
-                        calibrated=calibrated, roster=self.roster)
+                        calibrated=calibrated, roster=self.roster, bodies=tuple((p.name, p.shape) for p in self.performers))
 
     @property
     def multicast_port(self) -> int:

@@ -8,6 +8,7 @@ hostile) server sends.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 
@@ -16,7 +17,7 @@ from hanim_tools.mutup import datagrams as D
 
 __all__ = [
     "is_port", "PERFORMER_NAME", "MAX_PERFORMERS", "DEFAULT_PERFORMER", "Hello", "Proved", "StatusRequest",
-    "ResetRequest", "Bye", "Pong", "Roster", "Layout", "Welcome", "Ready", "Refused", "ServerBye", "ServerStatus",
+    "ResetRequest", "Bye", "Pong", "Roster", "BodyShape", "Layout", "Welcome", "Ready", "Refused", "ServerBye", "ServerStatus",
     "StatusReport", "Upstream", "ResetNotice", "ResetPending", "AssignRequest", "SensorPanel", "PANEL_STATES",
     "MAX_PANEL", "RESET_KINDS", "PENDING_STATES", "MAX_NAME",
 ]
@@ -107,12 +108,52 @@ class Roster:
 
 
 @dataclass(frozen=True)
+class BodyShape:
+    """One performer's body as the welcome states it: ``height`` (metres), the segments' ``lengths``
+    (``(name, metres)`` pairs) and each joint's default-pose offset from its parent (``offsets``, (J, 3)
+    metres; None when the root does not move), so a client knows where the root rests."""
+
+    height: float
+    lengths: tuple = ()
+    offsets: tuple | None = None
+
+    @property
+    def rest_root(self) -> tuple:
+        return tuple(self.offsets[0]) if self.offsets else (0.0, 0.0, 0.0)
+
+    def to_json(self) -> dict:
+        out: dict = {"height": self.height, "lengths": dict(self.lengths)}
+        if self.offsets is not None:
+            out["offsets"] = [list(o) for o in self.offsets]
+        return out
+
+    @classmethod
+    def from_json(cls, data, joints: int) -> BodyShape:
+        def metres(v, top):
+            return type(v) in (int, float) and math.isfinite(v) and abs(v) <= top
+
+        if not isinstance(data, dict) or not metres(data.get("height"), 10) or data["height"] <= 0:
+            raise RemoteProtocolError("welcome's body must give a height in metres")
+        lengths = data.get("lengths", {})
+        if not isinstance(lengths, dict) or len(lengths) > 16 or not all(
+                isinstance(k, str) and len(k) <= MAX_NAME and metres(v, 10) for k, v in lengths.items()):
+            raise RemoteProtocolError("welcome's body lengths must map up to 16 segment names to metres")
+        off = data.get("offsets")
+        if off is not None and not (isinstance(off, list) and len(off) == joints and all(
+                isinstance(o, list) and len(o) == 3 and all(metres(v, 100) for v in o) for o in off)):
+            raise RemoteProtocolError("welcome's body offsets must give three numbers (metres) per joint")
+        return cls(float(data["height"]), tuple((k, float(v)) for k, v in lengths.items()),
+                   None if off is None else tuple(tuple(float(v) for v in o) for o in off))
+
+
+@dataclass(frozen=True)
 class Layout:
     """What the server streams: the skeleton (joint names, parent numbers), the sensors and the performers.
 
     Sensor k drives joint k; ``parents[k]`` is -1 for the root and smaller
     than ``k`` otherwise (parents first). ``calibrated``: whether the sensors run on a calibration
-    (None: the server does not say).
+    (None: the server does not say). ``bodies``: ``(performer name, BodyShape)`` pairs, each performer's
+    proportions (none from an older server, whose root stays at the origin).
     """
 
     names: tuple[str, ...]
@@ -122,6 +163,17 @@ class Layout:
     multicast: dict | None = None
     calibrated: bool | None = None
     roster: Roster = field(default_factory=Roster)
+    bodies: tuple = ()
+
+    def body_of(self, performer: int | str = 0) -> BodyShape | None:
+        """A performer's body (by roster id or name), None when the layout gives none."""
+        name = self.roster.name_of(performer) if isinstance(performer, int) else performer
+        return next((b for n, b in self.bodies if n == name), None)
+
+    def rest_root(self, performer: int | str = 0) -> tuple:
+        """The root joint's place in the default pose (the frames' root is where it is now)."""
+        body = self.body_of(performer)
+        return body.rest_root if body is not None else (0.0, 0.0, 0.0)
 
     @property
     def sensors(self) -> int:
@@ -132,6 +184,8 @@ class Layout:
                "rate": self.rate, "estimator": self.estimator, "performers": self.roster.to_json()}
         if self.calibrated is not None:
             out["calibrated"] = self.calibrated
+        if self.bodies:
+            out["bodies"] = {name: b.to_json() for name, b in self.bodies}
         if self.multicast:
             out["multicast"] = self.multicast
         return out
@@ -159,8 +213,12 @@ class Layout:
         perf = msg.get("performers")
         roster = Roster.from_json(perf) if perf is not None else Roster()
         estimator = msg.get("estimator", "")
+        bodies = msg.get("bodies", {})
+        if not isinstance(bodies, dict) or not set(bodies) <= set(roster.names):
+            raise RemoteProtocolError("welcome's bodies must be of the performers it names")
         return cls(tuple(names), tuple(parents), float(rate), estimator[:32] if isinstance(estimator, str) else "",
-                   mc, calibrated, roster)
+                   mc, calibrated, roster,
+                   tuple((n, BodyShape.from_json(b, len(names))) for n, b in bodies.items()))
 
 
 @dataclass(frozen=True)

@@ -44,8 +44,12 @@ class SensorChange:
 class Hub:
     """Samples in, encoded frames out. ``add()`` and ``tick()`` return the datagrams to send now."""
 
-    def __init__(self, bank: SensorBank, config: HubConfig | None = None) -> None:
+    def __init__(self, bank: SensorBank, config: HubConfig | None = None, encode=None) -> None:
+        """``encode(seq, counter, timestamp_us, quats, status bits) -> bytes`` makes each frame (default:
+        the sensors' orientations alone; the server's core adds the body's pose)."""
         self.cfg = config or HubConfig(n_sensors=bank.n)
+        self.encode = encode or (lambda seq, counter, us, quats, bits: D.encode_frame(
+            seq, counter, us, quats, bits, performer=self.cfg.performer))
         n = self.cfg.n_sensors
         if bank.n != n:
             raise ValueError(f"the bank has {bank.n} sensors, the hub {n}")
@@ -164,7 +168,7 @@ class Hub:
         self._last_frame = now
         bits = self.status_bits(now)
         self._note_states(bits)
-        frame = D.encode_frame(self.seq, self.counter, self._pending_us, self.quats, bits, performer=self.cfg.performer)
+        frame = self.encode(self.seq, self.counter, self._pending_us, self.quats, bits)
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         self.frames += 1
         return frame

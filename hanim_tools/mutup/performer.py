@@ -1,5 +1,11 @@
-"""One performer's side of the server's core: the sensors of its suit decoded and estimated into its
-hub, or the frames made elsewhere (trackers, a replay, an edge) with their latest state; its resets."""
+"""One performer's side of the server's core: its body, solved once here for every client.
+
+The sensors of its suit are decoded and estimated into its hub, or orientations come fused from
+elsewhere (trackers, an older recording); either way the performer's :class:`~hanim_tools.motion.body.Body`
+solves the pose (the resets, the joints' rotations, the rules for joints without a sensor, the root's
+place) and each frame carries it, so every client, page, recorder and edge sees the same calibrated
+body from its first frame. Frames made by another server (an edge's origin, a recording of this
+version) already carry their pose and are passed on as they are."""
 
 from __future__ import annotations
 
@@ -8,10 +14,14 @@ import numpy as np
 from hanim_tools.errors import ProtocolError
 from hanim_tools.marg.bank import SensorBank
 from hanim_tools.marg.frames import CounterClock, Decoder
+from hanim_tools.motion.body import Body, FilterParams
+from hanim_tools.motion.proportions import ANDY_HEIGHT, SEGMENTS, BodyDescription
 from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
 from hanim_tools.mutup.config import PerformerSpec, ServerConfig
 from hanim_tools.mutup.hub import Hub, HubConfig
 from hanim_tools.mutup.resets import ResetScheduler
+from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
 __all__ = ["Performer"]
 
@@ -29,7 +39,15 @@ class Performer:
         self.bank = SensorBank(cal, cfg.rate_hz, estimator=cfg.estimator if self.sensors else "quest",
                                n_sensors=cfg.n_sensors)
         self.hub = Hub(self.bank, HubConfig(cfg.n_sensors, cfg.stale_after, cfg.coalesce, cfg.heartbeat,
-                                            performer=pid))
+                                            performer=pid), encode=self._encode_hub)
+        self.description = spec.body or cfg.body or BodyDescription()
+        andy = tuple(cfg.names) == ANDY15_NAMES and tuple(cfg.parents) == ANDY15_PARENTS
+        offsets = self.description.offsets() if andy and cfg.root_motion else None
+        self.body = Body(cfg.names, cfg.parents, offsets, rate=cfg.rate_hz,
+                         filter=FilterParams(cfg.smoothing, cfg.prediction))
+        self._shape = spec.shape
+        self.rate_hz = cfg.rate_hz
+        self._last_counter: int | None = None
         self.resets = ResetScheduler(cfg.reset_delay, cfg.reset_when_still, cfg.reset_still_timeout)
         self.upstream_resets = False  # True: its source decides resets (an edge: the origin's countdown)
         clock = CounterClock()  # compact samples carry 4 counter bits: one clock for the suit's streams
@@ -47,9 +65,9 @@ class Performer:
         self.n_sensors = n
 
     @property
-    def seq(self) -> int:
-        """The sequence number of this performer's newest frame."""
-        return self.hub.seq if self.sensors else self.published_seq
+    def next_seq(self) -> int:
+        """The sequence number this performer's next frame will have (a reset taken now is its first)."""
+        return self.hub.seq if self.sensors else (self.published_seq + 1) & 0xFFFFFFFF
 
     @property
     def frames_out(self) -> int:
@@ -58,6 +76,54 @@ class Performer:
     @property
     def calibrated(self) -> bool:
         return not self.bank.nominal
+
+    @property
+    def shape(self) -> E.BodyShape:
+        """The body as the welcome states it: as its origin stated it (frames made elsewhere), or this one's."""
+        if self._shape is not None:
+            return self._shape
+        d = self.description
+        off = self.body.offsets
+        return E.BodyShape(round(d.height or ANDY_HEIGHT, 4), tuple((k, round(d.length(k), 4)) for k in SEGMENTS),
+                           None if off is None else tuple(tuple(round(float(v), 6) for v in o) for o in off))
+
+    # -- the body -----------------------------------------------------------------------------------
+    def _dt(self, counter: int) -> float:
+        """Seconds since the last instant by the sensors' sample counter (16 bits); 0 for the same one."""
+        if self._last_counter is None:
+            self._last_counter = counter
+            return 1.0 / self.rate_hz
+        steps = (counter - self._last_counter) & 0xFFFF
+        self._last_counter = counter
+        if steps > 50:  # a restarted sender, or a long silence: one sample period
+            steps = 1
+        return steps / self.rate_hz
+
+    def pose_frame(self, seq: int, counter: int, us: int, quats: np.ndarray, bits: np.ndarray,
+                   rate=None, force=None) -> bytes:
+        """A frame of this performer with its body's pose, solved from the sensors' orientations."""
+        present = (bits & D.STATUS_NOT_SEEN) == 0
+        dt = self._dt(counter)
+        pose = self.body.solve(quats, present, dt, rate, force)
+        bits = bits.copy()
+        bits[pose.inferred] |= D.STATUS_INFERRED
+        for k, on in zip(self.body.ankles, pose.contact):
+            if on and k is not None:
+                bits[k] |= D.STATUS_CONTACT
+        return D.encode_frame(seq, counter, us, quats, bits, performer=self.pid, local=pose.local, root=pose.root,
+                              calibrated=pose.calibrated)
+
+    def _encode_hub(self, seq: int, counter: int, us: int, quats: np.ndarray, bits: np.ndarray) -> bytes:
+        return self.pose_frame(seq, counter, us, quats, bits, self.bank.rate, self.bank.force)
+
+    def take_orientations(self, quats: np.ndarray, status: np.ndarray, counter: int, us: int,
+                          now: float) -> bytes:
+        """Orientations fused elsewhere (trackers, an older recording's frames): one frame of the body."""
+        self.published_seq = (self.published_seq + 1) & 0xFFFFFFFF
+        self.published += 1
+        self.heard = now
+        self.quats, self.status = np.asarray(quats, dtype=float), np.asarray(status, dtype=np.uint8)
+        return self.pose_frame(self.published_seq, counter, us, self.quats, self.status)
 
     def take_frames(self, frames: list[bytes], now: float, renumber: bool) -> list[bytes]:
         """Frames made elsewhere, as this performer's (its byte 5), numbered here (``renumber``) or as

@@ -81,12 +81,20 @@ class Feed:
     def sensor_datagram(self, pid: int, port_index: int, data: bytes, addr: tuple) -> None:
         self._server._run(self._core.sensor_datagram(pid, port_index, data, addr, time.monotonic(), _now_us()))
 
+    def orientations(self, pid: int, quats, status, counter: int) -> None:
+        """Orientations fused elsewhere (trackers, an older recording): the performer's body solves them."""
+        self._server._run(self._core.orientations(pid, quats, status, counter, time.monotonic(), _now_us()))
+
     def frames(self, pid: int, frames: list[bytes], *, renumber: bool = False) -> None:
         self._server._run(self._core.frames(pid, frames, time.monotonic(), renumber=renumber))
 
     def request_reset(self, pid: int, kind: str, by: str) -> None:
         log.info("%s reset asked for by %s", kind, by)
         self._server._run(self._core.request_reset(pid, kind, by, time.monotonic()))
+
+    def take_reset(self, pid: int, kind: str, by: str) -> None:
+        """A reset taken at once (a recording's, at its frame)."""
+        self._server._run(self._core.take_reset(pid, kind, by, time.monotonic()))
 
     def relay_reset(self, pid: int, kind: str, by: str) -> None:
         self._server._run(self._core.relay_reset(pid, kind, by))

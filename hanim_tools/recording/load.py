@@ -16,13 +16,14 @@ __all__ = ["load_clip", "MCAP_MAGIC"]
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-def load_clip(path: str, performer: str | None = None) -> Clip:
+def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = False) -> Clip:
     """A recording (of one performer: ``performer``, default the first) or ground truth file as a clip,
-    told apart by their first bytes (never by the extension)."""
+    told apart by their first bytes (never by the extension); a recording's frames before its first full
+    reset are left out unless ``uncalibrated``."""
     with files.open_binary(path, "recording") as f:
         head = f.read(8)
     if head == MCAP_MAGIC:
-        return clip_of(read(path), performer)
+        return clip_of(read(path), performer, uncalibrated=uncalibrated)
     if head[:2] == b"PK":
         data = files.read_bytes(path, "ground truth")
         try:

@@ -54,7 +54,13 @@ _LAYOUT_SCHEMA = {
     "title": "hanim.Layout", "type": "object", "required": ["names", "parents", "rate"],
     "properties": {"names": {"type": "array", "items": {"type": "string"}},
                    "parents": {"type": "array", "items": {"type": "integer"}},
-                   "rate": {"type": "number"}, "estimator": {"type": "string"}, "sensors": {"type": "integer"}},
+                   "rate": {"type": "number"}, "estimator": {"type": "string"}, "sensors": {"type": "integer"},
+                   "calibrated": {"type": "boolean"},
+                   "performers": {"type": "array", "items": {"type": "object", "required": ["id", "name"]}},
+                   "bodies": {"type": "object", "additionalProperties": {
+                       "type": "object", "required": ["height"],
+                       "properties": {"height": {"type": "number"}, "lengths": {"type": "object"},
+                                      "offsets": {"type": "array", "items": {"type": "array"}}}}}},
 }
 _RESET_SCHEMA = {
     "title": "hanim.Reset", "type": "object", "required": ["seq", "kind"],
@@ -62,8 +68,12 @@ _RESET_SCHEMA = {
                    "performer": {"type": "string"}},
 }
 _FRAME_SCHEMA = (b"hanim.Frame: a MUTUP data datagram (docs/protocol.md, Data datagrams), little-endian: magic "
-                 b"'MUTD', version u8, performer u8, seq u32, sample counter u32, timestamp u64 (us), sensor mask u16; "
-                 b"then for each sensor in the mask w, x, y, z float32 (sensor-to-earth, ENU) and a status u8.")
+                 b"'MUTD', version u8, performer u8, seq u32, sample counter u32, timestamp u64 (us), joint mask u16. "
+                 b"Version 2: flags u8 (1 calibrated, 2 pose, 4 sensors) and 3 reserved bytes; with the pose the root's "
+                 b"place x, y, z float32 (metres, X3D world, floor y = 0); then for each joint in the mask a status u8, "
+                 b"with the pose its local rotation w, x, y, z float32 (X3D frame), with the sensors its sensor's "
+                 b"orientation w, x, y, z float32 (sensor-to-earth, ENU). Version 1: for each sensor in the mask its "
+                 b"orientation w, x, y, z float32 and a status u8.")
 
 
 class FrameRecorder:
@@ -283,10 +293,12 @@ def sample_times(rec: Recording) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
-def clip_of(rec: Recording, performer: str | None = None) -> Clip:
-    """The joint rotations a client would have shown: the frames through the pose solver, each reset
-    taking effect at its frame, times from the sensors' sample counter. With several performers in the
-    recording, ``performer`` names one (default: the first)."""
+def clip_of(rec: Recording, performer: str | None = None, *, uncalibrated: bool = False) -> Clip:
+    """The body's motion as the clients saw it: each frame's pose (joint rotations and the root's
+    place) as the server solved it, times from the sensors' sample counter. Frames before the first
+    full reset are left out unless ``uncalibrated`` (a warning says how many). An older recording's
+    frames (sensor orientations alone) go through the pose solver, each reset at its frame. With
+    several performers in the recording, ``performer`` names one (default: the first)."""
     roster = rec.layout.roster
     name = roster.names[0] if performer is None else performer
     pid = roster.id_of(name)
@@ -298,16 +310,34 @@ def clip_of(rec: Recording, performer: str | None = None) -> Clip:
                         [r for r in rec.resets if r.performer == name], rec.complete, rec.bad_frames)
     if not rec.frames:
         raise HanimError("the recording holds no frames" + ("" if roster.single else f" of {name}"))
+    n = len(rec.frames)
+    rot = np.empty((n, rec.layout.sensors, 4))
+    root = np.zeros((n, 3))
+    calibrated = np.zeros(n, dtype=bool)
+    rest = np.asarray(rec.layout.rest_root(name), dtype=float)
     solver = PoseSolver(rec.layout.parents)
     resets = sorted(rec.resets, key=lambda r: r.seq)
     k = 0
-    rot = np.empty((len(rec.frames), rec.layout.sensors, 4))
     for i, f in enumerate(rec.frames):
+        if f.local is not None:
+            rot[i], root[i], calibrated[i] = f.local, f.root, f.calibrated
+            continue
         while k < len(resets) and resets[k].seq <= f.seq:
             solver.reset(f.quats, f.present, resets[k].kind)
             k += 1
         rot[i] = solver.pose(f.quats, f.present & ((f.status & D.STATUS_NOT_SEEN) == 0))[1]
+        root[i] = rest
+        calibrated[i] = solver.calibrated
     times = sample_times(rec)
     keep = np.concatenate([[True], np.diff(times) > 0])  # one sample instant sent twice keeps the first
-    return Clip(list(rec.layout.names), list(rec.layout.parents), rec.layout.rate, times[keep],
-                quat.canonical(rot[keep]))
+    if not uncalibrated:
+        if not calibrated.any():
+            raise HanimError("the recording holds no calibrated frames: no full reset was taken while it "
+                             "recorded (--uncalibrated exports them as they are)")
+        if not calibrated.all():
+            log.warning("%d frames before the first full reset left out (--uncalibrated keeps them)",
+                        int((~calibrated & keep).sum()))
+        keep &= calibrated
+    times = times[keep] - times[keep][0]
+    return Clip(list(rec.layout.names), list(rec.layout.parents), rec.layout.rate, times,
+                quat.canonical(rot[keep]), root[keep] - rest)

@@ -96,6 +96,7 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
                 out.rec.write_layout(layout)
         if start is None:
             start = now
+            log.info("recording into %s", out.parts[-1])
         for r in client.take_resets():
             out.rec.write_reset(r)
         out.rec.write_frame(f.raw, f.timestamp_us)

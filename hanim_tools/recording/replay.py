@@ -37,7 +37,11 @@ def _check_speed(speed: float) -> None:
 
 class ReplaySource:
     """The frames of a recording as a server's source, re-sent at their pace; ``done`` is set when a
-    replay that does not loop has sent its last frame."""
+    replay that does not loop has sent its last frame. A recording's frames carry the body's pose and
+    its calibration (or, from an older server, the sensors' orientations, which the replay's server
+    solves, with the recorded resets): a client's request for a reset is not the replay's to take."""
+
+    decides_resets = True
 
     def __init__(self, rec: Recording, *, speed: float = 1.0, start: float | None = None, end: float | None = None,
                  loop: bool = False) -> None:
@@ -63,6 +67,9 @@ class ReplaySource:
         self._task = asyncio.ensure_future(self._play(feed))
         self._task.add_done_callback(lambda _: self.done.set())
 
+    def reset(self, pid: int, kind: str, by: str) -> None:
+        log.info("%s reset by %s not taken: a replay shows the recording's calibration", kind, by)
+
     async def close(self) -> None:
         if self._task is not None:
             self._task.cancel()
@@ -80,6 +87,13 @@ class ReplaySource:
                     await asyncio.sleep(delay)
                 pid = f.performer
                 r = self.resets.get((pid, f.seq))
+                if f.local is None:
+                    # an older recording (sensor orientations only): the server's body solves it, and takes
+                    # its resets at the frames they were taken at
+                    if r is not None:
+                        feed.take_reset(pid, r.kind, r.by or "hanim-replay")
+                    feed.orientations(pid, f.quats, f.status, f.counter)
+                    continue
                 if r is not None:
                     feed.relay_reset(pid, r.kind, r.by or "hanim-replay")  # taken at the frame sent next
                 feed.frames(pid, [D.restamp(f.raw, 0, time.time_ns() // 1000)], renumber=True)

@@ -92,7 +92,8 @@ def frame_message(f) -> dict:
     """A :class:`~hanim_tools.stream.StreamFrame` as the page's frame message."""
     return {"type": "frame", "seq": f.seq, "counter": f.counter, "t_us": f.timestamp_us,
             "rot": np.round(f.rotations, 6).tolist(), "stale": f.stale, "calibrated": f.calibrated,
-            "performer": f.performer}
+            "performer": f.performer, "root": np.round(f.root, 4).tolist(), "inferred": f.inferred,
+            "contact": f.contact}
 
 
 class ViewerServer:
