@@ -29,7 +29,7 @@ __all__ = [
     "to_axis_angle",
     "from_matrix",
     "to_matrix",
-    "angle_between",
+    "arc", "angle_between",
     "from_rotvec",
     "to_rotvec",
     "slerp",
@@ -189,6 +189,19 @@ def from_matrix(m: np.ndarray) -> np.ndarray:
             out[:, 1 + l] = (a[:, l, i] + a[:, i, l]) / s
             q[sel] = out
     return canonical(normalize(q)).reshape(*shape, 4)
+
+
+def arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The shortest rotation (w, x, y, z) turning unit vector ``a`` into unit vector ``b``."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-12:
+        if c > 0:
+            return identity()
+        perp = np.cross(a, [0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else np.cross(a, [0.0, 1.0, 0.0])
+        return from_axis_angle(perp / np.linalg.norm(perp), np.pi)
+    return from_axis_angle(axis / s, float(np.arctan2(s, c)))
 
 
 def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -20,6 +20,11 @@ __all__ = [
     "ANDY15_CANDIDATES",
     "LOA1_JOINTS",
     "default_ratio",
+    "UNITY_BONES",
+    "tpose_rest",
+    "SOLE",
+    "ankle_height",
+    "sole_points",
 ]
 
 
@@ -163,3 +168,93 @@ ANDY15_OFFSETS: tuple[tuple[float, float, float], ...] = (
     (-0.002, -0.261, 0.005),
 )
 __all__ += ["ANDY15_OFFSETS"]
+
+
+# -- Unity's humanoid bones, and the T-pose ------------------------------------------------------------
+
+_BODY = {
+    "HumanoidRoot": "Hips",
+    "vl5": "Spine",
+    "vt12": "Chest",
+    "vt1": "UpperChest",
+    "vc7": "Neck",
+    "skullbase": "Head",
+    "temporomandibular": "Jaw",
+}
+_SIDED = {
+    "sternoclavicular": "Shoulder",
+    "shoulder": "UpperArm",
+    "elbow": "LowerArm",
+    "wrist": "Hand",
+    "hip": "UpperLeg",
+    "knee": "LowerLeg",
+    "ankle": "Foot",
+    "metatarsophalangeal_2": "Toes",
+    "eyeball_joint": "Eye",
+    "carpometacarpal_1": "ThumbProximal",
+    "metacarpophalangeal_1": "ThumbIntermediate",
+    "carpal_interphalangeal_1": "ThumbDistal",
+}
+for _n, _finger in ((2, "Index"), (3, "Middle"), (4, "Ring"), (5, "Little")):
+    _SIDED[f"metacarpophalangeal_{_n}"] = f"{_finger}Proximal"
+    _SIDED[f"carpal_proximal_interphalangeal_{_n}"] = f"{_finger}Intermediate"
+    _SIDED[f"carpal_distal_interphalangeal_{_n}"] = f"{_finger}Distal"
+
+# H-Anim joint (its 1.1 name; 2.0 names are looked up through skeleton.to_hanim11) -> Unity bone.
+UNITY_BONES: dict[str, str] = {
+    **_BODY,
+    **{f"{s}_{j}": f"{side}{b}" for s, side in (("l", "Left"), ("r", "Right")) for j, b in _SIDED.items()},
+}
+
+_SIDE_AXIS = {"l": (1.0, 0.0, 0.0), "r": (-1.0, 0.0, 0.0)}  # T-pose arms, X3D frame
+
+
+def tpose_rest(names, parents, places):
+    """Each joint's rest rotation (n, 4) that turns a T-pose into the humanoid's default pose: for each
+    arm chain (a shoulder joint and everything below it) the shortest rotation taking the avatar's side
+    axis to the direction of its upper arm (shoulder to elbow, ``places`` (n, 3) in the default pose);
+    the identity elsewhere. A humanoid already in the T-pose gets identities. ``names`` are H-Anim 1.1."""
+    import numpy as np
+
+    from hanim_tools import quat
+
+    names = list(names)
+    n = len(names)
+    rest = np.tile(quat.identity(), (n, 1))
+    at = np.asarray(places, dtype=float)
+    for side in ("l", "r"):
+        if f"{side}_shoulder" not in names or f"{side}_elbow" not in names:
+            continue
+        sh, el = names.index(f"{side}_shoulder"), names.index(f"{side}_elbow")
+        d = at[el] - at[sh]
+        if np.linalg.norm(d) < 1e-9:
+            continue
+        r = quat.arc(np.array(_SIDE_AXIS[side]), d / np.linalg.norm(d))
+        for k in range(n):
+            j = k
+            while j >= 0 and j != sh:
+                j = parents[j]
+            if j == sh:
+                rest[k] = r
+    return rest
+
+
+# -- the feet --------------------------------------------------------------------------------------------
+
+# Where the sole of a foot is, from its ankle, in the foot's frame, less the ankle's height: heel and ball
+# of the foot (the rebased Andy's), the body's contact points with the floor.
+SOLE = ((0.0, 0.0, -0.05), (0.0, 0.0, 0.13))
+
+
+def ankle_height(offsets) -> float:
+    """The ankle's height above the floor in the default pose of a 15-joint skeleton's ``offsets`` (J, 3)
+    (the floor is where the soles are)."""
+    j = {n: k for k, n in enumerate(ANDY15_NAMES)}
+    return float(sum(offsets[j[n]][1] for n in ("HumanoidRoot", "l_hip", "l_knee", "l_ankle")))
+
+
+def sole_points(offsets):
+    """The soles' contact points (2, 3) from the ankle, in the foot's frame, of a 15-joint skeleton."""
+    import numpy as np
+
+    return np.array(SOLE) + np.array([0.0, -ankle_height(offsets), 0.0])

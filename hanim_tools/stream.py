@@ -34,7 +34,7 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
-from hanim_tools.motion.body import PoseSolver
+from hanim_tools.motion.body import PoseSolver, world_of
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.datagrams import STATUS_CONTACT, STATUS_INFERRED, STATUS_NOT_SEEN, STATUS_STALE, Frame
 from hanim_tools.mutup.events import Layout, ResetPending, SensorPanel
@@ -72,15 +72,6 @@ def solve(solver: PoseSolver, frame: Frame) -> StreamFrame:
     stale = [int(k) for k in np.flatnonzero(frame.status & (STATUS_STALE | STATUS_NOT_SEEN))]
     return StreamFrame(frame.seq, frame.timestamp_us, frame.counter, frame.quats, w, loc,
                        quat.to_axis_angle(loc), stale, solver.calibrated)
-
-
-def world_of(local: np.ndarray, parents) -> np.ndarray:
-    """Segment world orientations (n, 4) from joint-local rotations (parents first)."""
-    w = np.array(local, dtype=float)
-    for j, p in enumerate(parents):
-        if p >= 0:
-            w[j] = quat.multiply(w[p], w[j])
-    return w
 
 
 def posed(frame: Frame, parents) -> StreamFrame:

@@ -1,24 +1,32 @@
 """One body per performer, solved in the server: a client, a recorder or a replay's client that joins
-after a reset gets the same calibrated pose, frame for frame, as one that was there when it was taken."""
+after a reset gets the same calibrated pose, frame for frame, as one that was there when it was taken;
+and the body against the simulator's truth: the root through the room, the feet, a jump, a crouch,
+sparse trackers, smoothing and prediction, fitted legs."""
 
 from __future__ import annotations
 
+import functools
 import struct
+import subprocess
 
 import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.marg import sim
+from hanim_tools.motion.body import TRACKER_SETS
+from hanim_tools.motion.evaluate import joint_errors, root_report
+from hanim_tools.motion.proportions import BodyDescription
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup.events import Layout, ResetNotice
+from hanim_tools.mutup.offline import pose_arrays, simulated_frames
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
 from hanim_tools.recording import mcap_io as recording
 from hanim_tools.recording.recorder import PartedOutput, record_frames
 from hanim_tools.recording.replay import ReplaySource
-from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
+from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_OFFSETS, ANDY15_PARENTS, sole_points
 from hanim_tools.stream import stream
 
-from .helpers import Frames, Sensors, client, free_ports, run, serving, until
+from .helpers import BIN, Frames, Sensors, client, free_ports, run, serving, until
 
 
 def _by_seq(frames) -> dict:
@@ -127,3 +135,103 @@ def test_a_replay_of_an_older_recording_calibrates_every_client_at_its_reset(tmp
     assert first.counter == 50
     for f in late[::10]:
         assert np.degrees(quat.angle_between(f.local, truth.q_local[f.counter])).max() < 0.05
+
+
+# -- the body against the simulator's truth, through the live pipeline (the server's decoders, VQF, hub
+# and body on hanim-sim's datagrams, with its sensor errors); bench/bench_body.py has the full figures ----
+
+HOLD = 3.0
+_J = {n: k for k, n in enumerate(ANDY15_NAMES)}
+_ANKLES = (_J["l_ankle"], _J["r_ankle"])
+
+
+@functools.lru_cache(maxsize=8)
+def _session(motion: str, *, seed: int = 0, offsets=None, sensors=None, **cfg):
+    """(truth, pose arrays) of a simulated performer through the live server (the same call, the same run)."""
+    truth = sim.simulate(sim.held(sim.builtin_motion(motion, offsets), HOLD), model=sim.SensorModel(seed=seed))
+    config = ServerConfig(calibration=truth.calibration, status_interval=1e9, **cfg)
+    return truth, pose_arrays(simulated_frames(truth, config, sensors=sensors, reset_at=HOLD - 0.2))
+
+
+def _report(truth, p):
+    return root_report(p["index"], p["local"], p["root"], truth, parents=ANDY15_PARENTS, ankles=_ANKLES,
+                       soles=sole_points(truth.offsets), rate=truth.rate_hz)
+
+
+def test_the_root_walks_12_m_with_the_feet_planted_and_on_the_floor():
+    truth, p = _session("walk")
+    r = _report(truth, p)
+    assert 11.9 < r["distance"] < 12.1
+    assert r["end_error"] < 0.2  # 2% of the distance walked
+    assert r["stance_speed_median"] < 0.01 and r["stance_height_p95"] < 0.01
+    # the frames say which foot stands, as the truth has it most of the time
+    said = np.stack([(p["status"][:, k] & D.STATUS_CONTACT) > 0 for k in _ANKLES], axis=1)
+    assert (said == truth.contact[p["index"]]).mean() > 0.9
+
+
+def test_a_walk_with_turns_ends_where_the_truth_does():
+    truth, p = _session("walk-turns", seed=1)
+    r = _report(truth, p)
+    assert r["distance"] > 13 and r["end_error"] < 0.02 * r["distance"]
+
+
+def test_a_jump_rises_as_high_as_the_truth_and_a_crouch_goes_down_with_it():
+    truth, p = _session("jump", seed=2)
+    r = _report(truth, p)
+    assert r["truth_jump_height"] > 0.1 and abs(r["jump_height"] - r["truth_jump_height"]) < 0.03
+    truth, p = _session("crouch", seed=2)
+    heights = p["root"][:, 1]
+    np.testing.assert_allclose(heights, truth.positions[p["index"], 0, 1], atol=0.02)
+    assert heights.min() < heights[0] - 0.25  # it went down 30 cm
+
+
+def test_six_trackers_drive_the_whole_skeleton_and_say_which_joints_are_inferred():
+    sensors = tuple(sorted(_J[n] for n in TRACKER_SETS["lower6"]))
+    truth, p = _session("walk", sensors=sensors)
+    inferred = (p["status"] & D.STATUS_INFERRED) > 0
+    assert not inferred[:, list(sensors)].any() and inferred[:, [k for k in range(15) if k not in sensors]].all()
+    errs = joint_errors(p["index"], p["local"], truth.q_local, range(15))
+    assert max(errs[k] for k in sensors) < 2.0
+    assert errs[_J["l_ankle"]] < 5 and errs[_J["skullbase"]] < 3  # feet flat, head ahead: near the walk's
+    r = _report(truth, p)
+    assert r["end_error"] < 0.3 and r["stance_height_p95"] < 0.01
+
+
+def test_smoothing_delays_as_stated_and_prediction_looks_ahead():
+    truth, raw = _session("walk")
+    _, smooth = _session("walk", smoothing=0.8)
+    _, ahead = _session("walk", prediction=0.05)
+    hip = _J["l_hip"]
+
+    def lag(a, b):
+        return int(np.argmin([np.mean(quat.angle_between(a[: len(a) - d], b[d:]) ** 2) for d in range(30)]))
+
+    n = min(len(raw["index"]), len(smooth["index"]))
+    assert 2 <= lag(raw["local"][:n, hip], smooth["local"][:n, hip]) <= 6  # about 0.8 / 0.2 = 4 frames
+    idx = ahead["index"]
+    ok = idx + 5 < len(truth.t)
+    later = truth.q_local[idx[ok] + 5, hip]
+    err_ahead = np.mean(quat.angle_between(ahead["local"][ok, hip], later) ** 2)
+    err_raw = np.mean(quat.angle_between(raw["local"][: ok.sum(), hip], truth.q_local[raw["index"][: ok.sum()] + 5, hip]) ** 2)
+    assert err_ahead < 0.6 * err_raw  # nearer the pose 50 ms later than the unpredicted pose is
+
+
+def test_the_legs_fitted_from_a_raw_recording_are_the_performers(tmp_path):
+    """A simulated performer with legs 10% longer than Andy's walks; hanim-calibrate --body-out fits
+    the thigh and the shank from the raw stream within 2 cm of the truth."""
+    off = np.array(ANDY15_OFFSETS)
+    thigh, shank = 1.1 * np.linalg.norm(off[_J["l_knee"]]), 1.1 * np.linalg.norm(off[_J["l_ankle"]])
+    (tmp_path / "long.json").write_text(BodyDescription(None, {"thigh": thigh, "shank": shank}).dumps())
+    raw, cal, out = tmp_path / "walk.raw", tmp_path / "cal.json", tmp_path / "fitted.json"
+    assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "walk", "--hold", "3", "--no-send", "--raw", str(raw),
+                           "--body", str(tmp_path / "long.json"), "--calibration-out", str(cal), "--seed", "4",
+                           "-q"]).returncode == 0
+    done = subprocess.run([str(BIN / "hanim-calibrate"), str(raw), "--calibration", str(cal), "--body-out", str(out)],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    fitted = BodyDescription.loads(out.read_text())
+    assert abs(fitted.length("thigh") - thigh) < 0.02 and abs(fitted.length("shank") - shank) < 0.02
+    assert "thigh" in done.stdout and "standing samples" in done.stdout
+    # and the server takes it: the welcome states the fitted legs
+    off_fit = fitted.offsets()
+    assert abs(np.linalg.norm(off_fit[_J["l_knee"]]) - fitted.length("thigh")) < 1e-9

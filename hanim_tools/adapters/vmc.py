@@ -35,48 +35,13 @@ import numpy as np
 from pythonosc import osc_bundle_builder, osc_message_builder
 
 from hanim_tools import quat
-from hanim_tools.skeleton import to_hanim11
+from hanim_tools.skeleton import UNITY_BONES, to_hanim11, tpose_rest
 from hanim_tools.stream import Sink
 
 __all__ = ["UNITY_BONES", "VmcEncoder", "VmcSender", "VmcSink", "joint_places", "to_unity_points", "to_unity_quats"]
 
 log = logging.getLogger(__name__)
 
-_BODY = {
-    "HumanoidRoot": "Hips",
-    "vl5": "Spine",
-    "vt12": "Chest",
-    "vt1": "UpperChest",
-    "vc7": "Neck",
-    "skullbase": "Head",
-    "temporomandibular": "Jaw",
-}
-_SIDED = {
-    "sternoclavicular": "Shoulder",
-    "shoulder": "UpperArm",
-    "elbow": "LowerArm",
-    "wrist": "Hand",
-    "hip": "UpperLeg",
-    "knee": "LowerLeg",
-    "ankle": "Foot",
-    "metatarsophalangeal_2": "Toes",
-    "eyeball_joint": "Eye",
-    "carpometacarpal_1": "ThumbProximal",
-    "metacarpophalangeal_1": "ThumbIntermediate",
-    "carpal_interphalangeal_1": "ThumbDistal",
-}
-for _n, _finger in ((2, "Index"), (3, "Middle"), (4, "Ring"), (5, "Little")):
-    _SIDED[f"metacarpophalangeal_{_n}"] = f"{_finger}Proximal"
-    _SIDED[f"carpal_proximal_interphalangeal_{_n}"] = f"{_finger}Intermediate"
-    _SIDED[f"carpal_distal_interphalangeal_{_n}"] = f"{_finger}Distal"
-
-# H-Anim joint (its 1.1 name; 2.0 names are looked up through skeleton.to_hanim11) -> Unity bone.
-UNITY_BONES: dict[str, str] = {
-    **_BODY,
-    **{f"{s}_{j}": f"{side}{b}" for s, side in (("l", "Left"), ("r", "Right")) for j, b in _SIDED.items()},
-}
-
-_SIDE_AXIS = {"l": np.array([1.0, 0.0, 0.0]), "r": np.array([-1.0, 0.0, 0.0])}  # T-pose arms, X3D frame
 
 
 def to_unity_points(p: np.ndarray) -> np.ndarray:
@@ -97,18 +62,6 @@ def joint_places(h) -> dict[str, np.ndarray]:
     """Each joint's place (3,) in a :class:`~hanim_tools.humanoid.model.Humanoid`'s default pose, humanoid frame."""
     mats = h.world_matrices()
     return {j.name: mats[j.name][:3, :3] @ j.center + mats[j.name][:3, 3] for j in h.root.walk()}
-
-
-def _arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The shortest rotation (w, x, y, z) turning unit vector ``a`` into unit vector ``b``."""
-    axis = np.cross(a, b)
-    s, c = np.linalg.norm(axis), float(np.dot(a, b))
-    if s < 1e-12:
-        if c > 0:
-            return quat.identity()
-        perp = np.cross(a, [0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else np.cross(a, [0.0, 1.0, 0.0])
-        return quat.from_axis_angle(perp / np.linalg.norm(perp), np.pi)
-    return quat.from_axis_angle(axis / s, float(np.arctan2(s, c)))
 
 
 class VmcEncoder:
@@ -132,19 +85,8 @@ class VmcEncoder:
         if places:
             known = {to_hanim11(k): np.asarray(v, dtype=float) for k, v in places.items()}
             at = np.array([known.get(name, np.zeros(3)) for name in self.names])
-        self.rest = np.tile(quat.identity(), (n, 1))
-        if rest == "tpose" and places:
-            for side in ("l", "r"):
-                if f"{side}_shoulder" not in self.names or f"{side}_elbow" not in self.names:
-                    continue
-                sh, el = self.names.index(f"{side}_shoulder"), self.names.index(f"{side}_elbow")
-                d = at[el] - at[sh]
-                if np.linalg.norm(d) < 1e-9:
-                    continue
-                r = _arc(_SIDE_AXIS[side], d / np.linalg.norm(d))
-                for k in range(n):
-                    if self._below(k, sh):
-                        self.rest[k] = r
+        self.rest = tpose_rest(self.names, self.parents, at) if rest == "tpose" and places else \
+            np.tile(quat.identity(), (n, 1))
         self.bones: list[tuple[int, str, int]] = []  # (joint, Unity bone, mapped parent joint or -1)
         mapped: list[int] = []
         for k, name in enumerate(self.names):
@@ -168,13 +110,6 @@ class VmcEncoder:
                 pos[i] = quat.rotate(quat.conjugate(self.rest[p]), chain[k] - chain[p])
         self.positions = to_unity_points(pos)
         self.frames = 0
-
-    def _below(self, k: int, top: int) -> bool:
-        while k >= 0:
-            if k == top:
-                return True
-            k = self.parents[k]
-        return False
 
     def local_rotations(self, world: np.ndarray) -> np.ndarray:
         """(B, 4) each bone's local rotation in Unity's frame (w, x, y, z), bones in :attr:`bones` order."""

@@ -1,4 +1,5 @@
-"""hanim-calibrate: fit every MARG sensor of a raw recording into one calibration file."""
+"""hanim-calibrate: fit every MARG sensor of a raw recording into one calibration file, or the performer's
+legs from a raw recording of them walking into a body description."""
 
 from __future__ import annotations
 
@@ -6,7 +7,17 @@ import argparse
 from pathlib import Path
 
 from hanim_tools import files
-from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import (
+    EXIT_OK,
+    add_body,
+    add_common,
+    body_of,
+    calibration_of,
+    run_command,
+    setup_logging,
+    verbosity,
+)
+from hanim_tools.errors import HanimError
 from hanim_tools.marg.calibration import dumps, fit_recording
 
 __all__ = ["parser", "main"]
@@ -19,11 +30,23 @@ def parser() -> argparse.ArgumentParser:
         "accelerometer and magnetometer bias, scale and misalignment by ellipsoid fits) from a raw "
         "recording in which the sensors are turned through many orientations, and write one "
         "calibration file for all sensors.",
-        epilog="Example: hanim-sim --motion calibration --no-send --raw cal.raw && "
-        "hanim-calibrate cal.raw -o calibration.json",
+        epilog="Examples: hanim-sim --motion calibration --no-send --raw cal.raw && "
+        "hanim-calibrate cal.raw -o calibration.json; hanim-sim --motion walk --no-send --raw walk.raw && "
+        "hanim-calibrate walk.raw --calibration calibration.json --body-out body.json",
     )
-    p.add_argument("recording", help="raw MARG byte stream (either layout), e.g. from hanim-sim --raw")
-    p.add_argument("-o", "--output", required=True, help="calibration file to write (JSON)")
+    p.add_argument("recording", help="raw MARG byte stream (either layout), e.g. from hanim-sim --raw, or (with "
+                   "--body-out) hanim-record --sensor-port's .mcap")
+    p.add_argument("-o", "--output", help="calibration file to write (JSON)")
+    body = p.add_argument_group("the performer's legs (docs/body.md)")
+    body.add_argument("--body-out", metavar="FILE.json",
+                      help="fit the thigh and shank lengths from the recording (30 s or more of walking, after a "
+                      "second standing still in the default pose) and write the body description")
+    body.add_argument("--calibration", metavar="FILE.json",
+                      help="with --body-out: the sensors' calibration (default nominal)")
+    body.add_argument("--reset-at", type=float, metavar="S",
+                      help="with --body-out: when the performer stood in the default pose (default: the first "
+                      "still second)")
+    add_body(body, "with --body-out: the performer's")
     p.add_argument("--rate", type=float, default=100.0, help="sample rate of the recording (default 100)")
     p.add_argument("--field-ut", type=float, default=50.0, help="local magnetic field strength in uT (default 50)")
     p.add_argument("--gravity", type=float, default=9.80665, help="local gravity in m/s^2")
@@ -33,6 +56,19 @@ def parser() -> argparse.ArgumentParser:
 
 
 def calibrate(args: argparse.Namespace) -> int:
+    if not args.output and not args.body_out:
+        raise HanimError("nothing to write: give -o (the sensors' calibration) or --body-out (the legs)")
+    if args.body_out:
+        from hanim_tools.recording.raw import fit_body
+
+        desc, fit = fit_body(args.recording, calibration_of(args.calibration), reset_at=args.reset_at,
+                             body=body_of(args), rate=args.rate)
+        if not args.quiet:
+            print(f"thigh {fit.thigh:.3f} m, shank {fit.shank:.3f} m from {fit.samples} standing samples "
+                  f"(residual {fit.residual:.3f} m/s²)")
+        files.write_bytes(args.body_out, desc.dumps().encode())
+    if not args.output:
+        return EXIT_OK
     cal, fits = fit_recording(files.read_bytes(args.recording, "recording"), args.rate, field_ut=args.field_ut,
                               gravity=args.gravity, still_seconds=args.still_seconds, where=args.recording)
     if not args.quiet:

@@ -90,3 +90,38 @@ class Progress:
         if self.enabled:
             sys.stderr.write("\r" + " " * 60 + "\r")
             sys.stderr.flush()
+
+
+def add_body(p: argparse.ArgumentParser, whose: str) -> None:
+    """``--height`` and ``--body``: a performer's proportions (motion.proportions.BodyDescription)."""
+    p.add_argument("--height", type=float, metavar="M",
+                   help=f"{whose} height in metres (segment lengths from it by Andy's ratios; default 1.75)")
+    p.add_argument("--body", metavar="FILE.json",
+                   help=f"{whose} body description: height and segment lengths (hanim-calibrate --body-out writes one)")
+
+
+def body_of(args):
+    """The body description ``--height`` and ``--body`` give (None when neither)."""
+    from hanim_tools.motion.proportions import BodyDescription
+
+    if args.body:
+        from hanim_tools import files
+
+        desc = BodyDescription.loads(files.read_bytes(args.body, "body description").decode("utf-8", "replace"),
+                                     args.body)
+        if args.height is not None:
+            desc = BodyDescription(args.height, desc.lengths)
+        return desc
+    if args.height is not None:
+        return BodyDescription(args.height)
+    return None
+
+
+def calibration_of(path: str | None):
+    """The sensors' calibration file (None: none given)."""
+    if not path:
+        return None
+    from hanim_tools import files
+    from hanim_tools.marg.calibration import loads
+
+    return loads(files.read_text(path, "calibration"), path)

@@ -8,11 +8,22 @@ import time
 from pathlib import Path
 
 from hanim_tools import files
-from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import (
+    EXIT_OK,
+    add_body,
+    add_common,
+    body_of,
+    calibration_of,
+    run_command,
+    setup_logging,
+    verbosity,
+)
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip
-from hanim_tools.recording.load import load_clip
+from hanim_tools.motion.export.skeleton import BONE_NAMES, REST_POSES
+from hanim_tools.recording.load import RawOptions, load_clip
+from hanim_tools.recording.raw import RAW_ESTIMATORS
 
 __all__ = ["parser", "main"]
 
@@ -26,7 +37,8 @@ def parser() -> argparse.ArgumentParser:
         "humanoid, in the format the output's extension names: .bvh, .x3d, .usda/.usdc/.usd, .glb/.gltf.",
         epilog="Example: hanim-export session.mcap -o session.bvh --unit cm",
     )
-    p.add_argument("input", help="a frame recording (.mcap) or hanim-sim --out ground truth (.npz)")
+    p.add_argument("input", help="a frame recording (.mcap), a raw sensor recording (hanim-record --sensor-port's "
+                   ".mcap, hanim-sim --raw's stream) or hanim-sim --out ground truth (.npz)")
     p.add_argument("-o", "--output", required=True, help="the motion file: .bvh, .x3d, .usda, .usdc, .usd, .glb, .gltf")
     p.add_argument("--performer", metavar="NAME", help="a recording of several performers: whose motion (default "
                    "the first)")
@@ -47,6 +59,20 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--unit", choices=("m", "cm"), default="m", help="BVH: offsets and positions in m or cm")
     p.add_argument("--x3d-version", choices=("4.0", "3.3"), default="4.0",
                    help="X3D: 4.0 writes an HAnimMotion, 3.3 a TimeSensor and OrientationInterpolators")
+    p.add_argument("--rest", choices=REST_POSES, default="model",
+                   help="BVH, glTF: the rest pose written: the humanoid's default pose (model) or the T-pose that "
+                   "Blender's, Mixamo's and Unity's retargeting expect (tpose)")
+    p.add_argument("--names", choices=BONE_NAMES, default="hanim",
+                   help="BVH, glTF: name the joints as H-Anim does (hanim) or as Unity's HumanBodyBones (unity)")
+    raw = p.add_argument_group("raw sensor recordings")
+    raw.add_argument("--estimator", choices=RAW_ESTIMATORS, default="vqf-offline",
+                     help="how the sensors are fused: vqf-offline (default: VQF looking ahead, as only a recording "
+                     "allows), vqf (the live server's) or quest (the thesis's)")
+    raw.add_argument("--calibration", metavar="FILE.json", help="the sensors' calibration (default nominal)")
+    raw.add_argument("--reset-at", type=float, metavar="S",
+                     help="when the performer stood in the default pose (the full reset), seconds into the "
+                     "recording (default: the end of the first second in which every sensor keeps still)")
+    add_body(raw, "the performer's")
     add_common(p)
     return p
 
@@ -61,10 +87,12 @@ def _export(args) -> int:
             raise HanimError(f"--map expects JOINT=CLIP_JOINT, got {item!r}")
         mapping[a] = b
     t0 = time.perf_counter()
-    clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated)
+    raw = RawOptions(calibration_of(args.calibration), args.estimator, args.reset_at, body_of(args))
+    clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated, raw=raw)
     h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
     options = ExportOptions(rate=args.rate, start=args.start, end=args.end, tolerance_deg=args.tolerance,
-                            unit=args.unit, x3d_version=args.x3d_version, mapping=mapping)
+                            unit=args.unit, x3d_version=args.x3d_version, mapping=mapping, rest=args.rest,
+                            names=args.names)
     files.write_bytes(args.output, export_clip(clip, h, args.output, options))
     log.info("%s: %d frames (%.1f s at %g Hz) in %.2f s", args.output, clip.frames, clip.duration, clip.rate,
              time.perf_counter() - t0)

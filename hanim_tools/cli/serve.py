@@ -13,10 +13,10 @@ from hanim_tools.adapters.nats_edge import Edge
 from hanim_tools.adapters.natsbus import Publisher, connect, fetch_layout
 from hanim_tools.adapters.slimevr import load_assignments
 from hanim_tools.adapters.slimevr_input import SlimeVRInput
-from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import EXIT_OK, add_common, calibration_of, run_command, setup_logging, verbosity
 from hanim_tools.cli.network import add_nats, add_secret, nats_options, secret_of, until_signalled
 from hanim_tools.errors import HanimError
-from hanim_tools.marg.calibration import loads
+from hanim_tools.mutup import events as E
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
 
 __all__ = ["parser", "main"]
@@ -86,6 +86,19 @@ def parser() -> argparse.ArgumentParser:
                    "than 3 degrees in 0.5 s)")
     p.add_argument("--reset-still-timeout", type=float, default=10.0, metavar="S",
                    help="with --reset-when-still: give the reset up after this many seconds (default 10)")
+    body = p.add_argument_group("the body (docs/body.md)")
+    body.add_argument("--height", type=float, metavar="M",
+                      help="the performers' height in metres (segment lengths from it by Andy's ratios; default 1.75)")
+    body.add_argument("--body", action="append", default=[], metavar="[NAME=]FILE.json",
+                      help="a body description (height and segment lengths, as hanim-calibrate --body-out writes): "
+                      "for every performer, or NAME's; repeatable")
+    body.add_argument("--smoothing", type=float, default=0.0, metavar="A",
+                      help="smooth the pose: 0 (off, default) to 0.95, the weight of the past in each frame (adds "
+                      "about A/(1-A) frames of delay)")
+    body.add_argument("--prediction", type=float, default=0.0, metavar="S",
+                      help="predict the pose this many seconds ahead (0 to 0.1) from each segment's turning")
+    body.add_argument("--no-root-motion", action="store_true",
+                      help="keep the root at its rest place (no walking, crouching, jumping through the room)")
     p.add_argument("--publish", metavar="NATS_URL",
                    help="also publish every frame to NATS (nats://HOST:PORT, several comma-separated): "
                    "hanim.<performer>.frames, with events and the layout beside them")
@@ -97,8 +110,22 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _calibration(path: str):
-    return loads(files.read_text(path, "calibration"), path) if path else None
+def _bodies(args):
+    """(the performers' body description or None, {performer name: its own}) from --height and --body."""
+    from hanim_tools.motion.proportions import BodyDescription
+
+    common = BodyDescription(args.height) if args.height is not None else None
+    own: dict = {}
+    for item in args.body:
+        name, sep, path = item.rpartition("=")
+        desc = BodyDescription.loads(files.read_text(path, "body description"), path)
+        if args.height is not None and not sep:
+            desc = BodyDescription(args.height, desc.lengths)
+        if sep:
+            own[name] = desc
+        else:
+            common = desc
+    return common, own
 
 
 async def _serve(args) -> int:
@@ -107,20 +134,31 @@ async def _serve(args) -> int:
     trackers = args.input == "slimevr"
     if not trackers and args.trackers:
         raise HanimError("--trackers goes with --input slimevr")
+    common, bodies = _bodies(args)
     performers = []
     for k, spec in enumerate(args.performer):
         name, port, cal_file = PerformerSpec.parse(spec, k, args.sensor_port)
         # tracker sets: a name each (no sensor ports); trackers go on "performer/joint"
-        performers.append(PerformerSpec(name) if trackers else PerformerSpec(name, port, _calibration(cal_file)))
+        performers.append(PerformerSpec(name, body=bodies.pop(name, None)) if trackers else
+                          PerformerSpec(name, port, calibration_of(cal_file), body=bodies.pop(name, None)))
+    if not args.performer and E.DEFAULT_PERFORMER in bodies:
+        common = bodies.pop(E.DEFAULT_PERFORMER)
+    if bodies:
+        raise HanimError(f"--body names a performer that is not one: {', '.join(sorted(bodies))}")
+    if not 0.0 <= args.smoothing <= 0.95:
+        raise HanimError(f"--smoothing must be from 0 to 0.95, got {args.smoothing:g}")
+    if not 0.0 <= args.prediction <= 0.1:
+        raise HanimError(f"--prediction must be from 0 to 0.1 s, got {args.prediction:g}")
     cfg = ServerConfig(
         bind=args.bind, port=args.port, sensor_port=args.sensor_port, layout="none" if trackers else args.layout,
         calibrated=True if trackers else None,
-        sensor_sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"), calibration=_calibration(args.calibration),
+        sensor_sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"), calibration=calibration_of(args.calibration),
         estimator="slimevr" if trackers else args.estimator, rate_hz=args.rate, max_clients=args.max_clients,
         per_address=args.per_address, max_pending=args.max_pending, pending_per_address=args.pending_per_address,
         handshake_timeout=args.handshake_timeout, secret=secret_of(args), status_interval=args.status_interval,
         multicast=args.multicast, reset_delay=args.reset_delay, reset_when_still=args.reset_when_still,
-        reset_still_timeout=args.reset_still_timeout, performers=tuple(performers),
+        reset_still_timeout=args.reset_still_timeout, performers=tuple(performers), body=common,
+        smoothing=args.smoothing, prediction=args.prediction, root_motion=not args.no_root_motion,
     )
     _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
     sources = []
@@ -154,6 +192,9 @@ async def _edge(args) -> int:
     """hanim-serve --source NATS: a MUTUP server fed from NATS."""
     if args.publish or args.input != "marg" or args.calibration:
         raise HanimError("--source (an edge) takes no sensors: no --publish, --input or --calibration")
+    if args.body or args.height is not None or args.smoothing or args.prediction:
+        raise HanimError("--source (an edge) serves the bodies its origin solves: no --body, --height, --smoothing "
+                         "or --prediction")
     names = [PerformerSpec.parse(spec, k, 0)[0] for k, spec in enumerate(args.performer)] or ["default"]
     watchers: list = []
     nc = await connect(nats_options(args, args.source, "hanim-serve edge"), watchers=watchers)

@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 
 from hanim_tools import files
-from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import EXIT_OK, add_body, add_common, body_of, run_command, setup_logging, verbosity
 from hanim_tools.errors import HanimError
 from hanim_tools.marg import sim
 from hanim_tools.marg.calibration import Calibration, dumps
 from hanim_tools.marg.sender import UdpSender, run_simulation
+from hanim_tools.skeleton import ANDY15_NAMES
 
 __all__ = ["parser", "main"]
 
@@ -24,16 +25,25 @@ log = logging.getLogger("hanim_tools")
 
 
 def _sensor_list(text: str) -> list[int]:
+    """Sensor numbers (``0-14``, ``9,10,11``), joint names (``l_hip,l_knee``) or a tracker set's name
+    (``lower6``: motion.body.TRACKER_SETS)."""
+    from hanim_tools.motion.body import TRACKER_SETS
+
+    if text in TRACKER_SETS:
+        return sorted(ANDY15_NAMES.index(n) for n in TRACKER_SETS[text])
     out: set[int] = set()
     try:
         for part in text.split(","):
-            if "-" in part:
+            if part in ANDY15_NAMES:
+                out.add(ANDY15_NAMES.index(part))
+            elif "-" in part:
                 a, b = part.split("-")
                 out.update(range(int(a), int(b) + 1))
             elif part:
                 out.add(int(part))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected sensor numbers like 0-14 or 9,10,11; got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected sensor numbers like 0-14 or 9,10,11, joint names or a set "
+                                         f"({', '.join(TRACKER_SETS)}); got {text!r}") from None
     if not out or min(out) < 0 or max(out) > 14:
         raise argparse.ArgumentTypeError(f"sensor numbers must be within 0-14; got {text!r}")
     return sorted(out)
@@ -79,20 +89,23 @@ def parser() -> argparse.ArgumentParser:
                    help="adapter datagram size in bytes, cutting samples anywhere (default 42 for "
                    "sensor, 200 for frame; 0 = one datagram per sample or frame)")
     p.add_argument("--sensors", type=_sensor_list, default=list(range(15)),
-                   help="which sensors to send, e.g. 9-11 (default 0-14)")
+                   help="which sensors to send: numbers (9-11), joint names (l_hip,l_knee) or a tracker set "
+                   "(full, body11, legs8, lower6, lower5; docs/body.md); default all 15")
     p.add_argument("--no-send", action="store_true", help="write the files only, send nothing")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor errors and noise")
     p.add_argument("--mount", choices=("random", "none"), default="random",
                    help="sensor mounting rotations on their segments (default random, up to 20 degrees)")
     p.add_argument("--disturbance", type=_disturbance, metavar="START,END,X,Y,Z",
                    help="add a magnetic disturbance (uT, ENU) between two times")
+    add_body(p, "the simulated performer's")
     add_common(p)
     return p
 
 
-def load_motion(spec: str):
+def load_motion(spec: str, body=None):
+    """A built-in motion (on a performer of ``body``'s proportions, default Andy's) or a motion file."""
     if spec in sim.MOTIONS:
-        return sim.builtin_motion(spec)
+        return sim.builtin_motion(spec, None if body is None else body.offsets())
     path = Path(spec)
     if not path.exists():
         raise HanimError(f"{spec}: no such motion (built in: {', '.join(sim.MOTIONS)}) and no such file")
@@ -106,7 +119,7 @@ def load_motion(spec: str):
 
 
 def simulate_and_send(args: argparse.Namespace) -> int:
-    motion = load_motion(args.motion)
+    motion = load_motion(args.motion, body_of(args))
     if args.hold > 0:
         motion = sim.held(motion, args.hold)
     if args.rate <= 0 or args.speed < 0:

@@ -80,12 +80,13 @@ def _faces(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
-                        motion: tuple[np.ndarray, np.ndarray] | None = None, fps: float = 100.0):
+                        motion: tuple | None = None, fps: float = 100.0):
     """Build the in-memory ``Usd.Stage`` of a (rebased) humanoid.
 
     ``pose`` maps joint names to SFRotation (x, y, z, angle) for a posed
     SkelAnimation; ``motion`` is (times in s (T,), joint-local quaternions
-    (T, J, 4) w, x, y, z in skeleton order) for a recorded one.
+    (T, J, 4) w, x, y, z in skeleton order[, the root joint's translation (T, 3) or None]) for a
+    recorded one.
     """
     # usd-core (pxr) takes 0.3 s or more to import: only what writes USD pays for it.
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
@@ -121,11 +122,12 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
 
     anim = UsdSkel.Animation.Define(stage, root_path.AppendChild("Animation"))
     anim.CreateJointsAttr(Vt.TokenArray(paths))
-    anim.CreateTranslationsAttr(Vt.Vec3fArray.FromNumpy(local.astype(np.float32)))
+    trans_attr = anim.CreateTranslationsAttr(Vt.Vec3fArray.FromNumpy(local.astype(np.float32)))
     anim.CreateScalesAttr(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * len(joints)))
     rot_attr = anim.CreateRotationsAttr()
     if motion is not None:
-        times, qs = motion
+        times, qs = motion[:2]
+        place = motion[2] if len(motion) > 2 else None
         qs = np.asarray(qs, dtype=float)
         if qs.shape[1:] != (len(joints), 4):
             raise HanimError(f"a motion must have {len(joints)} joints per frame, got {qs.shape[1:]}")
@@ -136,6 +138,11 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         xyzw = np.ascontiguousarray(quat.normalize(qs)[..., [1, 2, 3, 0]], dtype=np.float32)
         for t, q in zip(times, xyzw):
             rot_attr.Set(Vt.QuatfArray.FromNumpy(q), float(t * fps))
+        if place is not None:  # the root walks: every joint's translation per sample, the root's moving
+            moved = np.repeat(local[None].astype(np.float32), len(times), axis=0)
+            moved[:, 0] = np.asarray(place, dtype=np.float32)
+            for t, v in zip(times, moved):
+                trans_attr.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(v)), float(t * fps))
     else:
         pose = pose or {}
         unknown = set(pose) - {j.name for j in joints}

@@ -39,7 +39,7 @@ class SensorBank:
         self.resets = np.zeros(n_sensors, dtype=np.int64)  # estimates gone bad and reset
         self.invalid = np.zeros(n_sensors, dtype=bool)  # the sensor's last sample was not taken
         self.rate = np.full(n_sensors, np.nan)  # each sensor's last angular speed (rad/s), for the body's stance
-        self.force = np.full(n_sensors, np.nan)  # ... and the magnitude of its last specific force (m/s²)
+        self.acc = np.full((n_sensors, 3), np.nan)  # ... and its last specific force (m/s², sensor frame)
         cal = [self.calibration[j] for j in range(n_sensors)]
         # Stacked calibration for vectorized unit conversion: value = (c - bias) @ M^T.
         self._bias = np.array([[*c.gyr.bias, *c.acc.bias, *c.mag.bias] for c in cal])
@@ -70,7 +70,7 @@ class SensorBank:
             raise ValueError(f"sensor numbers must be 0..{self.n - 1}")
         u = self.units(sensors, np.asarray(counts, dtype=float).reshape(-1, 9))
         self.rate[sensors] = np.linalg.norm(u[:, 0:3], axis=1)
-        self.force[sensors] = np.linalg.norm(u[:, 3:6], axis=1)
+        self.acc[sensors] = u[:, 3:6]
         q = self.filter.step(u[:, 0:3], u[:, 3:6], u[:, 6:9], sensors)
         ok = self.filter.last_valid
         bad = ~np.isfinite(q).all(axis=1) | (np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-6)

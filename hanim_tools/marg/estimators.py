@@ -20,6 +20,10 @@ Hamilton product: ``v_earth = rotate(q, v_sensor)``.
     inclination from the accelerometer and heading from the magnetometer,
     estimates the gyroscope bias and rejects magnetic disturbances. It is the
     default because it is by far the more accurate (docs/benchmarks.md).
+``vqf-offline``
+    VQF's offline variant (``vqf.offlineVQF``) for recordings: it sees the whole recording, so it
+    filters forwards and backwards and estimates the gyroscope bias from the future too. Batch
+    only (:func:`estimate_orientation`); a live server cannot look ahead.
 
 Each class is one filter over ``n`` sensors (a leading sensor axis; ``n``
 None for a single sensor): ``step()`` takes one sample of some of the
@@ -48,6 +52,7 @@ __all__ = [
     "VQFParams",
     "VQFEstimator",
     "ESTIMATORS",
+    "OFFLINE_ESTIMATORS",
     "DEFAULT_ESTIMATOR",
     "make_estimator",
     "estimate_orientation",
@@ -277,6 +282,16 @@ class VQFParams:
     motion_bias_est: bool | None = None
     extra: dict = field(default_factory=dict)
 
+    def kwargs(self) -> dict:
+        """The settings as VQF's keyword arguments (only those given)."""
+        kw = dict(self.extra)
+        for key, value in (("tauAcc", self.tau_acc), ("tauMag", self.tau_mag),
+                           ("magDistRejectionEnabled", self.mag_dist_rejection),
+                           ("restBiasEstEnabled", self.rest_bias_est), ("motionBiasEstEnabled", self.motion_bias_est)):
+            if value is not None:
+                kw[key] = value
+        return kw
+
 
 class VQFEstimator(_Filter):
     """Gyro-aided estimation with VQF: one compiled ``vqf.VQF`` per sensor."""
@@ -287,14 +302,7 @@ class VQFEstimator(_Filter):
         self._filters = [self._make() for _ in range(self.n)]
 
     def _make(self):
-        p = self.params
-        kw = dict(p.extra)
-        for key, value in (("tauAcc", p.tau_acc), ("tauMag", p.tau_mag),
-                           ("magDistRejectionEnabled", p.mag_dist_rejection),
-                           ("restBiasEstEnabled", p.rest_bias_est), ("motionBiasEstEnabled", p.motion_bias_est)):
-            if value is not None:
-                kw[key] = value
-        return VQF(1.0 / self.rate_hz, **kw)
+        return VQF(1.0 / self.rate_hz, **self.params.kwargs())
 
     def _step(self, idx, gyr, acc, mag) -> np.ndarray:
         if gyr is None:
@@ -329,7 +337,22 @@ class VQFEstimator(_Filter):
 
 
 ESTIMATORS = {"quest": (QuestEstimator, QuestParams), "vqf": (VQFEstimator, VQFParams)}
+OFFLINE_ESTIMATORS = ("vqf-offline",)  # batch only: they look ahead
 DEFAULT_ESTIMATOR = "vqf"
+
+
+def _offline_vqf(gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray, rate_hz: float,
+                 params: VQFParams | None) -> np.ndarray:
+    """``vqf.offlineVQF`` over one sensor's valid samples (an invalid one holds the estimate before it)."""
+    from vqf import offlineVQF
+
+    kw = (params or VQFParams()).kwargs()
+    ok = valid_samples(gyr, acc, mag)
+    if not ok.any():
+        return np.tile([1.0, 0.0, 0.0, 0.0], (len(acc), 1))
+    out = offlineVQF(np.ascontiguousarray(gyr[ok]), np.ascontiguousarray(acc[ok]), np.ascontiguousarray(mag[ok]),
+                     1.0 / rate_hz, kw or None)
+    return _hold(ok, out["quat9D"], np.array([1.0, 0.0, 0.0, 0.0]))
 
 
 def make_estimator(name: str, rate_hz: float, params=None, *, n: int | None = None):
@@ -348,7 +371,8 @@ def estimate_orientation(gyr, acc, mag, *, rate_hz: float, estimator: str = DEFA
     ``gyr`` (N, 3) rad/s (None for QUEST, which does not use it), ``acc``
     (N, 3) m/s², ``mag`` (N, 3) µT, sampled at ``rate_hz``: vqf's argument
     order. ``estimator`` is 'vqf' (default, gyro-aided) or 'quest' (the
-    thesis's); ``params`` its :class:`VQFParams` or :class:`QuestParams`.
+    thesis's) or 'vqf-offline' (a recording's: it looks ahead); ``params`` its :class:`VQFParams`
+    or :class:`QuestParams`.
     """
     acc = np.asarray(acc, dtype=float)
     mag = np.asarray(mag, dtype=float)
@@ -360,4 +384,6 @@ def estimate_orientation(gyr, acc, mag, *, rate_hz: float, estimator: str = DEFA
             raise ValueError(f"gyr must be {acc.shape}, got {gyr.shape}")
     elif estimator != "quest":
         raise ValueError(f"the {estimator} estimator needs gyroscope samples")
+    if estimator == "vqf-offline":
+        return _offline_vqf(gyr, acc, mag, rate_hz, params)
     return make_estimator(estimator, rate_hz, params).update_batch(gyr, acc, mag)

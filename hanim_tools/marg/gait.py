@@ -31,39 +31,19 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
-from hanim_tools.skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS
+from hanim_tools.skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS, ankle_height
 
-__all__ = ["Path", "walk", "crouch", "jump", "scaled_legs", "GRAVITY", "leg_ik", "SOLE"]
+__all__ = ["Path", "walk", "crouch", "jump", "GRAVITY", "leg_ik"]
 
 GRAVITY = 9.81
 _J = {s.joint: s.number for s in ANDY15}
 _Y = np.array([0.0, 1.0, 0.0])
-# Where the sole of a foot is, from its ankle, in the foot's frame (the rebased Andy's hindfoot: the
-# ankle sits 8.1 cm above the floor); heel and ball of the foot, for the body's contact points.
-SOLE = np.array([[0.0, 0.0, -0.05], [0.0, 0.0, 0.13]])
 
 
 def _smooth(x):
     """0 -> 1 smoothly (C2) for x in [0, 1], clamped outside."""
     x = np.clip(x, 0.0, 1.0)
     return x * x * x * (x * (6 * x - 15) + 10)
-
-
-def scaled_legs(scale: float, offsets=ANDY15_OFFSETS) -> np.ndarray:
-    """The skeleton's offsets with thighs and shanks ``scale`` times as long (the root raised so the
-    feet still stand on the floor)."""
-    off = np.array(offsets, dtype=float)
-    legs = [_J[n] for n in ("l_knee", "l_ankle", "r_knee", "r_ankle")]
-    grow = (scale - 1.0) * -(off[_J["l_knee"], 1] + off[_J["l_ankle"], 1])
-    off[legs] *= scale
-    off[0, 1] += grow
-    return off
-
-
-def ankle_height(offsets) -> float:
-    """The ankle's height above the floor in the default pose (the floor is where the soles are)."""
-    off = np.asarray(offsets, dtype=float)
-    return float(off[0, 1] + off[_J["l_hip"], 1] + off[_J["l_knee"], 1] + off[_J["l_ankle"], 1])
 
 
 # -- paths ---------------------------------------------------------------------------------------------------
@@ -183,7 +163,7 @@ def _hip_for(d: np.ndarray, k: np.ndarray, a: np.ndarray, b: np.ndarray):
 
 def _pose(n: int, offsets, pelvis_pos, pelvis_q, feet: dict[str, tuple[np.ndarray, np.ndarray]],
           arms: np.ndarray | None = None, spine_yaw: np.ndarray | None = None, knees: np.ndarray | None = None,
-          frozen: np.ndarray | None = None):
+          frozen: np.ndarray | None = None, elbows: np.ndarray | None = None):
     """Joint-local rotations (n, 15, 4) and the root's displacement (n, 3) for a pelvis pose and the feet:
     ``feet[side] = (ankle positions (n, 3), foot world orientations (n, 4))``. ``knees`` (n,): where not
     NaN, the knee flexion to use (the hip then points the leg at the ankle: the pelvis height must fit,
@@ -221,7 +201,8 @@ def _pose(n: int, offsets, pelvis_pos, pelvis_q, feet: dict[str, tuple[np.ndarra
         x = np.array([1.0, 0.0, 0.0])
         for side, sign in (("l", 1.0), ("r", -1.0)):
             local[:, _J[f"{side}_shoulder"]] = quat.from_axis_angle(np.broadcast_to(x, (n, 3)), sign * arms)
-            local[:, _J[f"{side}_elbow"]] = quat.from_axis_angle(np.broadcast_to(x, (n, 3)), np.full(n, -0.25))
+            bend = np.full(n, -0.25) if elbows is None else elbows
+            local[:, _J[f"{side}_elbow"]] = quat.from_axis_angle(np.broadcast_to(x, (n, 3)), bend)
     return quat.normalize(local), pelvis_pos - off[0]
 
 
@@ -337,8 +318,11 @@ def walk(t: np.ndarray, offsets=ANDY15_OFFSETS, path: Path | None = None, speed:
     swing = np.radians(4.0) * v * np.sin(2 * np.pi * c)
     pelvis_q = _yaw(phead + swing)
     arms = np.radians(18.0) * v * np.sin(2 * np.pi * c)
-    pelvis_pos, knees = _settle(t, off, pelvis_pos, feet["l"][0], 0.2, min(0.8, start - 0.1))
-    local, root = _pose(len(t), off, pelvis_pos, pelvis_q, feet, arms=arms, spine_yaw=-swing, knees=knees)
+    t2 = min(0.8, start - 0.1)
+    pelvis_pos, knees = _settle(t, off, pelvis_pos, feet["l"][0], 0.2, t2)
+    elbows = -0.25 * _smooth((t - 0.2) / (t2 - 0.2))  # from the default pose, as the knees
+    local, root = _pose(len(t), off, pelvis_pos, pelvis_q, feet, arms=arms, spine_yaw=-swing, knees=knees,
+                        elbows=elbows)
     return local, root, np.stack(stance, axis=1)
 
 

@@ -28,11 +28,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from hanim_tools import quat
-from hanim_tools.skeleton import ANDY15_PARENTS
+from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS, sole_points
 
-__all__ = ["PoseSolver", "heading_of", "Body", "Pose", "PoseFilter", "FilterParams", "yaw_of"]
+__all__ = ["PoseSolver", "heading_of", "Body", "Pose", "PoseFilter", "FilterParams", "yaw_of", "TRACKER_SETS", "world_of"]
 
 _FORWARD = np.array([0.0, 0.0, 1.0])  # the avatar's forward (+Z) in a segment (= sensor) frame
+
+
+def world_of(local: np.ndarray, parents) -> np.ndarray:
+    """Segment world orientations (..., J, 4) from joint-local rotations (..., J, 4), parents first."""
+    w = np.array(local, dtype=float)
+    for j, p in enumerate(parents):
+        if p >= 0:
+            w[..., j, :] = quat.multiply(w[..., p, :], w[..., j, :])
+    return w
 
 
 def heading_of(q_sensor: np.ndarray) -> np.ndarray:
@@ -67,6 +76,11 @@ class PoseSolver:
     def calibrated(self) -> bool:
         """A full reset (pose calibration) has been made."""
         return self._full
+
+    @property
+    def inverse_frame(self) -> np.ndarray:
+        """``C^-1``: the rotation from the earth frame (ENU) into the avatar's world frame."""
+        return self._c_inv
 
     def reset(self, sensors: np.ndarray, present: np.ndarray | None = None, kind: str = "full") -> list[int]:
         """A reset on the sensors' current orientations (n, 4); returns the sensors it changed.
@@ -156,6 +170,19 @@ _SPINE = re.compile(r"^v[ltc]\d+$")
 _ANKLES = {"l": ("l_ankle", "l_talocrural"), "r": ("r_ankle", "r_talocrural")}
 
 
+# Sets of sensors (trackers) by the joints of the thesis's 15-joint skeleton they are worn on; the joints
+# of the skeleton without one follow Body's rules. The benchmark (bench/bench_body.py) gives the error of
+# each set's inferred joints against the simulator's truth.
+TRACKER_SETS = {
+    "full": tuple(ANDY15_NAMES),
+    "body11": ("HumanoidRoot", "vl5", "skullbase", "l_hip", "l_knee", "r_hip", "r_knee",
+               "l_shoulder", "l_elbow", "r_shoulder", "r_elbow"),
+    "legs8": ("HumanoidRoot", "vl5", "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle"),
+    "lower6": ("HumanoidRoot", "vl5", "l_hip", "l_knee", "r_hip", "r_knee"),
+    "lower5": ("vl5", "l_hip", "l_knee", "r_hip", "r_knee"),
+}
+
+
 def yaw_of(world: np.ndarray) -> np.ndarray:
     """The rotation (w, x, y, z) about the X3D world's vertical (+Y) that turns +Z to where the segment
     faces, its forward (+Z) axis projected on the floor (its side axis when it faces up or down)."""
@@ -239,11 +266,15 @@ class Body:
     a foot from its ankle, in the foot's frame. Joints without a sensor follow these rules, and are
     marked inferred:
 
+    * the root (the pelvis): level, facing as the spine's first joint with a sensor (the chest), else
+      as the mean of the thighs;
     * a spine joint (``vl*``, ``vt*``, ``vc*``) between two joints with sensors: the turn between them
       shared evenly along the spine (slerp of their world orientations);
     * a shoulder, the skull base, an ankle: level, turned as its parent faces (an arm hangs at rest, the
       head looks ahead, a foot stands flat facing where the shin faces);
     * any other: its parent's orientation (a straight joint).
+
+    :data:`TRACKER_SETS` names the sets of sensors this is measured with (docs/body.md).
     """
 
     def __init__(self, names, parents, offsets=None, *, rate: float = 100.0, soles=None,
@@ -264,9 +295,7 @@ class Body:
         if self.offsets is not None and None not in feet:
             pts = np.asarray(soles, dtype=float) if soles is not None else None
             if pts is None:
-                from hanim_tools.marg.gait import SOLE, ankle_height
-
-                pts = SOLE + np.array([0.0, -ankle_height(self.offsets), 0.0])
+                pts = sole_points(self.offsets)
             self.tracker = RootTracker(self.parents, self.offsets, [(a, pts) for a in feet], rate,
                                        root_options or RootOptions())
         self.rest_root = self.offsets[0].copy() if self.offsets is not None else np.zeros(3)
@@ -287,11 +316,18 @@ class Body:
             self.filter.reset()
         return changed
 
+    def earth_to_world(self, v: np.ndarray) -> np.ndarray:
+        """Earth-frame (ENU) vectors (..., 3) in the body's world frame (X3D axes, the wearer's heading at
+        the full reset as forward)."""
+        return quat.rotate(self.solver.inverse_frame, np.asarray(v, dtype=float))
+
     def _rule_table(self) -> list[str]:
         rules = []
         for j, name in enumerate(self.names):
             base = name[2:] if name[:2] in ("l_", "r_") else name
-            if _SPINE.match(name):
+            if self.parents[j] < 0:
+                rules.append("root")
+            elif _SPINE.match(name):
                 rules.append("spine")
             elif base in ("shoulder", "ankle", "talocrural") or name == "skullbase":
                 rules.append("level")
@@ -311,7 +347,9 @@ class Body:
             p = self.parents[j]
             rule = self._rules[j]
             parent_w = w[p] if p >= 0 else quat.identity()
-            if rule == "spine":
+            if rule == "root":
+                w[j] = self._root_facing(w, present, children.get(j, []))
+            elif rule == "spine":
                 # the turn between the parent and the next joint with a sensor up the spine, shared
                 # evenly by the sensorless spine joints between them (this one and those above it)
                 k, between = j, 1
@@ -334,11 +372,23 @@ class Body:
                 w[j] = parent_w
         return inferred
 
+    def _root_facing(self, w: np.ndarray, present: np.ndarray, children: list[int]) -> np.ndarray:
+        """A root without a sensor: level, facing as its first spine child with a sensor, else as the mean
+        of its other children with one (the thighs), else forward."""
+        spine = [c for c in children if self._rules[c] == "spine" and present[c]]
+        if spine:
+            return yaw_of(w[spine[0]])
+        legs = [c for c in children if present[c]]
+        if not legs:
+            return quat.identity()
+        f = sum(quat.rotate(yaw_of(w[c]), np.array([0.0, 0.0, 1.0])) for c in legs)
+        return quat.from_axis_angle(_Y, np.arctan2(f[0], f[2]))
+
     def solve(self, sensors: np.ndarray, present: np.ndarray | None = None, dt: float | None = None,
               gyr: np.ndarray | None = None, force: np.ndarray | None = None) -> Pose:
         """The pose of one frame: the sensors' orientations (n, 4) (sensor-to-earth, ENU), which joints
-        have a sensor (n,); optionally each sensor's angular speed and specific-force magnitude (n,)
-        (NaN where unknown) for the root's stance and flight."""
+        have a sensor (n,); optionally each sensor's angular speed (n,) and specific force in the earth
+        frame (n, 3), m/s² (NaN where unknown), for the root's stance and flight."""
         live = np.ones(self.n, dtype=bool) if present is None else np.asarray(present, dtype=bool)
         w = self.solver._world(quat.normalize(np.asarray(sensors, dtype=float)))
         inferred = self._infer(w, live) if not live.all() else np.zeros(self.n, dtype=bool)
@@ -347,8 +397,9 @@ class Body:
         contact = [False, False]
         if self.tracker is not None:
             if dt > 0:  # a new instant (a heartbeat of the same one moves nothing)
-                pelvis_force = None if force is None or np.isnan(force[0]) else float(force[0])
-                root = self.tracker.update(w, dt, gyr, force, pelvis_force)
+                mag = None if force is None else np.linalg.norm(np.asarray(force, dtype=float), axis=1)
+                up = None if force is None or not np.isfinite(force[0]).all() else float(force[0][2])
+                root = self.tracker.update(w, dt, gyr, mag, up)
             contact = self.tracker.contact
         if self.filter.active and dt > 0:
             w, root = self.filter.update(w, root, dt)

@@ -45,7 +45,9 @@ def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
 @dataclass
 class Clip:
     """Motion on a skeleton. ``rotations`` (T, J, 4) joint-local w, x, y, z (X3D frame);
-    ``times`` (T,) seconds, increasing; ``translation`` (T, 3) of the root, or None."""
+    ``times`` (T,) seconds, increasing; ``translation`` (T, 3) of the root from where it rests
+    (metres), or None; ``rest_root`` (3,): where the performer's root rests (metres, the floor at
+    y = 0), which scales the translation to a humanoid of other proportions, or None."""
 
     names: list[str]
     parents: list[int]
@@ -53,6 +55,7 @@ class Clip:
     times: np.ndarray
     rotations: np.ndarray
     translation: np.ndarray | None = None
+    rest_root: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.times = np.asarray(self.times, dtype=float).reshape(-1)
@@ -73,6 +76,10 @@ class Clip:
         self.rotations = self.rotations / np.where(norms == 0, 1.0, norms)
         if self.translation is not None:
             self.translation = np.asarray(self.translation, dtype=float).reshape(T, 3)
+            if not np.isfinite(self.translation).all():
+                raise HanimError("a clip's translation must be finite")
+        if self.rest_root is not None:
+            self.rest_root = np.asarray(self.rest_root, dtype=float).reshape(3)
 
     @property
     def frames(self) -> int:
@@ -102,7 +109,8 @@ class Clip:
         pos, off = data.get("positions"), data.get("offsets")
         if pos is not None and off is not None and np.shape(pos) == (len(t), len(names), 3):
             translation = np.asarray(pos, dtype=float)[:, 0] - np.asarray(off, dtype=float)[0]
-        return cls(names, list(ANDY15_PARENTS), rate, t - t[0], rot, translation)
+        rest = None if off is None else np.asarray(off, dtype=float)[0]
+        return cls(names, list(ANDY15_PARENTS), rate, t - t[0], rot, translation, rest)
 
     # -- operations -----------------------------------------------------------
     def sample(self, t: np.ndarray) -> np.ndarray:
@@ -150,7 +158,7 @@ class Clip:
         if not matched:
             raise HanimError(f"none of the clip's joints ({', '.join(self.names[:5])}...) is a joint of the "
                              "humanoid; map them with --joints")
-        return Clip(list(names), list(parents), self.rate, self.times, rot, self.translation)
+        return Clip(list(names), list(parents), self.rate, self.times, rot, self.translation, self.rest_root)
 
 
 def keyframes(values: np.ndarray, times: np.ndarray, tolerance: float) -> np.ndarray:

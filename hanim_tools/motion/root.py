@@ -18,8 +18,11 @@ while it stands the root is wherever the kinematic chain from that foot puts it.
    lowest standing foot's lowest contact point on the floor (y = 0);
 4. with no foot standing and the pelvis in free fall (its specific force under ``free_fall``: a
    jump), the root flies: the vertical velocity it had as the feet left, minus g t; the horizontal one
-   kept. With no foot standing otherwise (no accelerometer: trackers), the root stays where it was and
-   the lowest foot is put on the floor.
+   kept. The vertical velocity is followed all along by a complementary filter: the pelvis sensor's
+   vertical specific force minus g, integrated, drawn towards the velocity of the chain's height with
+   the time constant ``velocity_tau`` (the push of a jump is too quick for the chain's height alone: a
+   filtered orientation lags it). With no foot standing otherwise (no accelerometer: trackers), the
+   root stays where it was and the lowest foot is put on the floor.
 
 Sans-I/O and numpy: one :meth:`RootTracker.update` per frame.
 """
@@ -45,9 +48,11 @@ class RootOptions:
     still_force: float = 2.0  # m/s²: a standing foot's specific force is gravity within this
     free_fall: float = 3.0  # m/s²: a pelvis whose specific force is below this is flying
     still_speed: float = 0.02  # m/s: a foot moving slower (placed by the other, standing, foot) may stand
+    speed_window: int = 6  # frames over which that speed is measured (an estimate's jitter averages out)
     moving_speed: float = 0.25  # m/s: a standing foot moving faster has lifted
     lift: float = 0.06  # m: a foot this far above the other's lowest point does not stand
-    velocity_window: int = 7  # frames of the root's height fitted (a parabola) for the take-off velocity
+    velocity_tau: float = 0.3  # s: how fast the vertical velocity is drawn to the chain's (with an accelerometer)
+    velocity_window: int = 7  # frames of the root's height fitted (a parabola) for the take-off velocity, without
 
 
 def fk_positions(parents, offsets: np.ndarray, world: np.ndarray) -> np.ndarray:
@@ -69,6 +74,7 @@ class _Foot:
     still: int = 0  # consecutive still frames
     anchor: np.ndarray | None = None  # the world place of its lowest contact point when it began to stand
     anchor_point: int = 0
+    since: float = 0.0  # when it began to stand (the tracker's clock)
 
 
 @dataclass
@@ -90,22 +96,29 @@ class RootTracker:
         self.flying = False
         self._prev_world: np.ndarray | None = None
         self._heights: deque = deque(maxlen=self.options.velocity_window)
+        self._vz: float | None = None  # the vertical velocity, from the pelvis's accelerometer and the chain
+        self._up: float | None = None  # the pelvis's vertical specific force at the last frame
         self._prev_root = self.root.copy()
         self._prev_low: list | None = None
-        self._prev_place: list = [None] * len(self._feet)
+        self._places: list = [deque(maxlen=self.options.speed_window + 1) for _ in self._feet]
+        self._standing_set: tuple = ()
+        self._clock = 0.0
 
     @property
     def contact(self) -> list[bool]:
         return [f.stance for f in self._feet]
 
     def update(self, world: np.ndarray, dt: float | None = None, gyr: np.ndarray | None = None,
-               force: np.ndarray | None = None, pelvis_force: float | None = None) -> np.ndarray:
+               force: np.ndarray | None = None, pelvis_up: float | None = None) -> np.ndarray:
         """The root's place after one frame: segment world orientations (J, 4) (X3D frame); ``gyr``
         (J,): each segment's sensor's angular speed (rad/s) where known (NaN where not), else from
         the orientations; ``force`` (J,): the magnitude of each sensor's specific force (m/s², NaN
-        where unknown); ``pelvis_force``: the root sensor's."""
+        where unknown); ``pelvis_up``: the root sensor's specific force along the vertical (m/s²)."""
         o = self.options
         dt = 1.0 / self.rate if dt is None or dt <= 0 else dt
+        pelvis_force = None if force is None or np.isnan(force[0]) else float(force[0])
+        # the pelvis's vertical acceleration over the frame (the mean of its two ends' specific force, less g)
+        lift = None if pelvis_up is None else 0.5 * (pelvis_up + (pelvis_up if self._up is None else self._up)) - GRAVITY
         rel = fk_positions(self.parents, self.offsets, world)
         R = quat.to_matrix(world)
         contacts = [rel[f.ankle] + f.points @ R[f.ankle].T for f in self._feet]  # (k, 3) each, root-relative
@@ -129,7 +142,16 @@ class RootTracker:
             k, j = standing[:2]
             apart = (low[k] - low[j]) - (self._prev_low[k] - self._prev_low[j])
             if np.hypot(apart[0], apart[2]) / dt > o.moving_speed:
-                m = k if w[k] + a[k] >= w[j] + a[j] else j
+                # the one that moves: the one that turns and accelerates more, as its sensor says; without a
+                # sensor on either (inferred feet, level) the one clearly higher, else the one that has stood
+                # longer (in a walk the trailing foot leaves, the one that landed last stays)
+                sensed = gyr is not None and not np.isnan(gyr[feet[k].ankle]) and not np.isnan(gyr[feet[j].ankle])
+                if sensed and abs((w[k] + a[k]) - (w[j] + a[j])) > 1e-3:
+                    m = k if w[k] + a[k] > w[j] + a[j] else j
+                elif abs(heights[k] - heights[j]) > 0.01:
+                    m = k if heights[k] > heights[j] else j
+                else:
+                    m = k if feet[k].since <= feet[j].since else j
                 feet[m].stance, feet[m].anchor, feet[m].still = False, None, 0
                 standing.remove(m)
         # 2. The root where the standing feet put it.
@@ -143,14 +165,17 @@ class RootTracker:
             if f.stance:
                 continue
             speed = np.nan
-            if standing and self._prev_place[k] is not None:
-                d = (root + low[k]) - self._prev_place[k]
-                speed = float(np.hypot(d[0], d[2])) / dt
+            past = self._places[k]
+            if standing and past:
+                p0, t0 = past[0]
+                d = (root + low[k]) - p0
+                speed = float(np.hypot(d[0], d[2])) / (self._clock + dt - t0)
             calm = w[k] < o.still_rate and a[k] < o.still_force and not high[k] and (
                 np.isnan(speed) or speed < o.still_speed)
             f.still = f.still + 1 if calm else 0
             if f.still >= 2:
                 f.stance = True
+                f.since = self._clock
                 f.anchor_point = lowest[k]
                 place = root + contacts[k][f.anchor_point]
                 f.anchor = np.array([place[0], 0.0, place[2]])
@@ -161,21 +186,40 @@ class RootTracker:
         if standing:
             self.flying = False
         elif pelvis_force is not None and pelvis_force < o.free_fall:
-            if not self.flying:  # the take-off: the vertical velocity the legs gave it, fitted over a few frames
+            if not self.flying:  # the take-off: the vertical velocity the legs gave it
                 self.flying = True
                 self.velocity = self._takeoff_velocity(dt)
-            self.velocity[1] -= GRAVITY * dt
-            root = root + self.velocity * dt
+                if self._vz is not None:
+                    self.velocity[1] = self._vz
+            v0 = float(self.velocity[1])
+            self.velocity[1] += (-GRAVITY if lift is None else lift) * dt
+            step = self.velocity * dt
+            step[1] = 0.5 * (v0 + self.velocity[1]) * dt
+            root = root + step
             root[1] = max(root[1], -floor)  # never under the floor
         else:
             root[1] = -floor
             self.flying = False
         if not self.flying:
             self.velocity = (root - self._prev_root) / dt
+        if lift is not None:
+            if self._vz is None or self.flying:
+                self._vz = float(self.velocity[1])
+            else:
+                self._vz += lift * dt
+                if standing:  # the chain's height means something only while a foot stands
+                    self._vz += min(1.0, dt / o.velocity_tau) * (float(self.velocity[1]) - self._vz)
+        self._up = pelvis_up
         self._heights.append((root[1], dt))
         self._prev_root = root.copy()
         self._prev_low = low
-        self._prev_place = [root + p for p in low]
+        self._clock += dt
+        now_standing = tuple(k for k, f in enumerate(feet) if f.stance)
+        for k, past in enumerate(self._places):
+            if now_standing != self._standing_set:
+                past.clear()  # placed by other feet now: a new baseline
+            past.append((root + low[k], self._clock))
+        self._standing_set = now_standing
         self.root = root
         return root
 
@@ -207,5 +251,6 @@ class RootTracker:
         self.root = self.rest.copy()
         self._prev_root = self.root.copy()
         self.velocity = np.zeros(3)
+        self._vz = self._up = None
         for f in self._feet:
             f.stance, f.anchor, f.still = False, None, 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hanim_tools import quat
 from hanim_tools.errors import ProtocolError
 from hanim_tools.marg.bank import SensorBank
 from hanim_tools.marg.frames import CounterClock, Decoder
@@ -114,7 +115,8 @@ class Performer:
                               calibrated=pose.calibrated)
 
     def _encode_hub(self, seq: int, counter: int, us: int, quats: np.ndarray, bits: np.ndarray) -> bytes:
-        return self.pose_frame(seq, counter, us, quats, bits, self.bank.rate, self.bank.force)
+        force = quat.rotate(quats, self.bank.acc)  # each sensor's specific force in the earth frame (NaN: none yet)
+        return self.pose_frame(seq, counter, us, quats, bits, self.bank.rate, force)
 
     def take_orientations(self, quats: np.ndarray, status: np.ndarray, counter: int, us: int,
                           now: float) -> bytes:

@@ -340,4 +340,4 @@ def clip_of(rec: Recording, performer: str | None = None, *, uncalibrated: bool 
         keep &= calibrated
     times = times[keep] - times[keep][0]
     return Clip(list(rec.layout.names), list(rec.layout.parents), rec.layout.rate, times,
-                quat.canonical(rot[keep]), root[keep] - rest)
+                quat.canonical(rot[keep]), root[keep] - rest, rest if rec.layout.body_of(name) is not None else None)

@@ -2,11 +2,13 @@
 
 One writer module per format, chosen by the output's extension (:data:`EXPORTERS`):
 ``.bvh`` (:mod:`.bvh`), ``.x3d`` (:mod:`.x3d_anim`: X3D 4.0 HAnimMotion, or for 3.3 a TimeSensor
-with an OrientationInterpolator per joint), ``.usda``/``.usdc``/``.usd`` (:mod:`.usd_anim`: a
+with an OrientationInterpolator per joint), ``.usda``/``.usdc``/``.usd`` (:mod:`.usd`: a
 UsdSkel SkelAnimation of time samples) and ``.glb``/``.gltf`` (:mod:`.gltf`: a skinned mesh, its
 skeleton and one animation). Each takes the rebased humanoid (``local`` layout: every joint's place
 is its translation, no rest rotations, so a joint-local rotation means the same in every format)
-and the clip already on its joints (:func:`prepare`).
+and the clip already on its joints (:func:`prepare`). The root walks with the clip's translation,
+scaled to the humanoid's proportions (:func:`~.skeleton.root_track`); BVH and glTF are written in
+metres (the humanoid's own scale applied), X3D and USD in the humanoid's own frame.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ class ExportOptions:
     unit: str = "m"  # BVH: m or cm
     x3d_version: str = "4.0"
     mapping: dict[str, str] | None = None  # humanoid joint -> clip joint
+    rest: str = "model"  # BVH, glTF: the rest pose written, "model" (its default pose) or "tpose"
+    names: str = "hanim"  # BVH, glTF: joint names, "hanim" or "unity" (HumanBodyBones)
 
 
 def prepare(clip: Clip, h: Humanoid, options: ExportOptions) -> Clip:
@@ -51,20 +55,30 @@ def prepare(clip: Clip, h: Humanoid, options: ExportOptions) -> Clip:
 
 
 def _bvh(clip, h, path, o):
-    return to_bvh(clip, h, unit=o.unit)
+    return to_bvh(clip, h, unit=o.unit, rest=o.rest, names=o.names)
 
 
 def _x3d(clip, h, path, o):
+    _humanoid_rest(path, o)
     return to_x3d_motion(clip, h, version=o.x3d_version, tolerance=np.radians(o.tolerance_deg),
                          title=Path(path).name)
 
 
 def _usd(clip, h, path, o):
+    _humanoid_rest(path, o)
     return to_usd_motion(clip, h, Path(path).suffix.lower().lstrip("."), tolerance=np.radians(o.tolerance_deg))
 
 
 def _gltf(clip, h, path, o):
-    return to_gltf(clip, h, binary=Path(path).suffix.lower() == ".glb", tolerance=np.radians(o.tolerance_deg))
+    return to_gltf(clip, h, binary=Path(path).suffix.lower() == ".glb", tolerance=np.radians(o.tolerance_deg),
+                   rest=o.rest, names=o.names)
+
+
+def _humanoid_rest(path, o) -> None:
+    """X3D and USD write the humanoid itself: its default pose and its joints' names."""
+    if o.rest != "model" or o.names != "hanim":
+        raise HanimError(f"{Path(path).suffix}: the humanoid is written as it is (its default pose, its joint "
+                         "names); a T-pose rest and Unity names are for BVH and glTF")
 
 
 # extension -> writer(clip on the humanoid, humanoid, path, options) -> bytes

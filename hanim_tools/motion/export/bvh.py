@@ -1,12 +1,17 @@
 """BVH (Biovision Hierarchy) out: the humanoid's skeleton as HIERARCHY, the clip as MOTION.
 
-Offsets are the rebased joint translations (``unit`` m or cm); the root has six channels
-``Xposition Yposition Zposition Zrotation Xrotation Yrotation`` (its absolute position, then its
-rotation), every other joint three, ``Zrotation Xrotation Yrotation``: a joint's rotation is
-``Rz(z) · Rx(x) · Ry(y)`` in degrees, applied in its parent's frame after its offset, which is
-what an H-Anim joint with no rest rotation does with its ``rotation``. A leaf joint ends in an
-``End Site`` along its segment (or 5 cm up when it has none). One frame per sample at the clip's
-rate (resample first for uneven times). Y is up, as in X3D; Blender's importer reads it as is.
+Offsets are the rebased joint translations in metres (the humanoid's own ``scale`` and
+translation applied, :func:`~.skeleton.rig_of`; ``unit`` m or cm); the root has six channels
+``Xposition Yposition Zposition Zrotation Xrotation Yrotation`` (its absolute position, walking
+with the clip's root translation, then its rotation), every other joint three, ``Zrotation
+Xrotation Yrotation``: a joint's rotation is ``Rz(z) · Rx(x) · Ry(y)`` in degrees, applied in its
+parent's frame after its offset, which is what an H-Anim joint with no rest rotation does with its
+``rotation``. The rest (all channels zero) is the humanoid's default pose, or with ``rest="tpose"``
+the T-pose (arms along the side axis) that Blender's, Mixamo's and Unity's retargeting expect.
+A leaf joint ends in an ``End Site``: a foot's forward to its toes, any other along its segment to
+its farthest point (or 5 cm up when it has none). ``names="unity"`` names the joints as Unity's
+HumanBodyBones. One frame per sample at the clip's rate (resample first for uneven times). Y is
+up, as in X3D; Blender's importer reads it as is.
 """
 
 from __future__ import annotations
@@ -16,9 +21,10 @@ import io
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from hanim_tools import quat
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
-from hanim_tools.motion.export.skeleton import skeleton_of
+from hanim_tools.motion.export.skeleton import rig_of, root_track
 
 __all__ = ["to_bvh", "ROTATION_ORDER"]
 
@@ -37,29 +43,40 @@ def euler_degrees(q: np.ndarray) -> np.ndarray:
     return e.reshape(*np.shape(q)[:-1], 3)
 
 
-def to_bvh(clip: Clip, h: Humanoid, *, unit: str = "m") -> bytes:
-    names, parents, offsets = skeleton_of(h)
+_FEET = ("ankle", "talocrural", "subtalar", "midtarsal", "tarsometatarsal", "metatarsophalangeal",
+         "tarsal_interphalangeal", "foot")
+
+
+def end_site(joint, rest: np.ndarray, scale: float) -> np.ndarray:
+    """A leaf joint's End Site offset (metres, its rest frame): a foot forward to its toes (its
+    segment's most forward point), any other joint to its segment's farthest point; 5 cm up without one."""
+    seg = joint.segment
+    if seg is not None and seg.vertex_count:
+        pts = np.asarray(seg.points, dtype=float)
+        if any(f in joint.name for f in _FEET):
+            far = pts[np.argmax(pts[:, 2])]
+        else:
+            far = pts[np.argmax(np.linalg.norm(pts, axis=1))]
+        if np.linalg.norm(far) > 1e-6:
+            return quat.rotate(quat.conjugate(rest), far * scale)
+    return np.array([0.0, 0.05, 0.0])
+
+
+def to_bvh(clip: Clip, h: Humanoid, *, unit: str = "m", rest: str = "model", names: str = "hanim") -> bytes:
+    rig = rig_of(h, rest=rest, names=names)
+    parents, offsets = rig.parents, rig.offsets
     scale = {"m": 1.0, "cm": 100.0}[unit]
-    children: dict[int, list[int]] = {k: [] for k in range(len(names))}
+    children: dict[int, list[int]] = {k: [] for k in range(len(rig.names))}
     for k, p in enumerate(parents):
         if p >= 0:
             children[p].append(k)
     joints = list(h.root.walk())
     lines: list[str] = ["HIERARCHY"]
 
-    def end_site(k: int) -> np.ndarray:
-        seg = joints[k].segment
-        if seg is not None and seg.vertex_count:
-            pts = seg.points
-            far = pts[np.argmax(np.linalg.norm(pts, axis=1))]
-            if np.linalg.norm(far) > 1e-6:
-                return far
-        return np.array([0.0, 0.05, 0.0])
-
     def emit(k: int, depth: int) -> None:
         pad = "  " * depth
         head = "ROOT" if parents[k] < 0 else "JOINT"
-        lines.append(f"{pad}{head} {names[k]}")
+        lines.append(f"{pad}{head} {rig.names[k]}")
         lines.append(f"{pad}{{")
         lines.append(f"{pad}  OFFSET {' '.join(_num(v * scale) for v in offsets[k])}")
         if parents[k] < 0:
@@ -71,7 +88,7 @@ def to_bvh(clip: Clip, h: Humanoid, *, unit: str = "m") -> bytes:
         if not children[k]:
             lines.append(f"{pad}  End Site")
             lines.append(f"{pad}  {{")
-            lines.append(f"{pad}    OFFSET {' '.join(_num(v * scale) for v in end_site(k))}")
+            lines.append(f"{pad}    OFFSET {' '.join(_num(v * scale) for v in end_site(joints[k], rig.rest[k], rig.scale))}")
             lines.append(f"{pad}  }}")
         lines.append(f"{pad}}}")
 
@@ -84,10 +101,11 @@ def to_bvh(clip: Clip, h: Humanoid, *, unit: str = "m") -> bytes:
 
     emit(0, 0)
     visit(0)
-    angles = euler_degrees(clip.rotations)  # (T, J, 3)
+    angles = euler_degrees(rig.motion(clip))  # (T, J, 3)
     root_pos = np.tile(offsets[0], (clip.frames, 1))
-    if clip.translation is not None:
-        root_pos = root_pos + clip.translation
+    track = root_track(clip, h)
+    if track is not None:
+        root_pos = root_pos + track
     lines += ["MOTION", f"Frames: {clip.frames}", f"Frame Time: {1.0 / clip.rate:.6f}"]
     # One row per frame: the root's position, then each joint's Z, X, Y angles in hierarchy order;
     # written by numpy (an hour at 100 Hz is 35 million numbers).

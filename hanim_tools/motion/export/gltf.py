@@ -1,14 +1,17 @@
 """glTF 2.0 out: the humanoid as a skinned mesh with its skeleton, and the clip as one animation.
 
-Nodes: one per joint (its ``translation`` the rebased offset, children as the skeleton nests),
-then the mesh's node. The mesh has one primitive per segment shape (IndexedFaceSets fanned into
+Nodes: one per joint (its ``translation`` the rebased offset in metres: the humanoid's own scale
+and translation applied, :func:`~.skeleton.rig_of`; children as the skeleton nests), then the
+mesh's node. The rest is the humanoid's default pose or, with ``rest="tpose"``, the T-pose the
+retargeting tools expect (the mesh bound in it); ``names="unity"`` names the joint nodes as Unity's
+HumanBodyBones. The mesh has one primitive per segment shape (IndexedFaceSets fanned into
 triangles, primitives tessellated), its vertices in the bind pose (the rest pose, humanoid
 frame), each rigidly skinned to its joint (``JOINTS_0`` one joint, ``WEIGHTS_0`` 1);
 ``inverseBindMatrices`` undo each joint's rest place. The animation has one ``rotation``
 channel per animated joint (LINEAR, which glTF defines as slerp for rotations), keys reduced to
 the ``tolerance``, and a ``translation`` channel for the root when the clip moves it. Materials
 are metallic-roughness from each shape's Material (diffuse colour, transparency). X3D and glTF
-are both Y-up, right-handed, in metres, so nothing is converted. ``.glb``: one binary file;
+are both Y-up and right-handed, so only the units are. ``.glb``: one binary file;
 ``.gltf``: JSON with the buffer as a base64 data URI.
 """
 
@@ -20,11 +23,12 @@ import struct
 
 import numpy as np
 
+from hanim_tools import quat
 from hanim_tools.exchange.appearance import material_values
 from hanim_tools.humanoid.model import Humanoid, Mesh
 from hanim_tools.humanoid.primitives import kept_mesh
 from hanim_tools.motion.clip import Clip, keyframes
-from hanim_tools.motion.export.skeleton import skeleton_of
+from hanim_tools.motion.export.skeleton import rig_of, root_track
 
 __all__ = ["to_gltf"]
 
@@ -89,19 +93,21 @@ def _material(m: Mesh, cache: dict, materials: list) -> int:
     return cache[key]
 
 
-def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 0.0) -> bytes:
-    names, parents, offsets = skeleton_of(h)
+def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 0.0, rest: str = "model",
+            names: str = "hanim") -> bytes:
+    rig = rig_of(h, rest=rest, names=names)
+    parents, offsets = rig.parents, rig.offsets
     joints = list(h.root.walk())
-    J = len(names)
-    world = np.zeros((J, 3))
-    for k, p in enumerate(parents):
-        world[k] = offsets[k] + (world[p] if p >= 0 else 0.0)
+    J = len(rig.names)
+    world = rig.places()
     buf = _Buffer()
     nodes: list[dict] = []
-    for k, n in enumerate(names):
+    for k, n in enumerate(rig.names):
         node: dict = {"name": n}
         if np.any(offsets[k]):
             node["translation"] = [float(v) for v in offsets[k]]
+        if k == 0 and rig.rotation[0] < 1.0 - 1e-12:
+            node["rotation"] = [float(v) for v in rig.rotation[[1, 2, 3, 0]]]
         kids = [c for c, p in enumerate(parents) if p == k]
         if kids:
             node["children"] = kids
@@ -112,6 +118,7 @@ def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 
             continue
         meshes = [m for m in j.segment.meshes if m.kind == "IndexedFaceSet"]
         meshes += [pm for pm in (kept_mesh(kept) for kept in j.segment.kept) if pm is not None]
+        turn = quat.multiply(rig.rotation, quat.conjugate(rig.rest[k]))  # the segment in the written rest pose
         for m in meshes:
             tris = _triangles(m)
             if not len(tris):
@@ -119,7 +126,7 @@ def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 
             used = np.unique(tris)
             remap = np.full(len(m.points), -1, dtype=np.int64)
             remap[used] = np.arange(len(used))
-            pos = (m.points[used] + world[k]).astype(np.float32)  # segment frame -> bind pose (humanoid frame)
+            pos = (quat.rotate(turn, m.points[used] * rig.scale) + world[k]).astype(np.float32)  # bind pose, metres
             attrs = {"POSITION": buf.add(pos, _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True),
                      "JOINTS_0": buf.add(np.tile(np.array([k, 0, 0, 0], np.uint16), (len(used), 1)), _USHORT,
                                          "VEC4", _ARRAY_BUFFER),
@@ -127,8 +134,11 @@ def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 
                                           "VEC4", _ARRAY_BUFFER)}
             idx = buf.add(remap[tris].astype(np.uint32).reshape(-1), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER)
             primitives.append({"attributes": attrs, "indices": idx, "material": _material(m, cache, materials)})
-    inverse_bind = np.tile(np.eye(4, dtype=np.float32), (J, 1, 1))
-    inverse_bind[:, :3, 3] = -world
+    inverse_bind = np.tile(np.eye(4), (J, 1, 1))  # each joint's rest: at its place, turned as the root is
+    r_inv = quat.to_matrix(quat.conjugate(rig.rotation))
+    inverse_bind[:, :3, :3] = r_inv
+    inverse_bind[:, :3, 3] = -(world @ r_inv.T)
+    inverse_bind = inverse_bind.astype(np.float32)
     ibm = buf.add(inverse_bind.transpose(0, 2, 1).reshape(J, 16), _FLOAT, "MAT4")  # column-major
     doc: dict = {"asset": {"version": "2.0", "generator": "hanim-tools"}, "scene": 0}
     scene_nodes = [0]
@@ -139,16 +149,18 @@ def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 
         doc["materials"] = materials
     doc["skins"] = [{"name": h.name, "joints": list(range(J)), "inverseBindMatrices": ibm, "skeleton": 0}]
     samplers, channels = [], []
-    for k in clip.turning():
-        q = clip.rotations[:, k]
+    motion = rig.motion(clip)
+    for k in sorted(set(clip.turning()) | {k for k in range(J) if np.any(rig.rest[k, 0] < 1.0 - 1e-12)}):
+        q = motion[:, k]
         keep = keyframes(q, clip.times, tolerance)
         t = buf.add(clip.times[keep].astype(np.float32), _FLOAT, "SCALAR", minmax=True)
         v = buf.add(q[keep][:, [1, 2, 3, 0]].astype(np.float32), _FLOAT, "VEC4")  # glTF: x, y, z, w
         samplers.append({"input": t, "output": v, "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": k, "path": "rotation"}})
-    if clip.translation is not None:
+    track = root_track(clip, h)
+    if track is not None:
         t = buf.add(clip.times.astype(np.float32), _FLOAT, "SCALAR", minmax=True)
-        v = buf.add((clip.translation + offsets[0]).astype(np.float32), _FLOAT, "VEC3")
+        v = buf.add((track + offsets[0]).astype(np.float32), _FLOAT, "VEC3")
         samplers.append({"input": t, "output": v, "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": 0, "path": "translation"}})
     if channels:

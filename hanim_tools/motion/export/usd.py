@@ -2,7 +2,8 @@
 
 ``timeCodesPerSecond`` is the clip's rate, so time code ``t * rate`` is the sample at ``t``
 seconds; with a ``tolerance`` (radians) only the samples some joint needs are written (usd-core
-interpolates rotations between them, as slerp does)."""
+interpolates rotations between them, as slerp does). The root's translation walks with the clip's
+(time-sampled ``translations``, in the humanoid's units: its own transform sits on the SkelRoot)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 from hanim_tools.exchange.usd_writer import to_usd
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip, keyframes
+from hanim_tools.motion.export.skeleton import root_translation
 
 __all__ = ["to_usd_motion"]
 
@@ -20,5 +22,7 @@ def to_usd_motion(clip: Clip, h: Humanoid, fmt: str = "usda", *, tolerance: floa
     if tolerance > 0:
         keep = np.unique(np.concatenate([keyframes(clip.rotations[:, k], clip.times, tolerance)
                                          for k in range(len(clip.names))]))
-    return to_usd(h, "usda" if fmt == "usda" else "usdc", motion=(clip.times[keep], clip.rotations[keep]),
+    place = root_translation(clip, h)
+    return to_usd(h, "usda" if fmt == "usda" else "usdc",
+                  motion=(clip.times[keep], clip.rotations[keep], None if place is None else place[keep]),
                   fps=clip.rate)

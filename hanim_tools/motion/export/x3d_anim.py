@@ -24,6 +24,7 @@ from hanim_tools.exchange.x3d_writer import X3DOptions, joint_def, to_x3d
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.motion.export.bvh import euler_degrees
+from hanim_tools.motion.export.skeleton import root_translation
 
 __all__ = ["to_x3d_motion", "CLOCK"]
 
@@ -43,15 +44,17 @@ def to_x3d_motion(clip: Clip, h: Humanoid, *, version: str = "4.0", tolerance: f
     scene = doc.find("Scene")
     hum = scene.find(".//HAnimHumanoid")
     animated = clip.turning() or [0]  # an HAnimMotion needs one joint at least
+    place = root_translation(clip, h)  # the root joint's translation per sample, humanoid units
     if version == "4.0":
         if not np.allclose(np.diff(clip.times), 1.0 / clip.rate, rtol=1e-6, atol=1e-9):
             clip = clip.resampled(clip.rate)
+            place = root_translation(clip, h)
         angles = euler_degrees(clip.rotations)  # (T, J, 3) Z, X, Y
         channels, cols = [], []
         for k in animated:
-            if k == 0 and clip.translation is not None:
+            if k == 0 and place is not None:
                 channels.append("6 Xposition Yposition Zposition Zrotation Xrotation Yrotation")
-                cols.append(np.concatenate([clip.translation + h.root.translation, angles[:, k]], axis=1))
+                cols.append(np.concatenate([place, angles[:, k]], axis=1))
             else:
                 channels.append("3 Zrotation Xrotation Yrotation")
                 cols.append(angles[:, k])
@@ -82,10 +85,10 @@ def to_x3d_motion(clip: Clip, h: Humanoid, *, version: str = "4.0", tolerance: f
         at += 1
         routes.append((CLOCK, "fraction_changed", interp.get("DEF"), "set_fraction"))
         routes.append((interp.get("DEF"), "value_changed", joint_def(clip.names[k]), "set_rotation"))
-    if clip.translation is not None:
+    if place is not None:
         pos = etree.Element("PositionInterpolator", DEF=f"{joint_def(clip.names[0])}_motion_position")
         pos.set("key", format_floats(clip.times / duration))
-        pos.set("keyValue", format_floats(clip.translation + h.root.translation, group=3))
+        pos.set("keyValue", format_floats(place, group=3))
         scene.insert(at, pos)
         routes.append((CLOCK, "fraction_changed", pos.get("DEF"), "set_fraction"))
         routes.append((pos.get("DEF"), "value_changed", joint_def(clip.names[0]), "set_translation"))
