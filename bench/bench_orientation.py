@@ -28,7 +28,7 @@ from hanim_tools import quat  # noqa: E402
 from hanim_tools.marg import estimate_orientation, sim  # noqa: E402
 
 BROAD = ROOT.parent / "shared" / "data" / "broad"
-ESTIMATORS = ("quest", "vqf")
+ESTIMATORS = ("quest", "vqf", "vqf-offline")
 PLOT = ROOT / "docs" / "orientation_error.png"
 
 
@@ -107,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     if trials:
         lines.append("| **BROAD mean total** | " + " | ".join(f"**{np.mean(totals[e]):.2f}**" for e in ESTIMATORS) + " |")
         lines += ["", "Targets: QUEST at most 1° on simulated still data; the default estimator (vqf) at most 2.5°",
-                  f"mean total RMSE on the BROAD trials (got {np.mean(totals['vqf']):.2f}°).", "",
+                  f"mean total RMSE on the BROAD trials (got {np.mean(totals['vqf']):.2f}°). vqf-offline is VQF's",
+                  "offline estimator (it looks ahead), which hanim-export uses for raw recordings: over these",
+                  f"{len(trials)} BROAD trials it reaches {np.mean(totals['vqf-offline']):.2f}° mean total RMSE where the live vqf "
+                  f"reaches {np.mean(totals['vqf']):.2f}°",
+                  "(the issue quotes 1.90° against 2.28° over all 22 BROAD trials; ../shared holds these three).", "",
                   f"![error over time]({PLOT.name})"]
     if plot_data is not None and not args.no_write:
         import matplotlib
@@ -117,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
 
         name, t, series = plot_data
         fig, ax = plt.subplots(figsize=(9, 3.6), dpi=100)
-        for est, color in zip(ESTIMATORS, ("tab:red", "tab:blue")):
+        for est, color in zip(ESTIMATORS, ("tab:red", "tab:blue", "tab:green")):
             ax.plot(t, series[est], lw=0.8, color=color, label=f"{est} (RMSE {rmse_deg(np.radians(series[est][~np.isnan(series[est])])):.1f}°)")
         ax.set_yscale("log")
         ax.set_xlabel("time (s)")

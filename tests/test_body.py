@@ -235,3 +235,37 @@ def test_the_legs_fitted_from_a_raw_recording_are_the_performers(tmp_path):
     # and the server takes it: the welcome states the fitted legs
     off_fit = fitted.offsets()
     assert abs(np.linalg.norm(off_fit[_J["l_knee"]]) - fitted.length("thigh")) < 1e-9
+
+
+def test_hanim_serve_states_each_performers_body_in_the_welcome(tmp_path):
+    from .helpers import Process
+
+    long = tmp_path / "long.json"
+    long.write_text(BodyDescription(None, {"thigh": 0.5, "shank": 0.45}).dumps())
+    base = free_ports(41)
+    port = base + 40
+    serve = Process("hanim-serve", "--port", port, "--performer", f"alice:{base}", "--performer", f"bob:{base + 20}",
+                    "--height", "1.9", "--body", f"bob={long}", "--smoothing", "bob=0.5")
+    try:
+        serve.wait_line("listening on")
+
+        async def welcome():
+            c = client(port, name="reader")
+            got = Frames(c)
+            try:
+                await until(lambda: c.layout is not None, 10, "the welcome")
+                return c.layout
+            finally:
+                await got.close()
+
+        layout = run(welcome())
+    finally:
+        serve.stop()
+    alice, bob = layout.body_of("alice"), layout.body_of("bob")
+    assert alice.height == 1.9 and abs(alice.rest_root[1] - 0.92 * 1.9 / 1.75) < 1e-3
+    assert dict(bob.lengths)["thigh"] == 0.5 and dict(bob.lengths)["shank"] == 0.45
+    # bob's legs (0.95 m with his 1.75 m default height's hip) raise his root to keep his feet on the floor
+    assert abs(np.linalg.norm(bob.offsets[_J["l_knee"]]) - 0.5) < 1e-6 and bob.rest_root[1] > 1.0
+    done = subprocess.run([str(BIN / "hanim-serve"), "--port", "1", "--smoothing", "zed=0.5"], capture_output=True,
+                          text=True)
+    assert done.returncode == 2 and "--smoothing names a performer that is not one: zed" in done.stderr

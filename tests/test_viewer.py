@@ -460,3 +460,70 @@ def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(t
     assert after.startswith("live") and joint == "l_elbow"
     assert json.loads(trackers.read_text()) == {"trackers": [{"tracker": "AA:BB:CC:00:00:01/0", "joint": "l_elbow"}]}
     assert [c for c in console if c[0] in ("error", "pageerror")] == []
+
+
+def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_are_named(tmp_path):
+    """Six trackers' worth of sensors (lower6) walking: the page's root joint walks with the frames' root,
+    the camera rig follows it (and stays when "follow" is off), and the header names the inferred joints."""
+    require_browser()
+    from playwright.sync_api import sync_playwright
+
+    base = free_ports(17)
+    port, http = base + 15, base + 16
+    cal = tmp_path / "cal.json"
+    assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
+    serve = start(["hanim-serve", "--port", str(port), "--sensor-port", str(base), "--calibration", str(cal),
+                   "--reset-delay", "0.2", "-q"])
+    simp = view = None
+    try:
+        wait_port(port)
+        view = start(["hanim-stream", "--server", f"127.0.0.1:{port}", "--view", "--http-port", str(http), "-q"],
+                     stdout=subprocess.PIPE, text=True)
+        url = wait_url(view)
+        with sync_playwright() as pw:
+            browser, page, console = open_viewer(pw, url, {"width": 1280, "height": 720})
+            page.wait_for_function("window.hanimViewer.ready", timeout=30000)
+            # standing 3 s in the default pose, then the walk: the reset is taken while it stands
+            simp = start(["hanim-sim", "--motion", "walk", "--hold", "3", "--port", str(base), "--sensors", "lower6",
+                          "-q"])
+            page.wait_for_function("window.hanimViewer.applied > 20", timeout=15000)
+            page.click("#reset")
+            page.wait_for_function("window.hanimViewer.lastFrame.calibrated", timeout=5000)
+            start_z = page.evaluate("window.hanimViewer.translationOf('HumanoidRoot')[2]")
+            page.wait_for_function("window.hanimViewer.translationOf('HumanoidRoot')[2] > 2.5", timeout=20000)
+            moved = page.evaluate("window.hanimViewer.moved")
+            root = page.evaluate("window.hanimViewer.lastFrame.root")
+            rig = page.evaluate("[window.hanimViewer.rig.translation.x, window.hanimViewer.rig.translation.z]")
+            inferred = page.text_content("#inferred")
+            page.uncheck("#follow")
+            page.wait_for_function("window.hanimViewer.rig.translation.z === 0", timeout=2000)
+            errors = page.evaluate("window.hanimViewer.errors")
+            browser.close()
+    finally:
+        stop(view, simp, serve)
+    assert abs(start_z) < 0.1
+    assert abs(moved[2] - (root[2] - 0.0)) < 0.3 and moved[2] > 2.5  # the page's move is the frame's root's
+    assert abs(rig[1] - moved[2]) < 0.5  # the camera rig followed (within a frame or two of walking)
+    assert inferred.startswith("inferred (no sensor): ") and "l_ankle" in inferred and "l_shoulder" in inferred
+    assert "l_hip" not in inferred
+    assert errors == [] and [c for c in console if c[0] in ("error", "pageerror")] == []
+
+
+def test_the_page_frames_a_humanoid_by_its_own_scale(tmp_path):
+    """A humanoid modelled in inches (every number 39.37 times, its scale 0.0254) is framed as the 1.8 m
+    figure it is, and its root moves in its own units."""
+    from hanim_tools.exchange.x3d_writer import to_x3d
+    from hanim_tools.viewer.server import load_model
+
+    from .helpers import andy
+    from .test_export_body import _scaled
+
+    h = andy()
+    path = tmp_path / "inches.x3d"
+    path.write_bytes(to_x3d(_scaled(h, 39.37)))
+    plain, inches = load_model(None), load_model(str(path))
+    np.testing.assert_allclose(inches.bounds, plain.bounds, atol=2e-3)
+    assert 1.6 < inches.bounds[1][1] - inches.bounds[0][1] < 1.9
+    assert inches.placement["scale"] == pytest.approx(1 / 39.37)
+    assert inches.placement["hip"] == pytest.approx(plain.placement["hip"], abs=1e-4)
+    np.testing.assert_allclose(inches.placement["root"], np.array(plain.placement["root"]) * 39.37, atol=1e-3)

@@ -3,6 +3,7 @@ not python-osc), checked against the frames the same client wrote as JSON lines.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import socket
 import struct
@@ -14,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from hanim_tools import files
 from hanim_tools.adapters.vmc import UNITY_BONES, VmcEncoder, joint_places
 from hanim_tools.humanoid.rebase import rebase
-from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
+from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_OFFSETS, ANDY15_PARENTS
 
 from .helpers import BIN
 
@@ -170,4 +171,35 @@ def test_hanim_stream_sends_one_vmc_bundle_per_frame(live, tmp_path):
             w = want[i][[1, 2, 3, 0]]
             assert min(np.abs(got - w).max(), np.abs(got + w).max()) < 2e-5, (line["seq"], bones[i], got, w)
         moved += any(abs(v[3]) > 0.2 for v in line["set_rotation"].values())
+        # Root/Pos: how far the root is from where it rests (the welcome's body: Andy's hips), mirrored
+        shift = _mirror(np.array(line["root"]) - np.array(ANDY15_OFFSETS[0]))
+        np.testing.assert_allclose(msgs[0][1][1:4], shift, atol=1e-4)  # the events' root has four decimals
+        assert msgs[0][1][0] == "root"
     assert moved, "the arm raise moved no joint"
+
+
+def test_vmc_root_pos_carries_the_walk():
+    """VmcSink's Root/Pos is the frame's root less the performer's rest place (the welcome's body), in
+    Unity's frame; the bones as before."""
+    from hanim_tools.adapters.vmc import VmcSink
+    from hanim_tools.mutup.events import BodyShape, Layout, Roster
+    from hanim_tools.stream import StreamFrame
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(5)
+    try:
+        sink = VmcSink("127.0.0.1", rx.getsockname()[1], andy_places())
+        rest = tuple((0.0, 1.0, 0.0) if k == 0 else tuple(o) for k, o in enumerate(ANDY15_OFFSETS))
+        sink.on_layout(Layout(ANDY15_NAMES, ANDY15_PARENTS, roster=Roster(((0, "alice"),)),
+                              bodies=(("alice", BodyShape(1.9, (), rest)),)))
+        ident = np.tile([1.0, 0.0, 0.0, 0.0], (15, 1))
+        frame = StreamFrame(1, 0, 0, ident, ident, ident, np.tile([0, 0, 1, 0.0], (15, 1)), [], True,
+                            root=np.array([0.5, 0.9, 2.0]))
+        sink.on_frame(frame)
+        msgs = osc_bundle(rx.recv(65536))
+        asyncio.run(sink.close())
+    finally:
+        rx.close()
+    assert msgs[0][0] == "/VMC/Ext/Root/Pos"
+    np.testing.assert_allclose(msgs[0][1][1:4], [-0.5, -0.1, 2.0], atol=1e-6)

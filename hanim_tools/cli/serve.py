@@ -92,11 +92,12 @@ def parser() -> argparse.ArgumentParser:
     body.add_argument("--body", action="append", default=[], metavar="[NAME=]FILE.json",
                       help="a body description (height and segment lengths, as hanim-calibrate --body-out writes): "
                       "for every performer, or NAME's; repeatable")
-    body.add_argument("--smoothing", type=float, default=0.0, metavar="A",
+    body.add_argument("--smoothing", action="append", default=[], metavar="[NAME=]A",
                       help="smooth the pose: 0 (off, default) to 0.95, the weight of the past in each frame (adds "
-                      "about A/(1-A) frames of delay)")
-    body.add_argument("--prediction", type=float, default=0.0, metavar="S",
-                      help="predict the pose this many seconds ahead (0 to 0.1) from each segment's turning")
+                      "about A/(1-A) frames of delay); for every performer, or NAME's; repeatable")
+    body.add_argument("--prediction", action="append", default=[], metavar="[NAME=]S",
+                      help="predict the pose this many seconds ahead (0 to 0.1) from each segment's turning; for "
+                      "every performer, or NAME's; repeatable")
     body.add_argument("--no-root-motion", action="store_true",
                       help="keep the root at its rest place (no walking, crouching, jumping through the room)")
     p.add_argument("--publish", metavar="NATS_URL",
@@ -128,6 +129,25 @@ def _bodies(args):
     return common, own
 
 
+def _per_performer(items: list[str], option: str, low: float, high: float) -> tuple[float, dict]:
+    """``A`` (every performer) and ``NAME=A`` (one) values of a repeatable option: (the common value,
+    {performer: its own}), each checked to lie from ``low`` to ``high``."""
+    common, own = low, {}
+    for item in items:
+        name, sep, text = item.rpartition("=")
+        try:
+            value = float(text)
+        except ValueError:
+            raise HanimError(f"{option} {item!r}: expected [NAME=]NUMBER") from None
+        if not low <= value <= high:
+            raise HanimError(f"{option} must be from {low:g} to {high:g}, got {value:g}")
+        if sep:
+            own[name] = value
+        else:
+            common = value
+    return common, own
+
+
 async def _serve(args) -> int:
     if args.source:
         return await _edge(args)
@@ -135,20 +155,24 @@ async def _serve(args) -> int:
     if not trackers and args.trackers:
         raise HanimError("--trackers goes with --input slimevr")
     common, bodies = _bodies(args)
+    smooth, smooth_of = _per_performer(args.smoothing, "--smoothing", 0.0, 0.95)
+    ahead, ahead_of = _per_performer(args.prediction, "--prediction", 0.0, 0.1)
     performers = []
     for k, spec in enumerate(args.performer):
         name, port, cal_file = PerformerSpec.parse(spec, k, args.sensor_port)
+        own = {"body": bodies.pop(name, None), "smoothing": smooth_of.pop(name, None),
+               "prediction": ahead_of.pop(name, None)}
         # tracker sets: a name each (no sensor ports); trackers go on "performer/joint"
-        performers.append(PerformerSpec(name, body=bodies.pop(name, None)) if trackers else
-                          PerformerSpec(name, port, calibration_of(cal_file), body=bodies.pop(name, None)))
-    if not args.performer and E.DEFAULT_PERFORMER in bodies:
-        common = bodies.pop(E.DEFAULT_PERFORMER)
-    if bodies:
-        raise HanimError(f"--body names a performer that is not one: {', '.join(sorted(bodies))}")
-    if not 0.0 <= args.smoothing <= 0.95:
-        raise HanimError(f"--smoothing must be from 0 to 0.95, got {args.smoothing:g}")
-    if not 0.0 <= args.prediction <= 0.1:
-        raise HanimError(f"--prediction must be from 0 to 0.1 s, got {args.prediction:g}")
+        performers.append(PerformerSpec(name, **own) if trackers else
+                          PerformerSpec(name, port, calibration_of(cal_file), **own))
+    if not args.performer:  # one performer: NAME= may name it by its name, "default"
+        common = bodies.pop(E.DEFAULT_PERFORMER, common)
+        smooth = smooth_of.pop(E.DEFAULT_PERFORMER, smooth)
+        ahead = ahead_of.pop(E.DEFAULT_PERFORMER, ahead)
+    for option, left in (("--body", bodies), ("--smoothing", smooth_of), ("--prediction", ahead_of)):
+        if left:
+            raise HanimError(f"{option} names a performer that is not one: {', '.join(sorted(left))}")
+
     cfg = ServerConfig(
         bind=args.bind, port=args.port, sensor_port=args.sensor_port, layout="none" if trackers else args.layout,
         calibrated=True if trackers else None,
@@ -158,7 +182,7 @@ async def _serve(args) -> int:
         handshake_timeout=args.handshake_timeout, secret=secret_of(args), status_interval=args.status_interval,
         multicast=args.multicast, reset_delay=args.reset_delay, reset_when_still=args.reset_when_still,
         reset_still_timeout=args.reset_still_timeout, performers=tuple(performers), body=common,
-        smoothing=args.smoothing, prediction=args.prediction, root_motion=not args.no_root_motion,
+        smoothing=smooth, prediction=ahead, root_motion=not args.no_root_motion,
     )
     _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
     sources = []
@@ -192,9 +216,9 @@ async def _edge(args) -> int:
     """hanim-serve --source NATS: a MUTUP server fed from NATS."""
     if args.publish or args.input != "marg" or args.calibration:
         raise HanimError("--source (an edge) takes no sensors: no --publish, --input or --calibration")
-    if args.body or args.height is not None or args.smoothing or args.prediction:
-        raise HanimError("--source (an edge) serves the bodies its origin solves: no --body, --height, --smoothing "
-                         "or --prediction")
+    if args.body or args.height is not None or args.smoothing or args.prediction or args.no_root_motion:
+        raise HanimError("--source (an edge) serves the bodies its origin solves: no --body, --height, --smoothing, "
+                         "--prediction or --no-root-motion")
     names = [PerformerSpec.parse(spec, k, 0)[0] for k, spec in enumerate(args.performer)] or ["default"]
     watchers: list = []
     nc = await connect(nats_options(args, args.source, "hanim-serve edge"), watchers=watchers)

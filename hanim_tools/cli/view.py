@@ -19,12 +19,13 @@ from hanim_tools.viewer.server import ViewerServer, load_model
 __all__ = ["parser", "main", "start_viewer"]
 
 
-async def start_viewer(model_path: str | None, mode: str, args, on_message=None, frame_joints=None):
+async def start_viewer(model_path: str | None, mode: str, args, on_message=None, frame_joints=None,
+                       title: str | None = None):
     """Load the humanoid, serve the viewer on ``args.http_host``/``http_port`` and print its URL."""
-    data, joints, has_script, bounds = load_model(model_path)
-    viewer = ViewerServer(data, joints, has_script, mode=mode, host=args.http_host, port=args.http_port,
-                          bounds=bounds,
-                          on_message=on_message, title=Path(model_path).stem if model_path else "Andy",
+    m = load_model(model_path)
+    viewer = ViewerServer(m.data, m.joints, m.script, mode=mode, host=args.http_host, port=args.http_port,
+                          bounds=m.bounds, placement=m.placement, on_message=on_message,
+                          title=title or (Path(model_path).stem if model_path else "Andy"),
                           frame_joints=frame_joints, allow_origins=args.allow_origin)
     try:
         await viewer.start()
@@ -64,7 +65,7 @@ async def _view(args) -> int:
     elif args.humanoid:
         raise HanimError("--humanoid goes with a recording (.mcap or .npz)")
     try:
-        viewer = await start_viewer(model, "view", args)
+        viewer = await start_viewer(model, "view", args, title=Path(args.file).stem if tmp else None)
         await until_signalled()
         await viewer.close()
     finally:

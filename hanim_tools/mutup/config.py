@@ -22,6 +22,8 @@ class PerformerSpec:
     calibration: Calibration | None = None
     body: BodyDescription | None = None  # the performer's proportions (None: the server's, else Andy's)
     shape: E.BodyShape | None = None  # frames made elsewhere (an edge, a replay): the body as their origin states it
+    smoothing: float | None = None  # its pose filter (None: the server's)
+    prediction: float | None = None
 
     SUIT_SPACING = 20  # the default first sensor port of performer k: the base port + 20 k
 

@@ -44,8 +44,9 @@ class Performer:
         self.description = spec.body or cfg.body or BodyDescription()
         andy = tuple(cfg.names) == ANDY15_NAMES and tuple(cfg.parents) == ANDY15_PARENTS
         offsets = self.description.offsets() if andy and cfg.root_motion else None
-        self.body = Body(cfg.names, cfg.parents, offsets, rate=cfg.rate_hz,
-                         filter=FilterParams(cfg.smoothing, cfg.prediction))
+        smoothing = cfg.smoothing if spec.smoothing is None else spec.smoothing
+        prediction = cfg.prediction if spec.prediction is None else spec.prediction
+        self.body = Body(cfg.names, cfg.parents, offsets, rate=cfg.rate_hz, filter=FilterParams(smoothing, prediction))
         self._shape = spec.shape
         self.rate_hz = cfg.rate_hz
         self._last_counter: int | None = None

@@ -19,6 +19,7 @@ import logging
 import mimetypes
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,10 +30,11 @@ from websockets.http11 import Response
 from hanim_tools import files
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange import x3d_writer as x3d
-from hanim_tools.humanoid.model import baked
+from hanim_tools.humanoid.model import baked, transform_matrix
 from hanim_tools.humanoid.rebase import rebase
 
-__all__ = ["ViewerServer", "xite_dir", "load_model", "frame_message", "XITE_HINT"]
+__all__ = ["ViewerServer", "Model", "xite_dir", "load_model", "model_bounds", "model_placement", "frame_message",
+           "XITE_HINT"]
 
 log = logging.getLogger(__name__)
 
@@ -61,31 +63,57 @@ def xite_dir() -> Path:
                      + XITE_HINT)
 
 
-def load_model(path: str | None) -> tuple[bytes, list[str], bool, list]:
-    """The humanoid as X3D bytes, its joints in set_pose order, whether it has a MotionUpdater, and
-    its bounding box in the default pose ([[x, y, z] min, [x, y, z] max], metres, humanoid frame).
+@dataclass
+class Model:
+    """The humanoid the page shows: its X3D bytes, its joints in set_pose order, whether it has a
+    MotionUpdater, its box in the default pose ([[x, y, z] min, [x, y, z] max], metres, in the world:
+    its own scale and place applied) and where its root is (:func:`model_placement`)."""
 
-    Read through :func:`~hanim_tools.files.read_humanoid`: X3D is served as it
-    is; anything else (VRML97) is rebased with the default options. ``None``
-    means the bundled Andy.
-    """
+    data: bytes
+    joints: list[str]
+    script: bool
+    bounds: list
+    placement: dict
+
+
+def load_model(path: str | None) -> Model:
+    """The humanoid to show, read through :func:`~hanim_tools.files.read_humanoid`: X3D is served as it
+    is; anything else (VRML97) is rebased with the default options. ``None`` means the bundled Andy."""
 
     src = Path(path) if path else files.bundled_model()
     h = files.read_humanoid(src)
     if h.source_format == "x3d":
-        return files.read_bytes(src), x3d.pose_order(h), h.motion_updater, model_bounds(h)
+        return Model(files.read_bytes(src), x3d.pose_order(h), h.motion_updater, model_bounds(h), model_placement(h))
     h = rebase(h)
-    return x3d.to_x3d(h), x3d.pose_order(h), True, model_bounds(h)
+    return Model(x3d.to_x3d(h), x3d.pose_order(h), True, model_bounds(h), model_placement(h))
+
+
+def _placed(h):
+    """The humanoid's own transform (translation, rotation, scale about its center), as a 4x4 matrix."""
+    return transform_matrix(h.translation, h.rotation, h.scale, h.scale_orientation, h.center)
 
 
 def model_bounds(h) -> list:
-    """The humanoid's box in its default pose: segment vertices, or joint places when it has none."""
+    """The humanoid's box in its default pose, in the world (its own transform applied: a humanoid modelled
+    in inches with a scale of 0.0254 is 1.8 m tall here): segment vertices, or joint places when it has none."""
 
     b = baked(h)
     pts = [j.segment.points for j in b.root.walk() if j.segment is not None and j.segment.vertex_count]
     pts += [np.array([j.center for j in b.root.walk()])]
     allp = np.concatenate(pts)
+    M = _placed(h)
+    allp = allp @ M[:3, :3].T + M[:3, 3]
     return [np.round(allp.min(axis=0), 4).tolist(), np.round(allp.max(axis=0), 4).tolist()]
+
+
+def model_placement(h) -> dict:
+    """Where the page moves the root from: the root joint's own ``translation`` (its units), the height of
+    its place in the world (metres) and the humanoid's scale (metres per unit of its frame)."""
+    M = _placed(h)
+    root = h.root
+    place = M @ np.append(root.translation + root.center, 1.0)
+    scale = float(np.mean(np.abs(np.asarray(h.scale, dtype=float)))) or 1.0
+    return {"root": np.round(root.translation, 6).tolist(), "hip": round(float(place[1]), 6), "scale": scale}
 
 
 def frame_message(f) -> dict:
@@ -100,14 +128,16 @@ class ViewerServer:
     """HTTP + WebSocket on one port. ``broadcast()`` frames; ``on_message`` gets the page's messages."""
 
     def __init__(self, model: bytes, joints: list[str], has_script: bool, *, mode: str, host: str = "127.0.0.1",
-                 bounds: list | None = None,
+                 bounds: list | None = None, placement: dict | None = None,
                  port: int = 8080, on_message=None, title: str = "Andy", frame_joints: list[str] | None = None,
                  allow_origins: list[str] | None = None, allow_hosts: list[str] | None = None,
                  message_rate: float = 10.0) -> None:
         self.model = model
         self.config = {"mode": mode, "joints": joints, "script": has_script, "title": title,
                        "frame_joints": list(frame_joints or joints),
-                       "bounds": bounds or [[-0.5, 0.0, -0.3], [0.5, 1.8, 0.3]]}
+                       "bounds": bounds or [[-0.5, 0.0, -0.3], [0.5, 1.8, 0.3]],
+                       "placement": placement or {"root": [0.0, 0.0, 0.0], "hip": 0.92, "scale": 1.0},
+                       "rest_roots": {}}
         self.host = host
         self.port = port
         self.on_message = on_message

@@ -48,6 +48,12 @@ async function main() {
     const r = j.rotation;
     return [r.x, r.y, r.z, r.angle];
   };
+  state.translationOf = (name) => {
+    const j = named("hanim_" + name);
+    if (!j) return null;
+    const t = j.translation;
+    return [t.x, t.y, t.z];
+  };
   state.setJoint = (name, x, y, z, a) => {
     const j = named("hanim_" + name);
     if (j) j.rotation = new X3D.SFRotation(x, y, z, a);
@@ -80,6 +86,18 @@ async function main() {
   state.showPerformers = showPerformers;
   if (config.performers) await showPerformers(config.performers);
 
+  // The root walks: the frame's root place less where the performer's root rests, scaled to this humanoid
+  // (its hips' height over the performer's) and into its units; the root joint's translation moves by it.
+  const rootJoints = { first: joints[0] };
+  const moveRoot = (msg, joint) => {
+    const rest = (state.restRoots || config.rest_roots || {})[String(msg.performer || 0)];
+    if (!joint || !rest || !msg.root) return null;
+    const p = config.placement;
+    const ratio = rest[1] > 0.1 && p.hip > 0.01 ? p.hip / rest[1] : 1;
+    const world = [0, 1, 2].map((k) => (msg.root[k] - rest[k]) * ratio);
+    joint.translation = new X3D.SFVec3f(...[0, 1, 2].map((k) => p.root[k] + world[k] / p.scale));
+    return world;
+  };
   function apply(msg) {
     if (!frameIndex) {
       const names = msg.joints || state.frameJoints || [];
@@ -87,6 +105,8 @@ async function main() {
     }
     const rots = frameIndex.map((k) => (k >= 0 ? msg.rot[k] : [0, 0, 1, 0]));
     const other = performers.others[msg.performer || 0];
+    const moved = moveRoot(msg, other ? other[0] : rootJoints.first);
+    if (moved && !other) { state.moved = moved; stage.follow(moved); }
     if (other) {  // a second (third...) performer: its own copy of the humanoid, joints set directly
       rots.forEach((r, i) => { if (other[i]) other[i].rotation = new X3D.SFRotation(r[0], r[1], r[2], r[3]); });
     } else if (performers.first !== null && (msg.performer || 0) !== performers.first) {
@@ -110,7 +130,7 @@ async function main() {
     $("sensors").hidden = true;
     $("pause").disabled = true;
     buildJointControls(config.joints, state.setJoint);
-    setupTimeline(scene, named);
+    setupTimeline(scene, named, joints[0], stage.follow);
     return;
   }
 
@@ -131,6 +151,7 @@ async function main() {
         frameIndex = null;
         // The server runs on its converters' nominal scale (no calibration file): say so, always.
         state.sensorCalibration = msg.sensor_calibration || "";
+        state.restRoots = msg.rest_roots || {};
         $("sensorcal").hidden = msg.sensor_calibration !== "nominal";
         if (msg.sensors) showSensors(msg.sensors);
         if (msg.performers) showPerformers(msg.performers);
@@ -156,6 +177,11 @@ async function main() {
         ? `stale: ${msg.stale.map((k) => names[k] || `sensor ${k}`).join(", ")}` : "all sensors live";
       showConnection();
       $("calibration").textContent = msg.calibrated ? "calibrated" : "not calibrated (reset pose)";
+      const inferred = (msg.inferred || []).map((k) => names[k] || `joint ${k}`);
+      state.inferred = inferred;
+      $("inferred").hidden = !inferred.length;
+      const text = `inferred (no sensor): ${inferred.join(", ")}`;
+      if (inferred.length && $("inferred").textContent !== text) $("inferred").textContent = text;
       if (!state.paused) apply(msg);
     };
   };
@@ -289,6 +315,8 @@ async function setupStage(browser, scene, named, config) {
   };
   const presets = place(0);
   const views = {};
+  // The viewpoints ride on a rig that follows the walking root when "follow" is on.
+  const rig = scene.createNode("Transform");
   for (const [name, [pos, rot]] of Object.entries(presets)) {
     if (name === "center") continue;
     const vp = scene.createNode("Viewpoint");
@@ -297,9 +325,20 @@ async function setupStage(browser, scene, named, config) {
     vp.orientation = new X3D.SFRotation(...rot);
     vp.fieldOfView = fov;
     vp.centerOfRotation = new X3D.SFVec3f(...c);
-    scene.addRootNode(vp);
+    rig.children.push(vp);
     views[name] = vp;
   }
+  scene.addRootNode(rig);
+  state.rig = rig;
+  const follow = (moved) => {
+    if (!$("follow").checked) return;
+    const t = rig.translation;
+    if (Math.abs(t.x - moved[0]) + Math.abs(t.z - moved[2]) > 1e-4) rig.translation = new X3D.SFVec3f(moved[0], 0, moved[2]);
+  };
+  $("follow").onchange = () => {
+    if (!$("follow").checked) rig.translation = new X3D.SFVec3f(0, 0, 0);
+    else if (state.moved) follow(state.moved);
+  };
   const show = (name) => {
     // Bound again from another view, a viewpoint drops the user's navigation offsets.
     if (browser.activeViewpoint === views[name]) views[name === "front" ? "side" : "front"].set_bind = true;
@@ -342,11 +381,13 @@ async function setupStage(browser, scene, named, config) {
     return sw;
   };
 
-  // Floor grid: 4 m square, 25 cm apart, at the humanoid's lowest point.
+  // Floor grid: 16 m square (room to walk), 50 cm apart, at the humanoid's lowest point; its size follows the
+  // humanoid's (a figure of 1.8 m gets 16 m).
   const pts = [];
-  for (let k = -8; k <= 8; k++) {
-    const v = k * 0.25;
-    pts.push([c[0] + v, lo[1], c[2] - 2], [c[0] + v, lo[1], c[2] + 2], [c[0] - 2, lo[1], c[2] + v], [c[0] + 2, lo[1], c[2] + v]);
+  const cell = Math.max(0.05, 0.5 * height / 1.8), half = 16 * cell;
+  for (let k = -16; k <= 16; k++) {
+    const v = k * cell;
+    pts.push([c[0] + v, lo[1], c[2] - half], [c[0] + v, lo[1], c[2] + half], [c[0] - half, lo[1], c[2] + v], [c[0] + half, lo[1], c[2] + v]);
   }
   const grid = switched(lineShape(pts, Array(pts.length / 2).fill(2), [0.35, 0.4, 0.45]), true);
   scene.addRootNode(grid);
@@ -396,7 +437,7 @@ async function setupStage(browser, scene, named, config) {
   };
   state.bones = bones.length;
   state.skeletonShown = () => bones.length > 0 && bones.every((sw) => sw.whichChoice === 0);
-  return { frame };
+  return { frame, follow };
 }
 
 function collectMaterials(node, out, depth = 0) {
@@ -436,7 +477,7 @@ function tuneForRenderer(browser) {
 // A humanoid with its motion (hanim-export's X3D, or a recording hanim-view turned into one): the
 // page plays it itself, with play/pause, a speed and a time slider. An HAnimMotion is driven by its
 // frameIndex, a TimeSensor's interpolators by set_fraction; their own clocks are stopped.
-function setupTimeline(scene, named) {
+function setupTimeline(scene, named, root, follow) {
   const motion = named("hanim_motion");
   const clock = motion ? null : named("hanim_motion_clock");
   if (!motion && !clock) return;
@@ -469,6 +510,11 @@ function setupTimeline(scene, named) {
     const dt = (now - last) / 1000;
     last = now;
     if (tl.playing) tl.setTime(tl.t + dt * tl.speed >= duration ? 0 : tl.t + dt * tl.speed);
+    if (root) {  // a motion that walks: the camera follows the root joint's translation
+      const p = state.config.placement, t = root.translation;
+      state.moved = [(t.x - p.root[0]) * p.scale, (t.y - p.root[1]) * p.scale, (t.z - p.root[2]) * p.scale];
+      follow(state.moved);
+    }
     requestAnimationFrame(step);
   };
   tl.setTime(0);
