@@ -101,10 +101,97 @@ def hour_clip(h) -> Clip:
     return Clip(names, parents, rate, t, rot)
 
 
+def hour_recording(path: Path, frames: int = 360_000) -> None:
+    """An hour's frame recording as hanim-record writes it: 15 joints turning, the root walking, calibrated."""
+    from hanim_tools.mutup import datagrams as D
+    from hanim_tools.mutup.events import BodyShape, Layout, Roster
+    from hanim_tools.recording.mcap_io import FrameRecorder
+    from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_OFFSETS, ANDY15_PARENTS
+
+    rng = np.random.default_rng(1)
+    axes = rng.normal(size=(15, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    status = np.zeros(15, np.uint8)
+    with open(path, "wb") as f:
+        w = FrameRecorder(f)
+        w.write_layout(Layout(ANDY15_NAMES, ANDY15_PARENTS, 100.0, "vqf", calibrated=True,
+                              roster=Roster(((0, "default"),)),
+                              bodies=(("default", BodyShape(1.75, (), tuple(tuple(o) for o in ANDY15_OFFSETS))),)))
+        for b in range(0, frames, 1000):
+            t = (b + np.arange(1000)) / 100.0
+            loc = quat.from_axis_angle(np.broadcast_to(axes, (1000, 15, 3)),
+                                       0.5 * np.sin(2 * np.pi * 0.3 * t[:, None] + np.arange(15)))
+            for i in range(min(1000, frames - b)):
+                k = b + i
+                w.write_frame(D.encode_frame(k, k & 0xFFFF, 10**15 + k * 10_000, loc[i], status, local=loc[i],
+                                             root=(0.0, 0.92, 0.5 * t[i] % 50), calibrated=True), 10**15 + k * 10_000)
+        w.finish()
+
+
+def _child(cmd: list[str], ready=None) -> tuple[float, float]:
+    """(wall seconds, peak resident MB) of a command, its rusage from wait4."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise SystemExit(f"{cmd[0]} failed ({proc.returncode})")
+    return time.perf_counter() - t0, usage.ru_maxrss / 1024.0
+
+
+def hour_rows(tmp: Path) -> list[str]:
+    """An hour's recording end to end: each export (wall time, peak memory) and hanim-view (the page shown,
+    the motion playable)."""
+    rec = tmp / "hour.mcap"
+    hour_recording(rec)
+    rows = [f"| (the recording) | {rec.stat().st_size / 1e6:.0f} MB, 360,000 frames | |"]
+    for name, ext in (("BVH", ".bvh"), ("X3D 4.0 HAnimMotion", ".x3d"), ("glTF (.glb)", ".glb"), ("USD (usdc)", ".usdc")):
+        wall, peak = _child([str(BIN / "hanim-export"), str(rec), "-o", str(tmp / ("hour" + ext)), "-q"])
+        rows.append(f"| hanim-export to {name} | {wall:.1f} s | {peak:.0f} MB |")
+        print(rows[-1], flush=True)
+    rows += view_rows(rec)
+    return rows
+
+
+def view_rows(rec: Path) -> list[str]:
+    """hanim-view of the recording in headless Chromium: when the page is shown, when the timeline plays."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return ["| hanim-view | (no Playwright) | |"]
+    import shutil
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        return ["| hanim-view | (no Chromium) | |"]
+    port = 23000 + os.getpid() % 1000
+    t0 = time.perf_counter()
+    view = subprocess.Popen([str(BIN / "hanim-view"), str(rec), "--http-port", str(port), "-q"], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        url = view.stdout.readline().split("viewer: ", 1)[1].strip()
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=chromium, args=["--use-gl=swiftshader", "--no-sandbox"])
+            page = browser.new_page()
+            page.goto(url)
+            page.wait_for_function("window.hanimViewer && window.hanimViewer.ready", timeout=120000)
+            shown = time.perf_counter() - t0
+            page.wait_for_function("window.hanimViewer.timeline !== undefined", timeout=600000)
+            playable = time.perf_counter() - t0
+            browser.close()
+    finally:
+        view.send_signal(signal.SIGINT)
+        view.wait(10)
+    return [f"| hanim-view: the page shown (the humanoid, the recording loading) | {shown:.1f} s | |",
+            f"| hanim-view: the timeline plays | {playable:.1f} s | |"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=30.0)
     args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        hour = hour_rows(Path(d))
     rc = record_cost(args.seconds)
     h = rebase(files.read_humanoid(files.bundled_model()), RebaseOptions(layout="local"))
     clip = hour_clip(h)
@@ -143,6 +230,17 @@ def main() -> None:
         "| format | time | size |",
         "| --- | ---: | ---: |",
         *rows,
+        "",
+        "An hour's recording end to end (a frame recording as hanim-record writes it: 360,000 frames of 15 joints, "
+        "the root walking; each command a fresh process, its peak resident memory from wait4; target: under 500 MB "
+        "for an hour, the page shown within 5 s). The exports read the file once into column arrays (docs/recording.md) "
+        "and write BVH, X3D and glTF a block of frames at a time; USD keeps every time sample in usd-core until it "
+        "saves, which is the figure above the target. hanim-view shows the page at once and plays the motion when "
+        "the file has been read.",
+        "",
+        "| step | time | peak memory |",
+        "| --- | ---: | ---: |",
+        *hour,
     ])
     print(body)
     write_section("bench_recording", body)

@@ -12,7 +12,7 @@ import pytest
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
-from hanim_tools.marg import estimate_orientation, sim
+from hanim_tools.marg import estimate_orientation
 from hanim_tools.recording.load import RawOptions, load_clip
 from hanim_tools.recording.raw import raw_samples
 

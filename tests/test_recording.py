@@ -237,3 +237,43 @@ def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
     assert check(tmp_path / "c.mcap") > 0.5  # the replay
     with pytest.raises(HanimError, match="a raw sensor recording"):
         recording.read(raw)
+
+
+def _small_disk():
+    """A disk that fills at 300 KB: writing past it fails (EFBIG), as a full disk's ENOSPC does."""
+    import resource
+
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000))
+
+
+def test_a_full_disk_ends_the_recording_in_one_line_and_leaves_it_readable(live, tmp_path):
+    out = tmp_path / "full.mcap"
+    done = subprocess.run([str(BIN / "hanim-record"), "--server", f"127.0.0.1:{live}", "-o", str(out),
+                           "--duration", "60"], capture_output=True, text=True, timeout=90, preexec_fn=_small_disk)
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr
+    errors = [x for x in done.stderr.splitlines() if ": error: " in x]
+    assert len(errors) == 1 and "cannot write the recording" in errors[0], done.stderr
+    r = recording.read(out)
+    assert len(r.frames) > 100 and r.bad_frames == 0  # what reached the disk reads back
+
+
+def test_a_full_disk_ends_a_raw_recording_in_one_line(tmp_path):
+    base = free_ports(15)
+    out = tmp_path / "raw.mcap"
+    rec = subprocess.Popen([str(BIN / "hanim-record"), "--sensor-port", str(base), "-o", str(out)],
+                           stderr=subprocess.PIPE, text=True, preexec_fn=_small_disk)
+    try:
+        while "recording sensor datagrams" not in rec.stderr.readline():  # it listens
+            assert rec.poll() is None
+        sim = subprocess.run([str(BIN / "hanim-sim"), "--motion", "fast", "--duration", "30", "--speed", "0",
+                              "--port", str(base), "-q"], timeout=60)
+        assert sim.returncode == 0
+        _, err = rec.communicate(timeout=20)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+    assert rec.returncode == 2 and "Traceback" not in err, err
+    assert "cannot write the recording" in err
+    assert len(recording.read_sensors(out).datagrams) > 100

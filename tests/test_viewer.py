@@ -266,21 +266,25 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
             tl = page.evaluate("({d: window.hanimViewer.timeline.duration, n: window.hanimViewer.timeline.frames})")
             got = {}
             for t in (0.5, 1.2, 2.0):
-                # Set the time, let the browser render twice (events reach the joints), read the joint.
-                got[t] = page.evaluate(f"""async () => {{
-                    window.hanimViewer.timeline.setTime({t});
+                # Set the time: the server sends the frame of that time, the page shows it; read the joint.
+                page.evaluate(f"window.hanimViewer.timeline.setTime({t})")
+                page.wait_for_function(f"Math.abs(window.hanimViewer.timeline.t - {t}) < 1e-6", timeout=5000)
+                got[t] = page.evaluate("""async () => {
                     await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
                     return window.hanimViewer.rotationOf('l_shoulder');
-                }}""")
+                }""")
+            title = page.text_content("#title")
             visible = page.is_visible("#timeline") and page.is_visible("#scrub") and page.is_visible("#speed")
             page.click("#play")
             page.wait_for_function("window.hanimViewer.timeline.t > 2.1", timeout=15000)  # playing moves on
             page.click("#play")
-            moved = page.evaluate("window.hanimViewer.timeline.playing ? -1 : window.hanimViewer.timeline.t")
+            page.wait_for_function("!window.hanimViewer.timeline.playing", timeout=5000)
+            moved = page.evaluate("window.hanimViewer.timeline.t")
             browser.close()
     finally:
         stop(view)
     assert visible and tl["n"] == clip.frames and abs(tl["d"] - clip.duration) < 1e-6
+    assert title == "truth — recording"  # the recording's own name, not a temporary file's
     k = clip.names.index("l_shoulder")
     for t, r in got.items():
         q = quat.from_axis_angle(np.array(r[:3], dtype=float), float(r[3]))

@@ -20,7 +20,7 @@ from hanim_tools.cli.common import (
 )
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
-from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip
+from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip, export_to
 from hanim_tools.motion.export.skeleton import BONE_NAMES, REST_POSES
 from hanim_tools.recording.load import RawOptions, load_clip
 from hanim_tools.recording.raw import RAW_ESTIMATORS
@@ -93,7 +93,11 @@ def _export(args) -> int:
     options = ExportOptions(rate=args.rate, start=args.start, end=args.end, tolerance_deg=args.tolerance,
                             unit=args.unit, x3d_version=args.x3d_version, mapping=mapping, rest=args.rest,
                             names=args.names)
-    files.write_bytes(args.output, export_clip(clip, h, args.output, options))
+    if args.output == "-":
+        files.write_bytes("-", export_clip(clip, h, args.output, options))
+    else:
+        with files.atomic_writer(args.output) as out:
+            export_to(clip, h, args.output, out, options)
     log.info("%s: %d frames (%.1f s at %g Hz) in %.2f s", args.output, clip.frames, clip.duration, clip.rate,
              time.perf_counter() - t0)
     return EXIT_OK

@@ -10,6 +10,7 @@ import sys
 from hanim_tools import files
 from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
 from hanim_tools.cli.network import add_secret, on_signals, secret_of
+from hanim_tools.errors import HanimError
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.recording.recorder import PartedOutput, SensorCapture, record_frames
 from hanim_tools.stream import server_address
@@ -92,11 +93,13 @@ async def _record_sensors(args) -> int:
         log.info("recording sensor datagrams on UDP %s:%d-%d", args.sensor_bind, args.sensor_port,
                  args.sensor_port + capture.ports - 1)
         stop = asyncio.Event()
+        capture.on_failure = stop.set
         on_signals(stop.set)
         start, said = asyncio.get_running_loop().time(), 0
         while not stop.is_set():
             try:
-                await asyncio.wait_for(stop.wait(), 1.0)
+                async with asyncio.timeout(1.0):
+                    await stop.wait()
             except asyncio.TimeoutError:
                 pass
             if capture.datagrams != said:  # once a second while datagrams come
@@ -106,7 +109,14 @@ async def _record_sensors(args) -> int:
                 break
     finally:
         capture.finish()
-        f.close()
+        try:
+            f.close()
+        except OSError as exc:
+            capture.failed = capture.failed or exc
+    if capture.failed is not None:
+        raise HanimError(f"{args.output}: cannot write the recording: {capture.failed.strerror or capture.failed} "
+                         f"({capture.datagrams} datagrams written; it is closed, and reads up to its last complete "
+                         "chunk)")
     log.info("wrote %s: %d sensor datagrams%s", args.output, capture.datagrams,
              f" ({capture.rejected} from other addresses refused)" if capture.rejected else "")
     return EXIT_OK

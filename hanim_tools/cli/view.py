@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import tempfile
 from pathlib import Path
 
 from hanim_tools import files
 from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
 from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
-from hanim_tools.humanoid.rebase import RebaseOptions, rebase
-from hanim_tools.motion.export import export_clip
 from hanim_tools.recording.load import load_clip
+from hanim_tools.viewer.playback import Playback
 from hanim_tools.viewer.server import ViewerServer, load_model
 
 __all__ = ["parser", "main", "start_viewer"]
@@ -52,25 +50,31 @@ def parser() -> argparse.ArgumentParser:
 
 
 async def _view(args) -> int:
-    model = args.file
-    tmp = None
     if args.file and Path(args.file).suffix.lower() in (".mcap", ".npz"):
-        # A recording plays as the X3D hanim-export makes of it (an HAnimMotion), on the page's timeline.
-        clip = load_clip(args.file)
-        h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
-        fd, tmp = tempfile.mkstemp(suffix=".x3d", prefix=Path(args.file).stem + ".")
-        with open(fd, "wb") as f:
-            f.write(export_clip(clip, h, tmp))
-        model = tmp
-    elif args.humanoid:
+        # A recording: the page shows the humanoid at once; the server reads the motion meanwhile and plays it
+        # to the page, which drives the timeline.
+        path = args.file
+        files.open_binary(path, "recording").close()  # one line now if it cannot be read at all
+        viewer = await start_viewer(args.humanoid, "playback", args, title=Path(path).stem)
+        playback = Playback(viewer)
+        loading = asyncio.ensure_future(playback.load(lambda: load_clip(path)))
+        stop = asyncio.ensure_future(until_signalled())
+        try:
+            await asyncio.wait({loading, stop}, return_when=asyncio.FIRST_COMPLETED)
+            if loading.done() and playback.error is not None:  # the page said so too; the command ends here
+                raise HanimError(playback.error)
+            await stop
+        finally:
+            stop.cancel()
+            loading.cancel()
+            await playback.close()
+            await viewer.close()
+        return EXIT_OK
+    if args.humanoid:
         raise HanimError("--humanoid goes with a recording (.mcap or .npz)")
-    try:
-        viewer = await start_viewer(model, "view", args, title=Path(args.file).stem if tmp else None)
-        await until_signalled()
-        await viewer.close()
-    finally:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
+    viewer = await start_viewer(args.file, "view", args)
+    await until_signalled()
+    await viewer.close()
     return EXIT_OK
 
 

@@ -72,8 +72,11 @@ class Clip:
             raise HanimError(f"a clip's rate must be in Hz, got {self.rate}")
         if not np.isfinite(self.rotations).all():
             raise HanimError("a clip's rotations must be finite")
-        norms = np.linalg.norm(self.rotations, axis=-1, keepdims=True)
-        self.rotations = self.rotations / np.where(norms == 0, 1.0, norms)
+        # unit already (a long take, checked a piece at a time): no copy
+        if any(not np.allclose(np.linalg.norm(self.rotations[a:a + 65536], axis=-1), 1.0, rtol=0, atol=1e-6)
+               for a in range(0, T, 65536)):
+            norms = np.linalg.norm(self.rotations, axis=-1, keepdims=True)
+            self.rotations = self.rotations / np.where(norms == 0, 1.0, norms)
         if self.translation is not None:
             self.translation = np.asarray(self.translation, dtype=float).reshape(T, 3)
             if not np.isfinite(self.translation).all():
@@ -132,6 +135,12 @@ class Clip:
             tr = np.stack([np.interp(t, self.times, self.translation[:, k]) for k in range(3)], axis=1)
         return dataclasses.replace(self, rate=float(rate), times=t - t[0], rotations=self.sample(t), translation=tr)
 
+    def block(self, a: int, b: int) -> Clip:
+        """Samples ``a`` to ``b`` (indices) as they are (times not shifted): a piece of a long take,
+        without copying the rest."""
+        return Clip(self.names, self.parents, self.rate, self.times[a:b], self.rotations[a:b],
+                    None if self.translation is None else self.translation[a:b], self.rest_root)
+
     def between(self, start: float | None = None, end: float | None = None) -> Clip:
         """The samples from ``start`` to ``end`` seconds (of the clip's time), times from 0 again."""
         lo = -np.inf if start is None else start
@@ -147,6 +156,9 @@ class Clip:
         """The clip on another skeleton (a humanoid's joints): each joint takes the clip's joint of its
         name (or of ``mapping[name]``), the others hold the identity. At least one must match."""
         mapping = dict(mapping or {})
+        if list(names) == list(self.names) and not mapping:  # the same skeleton: nothing to copy
+            return Clip(list(names), list(parents), self.rate, self.times, self.rotations, self.translation,
+                        self.rest_root)
         index = {n: k for k, n in enumerate(self.names)}
         rot = np.tile(quat.identity(), (self.frames, len(names), 1))
         matched = 0

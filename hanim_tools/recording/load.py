@@ -43,7 +43,7 @@ def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = F
     if head == MCAP_MAGIC:
         if kind_of(path) == "sensors":
             return _raw(path, raw)
-        return clip_of(read(path), performer, uncalibrated=uncalibrated)
+        return clip_of(read(path, sensors=False), performer, uncalibrated=uncalibrated)
     if head[:2] == b"PK":
         data = files.read_bytes(path, "ground truth")
         try:

@@ -24,20 +24,19 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from struct import error as struct_error
 from typing import BinaryIO
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from hanim_tools import files, quat
+from hanim_tools import files
 from hanim_tools.errors import HanimError, RemoteProtocolError
 from hanim_tools.motion.body import PoseSolver
 from hanim_tools.motion.clip import Clip
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup.events import Layout, ResetNotice
+from hanim_tools.recording.mcap_safe import Damage, messages
+from hanim_tools.recording.table import FrameTable
 
 __all__ = ["FrameRecorder", "SensorRecorder", "Recording", "SensorRecording", "read", "read_sensors", "clip_of",
            "sample_times",
@@ -159,18 +158,23 @@ class SensorRecording:
 
 
 def _messages(path: str | Path):
-    """(channel topic, message) of an MCAP file in file order; stops quietly at a truncated end and
-    yields ``None`` last if it did."""
+    """(channel topic, message) of an MCAP file in file order, read with limits
+    (:mod:`.mcap_safe`); at damage or a truncated end it says so and yields ``None`` last."""
     with files.open_binary(path, "recording") as f:
-        try:
-            # In file order, not sorted by time: sorting would read the whole file before the first
-            # message, and a killed recording has no end to read.
-            for _, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
-                yield channel.topic, message
-        except (McapError, EOFError, ValueError, OSError, struct_error) as exc:
-            log.warning("%s: the recording ends early (%s); read up to its last complete chunk",
-                        Path(path).name, type(exc).__name__)
-            yield None
+        for item in messages(f):
+            if isinstance(item, Damage):
+                log.warning("%s: the recording is damaged or ends early (%s); read up to there",
+                            Path(path).name, item.reason)
+                yield None
+                return
+            yield item.topic, item
+
+
+def _json(data: bytes, what: str, path):
+    try:
+        return json.loads(data)
+    except (ValueError, RecursionError):
+        raise HanimError(f"{path}: its {what} is not JSON (or nests too deep)") from None
 
 
 def read_sensors(path: str | Path) -> SensorRecording:
@@ -183,21 +187,23 @@ def read_sensors(path: str | Path) -> SensorRecording:
             break
         topic, message = item
         if topic == SENSORS_TOPIC:
-            try:
-                setup = json.loads(message.data)
-                ports = int(setup["ports"])
-                if not 1 <= ports <= D.MAX_SENSORS:
-                    raise ValueError(ports)
-            except (ValueError, KeyError, TypeError):
-                raise HanimError(f"{path}: its sensor set-up is not usable") from None
+            setup = _json(message.data, "sensor set-up", path)
+            if not isinstance(setup, dict) or type(setup.get("ports")) is not int \
+                    or not 1 <= setup["ports"] <= D.MAX_SENSORS or setup.get("layout", "sensor") not in (
+                        "sensor", "frame", "compact"):
+                raise HanimError(f"{path}: its sensor set-up is not usable (ports 1 to {D.MAX_SENSORS}, a layout "
+                                 "of sensor, frame or compact)")
+            rate = setup.get("rate", 100.0)
+            if type(rate) not in (int, float) or not 1.0 <= rate <= 10000.0:
+                raise HanimError(f"{path}: its sensor set-up's rate {str(rate)[:20]} is not a rate in Hz (1 to 10000)")
             rec = SensorRecording(setup)
         elif topic.startswith(SENSOR_TOPIC) and rec is not None:
             try:
                 k = int(topic[len(SENSOR_TOPIC):])
             except ValueError:
                 continue
-            if 0 <= k < int(rec.setup["ports"]):
-                rec.datagrams.append((k, message.log_time, bytes(message.data)))
+            if 0 <= k < rec.setup["ports"] and 0 <= message.log_time < 1 << 62:
+                rec.datagrams.append((k, message.log_time, message.data))
     if rec is None:
         raise HanimError(f"{path}: not a raw sensor recording of hanim-record (no {SENSORS_TOPIC} message)")
     rec.complete = complete
@@ -218,21 +224,27 @@ def kind_of(path: str | Path) -> str:
 
 @dataclass
 class Recording:
-    """A frame recording read back: its layout, frames (in order) with their receive times, resets."""
+    """A frame recording read back: its layout, frames (in order, a :class:`~.table.FrameTable`:
+    column arrays, and a Frame per row), resets."""
 
     layout: Layout
-    frames: list[D.Frame] = field(default_factory=list)
-    received_ns: list[int] = field(default_factory=list)
+    frames: FrameTable
     resets: list[ResetNotice] = field(default_factory=list)
     complete: bool = True  # False: the file ends in a damaged or unfinished chunk
     bad_frames: int = 0
 
+    @property
+    def received_ns(self) -> np.ndarray:
+        return self.frames.received_ns
 
-def read(path: str | Path) -> Recording:
-    """A frame recording; a truncated file is read up to its last complete chunk (``complete`` False)."""
+
+def read(path: str | Path, *, sensors: bool = True) -> Recording:
+    """A frame recording; a damaged or truncated file is read up to the damage (``complete`` False).
+    Every message is checked (docs/recording.md): a layout that is not one is an error; a frame or a
+    reset that is not one is counted (``bad_frames``) and left out. ``sensors=False`` keeps no sensor
+    orientations of frames that carry the pose (what an export needs: less memory)."""
     layout = None
-    frames: list[D.Frame] = []
-    received: list[int] = []
+    frames: FrameTable | None = None
     resets: list[ResetNotice] = []
     complete = True
     bad = 0
@@ -240,18 +252,25 @@ def read(path: str | Path) -> Recording:
     for item in _messages(path):
         if item is None:
             complete = False
-            log.warning("%s: %d frames before the damage", Path(path).name, len(frames))
+            log.warning("%s: %d frames before the damage", Path(path).name, len(frames) if frames else 0)
             break
         topic, message = item
         if topic == LAYOUT_TOPIC:
             try:
-                layout = Layout.from_json(json.loads(message.data))
-            except (ValueError, RemoteProtocolError) as exc:
+                new = Layout.from_json(_json(message.data, "layout", path))
+            except RemoteProtocolError as exc:
                 raise HanimError(f"{path}: its layout is not usable: {exc}") from None
-        elif topic == FRAMES_TOPIC and layout is not None:
+            if frames is not None and new.sensors != layout.sensors:
+                raise HanimError(f"{path}: its layout changes the number of joints mid-way ({layout.sensors} "
+                                 f"to {new.sensors}); split it where it does")
+            layout = new
+            if frames is None:
+                frames = FrameTable(layout.sensors, sensors=sensors)
+        elif topic == FRAMES_TOPIC and frames is not None:
             try:
-                frames.append(D.decode_frame(message.data, layout.sensors))
-                received.append(message.log_time)
+                if not 0 <= message.log_time < 1 << 62:
+                    raise RemoteProtocolError("a log time beyond any clock")
+                frames.append(message.data, message.log_time)
             except RemoteProtocolError:
                 bad += 1
         elif topic == RESETS_TOPIC:
@@ -268,16 +287,18 @@ def read(path: str | Path) -> Recording:
                          "--sensor-port, and record the frames that gives)")
     if layout is None:
         raise HanimError(f"{path}: not a frame recording of hanim-record (no {LAYOUT_TOPIC} message)")
-    return Recording(layout, frames, received, resets, complete, bad)
+    if bad:
+        log.warning("%s: %d frames or resets that are not one were left out", Path(path).name, bad)
+    return Recording(layout, frames, resets, complete, bad)
 
 
 def _reset(data: bytes) -> ResetNotice | None:
-    """A recorded reset (an older recording's names no performer: its one performer's)."""
+    """A recorded reset (an older recording's names no performer: its one performer's); None if it is not one."""
     try:
         msg = json.loads(data)
-    except (ValueError, RecursionError):
+        return ResetNotice.from_json(msg) if isinstance(msg, dict) else None
+    except (ValueError, RecursionError, RemoteProtocolError, TypeError, OverflowError):
         return None
-    return ResetNotice.from_json(msg) if isinstance(msg, dict) else None
 
 
 def sample_times(rec: Recording) -> np.ndarray:
@@ -285,11 +306,11 @@ def sample_times(rec: Recording) -> np.ndarray:
     layout's rate: the frames' timestamps are when the server received a packet, shared by the
     samples it carried. A jump of more than 10 s (a restarted sender) takes the timestamps'
     difference instead, at least one sample period. A frame repeating its instant gets its time."""
-    counters = np.array([f.counter for f in rec.frames], dtype=np.int64)
-    stamps = np.array([f.timestamp_us for f in rec.frames], dtype=np.int64)
+    counters = rec.frames.counter.astype(np.int64)
+    stamps = rec.frames.timestamp_us.astype(np.int64)  # below 2^62 (the reader refuses others)
     steps = (np.diff(counters) % 65536) / rec.layout.rate
     jumps = steps > 10.0
-    steps[jumps] = np.maximum(np.diff(stamps)[jumps] * 1e-6, 1.0 / rec.layout.rate)
+    steps[jumps] = np.clip(np.diff(stamps)[jumps] * 1e-6, 1.0 / rec.layout.rate, 3600.0)
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
@@ -305,29 +326,31 @@ def clip_of(rec: Recording, performer: str | None = None, *, uncalibrated: bool 
     if pid is None:
         raise HanimError(f"no performer {name!r} in the recording (it has: {', '.join(roster.names)})")
     if not roster.single:
-        rec = Recording(rec.layout, [f for f in rec.frames if f.performer == pid],
-                        [t for f, t in zip(rec.frames, rec.received_ns) if f.performer == pid],
+        rec = Recording(rec.layout, rec.frames.where(rec.frames.performer == pid),
                         [r for r in rec.resets if r.performer == name], rec.complete, rec.bad_frames)
-    if not rec.frames:
+    t = rec.frames
+    if not t:
         raise HanimError("the recording holds no frames" + ("" if roster.single else f" of {name}"))
-    n = len(rec.frames)
-    rot = np.empty((n, rec.layout.sensors, 4))
-    root = np.zeros((n, 3))
-    calibrated = np.zeros(n, dtype=bool)
     rest = np.asarray(rec.layout.rest_root(name), dtype=float)
-    solver = PoseSolver(rec.layout.parents)
-    resets = sorted(rec.resets, key=lambda r: r.seq)
-    k = 0
-    for i, f in enumerate(rec.frames):
-        if f.local is not None:
-            rot[i], root[i], calibrated[i] = f.local, f.root, f.calibrated
-            continue
-        while k < len(resets) and resets[k].seq <= f.seq:
-            solver.reset(f.quats, f.present, resets[k].kind)
-            k += 1
-        rot[i] = solver.pose(f.quats, f.present & ((f.status & D.STATUS_NOT_SEEN) == 0))[1]
-        root[i] = rest
-        calibrated[i] = solver.calibrated
+    # Frames that carry the body's pose give it as they are (the columns); an older recording's frames
+    # (sensor orientations alone) go through the pose solver, each reset at its frame.
+    posed = t.posed
+    calibrated = t.calibrated & posed
+    rot = None
+    if not posed.all():
+        rot = np.zeros((len(t), rec.layout.sensors, 4))
+        rot[:, :, 0] = 1.0
+        rot[posed] = t.local[posed]
+        solver = PoseSolver(rec.layout.parents)
+        resets = sorted(rec.resets, key=lambda r: r.seq)
+        k = 0
+        for i in np.flatnonzero(~posed):
+            f = t[int(i)]
+            while k < len(resets) and resets[k].seq <= f.seq:
+                solver.reset(f.quats, f.present, resets[k].kind)
+                k += 1
+            rot[i] = solver.pose(f.quats, f.present & ((f.status & D.STATUS_NOT_SEEN) == 0))[1]
+            calibrated[i] = solver.calibrated
     times = sample_times(rec)
     keep = np.concatenate([[True], np.diff(times) > 0])  # one sample instant sent twice keeps the first
     if not uncalibrated:
@@ -339,5 +362,15 @@ def clip_of(rec: Recording, performer: str | None = None, *, uncalibrated: bool 
                         int((~calibrated & keep).sum()))
         keep &= calibrated
     times = times[keep] - times[keep][0]
-    return Clip(list(rec.layout.names), list(rec.layout.parents), rec.layout.rate, times,
-                quat.canonical(rot[keep]), root[keep] - rest, rest if rec.layout.body_of(name) is not None else None)
+    rows = np.flatnonzero(keep)
+    if rot is None:  # every frame posed: the kept rows straight from the column (one float64 copy)
+        rot = t.local.astype(np.float64) if len(rows) == len(t) else t.local[rows].astype(np.float64)
+        absent = ~t.present[rows]
+        rot[absent] = (1.0, 0.0, 0.0, 0.0)
+    else:
+        rot = rot[rows]
+    negative = rot[..., 0] < 0
+    rot[negative] *= -1.0  # the canonical sign, in place
+    root = np.where(posed[rows, None], t.root[rows].astype(np.float64), rest) - rest
+    return Clip(list(rec.layout.names), list(rec.layout.parents), rec.layout.rate, times, rot, root,
+                rest if rec.layout.body_of(name) is not None else None)

@@ -70,11 +70,29 @@ class PartedOutput:
             self.file.flush()
 
     def close(self) -> None:
-        if self.rec is not None:
+        """Finish the part (its summary and footer) and close it; on a full disk the part is closed as it
+        is, readable up to its last complete chunk."""
+        if self.rec is None:
+            return
+        try:
             self.rec.finish()
             self.total_bytes += self.size()
-            self.file.close()
+        except OSError as exc:
+            log.warning("%s: could not finish the recording (%s); it reads up to its last complete chunk",
+                        self.parts[-1], exc.strerror or exc)
+        finally:
+            rec, f = self.rec, self.file
             self.rec = self.file = None
+            try:
+                f.close()
+            except OSError:
+                pass  # what the disk took is what the file holds
+            del rec
+
+
+def _write_failed(path, exc: OSError) -> HanimError:
+    return HanimError(f"{path}: cannot write the recording: {exc.strerror or exc} (it is closed, and reads up to "
+                      "its last complete chunk)")
 
 
 async def record_frames(client, out: PartedOutput, *, duration: float | None = None,
@@ -88,29 +106,34 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
     frames = 0
     async for f in client.frames():
         now = time.monotonic()
-        if client.layout is not None and client.layout != layout:
-            layout = client.layout
-            if out.rec is None:
+        try:
+            if client.layout is not None and client.layout != layout:
+                layout = client.layout
+                if out.rec is None:
+                    out.open(layout)
+                else:
+                    out.rec.write_layout(layout)
+            if start is None:
+                start = now
+                log.info("recording into %s", out.parts[-1])
+            for r in client.take_resets():
+                out.rec.write_reset(r)
+            out.rec.write_frame(f.raw, f.timestamp_us)
+            frames += 1
+            if now - last >= 0.5:
+                out.flush()  # what a SIGKILL may lose: the chunk being filled and half a second
+                if progress is not None:
+                    r = client.receiver
+                    seen = r.received + r.gaps
+                    progress(now - start, out.rec.frames, out.total_bytes + out.size(),
+                             100.0 * r.gaps / seen if seen else 0.0)
+                last = now
+            if out.due():
                 out.open(layout)
-            else:
-                out.rec.write_layout(layout)
-        if start is None:
-            start = now
-            log.info("recording into %s", out.parts[-1])
-        for r in client.take_resets():
-            out.rec.write_reset(r)
-        out.rec.write_frame(f.raw, f.timestamp_us)
-        frames += 1
-        if now - last >= 0.5:
-            out.flush()  # what a SIGKILL may lose: the chunk being filled and half a second
-            if progress is not None:
-                r = client.receiver
-                seen = r.received + r.gaps
-                progress(now - start, out.rec.frames, out.total_bytes + out.size(),
-                         100.0 * r.gaps / seen if seen else 0.0)
-            last = now
-        if out.due():
-            out.open(layout)
+        except OSError as exc:  # a full disk: the part is closed as it is, and the command says so in one line
+            where = out.parts[-1] if out.parts else out.path
+            out.close()
+            raise _write_failed(where, exc) from None
         if duration and now - start >= duration:
             break
     return frames
@@ -129,6 +152,8 @@ class SensorCapture:
         self.rec = SensorRecorder(out, {"layout": layout, "ports": self.ports, "base_port": base_port,
                                         "sensors": sensors, "rate": rate})
         self.rejected = 0
+        self.failed: OSError | None = None  # the write that failed (a full disk)
+        self.on_failure = None  # called once when a write fails
         self._socks: list[socket.socket] = []
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -150,7 +175,15 @@ class SensorCapture:
         if addr[0] not in self.sources:
             self.rejected += 1
             return
-        self.rec.write(k, data)
+        if self.failed is not None:
+            return
+        try:
+            self.rec.write(k, data)
+        except OSError as exc:  # a full disk: stop writing, and let the command end with one line
+            self.failed = exc
+            self.close()
+            if self.on_failure is not None:
+                self.on_failure()
 
     @property
     def datagrams(self) -> int:
@@ -165,4 +198,7 @@ class SensorCapture:
 
     def finish(self) -> None:
         self.close()
-        self.rec.finish()
+        try:
+            self.rec.finish()
+        except OSError as exc:
+            self.failed = self.failed or exc

@@ -50,7 +50,7 @@ class ReplaySource:
         keep = window(t, start, end)
         if not keep.any():
             raise HanimError(f"no frames between {start} s and {end} s of the recording")
-        self.frames = [f for f, k in zip(rec.frames, keep) if k]
+        self.frames = rec.frames.where(keep)  # a Frame per row, rebuilt as it is sent
         self.times = (t[keep] - t[keep][0]) / speed
         roster = rec.layout.roster
         self.resets = {(roster.id_of(r.performer) or 0, r.seq): r for r in rec.resets}

@@ -22,13 +22,13 @@ import numpy as np
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
-from hanim_tools.motion.export.bvh import to_bvh
-from hanim_tools.motion.export.gltf import to_gltf
+from hanim_tools.motion.export.bvh import to_bvh, write_bvh
+from hanim_tools.motion.export.gltf import to_gltf, write_gltf
 from hanim_tools.motion.export.skeleton import skeleton_of
 from hanim_tools.motion.export.usd import to_usd_motion
-from hanim_tools.motion.export.x3d_anim import to_x3d_motion
+from hanim_tools.motion.export.x3d_anim import to_x3d_motion, write_x3d_motion
 
-__all__ = ["EXPORTERS", "ExportOptions", "prepare", "export_clip", "skeleton_of"]
+__all__ = ["EXPORTERS", "ExportOptions", "prepare", "export_clip", "export_to", "skeleton_of"]
 
 
 @dataclass
@@ -84,6 +84,24 @@ def _humanoid_rest(path, o) -> None:
 # extension -> writer(clip on the humanoid, humanoid, path, options) -> bytes
 EXPORTERS: dict[str, Callable] = {".bvh": _bvh, ".x3d": _x3d, ".usda": _usd, ".usdc": _usd, ".usd": _usd,
                                   ".glb": _gltf, ".gltf": _gltf}
+
+
+def export_to(clip: Clip, h: Humanoid, path: str, out, options: ExportOptions | None = None) -> None:
+    """``path``'s format for the clip on the humanoid, into the binary stream ``out``: BVH a block of frames
+    at a time (an hour of motion never sits in memory as text), the others as :func:`export_clip` makes them."""
+    o = options or ExportOptions()
+    ext = Path(path).suffix.lower()
+    if ext == ".bvh":
+        write_bvh(prepare(clip, h, o), h, out, unit=o.unit, rest=o.rest, names=o.names)
+    elif ext == ".x3d":
+        _humanoid_rest(path, o)
+        write_x3d_motion(prepare(clip, h, o), h, out, version=o.x3d_version, tolerance=np.radians(o.tolerance_deg),
+                         title=Path(path).name)
+    elif ext in (".glb", ".gltf"):
+        write_gltf(prepare(clip, h, o), h, out, binary=ext == ".glb", tolerance=np.radians(o.tolerance_deg),
+                   rest=o.rest, names=o.names)
+    else:
+        out.write(export_clip(clip, h, path, o))
 
 
 def export_clip(clip: Clip, h: Humanoid, path: str, options: ExportOptions | None = None) -> bytes:

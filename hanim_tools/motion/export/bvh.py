@@ -26,7 +26,7 @@ from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
 from hanim_tools.motion.export.skeleton import rig_of, root_track
 
-__all__ = ["to_bvh", "ROTATION_ORDER"]
+__all__ = ["to_bvh", "write_bvh", "ROTATION_ORDER"]
 
 ROTATION_ORDER = "ZXY"  # the channel order, and scipy's intrinsic sequence for it
 
@@ -62,7 +62,17 @@ def end_site(joint, rest: np.ndarray, scale: float) -> np.ndarray:
     return np.array([0.0, 0.05, 0.0])
 
 
+BLOCK = 20_000  # frames written at a time: an hour at 100 Hz never sits in memory as text
+
+
 def to_bvh(clip: Clip, h: Humanoid, *, unit: str = "m", rest: str = "model", names: str = "hanim") -> bytes:
+    out = io.BytesIO()
+    write_bvh(clip, h, out, unit=unit, rest=rest, names=names)
+    return out.getvalue()
+
+
+def write_bvh(clip: Clip, h: Humanoid, out, *, unit: str = "m", rest: str = "model", names: str = "hanim") -> None:
+    """The BVH file into a binary stream, the MOTION a block of frames at a time."""
     rig = rig_of(h, rest=rest, names=names)
     parents, offsets = rig.parents, rig.offsets
     scale = {"m": 1.0, "cm": 100.0}[unit]
@@ -101,17 +111,17 @@ def to_bvh(clip: Clip, h: Humanoid, *, unit: str = "m", rest: str = "model", nam
 
     emit(0, 0)
     visit(0)
-    angles = euler_degrees(rig.motion(clip))  # (T, J, 3)
-    root_pos = np.tile(offsets[0], (clip.frames, 1))
-    track = root_track(clip, h)
-    if track is not None:
-        root_pos = root_pos + track
     lines += ["MOTION", f"Frames: {clip.frames}", f"Frame Time: {1.0 / clip.rate:.6f}"]
-    # One row per frame: the root's position, then each joint's Z, X, Y angles in hierarchy order;
-    # written by numpy (an hour at 100 Hz is 35 million numbers).
-    table = np.concatenate([root_pos * scale, angles[:, order].reshape(clip.frames, -1)], axis=1)
-    table[np.abs(table) < 5e-7] = 0.0  # no "-0.000000"
-    out = io.BytesIO()
     out.write(("\n".join(lines) + "\n").encode("ascii"))
-    np.savetxt(out, table, fmt="%.6f", delimiter=" ")
-    return out.getvalue()
+    track = root_track(clip, h)
+    # One row per frame: the root's position, then each joint's Z, X, Y angles in hierarchy order;
+    # written by numpy, a block at a time.
+    for a in range(0, clip.frames, BLOCK):
+        part = clip.block(a, a + BLOCK)
+        angles = euler_degrees(rig.motion(part))  # (T, J, 3)
+        root_pos = np.tile(offsets[0], (part.frames, 1))
+        if track is not None:
+            root_pos = root_pos + track[a:a + BLOCK]
+        table = np.concatenate([root_pos * scale, angles[:, order].reshape(part.frames, -1)], axis=1)
+        table[np.abs(table) < 5e-7] = 0.0  # no "-0.000000"
+        np.savetxt(out, table, fmt="%.6f", delimiter=" ")

@@ -18,6 +18,7 @@ are both Y-up and right-handed, so only the units are. ``.glb``: one binary file
 from __future__ import annotations
 
 import base64
+import io
 import json
 import struct
 
@@ -30,27 +31,29 @@ from hanim_tools.humanoid.primitives import kept_mesh
 from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.motion.export.skeleton import rig_of, root_track
 
-__all__ = ["to_gltf"]
+__all__ = ["to_gltf", "write_gltf"]
 
 _FLOAT, _USHORT, _UINT = 5126, 5123, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
 class _Buffer:
+    """The binary buffer as a list of pieces (each 4-byte aligned), never copied whole while it grows."""
+
     def __init__(self) -> None:
-        self.data = bytearray()
+        self.parts: list[bytes] = []
+        self.length = 0
         self.views: list[dict] = []
         self.accessors: list[dict] = []
 
     def add(self, array: np.ndarray, ctype: int, kind: str, target: int | None = None,
             minmax: bool = False) -> int:
-        while len(self.data) % 4:
-            self.data.append(0)
         raw = np.ascontiguousarray(array).tobytes()
-        view = {"buffer": 0, "byteOffset": len(self.data), "byteLength": len(raw)}
+        view = {"buffer": 0, "byteOffset": self.length, "byteLength": len(raw)}
         if target is not None:
             view["target"] = target
-        self.data += raw
+        self.parts.append(raw + b"\0" * (-len(raw) % 4))
+        self.length += len(self.parts[-1])
         self.views.append(view)
         acc = {"bufferView": len(self.views) - 1, "componentType": ctype, "count": int(len(array)), "type": kind}
         if minmax:
@@ -95,6 +98,15 @@ def _material(m: Mesh, cache: dict, materials: list) -> int:
 
 def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 0.0, rest: str = "model",
             names: str = "hanim") -> bytes:
+    out = io.BytesIO()
+    write_gltf(clip, h, out, binary=binary, tolerance=tolerance, rest=rest, names=names)
+    return out.getvalue()
+
+
+def write_gltf(clip: Clip, h: Humanoid, out, *, binary: bool = True, tolerance: float = 0.0, rest: str = "model",
+               names: str = "hanim") -> None:
+    """The glTF into a binary stream: the JSON, then the buffer's pieces as they are (a .glb), or the JSON
+    with the buffer as a base64 data URI encoded a piece at a time (a .gltf)."""
     rig = rig_of(h, rest=rest, names=names)
     parents, offsets = rig.parents, rig.offsets
     joints = list(h.root.walk())
@@ -149,19 +161,25 @@ def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 
         doc["materials"] = materials
     doc["skins"] = [{"name": h.name, "joints": list(range(J)), "inverseBindMatrices": ibm, "skeleton": 0}]
     samplers, channels = [], []
-    motion = rig.motion(clip)
+    every = None  # one time accessor for every channel that keeps every sample (the default, no tolerance)
     for k in sorted(set(clip.turning()) | {k for k in range(J) if np.any(rig.rest[k, 0] < 1.0 - 1e-12)}):
-        q = motion[:, k]
+        q = rig.joint_motion(clip, k)
         keep = keyframes(q, clip.times, tolerance)
-        t = buf.add(clip.times[keep].astype(np.float32), _FLOAT, "SCALAR", minmax=True)
+        if len(keep) == clip.frames:
+            if every is None:
+                every = buf.add(clip.times.astype(np.float32), _FLOAT, "SCALAR", minmax=True)
+            t = every
+        else:
+            t = buf.add(clip.times[keep].astype(np.float32), _FLOAT, "SCALAR", minmax=True)
         v = buf.add(q[keep][:, [1, 2, 3, 0]].astype(np.float32), _FLOAT, "VEC4")  # glTF: x, y, z, w
         samplers.append({"input": t, "output": v, "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": k, "path": "rotation"}})
     track = root_track(clip, h)
     if track is not None:
-        t = buf.add(clip.times.astype(np.float32), _FLOAT, "SCALAR", minmax=True)
+        if every is None:
+            every = buf.add(clip.times.astype(np.float32), _FLOAT, "SCALAR", minmax=True)
         v = buf.add((track + offsets[0]).astype(np.float32), _FLOAT, "VEC3")
-        samplers.append({"input": t, "output": v, "interpolation": "LINEAR"})
+        samplers.append({"input": every, "output": v, "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": 0, "path": "translation"}})
     if channels:
         doc["animations"] = [{"name": "motion", "samplers": samplers, "channels": channels}]
@@ -169,14 +187,22 @@ def to_gltf(clip: Clip, h: Humanoid, *, binary: bool = True, tolerance: float = 
     doc["scenes"] = [{"name": h.name, "nodes": scene_nodes}]
     doc["accessors"] = buf.accessors
     doc["bufferViews"] = buf.views
-    while len(buf.data) % 4:
-        buf.data.append(0)
     if not binary:
-        doc["buffers"] = [{"byteLength": len(buf.data),
-                           "uri": "data:application/octet-stream;base64," + base64.b64encode(bytes(buf.data)).decode()}]
-        return (json.dumps(doc, indent=1) + "\n").encode("utf-8")
-    doc["buffers"] = [{"byteLength": len(buf.data)}]
+        doc["buffers"] = [{"byteLength": buf.length, "uri": "@@hanim-buffer@@"}]
+        head, tail = (json.dumps(doc, indent=1) + "\n").encode("utf-8").split(b"@@hanim-buffer@@")
+        out.write(head + b"data:application/octet-stream;base64,")
+        carry = b""
+        for part in buf.parts:  # base64 in pieces of a multiple of 3 bytes
+            data = carry + part
+            cut = len(data) - len(data) % 3
+            out.write(base64.b64encode(data[:cut]))
+            carry = data[cut:]
+        out.write(base64.b64encode(carry) + tail)
+        return
+    doc["buffers"] = [{"byteLength": buf.length}]
     js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
     js += b" " * (-len(js) % 4)
-    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(buf.data), 0x004E4942) + bytes(buf.data)
-    return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body
+    out.write(struct.pack("<III", 0x46546C67, 2, 12 + 8 + len(js) + 8 + buf.length))
+    out.write(struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", buf.length, 0x004E4942))
+    for part in buf.parts:
+        out.write(part)

@@ -68,12 +68,18 @@ class Rig:
     def motion(self, clip: Clip) -> np.ndarray:
         """The clip's joint-local rotations (T, J, 4) for this rig: the humanoid's rotation on the root, and
         each rotation taken relative to the rest pose (``inverse(R_parent) ⊗ q ⊗ R``)."""
-        q = np.array(clip.rotations, dtype=float)
-        if np.any(self.rest[:, 0] < 1.0 - 1e-12):
-            parent = np.array([p if p >= 0 else k for k, p in enumerate(self.parents)])
-            rp = np.where((np.array(self.parents) >= 0)[:, None], self.rest[parent], quat.identity())
-            q = quat.multiply(quat.multiply(quat.conjugate(rp), q), self.rest)
-        q[:, 0] = quat.multiply(self.rotation, q[:, 0])
+        return np.stack([self.joint_motion(clip, k) for k in range(len(self.names))], axis=1)
+
+    def joint_motion(self, clip: Clip, k: int) -> np.ndarray:
+        """One joint's rotations (T, 4) of :meth:`motion` (a long take, a joint at a time)."""
+        q = clip.rotations[:, k]
+        p = self.parents[k]
+        if p >= 0 and self.rest[p, 0] < 1.0 - 1e-12:
+            q = quat.multiply(quat.conjugate(self.rest[p]), q)
+        if self.rest[k, 0] < 1.0 - 1e-12:
+            q = quat.multiply(q, self.rest[k])
+        if p < 0 and self.rotation[0] < 1.0 - 1e-12:
+            q = quat.multiply(self.rotation, q)
         return quat.canonical(q)
 
 

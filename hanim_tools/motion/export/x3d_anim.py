@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import io
+import re
 
 import numpy as np
 from lxml import etree
@@ -26,13 +28,33 @@ from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.motion.export.bvh import euler_degrees
 from hanim_tools.motion.export.skeleton import root_translation
 
-__all__ = ["to_x3d_motion", "CLOCK"]
+__all__ = ["to_x3d_motion", "write_x3d_motion", "CLOCK"]
 
 CLOCK = "hanim_motion_clock"
 
 
+BLOCK = 20_000  # samples formatted at a time: an hour's values never sit in memory as one string
+
+
 def to_x3d_motion(clip: Clip, h: Humanoid, *, version: str = "4.0", tolerance: float = 0.0,
                   title: str | None = None) -> bytes:
+    out = io.BytesIO()
+    write_x3d_motion(clip, h, out, version=version, tolerance=tolerance, title=title)
+    return out.getvalue()
+
+
+def _floats(rows, n: int, group: int = 1):
+    """Blocks of text of ``rows(a, b)`` (the numbers of samples a to b) for samples 0 to n, spaced as one
+    attribute (``group`` numbers between commas, as format_floats spells them)."""
+    for a in range(0, n, BLOCK):
+        text = format_floats(rows(a, min(a + BLOCK, n)), group=group)
+        yield (("," if group > 1 else "") + " " + text if a else text).encode()
+
+
+def write_x3d_motion(clip: Clip, h: Humanoid, out, *, version: str = "4.0", tolerance: float = 0.0,
+                     title: str | None = None) -> None:
+    """The X3D file into a binary stream: the document with a mark in each long attribute, then the numbers
+    a block at a time where the marks are."""
     if version == "4.0" and h.root.name == "HumanoidRoot":
         # H-Anim 2.0 (X3D 4.0) names the root humanoid_root, and an HAnimMotion addresses joints by
         # name: browsers take the 1.1 name HumanoidRoot as that one (X_ITE maps it so), which leaves
@@ -45,53 +67,67 @@ def to_x3d_motion(clip: Clip, h: Humanoid, *, version: str = "4.0", tolerance: f
     hum = scene.find(".//HAnimHumanoid")
     animated = clip.turning() or [0]  # an HAnimMotion needs one joint at least
     place = root_translation(clip, h)  # the root joint's translation per sample, humanoid units
+    streams: dict[str, object] = {}
+
+    def mark(generator) -> str:
+        key = f"@@hanim-values-{len(streams)}@@"
+        streams[key] = generator
+        return key
+
     if version == "4.0":
         if not np.allclose(np.diff(clip.times), 1.0 / clip.rate, rtol=1e-6, atol=1e-9):
             clip = clip.resampled(clip.rate)
             place = root_translation(clip, h)
-        angles = euler_degrees(clip.rotations)  # (T, J, 3) Z, X, Y
-        channels, cols = [], []
-        for k in animated:
-            if k == 0 and place is not None:
-                channels.append("6 Xposition Yposition Zposition Zrotation Xrotation Yrotation")
-                cols.append(np.concatenate([place, angles[:, k]], axis=1))
-            else:
-                channels.append("3 Zrotation Xrotation Yrotation")
-                cols.append(angles[:, k])
-        values = np.concatenate(cols, axis=1)
+        channels = ["6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if k == 0 and place is not None
+                    else "3 Zrotation Xrotation Yrotation" for k in animated]
+
+        def values(a: int, b: int) -> np.ndarray:
+            angles = euler_degrees(clip.rotations[a:b][:, animated])  # (n, A, 3) Z, X, Y
+            cols = [np.concatenate([place[a:b], angles[:, i]], axis=1) if k == 0 and place is not None
+                    else angles[:, i] for i, k in enumerate(animated)]
+            return np.concatenate(cols, axis=1).reshape(-1)
+
         motion = etree.Element("HAnimMotion", DEF="hanim_motion", description="motion", containerField="motions")
         motion.set("joints", " ".join(clip.names[k] for k in animated))
         motion.set("channels", " ".join(channels))
-        motion.set("values", format_floats(values.reshape(-1)))
+        motion.set("values", mark(_floats(values, clip.frames)))
         motion.set("frameDuration", format_floats([1.0 / clip.rate]))
         motion.set("loop", "true")
         motion.set("enabled", "true")
         # After the skeleton and the lists (the schema puts motions among the humanoid's node fields).
         hum.append(motion)
-        return etree.tostring(doc.getroottree(), xml_declaration=True, encoding="UTF-8", pretty_print=True)
-    duration = max(clip.duration, 1.0 / clip.rate)
-    clock = etree.Element("TimeSensor", DEF=CLOCK, cycleInterval=format_floats([duration]), loop="true")
-    script = scene.find("Script")
-    at = list(scene).index(script) if script is not None else len(scene)
-    scene.insert(at, clock)
-    at += 1
-    routes = []
-    for k in animated:
-        keep = keyframes(clip.rotations[:, k], clip.times, tolerance)
-        interp = etree.Element("OrientationInterpolator", DEF=f"{joint_def(clip.names[k])}_motion")
-        interp.set("key", format_floats(clip.times[keep] / duration))
-        interp.set("keyValue", format_floats(quat.to_axis_angle(clip.rotations[keep, k]), group=4))
-        scene.insert(at, interp)
+    else:
+        duration = max(clip.duration, 1.0 / clip.rate)
+        clock = etree.Element("TimeSensor", DEF=CLOCK, cycleInterval=format_floats([duration]), loop="true")
+        script = scene.find("Script")
+        at = list(scene).index(script) if script is not None else len(scene)
+        scene.insert(at, clock)
         at += 1
-        routes.append((CLOCK, "fraction_changed", interp.get("DEF"), "set_fraction"))
-        routes.append((interp.get("DEF"), "value_changed", joint_def(clip.names[k]), "set_rotation"))
-    if place is not None:
-        pos = etree.Element("PositionInterpolator", DEF=f"{joint_def(clip.names[0])}_motion_position")
-        pos.set("key", format_floats(clip.times / duration))
-        pos.set("keyValue", format_floats(place, group=3))
-        scene.insert(at, pos)
-        routes.append((CLOCK, "fraction_changed", pos.get("DEF"), "set_fraction"))
-        routes.append((pos.get("DEF"), "value_changed", joint_def(clip.names[0]), "set_translation"))
-    for a, b, c, d in routes:
-        etree.SubElement(scene, "ROUTE", fromNode=a, fromField=b, toNode=c, toField=d)
-    return etree.tostring(doc.getroottree(), xml_declaration=True, encoding="UTF-8", pretty_print=True)
+        routes = []
+        for k in animated:
+            keep = keyframes(clip.rotations[:, k], clip.times, tolerance)
+            interp = etree.Element("OrientationInterpolator", DEF=f"{joint_def(clip.names[k])}_motion")
+            interp.set("key", mark(_floats(lambda a, b, keep=keep: clip.times[keep[a:b]] / duration, len(keep))))
+            interp.set("keyValue", mark(_floats(lambda a, b, keep=keep, k=k: quat.to_axis_angle(
+                clip.rotations[keep[a:b], k]), len(keep), group=4)))
+            scene.insert(at, interp)
+            at += 1
+            routes.append((CLOCK, "fraction_changed", interp.get("DEF"), "set_fraction"))
+            routes.append((interp.get("DEF"), "value_changed", joint_def(clip.names[k]), "set_rotation"))
+        if place is not None:
+            pos = etree.Element("PositionInterpolator", DEF=f"{joint_def(clip.names[0])}_motion_position")
+            pos.set("key", mark(_floats(lambda a, b: clip.times[a:b] / duration, clip.frames)))
+            pos.set("keyValue", mark(_floats(lambda a, b: place[a:b], clip.frames, group=3)))
+            scene.insert(at, pos)
+            routes.append((CLOCK, "fraction_changed", pos.get("DEF"), "set_fraction"))
+            routes.append((pos.get("DEF"), "value_changed", joint_def(clip.names[0]), "set_translation"))
+        for a, b, c, d in routes:
+            etree.SubElement(scene, "ROUTE", fromNode=a, fromField=b, toNode=c, toField=d)
+    text = etree.tostring(doc.getroottree(), xml_declaration=True, encoding="UTF-8", pretty_print=True)
+    for piece in re.split(rb"(@@hanim-values-\d+@@)", text):
+        gen = streams.get(piece.decode("ascii", "replace")) if piece.startswith(b"@@hanim-values-") else None
+        if gen is None:
+            out.write(piece)
+        else:
+            for block in gen:
+                out.write(block)

@@ -33,7 +33,8 @@ function eulerToRotation(ax, ay, az) {  // degrees, applied x then y then z
 
 async function main() {
   const config = state.config = await (await fetch("/config.json")).json();
-  $("title").textContent = `${config.title} — ${config.mode === "view" ? "hanim-view" : "live"}`;
+  const playback = config.mode === "playback";  // a recording the server plays to the page
+  $("title").textContent = `${config.title} — ${config.mode === "view" ? "hanim-view" : playback ? "recording" : "live"}`;
   const browser = X3D.getBrowser($("canvas"));
   tuneForRenderer(browser);
   await browser.loadURL(new X3D.MFString("/model.x3d"));
@@ -134,7 +135,12 @@ async function main() {
     return;
   }
 
+  if (playback) {
+    for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).disabled = true;
+    $("sensors").hidden = true;
+  }
   let ws = null, backoff = 250, window_frames = 0, lastRate = performance.now();
+  const send = (msg) => { if (ws && ws.readyState === 1) ws.send(JSON.stringify(msg)); };
   const connect = () => {
     ws = new WebSocket(`ws://${location.host}/ws`);
     ws.onopen = () => { state.connected = true; backoff = 250; showConnection(); };
@@ -153,8 +159,9 @@ async function main() {
         state.sensorCalibration = msg.sensor_calibration || "";
         state.restRoots = msg.rest_roots || {};
         $("sensorcal").hidden = msg.sensor_calibration !== "nominal";
-        if (msg.sensors) showSensors(msg.sensors);
+        if (msg.sensors && !playback) showSensors(msg.sensors);
         if (msg.performers) showPerformers(msg.performers);
+        if (msg.playback) showPlayback(msg.playback);
         return;
       }
       if (msg.type === "sensors") { showSensors(msg.rows); return; }
@@ -167,6 +174,7 @@ async function main() {
         return;
       }
       if (msg.type !== "frame") return;
+      if (playback && state.timeline) state.timeline.show(msg);
       state.frames += 1;
       window_frames += 1;
       state.lastFrame = msg;
@@ -191,6 +199,11 @@ async function main() {
     const silent = performance.now() - (state.lastFrameAt || 0) > 1000;
     let text, cls;
     if (!state.connected) { text = "viewer disconnected — retrying"; cls = "off"; }
+    else if (playback) {
+      const pb = state.playbackState || {};
+      text = pb.state === "ready" ? "recording" : pb.state === "error" ? `cannot play: ${pb.reason}` : "loading the recording…";
+      cls = pb.state === "error" ? "off" : "on";
+    }
     else if (state.upstream && state.upstream.upstream === "down") {
       text = `no data: ${state.upstream.reason || "the hanim-serve is down"}`; cls = "off";
     } else if (silent) { text = "no data arriving"; cls = "off"; }
@@ -201,6 +214,29 @@ async function main() {
     badge.className = `badge ${cls}`;
     if (silent || !state.connected) { $("latency").textContent = "latency –"; $("rate").textContent = "0 frames/s"; }
   };
+  // A recording: the timeline's buttons ask the server, which sends the frames; each frame says where it is.
+  const showPlayback = (pb) => {
+    state.playbackState = pb;
+    showConnection();
+    if (pb.state !== "ready" || state.timeline) return;
+    const tl = state.timeline = { duration: pb.duration, frames: pb.frames, t: 0, playing: false, speed: 1 };
+    tl.show = (msg) => {
+      tl.t = msg.time;
+      tl.playing = msg.playing;
+      $("scrub").value = String(Math.round(1000 * tl.t / (tl.duration || 1)));
+      $("time").textContent = `${tl.t.toFixed(2)} / ${tl.duration.toFixed(2)} s`;
+      $("play").textContent = tl.playing ? "pause" : "play";
+    };
+    tl.play = () => send({ type: "play", t: tl.t });
+    tl.pause = () => send({ type: "pause", t: tl.t });
+    tl.setTime = (t) => send({ type: "seek", t });
+    $("timeline").hidden = false;
+    $("play").onclick = () => (tl.playing ? tl.pause() : tl.play());
+    $("speed").onchange = () => send({ type: "speed", speed: parseFloat($("speed").value) || 1 });
+    $("scrub").oninput = () => send({ type: "seek", t: tl.duration * parseInt($("scrub").value, 10) / 1000 });
+    $("time").textContent = `0.00 / ${tl.duration.toFixed(2)} s`;
+  };
+  if (playback && config.playback) showPlayback(config.playback);
   connect();
   setInterval(showConnection, 250);
   // A reset is taken by the hanim-serve after its countdown; the page counts down with it.
@@ -251,6 +287,12 @@ async function main() {
       st.className = "state";
       st.textContent = (r.assigned ? r.state : "not assigned") + (r.battery != null ? ` · ${Math.round(r.battery * 100)}%` : "");
       row.append(id, st);
+      if (r.warning) {  // its MAC moved to another address while live: another device may be posing as it
+        const warn = document.createElement("div");
+        warn.className = "warning";
+        warn.textContent = `⚠ ${r.warning}`;
+        row.append(warn);
+      }
       if (tracker) {
         const line = document.createElement("div");
         line.className = "assign";
