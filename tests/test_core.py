@@ -44,9 +44,10 @@ def control(actions, session) -> list[dict]:
 class Peer:
     """A client driven through the core: its ClientConnection and what the core sent it."""
 
-    def __init__(self, c: ServerCore, now: float, ip: str = "10.0.0.1", port: int = 40000, performers=None) -> None:
+    def __init__(self, c: ServerCore, now: float, ip: str = "10.0.0.1", port: int = 40000, performers=None,
+                 name: str | None = None) -> None:
         self.core, self.addr = c, (ip, port)
-        self.conn = P.ClientConnection(name=f"peer{port}", performers=performers)
+        self.conn = P.ClientConnection(name=name or f"peer{port}", performers=performers)
         self.session, actions = c.accept(ip, now)
         self.events: list = []
         self.feed(actions)
@@ -89,16 +90,27 @@ def test_admission_the_pool_the_limits_and_drops():
     actions = third.send(0.3)
     assert any(isinstance(x, E.Refused) and x.code == "busy" for x in third.events)
     assert Close(third.session, "too many clients from 10.0.0.1 (limit 1)") in actions
-    # the pre-login pool: per address, and the oldest member evicted when it is full
+    # the pre-login pool, per address and in all: when either is full, the oldest silent member makes room
     p1, p2 = Peer(c, 1.0, "10.0.0.9"), Peer(c, 1.1, "10.0.0.9")
-    session, refused = c.accept("10.0.0.9", 1.2)
-    assert session is None and isinstance(refused[0], Refuse) and b"too many connections" in refused[0].data
+    p5 = Peer(c, 1.2, "10.0.0.9")
+    assert not c.has(p1.session) and c.has(p2.session) and c.has(p5.session) and c.stats.pending_evicted == 1
     p3 = Peer(c, 1.3, "10.0.0.8")
-    assert c.has(p1.session) and c.has(p3.session)
-    p4 = Peer(c, 1.4, "10.0.0.7")
-    assert not c.has(p1.session) and c.has(p4.session) and c.stats.pending_evicted == 1
+    p4 = Peer(c, 1.4, "10.0.0.7")  # the pool of three was full: p2, the oldest silent one, goes
+    assert not c.has(p2.session) and c.has(p4.session) and c.stats.pending_evicted == 2
+    # members that said hello and still talk are not dropped for a newcomer: it is refused
+    for p in (p3, p4, p5):
+        p.send(1.5)
+    session, refused = c.accept("10.0.0.6", 1.6)
+    assert session is None and isinstance(refused[0], Refuse) and b"pre-login pool full" in refused[0].data
+    # ... one welcomed that has said nothing for a second does make room
+    p6 = Peer(c, 2.6, "10.0.0.6")
+    assert c.has(p6.session) and c.stats.pending_evicted == 3
     # a silent pre-login connection times out at its login deadline
-    assert c.expire(p2.session, 1.1 + c.cfg.login_timeout + 0.01)[-1] == Close(p2.session, "handshake timeout")
+    assert c.expire(p6.session, 2.6 + c.cfg.login_timeout + 0.01)[-1] == Close(p6.session, "handshake timeout")
+    # hellos that never prove hold no slot: the streaming clients are counted
+    for p in list(c.links._clients.values()):
+        if not p.logged_in:
+            c.lost(p.conn.session, "test")
     # the server full: max_clients logged in
     Peer(c, 5.0, "10.0.0.3").stream(5.0)
     full = Peer(c, 5.0, "10.0.0.5")
@@ -177,6 +189,67 @@ def test_resets_count_down_are_taken_at_a_frame_and_rate_limited():
     first = next(f for f in frames if f.seq == notice.seq)
     before = [f for f in frames if f.seq < notice.seq][-1]
     assert not before.calibrated and not first.calibrated
+
+
+def test_a_reset_flood_cannot_block_an_honest_reset_nor_flood_the_others():
+    """Issue 21: one client asking twice a second cancelled every countdown (an honest reset taken 14.7 s
+    late), and with 15 clients each received 511 notices in 15 s."""
+    c = core(reset_interval=0.5, reset_delay=3.0)
+    honest = Peer(c, 0.0, ip="10.0.0.1", port=1).stream(0.0)
+    flood = [Peer(c, 0.0, ip="10.0.0.2", port=10 + k).stream(0.0) for k in range(3)]  # one address
+    others = [Peer(c, 0.0, ip=f"10.0.1.{k}", port=100 + k).stream(0.0) for k in range(12)]
+    samples(c, 0, 0, 0.0)
+    taken, now = [], 0.0
+    honest.conn.request_reset("full")
+    for o in others:
+        o.events.clear()
+    honest.feed(honest.send(0.05))
+    while now < 15.0:
+        now += 0.05
+        step = int(round(now * 100))
+        if step % 25 == 0:  # every 0.25 s one of the flood's connections asks, in turn: 4 a second
+            f = flood[(step // 25) % 3]
+            f.conn.request_reset("full")
+            acts = f.send(now)
+            for o in [honest] + others:
+                o.feed(acts)
+        acts = samples(c, 0, step, now) + c.tick(now, int(now * 1e6))
+        for o in [honest] + others:
+            o.feed(acts)
+        taken += [(x.event, now) for x in acts if isinstance(x, Notify) and isinstance(x.event, E.ResetNotice)]
+    # the honest reset is taken when its countdown ends, by its own requester
+    first, when = taken[0]
+    assert first.by == honest.conn.name and 3.0 <= when <= 3.15
+    # the flood's requests from one address count once per interval; they start countdowns only when none
+    # is pending, so at most one reset per countdown (3 s) is taken
+    assert len(taken) <= 6
+    assert c.stats.resets_limited > 0 and c.stats.resets_joined > 0
+    # and everyone else hears a bounded number of notices: counting, then the reset, per countdown
+    for o in others:
+        notices = [e for e in o.events if isinstance(e, (E.ResetPending, E.ResetNotice))]
+        assert len(notices) <= 2 * len(taken) + 2
+        assert not [e for e in o.events if isinstance(e, E.ResetPending) and e.state == "cancelled"]
+
+
+def test_an_operator_replaces_a_pending_countdown_and_a_stronger_kind_does():
+    c = core(reset_interval=0.5, reset_delay=2.0, reset_operators=("desk",))
+    a = Peer(c, 0.0, ip="10.0.0.1", port=1).stream(0.0)
+    b = Peer(c, 0.0, ip="10.0.0.2", port=2).stream(0.0)
+    desk = Peer(c, 0.0, ip="10.0.0.3", port=3, name="desk").stream(0.0)
+    a.conn.request_reset("yaw")
+    a.send(0.1)
+    b.conn.request_reset("yaw")  # equal: joins, told only to b
+    b.feed(b.send(0.7))
+    mine = [e for e in b.events if isinstance(e, E.ResetPending)]
+    assert mine[-1].by == a.conn.name and mine[-1].state == "counting" and 1.3 <= mine[-1].delay <= 1.5
+    b.conn.request_reset("full")  # stronger: replaces it
+    acts = b.send(1.3)
+    a.feed(acts)
+    assert [e.state for e in a.events if isinstance(e, E.ResetPending)][-2:] == ["cancelled", "counting"]
+    desk.conn.request_reset("yaw")  # an operator: replaces even a stronger one
+    a.feed(desk.send(1.9))
+    last = [e for e in a.events if isinstance(e, E.ResetPending)][-1]
+    assert last.kind == "yaw" and last.by == "desk" and last.state == "counting"
 
 
 def test_a_full_reset_calibrates_every_frame_after_it_for_every_client():

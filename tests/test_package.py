@@ -97,3 +97,12 @@ print(" ".join(sorted(m for m in sys.modules if m.split(".")[0] in {{
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""
+
+
+def test_no_wait_for_that_can_swallow_a_cancellation():
+    """Python 3.11's asyncio.wait_for returns the inner result when a cancellation arrives as the inner
+    await completes (CPython gh-86296): a SIGINT that lands as a datagram or a ping arrives is lost and
+    the command never ends. The library waits with ``asyncio.timeout``, which passes it on."""
+    found = [f"{p.relative_to(ROOT)}:{n}" for p in sorted((ROOT / "hanim_tools").rglob("*.py"))
+             for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if "wait_for(" in line]
+    assert found == []

@@ -211,6 +211,19 @@ def test_deadlines_pings_and_timeouts():
     assert server.receive(client.data_to_send(), now=2.4) == [E.Pong()]
     assert server.tick(8.3) is None  # heard from at 2.4
     assert server.tick(8.4) == "timeout"
+    # A client that talks (its requests) but does not read: its pings go unanswered, and it is "slow".
+    t = P.Timeouts(login=2.0, handshake=5.0, keepalive=1.5, pong=2.4, client=6.0)
+    server, client = streaming(now=0.0)
+    server.timeouts = t
+    assert server.tick(1.5) is None and b'"ping"' in server.data_to_send()
+    now = 1.5
+    while now < 4.0:  # a status request every 0.2 s, never a pong
+        now += 0.2
+        assert server.receive(P.encode_control({"type": "status"}), now=now) == [E.StatusRequest()]
+        code = server.tick(now)
+        if code:
+            break
+    assert code == "slow" and now == pytest.approx(3.9)  # 2.4 s after the ping it did not answer
 
 
 def test_hostile_welcomes_are_peer_errors():

@@ -11,7 +11,7 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.mutup.events import ResetPending
-from hanim_tools.mutup.resets import ResetScheduler, Take
+from hanim_tools.mutup.resets import Joined, ResetScheduler, Take
 
 from .helpers import Frames, Sensors, client, serving, until
 
@@ -24,14 +24,21 @@ def test_a_reset_is_taken_after_its_countdown():
     assert s.poll(14.0) == []
 
 
-def test_no_delay_takes_it_at_once_and_a_new_request_replaces_a_pending_one():
+def test_no_delay_takes_it_at_once_and_only_a_stronger_request_replaces_a_pending_one():
     assert ResetScheduler(delay=0).request("yaw", "bob", 1.0) == [Take("yaw", "bob")]
     s = ResetScheduler(delay=2.0)
-    s.request("full", "alice", 0.0)
-    out = s.request("mounting", "bob", 1.0)
+    s.request("yaw", "alice", 0.0)
+    out = s.request("mounting", "bob", 1.0)  # stronger: the yaw countdown is cancelled, the mounting one runs
     assert out[0].state == "cancelled" and "mounting reset from bob" in out[0].reason
     assert out[1] == ResetPending("mounting", "bob", 2.0, "counting")
+    # equal or weaker: it joins the pending countdown, which goes on undisturbed
+    assert s.request("mounting", "mallory", 1.5) == [Joined("mounting", "mallory", "mounting", "bob", 1.5)]
+    assert s.request("yaw", "mallory", 2.0)[0].pending == "mounting"
     assert s.poll(2.5) == [] and s.poll(3.0) == [Take("mounting", "bob")]
+    # an operator replaces any
+    s.request("full", "alice", 4.0)
+    out = s.request("yaw", "operator", 4.5, operator=True)
+    assert [x.state for x in out] == ["cancelled", "counting"] and out[1].kind == "yaw"
 
 
 def _turning(t: float) -> np.ndarray:

@@ -28,14 +28,19 @@ async def tcp_handshake(port: int, name: str = "attacker", secret: bytes | None 
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     conn = P.ClientConnection(name=name, secret=secret)
     welcome = None
-    while welcome is None:
-        data = await asyncio.wait_for(reader.read(4096), 5)
-        assert data, "the server closed the connection"
-        for ev in conn.receive(data):
-            if isinstance(ev, E.Welcome):
-                welcome = ev
-        writer.write(conn.data_to_send())
-        await writer.drain()
+    try:
+        while welcome is None:
+            data = await asyncio.wait_for(reader.read(4096), 5)
+            assert data, "the server closed the connection"
+            for ev in conn.receive(data):
+                if isinstance(ev, E.Welcome):
+                    welcome = ev
+            writer.write(conn.data_to_send())
+            await writer.drain()
+    except BaseException:
+        writer.transport.abort()
+        writer.close()
+        raise
     return reader, writer, conn, welcome
 
 
@@ -112,7 +117,7 @@ def test_the_pre_login_pool_keeps_a_real_client_getting_in():
                         w.transport.abort()
 
         hogs = [asyncio.ensure_future(hog(f"127.0.0.{a}")) for a in (2, 3, 4, 5) for _ in range(16)]
-        await until(lambda: server.stats.busy > 20, what="the hogs filling the pool")
+        await until(lambda: server.stats.busy + server.stats.pending_evicted > 20, what="the hogs filling the pool")
         times = []
         for _ in range(3):
             t0 = time.monotonic()
@@ -134,26 +139,82 @@ def test_the_pre_login_pool_keeps_a_real_client_getting_in():
 
     times, stats = run(main())
     assert max(times) < 1.0, times
-    assert stats.busy > 0  # the hogs were refused past their per-address cap
+    assert stats.pending_evicted > 0  # the hogs, silent, made room for newcomers past their per-address cap
+
+
+async def tcp_streaming(port: int, name: str = "reader"):
+    """A hand-driven client through the whole handshake (its UDP address proven): the streams, the
+    connection and its UDP socket. From here on it reads its control link only if the test does."""
+    import socket
+
+    reader, writer, conn, welcome = await tcp_handshake(port, name)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    udp.setblocking(False)
+    loop = asyncio.get_running_loop()
+    while conn.state is not P.State.STREAMING:
+        udp.sendto(conn.probe_datagram(), ("127.0.0.1", welcome.udp_port))
+        try:
+            data = await asyncio.wait_for(loop.sock_recv(udp, 65536), 1.0)
+        except asyncio.TimeoutError:
+            continue
+        if conn.token(data):
+            writer.write(conn.data_to_send())
+            await writer.drain()
+            while conn.state is not P.State.STREAMING:
+                conn.receive(await asyncio.wait_for(reader.read(4096), 5))
+    return reader, writer, conn, udp
 
 
 def test_a_client_that_never_reads_loses_its_slot_within_the_write_deadline():
+    """30,000 status requests at once from a client that then reads nothing: it gets ten replies, not
+    30,000, and goes within 4 s (its pings unanswered)."""
     async def main():
-        server, base, port = make_server(write_timeout=1.0, max_write_buffer=64 * 1024)
+        server, base, port = make_server()
         await server.start()
-        reader, writer, conn, _ = await tcp_handshake(port, "flood")
-        # 30,000 status requests, and then never read again.
-        writer.write(P.encode_control({"type": "status"}) * 30000)
+        reader, writer, conn, udp = await tcp_streaming(port, "flood")
         t0 = time.monotonic()
+        writer.write(P.encode_control({"type": "status"}) * 30000)
         await until(lambda: not server.status().connections, 10, "the flooding client dropped")
         gone = time.monotonic() - t0
         writer.transport.abort()
+        udp.close()
         stats = server.stats
         await server.close()
         return gone, stats
 
     gone, stats = run(main())
-    assert gone < 4.0 and stats.slow_dropped == 1
+    assert gone < 4.0 and stats.slow_dropped == 1 and stats.status_limited >= 29_900
+
+
+def test_a_client_that_trickles_requests_and_never_reads_goes_within_4_s():
+    """It keeps talking (a status request every 0.2 s, and its UDP probes) but reads nothing: what it is
+    sent piles up in buffers that could take megabytes. Its pings go unanswered and it is dropped within
+    4 s of its last read."""
+    async def main():
+        server, base, port = make_server()
+        await server.start()
+        reader, writer, conn, udp = await tcp_streaming(port, "trickle")
+        t0 = time.monotonic()
+
+        async def trickle():
+            while True:
+                writer.write(P.encode_control({"type": "status"}))
+                udp.sendto(conn.probe_datagram(), ("127.0.0.1", port))
+                await asyncio.sleep(0.2)
+
+        talker = asyncio.ensure_future(trickle())
+        await until(lambda: not server.status().connections, 15, "the trickling client dropped")
+        gone = time.monotonic() - t0
+        talker.cancel()
+        writer.transport.abort()
+        udp.close()
+        stats = server.stats
+        await server.close()
+        return gone, stats
+
+    gone, stats = run(main())
+    assert gone < 4.0 and stats.slow_dropped == 1, (gone, stats)
 
 
 @pytest.mark.parametrize("payload, code", [
@@ -181,6 +242,38 @@ def test_deep_json_and_a_non_ascii_digest_get_an_error_and_are_counted(payload, 
     msg = json.loads(reply[2:])
     assert msg["type"] == "error" and msg["code"] == code and errors == 1
     assert ok is not None  # the server still served the next client
+
+
+@pytest.mark.parametrize("hello, code", [
+    ({"name": "x\x00\x1b[2J\rhanim-serve: INFO: client 1 (admin) authorised\n"}, "protocol"),
+    ({"version": "9" * 4000}, "version"),
+    ({"name": ["not", "a", "name"]}, "protocol"),
+])
+def test_what_a_peer_says_cannot_forge_the_log_or_swell_an_error(hello, code, caplog):
+    """Issue 21, item 7: a name with NUL, ESC, CR and LF was logged as it was (a forged INFO line); a
+    4,000-character version made the reason exceed 4,096 bytes and an unhandled exception every time."""
+    async def main():
+        server, base, port = make_server()
+        await server.start()
+        r, w = await asyncio.open_connection("127.0.0.1", port)
+        await r.read(4096)  # the challenge
+        w.write(P.encode_control({"type": "hello", "version": P.VERSION, "name": "x", **hello}))
+        await w.drain()
+        reply = await asyncio.wait_for(r.read(65536), 5)
+        w.close()
+        ok = await collect(MutupClient("127.0.0.1", port), 1)
+        await server.close()
+        return reply, ok
+
+    with caplog.at_level("DEBUG"):
+        reply, ok = run(main())
+    msg = json.loads(reply[2:])
+    assert msg["type"] == "error" and msg["code"] == code and len(msg["reason"]) <= P.MAX_REASON
+    text = "\n".join(r.getMessage() for r in caplog.records)
+    assert not any(c in text for c in "\x00\x1b\r")
+    assert not any(line.startswith("hanim-serve:") for line in text.splitlines())  # no forged line
+    assert "Unhandled exception" not in text and "Traceback" not in caplog.text
+    assert ok is not None
 
 
 def _fake_server(welcome: bytes):
@@ -389,3 +482,80 @@ def test_sensor_sources_may_be_networks_and_nothing_else_gets_in():
     assert len(f._cache) <= 4097
     with pytest.raises(HanimError, match="sensor source"):
         SourceFilter(["192.168.1.0/33"])
+
+
+def test_hellos_that_never_prove_hold_no_slot():
+    """80 connections (more than the 64 slots) that say hello and never prove their data address: a
+    real client still streams at once (a slot is taken by proving), and they go at the handshake deadline."""
+    async def main():
+        server, base, port = make_server()
+        await server.start()
+        feeder = Sensors(base).start()
+        holders = []
+        for k in range(80):
+            try:
+                holders.append(await tcp_handshake(port, f"holder{k}"))
+            except (AssertionError, OSError, asyncio.TimeoutError):
+                pass  # refused or made room for another: the pool is bounded
+        t0 = time.monotonic()
+        got = await collect(MutupClient("127.0.0.1", port, name="real"), 5, timeout=10)
+        joined = time.monotonic() - t0
+        await feeder.stop()
+        feeder.close()
+        for _, w, _, _ in holders:
+            w.transport.abort()
+        status = server.status()
+        await server.close()
+        return joined, got, status
+
+    joined, got, status = run(main())
+    assert len(got) >= 5 and joined < 2.0, joined
+
+
+FLOOD = """
+import asyncio, sys, time
+port, seconds = int(sys.argv[1]), float(sys.argv[2])
+async def one(stop):
+    n = 0
+    while time.monotonic() < stop:
+        try:
+            _, w = await asyncio.open_connection("127.0.0.1", port)
+            w.transport.abort()
+            n += 1
+        except OSError:
+            await asyncio.sleep(0.001)
+    return n
+async def main():
+    stop = time.monotonic() + seconds
+    print(sum(await asyncio.gather(*(one(stop) for _ in range(8)))) / seconds, flush=True)
+asyncio.run(main())
+"""
+
+
+def test_a_flood_of_silent_connections_does_not_keep_a_real_client_out():
+    """Another process opens silent TCP connections as fast as it can (on the order of 2,000 a second here)
+    while a real client connects: it streams within 2 s."""
+    import sys
+
+    async def main():
+        server, base, port = make_server()
+        await server.start()
+        feeder = Sensors(base).start()
+        flood = await asyncio.create_subprocess_exec(sys.executable, "-c", FLOOD, str(port), "8",
+                                                     stdout=asyncio.subprocess.PIPE)
+        try:
+            await until(lambda: server.stats.pending_evicted + server.stats.busy > 200, 10, "the flood")
+            t0 = time.monotonic()
+            got = await collect(MutupClient("127.0.0.1", port, name="real"), 5, timeout=15)
+            joined = time.monotonic() - t0
+        finally:
+            rate = float((await flood.communicate())[0] or 0)
+        await feeder.stop()
+        feeder.close()
+        stats = server.stats
+        await server.close()
+        return joined, rate, got, stats
+
+    joined, rate, got, stats = run(main())
+    assert len(got) >= 5 and joined < 2.0, (joined, rate)
+    assert rate > 300, rate  # it was a flood

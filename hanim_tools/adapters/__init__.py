@@ -12,7 +12,8 @@ __all__ = ["cancel_and_wait"]
 
 
 async def cancel_and_wait(*tasks) -> None:
-    """Cancel tasks (None skipped) and wait until each has ended."""
+    """Cancel tasks (None skipped) and wait until each has ended; a cancellation of the caller itself
+    is passed on, not taken for one of theirs."""
     for t in tasks:
         if t is not None:
             t.cancel()
@@ -21,4 +22,5 @@ async def cancel_and_wait(*tasks) -> None:
             try:
                 await t
             except asyncio.CancelledError:
-                pass
+                if asyncio.current_task().cancelling():
+                    raise

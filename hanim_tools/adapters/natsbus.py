@@ -286,7 +286,8 @@ async def fetch_layout(nc, prefix: str, performer: str, timeout: float = 3.0) ->
 
     sub = await nc.subscribe(subj["events"], cb=on)
     try:
-        ev = await asyncio.wait_for(got, timeout)
+        async with asyncio.timeout(timeout):
+            ev = await got
     except asyncio.TimeoutError:
         raise HanimError(f"NATS: no origin publishes performer {performer!r} under {prefix}.{performer} "
                          f"(no layout within {timeout:g} s)") from None

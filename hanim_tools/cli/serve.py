@@ -59,6 +59,10 @@ def parser() -> argparse.ArgumentParser:
                    "trackers (ESP trackers, owoTrack phones) on UDP --tracker-port, which fuse their own orientation")
     p.add_argument("--tracker-port", type=int, default=6969, help="with --input slimevr: the trackers' UDP port "
                    "(default 6969, where SlimeVR trackers look)")
+    p.add_argument("--pin-trackers", action="store_true",
+                   help="with --input slimevr: a tracker's MAC stays at its first address until that address has "
+                   "been silent for 3 s (a handshake with its MAC from elsewhere is refused and logged; without "
+                   "this option it is taken, logged, and shown on the page)")
     p.add_argument("--trackers", metavar="FILE.json",
                    help="with --input slimevr: which tracker drives which joint ({\"trackers\": [{\"tracker\": "
                    "\"MAC/sensor\", \"joint\": NAME}]}); assignments made on the page are saved to it")
@@ -86,6 +90,10 @@ def parser() -> argparse.ArgumentParser:
                    "than 3 degrees in 0.5 s)")
     p.add_argument("--reset-still-timeout", type=float, default=10.0, metavar="S",
                    help="with --reset-when-still: give the reset up after this many seconds (default 10)")
+    p.add_argument("--reset-operator", action="append", default=[], metavar="NAME",
+                   help="a client name (hanim-stream --name) whose reset replaces any pending countdown; others "
+                   "join a pending reset of their kind or a weaker one (yaw < mounting < full). Names are only "
+                   "as trustworthy as the clients who know --secret")
     body = p.add_argument_group("the body (docs/body.md)")
     body.add_argument("--height", type=float, metavar="M",
                       help="the performers' height in metres (segment lengths from it by Andy's ratios; default 1.75)")
@@ -181,7 +189,8 @@ async def _serve(args) -> int:
         per_address=args.per_address, max_pending=args.max_pending, pending_per_address=args.pending_per_address,
         handshake_timeout=args.handshake_timeout, secret=secret_of(args), status_interval=args.status_interval,
         multicast=args.multicast, reset_delay=args.reset_delay, reset_when_still=args.reset_when_still,
-        reset_still_timeout=args.reset_still_timeout, performers=tuple(performers), body=common,
+        reset_still_timeout=args.reset_still_timeout, reset_operators=tuple(args.reset_operator),
+        performers=tuple(performers), body=common,
         smoothing=smooth, prediction=ahead, root_motion=not args.no_root_motion,
     )
     _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
@@ -191,7 +200,7 @@ async def _serve(args) -> int:
         if args.trackers and Path(args.trackers).exists():
             assignments = load_assignments(files.read_text(args.trackers, "trackers file"), args.trackers)
         sources.append(SlimeVRInput(bind=cfg.sensor_bind, port=args.tracker_port, assignments=assignments,
-                                    save_path=args.trackers))
+                                    save_path=args.trackers, pin=args.pin_trackers))
     server = MutupServer(cfg, sources)
     try:
         await server.start()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import random
 import socket
 import struct
 from dataclasses import dataclass
@@ -111,7 +112,10 @@ class MutupClient:
             runner.cancel()
             try:
                 await runner
-            except (asyncio.CancelledError, Exception):  # noqa: BLE001 - shutting down
+            except asyncio.CancelledError:
+                if asyncio.current_task().cancelling():
+                    raise
+            except Exception:  # noqa: BLE001 - shutting down
                 pass
 
     def _end_queue(self) -> None:
@@ -146,7 +150,8 @@ class MutupClient:
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._status_waiters.append(fut)
         await self._send(lambda c: c.request_status())
-        return await asyncio.wait_for(fut, timeout)
+        async with asyncio.timeout(timeout):
+            return await fut
 
     async def close(self) -> None:
         self._closing = True
@@ -167,7 +172,8 @@ class MutupClient:
             raise HanimError("not connected")
         action(self._conn)
         self._flush()
-        await asyncio.wait_for(self._writer.drain(), 5.0)
+        async with asyncio.timeout(5.0):
+            await self._writer.drain()
 
     def _flush(self) -> None:
         if self._conn is not None and self._writer is not None and not self._writer.is_closing():
@@ -197,12 +203,14 @@ class MutupClient:
         backoff = 0.25
         where = f"{self.host}:{self.port}"
         while not self._closing:
+            busy = False
             try:
                 await self._session()
             except RefusedError as exc:
                 if exc.fatal or not self.reconnect:
                     raise HanimError(f"{where}: {exc}") from exc
-                log.warning("%s: %s; retrying in %.2f s", where, exc, backoff)
+                busy = exc.code == "busy"
+                log.warning("%s: %s; retrying in %.2f s", where, exc, min(backoff, 0.25) if busy else backoff)
             except ProtocolError as exc:  # a server that breaks the protocol: retrying will not help
                 if exc.code in ("auth", "version"):
                     raise HanimError(f"{where}: {exc}") from exc
@@ -217,6 +225,9 @@ class MutupClient:
             if self._closing or not self.reconnect:
                 break
             self.stats.reconnects += 1
+            if busy:  # a busy server answers in a moment: its pool makes room for newcomers (jittered)
+                await asyncio.sleep(0.15 + 0.1 * random.random())
+                continue
             await asyncio.sleep(backoff)
             backoff = min(backoff * 2, self.max_backoff)
         if not self._queue.full():
@@ -225,14 +236,16 @@ class MutupClient:
     async def _session(self) -> None:
         """One connection, until it fails: it always ends by an exception."""
         loop = asyncio.get_running_loop()
-        reader, writer = await asyncio.wait_for(asyncio.open_connection(self.host, self.port), 5.0)
+        async with asyncio.timeout(5.0):
+            reader, writer = await asyncio.open_connection(self.host, self.port)
         self._writer = writer
         conn = self._conn = P.ClientConnection(name=self.name, secret=self.secret, performers=self.performers)
         transport = mtransport = None
         keep = None
         try:
             while True:
-                data = await asyncio.wait_for(reader.read(4096), 30.0)
+                async with asyncio.timeout(30.0):
+                    data = await reader.read(4096)
                 if not data:
                     raise ConnectionError("the server closed the connection")
                 events = conn.receive(data)
@@ -276,7 +289,8 @@ class MutupClient:
                             if not fut.done():
                                 fut.set_result(ev.status)
                         self._status_waiters.clear()
-                await asyncio.wait_for(writer.drain(), 5.0)
+                async with asyncio.timeout(5.0):
+                    await writer.drain()
         finally:
             if keep is not None:
                 keep.cancel()

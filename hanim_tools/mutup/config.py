@@ -61,7 +61,8 @@ class ServerConfig:
     handshake_timeout: float = 5.0  # challenge to streaming
     write_timeout: float = 2.0  # every write to a client must drain within this
     max_write_buffer: int = 256 * 1024  # bytes queued to a client that does not read
-    reset_interval: float = 0.5  # at most one reset per client per this interval
+    reset_interval: float = 0.5  # at most one reset per client, per address, per performer per this interval
+    reset_operators: tuple = ()  # client names whose reset replaces any pending countdown
     reset_delay: float = 3.0  # a requested reset is taken this long after (a countdown for the wearer)
     reset_when_still: bool = False  # ... and only once every live sensor keeps still
     reset_still_timeout: float = 10.0  # give the reset up when the body does not keep still this long
@@ -75,7 +76,9 @@ class ServerConfig:
     performers: tuple = ()
     secret: bytes | None = None
     stale_after: float = 0.2
-    keepalive: float = 2.0
+    keepalive: float = 1.5  # a ping this often while streaming
+    pong_timeout: float = 2.4  # a ping unanswered this long drops the client (it does not read)
+    status_rate: float = 10.0  # status replies a second to one client at most
     client_timeout: float = 6.0
     status_interval: float = 5.0
     coalesce: float = 0.002
@@ -118,4 +121,6 @@ class ServerStats:
     tokens_limited: int = 0
     resets: int = 0
     resets_limited: int = 0
+    resets_joined: int = 0  # requests while a countdown of their kind or a stronger one was pending
     assigns_limited: int = 0
+    status_limited: int = 0  # status requests over the rate, not answered

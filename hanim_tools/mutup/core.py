@@ -43,7 +43,8 @@ from hanim_tools.mutup.actions import (
 from hanim_tools.mutup.config import PerformerSpec, ServerConfig, ServerStats
 from hanim_tools.mutup.links import ClientLinks
 from hanim_tools.mutup.performer import Performer
-from hanim_tools.mutup.resets import Take
+from hanim_tools.mutup.protocol import shown
+from hanim_tools.mutup.resets import Joined, Take
 from hanim_tools.mutup.udp import SourceFilter
 
 __all__ = [
@@ -72,6 +73,8 @@ class ServerCore:
         self._next_panel = 0.0
         self._next_status = 0.0
         self._rate = (0.0, 0, 0)  # (time, samples, frames) of the last status line
+        self._reset_peers: dict[tuple, float] = {}  # (address, performer) -> its last reset request
+        self._reset_started: dict[int, float] = {}  # performer -> when its last countdown started
 
     # -- the clients' links (the link table decides what is theirs; requests come back here) ---------------
     def accept(self, peer: str, now: float) -> tuple[int | None, list]:
@@ -124,6 +127,13 @@ class ServerCore:
         """What a logged-in client asked for: the status, a reset, an assignment."""
         conn = client.conn
         if isinstance(ev, E.StatusRequest):
+            rate = self.cfg.status_rate
+            client.status_allowance = min(rate, client.status_allowance + (now - client.status_time) * rate)
+            client.status_time = now
+            if client.status_allowance < 1.0:  # a flood of requests gets no flood of replies
+                self.stats.status_limited += 1
+                return []
+            client.status_allowance -= 1.0
             conn.status(self.status(now).to_json())
             return []
         if isinstance(ev, E.ResetRequest):
@@ -137,31 +147,49 @@ class ServerCore:
         return []
 
     def _reset_request(self, client, ev: E.ResetRequest, now: float) -> list:
-        conn = client.conn
-        if now - client.last_reset < self.cfg.reset_interval:
-            self.stats.resets_limited += 1
-            client.resets_dropped += 1
-            return []
-        if client.resets_dropped:
-            log.info("client %d (%s): %d reset requests dropped (at most one per %.1f s)", conn.session,
-                     conn.name, client.resets_dropped, self.cfg.reset_interval)
-            client.resets_dropped = 0
-        client.last_reset = now
-        log.info("%s reset asked for by client %d (%s)%s", ev.kind, conn.session, conn.name,
-                 f", taken in {self.cfg.reset_delay:g} s" if self.cfg.reset_delay else "")
+        """A client's reset: at most one per ``reset_interval`` per connection, and per address and
+        performer; (unless from an operator) one countdown started per performer per interval; a
+        request while a countdown is pending joins it unless it is stronger (:mod:`.resets`)."""
+        conn, interval = client.conn, self.cfg.reset_interval
+        operator = conn.name in self.cfg.reset_operators
+        if now - client.last_reset < interval:
+            return self._reset_dropped(client)
         if ev.performer:
             pid = self.roster.id_of(ev.performer)
             if pid is None:
-                log.info("client %d (%s) asked to reset %s, which is no performer here", conn.session, conn.name,
-                         ev.performer)
+                log.info("client %d (%s) asked to reset %s, which is no performer here", conn.session,
+                         conn.name, shown(ev.performer))
                 return []
             pids = [pid]
         else:
             pids = [p.pid for p in self.performers if self.links.follows(client, p.pid)]
+        pids = [pid for pid in pids if now - self._reset_peers.get((client.peer, pid), -interval) >= interval]
+        if not pids:
+            return self._reset_dropped(client)
+        if client.resets_dropped:
+            log.info("client %d (%s): %d reset requests dropped (at most one per %.1f s)", conn.session,
+                     conn.name, client.resets_dropped, interval)
+            client.resets_dropped = 0
+        client.last_reset = now
+        if len(self._reset_peers) >= 4096:  # the addresses heard from lately, no more
+            self._reset_peers = {k: t for k, t in self._reset_peers.items() if now - t < interval}
         out: list = []
         for pid in pids:
-            out += self.request_reset(pid, ev.kind, conn.name, now)
+            self._reset_peers[(client.peer, pid)] = now
+            p = self.performers[pid]
+            if not operator and not p.resets.pending and not p.upstream_resets \
+                    and now - self._reset_started.get(pid, -interval) < interval:
+                self.stats.resets_limited += 1
+                continue
+            log.info("%s reset%s asked for by client %d (%s)%s", ev.kind, self._of(p), conn.session,
+                     conn.name, f", taken in {self.cfg.reset_delay:g} s" if self.cfg.reset_delay else "")
+            out += self.request_reset(pid, ev.kind, conn.name, now, operator=operator, requester=client)
         return out
+
+    def _reset_dropped(self, client) -> list:
+        self.stats.resets_limited += 1
+        client.resets_dropped += 1
+        return []
 
     # -- the performers' data ------------------------------------------------------------------------------
     def performer(self, name: str) -> int | None:
@@ -222,13 +250,17 @@ class ServerCore:
         return self.performers[pid].stale(now)
 
     # -- resets ----------------------------------------------------------------------------------------
-    def request_reset(self, pid: int, kind: str, by: str, now: float) -> list:
+    def request_reset(self, pid: int, kind: str, by: str, now: float, *, operator: bool = False,
+                      requester=None) -> list:
         """A reset of performer ``pid`` asked for (by a client, a tracker's button, NATS): after the
         countdown, as any; a performer whose resets are decided upstream passes it on."""
         p = self.performers[pid]
         if p.upstream_resets:
             return [ForwardReset(pid, kind, by)]
-        return self._reset_actions(p, p.resets.request(kind, by, now), now)
+        actions = p.resets.request(kind, by, now, operator=operator)
+        if any(not isinstance(a, Joined) for a in actions):
+            self._reset_started[pid] = now
+        return self._reset_actions(p, actions, now, requester)
 
     def take_reset(self, pid: int, kind: str, by: str, now: float) -> list:
         """A reset taken now, with no countdown (a recording's, replayed at the frame it was taken at)."""
@@ -243,9 +275,18 @@ class ServerCore:
     def relay_pending(self, pid: int, pending: E.ResetPending) -> list:
         return self._tell_pending(self.performers[pid], pending)
 
-    def _reset_actions(self, p: Performer, actions: list, now: float) -> list:
+    def _reset_actions(self, p: Performer, actions: list, now: float, requester=None) -> list:
         out: list = []
         for a in actions:
+            if isinstance(a, Joined):
+                # Told to the one who asked, not to everyone: its reset is the one counting down.
+                self.stats.resets_joined += 1
+                log.debug("%s reset%s by %s joins the pending %s reset by %s", a.kind, self._of(p), shown(a.by),
+                          a.pending, shown(a.pending_by))
+                if requester is not None:
+                    pending = E.ResetPending(a.pending, a.pending_by, a.remaining, "counting", "", p.name)
+                    out += self.links.tell([requester], lambda conn: conn.reset_pending(pending))
+                continue
             if isinstance(a, Take):
                 # The body takes it now: the performer's next frame is the first it calibrates, for every client.
                 quats, live = p.latest(now)

@@ -204,7 +204,7 @@ class Layout:
                 type(p) is int and (p == -1 if k == 0 else -1 <= p < k) for k, p in enumerate(parents)):
             raise RemoteProtocolError("welcome's parents must list one parent per joint, parents first")
         if type(rate) not in (int, float) or not 1e-3 <= rate <= 10000:
-            raise RemoteProtocolError(f"welcome's rate {rate!r} is not a rate in Hz (0.001 to 10000)")
+            raise RemoteProtocolError(f"welcome's rate {ascii(rate)[:32]} is not a rate in Hz (0.001 to 10000)")
         mc = msg.get("multicast")
         if mc is not None and not (isinstance(mc, dict) and isinstance(mc.get("group"), str)
                                    and len(mc["group"]) <= 64 and is_port(mc.get("port"))):
@@ -375,7 +375,8 @@ class AssignRequest:
 @dataclass(frozen=True)
 class SensorPanel:
     """The server's sensors or trackers, for a page's panel: dicts with ``id``, ``joint`` (or None),
-    ``state`` (one of PANEL_STATES), ``assigned`` and ``battery`` (0..1 or None)."""
+    ``state`` (one of PANEL_STATES), ``assigned``, ``battery`` (0..1 or None) and optionally a
+    ``warning`` (a tracker's MAC seen moving to another address while live)."""
 
     rows: tuple
 
@@ -394,6 +395,12 @@ class SensorPanel:
             if not (joint is None or (isinstance(joint, str) and len(joint) <= MAX_NAME)) or not (
                     battery is None or (type(battery) in (int, float) and 0 <= battery <= 1)):
                 raise RemoteProtocolError("malformed sensor panel row")
-            out.append({"id": r["id"], "joint": joint, "state": r["state"], "assigned": bool(r.get("assigned")),
-                        "battery": battery})
+            row = {"id": r["id"], "joint": joint, "state": r["state"], "assigned": bool(r.get("assigned")),
+                   "battery": battery}
+            warning = r.get("warning")
+            if warning is not None:
+                if not isinstance(warning, str) or len(warning) > 4 * MAX_NAME:
+                    raise RemoteProtocolError("malformed sensor panel row")
+                row["warning"] = warning
+            out.append(row)
         return cls(tuple(out))

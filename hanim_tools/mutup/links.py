@@ -30,7 +30,8 @@ _REQUESTS = (E.StatusRequest, E.ResetRequest, E.AssignRequest)
 class Client:
     """One client's state in the core: its control link, address, the performers it follows, its rates."""
 
-    __slots__ = ("conn", "peer", "logged_in", "performers", "last_reset", "resets_dropped", "last_assign")
+    __slots__ = ("conn", "peer", "logged_in", "performers", "last_reset", "resets_dropped", "last_assign",
+                 "status_allowance", "status_time")
 
     def __init__(self, conn: P.ServerConnection, peer: str) -> None:
         self.conn = conn
@@ -40,6 +41,8 @@ class Client:
         self.last_reset = -float("inf")
         self.resets_dropped = 0
         self.last_assign = -float("inf")
+        self.status_allowance = 10.0  # status requests: ten a second at most (a token bucket)
+        self.status_time = -float("inf")
 
 
 class ClientLinks:
@@ -54,7 +57,7 @@ class ClientLinks:
         self.layout = layout
         self.udp_port = 0
         self.timeouts = P.Timeouts(login=c.login_timeout, handshake=c.handshake_timeout, keepalive=c.keepalive,
-                                   client=c.client_timeout)
+                                   pong=c.pong_timeout, client=c.client_timeout)
         self._clients: dict[int, Client] = {}
         self._pending_by_ip: dict[str, int] = {}
         self._sessions = 0
@@ -97,20 +100,29 @@ class ClientLinks:
 
     # -- control links ------------------------------------------------------------------------------
     def accept(self, peer: str, now: float) -> tuple[int | None, list]:
-        """A new TCP connection from ``peer``: its session (None: refused) and the actions."""
+        """A new TCP connection from ``peer``: its session (None: refused) and the actions.
+
+        Connections that have not proven their data address are a pool of their own, per address and
+        in all. When either is full, room is made by dropping a member that has made the least progress:
+        one that has said nothing (the oldest first), or one welcomed that has been silent for half a second
+        (a real client probes every 100 ms until it is proven, within milliseconds on a LAN). Only when no
+        one can go is the newcomer refused.
+        """
         cfg = self.cfg
-        if self._pending_by_ip.get(peer, 0) >= cfg.pending_per_address:
-            self.stats.busy += 1
-            return None, [Refuse(P.encode_control({"type": "error", "code": "busy",
-                                                   "reason": f"too many connections logging in from {peer}"}))]
         out: list = []
         pending = [cl for cl in self._clients.values() if not cl.logged_in]
-        if len(pending) >= cfg.max_pending:
-            # A full pool makes room by dropping its oldest member: an attacker must then open
-            # connections faster than a real client logs in to keep it out.
-            oldest = min(pending, key=lambda cl: cl.conn.created)
+        for pool, limit, what in (([cl for cl in pending if cl.peer == peer], cfg.pending_per_address,
+                                   f"too many connections logging in from {peer}"),
+                                  (pending, cfg.max_pending, "pre-login pool full")):
+            if len(pool) < limit:
+                continue
+            victim = self._evictable(pool, now)
+            if victim is None:
+                self.stats.busy += 1
+                return None, [Refuse(P.encode_control({"type": "error", "code": "busy", "reason": what}))]
             self.stats.pending_evicted += 1
-            out += self._drop(oldest, "pre-login pool full; oldest dropped", code="busy")
+            out += self._drop(victim, f"{what}; made room for a newer connection", code="busy")
+            pending.remove(victim)
         self._sessions = (self._sessions + 1) & 0xFFFFFFFF or 1
         conn = P.ServerConnection(secret=cfg.secret, now=now, session=self._sessions, timeouts=self.timeouts)
         client = Client(conn, peer)
@@ -118,6 +130,15 @@ class ClientLinks:
         self._pending_by_ip[peer] = self._pending_by_ip.get(peer, 0) + 1
         self.stats.clients_total += 1
         return conn.session, out + self._flush(client)
+
+    @staticmethod
+    def _evictable(pool: list, now: float):
+        """Of connections still logging in, the one to drop for a newcomer (None: none may go)."""
+        silent = [cl for cl in pool if cl.conn.state is P.State.CHALLENGED]
+        if silent:
+            return min(silent, key=lambda cl: cl.conn.created)
+        stalled = [cl for cl in pool if cl.conn.state is P.State.WELCOMED and now - cl.conn.last_heard > 0.5]
+        return min(stalled, key=lambda cl: cl.conn.created) if stalled else None
 
     def deadline(self, session: int) -> float:
         client = self._clients.get(session)
@@ -155,6 +176,10 @@ class ClientLinks:
                 client.performers = {self.roster.id_of(n) for n in ev.performers}
             return self._login(client, ev.name)
         if isinstance(ev, E.Proved):
+            if ev.first:
+                out = self._proved(client)
+                if out:
+                    return out
             self._targets = {}
             log.info("client %d (%s, %s) %s %s:%d", conn.session, conn.name, client.peer,
                      "streaming to" if ev.first else "moved to", ev.addr[0], ev.addr[1])
@@ -163,23 +188,36 @@ class ClientLinks:
             return self._drop(client, "said bye")
         return []
 
-    def _login(self, client: Client, name: str) -> list:
-        """Hello accepted: move from the pre-login pool to the clients, if there is room."""
+    def _room(self, client: Client) -> str | None:
+        """Why there is no room for ``client`` among the clients that stream (None: there is): only a
+        client whose data address is proven holds a slot, so hellos that never prove hold none."""
         cfg = self.cfg
-        ip = client.peer
-        self._unpend(client)
-        client.logged_in = True
-        logged = [c for c in self._clients.values() if c.logged_in and c is not client]
-        if len(logged) >= cfg.max_clients:
-            reason = f"the server is full ({cfg.max_clients} clients)"
-        elif sum(1 for c in logged if c.peer == ip) >= cfg.per_address:
-            reason = f"too many clients from {ip} (limit {cfg.per_address})"
-        else:
+        streaming = [c for c in self._clients.values() if c.logged_in and c is not client]
+        if len(streaming) >= cfg.max_clients:
+            return f"the server is full ({cfg.max_clients} clients)"
+        if sum(1 for c in streaming if c.peer == client.peer) >= cfg.per_address:
+            return f"too many clients from {client.peer} (limit {cfg.per_address})"
+        return None
+
+    def _login(self, client: Client, name: str) -> list:
+        """Hello accepted: the welcome, if there is room; the slot is the client's once it proves its address."""
+        reason = self._room(client)
+        if reason is None:
             client.conn.welcome(self.udp_port, self.layout())
-            log.info("client %d (%s, %s) joined", client.conn.session, name, ip)
+            log.info("client %d (%s, %s) joined", client.conn.session, name, client.peer)
             return []
         self.stats.busy += 1
         return self._drop(client, reason, code="busy")
+
+    def _proved(self, client: Client) -> list:
+        """Its data address proven: it takes a slot now, if one is left (several may have raced for it)."""
+        reason = self._room(client)
+        if reason is not None:
+            self.stats.busy += 1
+            return self._drop(client, reason, code="busy")
+        self._unpend(client)
+        client.logged_in = True
+        return []
 
     def expire(self, session: int, now: float) -> list:
         """The client's deadline passed: a ping, or a drop for a link that timed out."""
@@ -189,6 +227,10 @@ class ClientLinks:
         code = client.conn.tick(now)
         if code is None:
             return self._flush(client)
+        if code == "slow":
+            self.stats.slow_dropped += 1
+            return self._drop(client, f"not reading its control link (a ping unanswered for {self.cfg.pong_timeout:g} s)",
+                              code="slow", say=False)
         if client.conn.state is P.State.STREAMING:
             self.stats.timed_out += 1
             return self._drop(client, "client stopped answering", code="timeout")

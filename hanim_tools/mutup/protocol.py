@@ -28,6 +28,7 @@ import enum
 import hashlib
 import hmac
 import json
+import re
 import secrets
 import struct
 from dataclasses import dataclass
@@ -66,12 +67,29 @@ __all__ = [
 ]
 
 VERSION = 3
+MAX_REASON = 512  # characters of an error's reason (what a peer sent is cut shorter still: shown())
 MAX_CONTROL = 4096
 _LEN = struct.Struct(">H")
 
 
 # --------------------------------------------------------------------------
 # Control framing
+
+
+def shown(value, limit: int = 40) -> str:
+    """What a peer sent, as it may go into a log line or an error reason: its repr (control characters,
+    quotes and non-ASCII escaped), cut to ``limit`` characters."""
+    text = ascii(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+_UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
+
+
+def printable(text: str) -> str:
+    """``text`` with its control characters escaped (what a peer says may be shown on a terminal)."""
+    return _UNPRINTABLE.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256 else f"\\u{ord(m.group()):04x}",
+                            text)
 
 
 def encode_control(msg: dict) -> bytes:
@@ -146,7 +164,8 @@ class Timeouts:
 
     login: float = 2.0  # challenge to hello: the pre-login pool's deadline
     handshake: float = 5.0  # challenge to streaming
-    keepalive: float = 2.0  # a ping after this much silence
+    keepalive: float = 1.5  # a ping this often while streaming
+    pong: float = 2.4  # a ping unanswered this long: the client does not read its control link (dropped)
     client: float = 6.0  # silence (TCP and UDP) after which the client is dropped
     token_interval: float = 0.25  # at most one token datagram per this interval and session
 
@@ -203,6 +222,7 @@ class ServerConnection(_Connection):
         self.created = now
         self.last_heard = now
         self.last_ping = now
+        self.awaiting: float | None = None  # when the oldest ping not answered yet went out
         self.name = ""
         self.addr: tuple | None = None  # the proven data address
         self._token: bytes | None = None
@@ -216,9 +236,12 @@ class ServerConnection(_Connection):
         events = []
         for msg in self._decoder.feed(data):
             self.last_heard = now
+            was = self.state
             ev = self._handle(msg)
             if ev is not None:
                 events.append(ev)
+            if was is not State.STREAMING and self.state is State.STREAMING:
+                self.last_ping = now  # the pings start with the stream
         return events
 
     def _handle(self, msg: dict):
@@ -228,11 +251,13 @@ class ServerConnection(_Connection):
                 raise RemoteProtocolError("hello after the handshake")
             version = msg.get("version")
             if version != VERSION:
-                raise RemoteProtocolError(f"protocol version {version!r} is not supported; this server speaks "
+                raise RemoteProtocolError(f"protocol version {shown(version)} is not supported; this server speaks "
                                           f"version {VERSION} (update the client)", code="version")
             name = msg.get("name", "")
             if not isinstance(name, str) or len(name) > MAX_NAME:
                 raise RemoteProtocolError(f"client name must be a string of at most {MAX_NAME} characters")
+            if _UNPRINTABLE.search(name):  # a name goes into log lines: no forged lines, no hidden text
+                raise RemoteProtocolError(f"client name {shown(name)} holds control characters")
             if self.secret is not None:
                 auth = msg.get("auth")
                 want = auth_digest(self.secret, self.nonce, name)
@@ -246,7 +271,7 @@ class ServerConnection(_Connection):
             self.name = name
             return Hello(name, tuple(perf) if perf is not None else None)
         if self.state is State.CHALLENGED:
-            raise RemoteProtocolError(f"{kind!r} before hello")
+            raise RemoteProtocolError(f"{shown(kind)} before hello")
         if kind == "prove":
             return self._prove(msg.get("token"))
         if kind == "status":
@@ -254,7 +279,7 @@ class ServerConnection(_Connection):
         if kind == "reset":
             what, who = msg.get("kind", "full"), msg.get("performer", "")
             if what not in RESET_KINDS:
-                raise RemoteProtocolError(f"reset kind {what!r} is not one of {', '.join(RESET_KINDS)}")
+                raise RemoteProtocolError(f"reset kind {shown(what)} is not one of {', '.join(RESET_KINDS)}")
             if not isinstance(who, str) or (who and not PERFORMER_NAME.match(who)):
                 raise RemoteProtocolError("reset's performer must be a performer name")
             return ResetRequest(what, who)
@@ -267,8 +292,9 @@ class ServerConnection(_Connection):
         if kind == "bye":
             return Bye(str(msg.get("reason", ""))[:200])
         if kind == "pong":
+            self.awaiting = None
             return Pong()
-        raise RemoteProtocolError(f"unknown control message {kind!r}")
+        raise RemoteProtocolError(f"unknown control message {shown(kind)}")
 
     def _prove(self, token) -> Proved | None:
         if not isinstance(token, str) or len(token) != 2 * D.KEY_SIZE:
@@ -313,6 +339,8 @@ class ServerConnection(_Connection):
 
     def ping(self, now: float) -> None:
         self.last_ping = now
+        if self.awaiting is None:
+            self.awaiting = now
         self._send({"type": "ping", "t": round(now, 3)})
 
     def status(self, data: dict) -> None:
@@ -337,11 +365,11 @@ class ServerConnection(_Connection):
             self._send({"type": "sensors", "rows": rows})
 
     def error(self, code: str, reason: str) -> None:
-        self._send({"type": "error", "code": code, "reason": reason})
+        self._send({"type": "error", "code": code, "reason": reason[:MAX_REASON]})
         self.close()
 
     def bye(self, reason: str) -> None:
-        self._send({"type": "bye", "reason": reason})
+        self._send({"type": "bye", "reason": reason[:MAX_REASON]})
         self.close()
 
     # -- time ----------------------------------------------------------------
@@ -352,10 +380,12 @@ class ServerConnection(_Connection):
             return self.created + min(t.login, t.handshake)
         if self.state is not State.STREAMING:
             return self.created + t.handshake
-        return min(max(self.last_heard, self.last_ping) + t.keepalive, self.last_heard + t.client)
+        when = min(self.last_ping + t.keepalive, self.last_heard + t.client)
+        return when if self.awaiting is None else min(when, self.awaiting + t.pong)
 
     def tick(self, now: float) -> str | None:
-        """Send a ping when due; the refusal code ('timeout') when the link has timed out, else None."""
+        """Send a ping when due; the refusal code when the link has timed out ('timeout': silent; 'slow': a
+        ping unanswered, so it does not read what it is sent), else None."""
         t = self.timeouts
         if self.state is State.CLOSED:
             return None
@@ -363,7 +393,9 @@ class ServerConnection(_Connection):
             return "timeout" if now >= self.next_deadline() else None
         if now >= self.last_heard + t.client:
             return "timeout"
-        if now >= max(self.last_heard, self.last_ping) + t.keepalive:
+        if self.awaiting is not None and now >= self.awaiting + t.pong:
+            return "slow"  # it sends (requests, probes) but does not read: what it is sent piles up
+        if now >= self.last_ping + t.keepalive:
             self.ping(now)
         return None
 
@@ -396,7 +428,7 @@ class ClientConnection(_Connection):
         if kind == "challenge" and not self._challenged:
             self._challenged = True
             if msg.get("version") != VERSION:
-                raise RemoteProtocolError(f"the server speaks protocol {msg.get('version')!r}, this client "
+                raise RemoteProtocolError(f"the server speaks protocol {shown(msg.get('version'))}, this client "
                                           f"{VERSION}", code="version")
             if msg.get("auth") and self.secret is None:
                 raise RemoteProtocolError("the server requires a shared secret (--secret)", code="auth")
@@ -413,9 +445,9 @@ class ClientConnection(_Connection):
                 raise RemoteProtocolError(f"welcome in state {self.state.value}")
             session, port = msg.get("session"), msg.get("udp_port")
             if type(session) is not int or not 0 <= session < 1 << 32:
-                raise RemoteProtocolError(f"welcome's session {session!r} is not a session number")
+                raise RemoteProtocolError(f"welcome's session {shown(session)} is not a session number")
             if not is_port(port):
-                raise RemoteProtocolError(f"welcome's udp_port {port!r} is not a port number")
+                raise RemoteProtocolError(f"welcome's udp_port {shown(port)} is not a port number")
             try:
                 key = bytes.fromhex(msg.get("probe"))
             except (TypeError, ValueError):
@@ -435,16 +467,16 @@ class ClientConnection(_Connection):
             self._send({"type": "pong"})
             return None
         if kind == "error" or kind == "busy":
-            return Refused(str(msg.get("code", "busy" if kind == "busy" else "protocol"))[:32],
-                           str(msg.get("reason", ""))[:500])
+            return Refused(printable(str(msg.get("code", "busy" if kind == "busy" else "protocol"))[:32]),
+                           printable(str(msg.get("reason", ""))[:MAX_REASON]))
         if kind == "bye":
-            return ServerBye(str(msg.get("reason", ""))[:500])
+            return ServerBye(printable(str(msg.get("reason", ""))[:MAX_REASON]))
         if kind == "status":
             return StatusReport(ServerStatus.from_json(msg))
         if kind == "upstream":
             state = msg.get("state")
             if state not in ("connected", "down"):
-                raise RemoteProtocolError(f"upstream state {str(state)[:32]!r} is neither connected nor down")
+                raise RemoteProtocolError(f"upstream state {shown(state)} is neither connected nor down")
             return Upstream(state, str(msg.get("reason", ""))[:200])
         if kind == "reset":
             notice = ResetNotice.from_json(msg)
@@ -458,7 +490,7 @@ class ClientConnection(_Connection):
             if pending is None:
                 raise RemoteProtocolError("malformed reset_pending message")
             return pending
-        raise RemoteProtocolError(f"unknown control message {kind!r}")
+        raise RemoteProtocolError(f"unknown control message {shown(kind)}")
 
     # -- what the client sends ------------------------------------------------
     def probe_datagram(self) -> bytes:

@@ -6,6 +6,12 @@ the clients: :class:`~.events.ResetPending` notices while it counts or waits, th
 take at the current frame. The server feeds it the sensors' latest orientations so that, with
 ``when_still``, the reset waits until every live sensor turned less than ``still_degrees`` over
 ``still_window`` seconds, or gives up after ``still_timeout``.
+
+A countdown cannot be blocked: while one is pending, a new request replaces it only if it is of a
+stronger kind (yaw < mounting < full) or comes from an operator; any other request joins it (the
+reset asked for is coming) and is told so, not everyone. So one client asking twice a second can
+neither cancel an honest reset nor keep one from being taken, and each countdown sends at most
+four notices to everyone: counting, two escalations, and the end.
 """
 
 from __future__ import annotations
@@ -17,7 +23,9 @@ import numpy as np
 
 from hanim_tools.mutup.events import ResetPending
 
-__all__ = ["ResetScheduler", "Take"]
+__all__ = ["ResetScheduler", "Take", "Joined", "STRENGTH"]
+
+STRENGTH = {"yaw": 0, "mounting": 1, "full": 2}
 
 
 @dataclass(frozen=True)
@@ -26,6 +34,17 @@ class Take:
 
     kind: str
     by: str
+
+
+@dataclass(frozen=True)
+class Joined:
+    """The request was not taken on its own: a countdown of an equal or stronger kind is pending."""
+
+    kind: str
+    by: str
+    pending: str  # the kind counting down
+    pending_by: str
+    remaining: float  # seconds until it is due
 
 
 class ResetScheduler:
@@ -48,10 +67,13 @@ class ResetScheduler:
     def pending(self) -> bool:
         return self._kind is not None
 
-    def request(self, kind: str, by: str, now: float) -> list:
-        """A reset asked for; a reset already pending is cancelled (the latest request wins)."""
+    def request(self, kind: str, by: str, now: float, operator: bool = False) -> list:
+        """A reset asked for. While one is pending, a stronger kind or an ``operator`` replaces it (the
+        pending one is cancelled); any other request joins it (:class:`Joined`)."""
         out: list = []
         if self._kind is not None:
+            if not operator and STRENGTH[kind] <= STRENGTH[self._kind]:
+                return [Joined(kind, by, self._kind, self._by, max(0.0, self._due - now))]
             out.append(ResetPending(self._kind, self._by, 0.0, "cancelled", f"replaced by a {kind} reset from {by}"))
         if self.delay == 0 and not self.when_still:
             self._kind = None

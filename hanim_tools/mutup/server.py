@@ -344,7 +344,8 @@ class MutupServer:
             while core.has(session):
                 now = time.monotonic()
                 try:
-                    data = await asyncio.wait_for(reader.read(4096), max(0.01, core.deadline(session) - now))
+                    async with asyncio.timeout(max(0.01, core.deadline(session) - now)):
+                        data = await reader.read(4096)
                 except asyncio.TimeoutError:
                     data = None
                 now = time.monotonic()
@@ -357,7 +358,8 @@ class MutupServer:
                     self._run(core.receive(session, data, now))
                 if not core.has(session):
                     break
-                await asyncio.wait_for(writer.drain(), self.cfg.write_timeout)
+                async with asyncio.timeout(self.cfg.write_timeout):
+                    await writer.drain()
         except asyncio.TimeoutError:
             self._run(core.slow(session, "its control link did not drain in time"))
         except (ConnectionError, OSError) as exc:
