@@ -6,15 +6,15 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import struct
-import subprocess
 import time
 
 import numpy as np
 import pytest
 
 from hanim_tools import quat
-from hanim_tools.adapters import slimevr
+from hanim_tools.adapters import slimevr, trackers
 from hanim_tools.adapters.slimevr_input import SlimeVRInput
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.client import MutupClient
@@ -22,7 +22,7 @@ from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, STATUS_STALE
 from hanim_tools.mutup.server import MutupServer, ServerConfig
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .helpers import BIN, free_ports
+from .helpers import Process, free_ports
 from .slimevr_emulator import EmulatedTracker
 
 MAC_A = bytes.fromhex("AABBCC000001")
@@ -59,7 +59,7 @@ def test_the_parser_reads_what_the_firmware_sends_and_survives_anything():
 
 
 def test_tracker_set_handshakes_acks_and_drops_what_it_should():
-    ts = slimevr.TrackerSet(ANDY15_NAMES, {("AA:BB:CC:00:00:01", 1): "l_elbow"})
+    ts = trackers.TrackerSet(ANDY15_NAMES, {("AA:BB:CC:00:00:01", 1): "l_elbow"})
     tr = EmulatedTracker(MAC_A, 2)
     addr = ("10.0.0.5", 5000)
     try:
@@ -82,6 +82,112 @@ def test_tracker_set_handshakes_acks_and_drops_what_it_should():
             ts.assign(("AA:BB:CC:00:00:01", 0), "tail")
     finally:
         tr.close()
+
+
+def _board(k: int) -> EmulatedTracker:
+    return EmulatedTracker(bytes.fromhex("0000CC") + k.to_bytes(3, "big"))
+
+
+def test_the_board_table_cannot_be_filled_for_good_nor_heartbeats_amplify():
+    """Issue 21, item 9: 100 handshakes from 100 ports filled the 64-board table for good (a real tracker
+    refused 60 s later), and heartbeats sent back 25 KB for 4.9 KB received."""
+    ts = trackers.TrackerSet(ANDY15_NAMES, {("AA:BB:CC:00:00:02", 0): "l_elbow"})
+    junk, more = [_board(k) for k in range(100)], [_board(100 + k) for k in range(100)]
+    real, known = EmulatedTracker(MAC_A), EmulatedTracker(MAC_B)
+    bytes_in = bytes_out = 0
+    try:
+        # one address, 100 source ports: the handshake rate and the per-address limit hold it to 16 boards
+        for k, b in enumerate(junk):
+            hello = b.handshake()
+            bytes_in += len(hello)
+            bytes_out += sum(len(d) for d, _ in ts.feed(hello, ("10.0.0.66", 20000 + k), 0.0))
+        assert len(ts.devices) == 16 and ts.stats.handshakes_limited >= 60
+        # 100 addresses, one handshake each: the table fills (64), and a new tracker must wait ...
+        for k, b in enumerate(more):
+            hello = b.handshake()
+            bytes_in += len(hello)
+            bytes_out += sum(len(d) for d, _ in ts.feed(hello, (f"10.0.1.{k}", 30000), 0.1))
+        assert len(ts._by_ident) == trackers.MAX_DEVICES
+        assert ts.feed(real.handshake(), ("10.0.0.5", 5000), 0.5) == [] and ts.stats.refused > 0
+        # ... but an assigned MAC gets in at once, in place of a board nobody assigned
+        assert ts.feed(known.handshake(), ("10.0.0.6", 5000), 0.5) == [(slimevr.HANDSHAKE_REPLY, ("10.0.0.6", 5000))]
+        for t in np.arange(0.5, 60.0, 0.5):
+            bytes_out += sum(len(d) for d, a in ts.tick(t) if a[0] != "10.0.0.6")
+        # the junk sent nothing after its handshake: one heartbeat each at most, never more bytes than it sent
+        assert bytes_out <= bytes_in
+        # lost after 3 s, forgotten after 30: the new tracker gets in 4 s on (60 s before: still refused)
+        ts2 = trackers.TrackerSet(ANDY15_NAMES)
+        for k, b in enumerate(junk):
+            ts2.feed(b.handshake(), (f"10.0.1.{k}", 30000), 0.0)
+        assert ts2.feed(real.handshake(), ("10.0.0.5", 5000), 1.0) == []
+        assert ts2.feed(real.handshake(), ("10.0.0.5", 5000), 4.0) == [(slimevr.HANDSHAKE_REPLY, ("10.0.0.5", 5000))]
+        ts2.feed(real.rotation(0, (1, 0, 0, 0)), ("10.0.0.5", 5000), 39.0)
+        ts2.tick(40.0)
+        assert len(ts2._by_ident) == 1 and ts2.stats.forgotten == trackers.MAX_DEVICES
+    finally:
+        for b in [*junk, *more, real, known]:
+            b.close()
+
+
+def test_a_packet_number_cannot_freeze_a_tracker():
+    """Issue 21, item 10: one spoofed heartbeat numbered 2^64-1 kept a joint stale for 32.8 s."""
+    ts = trackers.TrackerSet(ANDY15_NAMES, {(MAC_A.hex(":").upper(), 0): "l_elbow"})
+    tr, addr, k = EmulatedTracker(MAC_A), ("10.0.0.5", 5000), ANDY15_NAMES.index("l_elbow")
+    try:
+        ts.feed(tr.handshake(), addr, 0.0)
+        t = 0.0
+
+        def run(seconds: float) -> list[bool]:
+            nonlocal t
+            live = []
+            for _ in range(int(seconds * 100)):
+                t += 0.01
+                ts.feed(tr.rotation(0, (1, 0, 0, 0)), addr, t)
+                live.append(bool(ts.joint_state(t)[2][k]))
+            return live
+
+        assert all(run(0.5)[1:])
+        ts.feed(struct.pack(">IQ", 0, 2 ** 64 - 1), addr, t)  # one forged heartbeat
+        assert all(run(0.5)) and ts.stats.jumps == 1  # not taken: the tracker never goes stale
+        for n in (2 ** 63, 2 ** 63 + 1):  # two forged, the second going on from the first: taken
+            ts.feed(struct.pack(">IQ", 0, n), addr, t)
+        live = run(1.0)
+        # its own packets are followed again after RESYNC (0.2 s): stale for a moment at most
+        assert ts.stats.resyncs == 2 and live[-1] and sum(live) >= 95  # the forged pair, then its own
+        tr.number = 0  # the firmware restarted without a handshake: its numbers start again
+        live = run(1.0)
+        assert all(live[30:]) and ts.stats.resyncs == 3
+    finally:
+        tr.close()
+
+
+def test_a_mac_takeover_is_logged_shown_and_refused_when_pinned(caplog):
+    """Issue 21, item 11: a handshake with another tracker's MAC from a new port took over its joint
+    silently (71 of 71 frames carried the attacker's rotation)."""
+    mac = MAC_A.hex(":").upper()
+    real, fake = EmulatedTracker(MAC_A), EmulatedTracker(MAC_A)
+    a, b, k = ("10.0.0.5", 5000), ("10.0.0.99", 6000), ANDY15_NAMES.index("l_elbow")
+    try:
+        for pin in (False, True):
+            ts = trackers.TrackerSet(ANDY15_NAMES, {(mac, 0): "l_elbow"}, pin=pin)
+            ts.feed(real.handshake(), a, 0.0)
+            ts.feed(real.rotation(0, (1, 0, 0, 0)), a, 0.5)
+            with caplog.at_level(logging.WARNING):
+                caplog.clear()
+                took = ts.feed(fake.handshake(), b, 1.0)
+            assert ts.stats.takeovers == 1 and "10.0.0.5:5000" in caplog.text and "10.0.0.99:6000" in caplog.text
+            ts.feed(fake.rotation(0, _q((0, 0, 1), 1.0)), b, 1.01)
+            ts.feed(real.rotation(0, (1, 0, 0, 0)), a, 1.02)
+            q = ts.joint_state(1.03)[0][k]
+            if not pin:  # taken, but said on the log and on the page
+                assert took and np.allclose(q, _q((0, 0, 1), 1.0))
+                assert "moved from 10.0.0.5:5000" in ts.trackers(1.1)[0]["warning"]
+            else:  # refused: the real tracker keeps its joint until its address has been silent for 3 s
+                assert took == [] and np.allclose(q, (1, 0, 0, 0)) and "pinned" in caplog.text
+                assert ts.feed(fake.handshake(), b, 5.1) == [(slimevr.HANDSHAKE_REPLY, b)]
+    finally:
+        real.close()
+        fake.close()
 
 
 async def _drive(trackers, seconds, quats_of, stop=None):
@@ -222,12 +328,10 @@ def test_hanim_serve_input_slimevr_from_the_command_line(tmp_path):
     base = free_ports(2)
     trackers = tmp_path / "trackers.json"
     trackers.write_text(json.dumps({"trackers": [{"tracker": "AA:BB:CC:00:00:01/0", "joint": "r_elbow"}]}))
-    serve = subprocess.Popen([str(BIN / "hanim-serve"), "--input", "slimevr", "--port", str(base), "--tracker-port",
-                              str(base + 1), "--trackers", str(trackers), "--reset-delay", "0"],
-                             stderr=subprocess.PIPE, text=True)
+    serve = Process("hanim-serve", "--input", "slimevr", "--port", base, "--tracker-port", base + 1, "--trackers",
+                    trackers, "--reset-delay", "0")
 
     async def main():
-        await asyncio.sleep(1.0)
         tr = EmulatedTracker(MAC_A, 1, ("127.0.0.1", base + 1))
         client = MutupClient("127.0.0.1", base, name="cli-test", reconnect=False)
         frames = []
@@ -239,15 +343,15 @@ def test_hanim_serve_input_slimevr_from_the_command_line(tmp_path):
         return frames, client.layout
 
     try:
+        serve.wait_line("listening on")
         frames, layout = asyncio.run(asyncio.wait_for(main(), 30))
     finally:
-        serve.send_signal(2)
-        _, err = serve.communicate(timeout=10)
+        rc, err = serve.stop()
     k = ANDY15_NAMES.index("r_elbow")
     live = [f for f in frames if f.status[k] == 0]
     assert len(live) > 50 and np.allclose(live[-1].quats[k], _q((0, 1, 0), 0.3), atol=1e-6)
     assert layout.calibrated is True
-    assert serve.returncode == 0 and "Traceback" not in err
+    assert rc == 0 and "Traceback" not in err
     assert "SlimeVR tracker AA:BB:CC:00:00:01 (firmware 0.6.1) connected" in err
     assert "nominal" not in err.lower()
 

@@ -34,22 +34,20 @@ from __future__ import annotations
 import json
 import math
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-import numpy as np
 
 from hanim_tools.errors import HanimError
 
 __all__ = [
     "PORT", "HANDSHAKE_REPLY", "Handshake", "Rotation", "Accel", "Battery", "SensorInfo", "Ping", "Heartbeat",
-    "FeatureFlags", "UserAction", "parse", "TrackerSet", "TrackerId", "load_assignments", "dump_assignments",
+    "FeatureFlags", "UserAction", "parse", "TrackerId", "load_assignments", "dump_assignments",
     "USER_RESETS", "parse_tracker_id", "tracker_key",
 ]
 
 PORT = 6969
 HANDSHAKE_REPLY = b"\x03Hey OVR =D 5"
 USER_RESETS = {2: "full", 3: "yaw", 4: "mounting"}
-MAX_DEVICES = 64
 MAX_SENSORS_PER_DEVICE = 32
 
 _HEAD = struct.Struct(">IQ")
@@ -237,199 +235,6 @@ TrackerId = tuple[str, int]  # (MAC, or the address when a tracker has none; sen
 
 def tracker_key(t: TrackerId) -> str:
     return f"{t[0]}/{t[1]}"
-
-
-@dataclass
-class _Sensor:
-    status: int = 1
-    quat: tuple | None = None
-    last: float = -math.inf
-    rotations: int = 0
-
-
-@dataclass
-class _Device:
-    ident: str
-    addr: tuple
-    firmware: str
-    board: int
-    last_heard: float
-    number: int = 0
-    battery: float | None = None
-    sensors: dict[int, _Sensor] = field(default_factory=dict)
-
-
-@dataclass
-class TrackerStats:
-    datagrams: int = 0
-    bad: int = 0  # malformed
-    unknown: int = 0  # from an address that made no handshake
-    out_of_order: int = 0
-    refused: int = 0  # over the device limit
-    reconnects: int = 0
-
-
-class TrackerSet:
-    """SlimeVR trackers, sans-I/O: datagrams and the time in; replies, orientations per joint out.
-
-    ``joints``: the skeleton's joint names (frame order). ``assignments`` maps a tracker
-    (MAC, sensor id) to a joint name, or with several ``performers`` to ``"performer/joint"``. A sensor is live while it sent a rotation in the last
-    ``stale_after`` seconds; a device heard from for ``timeout`` seconds is lost (its trackers
-    stay assigned and come back when it does).
-    """
-
-    def __init__(self, joints, assignments: dict[TrackerId, str] | None = None, *, stale_after: float = 0.2,
-                 timeout: float = 3.0, performers: list[str] | None = None) -> None:
-        self.joints = list(joints)
-        # Several performers (tracker sets): a tracker goes on "performer/joint".
-        self.performers = list(performers) if performers and len(performers) > 1 else None
-        self.targets = ([f"{p}/{j}" for p in self.performers for j in self.joints] if self.performers
-                        else list(self.joints))
-        self.stale_after = stale_after
-        self.timeout = timeout
-        self.devices: dict[tuple, _Device] = {}  # by address
-        self._by_ident: dict[str, _Device] = {}
-        self.assignments: dict[TrackerId, str] = {}
-        for t, j in (assignments or {}).items():
-            self.assign(t, j)
-        self.stats = TrackerStats()
-        self.user_resets: list[tuple[str, str]] = []  # (kind, tracker) asked by a tracker's button
-        self._last_beat = -math.inf
-
-    # -- assignment ------------------------------------------------------------------------------
-    def assign(self, tracker: TrackerId, joint: str | None) -> None:
-        """Put a tracker on a joint (None: take it off); a joint holds one tracker."""
-        if joint is not None and joint not in self.targets:
-            hint = "a performer/joint such as " + self.targets[0] if self.performers else ", ".join(self.joints)
-            raise HanimError(f"no joint {joint!r} in the skeleton ({hint})")
-        self.assignments = {t: j for t, j in self.assignments.items() if t != tracker and j != joint}
-        if joint is not None:
-            self.assignments[tracker] = joint
-
-    # -- datagrams -------------------------------------------------------------------------------
-    def feed(self, data: bytes, addr: tuple, now: float) -> list[tuple[bytes, tuple]]:
-        """One datagram from ``addr``; returns the replies to send (bytes, address)."""
-        self.stats.datagrams += 1
-        try:
-            number, packets = parse(data)
-        except (ValueError, struct.error, UnicodeDecodeError):
-            self.stats.bad += 1
-            return []
-        dev = self.devices.get(addr)
-        out: list[tuple[bytes, tuple]] = []
-        hello = next((p for p in packets if isinstance(p, Handshake)), None)
-        if hello is not None:
-            dev = self._handshake(hello, addr, now)
-            if dev is None:
-                return []
-            out.append((HANDSHAKE_REPLY, addr))
-        elif dev is None:
-            self.stats.unknown += 1
-            return []
-        elif number != 0 and number <= dev.number:
-            self.stats.out_of_order += 1
-            return []
-        else:
-            dev.number = max(dev.number, number)
-        dev.last_heard = now
-        for p in packets:
-            if isinstance(p, Rotation):
-                if p.data_type != 1 or not 0 <= p.sensor < MAX_SENSORS_PER_DEVICE:
-                    continue
-                s = dev.sensors.setdefault(p.sensor, _Sensor())
-                s.quat, s.last = p.quat, now
-                s.rotations += 1
-            elif isinstance(p, SensorInfo):
-                if 0 <= p.sensor < MAX_SENSORS_PER_DEVICE:
-                    dev.sensors.setdefault(p.sensor, _Sensor()).status = p.status
-                out.append((sensor_info_ack(p.sensor, p.status), addr))
-            elif isinstance(p, Battery):
-                if math.isfinite(p.level):
-                    dev.battery = min(max(p.level, 0.0), 1.0)
-            elif isinstance(p, Ping):
-                pass
-            elif isinstance(p, FeatureFlags):
-                out.append((feature_flags_reply(), addr))
-            elif isinstance(p, UserAction) and p.action in USER_RESETS:
-                self.user_resets.append((USER_RESETS[p.action], dev.ident))
-        return out
-
-    def _handshake(self, h: Handshake, addr: tuple, now: float) -> _Device | None:
-        ident = h.mac or f"{addr[0]}:{addr[1]}"
-        dev = self._by_ident.get(ident)
-        if dev is not None:
-            if dev.addr != addr:
-                self.devices.pop(dev.addr, None)
-                dev.addr = addr
-            self.stats.reconnects += 1
-        else:
-            if len(self._by_ident) >= MAX_DEVICES:
-                self.stats.refused += 1
-                return None
-            dev = _Device(ident, addr, h.firmware[:64], h.board, now)
-            self._by_ident[ident] = dev
-        dev.number, dev.last_heard, dev.firmware = 0, now, h.firmware[:64]
-        old = self.devices.get(addr)
-        if old is not None and old is not dev:
-            self.devices.pop(addr)
-        self.devices[addr] = dev
-        if h.protocol < 9 and h.mac is not None:  # old firmware sends no sensor info: it has sensor 0
-            dev.sensors.setdefault(0, _Sensor())
-        return dev
-
-    def tick(self, now: float) -> list[tuple[bytes, tuple]]:
-        """Heartbeats to every device heard from lately, every 0.5 s (a tracker waits 3 s for one)."""
-        if now - self._last_beat < 0.5:
-            return []
-        self._last_beat = now
-        return [(heartbeat(), d.addr) for d in self.devices.values() if now - d.last_heard < self.timeout * 10]
-
-    # -- what the skeleton gets --------------------------------------------------------------------
-    def joint_state(self, now: float, performer: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per joint (frame order) of one performer (with several): quaternions (n, 4), seen (n,) and
-        live (n,) as bools."""
-        n = len(self.joints)
-        q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
-        seen = np.zeros(n, dtype=bool)
-        live = np.zeros(n, dtype=bool)
-        for (ident, sensor), target in self.assignments.items():
-            who, _, joint = target.rpartition("/")
-            if self.performers and who != performer:
-                continue
-            dev = self._by_ident.get(ident)
-            s = dev.sensors.get(sensor) if dev else None
-            if s is None or s.quat is None:
-                continue
-            k = self.joints.index(joint)
-            q[k], seen[k] = s.quat, True
-            live[k] = now - s.last <= self.stale_after and now - dev.last_heard <= self.timeout
-        return q, seen, live
-
-    def performers_of(self, ident: str) -> list[str]:
-        """The performers a board's trackers are on (with several performers)."""
-        return sorted({target.rpartition("/")[0] for (i, _), target in self.assignments.items() if i == ident})
-
-    def trackers(self, now: float) -> list[dict]:
-        """Every tracker known or assigned, for the page's panel: its id, joint, state, battery."""
-        rows = []
-        known: set[TrackerId] = set()
-        for dev in self._by_ident.values():
-            lost = now - dev.last_heard > self.timeout
-            for sid, s in sorted(dev.sensors.items()):
-                t = (dev.ident, sid)
-                known.add(t)
-                joint = self.assignments.get(t)
-                fresh = now - s.last <= self.stale_after
-                state = ("lost" if lost else "error" if s.status == 2 else "live" if fresh else "stale"
-                         if s.quat is not None else "waiting")
-                rows.append({"id": tracker_key(t), "joint": joint, "state": state, "assigned": joint is not None,
-                             "battery": None if dev.battery is None else round(dev.battery, 2),
-                             "firmware": dev.firmware})
-        for t, joint in self.assignments.items():
-            if t not in known:
-                rows.append({"id": tracker_key(t), "joint": joint, "state": "not seen", "assigned": True,
-                             "battery": None, "firmware": ""})
-        return rows
 
 
 def parse_tracker_id(text: str) -> TrackerId:

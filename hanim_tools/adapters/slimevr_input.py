@@ -1,7 +1,7 @@
 """The asyncio side of SlimeVR input: a UDP socket on port 6969, a source of a MUTUP server.
 
 The trackers' orientations are fused already, so the server's estimator is skipped: this input
-keeps a :class:`~.slimevr.TrackerSet`, answers the trackers, and hands the server each assigned
+keeps a :class:`~.trackers.TrackerSet`, answers the trackers, and hands the server each assigned
 joint's latest orientation per tick (the server's rate) for each performer; the server's body solves
 the pose (joints without a tracker follow its rules). A joint whose tracker fell silent is stale, one
 without a tracker not seen. Buttons on a tracker ask
@@ -21,7 +21,8 @@ import numpy as np
 
 from hanim_tools import files
 from hanim_tools.adapters import cancel_and_wait
-from hanim_tools.adapters.slimevr import PORT, TrackerSet, dump_assignments, parse_tracker_id
+from hanim_tools.adapters.slimevr import PORT, dump_assignments, parse_tracker_id
+from hanim_tools.adapters.trackers import TrackerSet
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup.udp import SourceFilter, drain, udp_socket
@@ -35,8 +36,9 @@ class SlimeVRInput:
     """SlimeVR trackers as the source of a server's performers (one tracker set each)."""
 
     def __init__(self, *, bind: str = "0.0.0.0", port: int = PORT, assignments=None,
-                 save_path: str | Path | None = None) -> None:
+                 save_path: str | Path | None = None, pin: bool = False) -> None:
         self.bind, self.port = bind, port
+        self.pin = pin
         self.assignments = assignments
         self.save_path = Path(save_path) if save_path else None
         self.trackers: TrackerSet | None = None
@@ -54,7 +56,7 @@ class SlimeVRInput:
         self._sources = SourceFilter(cfg.sensor_sources)
         self.rate = cfg.rate_hz
         self.trackers = TrackerSet(cfg.names, self.assignments, stale_after=cfg.stale_after,
-                                   performers=feed.roster.names)
+                                   performers=feed.roster.names, pin=self.pin)
         try:
             sock = udp_socket(self.bind, self.port)
         except OSError as exc:
