@@ -10,15 +10,18 @@ import json
 import subprocess
 import time
 
+import nats
 import numpy as np
 import pytest
 
 from hanim_tools import quat
-from hanim_tools.adapters.nats_edge import Edge
+from hanim_tools.adapters.nats_edge import Edge, NatsClient
+from hanim_tools.adapters.nats_trust import Signer
 from hanim_tools.adapters.natsbus import NatsOptions, Publisher, connect, fetch_layout
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.client import MutupClient
-from hanim_tools.mutup.datagrams import STATUS_STALE
+from hanim_tools.mutup.core import ServerCore
+from hanim_tools.mutup.datagrams import STATUS_STALE, encode_frame
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
 
 from .helpers import BIN, Frames, Sensors, free_ports, until, wait_port
@@ -53,7 +56,8 @@ async def _edge(nats_urls, performers=("alice",)):
     layouts = [await fetch_layout(nc, "hanim", p) for p in performers]
     port = free_ports(1)
     lay = layouts[0]
-    edge = Edge(nc, list(performers), watchers=watchers)
+    edge = Edge(nc, list(performers), watchers=watchers,
+                origin_ids={p: la.roster.id_of(p) for p, la in zip(performers, layouts)})
     server = MutupServer(ServerConfig(port=port, layout="none", names=lay.names, parents=lay.parents,
                                       rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.calibrated,
                                       performers=tuple(PerformerSpec(p, shape=la.body_of(p))
@@ -368,3 +372,113 @@ def test_the_page_streams_a_performer_read_straight_from_nats(tmp_path):
         c.stop()
     assert status == "connected" and stale == []
     assert [x for x in console if x[0] in ("error", "pageerror")] == []
+
+
+def _rogue_frame(seq: int, performer: int, ts: int | None = None) -> bytes:
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (15, 1))
+    return encode_frame(seq, seq & 0xFFFF, ts or time.time_ns() // 1000, q, np.zeros(15, np.uint8),
+                        performer=performer, local=q, root=(9.0, 9.0, 9.0), calibrated=True)
+
+
+def test_nats_without_permissions_cannot_drive_an_edge_or_a_subscriber(cluster, caplog):
+    """Issue 21, item 12: with no permissions on NATS, a rogue's 300 well-formed frames for an unknown
+    performer reached edge clients, 5,000 reset events became 5,000 relayed resets, 2,000 .control
+    requests became 3,751 countdown notices, and one 3-joint layout event crashed the direct subscriber."""
+    async def main():
+        server, pub, sensors = await _origin([cluster.urls[0]])
+        eserver, edge, port = await _edge([cluster.urls[1]])
+        direct = NatsClient(NatsOptions([cluster.urls[2]], name="direct"), "alice")
+        sensors[0].start()
+        viewer = Frames(MutupClient("127.0.0.1", port, name="viewer"))
+        got_direct = Frames(direct)
+        await viewer.until(30)
+        await got_direct.until(30)
+        rogue = await nats.connect(cluster.urls[1])
+        for k in range(300):  # well-formed frames of a performer the origin does not have
+            await rogue.publish("hanim.alice.frames", _rogue_frame(10_000 + k, 7))
+        for k in range(5000):
+            await rogue.publish("hanim.alice.events", json.dumps(
+                {"type": "reset", "seq": k, "by": "rogue", "kind": "full", "performer": "alice"}).encode())
+        three = ServerConfig(names=("hips", "spine", "head"), parents=(-1, 0, 1), layout="none",
+                             performers=(PerformerSpec("alice"),))
+        await rogue.publish("hanim.alice.events", json.dumps(
+            {"type": "layout", **ServerCore(three).layout().to_json()}).encode())  # a valid one, of 3 joints
+        for _ in range(2000):
+            await rogue.publish("hanim.alice.control", b'{"type": "reset", "kind": "full", "by": "rogue"}')
+        await rogue.flush()
+        await rogue.close()
+        n0, d0 = len(viewer.items), len(got_direct.items)
+        await viewer.until(n0 + 150)
+        await got_direct.until(d0 + 150)  # the direct subscriber streams on, with the origin's layout
+        layout = direct.layout
+        resets = viewer.client.take_resets()
+        pending = viewer.client.take_pending()
+        await sensors[0].stop()
+        frames, dframes = await viewer.close(), await got_direct.close()
+        await direct.close()
+        await edge.close()
+        await eserver.close()
+        await pub.close()
+        sensors[0].close()
+        await server.close()
+        return frames, dframes, resets, pending, layout, edge, pub
+
+    with caplog.at_level("WARNING"):
+        frames, dframes, resets, pending, layout, edge, pub = asyncio.run(asyncio.wait_for(main(), 60))
+    assert not [f for f in frames + dframes if f.root is not None and np.allclose(f.root, 9.0)]
+    assert len(resets) <= 8 and len(pending) <= 8  # 5,000 forged resets and 2,000 requests: a handful
+    assert layout.sensors == 15 and len(layout.names) == 15
+    assert edge.complain.total >= 5000 and pub.refused.total >= 1900
+    assert "Traceback" not in caplog.text
+    lines = [r for r in caplog.records if r.name.startswith("hanim_tools.adapters")]
+    assert len(lines) < 20  # one line per kind of refusal, not one per message
+
+
+def test_with_the_origins_key_an_edge_takes_only_what_the_origin_signed(cluster):
+    key = b"k" * 32
+
+    async def main():
+        base = free_ports(22)
+        server = MutupServer(ServerConfig(port=base + 21, sensor_port=base, status_interval=60, reset_delay=0.2))
+        await server.start()
+        nc = await connect(NatsOptions([cluster.urls[0]], name="origin", key=key))
+        pub = Publisher(server, nc, signer=Signer(key))
+        await pub.start()
+        sensors = Sensors(base)
+        watchers: list = []
+        enc = await connect(NatsOptions([cluster.urls[1]], name="edge"), watchers=watchers)
+        lay = await fetch_layout(enc, "hanim", "default", signer=Signer(key))
+        with pytest.raises(HanimError, match="signed"):  # a wrong key never gets a layout it trusts
+            await fetch_layout(enc, "hanim", "default", timeout=2.5, signer=Signer(b"x" * 32))
+        eport = free_ports(1)
+        edge = Edge(enc, ["default"], watchers=watchers, origin_ids={"default": 0}, signer=Signer(key))
+        eserver = MutupServer(ServerConfig(port=eport, layout="none", names=lay.names, parents=lay.parents,
+                                           rate_hz=lay.rate, calibrated=lay.calibrated, status_interval=60), [edge])
+        await eserver.start()
+        sensors.start()
+        viewer = Frames(MutupClient("127.0.0.1", eport, name="viewer"))
+        await viewer.until(20)
+        rogue = await nats.connect(cluster.urls[2])
+        for k in range(100):  # the right performer, well-formed, unsigned
+            await rogue.publish("hanim.default.frames", _rogue_frame(50_000 + k, 0))
+        await rogue.request("hanim.default.control", b'{"type": "reset", "kind": "full", "by": "rogue"}',
+                            timeout=2)
+        await rogue.close()
+        n0 = len(viewer.items)
+        await viewer.until(n0 + 50)
+        await viewer.client.request_reset("full")  # through the edge: signed with the key, taken
+        notices: list = []
+        await until(lambda: bool(notices.extend(viewer.client.take_resets()) or notices), 10, "the reset")
+        await sensors.stop()
+        frames = await viewer.close()
+        for x in (edge, eserver, pub):
+            await x.close()
+        sensors.close()
+        await server.close()
+        return frames, notices, edge, pub
+
+    frames, notices, edge, pub = asyncio.run(asyncio.wait_for(main(), 60))
+    assert frames and not [f for f in frames if f.root is not None and np.allclose(f.root, 9.0)]
+    assert edge.complain.counts.get("frames not signed with the origin's key refused") == 100
+    assert pub.refused.counts.get("unsigned or badly signed requests refused") == 1
+    assert notices[0].by == "viewer"

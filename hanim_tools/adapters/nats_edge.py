@@ -1,8 +1,12 @@
 """What reads from NATS: an edge (a MUTUP server's source, fed by an origin's subjects) and a direct
 subscriber (a performer's frames straight from NATS, with a MutupClient's interface).
 
-Edges validate what they take: a frame is a frame of the layout they serve, or nothing; events are
-parsed with the control link's bounds (docs/scaling.md says what NATS permissions must still guard).
+Neither takes anything on trust (NATS without permissions lets anyone publish anywhere): a frame is a
+frame of the layout and the performer they serve, not older than the last by more than a second, or
+nothing; events are parsed with the control link's bounds, resets and countdowns relayed at most two
+a second per performer and a reset once; with the origin's key (``NatsOptions.key``) only what the
+origin signed is taken (:mod:`.nats_trust`). Whatever arrives, the reader survives it with one log
+line per kind per 10 s. docs/scaling.md says what NATS permissions must still guard.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import time
 
 
 from hanim_tools.adapters import cancel_and_wait
+from hanim_tools.adapters.nats_trust import Bucket, Complaints, Signer
 from hanim_tools.adapters.natsbus import NatsOptions, connect, fetch_layout, parse_event, subjects
 from hanim_tools.errors import RemoteProtocolError
 from hanim_tools.mutup import datagrams as D
@@ -36,8 +41,12 @@ class Edge:
 
     decides_resets = True
 
-    def __init__(self, nc, performers: list[str], prefix: str = "hanim", watchers: list | None = None) -> None:
+    def __init__(self, nc, performers: list[str], prefix: str = "hanim", watchers: list | None = None, *,
+                 origin_ids: dict[str, int] | None = None, signer: Signer | None = None) -> None:
         self.nc = nc
+        self.signer = signer
+        self.origin_ids = dict(origin_ids or {})  # each performer's id at the origin (byte 5 of its frames)
+        self.complain = Complaints(log, "edge")
         if watchers is not None:
             watchers.append(self)  # told when NATS goes and comes back (connect's watchers)
         self.prefix = prefix
@@ -81,40 +90,88 @@ class Edge:
         if self._feed is not None:
             self._feed.upstream("connected", "")
 
+    def _refuse(self, what: str, now: float, detail: str = "") -> None:
+        self.bad += 1
+        self.complain(what, now, detail)
+
     def _frames(self, pid: int):
+        name = self._feed.roster.name_of(pid)
+        subject, expect = self.subjects[name]["frames"], self.origin_ids.get(name)
+        newest = [0, -float("inf")]  # the last frame's timestamp (µs), and when it came
+
         async def on(msg) -> None:
-            data = msg.data
+            now = time.monotonic()
             try:
-                f = D.decode_frame(data, self._n)  # what goes to the clients is a frame of a body, or nothing
-            except RemoteProtocolError:
-                self.bad += 1
-                return
-            if f.local is None:
-                self.bad += 1
-                return
-            self._heard[pid] = time.monotonic()
-            self._last[pid] = data
-            self._feed.frames(pid, [data], renumber=True)  # the origin's timestamp kept
-            self.frames += 1
+                why = self._frame(pid, subject, expect, newest, msg, now)
+            except Exception as exc:  # noqa: BLE001 - nothing from NATS may end the edge
+                why = f"a message that broke the reader ({exc.__class__.__name__})"
+            if why:
+                self._refuse(why, now)
 
         return on
 
+    def _frame(self, pid: int, subject: str, expect: int | None, newest: list, msg, now: float) -> str:
+        """Take one frame from NATS; what was wrong with it, or ''."""
+        data = msg.data
+        if self.signer is not None and not self.signer.verify(subject, data, msg.headers):
+            return "frames not signed with the origin's key refused"
+        try:
+            f = D.decode_frame(data, self._n)  # what goes to the clients is a frame of a body, or nothing
+        except RemoteProtocolError:
+            return "malformed frames refused"
+        if f.local is None:
+            return "frames without a pose refused"
+        if expect is not None and f.performer != expect:
+            return f"frames naming another performer than the origin's {expect} refused"
+        if f.timestamp_us < newest[0] - 1_000_000 and now - newest[1] < 2.0:
+            return "frames older than the last by more than 1 s refused (replayed?)"
+        newest[:] = [max(newest[0], f.timestamp_us), now]
+        self._heard[pid] = now
+        self._last[pid] = data
+        self._feed.frames(pid, [data], renumber=True)  # the origin's timestamp kept
+        self.frames += 1
+        return ""
+
     def _events(self, pid: int):
+        name = self._feed.roster.name_of(pid)
+        subject = self.subjects[name]["events"]
+        resets, countdowns, last = Bucket(2.0, 4.0), Bucket(2.0, 4.0), [None]
+
         async def on(msg) -> None:
+            now = time.monotonic()
+            try:
+                why = take(msg, now)
+            except Exception as exc:  # noqa: BLE001 - nothing from NATS may end the edge
+                why = f"a message that broke the reader ({exc.__class__.__name__})"
+            if why:
+                self._refuse(why, now)
+
+        def take(msg, now: float) -> str:
+            if self.signer is not None and not self.signer.verify(subject, msg.data, msg.headers):
+                return "events not signed with the origin's key refused"
             ev = parse_event(msg.data)
             if ev is None:
-                self.bad += 1
-                return
+                return "malformed events refused"
             kind = ev["type"]
             if kind == "reset":
                 notice = E.ResetNotice.from_json(ev)
-                if notice is not None:
-                    # The origin's frame number: the edge renumbers, so the reset is taken at its next frame.
-                    self._feed.relay_reset(pid, notice.kind, notice.by)
+                if notice is None:
+                    return "malformed reset events refused"
+                if (notice.seq, notice.kind) == last[0]:
+                    return ""  # told again: taken once
+                if not resets.take(now):
+                    return "resets over two a second not relayed"
+                last[0] = (notice.seq, notice.kind)
+                # The origin's frame number: the edge renumbers, so the reset is taken at its next frame.
+                self._feed.relay_reset(pid, notice.kind, notice.by)
             elif kind == "reset_pending":
                 pending = E.ResetPending.from_json(ev)
-                if pending is not None:
-                    self._feed.relay_pending(pid, pending)
+                if pending is None:
+                    return "malformed countdown events refused"
+                if not countdowns.take(now):
+                    return "countdowns over two a second not relayed"
+                self._feed.relay_pending(pid, pending)
+            return ""
 
         return on
 
@@ -136,11 +193,19 @@ class Edge:
 
     async def _request_reset(self, pid: int, kind: str, by: str) -> None:
         name = self._feed.roster.name_of(pid)
-        try:
-            await self.nc.request(self.subjects[name]["control"],
-                                  json.dumps({"type": "reset", "kind": kind, "by": by}).encode(), timeout=1.0)
-        except Exception as exc:  # noqa: BLE001 - the origin is away: say so, do not fail the client
-            log.warning("edge: reset of %s not passed to the origin: %s", name, exc)
+        await _ask_reset(self.nc, self.subjects[name]["control"], kind, by, self.signer, f"edge: reset of {name}")
+
+
+async def _ask_reset(nc, subject: str, kind: str, by: str, signer: Signer | None, what: str) -> None:
+    """A reset request to the origin (signed with its key, if there is one); a refusal is logged."""
+    data = json.dumps({"type": "reset", "kind": kind, "by": by}).encode()
+    try:
+        reply = await nc.request(subject, data, timeout=1.0, headers=signer.headers(subject, data) if signer else None)
+        answer = json.loads(reply.data) if 0 < len(reply.data) < 4096 else None
+        if isinstance(answer, dict) and answer.get("ok") is False:
+            log.warning("%s refused by the origin: %s", what, str(answer.get("error", ""))[:200])
+    except Exception as exc:  # noqa: BLE001 - the origin is away: say so, do not fail the client
+        log.warning("%s not passed to the origin: %s", what, exc)
 
 
 class NatsClient:
@@ -164,10 +229,12 @@ class NatsClient:
         self._pid = 0
         self._last_seq = 0
         self.nc = None
+        self.signer = opts.signer()
+        self.complain = Complaints(log, "NATS")
 
     async def start(self) -> None:
         self.nc = await connect(self.opts, on_down=self.connected.clear, on_up=self.connected.set)
-        self.layout = await fetch_layout(self.nc, self.opts.prefix, self.performer)
+        self.layout = await fetch_layout(self.nc, self.opts.prefix, self.performer, signer=self.signer)
         self._pid = self.layout.roster.id_of(self.performer) or 0
         self.receiver = D.FrameReceiver(self.layout.sensors)
         await self.nc.subscribe(self.subjects["frames"], cb=self._on_frame)
@@ -175,33 +242,67 @@ class NatsClient:
         self.connected.set()
 
     async def _on_frame(self, msg) -> None:
+        await self._guarded(self._frame, msg)
+
+    async def _on_event(self, msg) -> None:
+        await self._guarded(self._event, msg)
+
+    async def _guarded(self, take, msg) -> None:
+        """Whatever a message holds, the subscriber goes on: what was wrong is one line per kind per 10 s."""
+        now = time.monotonic()
+        try:
+            why = take(msg)
+        except Exception as exc:  # noqa: BLE001 - nothing from NATS may end the subscriber
+            why = f"a message that broke the reader ({exc.__class__.__name__})"
+        if why:
+            self.complain(why, now)
+
+    def _trusted(self, msg) -> bool:
+        return self.signer is None or self.signer.verify(msg.subject, msg.data, msg.headers)
+
+    def _frame(self, msg) -> str:
+        if not self._trusted(msg):
+            return "frames not signed with the origin's key refused"
         f = self.receiver.feed(msg.data)
         if f is None:
-            return
+            return ""  # counted by the receiver (bad, old)
+        if f.performer != self._pid:
+            return "frames naming another performer refused"
         self._last_seq = f.seq
         if self._queue.full():
             self._queue.get_nowait()
         self._queue.put_nowait(f)
+        return ""
 
-    async def _on_event(self, msg) -> None:
+    def _event(self, msg) -> str:
+        if not self._trusted(msg):
+            return "events not signed with the origin's key refused"
         ev = parse_event(msg.data)
         if ev is None:
-            return
+            return "malformed events refused"
         if ev["type"] == "reset":
             notice = E.ResetNotice.from_json(ev)
-            if notice is not None:
-                self._resets.append(notice)
-                del self._resets[:-16]
+            if notice is None:
+                return "malformed reset events refused"
+            self._resets.append(notice)
+            del self._resets[:-16]
         elif ev["type"] == "reset_pending":
             pending = E.ResetPending.from_json(ev)
-            if pending is not None:
-                self._pending.append(pending)
-                del self._pending[:-16]
+            if pending is None:
+                return "malformed countdown events refused"
+            self._pending.append(pending)
+            del self._pending[:-16]
         elif ev["type"] == "layout":
             try:
-                self.layout = E.Layout.from_json(ev)
+                layout = E.Layout.from_json(ev)
             except RemoteProtocolError:
-                pass
+                return "malformed layout events refused"
+            now = self.layout
+            if now is not None and (layout.names != now.names or layout.parents != now.parents
+                                    or layout.sensors != now.sensors):
+                return "layout events of another skeleton than the one streaming ignored"
+            self.layout = layout
+        return ""
 
     async def frames(self):
         if self.nc is None:
@@ -220,12 +321,7 @@ class NatsClient:
         return out
 
     async def request_reset(self, kind: str = "full", performer: str = "") -> None:
-        try:
-            await self.nc.request(self.subjects["control"],
-                                  json.dumps({"type": "reset", "kind": kind, "by": self.opts.name}).encode(),
-                                  timeout=1.0)
-        except Exception as exc:  # noqa: BLE001
-            log.warning("NATS: reset not passed to the origin: %s", exc)
+        await _ask_reset(self.nc, self.subjects["control"], kind, self.opts.name, self.signer, "NATS: reset")
 
     async def request_assign(self, tracker: str, joint: str) -> None:
         log.warning("NATS: trackers are assigned at the origin's hanim-serve")

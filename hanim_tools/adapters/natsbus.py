@@ -28,8 +28,10 @@ from dataclasses import dataclass
 import nats
 
 from hanim_tools.adapters import cancel_and_wait
+from hanim_tools.adapters.nats_trust import Bucket, Complaints, Signer
 from hanim_tools.errors import HanimError, RemoteProtocolError
 from hanim_tools.mutup import events as E
+from hanim_tools.mutup.protocol import printable
 
 __all__ = ["NatsOptions", "connect", "Publisher", "subjects", "fetch_layout", "parse_event"]
 
@@ -59,6 +61,10 @@ class NatsOptions:
     tls_key: str | None = None
     prefix: str = "hanim"
     name: str = "hanim-tools"
+    key: bytes | None = None  # shared by an origin and its edges: what the origin publishes is signed
+
+    def signer(self) -> Signer | None:
+        return Signer(self.key) if self.key else None
 
     def tls(self) -> ssl.SSLContext | None:
         if not (self.tls_ca or self.tls_cert or any(s.startswith("tls://") for s in self.servers)):
@@ -161,11 +167,14 @@ class Publisher:
     It listens to the server (``server.listeners``); frames go into a queue that one task publishes,
     so the server's data path never waits on NATS. A full queue drops the oldest (counted): NATS
     being slow must not hold the sensors. Resets asked for on ``.control`` go to the server's feed,
-    whose countdown decides, as for any client.
+    whose countdown decides, as for any client: at most one a performer per reset interval (the rest
+    answered "rate limited"), and with a ``signer`` only signed ones (what goes out is signed too).
     """
 
-    def __init__(self, server, nc, prefix: str = "hanim", queue_size: int = 4096) -> None:
+    def __init__(self, server, nc, prefix: str = "hanim", queue_size: int = 4096, signer: Signer | None = None) -> None:
         self.nc = nc
+        self.signer = signer
+        self.refused = Complaints(log, "NATS control")
         self.prefix = prefix
         self._server = server
         self._feed = server.feed
@@ -214,10 +223,11 @@ class Publisher:
 
     # -- NATS ----------------------------------------------------------------------------------------
     async def _publish_loop(self) -> None:
+        sign = self.signer
         while True:
             subject, data = await self._queue.get()
             try:
-                await self.nc.publish(subject, data)
+                await self.nc.publish(subject, data, headers=sign.headers(subject, data) if sign else None)
                 self.published += 1
             except Exception as exc:  # noqa: BLE001 - NATS down: nats-py buffers up to its pending limit
                 self.errors += 1
@@ -236,22 +246,34 @@ class Publisher:
 
     async def _layout_request(self, msg) -> None:
         if msg.reply:
-            await msg.respond(self._layout_bytes())
+            data = self._layout_bytes()
+            await self.nc.publish(msg.reply, data, headers=self.signer.headers(msg.reply, data) if self.signer else None)
 
     def _control(self, pid: int):
         name = self.roster.name_of(pid)
+        subject = self.subjects[pid]["control"]
+        bucket = Bucket(1.0 / max(self._server.cfg.reset_interval, 0.05), 2.0)
+
+        async def answer(msg, text: bytes) -> None:
+            if msg.reply:
+                await msg.respond(text)
 
         async def handle(msg) -> None:
+            now = asyncio.get_running_loop().time()
+            if self.signer is not None and not self.signer.verify(subject, msg.data, msg.headers):
+                self.refused("unsigned or badly signed requests refused", now)
+                return await answer(msg, b'{"ok":false,"error":"not signed with the origin\'s key"}')
+            if not bucket.take(now):
+                self.refused("requests over the rate refused", now, f"one per {self._server.cfg.reset_interval:g} s")
+                return await answer(msg, b'{"ok":false,"error":"rate limited"}')
             try:
                 req = json.loads(msg.data)
                 kind, by = req.get("kind", "full"), str(req.get("by", "nats"))[:E.MAX_NAME]
                 if req.get("type") != "reset" or kind not in E.RESET_KINDS:
                     raise ValueError("expected {type: reset, kind: full|yaw|mounting}")
-            except (ValueError, AttributeError, RecursionError) as exc:
-                if msg.reply:
-                    await msg.respond(json.dumps({"ok": False, "error": str(exc)[:200]}).encode())
-                return
-            log.info("%s reset of %s asked for over NATS by %s", kind, name, by)
+            except (ValueError, AttributeError, RecursionError, TypeError) as exc:
+                return await answer(msg, json.dumps({"ok": False, "error": str(exc)[:200]}).encode())
+            log.info("%s reset of %s asked for over NATS by %s", kind, name, printable(by))
             self._feed.request_reset(pid, kind, by)
             if msg.reply:
                 await msg.respond(b'{"ok":true}')
@@ -260,20 +282,29 @@ class Publisher:
 
 
 def parse_event(data: bytes) -> dict | None:
+    if len(data) > 65536:
+        return None
     try:
         ev = json.loads(data)
-    except ValueError:
+    except (ValueError, RecursionError):
         return None
     return ev if isinstance(ev, dict) and isinstance(ev.get("type"), str) else None
 
 
-async def fetch_layout(nc, prefix: str, performer: str, timeout: float = 3.0) -> E.Layout:
-    """The origin's layout for ``performer``: asked for, else the next layout event."""
+async def fetch_layout(nc, prefix: str, performer: str, timeout: float = 3.0, signer: Signer | None = None) -> E.Layout:
+    """The origin's layout for ``performer``: asked for, else the next layout event (with a ``signer``,
+    only a signed one)."""
     subj = subjects(prefix, performer)
+
+    def trusted(msg) -> bool:
+        return signer is None or signer.verify(msg.subject, msg.data, msg.headers)
+
     try:
         msg = await nc.request(subj["layout"], b"", timeout=1.0)
-        return E.Layout.from_json(json.loads(msg.data))
-    except (RemoteProtocolError, ValueError) as exc:
+        if trusted(msg):
+            return E.Layout.from_json(json.loads(msg.data))
+        log.warning("NATS: a layout reply for %s not signed with the origin's key: ignored", performer)
+    except (RemoteProtocolError, ValueError, RecursionError, TypeError) as exc:
         raise HanimError(f"NATS: the layout of {performer} is not usable: {exc}") from None
     except Exception:  # noqa: BLE001 - no responder (yet): wait for the periodic event
         pass
@@ -281,7 +312,7 @@ async def fetch_layout(nc, prefix: str, performer: str, timeout: float = 3.0) ->
 
     async def on(msg):
         ev = parse_event(msg.data)
-        if ev and ev["type"] == "layout" and not got.done():
+        if ev and ev["type"] == "layout" and not got.done() and trusted(msg):
             got.set_result(ev)
 
     sub = await nc.subscribe(subj["events"], cb=on)
@@ -290,7 +321,7 @@ async def fetch_layout(nc, prefix: str, performer: str, timeout: float = 3.0) ->
             ev = await got
     except asyncio.TimeoutError:
         raise HanimError(f"NATS: no origin publishes performer {performer!r} under {prefix}.{performer} "
-                         f"(no layout within {timeout:g} s)") from None
+                         f"(no {'signed ' if signer else ''}layout within {timeout:g} s)") from None
     finally:
         await sub.unsubscribe()
     try:

@@ -41,6 +41,10 @@ def add_nats(p: argparse.ArgumentParser) -> None:
     g.add_argument("--nats-tls-cert", metavar="FILE", help="client certificate, for servers that verify clients")
     g.add_argument("--nats-tls-key", metavar="FILE", help="the client certificate's key")
     g.add_argument("--nats-prefix", default="hanim", help="subject prefix (default hanim: hanim.<performer>.frames)")
+    g.add_argument("--nats-key", metavar="FILE",
+                   help="a key shared by an origin and its edges (16 bytes or more; or $HANIM_NATS_KEY): the origin "
+                   "signs what it publishes, edges and --nats subscribers take only what it signed, and the origin "
+                   "takes only signed reset requests (docs/scaling.md)")
 
 
 def nats_options(args, url: str, name: str):
@@ -52,7 +56,11 @@ def nats_options(args, url: str, name: str):
     for f in (args.nats_nkey, args.nats_creds, args.nats_tls_ca, args.nats_tls_cert, args.nats_tls_key):
         if f and not os.path.exists(f):
             raise HanimError(f"{f}: no such file")
-    return NatsOptions(servers, user=args.nats_user,
+    key = read_bytes(args.nats_key, "NATS key").strip() if args.nats_key else (
+        os.environ.get("HANIM_NATS_KEY", "").encode() or None)
+    if key is not None and len(key) < 16:
+        raise HanimError("the NATS key needs 16 bytes or more")
+    return NatsOptions(servers, key=key, user=args.nats_user,
                        password=args.nats_password or os.environ.get("HANIM_NATS_PASSWORD"),
                        token=args.nats_token or os.environ.get("HANIM_NATS_TOKEN"), nkey_seed=args.nats_nkey,
                        creds=args.nats_creds, tls_ca=args.nats_tls_ca, tls_cert=args.nats_tls_cert,

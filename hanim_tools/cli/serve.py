@@ -209,8 +209,9 @@ async def _serve(args) -> int:
     publisher = None
     try:
         if args.publish:
-            nc = await connect(nats_options(args, args.publish, "hanim-serve"))
-            publisher = Publisher(server, nc, args.nats_prefix)
+            opts = nats_options(args, args.publish, "hanim-serve")
+            nc = await connect(opts)
+            publisher = Publisher(server, nc, args.nats_prefix, signer=opts.signer())
             await publisher.start()
         await until_signalled()
         log.info("shutting down")
@@ -230,9 +231,10 @@ async def _edge(args) -> int:
                          "--prediction or --no-root-motion")
     names = [PerformerSpec.parse(spec, k, 0)[0] for k, spec in enumerate(args.performer)] or ["default"]
     watchers: list = []
-    nc = await connect(nats_options(args, args.source, "hanim-serve edge"), watchers=watchers)
+    opts = nats_options(args, args.source, "hanim-serve edge")
+    nc = await connect(opts, watchers=watchers)
     try:
-        layouts = [await fetch_layout(nc, args.nats_prefix, n) for n in names]
+        layouts = [await fetch_layout(nc, args.nats_prefix, n, signer=opts.signer()) for n in names]
         lay = layouts[0]
         if any(la.names != lay.names or la.parents != lay.parents for la in layouts):
             raise HanimError("an edge serves performers of one skeleton; these differ: " + ", ".join(names))
@@ -246,7 +248,9 @@ async def _edge(args) -> int:
                        pending_per_address=args.pending_per_address, handshake_timeout=args.handshake_timeout,
                        secret=secret_of(args), status_interval=args.status_interval, multicast=args.multicast)
     _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
-    server = MutupServer(cfg, [Edge(nc, names, args.nats_prefix, watchers)])
+    origin_ids = {n: la.roster.id_of(n) for n, la in zip(names, layouts)}
+    server = MutupServer(cfg, [Edge(nc, names, args.nats_prefix, watchers, origin_ids=origin_ids,
+                                    signer=opts.signer())])
     try:
         await server.start()
     except OSError as exc:
