@@ -4,11 +4,15 @@ rebasing and writing. Also the reader findings of the hardening review, one by o
 
 from __future__ import annotations
 
+import json
+import subprocess
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from hanim_tools import files
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.exchange import x3d_writer as x3d
@@ -16,7 +20,7 @@ from hanim_tools.files import READERS
 from hanim_tools.humanoid import extract
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
-from .helpers import ANDYLOW, GOLDEN, NANCY
+from .helpers import ANDYLOW, BIN, GOLDEN, NANCY
 
 _TOKENS = ["USE", "DEF A", "DEF A Group { children [ USE A ] }", "[", "]", "{", "}", "1e400", "-1e999",
            "99999999999", "0x7FFFFFFFFFFF", '"', "\\", "\x00", "NULL", "IS x", "PROTO", "ROUTE a.b TO c.d",
@@ -211,3 +215,53 @@ def test_many_distinct_placements_of_a_shared_group():
 def test_distinct_placements_past_the_bound_are_refused():
     with pytest.raises(HanimError, match=f"more than {extract.MAX_SHAPES} distinct placements"):
         _read(_bomb(19, transforms=True), "huge.wrl")
+
+
+def _x3dj(scene) -> str:
+    return json.dumps({"X3D": {"@profile": "Immersive", "@version": "4.0", "Scene": scene}})
+
+
+def _x3dj_node(body) -> str:
+    return _x3dj({"-children": [{"HAnimHumanoid": body}]})
+
+
+_DEEP = '{"Transform": {"-children": [' * 300 + '{"Group": {}}' + "]}}" * 300
+_HOSTILE_JSON = {  # issue 21, item 13: each ended in a traceback (TypeError, AttributeError, RecursionError, ...)
+    "scene-a-list": (_x3dj([1, 2]), "Scene must be a JSON object"),
+    "children-not-a-list": (_x3dj({"-children": 5}), "must be a JSON list"),
+    "node-a-list": (_x3dj_node([1]), "HAnimHumanoid must be a JSON object"),
+    "is-a-string": (_x3dj_node({"IS": "x"}), "IS must be a JSON object"),
+    "field-not-a-list": (_x3dj_node({"field": 3}), "field must be a JSON list"),
+    "field-entries-not-objects": (_x3dj_node({"field": [1]}), "field must be a JSON object"),
+    "source-code-numbers": (_x3dj({"-children": [{"Script": {"#sourceCode": [1, 2]}}]}), "#sourceCode must be"),
+    "value-an-object": (_x3dj_node({"@translation": {"a": 1}}), "translation: a field value must be"),
+    "value-null": (_x3dj_node({"@name": None}), "not null"),
+    "bad-node-name": (_x3dj({"-children": [{"Bad Tag<": {}}]}), "not a valid node name"),
+    "bad-field-name": (_x3dj_node({"@na me": "x"}), "not a valid field name"),
+    "nul-in-a-value": (_x3dj_node({"@name": "a\u0000b"}), "a character XML cannot carry"),
+    "head-item-a-string": (json.dumps({"X3D": {"head": {"meta": ["x"]}, "Scene": {}}}), "head.meta must be"),
+    "deep-nodes": (_x3dj({"-children": ["D"]}).replace('"D"', _DEEP), "nest more than 100 deep"),
+    "deep-json": ('{"X3D": ' + "[" * 100000 + "]" * 100000 + "}", "nested too deep"),
+    "digit-limit": ('{"X3D": {"@version": ' + "9" * 5000 + "}}", "digits"),
+    "lists-too-deep": (_x3dj_node({"@translation": [[[1]]]}), "nested that deep"),
+    "cdata-end": (_x3dj({"-children": [{"Script": {"#sourceCode": "a ]]> b"}}]}), "cannot carry"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_HOSTILE_JSON))
+def test_hostile_x3d_json_is_one_clear_error(case, tmp_path):
+    text, message = _HOSTILE_JSON[case]
+    path = tmp_path / f"{case}.x3dj"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(HanimError, match=message):
+        files.read_humanoid(str(path))
+
+
+def test_hostile_x3d_json_gets_one_line_and_exit_2_from_hanim_rebase(tmp_path):
+    for case in ("deep-json", "node-a-list", "bad-node-name"):
+        path = tmp_path / f"{case}.x3dj"
+        path.write_text(_HOSTILE_JSON[case][0], encoding="utf-8")
+        done = subprocess.run([str(BIN / "hanim-rebase"), str(path), "-o", str(tmp_path / "out.x3d")],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+        assert done.stderr.startswith(f"hanim-rebase: error: {path.name}") and not (tmp_path / "out.x3d").exists()
