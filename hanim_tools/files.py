@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import stat
 import sys
 import tempfile
 import zlib
@@ -90,12 +91,37 @@ def decode(data: bytes, name: str, limit: int | None = None) -> str:
         return data.decode("latin-1")
 
 
-def read_bytes(path: str | Path, what: str = "") -> bytes:
-    """A file's bytes ('-' is standard input); one clear error when it cannot be read."""
+def read_bytes(path: str | Path, what: str = "", limit: int | None = None) -> bytes:
+    """A file's bytes ('-' is standard input); one clear error when it cannot be read. What is not a
+    regular file (a pipe, a device such as /dev/zero) is read up to ``limit`` bytes (default
+    MAX_DECOMPRESSED) and refused past it."""
     try:
-        return sys.stdin.buffer.read() if str(path) == "-" else Path(path).read_bytes()
+        if str(path) == "-":
+            return _read_bounded(sys.stdin.buffer, "<stdin>", limit)
+        with open(path, "rb") as f:
+            return _read_bounded(f, str(path), limit)
     except OSError as exc:
-        raise HanimError(f"{path}: cannot read{' the ' + what if what else ''}: {exc.strerror}") from exc
+        raise HanimError(f"{path}: cannot read{' the ' + what if what else ''}: {exc.strerror or exc}") from exc
+
+
+def _read_bounded(f: BinaryIO, name: str, limit: int | None) -> bytes:
+    try:
+        regular = stat.S_ISREG(os.fstat(f.fileno()).st_mode)
+    except (OSError, ValueError, AttributeError):
+        regular = False
+    if regular:
+        return f.read()
+    limit = MAX_DECOMPRESSED if limit is None else limit
+    chunks, n = [], 0
+    while True:
+        chunk = f.read(1 << 20)
+        if not chunk:
+            return b"".join(chunks)
+        n += len(chunk)
+        if n > limit:
+            raise HanimError(f"{name}: not a regular file, and more than {limit} bytes; refused (raise the limit "
+                             "with --max-decompressed or HANIM_MAX_DECOMPRESSED=bytes if the input is genuine)")
+        chunks.append(chunk)
 
 
 def open_binary(path: str | Path, what: str = "") -> BinaryIO:
@@ -117,7 +143,7 @@ def create_binary(path: str | Path, what: str = "") -> BinaryIO:
 
 def read_text(path: str | Path, what: str = "", limit: int | None = None) -> str:
     """A file's text: read, decompressed (at most ``limit`` bytes, default MAX_DECOMPRESSED) and decoded."""
-    return decode(read_bytes(path, what), _display(path), limit)
+    return decode(read_bytes(path, what, limit), _display(path), limit)
 
 
 def _display(path: str | Path) -> str:

@@ -5,7 +5,9 @@ rebasing and writing. Also the reader findings of the hardening review, one by o
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -265,3 +267,47 @@ def test_hostile_x3d_json_gets_one_line_and_exit_2_from_hanim_rebase(tmp_path):
                               capture_output=True, text=True, timeout=60)
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
         assert done.stderr.startswith(f"hanim-rebase: error: {path.name}") and not (tmp_path / "out.x3d").exists()
+
+
+# A small process runs the command and reports its peak: on Linux a process's peak resident size
+# starts from that of the process it was forked from, so measured from pytest's own child it would
+# include pytest's hundreds of megabytes.
+_RUNNER = ("import os, subprocess, sys\n"
+           "p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL)\n"
+           "_, status, usage = os.wait4(p.pid, 0)\n"
+           "print(os.waitstatus_to_exitcode(status), usage.ru_maxrss)\n")
+
+
+def _peak_rss_mb(args, **kw) -> tuple[int, float, str]:
+    """Run a command; its exit status, its peak resident memory (MB) and its stderr."""
+    done = subprocess.run([sys.executable, "-c", _RUNNER, *args], capture_output=True, text=True, timeout=300, **kw)
+    rc, kib = done.stdout.split()
+    return int(rc), int(kib) / 1024, done.stderr
+
+
+@pytest.mark.parametrize("kind", ["string-wrl", "string-x3dv", "points"])
+def test_big_literals_take_memory_in_proportion_to_the_input(kind, tmp_path):
+    """Issue 21, item 14: a 10 MB string literal needed 1.7 GB (VRML and ClassicVRML alike: the string
+    pattern's alternation kept a backtracking mark per character); 3 million points in an 18 MB file
+    needed 1.07 GB (the writer formatted every number at once)."""
+    andy = ANDYLOW.read_text(encoding="utf-8")
+    if kind == "points":
+        pts = " ".join(f"{i % 10} {i % 7} {i % 3}," for i in range(3_000_000))
+        text, bound = andy.replace("point [", "point [ " + pts, 1), 600  # float64 arrays alone are 72 MB
+    elif kind == "string-wrl":
+        text, bound = andy.replace("#VRML V2.0 utf8\n", '#VRML V2.0 utf8\nWorldInfo { info "' + "a" * 10_000_000
+                                   + '" }\n', 1), 250
+    else:
+        text, bound = '#X3D V3.3 utf8\nPROFILE Immersive\nWorldInfo { info "' + "a" * 10_000_000 + '" }\n', 250
+    path = tmp_path / ("big.x3dv" if kind == "string-x3dv" else "big.wrl")
+    path.write_text(text, encoding="utf-8")
+    rc, peak, err = _peak_rss_mb([str(BIN / "hanim-rebase"), str(path), "-o", str(tmp_path / "out.x3d")])
+    assert rc == (2 if kind == "string-x3dv" else 0), err  # the ClassicVRML file holds no humanoid
+    assert peak < bound, f"{peak:.0f} MB for a {len(text) / 1e6:.0f} MB input"
+
+
+def test_an_input_that_is_not_a_regular_file_is_read_up_to_the_limit(tmp_path):
+    """/dev/zero as the input ended in MemoryError at 3.7 GB."""
+    rc, peak, err = _peak_rss_mb([str(BIN / "hanim-rebase"), "/dev/zero", "-o", str(tmp_path / "out.x3d")],
+                                 env={**os.environ, "HANIM_MAX_DECOMPRESSED": str(8 << 20)})
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "not a regular file" in err and peak < 200

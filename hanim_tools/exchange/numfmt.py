@@ -8,7 +8,9 @@ decimals keep a metre-scale coordinate within 5e-10 m of its value.
 Formatting a million vertices one ``'%g' % x`` at a time costs seconds, so
 the digits are computed with numpy integer arithmetic (three at a time,
 through a 1000-entry table) into one character matrix, and a mask picks the
-characters that are written.
+characters that are written. Long arrays go through in blocks of :data:`BLOCK` values, so the
+work arrays stay a few megabytes whatever the input (a 3-million-point mesh would otherwise need
+hundreds of megabytes of temporaries); the text is the same.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 __all__ = ["DECIMALS", "format_floats", "format_ints", "format_float"]
 
 DECIMALS = 9
+BLOCK = 1 << 16  # values formatted at once
 _LIMIT = 9.0e9  # |x| * 10**DECIMALS must fit in an int64
 # The ASCII digits of 0000..9999, four bytes each, as one uint32 per entry: a
 # table lookup writes four digits at once.
@@ -77,11 +80,23 @@ def _tail_width(sep: str, group: int) -> int:
     return max(len(sep), 2 if group > 1 else 0)
 
 
+def _blocks(a: np.ndarray, fmt, sep: str, group: int) -> str | None:
+    """``fmt`` over blocks of ``a`` (whole groups each), joined as one call would have; None if short."""
+    if a.size <= BLOCK:
+        return None
+    step = BLOCK - BLOCK % group
+    joint = ", " if group > 1 else sep
+    return joint.join(fmt(a[k:k + step]) for k in range(0, a.size, step))
+
+
 def format_ints(values, sep: str = " ") -> str:
     """Integers separated by ``sep``, e.g. a coordIndex."""
     a = np.asarray(values, dtype=np.int64).reshape(-1)
     if a.size == 0:
         return ""
+    long = _blocks(a, lambda b: format_ints(b, sep), sep, 1)
+    if long is not None:
+        return long
     neg = a < 0
     mag = np.abs(a)
     nd = _count_digits(mag)
@@ -105,6 +120,9 @@ def format_floats(values, sep: str = " ", group: int = 1) -> str:
     a = np.asarray(values, dtype=np.float64).reshape(-1)
     if a.size == 0:
         return ""
+    long = _blocks(a, lambda b: format_floats(b, sep, group), sep, group)
+    if long is not None:
+        return long
     if not np.all(np.isfinite(a)):
         raise ValueError(f"cannot write the non-finite number {a[~np.isfinite(a)][0]}")
     if np.any(np.abs(a) >= _LIMIT):

@@ -51,7 +51,7 @@ _SKIP = re.compile(r"(?:[ \t\r\n\f\v,]+|#[^\r\n]*)*")
 _NUMBER = r"[+-]?(?:0[xX][0-9a-fA-F]+|(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)"
 _ID = r"[^\x00-\x20\x22\x23\x27\x2b\x2c\x2d\x2e\x30-\x39\x5b\x5c\x5d\x7b\x7d\x7f][^\x00-\x20\x22\x23\x27\x2c\x2e\x5b\x5c\x5d\x7b\x7d\x7f]*"
 _TOKEN = re.compile(
-    rf"(?P<num>{_NUMBER})|(?P<str>\"(?:[^\"\\]|\\.)*\")|(?P<punct>[{{}}\[\].])|(?P<id>{_ID})",
+    rf"(?P<num>{_NUMBER})|(?P<str>\"[^\"\\]*(?:\\.[^\"\\]*)*\")|(?P<punct>[{{}}\[\].])|(?P<id>{_ID})",
     re.DOTALL,
 )
 

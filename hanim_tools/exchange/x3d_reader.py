@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 _WIDTH = {"Float": 1, "Time": 1, "Double": 1, "Int32": 1, "Vec2f": 2, "Vec2d": 2, "Vec3f": 3, "Vec3d": 3,
           "Color": 3, "Rotation": 4, "ColorRGBA": 4, "Vec4f": 4, "Vec4d": 4}
-_MFSTRING = re.compile(r'"((?:[^"\\]|\\.)*)"', re.S)
+_MFSTRING = re.compile(r'"([^"\\]*(?:\\.[^"\\]*)*)"', re.S)
 _UNESCAPE = re.compile(r"\\(.)", re.S)
 _SKIP_ATTRS = {"DEF", "USE", "containerField", "class", "id", "style"}
 _UNSUPPORTED = {"IMPORT", "EXPORT"}
