@@ -163,10 +163,12 @@ READERS: list[tuple[str, Callable[[str], bool], Callable, Callable]] = [
 ]
 
 
-def read_scene(path: str | Path, *, max_decompressed: int | None = None):
+def read_scene(path: str | Path, *, max_decompressed: int | None = None, sizes: list | None = None):
     """A scene file (VRML97, or X3D in any of its three encodings, by its content) as the generic
-    scene graph, with the name of its format."""
+    scene graph, with the name of its format; ``sizes`` gets the length of the text read."""
     text = read_text(path, limit=max_decompressed)
+    if sizes is not None:
+        sizes.append(len(text))
     head = text.lstrip("\ufeff \t\r\n")[:200]
     for fmt, test, parse, _ in READERS:
         if test(head):
@@ -176,12 +178,15 @@ def read_scene(path: str | Path, *, max_decompressed: int | None = None):
 
 def read_humanoid(path: str | Path, *, max_decompressed: int | None = None, inline: str = "keep"):
     """Read a VRML97 (.wrl, .wrl.gz, .wrz) or X3D (XML, ClassicVRML or JSON) humanoid from a path,
-    by its content. ``inline="embed"`` puts the content of local Inline files in place of the
-    Inline nodes first (:mod:`.inline`), so it is rebased with its segment."""
-    fmt, graph = read_scene(path, max_decompressed=max_decompressed)
-    if inline == "embed":
+    by its content. ``inline="embed"`` puts the content of local Inline files inside the model's
+    folder in place of the Inline nodes first (:mod:`.inline`), so it is rebased with its segment;
+    ``"embed-anywhere"`` also files outside it. The decompression limit holds for all files together."""
+    sizes: list[int] = []
+    fmt, graph = read_scene(path, max_decompressed=max_decompressed, sizes=sizes)
+    if inline in ("embed", "embed-anywhere"):
         embed(graph, Path(path) if str(path) != "-" else Path.cwd() / "<stdin>", read_scene,
-              max_decompressed=max_decompressed)
+              max_decompressed=MAX_DECOMPRESSED if max_decompressed is None else max_decompressed,
+              anywhere=inline == "embed-anywhere", used=sum(sizes))
     finish = next(f for name, _, _, f in READERS if name == fmt)
     h = finish(graph)
     h.source_format = fmt

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import gzip
 import logging
+import os
 import subprocess
 from pathlib import Path
 
@@ -133,3 +134,82 @@ def test_hanim_rebase_inline_embed_on_the_command_line(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "cycle" in r.stderr and "Traceback" not in r.stderr
     assert len(_segment_points(out.read_bytes())["sacrum"]) == 6
+
+
+def _one_segment(tmp_path: Path, children: str) -> Path:
+    main = tmp_path / "main.wrl"
+    main.write_text(H11 + 'Humanoid { name "h" humanoidBody [ Joint { name "HumanoidRoot" center 0 1 0 children [\n'
+                    f'  Segment {{ name "sacrum" children [ {children} ] }} ] }} ] }}\n', encoding="utf-8")
+    return main
+
+
+_TRI = "Shape { geometry IndexedFaceSet { coord Coordinate { point [ 0 0 0, 0.1 0 0, 0 0.1 0 ] } coordIndex [ 0 1 2 -1 ] } }"
+
+
+def _rebase_cli(main: Path, out: Path, *args, timeout: float = 60, env=None):
+    return subprocess.run([str(BIN / "hanim-rebase"), str(main), "-o", str(out), *args], capture_output=True,
+                          text=True, timeout=timeout, env=env)
+
+
+def test_an_inline_naming_a_fifo_is_kept_not_waited_for(tmp_path):
+    """Issue 21, item 15: an Inline naming a FIFO hung for ever."""
+    os.mkfifo(tmp_path / "pipe.wrl")
+    main = _one_segment(tmp_path, 'Inline { url "pipe.wrl" }')
+    r = _rebase_cli(main, tmp_path / "out.x3d", "--inline", "embed", timeout=30)
+    assert r.returncode == 0 and "not a regular file kept as Inline" in r.stderr, r.stderr
+
+
+def test_inlines_of_inlines_are_read_once_each_and_bounded_as_a_whole(tmp_path):
+    """Six files of ten Inlines each of the next gave 93 s, 612 MB and 100 MB of output with 334,303 shapes
+    (the shape limit was per file): each file is read once, and the ten Inlines share its nodes."""
+    for k in range(1, 7):
+        body = _TRI + (" ".join(f'Transform {{ translation {j} 0 0 children Inline {{ url "l{k + 1}.wrl" }} }}'
+                                for j in range(10)) if k < 6 else "")
+        (tmp_path / f"l{k}.wrl").write_text("#VRML V2.0 utf8\n" + body + "\n", encoding="utf-8")
+    main = _one_segment(tmp_path, 'Inline { url "l1.wrl" }')
+    reads: list[Path] = []
+
+    def counting(path, **kw):
+        reads.append(Path(path).name)
+        return files.read_scene(path, **kw)
+
+    graph = files.read_scene(main)[1]
+    assert inline.embed(graph, main, counting, max_decompressed=1 << 20) == 51  # 1 + 5 x 10 Inline nodes
+    assert sorted(reads) == [f"l{k}.wrl" for k in range(1, 7)]
+    shapes = {id(n) for n in graph.walk() if n.type == "Shape"}
+    assert len(shapes) == 6  # one per file: shared, as USE shares
+    r = _rebase_cli(main, tmp_path / "out.x3d", "--inline", "embed", timeout=60)
+    # 111,111 placements of 6 shapes: one clear error, or a file that keeps the sharing; never 100 MB
+    assert "Traceback" not in r.stderr
+    assert r.returncode == 2 or (tmp_path / "out.x3d").stat().st_size < 5_000_000, r.stderr
+
+
+def test_the_decompression_limit_holds_across_every_inlined_file(tmp_path):
+    """Eight small .gz Inlines of 400 MB each cost 30 s and 836 MB: the limit was per file."""
+    filler = "#" + "x" * 1023 + "\n"
+    for k in range(8):
+        text = "#VRML V2.0 utf8\n" + filler * 3000 + _TRI + "\n"  # 3 MB each
+        (tmp_path / f"part{k}.wrl.gz").write_bytes(gzip.compress(text.encode(), 9))
+    main = _one_segment(tmp_path, " ".join(f'Inline {{ url "part{k}.wrl.gz" }}' for k in range(8)))
+    r = _rebase_cli(main, tmp_path / "out.x3d", "--inline", "embed", "--max-decompressed", str(8 << 20))
+    assert r.returncode == 0, r.stderr
+    assert "decompression limit" in r.stderr or "not within the embedding's limits" in r.stderr
+    kept = etree.parse(str(tmp_path / "out.x3d")).getroot().findall(".//Inline")
+    assert len(kept) == 6  # two of 3 MB fit in 8 MiB with the main file; the other six stay Inlines
+
+
+def test_embed_stays_inside_the_models_folder_unless_told(tmp_path):
+    model, outside = tmp_path / "model", tmp_path / "elsewhere"
+    model.mkdir()
+    outside.mkdir()
+    (outside / "secret.wrl").write_text("#VRML V2.0 utf8\n" + _TRI + "\n", encoding="utf-8")
+    (model / "link.wrl").symlink_to(outside / "secret.wrl")
+    (model / "inside.wrl").write_text("#VRML V2.0 utf8\n" + _TRI + "\n", encoding="utf-8")
+    urls = ['"../elsewhere/secret.wrl"', f'"{(outside / "secret.wrl").as_uri()}"', '"link.wrl"', '"inside.wrl"']
+    main = _one_segment(model, " ".join(f"Inline {{ url {u} }}" for u in urls))
+    r = _rebase_cli(main, tmp_path / "out.x3d", "--inline", "embed")
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count("reaches outside the model's folder") == 3  # a warning for each url refused
+    assert len(etree.parse(str(tmp_path / "out.x3d")).getroot().findall(".//Inline")) == 3
+    r = _rebase_cli(main, tmp_path / "any.x3d", "--inline", "embed-anywhere")
+    assert r.returncode == 0 and not etree.parse(str(tmp_path / "any.x3d")).getroot().findall(".//Inline")

@@ -69,9 +69,11 @@ def parser() -> argparse.ArgumentParser:
                    help="USD output: pose the SkelAnimation, JSON {joint: [x, y, z, angle]} (default: rest pose)")
     p.add_argument("--max-decompressed", type=int, metavar="BYTES",
                    help="largest size a .wrl.gz may decompress to (default 512 MiB, or $HANIM_MAX_DECOMPRESSED)")
-    p.add_argument("--inline", choices=("keep", "embed"), default="keep",
+    p.add_argument("--inline", choices=("keep", "embed", "embed-anywhere"), default="keep",
                    help="keep Inline nodes as they are (default), or embed the content of local Inline files "
-                   "(.wrl, .wrl.gz, .x3d, .x3dv, .x3dj; nested, cycle-safe) so it is rebased with its segment")
+                   "(.wrl, .wrl.gz, .x3d, .x3dv, .x3dj; nested, cycle-safe) so it is rebased with its segment: "
+                   "embed takes only files inside the model's folder (a warning for each url reaching outside), "
+                   "embed-anywhere any local file")
     p.add_argument("--report", action="store_true",
                    help="print one line per joint: number, name, parent, world position, translation, vertices")
     add_common(p)

@@ -11,6 +11,15 @@ missing or unreadable, and one with only remote urls stay Inline nodes, with one
 warning per kind and a count. The inlined files' PROTOs join the scene's; their
 ROUTEs are carried when the DEF names they use are not also the including
 file's (each file has its own names); otherwise they are counted in the warning.
+
+Limits hold across the whole embedding, not per file: a file is read once however many Inlines
+name it (each Inline becomes a Group over the same nodes, as a USE would, so ten Inlines of a file
+that holds ten more, six levels deep, are six files of content, not a million copies; the
+humanoid's reader bounds the placements as it does for DEF/USE); the decompressed bytes of every
+file read count against one limit (the main file's included), and so do the distinct shapes
+(:data:`MAX_SHAPES`); only regular files are opened (a FIFO would wait for ever); and unless
+``anywhere``, only files inside the model's folder (after symlinks: no ``../``, absolute paths or
+``file:///`` outside it), with a warning for each url refused.
 """
 
 from __future__ import annotations
@@ -23,13 +32,19 @@ from urllib.parse import unquote, urlparse
 from hanim_tools import scene
 from hanim_tools.errors import HanimError
 
-__all__ = ["embed", "MAX_DEPTH"]
+__all__ = ["embed", "MAX_DEPTH", "MAX_SHAPES"]
 
 log = logging.getLogger(__name__)
 
 MAX_DEPTH = 8  # Inlines inside inlined files, at most this deep
+MAX_SHAPES = 200_000  # distinct Shape nodes in all the files an embedding reads
 _SUFFIXES = (".wrl", ".wrl.gz", ".wrz", ".x3d", ".x3dv", ".x3dj", ".x3dz", ".x3dvz")
 _SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")
+
+
+def shown(url: str) -> str:
+    """A url as a log line may show it (escaped, cut)."""
+    return ascii(url)[:80]
 
 
 def _local_path(url: str, base: Path) -> Path | None:
@@ -44,12 +59,18 @@ def _local_path(url: str, base: Path) -> Path | None:
 
 
 class _Embedder:
-    def __init__(self, read_scene, max_decompressed: int | None) -> None:
+    def __init__(self, read_scene, budget: int, root: Path | None, used: int, shapes: int) -> None:
         self.read_scene = read_scene
-        self.max_decompressed = max_decompressed
+        self.budget = budget  # decompressed bytes left for all the files still to be read
+        self.root = root  # embed only files inside this folder (None: anywhere)
         self.left: dict[str, list[str]] = {}  # why an Inline stays -> "file:line" of each
         self.routes_left = 0
         self.embedded = 0
+        self.used = used
+        self.shapes = shapes
+        self._files: dict[Path, list | None] = {}  # each file's root nodes, read once
+        self._groups: dict[int, scene.Node | None] = {}
+        self._uses: dict[Path, int] = {}
 
     def keep(self, why: str, where: str) -> None:
         self.left.setdefault(why, []).append(where)
@@ -80,7 +101,7 @@ class _Embedder:
 
     def inline(self, graph: scene.Scene, node: scene.Node, base: Path, chain: tuple[Path, ...]) -> scene.Node | None:
         """The Group that replaces an Inline (made once per Inline node, so USEs share it), or None."""
-        cache = self.__dict__.setdefault("_groups", {})
+        cache = self._groups
         if id(node) not in cache:  # once per Inline node, however often it is met or USEd
             cache[id(node)] = self._inline(graph, node, base, chain)
         return cache[id(node)]
@@ -100,27 +121,62 @@ class _Embedder:
         if not path.name.lower().endswith(_SUFFIXES):
             self.keep("of a file that is not a scene (.wrl, .wrl.gz, .x3d, .x3dv, .x3dj)", f"{where} ({path.name})")
             return None
+        if self.root is not None and not path.is_relative_to(self.root):
+            text = (f"{where}: Inline url {shown(urls[0])} reaches outside the model's folder ({path}); kept as "
+                    "Inline (--inline embed-anywhere embeds it)")
+            graph.warnings.append(text)
+            log.warning(text)
+            self.keep("reaching outside the model's folder", f"{where} ({path.name})")
+            return None
+        if not path.is_file():
+            self.keep("naming something that is not a regular file", f"{where} ({path.name})")
+            return None
         if path in chain:
             self.keep("that include themselves (a cycle)", f"{where} ({path.name})")
             return None
         if len(chain) > MAX_DEPTH:
             self.keep(f"nested deeper than {MAX_DEPTH}", f"{where} ({path.name})")
             return None
-
-        try:
-            _, sub = self.read_scene(path, max_decompressed=self.max_decompressed)
-        except HanimError as exc:
-            self.keep("whose file cannot be read", f"{where} ({exc})")
+        if path not in self._files:
+            self._files[path] = self._read(graph, path, where, chain)
+        nodes = self._files[path]
+        if nodes is None:
             return None
-        self.walk(sub, path.parent, chain + (path,))
+        self._uses[path] = uses = self._uses.get(path, 0) + 1
+        if uses == 2:  # a second Inline of the file: its nodes are shared, so each needs a DEF name to be USEd
+            stem = re.sub(r"\W", "_", path.name.split(".")[0]) or "inline"
+            for k, n in enumerate(nodes):
+                if not n.def_name:
+                    n.def_name = f"{stem}_{k + 1}"
         group = scene.Node("Group", def_name=node.def_name, line=node.line, column=node.column)
         for k in ("bboxCenter", "bboxSize"):
             if k in node.fields:
                 group.fields[k] = node.fields[k]
-        group.fields["children"] = list(sub.nodes)
-        self.merge(graph, sub)
+        group.fields["children"] = list(nodes)  # the same nodes for every Inline of the file: shared, as USE
         self.embedded += 1
         return group
+
+    def _read(self, graph: scene.Scene, path: Path, where: str, chain: tuple[Path, ...]) -> list | None:
+        """A file's root nodes, embedded in turn, within what is left of the embedding's limits."""
+        if self.budget <= 0:
+            self.keep("past the embedding's decompression limit", f"{where} ({path.name})")
+            return None
+        sizes: list[int] = []
+        try:
+            _, sub = self.read_scene(path, max_decompressed=self.budget, sizes=sizes)
+        except HanimError as exc:
+            self.keep("whose file cannot be read, or not within the embedding's limits", f"{where} ({exc})")
+            return None
+        self.budget -= sum(sizes)
+        self.used += sum(sizes)
+        shapes = sum(1 for n in sub.walk() if n.type == "Shape")
+        if self.shapes + shapes > MAX_SHAPES:
+            self.keep(f"past the embedding's {MAX_SHAPES:,} shapes", f"{where} ({path.name})")
+            return None
+        self.shapes += shapes
+        self.walk(sub, path.parent, chain + (path,))
+        self.merge(graph, sub)
+        return list(sub.nodes)
 
     def merge(self, graph: scene.Scene, sub: scene.Scene) -> None:
         """The inlined file's PROTOs and (where its names do not clash) ROUTEs join the scene's."""
@@ -137,14 +193,19 @@ class _Embedder:
         graph.warnings.extend(sub.warnings)
 
 
-def embed(graph: scene.Scene, path: Path, read_scene, *, max_decompressed: int | None = None) -> int:
+def embed(graph: scene.Scene, path: Path, read_scene, *, max_decompressed: int, anywhere: bool = False,
+          used: int = 0) -> int:
     """Put the content of local Inline files in place of the Inline nodes of ``graph`` (in place);
     ``path`` is the file it was read from (relative urls start from its folder), ``read_scene(path,
-    max_decompressed=...)`` the function that reads a file into (format, scene), as
-    :func:`hanim_tools.files.read_scene` does (this module opens no path itself). Returns how many
-    Inlines were embedded."""
-    e = _Embedder(read_scene, max_decompressed)
+    max_decompressed=..., sizes=...)`` the function that reads a file into (format, scene) and
+    appends the decompressed size it read to ``sizes``, as :func:`hanim_tools.files.read_scene`
+    does (this module opens no path itself). ``max_decompressed`` bounds all the files read
+    together, ``used`` of it taken by the main file; unless ``anywhere``, only files inside the
+    model's folder are embedded. Returns how many Inlines were embedded."""
     path = Path(path).resolve()
+    limit = max_decompressed
+    shapes = sum(1 for n in graph.walk() if n.type == "Shape")
+    e = _Embedder(read_scene, limit - used, None if anywhere else path.parent, used, shapes)
     e.walk(graph, path.parent, (path,))
     for why, where in e.left.items():
         text = f"{graph.filename}: {len(where)} Inline(s) {why} kept as Inline (the first: {where[0]})"
