@@ -102,3 +102,38 @@ def test_a_plane_sensor_drags_a_moved_joint_to_the_same_place():
         M = element_matrix(moved)
         seg_pts = floats(joint.find(".//Coordinate").get("point"), ()).reshape(-1, 3)
         np.testing.assert_allclose(seg_pts[1] @ M[:3, :3].T + M[:3, 3], want, atol=1e-9)
+
+
+MIRRORED = H11 + """Humanoid { name "robot" humanoidBody [
+  Joint { name "HumanoidRoot" center 0 1 0 children [
+    Segment { name "sacrum" children [ Shape { geometry Box { size 0.3 0.2 0.2 } } ] }
+    Joint { name "l_shoulder" center 0.2 1.4 0 children [
+      Segment { name "l_upperarm" children [
+        DEF ARM Transform { translation 0.2 1.25 0 children [
+          Shape { geometry Cylinder { radius 0.04 height 0.3 } }
+          Transform { translation 0 -0.15 0 children Shape { geometry Sphere { radius 0.05 } } } ] } ] } ] }
+    Joint { name "r_shoulder" center -0.2 1.4 0 children [
+      Segment { name "r_upperarm" children [ USE ARM ] } ] }
+  ] } ] }
+"""
+
+
+def test_a_limb_that_uses_another_limbs_shapes_keeps_them(tmp_path):
+    """Issue 22, item 1: a segment whose content is a USE of a group in another segment was written empty
+    (13 of 50 primitives of a real robot, every right-side link, with no warning)."""
+    h = vrml.parse(MIRRORED, "mirror.wrl")
+    out = x3d.to_x3d(rebase(extract.from_scene(h)))
+    root = etree.fromstring(out)
+    segs = {s.get("name"): s for s in root.iter("HAnimSegment") if s.get("name")}
+    for name in ("l_upperarm", "r_upperarm"):
+        kinds = sorted(e.tag for e in segs[name].iter() if e.tag in ("Cylinder", "Sphere"))
+        assert kinds == ["Cylinder", "Sphere"], name
+    x3d_schema("4.0").assertValid(etree.fromstring(out))
+    # and in USD, where primitives are tessellated: both arms have their meshes
+    usd = tmp_path / "mirror.usda"
+    files.write_humanoid(rebase(extract.from_scene(h)), str(usd))
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(usd))
+    meshes = [p.GetName() for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    assert sorted(m for m in meshes if "upperarm" in m) == ["l_upperarm", "l_upperarm_1", "r_upperarm", "r_upperarm_1"]

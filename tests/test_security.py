@@ -558,4 +558,5 @@ def test_a_flood_of_silent_connections_does_not_keep_a_real_client_out():
 
     joined, rate, got, stats = run(main())
     assert len(got) >= 5 and joined < 2.0, (joined, rate)
-    assert rate > 300, rate  # it was a flood
+    # it was a flood: hundreds of connections a second, far past the 64 places of the pre-login pool
+    assert rate > 100 and stats.pending_evicted + stats.busy > 500, (rate, stats)

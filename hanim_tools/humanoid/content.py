@@ -62,7 +62,7 @@ class SegmentContent:
     def __init__(self, graph: scene.Scene, site: Callable[[scene.Node, np.ndarray], Site]) -> None:
         self.scene = graph
         self._site = site
-        self.expanded: dict[tuple, list[Mesh]] = {}  # (grouping node, transform) -> its meshes
+        self.expanded: dict[tuple, tuple] = {}  # (grouping node, transform) -> (its meshes, its kept content, the segment list it went to)
         self.shapes = 0  # shape instances so far, DEF/USE expanded
         self.kept: list[Kept] = []  # the current segment's kept content (see geometry)
         self.sites: list[Site] = []  # the current segment's sites found under its Transforms
@@ -98,14 +98,20 @@ class SegmentContent:
             if t == "Transform":
                 M = M @ _node_matrix(node)
             key = (id(node), M.tobytes())
-            out = self.expanded.get(key)
-            if out is not None:  # met again: its shapes count once more
+            got = self.expanded.get(key)
+            if got is not None:  # met again: its shapes count once more
+                out, kept, segment = got
                 self._count(node, len(out))
+                if segment is not self.kept:  # in another segment (a limb USEd by its mirror): its kept content too
+                    for k in kept:
+                        self.kept.append(Kept(k.node, k.matrix.copy(), k.points, k.shapes))
+                        self.kept_kinds[k.node.type] = self.kept_kinds.get(k.node.type, 0) + 1
                 return out
+            first = len(self.kept)
             out = []
             for c in node.get("children") or []:
                 out.extend(self.geometry(c, M, owner))
-            self.expanded[key] = out
+            self.expanded[key] = (out, self.kept[first:], self.kept)
             return out
         if role(node) == "Site":  # a Site under the segment's Transforms: a site of the segment, placed
             self.sites.append(self._site(node, M))
