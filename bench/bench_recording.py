@@ -128,15 +128,30 @@ def hour_recording(path: Path, frames: int = 360_000) -> None:
         w.finish()
 
 
-def _child(cmd: list[str], ready=None) -> tuple[float, float]:
-    """(wall seconds, peak resident MB) of a command, its rusage from wait4."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise SystemExit(f"{cmd[0]} failed ({proc.returncode})")
-    return time.perf_counter() - t0, usage.ru_maxrss / 1024.0
+# A small process runs each command and reports its peak: on Linux a process's peak resident size
+# starts from that of the process it was forked from (this one holds the hour's clip).
+_RUNNER = ("import os, subprocess, sys, time\n"
+           "t0 = time.perf_counter()\n"
+           "p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
+           "_, status, usage = os.wait4(p.pid, 0)\n"
+           "print(os.waitstatus_to_exitcode(status), time.perf_counter() - t0, usage.ru_maxrss)\n")
+
+
+def _child(cmd: list[str]) -> tuple[float, float]:
+    """(wall seconds, peak resident MB) of a command."""
+    out = subprocess.run([sys.executable, "-c", _RUNNER, *cmd], capture_output=True, text=True, check=True)
+    rc, wall, kib = out.stdout.split()
+    if int(rc) != 0:
+        raise SystemExit(f"{cmd[0]} failed ({rc})")
+    return float(wall), int(kib) / 1024.0
+
+
+def _peak_mb(pid: int) -> float:
+    """A live process's peak resident size (VmHWM), MB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
 
 
 def hour_rows(tmp: Path) -> list[str]:
@@ -178,12 +193,13 @@ def view_rows(rec: Path) -> list[str]:
             shown = time.perf_counter() - t0
             page.wait_for_function("window.hanimViewer.timeline !== undefined", timeout=600000)
             playable = time.perf_counter() - t0
+            peak = _peak_mb(view.pid)
             browser.close()
     finally:
         view.send_signal(signal.SIGINT)
         view.wait(10)
     return [f"| hanim-view: the page shown (the humanoid, the recording loading) | {shown:.1f} s | |",
-            f"| hanim-view: the timeline plays | {playable:.1f} s | |"]
+            f"| hanim-view: the timeline plays | {playable:.1f} s | {peak:.0f} MB (hanim-view's peak) |"]
 
 
 def main() -> None:
