@@ -153,8 +153,9 @@ def test_nancys_behaviours_play_as_in_the_source(layout):
         pytest.skip(f"{NANCY} is absent (it comes with ../shared)")
     scene = vrml.parse(NANCY.read_text(encoding="utf-8", errors="replace"), NANCY.name)
     h = extract.from_scene(scene)
-    # The joints must turn about the source's own pivots for its rotations to mean the same.
-    out = x3d.to_x3d(rebase(h, RebaseOptions(layout=layout, pivot="center")))
+    # The joints must turn about the source's own pivots for its rotations to mean the same: the default
+    # (--pivot auto) takes the centers a source sets (issue 22, item 4: with the ratio rule none played).
+    out = x3d.to_x3d(rebase(h, RebaseOptions(layout=layout)))
     root = etree.fromstring(out)
     timers = [n.def_name for n in scene.defs.values() if n.type == "TimeSensor"]
     assert sorted(timers) == ["Jump_Time", "Run_Time", "Stand_Time", "Walk_Time"]
@@ -198,7 +199,7 @@ def test_the_animated_corpus_plays_as_in_the_source(name):
             timers = [n.def_name for n in scene.defs.values() if n.type == "TimeSensor"]
             pose_of = lambda t, f: source_pose(scene, t, f)  # noqa: E731
         for layout in ("local", "centers"):
-            root = etree.fromstring(x3d.to_x3d(rebase(h, RebaseOptions(layout=layout, pivot="center"))))
+            root = etree.fromstring(x3d.to_x3d(rebase(h, RebaseOptions(layout=layout))))  # the default options
             moved = 0
             for timer in timers:
                 for f in (0.0, 0.13, 0.5, 0.77, 1.0):

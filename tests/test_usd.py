@@ -43,7 +43,7 @@ def skinned_points(stage) -> dict[str, np.ndarray]:
         xforms = skel_query.ComputeSkinningTransforms(Usd.TimeCode.Default())
         for target in binding.GetSkinningTargets():
             prim = target.GetPrim()
-            points = UsdGeom.Mesh(prim).GetPointsAttr().Get()
+            points = UsdGeom.PointBased(prim).GetPointsAttr().Get()
             assert target.ComputeSkinnedPoints(xforms, points, Usd.TimeCode.Default())
             out[prim.GetName()] = np.array(points, dtype=float)
     return out
@@ -191,3 +191,69 @@ def test_kept_primitives_are_tessellated_for_usd_with_their_flags(layout, caplog
     np.testing.assert_allclose(radial, 0.1, atol=1e-6)
     np.testing.assert_allclose(sorted(set(np.round(pts[:, 1], 6))), [0.8, 1.2], atol=1e-6)
     assert any("1 Text not written to USD" in r.getMessage() for r in caplog.records)
+
+
+LINES = """#VRML V2.0 utf8
+HAnimHumanoid { name "sticks" skeleton HAnimJoint { name "humanoid_root" center 0 1 0 children [
+  HAnimSegment { name "pelvis" children [
+    Shape { geometry IndexedLineSet { coord Coordinate { point [ -0.1 1 0, 0.1 1 0, 0 1.2 0 ] }
+                                      coordIndex [ 0 1 -1 1 2 0 -1 ] } }
+    HAnimSite { name "pelvis_marker" translation 0 1.1 0.1 children [
+      Transform { rotation 0 0 1 1.5708 children Shape { geometry IndexedLineSet {
+        coord Coordinate { point [ 0 0 0, 0.05 0 0 ] } coordIndex [ 0 1 ] } } }
+      Shape { geometry PointSet { coord Coordinate { point [ 0 0 0, 0 0.01 0 ] } } }
+      Shape { geometry Text { string "tag" } } ] } ] }
+  HAnimJoint { name "l_hip" center 0.1 0.9 0 children HAnimSegment { name "l_thigh" children
+    Shape { geometry IndexedLineSet { coord Coordinate { point [ 0.1 0.9 0, 0.1 0.5 0 ] } coordIndex [ 0 1 ] } } } }
+] } }
+"""
+
+
+def test_lines_points_and_site_markers_reach_usd_bound_to_their_joints(caplog):
+    """Issue 22, item 2: a humanoid of line sets (a skeleton figure, axis markers under sites) got none of
+    them in USD, with nothing said (73 pieces of point geometry missing in one real file)."""
+    from hanim_tools.exchange import vrml_reader as vrml
+
+    h = rebase.rebase(extract.from_scene(vrml.parse(LINES, "sticks.wrl")), RebaseOptions())
+    stage = stage_from_humanoid(h)
+    assert validate_stage(stage) == []
+    curves = {p.GetName(): UsdGeom.BasisCurves(p) for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)}
+    points = [UsdGeom.Points(p) for p in stage.Traverse() if p.IsA(UsdGeom.Points)]
+    assert set(curves) == {"pelvis", "pelvis_1", "l_thigh"} and len(points) == 1
+    assert list(curves["pelvis"].GetCurveVertexCountsAttr().Get()) == [2, 3]
+    assert curves["pelvis"].GetTypeAttr().Get() == UsdGeom.Tokens.linear
+    skinned = skinned_points(stage)  # at rest: where the X3D has them, in world space
+    np.testing.assert_allclose(skinned["pelvis"], [[-0.1, 1, 0], [0.1, 1, 0], [0.1, 1, 0], [0, 1.2, 0], [-0.1, 1, 0]],
+                               atol=1e-6)  # the two polylines, their points in order
+    np.testing.assert_allclose(skinned["pelvis_1"], [[0, 1.1, 0.1], [0, 1.15, 0.1]], atol=1e-5)  # turned 90 degrees
+    np.testing.assert_allclose(skinned["l_thigh"], [[0.1, 0.9, 0], [0.1, 0.5, 0]], atol=1e-6)
+    assert any("1 Text under a Site not written to USD" in r.getMessage() for r in caplog.records)
+
+
+def test_the_bundled_model_converts_to_usd_quietly_and_the_report_names_the_loss(tmp_path):
+    """Issue 22, item 6: AndyLow to USD warned of its NavigationInfo and WorldInfo every time."""
+    import subprocess
+
+    from .helpers import BIN
+
+    out = tmp_path / "Andy.usda"
+    quiet = subprocess.run([str(BIN / "hanim-rebase"), str(ANDYLOW), "-o", str(out)], capture_output=True, text=True)
+    assert quiet.returncode == 0 and quiet.stderr == ""
+    told = subprocess.run([str(BIN / "hanim-rebase"), str(ANDYLOW), "-o", str(out), "--report", "-v"],
+                          capture_output=True, text=True)
+    assert "not in the USD: 1 NavigationInfo outside the humanoid" in told.stdout
+    assert "WorldInfo outside the humanoid not written to USD" in told.stderr
+
+
+def test_textures_are_named_once_per_kind(caplog):
+    """"textures are not written to USD (appearance )" came 18 times for one file with an empty name."""
+    from hanim_tools.exchange import vrml_reader as vrml
+
+    shapes = " ".join(f'Transform {{ translation {k * 0.01} 1 0 children Shape {{ appearance Appearance {{ texture '
+                      'ImageTexture { url "skin.png" } } geometry IndexedFaceSet { coord Coordinate { point '
+                      '[ 0 0 0, 0.1 0 0, 0 0.1 0 ] } coordIndex [ 0 1 2 -1 ] } } }' for k in range(18))
+    body = ('#VRML V2.0 utf8\nHAnimHumanoid { skeleton HAnimJoint { name "humanoid_root" center 0 1 0 children '
+            f'HAnimSegment {{ name "pelvis" children [ {shapes} ] }} }} }}\n')
+    stage_from_humanoid(rebase.rebase(extract.from_scene(vrml.parse(body, "tex.wrl")), RebaseOptions()))
+    said = [r.getMessage() for r in caplog.records if "texture" in r.getMessage()]
+    assert len(said) == 1 and "ImageTexture skin.png on 18 appearance(s)" in said[0]

@@ -52,9 +52,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--layout", choices=("local", "centers"), default="local",
                    help="local: vertices relative to their joint, nested translations (the thesis's "
                    "Andy, default); centers: vertices in the humanoid frame, joint centers set")
-    p.add_argument("--pivot", choices=("ratio", "center"), default="ratio",
-                   help="where a joint is: ratio (the thesis's rule, default) or center (the "
-                   "source's joint centers, where it sets them)")
+    p.add_argument("--pivot", choices=("auto", "ratio", "center"), default="auto",
+                   help="where a joint is: auto (default: the source's joint centers where it sets them, so "
+                   "its animations play as they did, the thesis's ratio rule where it does not), ratio (the "
+                   "thesis's rule for every joint) or center (the same as auto)")
     p.add_argument("--joints", choices=("all", "andy15"), default="all",
                    help="keep the source's skeleton (default) or reduce it to the thesis's 15 joints")
     p.add_argument("--names", choices=("1.1", "2.0"), default=None,
@@ -122,17 +123,25 @@ def convert(args: argparse.Namespace) -> int:
     progress.step("rebase")
     result = rebase(source, options)
 
+    # The rule the joints got: auto is the ratio rule for a source that sets no center.
+    pivot = "ratio" if args.pivot == "auto" and not any(j.has_center for j in source.root.walk()) else args.pivot
     # One conversion entry: converting hanim-rebase's own output again replaces it, so the bytes repeat.
     result.info = [i for i in result.info if not i.startswith("conversion=hanim-rebase ")]
     result.info.append(
         f"conversion=hanim-rebase {__version__} from {Path(source.source).name}: layout={args.layout} "
-        f"pivot={args.pivot} joints={args.joints}")
+        f"pivot={pivot} joints={args.joints}")
     progress.step("write")
     files.write_humanoid(result, args.output, x3d_version=args.x3d_version, script=not args.no_script,
                          pose=read_pose(args.pose) if args.pose else None)
     progress.close()
     if args.report:
-        _report(result, sys.stderr if args.output == "-" else sys.stdout)
+        stream = sys.stderr if args.output == "-" else sys.stdout
+        _report(result, stream)
+        if files.output_format(args.output) == "usd":
+            from hanim_tools.exchange.usd_writer import scene_losses
+
+            for what, lines in sorted(scene_losses(result).items()):
+                stream.write(f"not in the USD: {len(lines)} {what} (lines {', '.join(map(str, lines[:5]))})\n")
     return EXIT_OK
 
 

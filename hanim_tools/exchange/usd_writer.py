@@ -35,7 +35,9 @@ import numpy as np
 from hanim_tools import quat, scene
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange.appearance import material_values
+from hanim_tools.humanoid.content import FACE_SETS
 from hanim_tools.humanoid.model import Humanoid, Joint, Mesh, transform_matrix
+from hanim_tools.exchange.usd_geometry import polylines, site_meshes
 from hanim_tools.humanoid.primitives import kept_mesh
 
 __all__ = ["to_usd", "joint_paths", "validate_stage", "stage_from_humanoid"]
@@ -77,6 +79,20 @@ def _faces(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
         verts = verts[mask]
         counts = counts[keep]
     return counts.astype(np.int32), verts.astype(np.int32)
+
+
+QUIET = ("WorldInfo", "NavigationInfo")  # nodes outside the humanoid that draw nothing
+
+
+def scene_losses(h: Humanoid) -> dict[str, list[int]]:
+    """What of the scene around the humanoid USD does not carry: kind -> source lines."""
+    left: dict[str, list[int]] = {}
+    for n in h.scene_before + h.scene_after:
+        left.setdefault(f"{n.type} outside the humanoid", []).append(n.line)
+    if h.scene_holder is not None:  # the humanoid is written at the root; the rest of its holder is not
+        left.setdefault(f"{h.scene_holder.type} around the humanoid (its transform and other content)",
+                        []).append(h.scene_holder.line)
+    return left
 
 
 def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
@@ -161,6 +177,10 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     mat_scope_path = root_path.AppendChild("Materials")
     materials: dict[int, Any] = {}
     used_names: set[str] = set()
+    textures: dict[str, list[str]] = {}  # texture kind and url -> the appearances that use it
+
+    def name_of(node) -> str:
+        return node.def_name or f"line {node.line}"
 
     def unique(name: str) -> str:
         base, k, n = _ident(name), 2, _ident(name)
@@ -177,8 +197,11 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         if key in materials:
             return materials[key]
         values = material_values(m.appearance.node)
-        if m.appearance.node.get("texture") is not None:
-            log.warning("textures are not written to USD (appearance %s)", m.appearance.node.def_name or "")
+        tex = m.appearance.node.get("texture")
+        if isinstance(tex, scene.Node):
+            url = tex.get("url")
+            url = url[0] if isinstance(url, list) and url else url if isinstance(url, str) else ""
+            textures.setdefault(f"{tex.type}{f' {url}' if url else ''}", []).append(name_of(m.appearance.node))
         if not materials:
             UsdGeom.Scope.Define(stage, mat_scope_path)
         name = unique(m.appearance.node.def_name or (m.appearance.node.get("material").def_name
@@ -199,33 +222,60 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         materials[key] = mat
         return mat
 
+    extent_of = [None]
+
+    def width() -> float:
+        """A line's or a point's width: a two-hundredth of the humanoid's size."""
+        if extent_of[0] is None:
+            pts = [m.points for j in joints if j.segment is not None for m in j.segment.meshes]
+            pts = np.concatenate(pts) if pts else np.zeros((1, 3))
+            extent_of[0] = max(float(np.ptp(pts, axis=0).max()) / 200.0, 1e-4)
+        return extent_of[0]
+
     def define_mesh(name: str, m: Mesh, points: np.ndarray):
-        if m.kind != "IndexedFaceSet":
-            log.warning("%s in %s is not written to USD (only IndexedFaceSet geometry is)", m.kind, name)
-            return None
-        mesh = UsdGeom.Mesh.Define(stage, geom_scope.GetPath().AppendChild(unique(name)))
-        counts, verts = _faces(m)
-        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, dtype=np.float32)))
-        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
-        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(verts))
-        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-        mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded if m.fields.get("ccw", True) else UsdGeom.Tokens.leftHanded)
-        mesh.CreateDoubleSidedAttr(not bool(m.fields.get("solid", True)))
+        """The prim of a mesh (IndexedFaceSet), curves (IndexedLineSet) or points (PointSet), or None;
+        and the source points' order in it (None: as they are)."""
+        path = geom_scope.GetPath().AppendChild(unique(name))
+        order = None
+        if m.kind == "IndexedLineSet":
+            counts, order = polylines(m.coord_index)
+            if not len(counts):
+                return None, None
+            prim = UsdGeom.BasisCurves.Define(stage, path)
+            prim.CreateTypeAttr(UsdGeom.Tokens.linear)
+            prim.CreateCurveVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+            points = points[order]
+        elif m.kind == "PointSet":
+            prim = UsdGeom.Points.Define(stage, path)
+        elif m.kind == "IndexedFaceSet" or m.kind in FACE_SETS:  # triangle and quad sets: their faces
+            prim = UsdGeom.Mesh.Define(stage, path)
+            counts, verts = _faces(m)
+            prim.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+            prim.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(verts))
+            prim.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            prim.CreateOrientationAttr(UsdGeom.Tokens.rightHanded if m.fields.get("ccw", True)
+                                       else UsdGeom.Tokens.leftHanded)
+            prim.CreateDoubleSidedAttr(not bool(m.fields.get("solid", True)))
+            if m.normals is not None and len(m.normals):
+                _normals(prim, m, counts, UsdGeom, Vt)
+        else:
+            left_out.setdefault(f"{m.kind} geometry", []).append(0)
+            return None, None
+        if not len(points):
+            stage.RemovePrim(path)
+            return None, None
+        prim.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, dtype=np.float32)))
+        if m.kind in ("IndexedLineSet", "PointSet"):
+            prim.CreateWidthsAttr(Vt.FloatArray([width()]))
+            prim.SetWidthsInterpolation(UsdGeom.Tokens.constant)
         lo, hi = points.min(axis=0), points.max(axis=0)
-        mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
-        if m.normals is not None and len(m.normals):
-            _normals(mesh, m, counts, UsdGeom, Vt)
+        prim.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
         mat = material_for(m, name)
         if mat is not None:
-            UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
-        return mesh
+            UsdShade.MaterialBindingAPI.Apply(prim.GetPrim()).Bind(mat)
+        return prim, order
 
-    left_out: dict[str, list[int]] = {}  # what USD cannot carry, by kind, with source lines
-    for n in h.scene_before + h.scene_after:
-        left_out.setdefault(f"{n.type} outside the humanoid", []).append(n.line)
-    if h.scene_holder is not None:  # the humanoid is written at the root; the rest of its holder is not
-        left_out.setdefault(f"{h.scene_holder.type} around the humanoid (its transform and other content)",
-                            []).append(h.scene_holder.line)
+    left_out = scene_losses(h)  # what USD cannot carry, by kind, with source lines
     for j in joints:
         if j.segment is None:
             continue
@@ -241,20 +291,31 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
                 left_out.setdefault(what, []).append(kept.node.line)
             else:
                 meshes.append(m)
+        for site in j.segment.sites:  # markers under sites, placed in the segment's frame
+            got, left = site_meshes(site)
+            meshes += got
+            for what in left:
+                left_out.setdefault(what, []).append(0)
         for k, m in enumerate(meshes):
             pts = m.points @ M[:3, :3].T + M[:3, 3]
-            mesh = define_mesh(j.segment.name if k == 0 else f"{j.segment.name}_{k}", m, pts)
+            mesh, _ = define_mesh(j.segment.name if k == 0 else f"{j.segment.name}_{k}", m, pts)
             if mesh is None:
                 continue
             binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
             binding.CreateJointIndicesPrimvar(True, 1).Set(Vt.IntArray([index[id(j)]]))
             binding.CreateJointWeightsPrimvar(True, 1).Set(Vt.FloatArray([1.0]))
             binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
-    for what, lines in sorted(left_out.items()):
-        log.warning("%s: %d %s not written to USD, which cannot bind it to a joint (lines %s)", h.source,
-                    len(lines), what, ", ".join(map(str, lines[:5])) + (", ..." if len(lines) > 5 else ""))
     if h.skin is not None:
         _skin(h, joints, index, define_mesh, UsdSkel, Gf, Vt)
+    for what, lines in sorted(left_out.items()):
+        shown = [str(x) for x in lines if x][:5]
+        # Nodes that draw nothing (WorldInfo, NavigationInfo) are told with -v and in --report, not each time.
+        (log.info if what.split()[0] in QUIET else log.warning)(
+            "%s: %d %s not written to USD, which cannot bind it to a joint%s", h.source, len(lines), what,
+            f" (lines {', '.join(shown)}{', ...' if len(lines) > 5 else ''})" if shown else "")
+    for what, users in sorted(textures.items()):
+        log.warning("%s: textures are not written to USD: %s on %d appearance(s) (%s%s)", h.source, what, len(users),
+                    ", ".join(users[:3]), ", ..." if len(users) > 3 else "")
     return stage
 
 
@@ -304,12 +365,13 @@ def _skin(h: Humanoid, joints: list[Joint], index: dict[int, int], define_mesh, 
             ji[v, k] = jj
             jw[v, k] = w / total
     for k, m in enumerate(h.skin.meshes):
-        mesh = define_mesh(f"skin_{k}", m, h.skin.points)
+        mesh, order = define_mesh(f"skin_{k}", m, h.skin.points)
         if mesh is None:
             continue
+        mi, mw = (ji, jw) if order is None else (ji[order], jw[order])  # curves list their points in order
         binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
-        binding.CreateJointIndicesPrimvar(False, size).Set(Vt.IntArray.FromNumpy(ji.reshape(-1)))
-        binding.CreateJointWeightsPrimvar(False, size).Set(Vt.FloatArray.FromNumpy(jw.reshape(-1)))
+        binding.CreateJointIndicesPrimvar(False, size).Set(Vt.IntArray.FromNumpy(np.ascontiguousarray(mi).reshape(-1)))
+        binding.CreateJointWeightsPrimvar(False, size).Set(Vt.FloatArray.FromNumpy(np.ascontiguousarray(mw).reshape(-1)))
         binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
 
 

@@ -80,7 +80,7 @@ def _vec_attr(v, default=(0.0, 0.0, 0.0)) -> str | None:
 
 def _geometry_attributes(g: etree._Element, m: Mesh) -> None:
     """coordIndex and the geometry's other fields, in a fixed order."""
-    if m.kind != "PointSet":
+    if m.kind in ("IndexedFaceSet", "IndexedLineSet"):  # triangle and quad sets keep their own index fields
         g.set("coordIndex", format_ints(m.coord_index))
     for key in sorted(m.fields):
         text = value_attr(m.fields[key])

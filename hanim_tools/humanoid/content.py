@@ -12,15 +12,61 @@ from hanim_tools.errors import HumanoidError
 from hanim_tools.humanoid.model import Appearance, Kept, Mesh, Site, _apply, transform_matrix
 from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
 
-__all__ = ["SegmentContent", "node_matrix", "role", "MAX_SHAPES", "KEEP_SHAPES", "KEEP_TOTAL", "POINT_GEOMETRY"]
+__all__ = ["SegmentContent", "node_matrix", "role", "MAX_SHAPES", "KEEP_SHAPES", "KEEP_TOTAL", "POINT_GEOMETRY",
+           "FACE_SETS", "face_index"]
 
 MAX_SHAPES = 200_000  # shape instances expanded into meshes, or distinct placements measured; more is refused
 KEEP_SHAPES = 1_000  # a shared (DEF/USE) group standing for more shape instances is kept, not expanded
 KEEP_TOTAL = 20_000  # in a segment whose content expands to more, every shared group is kept
 _GROUPS = ("Group", "Transform", "Billboard", "Collision", "Anchor")  # what measurement walks through
 _FLATTEN = ("Group", "Transform")  # what is expanded into meshes; other grouping nodes keep their behaviour
-POINT_GEOMETRY = ("IndexedFaceSet", "IndexedLineSet", "PointSet")  # rebased as points; other geometry kept
+# X3D's triangle and quad sets: faces given by ``index`` (or by the order of their points), read as
+# faces and written back as they came (their own fields; no coordIndex).
+FACE_SETS = ("IndexedTriangleSet", "TriangleSet", "IndexedTriangleFanSet", "IndexedTriangleStripSet",
+             "TriangleFanSet", "TriangleStripSet", "IndexedQuadSet", "QuadSet")
+POINT_GEOMETRY = ("IndexedFaceSet", "IndexedLineSet", "PointSet", *FACE_SETS)  # rebased as points; other geometry kept
 _POINT_GEOMETRY = POINT_GEOMETRY
+
+
+def face_index(kind: str, geom: scene.Node, n_points: int) -> np.ndarray:
+    """The faces of a triangle or quad set as a -1 separated coordIndex (fans and strips in triangles,
+    strips' every other triangle turned so that all keep the set's winding)."""
+    indexed = kind.startswith("Indexed")
+    given = geom.get("index")
+    idx = (np.asarray(given if given is not None else [], dtype=np.int64).reshape(-1) if indexed
+           else np.arange(n_points))
+    if kind in ("IndexedTriangleSet", "TriangleSet", "IndexedQuadSet", "QuadSet"):
+        k = 4 if "Quad" in kind else 3
+        idx = idx[: len(idx) - len(idx) % k].reshape(-1, k)
+        return np.concatenate([idx, np.full((len(idx), 1), -1)], axis=1).reshape(-1)
+    if indexed:  # fans or strips separated by -1
+        runs, cur = [], []
+        for v in idx.tolist():
+            if v == -1:
+                runs.append(cur)
+                cur = []
+            else:
+                cur.append(v)
+        runs.append(cur)
+    else:
+        given = geom.get("fanCount" if "Fan" in kind else "stripCount")
+        counts = [int(c) for c in (given if given is not None else [])]
+        starts = np.cumsum([0, *counts[:-1]]) if counts else []
+        runs = [list(range(a, a + c)) for a, c in zip(starts, counts)]
+    tris: list[tuple[int, int, int]] = []
+    fan = "Fan" in kind
+    for run in runs:
+        for i in range(2, len(run)):
+            if fan:
+                tris.append((run[0], run[i - 1], run[i]))
+            elif i % 2 == 0:
+                tris.append((run[i - 2], run[i - 1], run[i]))
+            else:
+                tris.append((run[i - 1], run[i - 2], run[i]))
+    out = np.full((len(tris), 4), -1, dtype=np.int64)
+    if tris:
+        out[:, :3] = tris
+    return out.reshape(-1)
 
 
 _ROLES = {"Humanoid", "Joint", "Segment", "Site", "Displacer"}
@@ -229,17 +275,21 @@ class SegmentContent:
             if coord is None:
                 return None
             points = np.asarray(coord.get("point", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
-            index = np.asarray(geom.get("coordIndex", np.zeros(0, dtype=np.int64)), dtype=np.int64).reshape(-1)
+            if kind in FACE_SETS:
+                index = face_index(kind, geom, len(points))
+            else:
+                index = np.asarray(geom.get("coordIndex", np.zeros(0, dtype=np.int64)), dtype=np.int64).reshape(-1)
             if index.size and (index.max() >= len(points) or index.min() < -1):
                 raise HumanoidError(
-                    f"{self.scene.filename}:{geom.line}: coordIndex of {kind} in segment {owner} "
-                    f"refers to vertex {int(index.max())} but Coordinate has {len(points)} points")
+                    f"{self.scene.filename}:{geom.line}: {'index' if kind in FACE_SETS else 'coordIndex'} of "
+                    f"{kind} in segment {owner} refers to vertex {int(index.max())} but Coordinate has "
+                    f"{len(points)} points")
             fields = {k: v for k, v in geom.fields.items()
                       if k not in ("coord", "coordIndex", "normal", "texCoord", "color")}
         else:
             raise HumanoidError(
                 f"{self.scene.filename}:{geom.line}: {kind} geometry in segment {owner} "
-                "is not supported (use IndexedFaceSet, IndexedLineSet, PointSet or a primitive)")
+                "is not supported (use IndexedFaceSet, a triangle or quad set, IndexedLineSet, PointSet or a primitive)")
         pts = _apply(M, points)
         normals = tex = colors = None
         if geom.type == kind:

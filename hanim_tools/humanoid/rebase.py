@@ -51,20 +51,22 @@ class RebaseOptions:
 
     ``ratios`` maps a segment (or joint) name to its (x, y, z) ratios and
     overrides :func:`~hanim_tools.skeleton.default_ratio`. ``pivot`` is
-    ``"ratio"`` (the thesis's rule) or ``"center"`` (the source's joint
-    centers where it set them, the rule for joints without geometry).
+    ``"auto"`` (the default: the source's joint centers where it set them, the
+    thesis's ratio rule where it did not, so a humanoid animated about its
+    centers plays as it did), ``"ratio"`` (the thesis's rule for every joint) or
+    ``"center"`` (as auto: the name of the source's centers, kept for scripts).
     ``names`` is ``"1.1"``, ``"2.0"`` or ``None`` (keep the source's).
     """
 
     ratios: dict[str, tuple[float, float, float]] = field(default_factory=dict)
-    pivot: Literal["ratio", "center"] = "ratio"
+    pivot: Literal["auto", "ratio", "center"] = "auto"
     layout: Literal["local", "centers"] = "local"
     joints: Literal["all", "andy15"] = "all"
     names: Literal["1.1", "2.0"] | None = None
 
     def __post_init__(self) -> None:
-        if self.pivot not in ("ratio", "center"):
-            raise RebaseError(f"pivot must be 'ratio' or 'center', got {self.pivot!r}")
+        if self.pivot not in ("auto", "ratio", "center"):
+            raise RebaseError(f"pivot must be 'auto', 'ratio' or 'center', got {self.pivot!r}")
         if self.layout not in ("local", "centers"):
             raise RebaseError(f"layout must be 'local' or 'centers', got {self.layout!r}")
         if self.joints not in ("all", "andy15"):
@@ -262,7 +264,7 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
     index = {id(j): i for i, j in enumerate(joints)}
     world = np.zeros((n, 3))
     for i, j in enumerate(joints):  # parents come before children (depth first)
-        use_center = (options.pivot == "center" and j.has_center) or not has_geom[i]
+        use_center = (options.pivot != "ratio" and j.has_center) or not has_geom[i]
         if use_center and (j.has_center or j.parent is None):
             world[i] = j.center
         elif use_center:

@@ -26,6 +26,7 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.exchange.appearance import material_values
+from hanim_tools.humanoid.content import FACE_SETS
 from hanim_tools.humanoid.model import Humanoid, Mesh
 from hanim_tools.humanoid.primitives import kept_mesh
 from hanim_tools.motion.clip import Clip, keyframes
@@ -128,7 +129,7 @@ def write_gltf(clip: Clip, h: Humanoid, out, *, binary: bool = True, tolerance: 
     for k, j in enumerate(joints):
         if j.segment is None:
             continue
-        meshes = [m for m in j.segment.meshes if m.kind == "IndexedFaceSet"]
+        meshes = [m for m in j.segment.meshes if m.kind == "IndexedFaceSet" or m.kind in FACE_SETS]
         meshes += [pm for pm in (kept_mesh(kept) for kept in j.segment.kept) if pm is not None]
         turn = quat.multiply(rig.rotation, quat.conjugate(rig.rest[k]))  # the segment in the written rest pose
         for m in meshes:

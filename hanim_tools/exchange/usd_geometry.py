@@ -1,0 +1,88 @@
+"""Geometry that is not a face mesh, for the USD writer: lines, points, and what sits under a Site.
+
+USD skins any point-based prim, so an IndexedLineSet becomes a linear ``UsdGeom.BasisCurves``
+(one curve per polyline of its coordIndex) and a PointSet a ``UsdGeom.Points``, bound to their
+joint like the meshes. A Site's children (markers, coordinate axes) are flattened through their
+Transforms and Groups into meshes placed in the segment's frame. Whatever is left (Text, other
+node types) is named by kind, for one warning each.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hanim_tools import scene
+from hanim_tools.humanoid.content import node_matrix
+from hanim_tools.humanoid.model import Mesh, Site, transform_matrix
+from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
+
+__all__ = ["polylines", "site_meshes"]
+
+_GROUPS = ("Group", "Transform")
+
+
+def polylines(coord_index) -> tuple[np.ndarray, np.ndarray]:
+    """curveVertexCounts and the point order of an IndexedLineSet's coordIndex (polylines of 2+ points)."""
+    idx = np.asarray(coord_index if coord_index is not None else [], dtype=np.int64)
+    if idx.size == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int64)
+    if idx[-1] != -1:
+        idx = np.append(idx, -1)
+    ends = np.flatnonzero(idx == -1)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    counts = ends - starts
+    keep = counts >= 2
+    order = idx[idx != -1]
+    if not keep.all():
+        order = order[np.repeat(keep, counts)]
+        counts = counts[keep]
+    return counts.astype(np.int32), order
+
+
+def _shape_mesh(node: scene.Node, M: np.ndarray) -> Mesh | str:
+    """A Shape as a Mesh under ``M``, or the kind of what it holds when it cannot be one."""
+    geom = node.get("geometry")
+    if not isinstance(geom, scene.Node):
+        return ""
+    if geom.type in PRIMITIVES:
+        points, index = tessellate(geom)
+        kind = "IndexedFaceSet"
+    elif geom.type in ("IndexedFaceSet", "IndexedLineSet", "PointSet"):
+        coord = geom.get("coord")
+        pts = coord.get("point") if isinstance(coord, scene.Node) else None
+        if pts is None:
+            return ""
+        points = np.asarray(pts, dtype=float).reshape(-1, 3)
+        given = geom.get("coordIndex")
+        index = np.asarray(given if given is not None else [], dtype=np.int64)
+        kind = geom.type
+    else:
+        return geom.type
+    fields = {"solid": bool(geom.get("solid", True)), "ccw": bool(geom.get("ccw", True))}
+    return Mesh(kind, points @ M[:3, :3].T + M[:3, 3], index, fields, name=geom.def_name)
+
+
+def site_meshes(site: Site) -> tuple[list[Mesh], list[str]]:
+    """The geometry under a Site, in its segment's frame; and the kinds it holds that are not geometry
+    USD takes (each once per occurrence)."""
+    M0 = transform_matrix(site.translation, site.rotation, (1, 1, 1), (0, 0, 1, 0), (0, 0, 0))
+    meshes: list[Mesh] = []
+    left: list[str] = []
+    stack = [(c, M0) for c in reversed(site.children) if isinstance(c, scene.Node)]  # in the file's order
+    seen = 0
+    while stack and seen < 100_000:
+        node, M = stack.pop()
+        seen += 1
+        if node.type in _GROUPS:
+            if node.type == "Transform":
+                M = M @ node_matrix(node)
+            stack.extend((c, M) for c in reversed(node.get("children") or []) if isinstance(c, scene.Node))
+        elif node.type == "Shape":
+            got = _shape_mesh(node, M)
+            if isinstance(got, Mesh):
+                meshes.append(got)
+            elif got:
+                left.append(f"{got} under a Site")
+        else:
+            left.append(f"{node.type} under a Site")
+    return meshes, left

@@ -1,0 +1,73 @@
+"""X3D's triangle and quad sets are point geometry (issue 22, item 3): read in segments and as the skin
+(a seamless skin exported from a BVH skeleton is an IndexedTriangleSet, and was refused), rebased,
+written back as the node they were, and as faces in USD."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from lxml import etree
+
+from hanim_tools import files
+from hanim_tools.exchange import x3d_writer as x3d
+from hanim_tools.humanoid.content import face_index
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
+from hanim_tools.scene import Node
+
+from .helpers import x3d_schema
+
+SETS = """<X3D profile="Immersive" version="4.0"><Scene>
+<HAnimHumanoid name="tri" version="2.0">
+ <HAnimJoint DEF="root" name="humanoid_root" center="0 1 0" containerField="skeleton">
+  <HAnimSegment name="sacrum">
+   <Shape><IndexedTriangleStripSet index="0 1 2 3 -1"><Coordinate point="0 1 0 0.1 1 0 0 1.1 0 0.1 1.1 0"/></IndexedTriangleStripSet></Shape>
+   <Shape><TriangleFanSet fanCount="4"><Coordinate point="0 1 0.1 0.1 1 0.1 0.1 1.1 0.1 0 1.1 0.1"/></TriangleFanSet></Shape>
+   <Shape><IndexedQuadSet index="0 1 2 3"><Coordinate point="0 1 0.2 0.1 1 0.2 0.1 1.1 0.2 0 1.1 0.2"/></IndexedQuadSet></Shape>
+  </HAnimSegment>
+  <HAnimJoint DEF="hip" name="l_hip" center="0.1 0.9 0"/>
+ </HAnimJoint>
+ <HAnimJoint USE="root" containerField="joints"/>
+ <HAnimJoint USE="hip" containerField="joints"/>
+ <Coordinate DEF="skinpts" containerField="skinCoord" point="0 0.5 0 0.2 0.5 0 0.2 0.9 0 0 0.9 0"/>
+ <Shape containerField="skin"><IndexedTriangleSet index="0 1 2 0 2 3"><Coordinate USE="skinpts"/></IndexedTriangleSet></Shape>
+</HAnimHumanoid></Scene></X3D>"""
+
+
+def test_face_index_of_each_kind():
+    def node(kind, **fields):
+        n = Node(kind)
+        n.fields.update(fields)
+        return n
+
+    assert face_index("TriangleSet", node("TriangleSet"), 6).tolist() == [0, 1, 2, -1, 3, 4, 5, -1]
+    assert face_index("IndexedQuadSet", node("IndexedQuadSet", index=[3, 2, 1, 0]), 4).tolist() == [3, 2, 1, 0, -1]
+    # strips keep one winding: the second triangle of 0 1 2 3 is 2 1 3
+    assert face_index("IndexedTriangleStripSet", node("IndexedTriangleStripSet", index=[0, 1, 2, 3, -1, 4, 5, 6]),
+                      7).tolist() == [0, 1, 2, -1, 2, 1, 3, -1, 4, 5, 6, -1]
+    assert face_index("TriangleFanSet", node("TriangleFanSet", fanCount=[4, 3]), 7).tolist() == \
+        [0, 1, 2, -1, 0, 2, 3, -1, 4, 5, 6, -1]
+
+
+@pytest.mark.parametrize("layout", ["local", "centers"])
+def test_triangle_and_quad_sets_are_read_rebased_written_back_and_faced_in_usd(layout, tmp_path):
+    src = tmp_path / "tri.x3d"
+    src.write_text(SETS, encoding="utf-8")
+    h = rebase(files.read_humanoid(src), RebaseOptions(layout=layout))
+    assert h.skin is not None and [m.kind for m in h.skin.meshes] == ["IndexedTriangleSet"]
+    seg = h.root.segment
+    assert [m.kind for m in seg.meshes] == ["IndexedTriangleStripSet", "TriangleFanSet", "IndexedQuadSet"]
+    out = x3d.to_x3d(h)
+    root = etree.fromstring(out)
+    x3d_schema("4.0").assertValid(root)
+    strip = root.find(".//IndexedTriangleStripSet")
+    assert strip.get("index") == "0 1 2 3 -1" and strip.get("coordIndex") is None
+    assert root.find(".//TriangleFanSet").get("fanCount") == "4"
+    assert root.find(".//IndexedTriangleSet").get("index") == "0 1 2 0 2 3"
+    usd = tmp_path / "tri.usda"
+    files.write_humanoid(h, str(usd))
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(usd))
+    faces = {p.GetName(): list(UsdGeom.Mesh(p).GetFaceVertexCountsAttr().Get()) for p in stage.Traverse()
+             if p.IsA(UsdGeom.Mesh)}
+    assert faces == {"sacrum": [3, 3], "sacrum_1": [3, 3], "sacrum_2": [4], "skin_0": [3, 3]}
