@@ -15,6 +15,7 @@ from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.humanoid.model import baked, transform_matrix
 from hanim_tools.humanoid.primitives import PRIMITIVES
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
+from hanim_tools.skeleton import ANDY15
 
 from .helpers import CORPUS, FILES, element_matrix, floats, x3d_schema
 
@@ -196,3 +197,22 @@ def test_no_node_of_the_source_is_lost_without_its_reason(name):
     inside = _in_segments(path)
     lost = {k: cin[k] - cout[k] for k in cin if cout[k] < cin[k]}
     assert all(k in REASONS and n <= inside[k] for k, n in lost.items()), lost
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_every_corpus_file_reduces_to_andy15(name, caplog):
+    """Issue 22, item 5: 3 of the 13 were refused ("l_shoulder lies under HumanoidRoot, but l_shoulder
+    belongs under vl5"; "no joint for HumanoidRoot"): the reduction follows the skeleton as it is, takes
+    the file's root, and says once what differs from the thesis's hierarchy."""
+    path = CORPUS / name
+    if not path.exists():
+        pytest.skip(f"{path} is absent (it comes with ../shared)")
+    with caplog.at_level(logging.WARNING):
+        r = rebase(files.read_humanoid(path), RebaseOptions(joints="andy15"))
+    names = [j.name for j in r.root.walk()]
+    assert names[0] == "HumanoidRoot" and sorted(names) == sorted(s.joint for s in ANDY15)
+    schema = x3d_schema("4.0")
+    errors = [] if schema.validate(etree.fromstring(x3d.to_x3d(r))) else [e.message for e in schema.error_log]
+    assert all(_schema_gap(e) for e in errors), errors[:3]  # the official schema's known gaps only
+    said = [m for m in caplog.messages if "differs from the thesis's" in m]
+    assert len(said) <= 1

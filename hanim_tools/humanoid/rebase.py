@@ -138,24 +138,37 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
     Each kept joint is the first of its :data:`ANDY15_CANDIDATES` the source
     has (matched by 1.1 or 2.0 name); it takes the table's joint and segment
     names. Every other joint is dropped and its segment's meshes and sites
-    are merged into the segment of its nearest kept ancestor. Works on a
-    humanoid-frame model (as :func:`~hanim_tools.humanoid.extract.from_scene` gives).
+    are merged into the segment of its nearest kept ancestor. A kept joint
+    goes under its nearest kept ancestor in the skeleton as it is, and the
+    file's root joint is HumanoidRoot, whatever its name; where that differs
+    from the thesis's hierarchy, one warning says so. Only a joint of the 15
+    the file has no joint for is refused. Works on a humanoid-frame model (as
+    :func:`~hanim_tools.humanoid.extract.from_scene` gives).
     """
     present = {to_hanim11(j.name): j for j in h.root.walk()}
     chosen: dict[int, str] = {}
+    differences: list[str] = []
     for spec in ANDY15:
         for cand in ANDY15_CANDIDATES[spec.joint]:
-            if cand in present:
+            if cand in present and id(present[cand]) not in chosen:
                 chosen[id(present[cand])] = spec.joint
                 break
         else:
+            if spec.joint == "HumanoidRoot":  # the root the file has stands for it
+                continue
             looked = ", ".join(ANDY15_CANDIDATES[spec.joint][:4])
             raise RebaseError(f"cannot reduce {h.name} to andy15: it has no joint for "
                               f"{spec.joint} (looked for {looked}{'...' if len(ANDY15_CANDIDATES[spec.joint]) > 4 else ''})")
     specs = {s.joint: s for s in ANDY15}
-    if id(h.root) not in chosen:
-        raise RebaseError(f"cannot reduce {h.name} to andy15: its root joint {h.root.name} "
-                          "is not HumanoidRoot")
+    if chosen.get(id(h.root)) != "HumanoidRoot":
+        # The file's own root is the humanoid's root; a joint named for HumanoidRoot below it is merged into it.
+        for key in [k for k, v in chosen.items() if v == "HumanoidRoot"]:
+            del chosen[key]
+        if id(h.root) in chosen:
+            raise RebaseError(f"cannot reduce {h.name} to andy15: its root joint {h.root.name} is the file's "
+                              f"{chosen[id(h.root)]}, which cannot be HumanoidRoot")
+        chosen[id(h.root)] = "HumanoidRoot"
+        differences.append(f"HumanoidRoot is the file's root {h.root.name}")
     kept: dict[str, Joint] = {}
 
     def absorb(target: Joint, src: Joint) -> None:
@@ -200,10 +213,8 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
                                                   sites=list(s.sites), displacers=list(s.displacers),
                                                   kept=list(s.kept))
             if keeper is not None:
-                if keeper.name != specs[name].parent:
-                    raise RebaseError(
-                        f"cannot reduce {h.name} to andy15: {src.name} lies under "
-                        f"{keeper.name}, but {name} belongs under {specs[name].parent}")
+                if keeper.name != specs[name].parent:  # kept under its nearest kept ancestor, as the file has it
+                    differences.append(f"{name} under {keeper.name} (the thesis: under {specs[name].parent})")
                 keeper.children.append(new)
             kept[name] = new
             keeper = new
@@ -216,6 +227,11 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
         j.children.sort(key=lambda c: order[c.name])
     out = _copy_humanoid(h, kept["HumanoidRoot"])
     out.order = [s.joint for s in ANDY15]
+    if differences:
+        text = f"{h.source}: reduced to andy15 as its skeleton is, which differs from the thesis's: " + \
+            "; ".join(differences)
+        log.warning("%s", text)
+        out.warnings.append(text)
     return out
 
 
