@@ -5,7 +5,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo live test model golden bench clean
+.PHONY: demo live test model golden bench clean viewer
 
 # editable_mode=compat: a path entry instead of an import hook, which cost 20 ms of every command's start-up.
 $(VENV)/.installed: pyproject.toml
@@ -14,12 +14,15 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m compileall -q hanim_tools
 	touch $@
 
-demo: $(VENV)/.installed
+# The viewer's X_ITE too, so that hanim-view Andy.x3d works right after.
+demo: $(VENV)/.installed node_modules/.package-lock.json
 	$(VENV)/bin/hanim-rebase models/AndyLow.wrl -o Andy.x3d --report
 
 # X_ITE for the browser viewer, exactly as package-lock.json pins it.
 node_modules/.package-lock.json: package.json package-lock.json
 	npm ci --no-audit --no-fund
+
+viewer: node_modules/.package-lock.json
 
 live: $(VENV)/.installed node_modules/.package-lock.json
 	$(VENV)/bin/hanim-demo

@@ -129,3 +129,47 @@ def test_progress_bar_only_on_a_terminal(capsys):
     p.step("a")
     p.close()
     assert capsys.readouterr().err == ""  # pytest's stderr is not a terminal
+
+
+@pytest.mark.parametrize("command", ["hanim-stream", "hanim-record"])
+def test_a_server_name_that_does_not_resolve_is_one_error_not_a_retry_loop(command, tmp_path):
+    """Issue 23, item 3: 'HOST:PORT' retried for ever ("127.0.0.1:7001:7000: Name or service not known")."""
+    args = ["--server", "no-such-host.invalid:7001"] + (["-o", str(tmp_path / "x.mcap")] if command == "hanim-record"
+                                                        else ["--count", "1"])
+    done = subprocess.run([str(BIN / command), *args], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "cannot find the host 'no-such-host.invalid'" in done.stderr and ":7001:7000" not in done.stderr
+
+
+@pytest.mark.parametrize("command, args", [
+    ("hanim-sim", ["--no-send", "--rate", "0"]),
+    ("hanim-sim", ["--no-send", "--rate", "-5"]),
+    ("hanim-sim", ["--no-send", "--duration", "-1"]),
+    ("hanim-serve", ["--rate", "0"]),
+    ("hanim-export", ["x.mcap", "-o", "x.bvh", "--tolerance", "-1"]),
+    ("hanim-stream", ["--server", "127.0.0.1", "--count", "0"]),
+])
+def test_out_of_range_values_are_refused_with_a_message(command, args):
+    """Issue 23, item 6: --rate 0 was taken as 100 Hz, --rate -5 was a traceback, --tolerance -1 accepted."""
+    done = subprocess.run([str(BIN / command), *args], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "out of range" in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_hanim_view_says_usd_is_not_a_viewer_input(tmp_path):
+    """Issue 23, item 6: hanim-view x.usda said it expected a VRML header."""
+    usd = tmp_path / "x.usda"
+    usd.write_text("#usda 1.0\n")
+    done = subprocess.run([str(BIN / "hanim-view"), str(usd)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "USD is not something the viewer shows" in done.stderr
+
+
+def test_ctrl_c_on_a_long_export_exits_130_and_leaves_no_file(tmp_path):
+    """Issue 23, item 6: Ctrl-C on a long hanim-export or hanim-sim --out exited 0."""
+    from .helpers import Process
+
+    out = tmp_path / "long.npz"
+    proc = Process("hanim-sim", "--no-send", "--duration", "3600", "--out", out, "-v")
+    proc.wait_line("simulating 3600 s")  # in the middle of the hour's simulation
+    rc, err = proc.stop()
+    assert rc == 130 and "Traceback" not in err, err
+    assert not out.exists() and not list(tmp_path.iterdir())

@@ -305,3 +305,20 @@ def test_x_ite_plays_the_exported_x3d_as_the_clip(tmp_path, version):
             q = quat.from_axis_angle(np.array(r[:3], dtype=float), float(r[3]))
             src = "HumanoidRoot" if j == "humanoid_root" else j
             assert angle_between(q, clip.rotations[k, clip.names.index(src)]) < 2e-4, (version, k, j)
+
+
+def test_a_rotation_at_gimbal_lock_gives_bvh_angles_without_a_warning():
+    """Issue 23, item 6: scipy's "Gimbal lock detected" UserWarning reached the terminal."""
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    from hanim_tools import quat as q
+    from hanim_tools.motion.export.bvh import euler_degrees
+
+    locked = q.from_axis_angle(np.array([[1.0, 0.0, 0.0], [0.6, 0.0, 0.8]]), np.array([np.pi / 2, 0.4]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        angles = euler_degrees(locked)
+    back = Rotation.from_euler("ZXY", angles, degrees=True).as_quat()[:, [3, 0, 1, 2]]
+    assert np.allclose(np.abs(np.sum(back * locked, axis=1)), 1.0)  # the angles give the rotation exactly

@@ -102,8 +102,9 @@ def test_embed_reads_local_inlines_and_rebases_their_geometry(tmp_path, caplog):
                                 [0, 0.95, 0.05]])
         np.testing.assert_allclose(np.sort(pts["sacrum"], axis=0), np.sort(want_sacrum, axis=0), atol=1e-9)
         np.testing.assert_allclose(pts["l_thigh"], [[0.05, 0.9, 0], [0.15, 0.9, 0], [0.1, 0.5, 0]], atol=1e-9)
-    # The rebase measures the embedded geometry: the thigh's joint moves to its connection point.
-    assert not np.allclose(rebase(h).joint("l_hip").translation, [0.1, -0.1, 0])
+    # The rebase measures the embedded geometry: by the ratio rule the thigh's joint moves to its connection
+    # point (the default takes the center the file sets).
+    assert not np.allclose(rebase(h, RebaseOptions(pivot="ratio")).joint("l_hip").translation, [0.1, -0.1, 0])
     text = caplog.text
     assert "1 Inline(s) that include themselves (a cycle) kept as Inline" in text and "main.wrl" in text
     assert "1 Inline(s) whose file is missing kept as Inline (the first: main.wrl:14 (gone.wrl))" in text

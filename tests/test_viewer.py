@@ -531,3 +531,27 @@ def test_the_page_frames_a_humanoid_by_its_own_scale(tmp_path):
     assert inches.placement["scale"] == pytest.approx(1 / 39.37)
     assert inches.placement["hip"] == pytest.approx(plain.placement["hip"], abs=1e-4)
     np.testing.assert_allclose(inches.placement["root"], np.array(plain.placement["root"]) * 39.37, atol=1e-3)
+
+
+def test_a_missing_x_ite_names_the_one_command_to_run_in_the_checkout(tmp_path, monkeypatch):
+    """Issue 23, item 1: the error suggested an npm command in the home folder; in a checkout it is
+    'make viewer' there (which make demo runs too)."""
+    import pytest as _pytest
+
+    from hanim_tools.errors import HanimError
+    from hanim_tools.viewer import server as vs
+
+    (tmp_path / "package-lock.json").write_text("{}")
+    monkeypatch.delenv("HANIM_XITE_DIR", raising=False)
+    monkeypatch.setattr(vs, "_CHECKOUT", tmp_path)
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
+    with _pytest.raises(HanimError, match=f"run 'make viewer' in {tmp_path}"):
+        vs.xite_dir()
+
+
+def test_an_ipv6_page_address_is_printed_in_brackets():
+    """Issue 23, item 6: --http-host ::1 printed http://::1:PORT/."""
+    from hanim_tools.viewer.server import ViewerServer
+
+    assert ViewerServer(b"", [], False, mode="model", host="::1", port=8081).url == "http://[::1]:8081/"
+    assert ViewerServer(b"", [], False, mode="model", host="127.0.0.1", port=8081).url == "http://127.0.0.1:8081/"

@@ -13,6 +13,7 @@ from hanim_tools.cli.common import (
     add_common,
     body_of,
     calibration_of,
+    rate_hz,
     run_command,
     setup_logging,
     verbosity,
@@ -47,7 +48,7 @@ def parser() -> argparse.ArgumentParser:
                       help="with --body-out: when the performer stood in the default pose (default: the first "
                       "still second)")
     add_body(body, "with --body-out: the performer's")
-    p.add_argument("--rate", type=float, default=100.0, help="sample rate of the recording (default 100)")
+    p.add_argument("--rate", type=rate_hz, default=100.0, help="sample rate of the recording (default 100)")
     p.add_argument("--field-ut", type=float, default=50.0, help="local magnetic field strength in uT (default 50)")
     p.add_argument("--gravity", type=float, default=9.80665, help="local gravity in m/s^2")
     p.add_argument("--still-seconds", type=float, default=1.0, help="length of the still window for the gyro bias")

@@ -31,8 +31,14 @@ def verbosity(args, base: int = 0) -> int:
     return -1 if getattr(args, "quiet", False) else args.verbose + base
 
 
-def run_command(prog: str, body: Callable[[], int], *extra_errors: type[BaseException]) -> int:
-    """Run a console script's body: a user error is one line on stderr and exit status 2."""
+BATCH = ("hanim-rebase", "hanim-export", "hanim-calibrate")  # Ctrl-C leaves their work undone: exit 130
+
+
+def run_command(prog: str, body: Callable[[], int], *extra_errors: type[BaseException],
+                interrupted: int | None = None) -> int:
+    """Run a console script's body: a user error is one line on stderr and exit status 2. Ctrl-C is
+    ``interrupted`` (default 130 for the commands that make a file, whose atomic writes leave nothing
+    behind, and 0 for the services, which it stops as they should)."""
     try:
         return body()
     except (HanimError, *extra_errors) as exc:
@@ -40,7 +46,7 @@ def run_command(prog: str, body: Callable[[], int], *extra_errors: type[BaseExce
         print(f"{prog}: error: {text or exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        return EXIT_OK if prog != "hanim-rebase" else 130
+        return interrupted if interrupted is not None else 130 if prog in BATCH else EXIT_OK
 
 
 def setup_logging(verbosity: int) -> None:
@@ -125,3 +131,34 @@ def calibration_of(path: str | None):
     from hanim_tools.marg.calibration import loads
 
     return loads(files.read_text(path, "calibration"), path)
+
+
+def _number(text: str, kind, low: float, low_ok: bool, high: float = float("inf")):
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value >= low if low_ok else value > low) or not value <= high or value != value:
+        bound = f"{'at least' if low_ok else 'more than'} {low:g}" + (f" and at most {high:g}" if high != float("inf") else "")
+        raise argparse.ArgumentTypeError(f"{text} is out of range: it must be {bound}")
+    return value
+
+
+def positive(text: str) -> float:
+    """argparse type: a number above 0 (a rate, a duration)."""
+    return _number(text, float, 0.0, False)
+
+
+def nonnegative(text: str) -> float:
+    """argparse type: a number of 0 or more (a tolerance, a delay; 0 may mean none or as fast as possible)."""
+    return _number(text, float, 0.0, True)
+
+
+def rate_hz(text: str) -> float:
+    """argparse type: a sample rate in Hz, 1 to 1000 (what frames and recordings carry)."""
+    return _number(text, float, 1.0, True, 1000.0)
+
+
+def count(text: str) -> int:
+    """argparse type: a whole number of 1 or more."""
+    return _number(text, int, 1, True)

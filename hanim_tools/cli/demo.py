@@ -9,7 +9,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from hanim_tools.cli.common import EXIT_USAGE, add_common, setup_logging, stop_processes, verbosity
+from hanim_tools.cli.common import (
+    EXIT_USAGE,
+    add_common,
+    setup_logging,
+    stop_processes,
+    verbosity,
+)
 from hanim_tools.cli.stream import main as stream_main
 
 __all__ = ["parser", "main"]

@@ -14,6 +14,8 @@ from hanim_tools.cli.common import (
     add_common,
     body_of,
     calibration_of,
+    nonnegative,
+    rate_hz,
     run_command,
     setup_logging,
     verbosity,
@@ -50,10 +52,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--map", action="append", default=[], metavar="JOINT=CLIP_JOINT",
                    help="drive a humanoid joint by a joint of the recording of another name (repeatable); "
                    "joints are matched by name otherwise")
-    p.add_argument("--rate", type=float, help="resample to this rate in Hz (default: the recording's)")
+    p.add_argument("--rate", type=rate_hz, help="resample to this rate in Hz (default: the recording's)")
     p.add_argument("--start", type=float, help="from this many seconds into the recording")
     p.add_argument("--end", type=float, help="up to this many seconds into the recording")
-    p.add_argument("--tolerance", type=float, default=0.0, metavar="DEG",
+    p.add_argument("--tolerance", type=nonnegative, default=0.0, metavar="DEG",
                    help="keyframe reduction: keep only the samples needed to stay within DEG degrees of every "
                    "sample (X3D 3.3, USD, glTF; BVH and HAnimMotion keep every frame); default 0, every sample")
     p.add_argument("--unit", choices=("m", "cm"), default="m", help="BVH: offsets and positions in m or cm")

@@ -13,7 +13,14 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from hanim_tools import __version__, files  # noqa: E402
-from hanim_tools.cli.common import EXIT_OK, Progress, add_common, run_command, setup_logging, verbosity  # noqa: E402
+from hanim_tools.cli.common import (  # noqa: E402
+    EXIT_OK,
+    Progress,
+    add_common,
+    run_command,
+    setup_logging,
+    verbosity,
+)
 from hanim_tools.errors import HanimError  # noqa: E402
 from hanim_tools.exchange.numfmt import format_floats  # noqa: E402
 from hanim_tools.files import read_text  # noqa: E402

@@ -8,7 +8,14 @@ import logging
 import sys
 
 from hanim_tools import files
-from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import (
+    EXIT_OK,
+    add_common,
+    positive,
+    run_command,
+    setup_logging,
+    verbosity,
+)
 from hanim_tools.cli.network import add_secret, on_signals, secret_of
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.client import MutupClient
@@ -45,7 +52,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default="hanim-record", help="client name shown by the server")
     add_secret(p, "if the server asks for one")
     p.add_argument("-o", "--output", required=True, help="the recording (.mcap)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds of recording")
+    p.add_argument("--duration", type=positive, help="stop after this many seconds of recording")
     p.add_argument("--split-size", type=float, metavar="MB", help="start a new file after this many MB")
     p.add_argument("--split-time", type=float, metavar="S", help="start a new file after this many seconds")
     p.add_argument("--no-reconnect", action="store_true", help="stop when the server goes away")

@@ -6,7 +6,14 @@ import argparse
 import asyncio
 import logging
 
-from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import (
+    EXIT_OK,
+    add_common,
+    positive,
+    run_command,
+    setup_logging,
+    verbosity,
+)
 from hanim_tools.cli.network import add_secret, on_signals, secret_of, until_signalled
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
@@ -33,7 +40,7 @@ def parser() -> argparse.ArgumentParser:
                    help="raw recordings: its first sensor port (default 8000)")
     p.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=7000, help="TCP control and UDP data port (default 7000)")
-    p.add_argument("--speed", type=float, default=1.0, help="playback speed (default 1: real time)")
+    p.add_argument("--speed", type=positive, default=1.0, help="playback speed (default 1: real time)")
     p.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
     p.add_argument("--start", type=float, help="from this many seconds into the recording")
     p.add_argument("--end", type=float, help="up to this many seconds into the recording")

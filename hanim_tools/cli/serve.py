@@ -13,8 +13,23 @@ from hanim_tools.adapters.nats_edge import Edge
 from hanim_tools.adapters.natsbus import Publisher, connect, fetch_layout
 from hanim_tools.adapters.slimevr import load_assignments
 from hanim_tools.adapters.slimevr_input import SlimeVRInput
-from hanim_tools.cli.common import EXIT_OK, add_common, calibration_of, run_command, setup_logging, verbosity
-from hanim_tools.cli.network import add_nats, add_secret, nats_options, secret_of, until_signalled
+from hanim_tools.cli.common import (
+    EXIT_OK,
+    add_common,
+    calibration_of,
+    nonnegative,
+    rate_hz,
+    run_command,
+    setup_logging,
+    verbosity,
+)
+from hanim_tools.cli.network import (
+    add_nats,
+    add_secret,
+    nats_options,
+    secret_of,
+    until_signalled,
+)
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
@@ -71,7 +86,7 @@ def parser() -> argparse.ArgumentParser:
                    "(repeatable; default 127.0.0.1 and ::1)")
     p.add_argument("--calibration", metavar="FILE.json", help="the sensors' calibration file (default nominal)")
     p.add_argument("--estimator", choices=("vqf", "quest"), default="vqf", help="orientation estimator (default vqf)")
-    p.add_argument("--rate", type=float, default=100.0, help="sensor sample rate in Hz (default 100)")
+    p.add_argument("--rate", type=rate_hz, default=100.0, help="sensor sample rate in Hz (default 100)")
     p.add_argument("--max-clients", type=int, default=64, help="client limit; more get a 'busy' answer")
     p.add_argument("--per-address", type=int, default=16, help="client limit per client address")
     p.add_argument("--max-pending", type=int, default=64,
@@ -82,7 +97,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--multicast", metavar="GROUP",
                    help="also send every frame to this multicast group, on the client port + 1 (LANs)")
     p.add_argument("--status-interval", type=float, default=5.0, help="seconds between status lines")
-    p.add_argument("--reset-delay", type=float, default=3.0, metavar="S",
+    p.add_argument("--reset-delay", type=nonnegative, default=3.0, metavar="S",
                    help="take a requested reset (full, yaw, mounting) this many seconds after it is asked for, "
                    "with a countdown on every page, so the wearer can get into the pose (default 3; 0: at once)")
     p.add_argument("--reset-when-still", action="store_true",

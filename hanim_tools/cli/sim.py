@@ -12,7 +12,19 @@ from pathlib import Path
 import numpy as np
 
 from hanim_tools import files
-from hanim_tools.cli.common import EXIT_OK, add_body, add_common, body_of, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import (
+    EXIT_OK,
+    add_body,
+    add_common,
+    body_of,
+    count,
+    nonnegative,
+    positive,
+    rate_hz,
+    run_command,
+    setup_logging,
+    verbosity,
+)
 from hanim_tools.errors import HanimError
 from hanim_tools.marg import sim
 from hanim_tools.marg.calibration import Calibration, dumps
@@ -67,14 +79,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--motion", default="arm-raise",
                    help="still, arm-raise, walk, fast, calibration, or a .npz/.json file of per-joint "
                    "rotations over time (default arm-raise)")
-    p.add_argument("--duration", type=float, help="seconds to simulate (default: the motion's own length)")
-    p.add_argument("--hold", type=float, default=0.0, metavar="S",
+    p.add_argument("--duration", type=positive, help="seconds to simulate (default: the motion's own length)")
+    p.add_argument("--hold", type=nonnegative, default=0.0, metavar="S",
                    help="stand in the motion's first pose for S seconds before it starts (time for a reset "
                    "countdown: hanim-serve takes a reset 3 s after it is asked for)")
-    p.add_argument("--count", type=int, help="number of samples to send (overrides --duration)")
+    p.add_argument("--count", type=count, help="number of samples to send (overrides --duration)")
     p.add_argument("--loop", action="store_true", help="keep going, continuing the motion, until Ctrl-C")
-    p.add_argument("--rate", type=float, default=100.0, help="samples per second (default 100)")
-    p.add_argument("--speed", type=float, default=1.0, help="1 = real time, 2 = twice as fast, 0 = as fast as possible")
+    p.add_argument("--rate", type=rate_hz, default=100.0, help="samples per second (default 100)")
+    p.add_argument("--speed", type=nonnegative, default=1.0, help="1 = real time, 2 = twice as fast, 0 = as fast as possible")
     p.add_argument("--out", metavar="FILE.npz", help="write the ground truth (orientations per sensor and joint)")
     p.add_argument("--calibration-out", metavar="FILE.json",
                    help="write the simulated sensors' true calibration file")
@@ -132,6 +144,7 @@ def simulate_and_send(args: argparse.Namespace) -> int:
     first = sim.simulate(motion, rate_hz=args.rate, duration=min(duration, chunk), model=model,
                          disturbance=args.disturbance)
     if args.out:
+        log.info("simulating %g s of %s for %s", duration, motion.name, args.out)
         rec = first if duration <= chunk else sim.simulate(motion, rate_hz=args.rate, duration=duration,
                                                            model=model, disturbance=args.disturbance)
         buf = io.BytesIO()
@@ -165,4 +178,4 @@ def main(argv: list[str] | None = None) -> int:
     """hanim-sim [--motion M] [--out truth.npz] [--host H --port P --layout L]."""
     args = parser().parse_args(argv)
     setup_logging(verbosity(args))
-    return run_command("hanim-sim", lambda: simulate_and_send(args), OSError)
+    return run_command("hanim-sim", lambda: simulate_and_send(args), OSError, interrupted=130 if args.out else None)

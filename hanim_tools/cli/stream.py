@@ -12,7 +12,15 @@ import sys
 from hanim_tools import files
 from hanim_tools.adapters.nats_edge import NatsClient
 from hanim_tools.adapters.vmc import VmcSink, joint_places
-from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import (
+    EXIT_OK,
+    add_common,
+    count,
+    positive,
+    run_command,
+    setup_logging,
+    verbosity,
+)
 from hanim_tools.cli.network import (
     add_http,
     add_nats,
@@ -26,7 +34,13 @@ from hanim_tools.cli.view import start_viewer
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import rebase
 from hanim_tools.mutup.client import MutupClient
-from hanim_tools.stream import CountdownSink, EventSink, StatusLogSink, run, server_address
+from hanim_tools.stream import (
+    CountdownSink,
+    EventSink,
+    StatusLogSink,
+    run,
+    server_address,
+)
 from hanim_tools.viewer.sink import ViewerSink
 
 __all__ = ["parser", "main"]
@@ -59,8 +73,8 @@ def parser() -> argparse.ArgumentParser:
                    help="pose calibration: once every sensor is live, ask for a full reset (the current pose "
                    "becomes the default pose, for every client of the server); the server takes it after its "
                    "countdown (hanim-serve --reset-delay, default 3 s)")
-    p.add_argument("--count", type=int, help="stop after this many frames")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--count", type=count, help="stop after this many frames")
+    p.add_argument("--duration", type=positive, help="stop after this many seconds")
     p.add_argument("--no-reconnect", action="store_true", help="exit when the server goes away")
     p.add_argument("--multicast", action="store_true",
                    help="also receive the frames the server multicasts (if it offers a group)")

@@ -7,7 +7,13 @@ import asyncio
 from pathlib import Path
 
 from hanim_tools import files
-from hanim_tools.cli.common import EXIT_OK, add_common, run_command, setup_logging, verbosity
+from hanim_tools.cli.common import (
+    EXIT_OK,
+    add_common,
+    run_command,
+    setup_logging,
+    verbosity,
+)
 from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
 from hanim_tools.recording.load import load_clip
@@ -72,6 +78,9 @@ async def _view(args) -> int:
         return EXIT_OK
     if args.humanoid:
         raise HanimError("--humanoid goes with a recording (.mcap or .npz)")
+    if args.file and Path(args.file).suffix.lower() in (".usd", ".usda", ".usdc", ".usdz"):
+        raise HanimError(f"{args.file}: USD is not something the viewer shows (it is an X3D browser): give the "
+                         ".x3d or .wrl the USD was made from, or a recording (.mcap)")
     viewer = await start_viewer(args.file, "view", args)
     await until_signalled()
     await viewer.close()

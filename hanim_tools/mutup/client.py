@@ -87,6 +87,7 @@ class MutupClient:
         self.panel: E.SensorPanel | None = None  # the server's latest sensor (tracker) panel
         self.upstream = E.Upstream("connected")  # the server's own source (an edge's NATS), as it says
         self._closing = False
+        self._streamed = False  # a session reached streaming (a name that stops resolving later is retried)
         self._status_waiters: list[asyncio.Future] = []
 
     def __repr__(self) -> str:
@@ -211,6 +212,10 @@ class MutupClient:
                     raise HanimError(f"{where}: {exc}") from exc
                 busy = exc.code == "busy"
                 log.warning("%s: %s; retrying in %.2f s", where, exc, min(backoff, 0.25) if busy else backoff)
+            except socket.gaierror as exc:  # a name that does not resolve: an error, unless it streamed before
+                if not self._streamed or not self.reconnect:
+                    raise HanimError(f"{where}: cannot find the host {self.host!r} ({exc.strerror or exc})") from exc
+                log.warning("connection to %s: %s; retrying", where, exc.strerror or exc)
             except ProtocolError as exc:  # a server that breaks the protocol: retrying will not help
                 if exc.code in ("auth", "version"):
                     raise HanimError(f"{where}: {exc}") from exc
@@ -268,6 +273,7 @@ class MutupClient:
                         self.stats.connects += 1
                         self.receiver.forget()  # a (re)started server numbers frames anew
                         self.connected.set()
+                        self._streamed = True
                         log.info("streaming from %s:%d (session %s)", self.host, self.port, self.session)
                     elif isinstance(ev, E.Refused):
                         if ev.code == "busy":

@@ -59,8 +59,11 @@ def xite_dir() -> Path:
         if (path / "x_ite.min.js").exists():
             return path
     where = " or ".join(str(p) for p in candidates)
-    raise HanimError(f"X_ITE (the viewer's X3D browser) is not installed ({where} has no x_ite.min.js): "
-                     + XITE_HINT)
+    if not env and (_CHECKOUT / "package-lock.json").exists():  # a checkout: its lock file says which X_ITE
+        hint = f"run 'make viewer' in {_CHECKOUT} (npm ci, from its package-lock.json)"
+    else:
+        hint = XITE_HINT
+    raise HanimError(f"X_ITE (the viewer's X3D browser) is not installed ({where} has no x_ite.min.js): {hint}")
 
 
 @dataclass
@@ -155,7 +158,8 @@ class ViewerServer:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/"
+        host = f"[{self.host}]" if ":" in self.host and not self.host.startswith("[") else self.host  # IPv6
+        return f"http://{host}:{self.port}/"
 
     async def start(self) -> None:
         self._server = await serve(self._ws, self.host, self.port, process_request=self._http,

@@ -17,6 +17,7 @@ up, as in X3D; Blender's importer reads it as is.
 from __future__ import annotations
 
 import io
+import warnings
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -39,7 +40,11 @@ def _num(v: float) -> str:
 def euler_degrees(q: np.ndarray) -> np.ndarray:
     """(..., 4) w, x, y, z quaternions as (..., 3) Z, X, Y angles in degrees (intrinsic Z-X-Y)."""
     flat = np.asarray(q, dtype=float).reshape(-1, 4)
-    e = Rotation.from_quat(flat[:, [1, 2, 3, 0]]).as_euler(ROTATION_ORDER, degrees=True)
+    with warnings.catch_warnings():
+        # At gimbal lock (X at +-90 degrees) scipy sets the last angle to 0 and warns: the angles still
+        # give the rotation exactly, which is all BVH needs, so the warning is not the user's concern.
+        warnings.filterwarnings("ignore", message="Gimbal lock detected", category=UserWarning)
+        e = Rotation.from_quat(flat[:, [1, 2, 3, 0]]).as_euler(ROTATION_ORDER, degrees=True)
     return e.reshape(*np.shape(q)[:-1], 3)
 
 
