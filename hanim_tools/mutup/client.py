@@ -88,6 +88,9 @@ class MutupClient:
         self.upstream = E.Upstream("connected")  # the server's own source (an edge's NATS), as it says
         self._closing = False
         self._streamed = False  # a session reached streaming (a name that stops resolving later is retried)
+        # Set, the frames' datagrams go to it as they arrive (data, timestamp µs), undecoded, and frames()
+        # yields none: what a recorder needs, at a fraction of the cost.
+        self.on_raw = None
         self._status_waiters: list[asyncio.Future] = []
 
     def __repr__(self) -> str:
@@ -188,6 +191,11 @@ class MutupClient:
             if conn.token(data):
                 self.stats.tokens += 1
                 self._flush()
+            return
+        if self.on_raw is not None:  # a recorder: the datagram as it came, no decoding, no queue
+            got = self.receiver.note(data)
+            if got is not None:
+                self.on_raw(data, got[2])
             return
         frame = self.receiver.feed(data)
         if frame is None:

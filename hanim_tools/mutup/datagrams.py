@@ -260,17 +260,32 @@ class FrameReceiver:
         except RemoteProtocolError:
             self.bad += 1
             return None
-        newest = self._newest.get(frame.performer)
+        return frame if self._fresh(frame.performer, frame.seq) else None
+
+    def note(self, data: bytes) -> tuple[int, int, int] | None:
+        """A frame's (performer, seq, timestamp in µs), counted as :meth:`feed` counts it, from its header
+        alone: what a recorder needs, which keeps the datagram as it came (its reader validates the rest)."""
+        if len(data) < _HEAD.size:
+            self.bad += 1
+            return None
+        magic, version, performer, seq, _, ts, mask = _HEAD.unpack_from(data)
+        if magic != FRAME_MAGIC or version not in (1, FRAME_VERSION) or mask >> self.n:
+            self.bad += 1
+            return None
+        return (performer, seq, ts) if self._fresh(performer, seq) else None
+
+    def _fresh(self, performer: int, seq: int) -> bool:
+        newest = self._newest.get(performer)
         if newest is not None:
-            delta = (frame.seq - newest) & 0xFFFFFFFF
+            delta = (seq - newest) & 0xFFFFFFFF
             if delta == 0 or (delta >= 0x80000000 and (0x100000000 - delta) <= self.restart_gap):
                 self.old += 1
-                return None
+                return False
             if delta < 0x80000000:
                 self.gaps += delta - 1
-        self._newest[frame.performer] = frame.seq
+        self._newest[performer] = seq
         self.received += 1
-        return frame
+        return True
 
 
 def _decode_addressed(data: bytes, magic: bytes) -> tuple[int, bytes] | None:

@@ -99,44 +99,74 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
                         progress: Callable[[float, int, int, float], None] | None = None) -> int:
     """Write every frame ``client`` receives (the datagram as the server sent it), every layout and
     reset, into ``out`` until the client ends or ``duration`` seconds have been recorded; returns the
-    frames written. ``progress(seconds, frames, bytes, loss %)`` is called twice a second."""
-    start = None
-    last = time.monotonic()
-    layout = None
-    frames = 0
-    async for f in client.frames():
+    frames written. ``progress(seconds, frames, bytes, loss %)`` is called twice a second.
+
+    A :class:`~hanim_tools.mutup.client.MutupClient` hands each datagram over as it arrives
+    (``on_raw``), undecoded and unqueued; any other client (a NATS subscriber) goes through its frames."""
+    state = {"start": None, "last": time.monotonic(), "layout": None, "frames": 0, "error": None}
+    done = asyncio.Event()
+
+    def take(raw: bytes, timestamp_us: int) -> None:
+        if done.is_set():
+            return
         now = time.monotonic()
         try:
-            if client.layout is not None and client.layout != layout:
-                layout = client.layout
+            if client.layout is not None and client.layout != state["layout"]:
+                state["layout"] = client.layout
                 if out.rec is None:
-                    out.open(layout)
+                    out.open(client.layout)
                 else:
-                    out.rec.write_layout(layout)
-            if start is None:
-                start = now
+                    out.rec.write_layout(client.layout)
+            if state["start"] is None:
+                state["start"] = now
                 log.info("recording into %s", out.parts[-1])
             for r in client.take_resets():
                 out.rec.write_reset(r)
-            out.rec.write_frame(f.raw, f.timestamp_us)
-            frames += 1
-            if now - last >= 0.5:
+            out.rec.write_frame(raw, timestamp_us)
+            state["frames"] += 1
+            if now - state["last"] >= 0.5:
                 out.flush()  # what a SIGKILL may lose: the chunk being filled and half a second
                 if progress is not None:
                     r = client.receiver
                     seen = r.received + r.gaps
-                    progress(now - start, out.rec.frames, out.total_bytes + out.size(),
+                    progress(now - state["start"], out.rec.frames, out.total_bytes + out.size(),
                              100.0 * r.gaps / seen if seen else 0.0)
-                last = now
+                state["last"] = now
             if out.due():
-                out.open(layout)
+                out.open(state["layout"])
         except OSError as exc:  # a full disk: the part is closed as it is, and the command says so in one line
-            where = out.parts[-1] if out.parts else out.path
+            state["error"] = (out.parts[-1] if out.parts else out.path, exc)
             out.close()
-            raise _write_failed(where, exc) from None
-        if duration and now - start >= duration:
-            break
-    return frames
+            done.set()
+            return
+        if duration and now - state["start"] >= duration:
+            done.set()
+
+    async def consume() -> None:
+        async for f in client.frames():  # with on_raw, none: it runs the connection
+            take(f.raw, f.timestamp_us)
+            if done.is_set():
+                break
+
+    if hasattr(client, "on_raw"):
+        client.on_raw = take
+    task = asyncio.ensure_future(consume())
+    stop = asyncio.ensure_future(done.wait())
+    try:
+        await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        stop.cancel()
+        if not task.done():
+            task.cancel()
+        try:
+            await task
+        except asyncio.CancelledError:
+            if asyncio.current_task().cancelling():
+                raise
+    if state["error"] is not None:
+        where, exc = state["error"]
+        raise _write_failed(where, exc) from None
+    return state["frames"]
 
 
 class SensorCapture:
