@@ -83,6 +83,23 @@ def test_a_killed_recording_stays_readable_up_to_its_last_chunk(live, tmp_path):
     assert len(r.frames) > 100 and r.bad_frames == 0
     assert np.all(np.diff([f.seq for f in r.frames]) > 0)
     assert len(r.frames) - 5 <= load_clip(str(out), uncalibrated=True).frames <= len(r.frames)
+    # Issue 23, item 8: the mcap package's own reader refuses the killed file; hanim-record --repair
+    # rewrites it complete, and then that reader takes every frame.
+    from mcap.reader import make_reader
+
+    def mcap_frames(path) -> int:
+        with open(path, "rb") as f:
+            return sum(1 for _, ch, _ in make_reader(f).iter_messages() if ch.topic == recording.FRAMES_TOPIC)
+
+    with pytest.raises(Exception):  # noqa: B017 - whatever the package raises for a file without its end
+        mcap_frames(out)
+    fixed = tmp_path / "fixed.mcap"
+    done = subprocess.run([str(BIN / "hanim-record"), "--repair", str(out), "-o", str(fixed)], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0 and "the source stops there" in done.stderr, done.stderr
+    assert mcap_frames(fixed) == len(r.frames)
+    again = recording.read(fixed)
+    assert again.complete and [f.seq for f in again.frames] == [f.seq for f in r.frames]
 
 
 def test_split_by_time_gives_parts_that_each_start_with_the_layout(live, tmp_path):

@@ -41,6 +41,10 @@ def parser() -> argparse.ArgumentParser:
     src.add_argument("--sensor-port", type=int, metavar="PORT",
                      help="record the raw sensor datagrams instead, listening on the sensor ports from PORT "
                      "(as hanim-serve would; replay them into one with hanim-replay --sensor-port)")
+    src.add_argument("--repair", metavar="DAMAGED.mcap",
+                     help="rewrite a recording that ends early (a killed recorder, a full disk) as a complete file "
+                     "(-o), every message up to where it stops being readable, for readers such as the mcap "
+                     "package's that refuse a file without its end")
     p.add_argument("--layout", choices=("sensor", "frame", "compact"), default="sensor",
                    help="with --sensor-port: one port per sensor (sensor, compact) or one port for all (frame)")
     p.add_argument("--sensors", type=int, default=15, help="with --sensor-port: how many sensors (default 15)")
@@ -133,5 +137,16 @@ def main(argv: list[str] | None = None) -> int:
     """hanim-record --server HOST[:PORT] | --sensor-port PORT -o FILE.mcap [--duration S] [--split-...]."""
     args = parser().parse_args(argv)
     setup_logging(verbosity(args, 1))
+    if args.repair:
+        return run_command("hanim-record", lambda: _repair(args))
     body = _record_sensors if args.sensor_port is not None else _record
     return run_command("hanim-record", lambda: asyncio.run(body(args)))
+
+
+def _repair(args) -> int:
+    from hanim_tools.recording.repair import repair
+
+    n, damage = repair(args.repair, args.output)
+    log.info("wrote %s: %d messages%s", args.output, n, f"; the source stops there: {damage}" if damage else
+             "; the source was complete")
+    return EXIT_OK
