@@ -112,6 +112,47 @@ def source_counts(path: Path) -> tuple[Counter, int, int]:
     return counts, routes, protos
 
 
+class _Said(logging.Handler):
+    """The USD writer's warnings and notes of what it does not carry."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = record.getMessage()
+        if "not written to USD" in text or "textures are not written" in text:
+            self.lines.append(text.split(": ", 1)[-1])
+
+
+def usd_row(path: Path) -> str:
+    """What USD carries of a file (prims by type, and the source's shapes of point geometry and
+    primitives they came from) and what the writer names as not carried."""
+    from pxr import UsdGeom
+
+    from hanim_tools.exchange.usd_writer import stage_from_humanoid
+
+    said = _Said()
+    logger = logging.getLogger("hanim_tools.exchange.usd_writer")
+    logger.addHandler(said)
+    old, logger.level = logger.level, logging.INFO
+    logging.disable(logging.NOTSET)
+    try:
+        stage = stage_from_humanoid(rebase(files.read_humanoid(path)))
+    finally:
+        logging.disable(logging.WARNING)
+        logger.removeHandler(said)
+        logger.setLevel(old)
+    kinds = Counter()
+    for prim in stage.Traverse():
+        for name, schema in (("Mesh", UsdGeom.Mesh), ("BasisCurves", UsdGeom.BasisCurves), ("Points", UsdGeom.Points)):
+            if prim.IsA(schema):
+                kinds[name] += 1
+    carried = ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())) or "nothing"
+    named = "; ".join(said.lines) or "nothing"
+    return f"| {path.name} | {carried} | {named} |"
+
+
 def main() -> None:
     logging.disable(logging.WARNING)
     paths = sorted(p for p in CORPUS.glob("*") if p.suffix in (".wrl", ".x3d")) if CORPUS.exists() else []
@@ -156,6 +197,11 @@ def main() -> None:
         ("Every type with fewer nodes out than in has its reason." if not unexplained
          else "UNEXPLAINED losses: " + "; ".join(unexplained)),
     ])
+    usd = ["| file | USD carries (prims bound to joints) | named as not carried (one line each) |",
+           "| --- | --- | --- |"] + [usd_row(path) for path in paths]
+    body += "\n\n" + "\n".join([
+        "The same files to USD (UsdSkel): the point-based prims written, and what the writer names as not",
+        "carried (a warning per kind, or with -v for nodes that draw nothing).", "", *usd])
     print(body)
     write_section("bench_corpus", body)
 

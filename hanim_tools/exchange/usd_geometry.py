@@ -21,8 +21,9 @@ __all__ = ["polylines", "site_meshes"]
 _GROUPS = ("Group", "Transform")
 
 
-def polylines(coord_index) -> tuple[np.ndarray, np.ndarray]:
-    """curveVertexCounts and the point order of an IndexedLineSet's coordIndex (polylines of 2+ points)."""
+def polylines(coord_index, least: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The vertex counts and the point order of a -1 separated coordIndex's runs of ``least`` points or
+    more (2: an IndexedLineSet's polylines; 3: an IndexedFaceSet's faces, degenerate ones dropped)."""
     idx = np.asarray(coord_index if coord_index is not None else [], dtype=np.int64)
     if idx.size == 0:
         return np.zeros(0, np.int32), np.zeros(0, np.int64)
@@ -31,7 +32,7 @@ def polylines(coord_index) -> tuple[np.ndarray, np.ndarray]:
     ends = np.flatnonzero(idx == -1)
     starts = np.concatenate([[0], ends[:-1] + 1])
     counts = ends - starts
-    keep = counts >= 2
+    keep = counts >= least
     order = idx[idx != -1]
     if not keep.all():
         order = order[np.repeat(keep, counts)]

@@ -63,22 +63,10 @@ def joint_paths(h: Humanoid) -> list[str]:
 
 
 def _faces(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
-    """faceVertexCounts and faceVertexIndices from a -1 separated coordIndex."""
-    idx = np.asarray(m.coord_index, dtype=np.int64)
-    if idx.size == 0:
-        return np.zeros(0, np.int32), np.zeros(0, np.int32)
-    if idx[-1] != -1:
-        idx = np.append(idx, -1)
-    ends = np.flatnonzero(idx == -1)
-    starts = np.concatenate([[0], ends[:-1] + 1])
-    counts = ends - starts
-    keep = counts >= 3
-    verts = idx[idx != -1]
-    if not keep.all():  # degenerate faces (fewer than 3 vertices) are dropped
-        mask = np.repeat(keep, counts)
-        verts = verts[mask]
-        counts = counts[keep]
-    return counts.astype(np.int32), verts.astype(np.int32)
+    """faceVertexCounts and faceVertexIndices from a -1 separated coordIndex (faces of fewer than 3
+    vertices dropped)."""
+    counts, order = polylines(m.coord_index, 3)
+    return counts, order.astype(np.int32)
 
 
 QUIET = ("WorldInfo", "NavigationInfo")  # nodes outside the humanoid that draw nothing
