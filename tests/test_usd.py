@@ -257,3 +257,22 @@ def test_textures_are_named_once_per_kind(caplog):
     stage_from_humanoid(rebase.rebase(extract.from_scene(vrml.parse(body, "tex.wrl")), RebaseOptions()))
     said = [r.getMessage() for r in caplog.records if "texture" in r.getMessage()]
     assert len(said) == 1 and "ImageTexture skin.png on 18 appearance(s)" in said[0]
+
+
+def test_an_x3d_line_set_reaches_usd_as_curves(tmp_path):
+    """Issue 22, item 2: LineSets (vertexCount) of real files were left out of USD (145 in one file)."""
+    from hanim_tools import files as f
+
+    x3d_text = ('<X3D profile="Immersive" version="4.0"><Scene><HAnimHumanoid name="ls" version="2.0">'
+                '<HAnimJoint DEF="r" name="humanoid_root" center="0 1 0" containerField="skeleton">'
+                '<HAnimSegment name="sacrum"><Shape><LineSet vertexCount="2 3">'
+                '<Coordinate point="0 1 0 0.1 1 0 0 1.1 0 0.1 1.1 0 0 1.2 0"/></LineSet></Shape></HAnimSegment>'
+                '</HAnimJoint><HAnimJoint USE="r" containerField="joints"/></HAnimHumanoid></Scene></X3D>')
+    path = tmp_path / "ls.x3d"
+    path.write_text(x3d_text, encoding="utf-8")
+    h = rebase.rebase(f.read_humanoid(path), RebaseOptions())
+    stage = stage_from_humanoid(h)
+    (curves,) = [UsdGeom.BasisCurves(p) for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)]
+    assert list(curves.GetCurveVertexCountsAttr().Get()) == [2, 3]
+    np.testing.assert_allclose(skinned_points(stage)[curves.GetPrim().GetName()][:, 1], [1, 1, 1.1, 1.1, 1.2],
+                               atol=1e-6)

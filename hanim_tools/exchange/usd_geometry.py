@@ -16,7 +16,7 @@ from hanim_tools.humanoid.content import node_matrix
 from hanim_tools.humanoid.model import Mesh, Site, transform_matrix
 from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
 
-__all__ = ["polylines", "site_meshes"]
+__all__ = ["polylines", "site_meshes", "kept_geometry"]
 
 _GROUPS = ("Group", "Transform")
 
@@ -48,15 +48,25 @@ def _shape_mesh(node: scene.Node, M: np.ndarray) -> Mesh | str:
     if geom.type in PRIMITIVES:
         points, index = tessellate(geom)
         kind = "IndexedFaceSet"
-    elif geom.type in ("IndexedFaceSet", "IndexedLineSet", "PointSet"):
+    elif geom.type in ("IndexedFaceSet", "IndexedLineSet", "PointSet", "LineSet"):
         coord = geom.get("coord")
         pts = coord.get("point") if isinstance(coord, scene.Node) else None
         if pts is None:
             return ""
         points = np.asarray(pts, dtype=float).reshape(-1, 3)
-        given = geom.get("coordIndex")
-        index = np.asarray(given if given is not None else [], dtype=np.int64)
         kind = geom.type
+        if kind == "LineSet":  # its polylines by vertexCount: as the IndexedLineSet they stand for
+            given = geom.get("vertexCount")
+            runs, at = [], 0
+            for c in (given if given is not None else []):
+                runs += [*range(at, at + int(c)), -1]
+                at += int(c)
+            index, kind = np.asarray(runs, dtype=np.int64), "IndexedLineSet"
+            if at > len(points):
+                return "LineSet"
+        else:
+            given = geom.get("coordIndex")
+            index = np.asarray(given if given is not None else [], dtype=np.int64)
     else:
         return geom.type
     fields = {"solid": bool(geom.get("solid", True)), "ccw": bool(geom.get("ccw", True))}
@@ -87,3 +97,12 @@ def site_meshes(site: Site) -> tuple[list[Mesh], list[str]]:
         else:
             left.append(f"{node.type} under a Site")
     return meshes, left
+
+
+def kept_geometry(kept) -> Mesh | None:
+    """A kept Shape of line or point geometry (an X3D LineSet, which the rebase keeps as it is) as a
+    Mesh in its segment's frame, or None."""
+    if kept.node.type != "Shape":
+        return None
+    got = _shape_mesh(kept.node, kept.matrix)
+    return got if isinstance(got, Mesh) else None

@@ -37,7 +37,7 @@ from hanim_tools.errors import HanimError
 from hanim_tools.exchange.appearance import material_values
 from hanim_tools.humanoid.content import FACE_SETS
 from hanim_tools.humanoid.model import Humanoid, Joint, Mesh, transform_matrix
-from hanim_tools.exchange.usd_geometry import polylines, site_meshes
+from hanim_tools.exchange.usd_geometry import kept_geometry, polylines, site_meshes
 from hanim_tools.humanoid.primitives import kept_mesh
 
 __all__ = ["to_usd", "joint_paths", "validate_stage", "stage_from_humanoid"]
@@ -273,7 +273,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         M = mats[j.name]
         meshes = list(j.segment.meshes)
         for kept in j.segment.kept:
-            m = kept_mesh(kept)
+            m = kept_mesh(kept) or kept_geometry(kept)
             if m is None:
                 what = kept.node.fields.get("geometry").type if kept.node.type == "Shape" else kept.node.type
                 left_out.setdefault(what, []).append(kept.node.line)
