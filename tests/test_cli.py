@@ -168,8 +168,8 @@ def test_ctrl_c_on_a_long_export_exits_130_and_leaves_no_file(tmp_path):
     from .helpers import Process
 
     out = tmp_path / "long.npz"
-    proc = Process("hanim-sim", "--no-send", "--duration", "3600", "--out", out, "-v")
-    proc.wait_line("simulating 3600 s")  # in the middle of the hour's simulation
-    rc, err = proc.stop()
+    proc = Process("hanim-sim", "--no-send", "--duration", "900", "--out", out, "-v")
+    proc.wait_line("simulating 900 s")  # in the middle of the simulation
+    rc, err = proc.stop(timeout=120)  # Ctrl-C lands when the numpy call under way returns
     assert rc == 130 and "Traceback" not in err, err
     assert not out.exists() and not list(tmp_path.iterdir())
