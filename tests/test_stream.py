@@ -145,3 +145,27 @@ def test_mounting_reset_finds_each_trackers_unknown_heading_from_a_bend():
     fresh = PoseSolver()
     fresh.reset(readings(quat.identity((15,))))
     assert fresh.reset(readings(small), kind="mounting") == [k for k in range(15) if k != 4]
+
+
+def test_the_reset_countdown_goes_to_stderr_with_events_on_stdout(tmp_path):
+    """Issue 23, item 2: `hanim-stream --events --reset` printed no countdown ("stand in the default
+    pose..."); without --events it did. The countdown and its result go to stderr in every mode."""
+    import asyncio
+
+    from .helpers import BIN, Sensors, serving
+
+    async def main():
+        async with serving(reset_delay=0.5) as (server, base, port):
+            async with Sensors(base):
+                proc = await asyncio.create_subprocess_exec(
+                    str(BIN / "hanim-stream"), "--server", f"127.0.0.1:{port}", "--events", "--format", "jsonl",
+                    "--reset", "--count", "150", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+                out, err = await asyncio.wait_for(proc.communicate(), 60)
+        return proc.returncode, out.decode(), err.decode()
+
+    rc, out, err = asyncio.run(main())
+    assert rc == 0, err
+    assert "full reset by hanim-stream in 0.5 s: " in err and "default pose" in err
+    assert "full reset by hanim-stream taken at frame " in err
+    lines = [json.loads(x) for x in out.splitlines()]
+    assert len(lines) == 150 and lines[-1]["calibrated"]  # stdout holds the events alone, as before

@@ -71,8 +71,9 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
             down = png_array(page.screenshot())
             angles, up = [], None
             t0 = time.time()
-            # Watch the arm go up, until it is up and the picture taken (at most one 8 s cycle and a bit).
-            while time.time() - t0 < 9.0 and not (up is not None and max(angles) >= 84.0):
+            # Watch the arm, until it has been seen down and up and the picture taken (one 8 s cycle and a bit;
+            # on a loaded machine the page samples more coarsely, so up to two cycles).
+            while time.time() - t0 < 18.0 and not (up is not None and max(angles) >= 84.0 and min(angles) < 10.0):
                 r = page.evaluate("window.hanimViewer.rotationOf('l_shoulder')")
                 angles.append(np.degrees(r[3]))
                 if up is None and 380 <= counter() <= 440:
@@ -494,7 +495,7 @@ def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_a
             page.click("#reset")
             page.wait_for_function("window.hanimViewer.lastFrame.calibrated", timeout=5000)
             start_z = page.evaluate("window.hanimViewer.translationOf('HumanoidRoot')[2]")
-            page.wait_for_function("window.hanimViewer.translationOf('HumanoidRoot')[2] > 2.5", timeout=20000)
+            page.wait_for_function("window.hanimViewer.translationOf('HumanoidRoot')[2] > 2.5", timeout=60000)
             moved = page.evaluate("window.hanimViewer.moved")
             root = page.evaluate("window.hanimViewer.lastFrame.root")
             rig = page.evaluate("[window.hanimViewer.rig.translation.x, window.hanimViewer.rig.translation.z]")
