@@ -214,3 +214,40 @@ def test_the_animated_corpus_plays_as_in_the_source(name):
             assert moved > 0, f"{name}: no TimeSensor drives a joint"
     finally:
         logging.disable(logging.NOTSET)
+
+
+ANIMATED_SMALL = """#VRML V2.0 utf8
+PROTO Joint [ exposedField SFString name "" exposedField SFVec3f center 0 0 0
+  exposedField SFVec3f translation 0 0 0 exposedField SFRotation rotation 0 0 1 0 exposedField MFNode children [] ]
+  { Transform { center IS center translation IS translation rotation IS rotation children IS children } }
+PROTO Segment [ exposedField SFString name "" exposedField MFNode children [] ] { Group { children IS children } }
+PROTO Humanoid [ exposedField SFString name "" exposedField MFNode humanoidBody [] ]
+  { Group { children IS humanoidBody } }
+Humanoid { name "waver" humanoidBody [
+  Joint { name "HumanoidRoot" center 0 1 0 children [
+    Segment { name "sacrum" children [ Shape { geometry IndexedFaceSet {
+      coord Coordinate { point [ -0.1 0.9 0, 0.1 0.9 0, 0 1.1 0 ] } coordIndex [ 0 1 2 -1 ] } } ] }
+    DEF LS Joint { name "l_shoulder" center 0.2 1.4 0 children [
+      Segment { name "l_upperarm" children [ Shape { geometry IndexedFaceSet {
+        coord Coordinate { point [ 0.2 1.4 0, 0.25 1.1 0, 0.15 1.1 0 ] } coordIndex [ 0 1 2 -1 ] } } ] } ] } ] } ] }
+DEF T TimeSensor { cycleInterval 2 loop TRUE }
+DEF I OrientationInterpolator { key [ 0 1 ] keyValue [ 1 0 0 0, 1 0 0 1.57 ] }
+ROUTE T.fraction_changed TO I.set_fraction
+ROUTE I.value_changed TO LS.set_rotation
+"""
+
+
+def test_a_small_animated_humanoid_turns_about_its_own_center_with_the_default_options():
+    """Issue 22, item 4: with the default options a joint animated about the center its file sets must turn
+    about that center; the ratio rule puts it elsewhere (and --pivot ratio says so)."""
+    scene = vrml.parse(ANIMATED_SMALL, "waver.wrl")
+    h = extract.from_scene(scene)
+    for layout in ("local", "centers"):
+        root = etree.fromstring(x3d.to_x3d(rebase(h, RebaseOptions(layout=layout))))
+        for f in (0.0, 0.5, 1.0):
+            want = model_points(h, source_pose(scene, "T", f))
+            got = x3d_points(root, output_pose(root, "T", f))
+            np.testing.assert_allclose(got["l_upperarm"], want["l_upperarm"], atol=1e-6)
+    ratio = etree.fromstring(x3d.to_x3d(rebase(h, RebaseOptions(pivot="ratio"))))
+    assert not np.allclose(x3d_points(ratio, output_pose(ratio, "T", 1.0))["l_upperarm"],
+                           model_points(h, source_pose(scene, "T", 1.0))["l_upperarm"], atol=1e-3)
