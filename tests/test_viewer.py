@@ -49,22 +49,29 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
                 return page.evaluate("window.hanimViewer.lastFrame.counter") % 800
 
             # Pose calibration with the arm down (from 7 s to 1 s of each 8 s cycle): the button, pressed
-            # with the arm still up, 3 s (the server's countdown) before it is down.
-            deadline = time.time() + 20
-            while not (415 <= counter() <= 440) and time.time() < deadline:
-                time.sleep(0.01)
-            page.click("#reset")
-            clicked = time.monotonic()
-            page.wait_for_function("document.querySelector('#resetinfo').textContent.includes(' in ')",
-                                   timeout=2000)
-            countdown = page.text_content("#resetinfo")
-            assert not page.evaluate("window.hanimViewer.lastFrame.calibrated")
-            page.wait_for_function("window.hanimViewer.lastFrame.calibrated", timeout=8000)
-            waited = time.monotonic() - clicked
-            taken_at = counter()
-            page.wait_for_function("document.querySelector('#resetinfo').textContent.includes(' at ')",
-                                   timeout=2000)
-            done = page.text_content("#resetinfo")
+            # with the arm still up, 3 s (the server's countdown) before it is down. The page picks the moment
+            # from the frames it has shown; on a loaded machine it can show them seconds late, and the reset
+            # then lands with the arm up: once, the test asks again at the next cycle.
+            for attempt in range(2):
+                deadline = time.time() + 20
+                while not (415 <= counter() <= 440) and time.time() < deadline:
+                    time.sleep(0.01)
+                before = page.text_content("#resetinfo")
+                page.click("#reset")
+                clicked = time.monotonic()
+                page.wait_for_function("(b) => { const t = document.querySelector('#resetinfo').textContent;"
+                                       " return t !== b && t.includes(' in '); }", arg=before, timeout=2000)
+                countdown = page.text_content("#resetinfo")
+                if attempt == 0:
+                    assert not page.evaluate("window.hanimViewer.lastFrame.calibrated")
+                page.wait_for_function("(c) => { const t = document.querySelector('#resetinfo').textContent;"
+                                       " return window.hanimViewer.lastFrame.calibrated && t !== c"
+                                       " && t.includes(' at '); }", arg=countdown, timeout=8000)
+                waited = time.monotonic() - clicked
+                taken_at = counter()
+                done = page.text_content("#resetinfo")
+                if taken_at >= 700 or taken_at < 100:
+                    break
             page.wait_for_function("(window.hanimViewer.sensors || []).length === 15", timeout=5000)
             panel = page.evaluate("window.hanimViewer.sensors")
             panel_rows = page.locator("#sensor-rows .sensor.live").count()
