@@ -22,7 +22,7 @@ from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, STATUS_STALE
 from hanim_tools.mutup.server import MutupServer, ServerConfig
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .helpers import Process, free_ports
+from .helpers import Process, free_ports, until
 from .slimevr_emulator import EmulatedTracker
 
 MAC_A = bytes.fromhex("AABBCC000001")
@@ -308,7 +308,7 @@ def test_hostile_datagrams_are_counted_and_survived():
             s.sendto(rng.bytes(int(rng.integers(0, 80))), ("127.0.0.1", base + 1))
         for k in range(100):  # handshakes from 100 "devices" of one address: one device per address
             s.sendto(struct.pack(">IQiii", 3, 0, 1, 1, 1), ("127.0.0.1", base + 1))
-        await asyncio.sleep(0.5)
+        await until(lambda: source.trackers.stats.datagrams >= 2100, 10, "the flood read")
         tr = EmulatedTracker(MAC_A, 1, ("127.0.0.1", base + 1))
         await _drive([tr], 1.5, lambda t, _: {0: (1.0, 0.0, 0.0, 0.0)})
         ok = tr.connected
