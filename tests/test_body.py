@@ -137,6 +137,40 @@ def test_a_replay_of_an_older_recording_calibrates_every_client_at_its_reset(tmp
         assert np.degrees(quat.angle_between(f.local, truth.q_local[f.counter])).max() < 0.05
 
 
+def test_an_export_keeps_the_calibrated_frame_of_the_instant_the_reset_was_taken(tmp_path):
+    """The server sends the instant of a reset again, solved with it: the export leaves out the
+    uncalibrated frames and keeps that calibrated one, one frame per sample instant."""
+    path = tmp_path / "reset.mcap"
+    status = np.zeros(15, dtype=np.uint8)
+    turned = np.tile([np.cos(0.25), np.sin(0.25), 0.0, 0.0], (15, 1))
+    with open(path, "wb") as fh:
+        w = recording.FrameRecorder(fh)
+        w.write_layout(Layout(ANDY15_NAMES, ANDY15_PARENTS, 100.0, "vqf"))
+        seq = 0
+        for counter in range(20):
+            calibrated = counter > 9
+            repeats = 2 if counter in (0, 9) else 1  # a repeat before the reset, and the reset's instant
+            for k in range(repeats):
+                seq += 1
+                on = calibrated or (counter == 9 and k == 1)
+                if counter == 9 and k == 1:
+                    w.write_reset(ResetNotice(seq, "someone", "full", "default"))
+                w.write_frame(D.encode_frame(seq, counter, 1_000_000 + counter * 10_000, None, status,
+                                             local=turned if on else np.tile([1.0, 0, 0, 0], (15, 1)),
+                                             root=(0.0, 0.92, 0.0), calibrated=on),
+                              1_000_000 + counter * 10_000)
+        w.finish()
+    rec = recording.read(path)
+    assert len(rec.frames) == 22 and sum(not f.calibrated for f in rec.frames) == 11
+    clip = recording.clip_of(rec)
+    assert clip.frames == 11  # counters 9 (its calibrated frame) to 19
+    np.testing.assert_allclose(clip.times, np.arange(11) / 100.0)
+    assert np.degrees(quat.angle_between(clip.rotations, turned)).max() < 1e-4
+    everything = recording.clip_of(rec, uncalibrated=True)
+    assert everything.frames == 20  # one per instant, the first frame of each
+    assert np.degrees(quat.angle_between(everything.rotations[9], turned)).max() > 28
+
+
 # -- the body against the simulator's truth, through the live pipeline (the server's decoders, VQF, hub
 # and body on hanim-sim's datagrams, with its sensor errors); bench/bench_body.py has the full figures ----
 

@@ -352,17 +352,22 @@ def clip_of(rec: Recording, performer: str | None = None, *, uncalibrated: bool 
             rot[i] = solver.pose(f.quats, f.present & ((f.status & D.STATUS_NOT_SEEN) == 0))[1]
             calibrated[i] = solver.calibrated
     times = sample_times(rec)
-    keep = np.concatenate([[True], np.diff(times) > 0])  # one sample instant sent twice keeps the first
+    rows = np.arange(len(t))
     if not uncalibrated:
         if not calibrated.any():
             raise HanimError("the recording holds no calibrated frames: no full reset was taken while it "
                              "recorded (--uncalibrated exports them as they are)")
         if not calibrated.all():
             log.warning("%d frames before the first full reset left out (--uncalibrated keeps them)",
-                        int((~calibrated & keep).sum()))
-        keep &= calibrated
-    times = times[keep] - times[keep][0]
-    rows = np.flatnonzero(keep)
+                        int((~calibrated).sum()))
+        rows = np.flatnonzero(calibrated)
+    # One sample instant sent twice keeps the first of the frames exported: the server sends the
+    # instant of a reset again, solved with it, so the calibrated frame is kept when the uncalibrated
+    # one before it is left out.
+    times = times[rows]
+    distinct = np.concatenate([[True], np.diff(times) > 0])
+    rows, times = rows[distinct], times[distinct]
+    times = times - times[0]
     if rot is None:  # every frame posed: the kept rows straight from the column (one float64 copy)
         rot = t.local.astype(np.float64) if len(rows) == len(t) else t.local[rows].astype(np.float64)
         absent = ~t.present[rows]
