@@ -321,7 +321,10 @@ class StatusLogSink(Sink):
 
     def on_layout(self, layout: Layout) -> None:
         self.names = layout.names
-        if layout.calibrated is False:
+        if layout.replay:
+            log.info("the server replays the recording %s%s", layout.replay,
+                     " (made on nominal sensor calibration)" if layout.calibrated is False else "")
+        elif layout.calibrated is False:
             log.warning("the hanim-serve runs on nominal sensor calibration: orientations may drift "
                         "or be off (start it with --calibration FILE)")
 

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -261,6 +262,15 @@ class Process:
         try:
             rc = self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
+            # Every long-running command ends on SIGINT within 0.2 s: one that did not is named in the
+            # suite's warnings, with its signal state and its last words, before it is killed.
+            try:
+                with open(f"/proc/{self.proc.pid}/status") as fh:
+                    st = " ".join(re.findall(r"^(?:State|SigBlk|SigIgn|SigCgt):.*$", fh.read(), re.M))
+            except OSError:
+                st = ""
+            warnings.warn(f"{' '.join(self.proc.args[:2])} did not end on SIGINT within {timeout} s ({st}); "
+                          f"killed. Its stderr ends: {self.log[-600:]}", stacklevel=2)
             self.proc.kill()
             rc = self.proc.wait()
         self._reader.join(timeout=5)
@@ -304,7 +314,10 @@ def stop(*procs) -> None:
     """End each process with SIGINT (SIGKILL after 10 s) and close its pipes."""
     from hanim_tools.cli.common import stop_processes
 
-    stop_processes(procs)
+    running = [p for p in procs if p is not None and p.poll() is None]
+    for p, code in zip(running, stop_processes(running)):
+        if code == -signal.SIGKILL:
+            warnings.warn(f"{' '.join(map(str, p.args[:2]))} did not end on SIGINT within 10 s; killed", stacklevel=2)
     for p in procs:
         if p is not None:
             for pipe in (p.stdout, p.stderr):

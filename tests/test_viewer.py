@@ -114,7 +114,9 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
     # No errors in the page.
     assert state["errors"] == []
     assert [c for c in console if c[0] in ("error", "pageerror")] == []
-    assert np.percentile(state["lat"], 50) < 30.0
+    # Frames are shown as they come, not queued (a queue shows as seconds); the figure itself is
+    # bench_viewer's (docs/benchmarks.md): under 10 ms alone, 140 ms seen beside a second browser test.
+    assert np.percentile(state["lat"], 50) < 500.0
 
 
 def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
@@ -135,7 +137,7 @@ def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
                 el.value = 90; el.dispatchEvent(new Event('input'));
             }""")
             after = page.evaluate("window.hanimViewer.rotationOf('l_elbow')")
-            assert page.is_disabled("#reset")
+            assert page.is_hidden("#reset")  # a model alone: nothing to reset
             browser.close()
     finally:
         stop(view)
@@ -372,6 +374,7 @@ def test_the_stage_camera_presets_grid_skeleton_and_joint_names_on_hover(tmp_pat
 
             def settled(name: str):
                 page.wait_for_function(f"{active} === '{name}'", timeout=5000)
+                page.mouse.move(5, 5)  # off the camera's buttons (over the stage): no hover colour in the shot
                 return still()
 
             shots = {"default": settled("default")}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+from pathlib import Path
 
 from hanim_tools.cli.common import (
     EXIT_OK,
@@ -16,6 +17,7 @@ from hanim_tools.cli.common import (
 )
 from hanim_tools.cli.network import add_secret, on_signals, secret_of, until_signalled
 from hanim_tools.errors import HanimError
+from hanim_tools.mutup.events import MAX_NAME
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
 from hanim_tools.recording.mcap_io import kind_of, read, read_sensors
 from hanim_tools.recording.replay import ReplaySource, send_sensor_datagrams
@@ -61,6 +63,11 @@ async def _replay_sensors(args) -> int:
     return EXIT_OK
 
 
+def _shown_name(path: str) -> str:
+    """The recording's file name as the welcome says it (printable, at most MAX_NAME characters)."""
+    return "".join(c for c in Path(path).name if c.isprintable())[:MAX_NAME]
+
+
 async def _replay(args) -> int:
     if kind_of(args.input) == "sensors":
         return await _replay_sensors(args)
@@ -71,7 +78,7 @@ async def _replay(args) -> int:
     lay = rec.layout
     cfg = ServerConfig(bind=args.bind, port=args.port, layout="none", names=lay.names, parents=lay.parents,
                        rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.calibrated,
-                       max_clients=args.max_clients, secret=secret_of(args),
+                       replay=_shown_name(args.input), max_clients=args.max_clients, secret=secret_of(args),
                        performers=tuple(PerformerSpec(name, shape=lay.body_of(name)) for name in lay.roster.names))
     server = MutupServer(cfg, [source])
     try:

@@ -67,6 +67,7 @@ class ServerConfig:
     reset_when_still: bool = False  # ... and only once every live sensor keeps still
     reset_still_timeout: float = 10.0  # give the reset up when the body does not keep still this long
     calibrated: bool | None = None  # what the welcome says of the sensors' calibration (None: the banks')
+    replay: str = ""  # the recording a replay's server plays (its file name), said in the welcome
     body: BodyDescription | None = None  # the performers' proportions, unless a performer has its own
     smoothing: float = 0.0  # the body's pose filter (motion.body.FilterParams)
     prediction: float = 0.0

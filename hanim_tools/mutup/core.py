@@ -376,7 +376,8 @@ class ServerCore:
         calibrated = (self.cfg.calibrated if self.cfg.calibrated is not None
                       else all(p.calibrated for p in self.performers))
         return E.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
-                        calibrated=calibrated, roster=self.roster, bodies=tuple((p.name, p.shape) for p in self.performers))
+                        calibrated=calibrated, roster=self.roster,
+                        bodies=tuple((p.name, p.shape) for p in self.performers), replay=self.cfg.replay)
 
     @property
     def multicast_port(self) -> int:

@@ -153,7 +153,8 @@ class Layout:
     Sensor k drives joint k; ``parents[k]`` is -1 for the root and smaller
     than ``k`` otherwise (parents first). ``calibrated``: whether the sensors run on a calibration
     (None: the server does not say). ``bodies``: ``(performer name, BodyShape)`` pairs, each performer's
-    proportions (none from an older server, whose root stays at the origin).
+    proportions (none from an older server, whose root stays at the origin). ``replay``: the file
+    name of the recording the server replays ("" for a live server).
     """
 
     names: tuple[str, ...]
@@ -164,6 +165,7 @@ class Layout:
     calibrated: bool | None = None
     roster: Roster = field(default_factory=Roster)
     bodies: tuple = ()
+    replay: str = ""
 
     def body_of(self, performer: int | str = 0) -> BodyShape | None:
         """A performer's body (by roster id or name), None when the layout gives none."""
@@ -188,6 +190,8 @@ class Layout:
             out["bodies"] = {name: b.to_json() for name, b in self.bodies}
         if self.multicast:
             out["multicast"] = self.multicast
+        if self.replay:
+            out["replay"] = self.replay
         return out
 
     @classmethod
@@ -216,9 +220,12 @@ class Layout:
         bodies = msg.get("bodies", {})
         if not isinstance(bodies, dict) or not set(bodies) <= set(roster.names):
             raise RemoteProtocolError("welcome's bodies must be of the performers it names")
+        replay = msg.get("replay", "")
+        if not isinstance(replay, str) or len(replay) > MAX_NAME or not replay.isprintable():
+            raise RemoteProtocolError(f"welcome's replay must be a file name of at most {MAX_NAME} characters")
         return cls(tuple(names), tuple(parents), float(rate), estimator[:32] if isinstance(estimator, str) else "",
                    mc, calibrated, roster,
-                   tuple((n, BodyShape.from_json(b, len(names))) for n, b in bodies.items()))
+                   tuple((n, BodyShape.from_json(b, len(names))) for n, b in bodies.items()), replay)
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,7 @@ class ViewerSink(Sink):
         v.config["frame_joints"] = list(layout.names)
         v.config["performers"] = layout.roster.to_json()
         v.config["sensor_calibration"] = "nominal" if layout.calibrated is False else "file"
+        v.config["replay"] = layout.replay  # a recording the server replays: the page says so
         # where each performer's root rests: the page moves the humanoid by how far the root has gone from it
         v.config["rest_roots"] = {str(pid): list(layout.rest_root(pid)) for pid in layout.roster.ids}
         v.broadcast({"type": "hello", **v.config})

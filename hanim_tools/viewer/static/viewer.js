@@ -21,6 +21,15 @@ function quatToRotation(w, x, y, z) {
   return [x / s, y / s, z / s, 2 * Math.atan2(s, w)];
 }
 
+function rotationToEuler(x, y, z, a) {  // the inverse of eulerToRotation: degrees about x, then y, then z
+  const s = Math.sin(a / 2), n = Math.hypot(x, y, z) || 1;
+  const w = Math.cos(a / 2), qx = (x / n) * s, qy = (y / n) * s, qz = (z / n) * s;
+  const r00 = 1 - 2 * (qy * qy + qz * qz), r10 = 2 * (qx * qy + w * qz), r20 = 2 * (qx * qz - w * qy);
+  const r21 = 2 * (qy * qz + w * qx), r22 = 1 - 2 * (qx * qx + qy * qy);
+  const d = 180 / Math.PI;
+  return [Math.atan2(r21, r22) * d, Math.asin(Math.max(-1, Math.min(1, -r20))) * d, Math.atan2(r10, r00) * d];
+}
+
 function eulerToRotation(ax, ay, az) {  // degrees, applied x then y then z
   const h = Math.PI / 360;
   const [cx, sx, cy, sy, cz, sz] = [Math.cos(ax * h), Math.sin(ax * h), Math.cos(ay * h), Math.sin(ay * h),
@@ -70,7 +79,7 @@ async function main() {
     performers.names = list.map((p) => p.name);
     const [lo, hi] = config.bounds;
     const spacing = (hi[0] - lo[0]) * 1.8 + 0.3;
-    $("performers").textContent = `performers, left to right: ${performers.names.join(", ")}`;
+    $("performers").textContent = $("performers").title = `performers, left to right: ${performers.names.join(", ")}`;
     $("performers").hidden = false;
     for (const [i, p] of list.entries()) {
       if (i === 0) continue;
@@ -127,17 +136,18 @@ async function main() {
   if (config.mode === "view") {
     $("connection").textContent = "no stream";
     $("connection").className = "badge idle";
-    for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).disabled = true;
+    for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).hidden = true;  // nothing to reset here
     $("sensors").hidden = true;
-    $("pause").disabled = true;
-    buildJointControls(config.joints, state.setJoint);
-    setupTimeline(scene, named, joints[0], stage.follow);
+    $("pause").hidden = true;
+    const sync = buildJointControls(config.joints, state.setJoint);
+    setupTimeline(scene, named, joints[0], stage.follow, sync);
     return;
   }
 
   if (playback) {
-    for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).disabled = true;
+    for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).hidden = true;  // nothing to reset here
     $("sensors").hidden = true;
+    $("pause").hidden = true;  // the timeline's play button pauses
   }
   let ws = null, backoff = 250, window_frames = 0, lastRate = performance.now();
   const send = (msg) => { if (ws && ws.readyState === 1) ws.send(JSON.stringify(msg)); };
@@ -158,13 +168,25 @@ async function main() {
         // The server runs on its converters' nominal scale (no calibration file): say so, always.
         state.sensorCalibration = msg.sensor_calibration || "";
         state.restRoots = msg.rest_roots || {};
-        $("sensorcal").hidden = msg.sensor_calibration !== "nominal";
-        if (msg.sensors && !playback) showSensors(msg.sensors);
+        // A replay's server has no sensors: the page says whose recording it plays, and what the recording
+        // says of its calibration; resets are the recording's, not the page's to ask for.
+        state.replay = msg.replay || "";
+        const cal = $("sensorcal");
+        cal.hidden = msg.sensor_calibration !== "nominal";
+        cal.textContent = state.replay ? "recorded on nominal sensor calibration" : "sensors: nominal calibration";
+        cal.title = state.replay ? "the hanim-serve that made this recording had no calibration file"
+          : "hanim-serve has no calibration file: orientations may drift or be off (hanim-serve --calibration FILE)";
+        for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).hidden = playback || !!state.replay;
+        if (state.replay) {
+          $("sensors").hidden = true;
+          $("title").textContent = `${config.title} — replay`;
+        }
+        if (msg.sensors && !playback && !state.replay) showSensors(msg.sensors);
         if (msg.performers) showPerformers(msg.performers);
         if (msg.playback) showPlayback(msg.playback);
         return;
       }
-      if (msg.type === "sensors") { showSensors(msg.rows); return; }
+      if (msg.type === "sensors") { if (!state.replay) showSensors(msg.rows); return; }
       if (msg.type === "status") { state.upstream = msg; showConnection(); return; }
       if (msg.type === "reset_pending") { showPending(msg); return; }
       if (msg.type === "reset_done") {
@@ -181,15 +203,21 @@ async function main() {
       state.lastFrameAt = performance.now();
       const names = state.frameJoints || [];
       state.allStale = msg.stale.length > 0 && msg.stale.length >= names.length;
-      $("stale").textContent = msg.stale.length
+      const staleText = msg.stale.length
         ? `stale: ${msg.stale.map((k) => names[k] || `sensor ${k}`).join(", ")}` : "all sensors live";
+      if ($("stale").textContent !== staleText) { $("stale").textContent = staleText; $("stale").title = staleText; }
       showConnection();
-      $("calibration").textContent = msg.calibrated ? "calibrated" : "not calibrated (reset pose)";
+      $("calibration").textContent = state.replay
+        ? (msg.calibrated ? "calibrated when recorded" : "not calibrated when recorded (before its reset)")
+        : msg.calibrated ? "calibrated" : "not calibrated (reset pose)";
       const inferred = (msg.inferred || []).map((k) => names[k] || `joint ${k}`);
       state.inferred = inferred;
       $("inferred").hidden = !inferred.length;
       const text = `inferred (no sensor): ${inferred.join(", ")}`;
-      if (inferred.length && $("inferred").textContent !== text) $("inferred").textContent = text;
+      if (inferred.length && $("inferred").textContent !== text) {
+        $("inferred").textContent = text;
+        $("inferred").title = `${text}: their rotations follow the body's rules (docs/body.md)`;
+      }
       if (!state.paused) apply(msg);
     };
   };
@@ -206,6 +234,9 @@ async function main() {
     }
     else if (state.upstream && state.upstream.upstream === "down") {
       text = `no data: ${state.upstream.reason || "the hanim-serve is down"}`; cls = "off";
+    } else if (state.replay) {
+      text = silent ? `replay of ${state.replay}: no frames (it has ended)` : `replay of ${state.replay}`;
+      cls = silent ? "idle" : "on";
     } else if (silent) { text = "no data arriving"; cls = "off"; }
     else if (state.allStale) { text = "no data: all sensors are stale"; cls = "off"; }
     else { text = "connected"; cls = "on"; }
@@ -386,6 +417,7 @@ async function setupStage(browser, scene, named, config) {
     if (browser.activeViewpoint === views[name]) views[name === "front" ? "side" : "front"].set_bind = true;
     views[name].set_bind = true;
     state.view = name;
+    for (const v of ["front", "side", "top"]) $(`view-${v}`).classList.toggle("active", v === name);
   };
   show("default");
   for (const name of ["front", "side", "top"]) $(`view-${name}`).onclick = () => show(name);
@@ -514,12 +546,15 @@ function tuneForRenderer(browser) {
   if (ms !== null) browser.setBrowserOption("Multisampling", Number(ms));
   if (fps !== null) browser.setBrowserOption("MaximumFrameRate", Number(fps));
   state.software = software;
+  // X_ITE's own bubble (the bound viewpoint's name) slides in at the canvas's right edge, under the side
+  // panels; the page's view buttons say which view is on instead.
+  browser.setBrowserOption("Notifications", false);
 }
 
 // A humanoid with its motion (hanim-export's X3D, or a recording hanim-view turned into one): the
 // page plays it itself, with play/pause, a speed and a time slider. An HAnimMotion is driven by its
 // frameIndex, a TimeSensor's interpolators by set_fraction; their own clocks are stopped.
-function setupTimeline(scene, named, root, follow) {
+function setupTimeline(scene, named, root, follow, syncJoints) {
   const motion = named("hanim_motion");
   const clock = motion ? null : named("hanim_motion_clock");
   if (!motion && !clock) return;
@@ -534,7 +569,9 @@ function setupTimeline(scene, named, root, follow) {
     interps = state.config.joints.map((n) => named(`hanim_${n}_motion`)).filter((x) => x);
   }
   const tl = state.timeline = { duration, frames, t: 0, playing: false, speed: 1 };
+  let shown = 0;  // animation frames since the time was set: the joint controls follow the pose it gives
   tl.setTime = (t) => {
+    shown = 0;
     tl.t = Math.min(Math.max(t, 0), duration);
     if (motion) motion.frameIndex = Math.round(tl.t / motion.frameDuration);
     else interps.forEach((i) => { i.set_fraction = duration > 0 ? tl.t / duration : 0; });
@@ -552,6 +589,8 @@ function setupTimeline(scene, named, root, follow) {
     const dt = (now - last) / 1000;
     last = now;
     if (tl.playing) tl.setTime(tl.t + dt * tl.speed >= duration ? 0 : tl.t + dt * tl.speed);
+    else if (shown < 3) shown += 1;
+    if (shown < 3 && syncJoints) syncJoints();  // X_ITE moves the joints on its next frames
     if (root) {  // a motion that walks: the camera follows the root joint's translation
       const p = state.config.placement, t = root.translation;
       state.moved = [(t.x - p.root[0]) * p.scale, (t.y - p.root[1]) * p.scale, (t.z - p.root[2]) * p.scale];
@@ -566,13 +605,15 @@ function setupTimeline(scene, named, root, follow) {
 function buildJointControls(names, setJoint) {
   const panel = $("joints");
   panel.hidden = false;
+  const controls = [];  // per joint: its three inputs, their labels and values
   for (const name of names) {
     const box = document.createElement("div");
     box.className = "joint";
     const label = document.createElement("label");
     label.textContent = name;
     box.appendChild(label);
-    const values = [0, 0, 0];
+    const values = [0, 0, 0], inputs = [], outs = [];
+    controls.push({ name, values, inputs, outs });
     ["x", "y", "z"].forEach((axis, k) => {
       const row = document.createElement("div");
       row.className = "axis";
@@ -582,7 +623,10 @@ function buildJointControls(names, setJoint) {
       input.dataset.axis = axis;
       const out = document.createElement("span");
       out.textContent = "0°";
+      inputs.push(input);
+      outs.push(out);
       input.oninput = () => {
+        if (state.timeline && state.timeline.playing) state.timeline.pause();  // the user takes the joint
         values[k] = Number(input.value);
         out.textContent = `${input.value}°`;
         setJoint(name, ...eulerToRotation(values[0], values[1], values[2]));
@@ -594,6 +638,18 @@ function buildJointControls(names, setJoint) {
     });
     panel.appendChild(box);
   }
+  // The controls show the joints' rotations as an animation moves them.
+  return () => {
+    for (const c of controls) {
+      const r = state.rotationOf(c.name);
+      if (!r) continue;
+      rotationToEuler(...r).forEach((v, k) => {
+        const deg = Math.round(v);
+        c.values[k] = deg;
+        if (c.inputs[k].value !== String(deg)) { c.inputs[k].value = String(deg); c.outs[k].textContent = `${deg}°`; }
+      });
+    }
+  };
 }
 
 main().catch((e) => { state.errors.push(String(e && e.stack || e)); console.error(e); });
