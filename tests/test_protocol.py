@@ -258,6 +258,18 @@ def test_a_welcome_says_whether_the_sensors_are_calibrated():
     assert E.Layout.from_json({"names": ["a"], "parents": [-1], "calibrated": "yes"}).calibrated is None
 
 
+def test_a_welcome_names_the_recording_a_replay_plays():
+    layout = E.Layout(("root", "spine"), (-1, 0), calibrated=True, replay="take 3.mcap")
+    server, client, _ = handshake()
+    server.welcome(7000, layout)
+    (welcome,) = client.receive(server.data_to_send())
+    assert welcome.layout.replay == "take 3.mcap"
+    assert E.Layout.from_json({"names": ["a"], "parents": [-1]}).replay == ""  # a live server says none
+    for bad in (3, ["a"], "x" * 65, "a\x1b[2Jb"):  # not a name, too long, terminal control codes
+        with pytest.raises(RemoteProtocolError, match="replay"):
+            E.Layout.from_json({"names": ["a"], "parents": [-1], "replay": bad})
+
+
 def test_frames_round_trip_and_status():
     rng = np.random.default_rng(0)
     q = quat.normalize(rng.normal(size=(15, 4)))
