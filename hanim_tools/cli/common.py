@@ -7,11 +7,11 @@ import logging
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Callable
 
 from hanim_tools import __version__
+from hanim_tools.cli.progress import LineHandler, Progress
 from hanim_tools.errors import HanimError
 
 __all__ = ["EXIT_OK", "EXIT_USAGE", "run_command", "setup_logging", "add_common", "Progress", "stop_processes",
@@ -52,8 +52,9 @@ def run_command(prog: str, body: Callable[[], int], *extra_errors: type[BaseExce
 def setup_logging(verbosity: int) -> None:
     level = logging.WARNING - 10 * verbosity
     name = Path(sys.argv[0]).name or "hanim"
-    logging.basicConfig(level=max(level, logging.DEBUG), format=f"{name}: %(levelname)s: %(message)s",
-                        stream=sys.stderr)
+    handler = LineHandler(sys.stderr)  # records on their own lines, above a progress line
+    handler.setFormatter(logging.Formatter(f"{name}: %(levelname)s: %(message)s"))
+    logging.basicConfig(level=max(level, logging.DEBUG), handlers=[handler])
 
 
 def stop_processes(procs, timeout: float = 10.0) -> list[int | None]:
@@ -70,32 +71,6 @@ def stop_processes(procs, timeout: float = 10.0) -> list[int | None]:
             p.kill()
             codes.append(p.wait())
     return codes
-
-
-class Progress:
-    """A one-line stage progress bar on stderr, shown only when stderr is a terminal."""
-
-    def __init__(self, stages: list[str], enabled: bool) -> None:
-        self.stages = stages
-        self.enabled = enabled and sys.stderr.isatty()
-        self.done = 0
-        self.start = time.perf_counter()
-
-    def step(self, stage: str) -> None:
-        if not self.enabled:
-            return
-        width = 24
-        filled = width * self.done // len(self.stages)
-        bar = "#" * filled + "-" * (width - filled)
-        elapsed = time.perf_counter() - self.start
-        sys.stderr.write(f"\r[{bar}] {self.done}/{len(self.stages)} {stage:<12} {elapsed:5.1f}s")
-        sys.stderr.flush()
-        self.done += 1
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\r" + " " * 60 + "\r")
-            sys.stderr.flush()
 
 
 def add_body(p: argparse.ArgumentParser, whose: str) -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 from hanim_tools import files
 from hanim_tools.cli.common import (
     EXIT_OK,
+    Progress,
     add_body,
     add_common,
     body_of,
@@ -90,16 +91,21 @@ def _export(args) -> int:
         mapping[a] = b
     t0 = time.perf_counter()
     raw = RawOptions(calibration_of(args.calibration), args.estimator, args.reset_at, body_of(args))
-    clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated, raw=raw)
-    h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
-    options = ExportOptions(rate=args.rate, start=args.start, end=args.end, tolerance_deg=args.tolerance,
-                            unit=args.unit, x3d_version=args.x3d_version, mapping=mapping, rest=args.rest,
-                            names=args.names)
-    if args.output == "-":
-        files.write_bytes("-", export_clip(clip, h, args.output, options))
-    else:
-        with files.atomic_writer(args.output) as out:
-            export_to(clip, h, args.output, out, options)
+    # On a terminal, a line says which stage a long export is in and for how long (none with -q or piped).
+    with Progress(["read", "humanoid", "write"], enabled=not args.quiet) as bar:
+        bar.step("read")
+        clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated, raw=raw)
+        bar.step("humanoid")
+        h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
+        options = ExportOptions(rate=args.rate, start=args.start, end=args.end, tolerance_deg=args.tolerance,
+                                unit=args.unit, x3d_version=args.x3d_version, mapping=mapping, rest=args.rest,
+                                names=args.names)
+        bar.step("write")
+        if args.output == "-":
+            files.write_bytes("-", export_clip(clip, h, args.output, options))
+        else:
+            with files.atomic_writer(args.output) as out:
+                export_to(clip, h, args.output, out, options)
     log.info("%s: %d frames (%.1f s at %g Hz) in %.2f s", args.output, clip.frames, clip.duration, clip.rate,
              time.perf_counter() - t0)
     return EXIT_OK

@@ -119,28 +119,30 @@ def read_pose(path: str) -> dict:
 def convert(args: argparse.Namespace) -> int:
     files.output_format(args.output)
     size = 0 if args.input == "-" else os.path.getsize(args.input) if os.path.exists(args.input) else 0
-    progress = Progress(["read", "rebase", "write"], enabled=size > 4_000_000)
-    progress.step("read")
-    source = files.read_humanoid(args.input, max_decompressed=args.max_decompressed, inline=args.inline)
-    ratios = load_rig(files.read_text(args.rig, "rig file"), args.rig) if args.rig else {}
-    for name, value in args.ratio:
-        ratios[name] = parse_ratio(name, value, "--ratio")
-    options = RebaseOptions(ratios=ratios, pivot=args.pivot, layout=args.layout, joints=args.joints,
-                            names=args.names)
-    progress.step("rebase")
-    result = rebase(source, options)
+    progress = Progress(["read", "rebase", "write"], enabled=size > 4_000_000 and not args.quiet)
+    try:
+        progress.step("read")
+        source = files.read_humanoid(args.input, max_decompressed=args.max_decompressed, inline=args.inline)
+        ratios = load_rig(files.read_text(args.rig, "rig file"), args.rig) if args.rig else {}
+        for name, value in args.ratio:
+            ratios[name] = parse_ratio(name, value, "--ratio")
+        options = RebaseOptions(ratios=ratios, pivot=args.pivot, layout=args.layout, joints=args.joints,
+                                names=args.names)
+        progress.step("rebase")
+        result = rebase(source, options)
 
-    # The rule the joints got: auto is the ratio rule for a source that sets no center.
-    pivot = "ratio" if args.pivot == "auto" and not any(j.has_center for j in source.root.walk()) else args.pivot
-    # One conversion entry: converting hanim-rebase's own output again replaces it, so the bytes repeat.
-    result.info = [i for i in result.info if not i.startswith("conversion=hanim-rebase ")]
-    result.info.append(
-        f"conversion=hanim-rebase {__version__} from {Path(source.source).name}: layout={args.layout} "
-        f"pivot={pivot} joints={args.joints}")
-    progress.step("write")
-    files.write_humanoid(result, args.output, x3d_version=args.x3d_version, script=not args.no_script,
-                         pose=read_pose(args.pose) if args.pose else None)
-    progress.close()
+        # The rule the joints got: auto is the ratio rule for a source that sets no center.
+        pivot = "ratio" if args.pivot == "auto" and not any(j.has_center for j in source.root.walk()) else args.pivot
+        # One conversion entry: converting hanim-rebase's own output again replaces it, so the bytes repeat.
+        result.info = [i for i in result.info if not i.startswith("conversion=hanim-rebase ")]
+        result.info.append(
+            f"conversion=hanim-rebase {__version__} from {Path(source.source).name}: layout={args.layout} "
+            f"pivot={pivot} joints={args.joints}")
+        progress.step("write")
+        files.write_humanoid(result, args.output, x3d_version=args.x3d_version, script=not args.no_script,
+                             pose=read_pose(args.pose) if args.pose else None)
+    finally:
+        progress.close()  # on an error too: the error's line is not drawn over
     if args.report:
         stream = sys.stderr if args.output == "-" else sys.stdout
         _report(result, stream)

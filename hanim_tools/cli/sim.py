@@ -14,6 +14,7 @@ import numpy as np
 from hanim_tools import files
 from hanim_tools.cli.common import (
     EXIT_OK,
+    Progress,
     add_body,
     add_common,
     body_of,
@@ -130,6 +131,28 @@ def load_motion(spec: str, body=None):
         raise HanimError(f"{spec}: cannot read the motion: {exc}") from exc
 
 
+def _write_truth(args: argparse.Namespace, motion, model, duration: float) -> None:
+    """The ground truth file, a minute of motion at a time (bounded memory), with a progress line on a
+    terminal."""
+    from hanim_tools.marg.truth_file import write_truth
+
+    with Progress(["simulate", "write"], enabled=not args.quiet) as bar:
+        def progress(stage: str, done: float, total: float) -> None:
+            if bar.stage != stage:
+                bar.step(stage)
+            bar.update(done, total)
+
+        if args.out == "-":
+            buf = io.BytesIO()
+            write_truth(buf, motion, rate_hz=args.rate, duration=duration, model=model,
+                        disturbance=args.disturbance, progress=progress)
+            files.write_bytes("-", buf.getvalue())
+            return
+        with files.atomic_writer(args.out) as fh:
+            write_truth(fh, motion, rate_hz=args.rate, duration=duration, model=model, disturbance=args.disturbance,
+                        progress=progress, scratch=Path(args.out).resolve().parent)
+
+
 def simulate_and_send(args: argparse.Namespace) -> int:
     motion = load_motion(args.motion, body_of(args))
     if args.hold > 0:
@@ -145,11 +168,7 @@ def simulate_and_send(args: argparse.Namespace) -> int:
                          disturbance=args.disturbance)
     if args.out:
         log.info("simulating %g s of %s for %s", duration, motion.name, args.out)
-        rec = first if duration <= chunk else sim.simulate(motion, rate_hz=args.rate, duration=duration,
-                                                           model=model, disturbance=args.disturbance)
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **rec.save())
-        files.write_bytes(args.out, buf.getvalue())
+        _write_truth(args, motion, model, duration)
     if args.calibration_out:
         cal = Calibration(first.calibration.sensors, created="", source=first.calibration.source)
         files.write_bytes(args.calibration_out, dumps(cal).encode())

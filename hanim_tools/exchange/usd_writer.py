@@ -69,7 +69,8 @@ def _faces(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
     return counts, order.astype(np.int32)
 
 
-QUIET = ("WorldInfo", "NavigationInfo")  # nodes outside the humanoid that draw nothing
+QUIET = ("WorldInfo", "NavigationInfo")
+_BLOCK = 4096  # frames of a motion made into USD values at a time  # nodes outside the humanoid that draw nothing
 
 
 def scene_losses(h: Humanoid) -> dict[str, list[int]]:
@@ -132,21 +133,23 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     if motion is not None:
         times, qs = motion[:2]
         place = motion[2] if len(motion) > 2 else None
-        qs = np.asarray(qs, dtype=float)
+        qs = np.asarray(qs)
         if qs.shape[1:] != (len(joints), 4):
             raise HanimError(f"a motion must have {len(joints)} joints per frame, got {qs.shape[1:]}")
         stage.SetTimeCodesPerSecond(fps)
         stage.SetStartTimeCode(float(times[0] * fps))
         stage.SetEndTimeCode(float(times[-1] * fps))
-        # Vt takes quaternions as (x, y, z, w) rows straight from numpy: an hour is 360,000 samples.
-        xyzw = np.ascontiguousarray(quat.normalize(qs)[..., [1, 2, 3, 0]], dtype=np.float32)
-        for t, q in zip(times, xyzw):
-            rot_attr.Set(Vt.QuatfArray.FromNumpy(q), float(t * fps))
+        # Vt takes quaternions as (x, y, z, w) rows straight from numpy: an hour is 360,000 samples, so
+        # they are made a block of frames at a time (usd-core's own copy of each is what must stay).
+        rest = local.astype(np.float32)
+        for b in range(0, len(times), _BLOCK):
+            xyzw = np.ascontiguousarray(quat.normalize(qs[b:b + _BLOCK])[..., [1, 2, 3, 0]], dtype=np.float32)
+            for t, q in zip(times[b:b + _BLOCK], xyzw):
+                rot_attr.Set(Vt.QuatfArray.FromNumpy(q), float(t * fps))
         if place is not None:  # the root walks: every joint's translation per sample, the root's moving
-            moved = np.repeat(local[None].astype(np.float32), len(times), axis=0)
-            moved[:, 0] = np.asarray(place, dtype=np.float32)
-            for t, v in zip(times, moved):
-                trans_attr.Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(v)), float(t * fps))
+            for t, p in zip(times, np.asarray(place, dtype=np.float32)):
+                rest[0] = p
+                trans_attr.Set(Vt.Vec3fArray.FromNumpy(rest), float(t * fps))
     else:
         pose = pose or {}
         unknown = set(pose) - {j.name for j in joints}

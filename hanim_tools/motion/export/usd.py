@@ -18,11 +18,11 @@ __all__ = ["to_usd_motion"]
 
 
 def to_usd_motion(clip: Clip, h: Humanoid, fmt: str = "usda", *, tolerance: float = 0.0) -> bytes:
-    keep = np.arange(clip.frames)
+    place = root_translation(clip, h)
     if tolerance > 0:
         keep = np.unique(np.concatenate([keyframes(clip.rotations[:, k], clip.times, tolerance)
                                          for k in range(len(clip.names))]))
-    place = root_translation(clip, h)
-    return to_usd(h, "usda" if fmt == "usda" else "usdc",
-                  motion=(clip.times[keep], clip.rotations[keep], None if place is None else place[keep]),
-                  fps=clip.rate)
+        motion = (clip.times[keep], clip.rotations[keep], None if place is None else place[keep])
+    else:  # every frame: the clip's own arrays, not a copy (an hour's rotations are 170 MB)
+        motion = (clip.times, clip.rotations, place)
+    return to_usd(h, "usda" if fmt == "usda" else "usdc", motion=motion, fps=clip.rate)
