@@ -165,6 +165,12 @@ def hour_rows(tmp: Path) -> list[str]:
         rows.append(f"| hanim-export to {name} | {wall:.1f} s | {peak:.0f} MB |")
         print(rows[-1], flush=True)
     rows += view_rows(rec)
+    # The simulator's ground truth for an hour (issue 23, item 7: it took 72 s and 3.9 GB).
+    wall, peak = _child([str(BIN / "hanim-sim"), "--motion", "walk", "--duration", "3600", "--no-send", "--out",
+                         str(tmp / "truth.npz"), "-q"])
+    rows.append(f"| hanim-sim --out: an hour's ground truth ({(tmp / 'truth.npz').stat().st_size / 1e6:.0f} MB) "
+                f"| {wall:.1f} s | {peak:.0f} MB |")
+    print(rows[-1], flush=True)
     return rows
 
 
@@ -254,7 +260,9 @@ def main() -> None:
         "the root walking; each command a fresh process, its peak resident memory from wait4; target: under 500 MB "
         "for an hour, the page shown within 5 s). The exports read the file once into column arrays (docs/recording.md) "
         "and write BVH, X3D and glTF a block of frames at a time; USD keeps every time sample in usd-core until it "
-        "saves, which is the figure above the target. hanim-view shows the page at once and plays the motion when "
+        "saves (about 140 MB for an hour's rotations, as much again for the walking root's translations, and the "
+        "crate writer's own buffers when it saves), which is the figure above the target. hanim-sim --out "
+        "simulates a minute at a time and streams the .npz from scratch files. hanim-view shows the page at once and plays the motion when "
         "the file has been read.",
         "",
         "| step | time | peak memory |",

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import gzip
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -173,3 +175,42 @@ def test_ctrl_c_on_a_long_export_exits_130_and_leaves_no_file(tmp_path):
     rc, err = proc.stop(timeout=120)  # Ctrl-C lands when the numpy call under way returns
     assert rc == 130 and "Traceback" not in err, err
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as fh:
+            return [int(x) for x in fh.read().split()]
+    except OSError:
+        return []
+
+
+def test_ctrl_c_during_hanim_demo_start_up_stops_everything_without_a_traceback():
+    """Issue 23, item 6: Ctrl-C during hanim-demo's start-up printed a traceback. At each step of the
+    start-up (the calibration's hanim-sim, then hanim-serve starting) it ends cleanly, its children too."""
+    from .helpers import free_ports, until_sync
+
+    for steps in (1, 2):
+        base = free_ports(18)
+        demo = subprocess.Popen([str(BIN / "hanim-demo"), "--port", str(base + 15), "--sensor-port", str(base),
+                                 "--http-port", str(base + 16)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        seen: set[int] = set()
+
+        def started() -> bool:
+            seen.update(_children(demo.pid))
+            return len(seen) >= steps
+
+        until_sync(started, 30, f"hanim-demo's child number {steps}")
+        demo.send_signal(signal.SIGINT)
+        out, err = demo.communicate(timeout=30)
+        assert demo.returncode == 0 and "Traceback" not in err, err
+        until_sync(lambda: not any(os.path.exists(f"/proc/{p}") and _alive(p) for p in seen), 15, "the children's end")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import socket
 import subprocess
 import sys
 import tempfile
@@ -10,13 +11,14 @@ import time
 from pathlib import Path
 
 from hanim_tools.cli.common import (
-    EXIT_USAGE,
     add_common,
+    run_command,
     setup_logging,
     stop_processes,
     verbosity,
 )
 from hanim_tools.cli.stream import main as stream_main
+from hanim_tools.errors import HanimError
 
 __all__ = ["parser", "main"]
 
@@ -36,25 +38,31 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """hanim-demo: run sim, server and viewer together until Ctrl-C."""
-    args = parser().parse_args(argv)
-    setup_logging(verbosity(args, 1))
+def _wait_for_port(port: int, serve: subprocess.Popen, timeout: float = 15.0) -> bool:
+    """Until hanim-serve takes connections on ``port`` (False: it ended, or not within ``timeout``)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and serve.poll() is None:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def _demo(args) -> int:
     bin_dir = Path(sys.executable).parent
     with tempfile.TemporaryDirectory() as tmp:
         cal = Path(tmp) / "calibration.json"
         # The simulated sensors' own calibration, as hanim-calibrate would fit it.
         if subprocess.run([str(bin_dir / "hanim-sim"), "--no-send", "--calibration-out", str(cal), "-q"]).returncode:
-            print("hanim-demo: error: hanim-sim failed", file=sys.stderr)
-            return EXIT_USAGE
+            raise HanimError("hanim-sim failed")
         serve = subprocess.Popen([str(bin_dir / "hanim-serve"), "--port", str(args.port), "--sensor-port",
                                   str(args.sensor_port), "--calibration", str(cal), "-q"])
         sim = None
         try:
-            time.sleep(1.0)
-            if serve.poll() is not None:
-                print("hanim-demo: error: hanim-serve did not start (is the port in use?)", file=sys.stderr)
-                return EXIT_USAGE
+            if not _wait_for_port(args.port, serve):
+                raise HanimError(f"hanim-serve did not start (is port {args.port} in use?)")
             # The simulated wearer stands in the H-Anim default pose for the reset's 3 s countdown.
             sim = subprocess.Popen([str(bin_dir / "hanim-sim"), "--motion", args.motion, "--loop", "--hold", "5",
                                     "--port", str(args.sensor_port), "-q"])
@@ -68,3 +76,10 @@ def main(argv: list[str] | None = None) -> int:
             return stream_main(stream_args)
         finally:
             stop_processes([sim, serve])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """hanim-demo: run sim, server and viewer together until Ctrl-C (at any moment, start-up included)."""
+    args = parser().parse_args(argv)
+    setup_logging(verbosity(args, 1))
+    return run_command("hanim-demo", lambda: _demo(args))
