@@ -52,9 +52,15 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
             # with the arm still up, 3 s (the server's countdown) before it is down. The page picks the moment
             # from the frames it has shown; on a loaded machine it can show them seconds late, and the reset
             # then lands with the arm up: once, the test asks again at the next cycle.
-            for attempt in range(2):
+            for attempt in range(3):
+                # The page shows each frame some time after the server solved it (on a loaded machine, up to
+                # seconds): the click is timed by the server's clock, the page's counter plus that lag.
+                lag = int(round(page.evaluate("(() => { const l = window.hanimViewer.latencies.slice(-50);"
+                                              " return l.length ? l.sort((a, b) => a - b)[l.length >> 1] : 0; })()")
+                                / 10.0))
+                lag = min(max(lag, 0), 300)
                 deadline = time.time() + 20
-                while not (415 <= counter() <= 440) and time.time() < deadline:
+                while not (415 <= (counter() + lag) % 800 <= 440) and time.time() < deadline:
                     time.sleep(0.01)
                 before = page.text_content("#resetinfo")
                 page.click("#reset")
@@ -64,13 +70,22 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
                 countdown = page.text_content("#resetinfo")
                 if attempt == 0:
                     assert not page.evaluate("window.hanimViewer.lastFrame.calibrated")
+                # The result: "full reset by NAME at HH:MM:SS (frame N)" (the pose's words have an " at " too).
                 page.wait_for_function("(c) => { const t = document.querySelector('#resetinfo').textContent;"
                                        " return window.hanimViewer.lastFrame.calibrated && t !== c"
-                                       " && t.includes(' at '); }", arg=countdown, timeout=8000)
+                                       r" && / at \d\d:\d\d:\d\d \(frame \d+\)$/.test(t); }", arg=countdown,
+                                       timeout=8000)
                 waited = time.monotonic() - clicked
                 taken_at = counter()
                 done = page.text_content("#resetinfo")
-                if taken_at >= 700 or taken_at < 100:
+                if not (taken_at >= 700 or taken_at < 100):
+                    continue
+                # Taken with the arm down, it reads about 0 degrees in the middle of the next down part
+                # (7.5 s to 7.9 s); taken as it came down (the page's frames late), it does not: again.
+                deadline = time.time() + 12
+                while not (750 <= counter() <= 790) and time.time() < deadline:
+                    time.sleep(0.01)
+                if np.degrees(page.evaluate("window.hanimViewer.rotationOf('l_shoulder')")[3]) < 10.0:
                     break
             page.wait_for_function("(window.hanimViewer.sensors || []).length === 15", timeout=5000)
             panel = page.evaluate("window.hanimViewer.sensors")
@@ -285,6 +300,8 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
                 }""")
             title = page.text_content("#title")
             visible = page.is_visible("#timeline") and page.is_visible("#scrub") and page.is_visible("#speed")
+            # A quarter speed: 2.0 s to the end (3 s) is 4 s of play, time enough to pause on a busy machine.
+            page.select_option("#speed", "0.25")
             page.click("#play")
             page.wait_for_function("window.hanimViewer.timeline.t > 2.1", timeout=15000)  # playing moves on
             page.click("#play")

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from hanim_tools.aio import cancel_and_wait
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.recording.mcap_io import Recording, SensorRecording, sample_times
@@ -71,12 +72,7 @@ class ReplaySource:
         log.info("%s reset by %s not taken: a replay shows the recording's calibration", kind, by)
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
+        await cancel_and_wait(self._task)
 
     async def _play(self, feed) -> None:
         while True:

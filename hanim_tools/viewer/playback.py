@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from hanim_tools import quat
+from hanim_tools.aio import cancel_and_wait
 from hanim_tools.errors import HanimError
 from hanim_tools.motion.clip import Clip
 
@@ -115,9 +116,4 @@ class Playback:
             self.send(0.0 if t > self.clip.duration else t)  # it loops, as the X3D clocks did
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
+        await cancel_and_wait(self._task)
