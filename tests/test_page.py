@@ -6,6 +6,7 @@ into the test's folder."""
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 
 import numpy as np
@@ -72,6 +73,19 @@ def _viewed(pw, *args, wait_for: str):
         raise
 
 
+@contextlib.contextmanager
+def _page_of(pw, *args, wait_for: str, shot):
+    """A hanim-view page of ``args``; after the block, its screenshot in ``shot`` and no page errors."""
+    view, browser, page, errors = _viewed(pw, *args, wait_for=wait_for)
+    try:
+        yield page
+        page.screenshot(path=str(shot))
+        assert errors == []
+    finally:
+        browser.close()
+        stop(view)
+
+
 def _euler(q: np.ndarray) -> np.ndarray:
     """Degrees about x, then y, then z (q = qz qy qx), by this test's own matrix."""
     w, x, y, z = q
@@ -109,12 +123,10 @@ def test_each_page_state_at_1280x720(tmp_path):
     shots = tmp_path / "shots"
     shots.mkdir()
     base = free_ports(2)
-    replay = start(["hanim-replay", str(rec), "--port", str(base), "--loop", "-q"])
-    stream = None
+    replay = stream = None
     with sync_playwright() as pw:
         # A model: no time, so no timeline; the view buttons say which view is on, X_ITE's bubble stays away.
-        view, browser, page, errors = _viewed(pw, ROOT / "models" / "AndyLow.wrl", wait_for="true")
-        try:
+        with _page_of(pw, ROOT / "models" / "AndyLow.wrl", wait_for="true", shot=shots / "model.png") as page:
             _header_fits(page, "model")
             assert not page.is_visible("#timeline") and page.is_visible("#joints")
             page.click("#view-side")
@@ -123,14 +135,8 @@ def test_each_page_state_at_1280x720(tmp_path):
             assert page.evaluate(_BUBBLE_JS) == ""
             assert page.evaluate("[...document.querySelectorAll('#views button.active')].map((b) => b.id)") \
                 == ["view-side"]
-            page.screenshot(path=str(shots / "model.png"))
-            assert errors == []
-        finally:
-            browser.close()
-            stop(view)
         # A model with its motion: the timeline shows, and the joint controls follow the pose it sets.
-        view, browser, page, errors = _viewed(pw, motion, wait_for="window.hanimViewer.timeline !== undefined")
-        try:
+        with _page_of(pw, motion, wait_for="window.hanimViewer.timeline !== undefined", shot=shots / "motion.png") as page:
             _header_fits(page, "motion")
             assert page.is_visible("#timeline") and page.is_visible("#joints")
             with np.load(truth_path) as npz:
@@ -143,24 +149,15 @@ def test_each_page_state_at_1280x720(tmp_path):
                     const i = [...document.querySelectorAll('#joints input[data-joint=l_shoulder]')];
                     return i.length === 3 && i.some((x) => Number(x.value) !== 0) && i.every((x, k) => Number(x.value) === want[k]);
                 }""", arg=[t, [round(v) for v in _euler(q_local[int(np.argmin(abs(t_key - t)))][k])]], timeout=5000)
-            page.screenshot(path=str(shots / "motion.png"))
-            assert errors == []
-        finally:
-            browser.close()
-            stop(view)
         # A recording on its timeline: titled by its own name.
-        view, browser, page, errors = _viewed(pw, truth_path, wait_for="window.hanimViewer.timeline !== undefined")
-        try:
+        with _page_of(pw, truth_path, wait_for="window.hanimViewer.timeline !== undefined",
+                      shot=shots / "recording.png") as page:
             _header_fits(page, "recording")
             assert page.is_visible("#timeline") and page.text_content("#title") == "take — recording"
-            page.screenshot(path=str(shots / "recording.png"))
-            assert errors == []
-        finally:
-            browser.close()
-            stop(view)
         # A replay streamed as live: the page names the recording and says what it says of calibration; no
         # sensor panel (a replay has none) and no reset buttons (its resets are the recording's).
         try:
+            replay = start(["hanim-replay", str(rec), "--port", str(base), "--loop", "-q"])
             wait_port(base)
             http = base + 1
             log = open(tmp_path / "stream.log", "w")
@@ -182,9 +179,7 @@ def test_each_page_state_at_1280x720(tmp_path):
             assert errors == []
             browser.close()
         finally:
-            stop(replay)
-            if stream is not None:
-                stop(stream)
+            stop(replay, stream)
     # hanim-stream says it streams a replay, and advises no option the replay does not have.
     said = (tmp_path / "stream.log").read_text()
     assert "the server replays the recording stage take 3.mcap (made on nominal sensor calibration)" in said, said
