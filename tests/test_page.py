@@ -95,16 +95,17 @@ def _euler(q: np.ndarray) -> np.ndarray:
 
 
 def _replayed_recording(path, truth) -> None:
-    """A recording a server on nominal sensor calibration made: the arm raise, calibrated from frame 20."""
+    """A recording a server on nominal sensor calibration made: the arm raise, calibrated from its first
+    frame (the replay loops: a frame before a reset would come round again)."""
     status = np.zeros(15, dtype=np.uint8)
     with open(path, "wb") as fh:
         w = recording.FrameRecorder(fh)
         w.write_layout(Layout(ANDY15_NAMES, ANDY15_PARENTS, 100.0, "vqf", calibrated=False))
         for i in range(len(truth.t)):
-            if i == 20:
+            if i == 0:
                 w.write_reset(ResetNotice(i, "someone", "full", "default"))
             w.write_frame(D.encode_frame(i, i, 1_000_000 + i * 10_000, None, status, local=truth.q_local[i],
-                                         root=(0.0, 0.92, 0.0), calibrated=i >= 20), 1_000_000 + i * 10_000)
+                                         root=(0.0, 0.92, 0.0), calibrated=True), 1_000_000 + i * 10_000)
         w.finish()
 
 
