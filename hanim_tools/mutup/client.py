@@ -24,6 +24,7 @@ from hanim_tools.errors import HanimError, ProtocolError, RefusedError
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P
+from hanim_tools.mutup.udp import drain
 
 __all__ = ["MutupClient", "ClientStats"]
 
@@ -50,6 +51,47 @@ class _Datagrams(asyncio.DatagramProtocol):
 
     def error_received(self, exc: Exception) -> None:
         log.debug("UDP error: %s", exc)
+
+
+class _Batched:
+    """A recorder's data socket, drained a batch at a time (every ``every`` seconds) rather than woken
+    for each datagram: what a recorder needs, which keeps each datagram as the server sent it (its
+    header's timestamp is the server's) and has no one to show a frame to. Its ``sendto`` and
+    ``close`` are those the probe and the session's end use of a datagram transport."""
+
+    def __init__(self, client: MutupClient, sock: socket.socket, every: float) -> None:
+        self.client = client
+        self.sock = sock
+        self.task = asyncio.ensure_future(self._drain(every))
+
+    @classmethod
+    def open(cls, client: MutupClient, peer: tuple, port: int, every: float) -> _Batched:
+        """A socket connected to the server's data port, at the address of the control link's peer."""
+        family = socket.AF_INET6 if ":" in peer[0] else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            sock.connect((peer[0], port, *peer[2:]))
+        except OSError:
+            sock.close()
+            raise
+        return cls(client, sock, every)
+
+    async def _drain(self, every: float) -> None:
+        take = self.client._datagram
+        while True:
+            await asyncio.sleep(every)
+            drain(self.sock, lambda data, _addr: take(data), size=65536)
+
+    def sendto(self, data: bytes) -> None:
+        try:
+            self.sock.send(data)
+        except OSError as exc:
+            log.debug("UDP error: %s", exc)
+
+    def close(self) -> None:
+        self.task.cancel()
+        self.sock.close()
 
 
 class MutupClient:
@@ -91,6 +133,7 @@ class MutupClient:
         # Set, the frames' datagrams go to it as they arrive (data, timestamp µs), undecoded, and frames()
         # yields none: what a recorder needs, at a fraction of the cost.
         self.on_raw = None
+        self.raw_batch = 0.05  # seconds between the reads of a recorder's data socket (see _Batched)
         self._status_waiters: list[asyncio.Future] = []
 
     def __repr__(self) -> str:
@@ -268,8 +311,12 @@ class MutupClient:
                         self.layout, self.session = ev.layout, ev.session
                         if self.receiver.n != ev.layout.sensors:
                             self.receiver = D.FrameReceiver(ev.layout.sensors)
-                        transport, _ = await loop.create_datagram_endpoint(
-                            lambda: _Datagrams(self), remote_addr=(self.host, ev.udp_port))
+                        if self.on_raw is not None:  # a recorder: a batch of datagrams per wake-up
+                            transport = _Batched.open(self, writer.get_extra_info("peername"), ev.udp_port,
+                                                      self.raw_batch)
+                        else:
+                            transport, _ = await loop.create_datagram_endpoint(
+                                lambda: _Datagrams(self), remote_addr=(self.host, ev.udp_port))
                         offer = ev.layout.multicast
                         if self.multicast and offer:
                             local = writer.get_extra_info("sockname")

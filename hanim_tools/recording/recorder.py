@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Callable
 
 from hanim_tools import files
+from hanim_tools.aio import cancel_and_wait
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.udp import SourceFilter, drain, udp_socket
 from hanim_tools.recording.mcap_io import FrameRecorder, SensorRecorder
@@ -156,13 +157,7 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
         await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
     finally:
         stop.cancel()
-        if not task.done():
-            task.cancel()
-        try:
-            await task
-        except asyncio.CancelledError:
-            if asyncio.current_task().cancelling():
-                raise
+        await cancel_and_wait(task)  # what ended the client (an error of its own) is raised here
     if state["error"] is not None:
         where, exc = state["error"]
         raise _write_failed(where, exc) from None
