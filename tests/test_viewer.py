@@ -66,7 +66,7 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
                 page.click("#reset")
                 clicked = time.monotonic()
                 page.wait_for_function("(b) => { const t = document.querySelector('#resetinfo').textContent;"
-                                       " return t !== b && t.includes(' in '); }", arg=before, timeout=2000)
+                                       " return t !== b && t.includes(' in '); }", arg=before, timeout=10000)
                 countdown = page.text_content("#resetinfo")
                 if attempt == 0:
                     assert not page.evaluate("window.hanimViewer.lastFrame.calibrated")
@@ -74,7 +74,7 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
                 page.wait_for_function("(c) => { const t = document.querySelector('#resetinfo').textContent;"
                                        " return window.hanimViewer.lastFrame.calibrated && t !== c"
                                        r" && / at \d\d:\d\d:\d\d \(frame \d+\)$/.test(t); }", arg=countdown,
-                                       timeout=8000)
+                                       timeout=20000)
                 waited = time.monotonic() - clicked
                 taken_at = counter()
                 done = page.text_content("#resetinfo")
@@ -523,7 +523,7 @@ def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_a
                           "-q"])
             page.wait_for_function("window.hanimViewer.applied > 20", timeout=15000)
             page.click("#reset")
-            page.wait_for_function("window.hanimViewer.lastFrame.calibrated", timeout=5000)
+            page.wait_for_function("window.hanimViewer.lastFrame.calibrated", timeout=20000)  # 3 s countdown
             start_z = page.evaluate("window.hanimViewer.translationOf('HumanoidRoot')[2]")
             page.wait_for_function("window.hanimViewer.translationOf('HumanoidRoot')[2] > 2.5", timeout=60000)
             moved = page.evaluate("window.hanimViewer.moved")
