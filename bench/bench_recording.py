@@ -242,11 +242,10 @@ def main() -> None:
         f"in to its end): **{rc['steady_pct']:.2f}% of one core** (target: under 1%); over its whole run, "
         f"start-up (imports, connecting) included: {cpu_pct:.2f}% ({rc['cpu']:.2f} s in {rc['wall']:.1f} s). "
         f"{rc['bytes'] / 1e6:.2f} MB, that is **{mb_hour:.0f} MB per hour**."
-        + ("" if rc["steady_pct"] < 1.0 else " **The 1% target is not met**: the recorder takes each datagram as it "
-           "arrives, undecoded and unqueued (MutupClient.on_raw; it took 3.45-4.83% when every frame was decoded "
-           "and queued), and what is left is the event loop's wake-up and the socket read per datagram (one "
-           "epoll wake-up each) and the mcap writer's per-message work, about 40 µs of Python per frame under "
-           "cProfile."),
+        + " The recorder takes each datagram undecoded and unqueued (MutupClient.on_raw; 3.45-4.83% when every "
+        "frame was decoded and queued) and reads its data socket a batch at a time, ten times a second (1.40-1.51% "
+        "with one wake-up per datagram, 1.06% every 50 ms)."
+        + ("" if rc["steady_pct"] < 1.0 else " **The 1% target is not met** in this run."),
         "",
         "Exporting one hour of motion (360,000 frames at 100 Hz on Andy's 15 joints, all turning all the time; "
         "one run each; target: BVH and USD under 10 s per hour, met by both). Keyframe reduction is the "

@@ -133,7 +133,7 @@ class MutupClient:
         # Set, the frames' datagrams go to it as they arrive (data, timestamp µs), undecoded, and frames()
         # yields none: what a recorder needs, at a fraction of the cost.
         self.on_raw = None
-        self.raw_batch = 0.05  # seconds between the reads of a recorder's data socket (see _Batched)
+        self.raw_batch = 0.1  # seconds between the reads of a recorder's data socket (see _Batched)
         self._status_waiters: list[asyncio.Future] = []
 
     def __repr__(self) -> str:
