@@ -6,8 +6,15 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 from .helpers import ANDYLOW, BIN, NANCY, Process, free_ports
+
+# Hypothesis's per-example deadline (200 ms) is a timed assertion: on a loaded machine an example of
+# test_quat took 262 ms and failed the suite. What the properties check is correctness; speed is the
+# benchmarks'.
+settings.register_profile("hanim", deadline=None)
+settings.load_profile("hanim")
 
 
 @pytest.fixture
