@@ -569,9 +569,9 @@ function setupTimeline(scene, named, root, follow, syncJoints) {
     interps = state.config.joints.map((n) => named(`hanim_${n}_motion`)).filter((x) => x);
   }
   const tl = state.timeline = { duration, frames, t: 0, playing: false, speed: 1 };
-  let shown = 0;  // animation frames since the time was set: the joint controls follow the pose it gives
+  let setAt = 0;  // when the time was last set: for half a second the joint controls follow the pose it gives
   tl.setTime = (t) => {
-    shown = 0;
+    setAt = performance.now();
     tl.t = Math.min(Math.max(t, 0), duration);
     if (motion) motion.frameIndex = Math.round(tl.t / motion.frameDuration);
     else interps.forEach((i) => { i.set_fraction = duration > 0 ? tl.t / duration : 0; });
@@ -589,8 +589,8 @@ function setupTimeline(scene, named, root, follow, syncJoints) {
     const dt = (now - last) / 1000;
     last = now;
     if (tl.playing) tl.setTime(tl.t + dt * tl.speed >= duration ? 0 : tl.t + dt * tl.speed);
-    else if (shown < 3) shown += 1;
-    if (shown < 3 && syncJoints) syncJoints();  // X_ITE moves the joints on its next frames
+    // X_ITE moves the joints on its next frames (at 30 a second or fewer in software rendering)
+    if (syncJoints && now - setAt < 500) syncJoints();
     if (root) {  // a motion that walks: the camera follows the root joint's translation
       const p = state.config.placement, t = root.translation;
       state.moved = [(t.x - p.root[0]) * p.scale, (t.y - p.root[1]) * p.scale, (t.z - p.root[2]) * p.scale];
