@@ -287,7 +287,12 @@ def _fake_server(welcome: bytes):
         conn.sendall(P.encode_control({"type": "challenge", "version": P.VERSION, "nonce": "n", "auth": False}))
         conn.recv(4096)
         conn.sendall(welcome)
-        time.sleep(2)
+        conn.settimeout(10)  # held open until the client, refusing the welcome, hangs up
+        try:
+            while conn.recv(4096):
+                pass
+        except OSError:
+            pass
         conn.close()
 
     import threading
@@ -419,7 +424,7 @@ def test_the_viewer_answers_only_its_own_pages(tmp_path):
             out["hello"] = json.loads(await ws.recv())["type"]
             for _ in range(500):
                 await ws.send(json.dumps({"type": "reset"}))
-            await asyncio.sleep(0.5)
+            await until(lambda: bool(resets), 5, "the first reset passed on")
         for origin in ("http://evil.example", "null"):
             with pytest.raises(InvalidStatus) as info:
                 async with connect(base, origin=origin):

@@ -142,15 +142,12 @@ def _write_truth(args: argparse.Namespace, motion, model, duration: float) -> No
                 bar.step(stage)
             bar.update(done, total)
 
-        if args.out == "-":
-            buf = io.BytesIO()
-            write_truth(buf, motion, rate_hz=args.rate, duration=duration, model=model,
-                        disturbance=args.disturbance, progress=progress)
-            files.write_bytes("-", buf.getvalue())
-            return
-        with files.atomic_writer(args.out) as fh:
+        to_stdout = args.out == "-"
+        with contextlib.nullcontext(io.BytesIO()) if to_stdout else files.atomic_writer(args.out) as fh:
             write_truth(fh, motion, rate_hz=args.rate, duration=duration, model=model, disturbance=args.disturbance,
-                        progress=progress, scratch=Path(args.out).resolve().parent)
+                        progress=progress, scratch=None if to_stdout else Path(args.out).resolve().parent)
+        if to_stdout:
+            files.write_bytes("-", fh.getvalue())
 
 
 def simulate_and_send(args: argparse.Namespace) -> int:

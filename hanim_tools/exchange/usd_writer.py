@@ -69,8 +69,8 @@ def _faces(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
     return counts, order.astype(np.int32)
 
 
-QUIET = ("WorldInfo", "NavigationInfo")
-_BLOCK = 4096  # frames of a motion made into USD values at a time  # nodes outside the humanoid that draw nothing
+QUIET = ("WorldInfo", "NavigationInfo")  # nodes outside the humanoid that draw nothing
+_BLOCK = 4096  # frames of a motion made into USD values at a time
 
 
 def scene_losses(h: Humanoid) -> dict[str, list[int]]:

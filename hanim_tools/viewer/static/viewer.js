@@ -21,6 +21,8 @@ function quatToRotation(w, x, y, z) {
   return [x / s, y / s, z / s, 2 * Math.atan2(s, w)];
 }
 
+const showResets = (on) => { for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).hidden = !on; };
+
 function rotationToEuler(x, y, z, a) {  // the inverse of eulerToRotation: degrees about x, then y, then z
   const s = Math.sin(a / 2), n = Math.hypot(x, y, z) || 1;
   const w = Math.cos(a / 2), qx = (x / n) * s, qy = (y / n) * s, qz = (z / n) * s;
@@ -136,7 +138,7 @@ async function main() {
   if (config.mode === "view") {
     $("connection").textContent = "no stream";
     $("connection").className = "badge idle";
-    for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).hidden = true;  // nothing to reset here
+    showResets(false);  // nothing to reset here
     $("sensors").hidden = true;
     $("pause").hidden = true;
     const sync = buildJointControls(config.joints, state.setJoint);
@@ -145,7 +147,7 @@ async function main() {
   }
 
   if (playback) {
-    for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).hidden = true;  // nothing to reset here
+    showResets(false);  // nothing to reset here
     $("sensors").hidden = true;
     $("pause").hidden = true;  // the timeline's play button pauses
   }
@@ -176,7 +178,7 @@ async function main() {
         cal.textContent = state.replay ? "recorded on nominal sensor calibration" : "sensors: nominal calibration";
         cal.title = state.replay ? "the hanim-serve that made this recording had no calibration file"
           : "hanim-serve has no calibration file: orientations may drift or be off (hanim-serve --calibration FILE)";
-        for (const id of ["reset", "reset-yaw", "reset-mounting"]) $(id).hidden = playback || !!state.replay;
+        showResets(!playback && !state.replay);
         if (state.replay) {
           $("sensors").hidden = true;
           $("title").textContent = `${config.title} — replay`;
