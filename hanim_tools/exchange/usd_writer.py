@@ -24,9 +24,11 @@ connection point whatever the X3D layout; the skinned result is the same.
 
 from __future__ import annotations
 
+import io
 import logging
 import os
 import re
+import shutil
 import tempfile
 from typing import Any
 
@@ -35,12 +37,13 @@ import numpy as np
 from hanim_tools import quat, scene
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange.appearance import material_values
+from hanim_tools.exchange.usd_crate import QUATF, VEC3F, CrateError, splice_samples
+from hanim_tools.exchange.usd_geometry import kept_geometry, polylines, site_meshes
 from hanim_tools.humanoid.content import FACE_SETS
 from hanim_tools.humanoid.model import Humanoid, Joint, Mesh, transform_matrix
-from hanim_tools.exchange.usd_geometry import kept_geometry, polylines, site_meshes
 from hanim_tools.humanoid.primitives import kept_mesh
 
-__all__ = ["to_usd", "joint_paths", "validate_stage", "stage_from_humanoid"]
+__all__ = ["to_usd", "write_usd", "joint_paths", "validate_stage", "stage_from_humanoid"]
 
 log = logging.getLogger(__name__)
 _BAD = re.compile(r"[^A-Za-z0-9_]")
@@ -84,14 +87,27 @@ def scene_losses(h: Humanoid) -> dict[str, list[int]]:
     return left
 
 
+def _joint_places(h: Humanoid) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's place in the rest pose (J, 3), in skeleton order: in the world, and in its parent's
+    frame (the translation UsdSkel gives it)."""
+    joints = list(h.root.walk())
+    index = {id(j): i for i, j in enumerate(joints)}
+    mats = h.world_matrices(rotations={j.name: (0.0, 0.0, 1.0, 0.0) for j in joints})
+    # Rounded like the X3D writer's numbers, so the file shows 0.92 rather than 0.9199999999999999.
+    world_pos = np.round(np.array([(mats[j.name] @ np.append(j.center, 1.0))[:3] for j in joints]), 12)
+    parent_pos = np.array([world_pos[index[id(j.parent)]] if j.parent is not None else np.zeros(3) for j in joints])
+    return world_pos, np.round(world_pos - parent_pos, 12) + 0.0
+
+
 def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
-                        motion: tuple | None = None, fps: float = 100.0):
+                        motion: tuple | None = None, fps: float = 100.0, samples: bool = True):
     """Build the in-memory ``Usd.Stage`` of a (rebased) humanoid.
 
     ``pose`` maps joint names to SFRotation (x, y, z, angle) for a posed
     SkelAnimation; ``motion`` is (times in s (T,), joint-local quaternions
     (T, J, 4) w, x, y, z in skeleton order[, the root joint's translation (T, 3) or None]) for a
-    recorded one.
+    recorded one. Without ``samples`` the motion's attributes get two placeholder samples each, for
+    :mod:`.usd_crate` to replace in the saved file.
     """
     # usd-core (pxr) takes 0.3 s or more to import: only what writes USD pays for it.
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
@@ -109,10 +125,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     paths = joint_paths(h)
     index = {id(j): i for i, j in enumerate(joints)}
     mats = h.world_matrices(rotations={j.name: (0.0, 0.0, 1.0, 0.0) for j in joints})
-    # Rounded like the X3D writer's numbers, so the file shows 0.92 rather than 0.9199999999999999.
-    world_pos = np.round(np.array([(mats[j.name] @ np.append(j.center, 1.0))[:3] for j in joints]), 12)
-    parent_pos = np.array([world_pos[index[id(j.parent)]] if j.parent is not None else np.zeros(3) for j in joints])
-    local = np.round(world_pos - parent_pos, 12) + 0.0
+    world_pos, local = _joint_places(h)
 
     def translate(v) -> Gf.Matrix4d:
         m = Gf.Matrix4d(1.0)
@@ -139,17 +152,23 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         stage.SetTimeCodesPerSecond(fps)
         stage.SetStartTimeCode(float(times[0] * fps))
         stage.SetEndTimeCode(float(times[-1] * fps))
-        # Vt takes quaternions as (x, y, z, w) rows straight from numpy: an hour is 360,000 samples, so
-        # they are made a block of frames at a time (usd-core's own copy of each is what must stay).
-        rest = local.astype(np.float32)
-        for b in range(0, len(times), _BLOCK):
-            xyzw = np.ascontiguousarray(quat.normalize(qs[b:b + _BLOCK])[..., [1, 2, 3, 0]], dtype=np.float32)
-            for t, q in zip(times[b:b + _BLOCK], xyzw):
-                rot_attr.Set(Vt.QuatfArray.FromNumpy(q), float(t * fps))
-        if place is not None:  # the root walks: every joint's translation per sample, the root's moving
-            for t, p in zip(times, np.asarray(place, dtype=np.float32)):
-                rest[0] = p
-                trans_attr.Set(Vt.Vec3fArray.FromNumpy(rest), float(t * fps))
+        if not samples:  # placeholders, of the attributes' types, at the first two time codes
+            for code in (float(times[0] * fps), float(times[0] * fps) + 1.0):
+                rot_attr.Set(Vt.QuatfArray([Gf.Quatf(1.0)] * len(joints)), code)
+                if place is not None:
+                    trans_attr.Set(Vt.Vec3fArray.FromNumpy(local.astype(np.float32)), code)
+        else:
+            # Vt takes the (x, y, z, w) rows of a block straight from numpy (usd-core's own copy of each
+            # sample is what stays).
+            codes = iter(np.asarray(times, dtype=float) * fps)
+            for rot in rotation_blocks(qs):
+                for q in rot:
+                    rot_attr.Set(Vt.QuatfArray.FromNumpy(q), float(next(codes)))
+            if place is not None:
+                codes = iter(np.asarray(times, dtype=float) * fps)
+                for moved in translation_blocks(np.asarray(place), local):
+                    for v in moved:
+                        trans_attr.Set(Vt.Vec3fArray.FromNumpy(v), float(next(codes)))
     else:
         pose = pose or {}
         unknown = set(pose) - {j.name for j in joints}
@@ -375,26 +394,66 @@ def validate_stage(stage) -> list[str]:
     return [f"{e.GetName()}: {e.GetMessage()}" for e in ctx.Validate(stage)]
 
 
-def to_usd(h: Humanoid, fmt: str = "usda", **kw) -> bytes:
-    """The humanoid as a USD layer: ``fmt`` 'usda' (text) or 'usdc' (crate).
+def rotation_blocks(qs: np.ndarray):
+    """A motion's rotations a block of frames at a time: (n, J, 4) x, y, z, w float32, as USD orders them."""
+    for b in range(0, len(qs), _BLOCK):
+        yield np.ascontiguousarray(quat.normalize(qs[b:b + _BLOCK])[..., [1, 2, 3, 0]], dtype=np.float32)
 
-    Keywords go to :func:`stage_from_humanoid`. Usd's own writer needs a file
-    for the crate format, so that one goes through a temporary file.
-    """
+
+def translation_blocks(place: np.ndarray, rest: np.ndarray):
+    """Every joint's translation (n, J, 3) float32 a block of frames at a time: each at rest, the root's
+    at ``place`` (T, 3)."""
+    rest = np.asarray(rest, dtype=np.float32)
+    for b in range(0, len(place), _BLOCK):
+        moved = np.repeat(rest[None], len(place[b:b + _BLOCK]), axis=0)
+        moved[:, 0] = place[b:b + _BLOCK]
+        yield moved
+
+
+def write_usd(h: Humanoid, out, fmt: str = "usda", **kw) -> None:
+    """The humanoid as a USD layer into the binary stream ``out``: ``fmt`` 'usda' (text) or 'usdc'
+    (crate). Keywords go to :func:`stage_from_humanoid`.
+
+    Usd's own writer needs a file for the crate format, so that one goes through a temporary file.
+    A motion in a crate file is streamed into it (:mod:`.usd_crate`; ``out`` must be seekable), so
+    usd-core never holds its samples: an hour of motion is 260 MB in usd-core's maps."""
+    motion = kw.get("motion")
+    stream = fmt != "usda" and motion is not None
     try:
-        stage = stage_from_humanoid(h, **kw)
+        stage = stage_from_humanoid(h, **kw, samples=not stream)
     except ImportError as exc:  # pragma: no cover - usd-core is a dependency
         raise HanimError(f"USD output needs usd-core (pip install usd-core): {exc}") from exc
-    layer = stage.GetRootLayer()
     if fmt == "usda":
-        return layer.ExportToString().encode("utf-8")
+        out.write(stage.GetRootLayer().ExportToString().encode("utf-8"))
+        return
     # A .usd file may hold either encoding; the crate (binary) one is what .usd means by default.
     fd, tmp = tempfile.mkstemp(suffix=".usdc")
     os.close(fd)
     try:
-        if not layer.Export(tmp):
+        if not stage.GetRootLayer().Export(tmp):
             raise HanimError(f"usd-core could not write {fmt}")
+        if stream:
+            times, qs = motion[:2]
+            place = motion[2] if len(motion) > 2 else None
+            tracks = {QUATF: rotation_blocks(np.asarray(qs))}
+            if place is not None:
+                tracks[VEC3F] = translation_blocks(np.asarray(place), _joint_places(h)[1])
+            try:
+                splice_samples(tmp, out, np.asarray(times, dtype=float) * kw.get("fps", 100.0), tracks)
+                return
+            except CrateError as exc:  # a crate version this module does not know: usd-core holds them
+                log.debug("the motion goes through usd-core's samples: %s", exc)
+                stage = stage_from_humanoid(h, **kw)  # held: a layer lives only as long as its stage
+                if not stage.GetRootLayer().Export(tmp):
+                    raise HanimError(f"usd-core could not write {fmt}") from None
         with open(tmp, "rb") as f:
-            return f.read()
+            shutil.copyfileobj(f, out, 1 << 20)
     finally:
         os.unlink(tmp)
+
+
+def to_usd(h: Humanoid, fmt: str = "usda", **kw) -> bytes:
+    """The humanoid as a USD layer's bytes (:func:`write_usd`)."""
+    buf = io.BytesIO()
+    write_usd(h, buf, fmt, **kw)
+    return buf.getvalue()

@@ -25,7 +25,7 @@ from hanim_tools.motion.clip import Clip
 from hanim_tools.motion.export.bvh import to_bvh, write_bvh
 from hanim_tools.motion.export.gltf import to_gltf, write_gltf
 from hanim_tools.motion.export.skeleton import skeleton_of
-from hanim_tools.motion.export.usd import to_usd_motion
+from hanim_tools.motion.export.usd import to_usd_motion, write_usd_motion
 from hanim_tools.motion.export.x3d_anim import to_x3d_motion, write_x3d_motion
 
 __all__ = ["EXPORTERS", "ExportOptions", "prepare", "export_clip", "export_to", "skeleton_of"]
@@ -87,8 +87,9 @@ EXPORTERS: dict[str, Callable] = {".bvh": _bvh, ".x3d": _x3d, ".usda": _usd, ".u
 
 
 def export_to(clip: Clip, h: Humanoid, path: str, out, options: ExportOptions | None = None) -> None:
-    """``path``'s format for the clip on the humanoid, into the binary stream ``out``: BVH a block of frames
-    at a time (an hour of motion never sits in memory as text), the others as :func:`export_clip` makes them."""
+    """``path``'s format for the clip on the humanoid, into the binary stream ``out`` (seekable for USD):
+    BVH, X3D and glTF a block of frames at a time (an hour of motion never sits in memory as text), a USD
+    crate file with its samples streamed into it."""
     o = options or ExportOptions()
     ext = Path(path).suffix.lower()
     if ext == ".bvh":
@@ -100,6 +101,9 @@ def export_to(clip: Clip, h: Humanoid, path: str, out, options: ExportOptions | 
     elif ext in (".glb", ".gltf"):
         write_gltf(prepare(clip, h, o), h, out, binary=ext == ".glb", tolerance=np.radians(o.tolerance_deg),
                    rest=o.rest, names=o.names)
+    elif ext in (".usda", ".usdc", ".usd"):
+        _humanoid_rest(path, o)
+        write_usd_motion(prepare(clip, h, o), h, out, ext.lstrip("."), tolerance=np.radians(o.tolerance_deg))
     else:
         out.write(export_clip(clip, h, path, o))
 

@@ -20,7 +20,6 @@ import io
 import warnings
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from hanim_tools import quat
 from hanim_tools.humanoid.model import Humanoid
@@ -39,6 +38,9 @@ def _num(v: float) -> str:
 
 def euler_degrees(q: np.ndarray) -> np.ndarray:
     """(..., 4) w, x, y, z quaternions as (..., 3) Z, X, Y angles in degrees (intrinsic Z-X-Y)."""
+    # scipy's import costs 0.2 s and 36 MB: only a BVH export pays for it, not every hanim-export.
+    from scipy.spatial.transform import Rotation
+
     flat = np.asarray(q, dtype=float).reshape(-1, 4)
     with warnings.catch_warnings():
         # At gimbal lock (X at +-90 degrees) scipy sets the last angle to 0 and warns: the angles still

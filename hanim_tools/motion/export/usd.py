@@ -3,21 +3,32 @@
 ``timeCodesPerSecond`` is the clip's rate, so time code ``t * rate`` is the sample at ``t``
 seconds; with a ``tolerance`` (radians) only the samples some joint needs are written (usd-core
 interpolates rotations between them, as slerp does). The root's translation walks with the clip's
-(time-sampled ``translations``, in the humanoid's units: its own transform sits on the SkelRoot)."""
+(time-sampled ``translations``, in the humanoid's units: its own transform sits on the SkelRoot).
+A crate file's samples are streamed into it (:mod:`hanim_tools.exchange.usd_crate`)."""
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 
-from hanim_tools.exchange.usd_writer import to_usd
+from hanim_tools.exchange.usd_writer import write_usd
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.motion.export.skeleton import root_translation
 
-__all__ = ["to_usd_motion"]
+__all__ = ["to_usd_motion", "write_usd_motion"]
 
 
 def to_usd_motion(clip: Clip, h: Humanoid, fmt: str = "usda", *, tolerance: float = 0.0) -> bytes:
+    buf = io.BytesIO()
+    write_usd_motion(clip, h, buf, fmt, tolerance=tolerance)
+    return buf.getvalue()
+
+
+def write_usd_motion(clip: Clip, h: Humanoid, out, fmt: str = "usda", *, tolerance: float = 0.0) -> None:
+    """The motion on the humanoid into the binary stream ``out`` (seekable for a crate file, whose
+    samples are streamed into it: an hour's never sit in usd-core)."""
     place = root_translation(clip, h)
     if tolerance > 0:
         keep = np.unique(np.concatenate([keyframes(clip.rotations[:, k], clip.times, tolerance)
@@ -25,4 +36,4 @@ def to_usd_motion(clip: Clip, h: Humanoid, fmt: str = "usda", *, tolerance: floa
         motion = (clip.times[keep], clip.rotations[keep], None if place is None else place[keep])
     else:  # every frame: the clip's own arrays, not a copy (an hour's rotations are 170 MB)
         motion = (clip.times, clip.rotations, place)
-    return to_usd(h, "usda" if fmt == "usda" else "usdc", motion=motion, fps=clip.rate)
+    write_usd(h, out, "usda" if fmt == "usda" else "usdc", motion=motion, fps=clip.rate)
