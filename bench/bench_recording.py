@@ -258,9 +258,9 @@ def main() -> None:
         "An hour's recording end to end (a frame recording as hanim-record writes it: 360,000 frames of 15 joints, "
         "the root walking; each command a fresh process, its peak resident memory from wait4; target: under 500 MB "
         "for an hour, the page shown within 5 s). The exports read the file once into column arrays (docs/recording.md) "
-        "and write BVH, X3D and glTF a block of frames at a time; USD keeps every time sample in usd-core until it "
-        "saves (about 140 MB for an hour's rotations, as much again for the walking root's translations, and the "
-        "crate writer's own buffers when it saves), which is the figure above the target. hanim-sim --out "
+        "and write BVH, X3D and glTF a block of frames at a time, and USD's samples a block at a time into the "
+        "crate file usd-core wrote without them (exchange/usd_crate.py; held in usd-core the samples took 745 MB "
+        "for an hour: 260 MB in its maps, as much again in its crate writer while it saved). hanim-sim --out "
         "simulates a minute at a time and streams the .npz from scratch files. hanim-view shows the page at once and plays the motion when "
         "the file has been read.",
         "",
