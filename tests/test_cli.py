@@ -214,3 +214,28 @@ def _alive(pid: int) -> bool:
             return fh.read().split(")")[-1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_stopping_a_command_at_any_moment_of_its_start_up_prints_no_traceback():
+    """hanim-demo stops its children with stop_processes: with SIGINT, 18 of 20 hanim-serves stopped 0-95 ms
+    after they started printed a KeyboardInterrupt traceback from their imports (the demo's Ctrl-C test
+    failed so once). With SIGTERM a command still starting ends silently, and a started one cleanly."""
+    import time
+
+    from hanim_tools.cli.common import stop_processes
+
+    for k in range(12):
+        p = subprocess.Popen([str(BIN / "hanim-serve"), "--port", "0", "--sensor-port", "0"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        time.sleep(0.008 * k)  # the signal lands in a different stage of the start-up each time
+        stop_processes([p])
+        err = p.stderr.read()
+        p.stderr.close()
+        assert "Traceback" not in err and "Fatal" not in err, (k, err)
+    serve = subprocess.Popen([str(BIN / "hanim-serve"), "--port", "0", "--sensor-port", "0"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    line = serve.stderr.readline()
+    assert "listening" in line, line
+    assert stop_processes([serve]) == [0]
+    assert "Traceback" not in serve.stderr.read()
+    serve.stderr.close()

@@ -58,11 +58,16 @@ def setup_logging(verbosity: int) -> None:
 
 
 def stop_processes(procs, timeout: float = 10.0) -> list[int | None]:
-    """SIGINT each running process, wait for all, SIGKILL what does not end; their exit codes."""
+    """SIGTERM each running process, wait for all, SIGKILL what does not end; their exit codes.
+
+    SIGTERM, not SIGINT: a command still starting (Python importing its modules) ends silently on
+    SIGTERM, where SIGINT raised KeyboardInterrupt in its imports and printed a traceback (18 of 20
+    hanim-serves stopped 0-95 ms after they started); once started, each command ends on SIGTERM as on
+    Ctrl-C."""
     procs = [p for p in procs if p is not None]
     for p in procs:
         if p.poll() is None:
-            p.send_signal(signal.SIGINT)
+            p.send_signal(signal.SIGTERM)
     codes = []
     for p in procs:
         try:

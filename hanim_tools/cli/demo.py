@@ -55,17 +55,20 @@ def _demo(args) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         cal = Path(tmp) / "calibration.json"
         # The simulated sensors' own calibration, as hanim-calibrate would fit it.
-        if subprocess.run([str(bin_dir / "hanim-sim"), "--no-send", "--calibration-out", str(cal), "-q"]).returncode:
+        # The children run in process groups of their own: Ctrl-C on the terminal reaches hanim-demo
+        # alone, which stops them (stop_processes), whatever stage of their start-up they are in.
+        if subprocess.run([str(bin_dir / "hanim-sim"), "--no-send", "--calibration-out", str(cal), "-q"],
+                          process_group=0).returncode:
             raise HanimError("hanim-sim failed")
         serve = subprocess.Popen([str(bin_dir / "hanim-serve"), "--port", str(args.port), "--sensor-port",
-                                  str(args.sensor_port), "--calibration", str(cal), "-q"])
+                                  str(args.sensor_port), "--calibration", str(cal), "-q"], process_group=0)
         sim = None
         try:
             if not _wait_for_port(args.port, serve):
                 raise HanimError(f"hanim-serve did not start (is port {args.port} in use?)")
             # The simulated wearer stands in the H-Anim default pose for the reset's 3 s countdown.
             sim = subprocess.Popen([str(bin_dir / "hanim-sim"), "--motion", args.motion, "--loop", "--hold", "5",
-                                    "--port", str(args.sensor_port), "-q"])
+                                    "--port", str(args.sensor_port), "-q"], process_group=0)
             stream_args = ["--server", "127.0.0.1", "--port", str(args.port), "--view", "--reset",
                            "--http-port", str(args.http_port)]
             if args.x3d:

@@ -15,7 +15,7 @@ from hanim_tools.errors import HanimError
 from hanim_tools.files import read_bytes
 
 __all__ = ["add_secret", "secret_of", "add_nats", "nats_options", "add_http", "host_port", "on_signals",
-           "until_signalled"]
+           "signalled", "until_signalled"]
 
 
 def add_secret(p: argparse.ArgumentParser, who: str) -> None:
@@ -94,7 +94,13 @@ def on_signals(callback) -> None:
             pass
 
 
-async def until_signalled() -> None:
+def signalled() -> asyncio.Event:
+    """An event set on SIGINT or SIGTERM, from now on: a service takes it before it starts listening, so
+    a signal that comes while it starts (once it has said it listens, say) still stops it cleanly."""
     stop = asyncio.Event()
     on_signals(stop.set)
-    await stop.wait()
+    return stop
+
+
+async def until_signalled() -> None:
+    await signalled().wait()

@@ -28,7 +28,7 @@ from hanim_tools.cli.network import (
     add_secret,
     nats_options,
     secret_of,
-    until_signalled,
+    signalled,
 )
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import events as E
@@ -217,6 +217,7 @@ async def _serve(args) -> int:
         sources.append(SlimeVRInput(bind=cfg.sensor_bind, port=args.tracker_port, assignments=assignments,
                                     save_path=args.trackers, pin=args.pin_trackers))
     server = MutupServer(cfg, sources)
+    stop = signalled()
     try:
         await server.start()
     except OSError as exc:
@@ -228,7 +229,7 @@ async def _serve(args) -> int:
             nc = await connect(opts)
             publisher = Publisher(server, nc, args.nats_prefix, signer=opts.signer())
             await publisher.start()
-        await until_signalled()
+        await stop.wait()
         log.info("shutting down")
     finally:
         if publisher is not None:
@@ -266,12 +267,13 @@ async def _edge(args) -> int:
     origin_ids = {n: la.roster.id_of(n) for n, la in zip(names, layouts)}
     server = MutupServer(cfg, [Edge(nc, names, args.nats_prefix, watchers, origin_ids=origin_ids,
                                     signer=opts.signer())])
+    stop = signalled()
     try:
         await server.start()
     except OSError as exc:
         raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
     try:
-        await until_signalled()
+        await stop.wait()
         log.info("shutting down")
     finally:
         await server.close()
