@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import importlib.util
 import os
 import shutil
@@ -39,8 +41,74 @@ def require_browser():
         pytest.skip(message)
 
 
+# One Playwright driver and one Chromium per test process, started by the first browser test and
+# stopped when the session ends (conftest.py): starting both took 1.6 s of every browser test. Each
+# test still gets pages of its own, each in a fresh browser context (no cookies, storage or routes
+# shared), closed when the test closes its "browser".
+#
+# Playwright's sync API marks its event loop as the thread's running loop between its calls, which
+# makes asyncio.run() refuse to start: the loop is marked only inside ``playwright()`` and unmarked
+# after every test (:func:`release_loop`, from conftest.py).
+_SESSION: dict = {}
+
+
+@contextlib.contextmanager
+def playwright():
+    """The test process's Playwright (sync API), in place of ``sync_playwright()``."""
+    if "pw" not in _SESSION:
+        from playwright.sync_api import sync_playwright
+
+        manager = sync_playwright()
+        _SESSION["pw"], _SESSION["manager"] = manager.start(), manager
+        _SESSION["loop"] = asyncio._get_running_loop()
+    asyncio._set_running_loop(_SESSION["loop"])
+    yield _SESSION["pw"]
+
+
+def release_loop() -> None:
+    """After a test: Playwright's loop no longer marked running, for the next test's asyncio."""
+    if "loop" in _SESSION:
+        asyncio._set_running_loop(None)
+
+
+def stop_session() -> None:
+    """Close the shared Chromium and stop the driver (at the end of the session)."""
+    if "loop" in _SESSION:
+        asyncio._set_running_loop(_SESSION.pop("loop"))
+    browser, manager = _SESSION.pop("browser", None), _SESSION.pop("manager", None)
+    _SESSION.pop("pw", None)
+    with contextlib.suppress(Exception):
+        if browser is not None:
+            browser.close()
+    with contextlib.suppress(Exception):
+        if manager is not None:
+            manager.__exit__(None, None, None)
+
+
+class _Browser:
+    """A test's share of the process's Chromium: ``new_page`` opens a page in a context of its own
+    (``viewport`` and the other context options apply to it), ``close`` closes them all."""
+
+    def __init__(self, browser) -> None:
+        self._browser, self._contexts = browser, []
+
+    def new_page(self, **options):
+        context = self._browser.new_context(**options)
+        self._contexts.append(context)
+        return context.new_page()
+
+    def close(self) -> None:
+        while self._contexts:
+            with contextlib.suppress(Exception):  # a context the test closed itself, or a crashed page
+                self._contexts.pop().close()
+
+
 def launch(playwright):
-    return playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+    browser = _SESSION.get("browser")
+    if browser is None or not browser.is_connected():  # the first test, or after a crash
+        browser = _SESSION["browser"] = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS,
+                                                                   headless=True)
+    return _Browser(browser)
 
 
 def open_viewer(playwright, url: str, viewport: dict | None = None):

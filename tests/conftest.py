@@ -17,6 +17,18 @@ settings.register_profile("hanim", deadline=None)
 settings.load_profile("hanim")
 
 
+def pytest_sessionfinish(session, exitstatus):
+    from .browser import stop_session  # the process's shared Chromium, if a browser test started it
+
+    stop_session()
+
+
+def pytest_runtest_teardown(item, nextitem):
+    from .browser import release_loop  # see browser.py: asyncio.run() works in the next test
+
+    release_loop()
+
+
 @pytest.fixture
 def andylow_text() -> str:
     return ANDYLOW.read_text(encoding="utf-8")

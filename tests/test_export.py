@@ -270,10 +270,9 @@ _SAMPLE_JS = """async ([url, joints, frames, mode, duration]) => {
 def test_x_ite_plays_the_exported_x3d_as_the_clip(tmp_path, version):
     """The exported X3D in X_ITE: at several frames, the joints' rotations read through its scripting
     interface equal the clip's (HAnimMotion driven by frameIndex; interpolators by set_fraction)."""
-    from .browser import launch, require_browser
+    from .browser import launch, playwright, require_browser
 
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     from hanim_tools.viewer.server import xite_dir
 
@@ -288,7 +287,7 @@ def test_x_ite_plays_the_exported_x3d_as_the_clip(tmp_path, version):
     frames = [(k, float(clip.times[k])) for k in (0, 7, 19, 33, 39)]
     # In 4.0 the root has its H-Anim 2.0 name (how an HAnimMotion reaches it).
     joints = ["l_shoulder", "l_elbow", "r_knee", "skullbase", "humanoid_root" if version == "4.0" else "HumanoidRoot"]
-    with sync_playwright() as pw:
+    with playwright() as pw:
         browser = launch(pw)
         page = browser.new_page()
         page.route(base + "/**", lambda route: route.fulfill(path=str((site / route.request.url[len(base) + 1:])

@@ -344,11 +344,10 @@ def test_tls_and_token_logins_from_the_command_line(tmp_path):
 
 
 def test_the_page_streams_a_performer_read_straight_from_nats(tmp_path):
-    from .browser import open_viewer, require_browser
+    from .browser import open_viewer, playwright, require_browser
     from .helpers import start, stop, wait_url
 
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     c = Cluster(tmp_path, 1).start()
     base = free_ports(17)
@@ -361,7 +360,7 @@ def test_the_page_streams_a_performer_read_straight_from_nats(tmp_path):
         view = start(["hanim-stream", "--nats", c.urls[0], "--view", "--http-port", str(base + 16), "-q"],
                      stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, url)
             page.wait_for_function("window.hanimViewer.applied > 50", timeout=20000)
             status = page.text_content("#connection")

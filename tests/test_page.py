@@ -17,7 +17,7 @@ from hanim_tools.mutup.events import Layout, ResetNotice
 from hanim_tools.recording import mcap_io as recording
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
-from .browser import launch, require_browser
+from .browser import launch, playwright, require_browser
 from .helpers import BIN, ROOT, free_ports, start, stop, wait_port, wait_url
 
 VIEWPORT = {"width": 1280, "height": 720}
@@ -111,7 +111,6 @@ def _replayed_recording(path, truth) -> None:
 
 def test_each_page_state_at_1280x720(tmp_path):
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     truth_path = tmp_path / "take.npz"
     motion = tmp_path / "motion.x3d"
@@ -125,7 +124,7 @@ def test_each_page_state_at_1280x720(tmp_path):
     shots.mkdir()
     base = free_ports(2)
     replay = stream = None
-    with sync_playwright() as pw:
+    with playwright() as pw:
         # A model: no time, so no timeline; the view buttons say which view is on, X_ITE's bubble stays away.
         with _page_of(pw, ROOT / "models" / "AndyLow.wrl", wait_for="true", shot=shots / "model.png") as page:
             _header_fits(page, "model")

@@ -14,7 +14,7 @@ from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.server import MutupServer, ServerConfig
 from hanim_tools.stream import stream
 
-from .browser import open_viewer, require_browser
+from .browser import open_viewer, playwright, require_browser
 from .helpers import BIN, Frames, Process, Sensors, free_ports, reset_over, until
 
 
@@ -107,7 +107,6 @@ def test_bad_performers_on_the_command_line_are_one_clear_error():
 
 def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side(tmp_path):
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     from .helpers import start, stop, wait_url
 
@@ -132,7 +131,7 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
         view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port",
                       str(http), "-q"], stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, url, {"width": 960, "height": 720})
             page.wait_for_function("window.hanimViewer.performers.names.length === 2", timeout=10000)
             names = page.evaluate("window.hanimViewer.performers.names")

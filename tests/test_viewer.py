@@ -15,7 +15,7 @@ import pytest
 from hanim_tools.cli.common import stop_processes
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .browser import launch, open_viewer, require_browser
+from .browser import launch, open_viewer, playwright, require_browser
 from .helpers import BIN, ROOT, free_ports, start, stop, wait_port, wait_url
 
 
@@ -27,7 +27,6 @@ def png_array(data: bytes) -> np.ndarray:
 
 def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     base = free_ports(17)
     port, http = base + 15, base + 16
@@ -41,7 +40,7 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
         view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port", str(http),
                       "-q"], stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, url, {"width": 960, "height": 720})
             page.wait_for_function("window.hanimViewer.applied > 50", timeout=30000)
 
@@ -139,13 +138,12 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
 
 def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     http = free_ports(1)
     view = start(["hanim-view", str(nancy_path), "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
     try:
         url = wait_url(view)
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, url)
             names = page.evaluate("window.hanimViewer.config.joints")
             assert "sacroiliac" in names and len(names) == 17  # Nancy's own skeleton
@@ -168,7 +166,6 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
     """--x3d with no MotionUpdater: the page sets each joint's rotation itself. Then the
     viewer process is restarted and the page reconnects on its own."""
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     base = free_ports(17)
     port, http = base + 15, base + 16
@@ -184,7 +181,7 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
         simp = start(["hanim-sim", "--motion", "arm-raise", "--loop", "--mount", "none", "--port", str(base), "-q"])
         view = start(view_cmd, stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, url)
             assert page.evaluate("window.hanimViewer.config.script") is False
             page.wait_for_function("window.hanimViewer.applied > 20", timeout=30000)
@@ -221,7 +218,6 @@ def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
     """Each corpus humanoid, converted, opens in X_ITE without an error (missing Inline files of the
     corpus aside: they are not shipped with it), with its humanoid and joints: one page loads each."""
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     from hanim_tools import files
     from hanim_tools.humanoid.rebase import rebase
@@ -235,7 +231,7 @@ def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
     for name in FILES:
         files.write_humanoid(rebase(files.read_humanoid(CORPUS / name)), str(site / f"{name}.x3d"))
     problems = {}
-    with sync_playwright() as pw:
+    with playwright() as pw:
         browser = launch(pw)
         page = browser.new_page()
         serve_site(page, site)
@@ -275,7 +271,6 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     """hanim-view on hanim-sim ground truth: the page shows a timeline; setting a time puts the joints
     where the motion has them at that time; play moves the time on; the speed and slider exist."""
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     from hanim_tools import quat
     from hanim_tools.motion.clip import Clip, angle_between
@@ -288,7 +283,7 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     http = free_ports(1)
     view = start(["hanim-view", str(truth), "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
     try:
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, wait_url(view))
             page.wait_for_function("window.hanimViewer.timeline !== undefined", timeout=20000)
             tl = page.evaluate("({d: window.hanimViewer.timeline.duration, n: window.hanimViewer.timeline.frames})")
@@ -327,7 +322,6 @@ def test_the_page_says_when_the_server_runs_on_nominal_calibration(tmp_path):
     """hanim-serve without a calibration file: hanim-stream warns and the page shows the red badge;
     with one, the badge stays hidden."""
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     cal = tmp_path / "cal.json"
     assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
@@ -343,7 +337,7 @@ def test_the_page_says_when_the_server_runs_on_nominal_calibration(tmp_path):
             view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port",
                           str(http)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             url = wait_url(view)
-            with sync_playwright() as pw:
+            with playwright() as pw:
                 browser, page, console = open_viewer(pw, url)
                 page.wait_for_function("!!window.hanimViewer.sensorCalibration", timeout=20000)
                 seen[name] = (page.is_visible("#sensorcal"), page.evaluate("window.hanimViewer.sensorCalibration"))
@@ -371,13 +365,12 @@ def _yellow(img: np.ndarray) -> int:
 
 def test_the_stage_camera_presets_grid_skeleton_and_joint_names_on_hover(tmp_path):
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     http = free_ports(1)
     view = start(["hanim-view", "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
     try:
         url = wait_url(view)
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, url, {"width": 960, "height": 720})
             active = "X3D.getBrowser(document.querySelector('x3d-canvas')).activeViewpoint.description"
 
@@ -451,8 +444,6 @@ def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(t
     require_browser()
     import threading
 
-    from playwright.sync_api import sync_playwright
-
     from .slimevr_emulator import EmulatedTracker, run_trackers
 
     base = free_ports(3)
@@ -472,7 +463,7 @@ def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(t
         view = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--view", "--http-port",
                       str(http), "-q"], stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, url, {"width": 1100, "height": 720})
             row = "#sensor-rows .sensor[data-id='AA:BB:CC:00:00:01/0']"
             page.wait_for_selector(row + ".unassigned", timeout=10000)
@@ -501,7 +492,6 @@ def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_a
     """Six trackers' worth of sensors (lower6) walking: the page's root joint walks with the frames' root,
     the camera rig follows it (and stays when "follow" is off), and the header names the inferred joints."""
     require_browser()
-    from playwright.sync_api import sync_playwright
 
     base = free_ports(17)
     port, http = base + 15, base + 16
@@ -515,7 +505,7 @@ def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_a
         view = start(["hanim-stream", "--server", f"127.0.0.1:{port}", "--view", "--http-port", str(http), "-q"],
                      stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
-        with sync_playwright() as pw:
+        with playwright() as pw:
             browser, page, console = open_viewer(pw, url, {"width": 1280, "height": 720})
             page.wait_for_function("window.hanimViewer.ready", timeout=30000)
             # standing 3 s in the default pose, then the walk: the reset is taken while it stands
