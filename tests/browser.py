@@ -87,12 +87,16 @@ def stop_session() -> None:
 
 class _Browser:
     """A test's share of the process's Chromium: ``new_page`` opens a page in a context of its own
-    (``viewport`` and the other context options apply to it), ``close`` closes them all."""
+    (``viewport``, default :data:`VIEWPORT`, and the other context options apply to it), ``close``
+    closes them all."""
 
     def __init__(self, browser) -> None:
         self._browser, self._contexts = browser, []
 
     def new_page(self, **options):
+        # Software WebGL draws every pixel on the CPU, every frame: a test page is 640x360 (a quarter of
+        # Playwright's 1280x720) unless the test asks for its size.
+        options["viewport"] = options.get("viewport") or VIEWPORT
         context = self._browser.new_context(**options)
         self._contexts.append(context)
         return context.new_page()
@@ -127,6 +131,7 @@ def open_viewer(playwright, url: str, viewport: dict | None = None):
     return browser, page, console
 
 
+VIEWPORT = {"width": 640, "height": 360}
 SITE_BASE = "http://x3d.test"  # served by Playwright from a folder: no socket of the test's own
 
 

@@ -51,7 +51,13 @@ def test_two_suits_each_with_its_frames_its_followers_and_its_resets():
     by = {0: [f for f in got_all if f.performer == 0], 1: [f for f in got_all if f.performer == 1]}
     assert len(by[0]) > 150 and len(by[1]) > 150  # both suits, about 100 frames a second each
     assert {f.performer for f in got_bob} == {1} and len(got_bob) > 150  # the follower of bob gets bob only
-    assert stats == (0, 0, 0)  # each performer numbers its own frames: no gaps counted across them
+    # Each performer numbers its own frames: the gaps counted are the frames of each that did not come
+    # (none on a quiet machine; a loaded one loses some), not one per change of performer.
+    def missing(frames) -> int:
+        seqs = sorted({f.seq for f in frames})
+        return seqs[-1] - seqs[0] + 1 - len(seqs)
+
+    assert stats == (missing(by[0]) + missing(by[1]), 0, missing(got_bob))
     # Each performer's frames come from its own suit: bob wears 4 sensors, alice all 15.
     from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN
 
@@ -133,7 +139,8 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
         url = wait_url(view)
         with playwright() as pw:
             browser, page, console = open_viewer(pw, url, {"width": 960, "height": 720})
-            page.wait_for_function("window.hanimViewer.performers.names.length === 2", timeout=10000)
+            # both copies of the humanoid loaded (X_ITE loads the second as the first: seconds on a busy machine)
+            page.wait_for_function("window.hanimViewer.performers.names.length === 2", timeout=30000)
             names = page.evaluate("window.hanimViewer.performers.names")
             legend = page.text_content("#performers")
             # bob's copy of the humanoid moves: its hip joint turns while walking.
