@@ -172,23 +172,62 @@ def _run(cmd: list[str], ready: str | None) -> tuple[int | None, str]:
         proc.stderr.close()
 
 
-@pytest.mark.parametrize("command", ["hanim-export", "hanim-replay", "hanim-view"])
+# hanim-export's main() on each file in one process (the limits for them all): 33 processes' start-ups
+# were most of the test's 12 s of CPU. Per file: its exit status and what it wrote to stderr, as the
+# console script would give them; an exception out of main() is what would have been a traceback.
+_EXPORT_EACH = """
+import contextlib, io, json, logging, sys, traceback
+from hanim_tools.cli.export import main
+for path, out in zip(sys.argv[1::2], sys.argv[2::2]):
+    err = io.StringIO()
+    logging.root.handlers.clear()  # each run sets up its own handler, on this run's stderr
+    with contextlib.redirect_stderr(err):
+        try:
+            code = main([path, "-o", out])
+        except BaseException:
+            code = None
+            traceback.print_exc()
+    print(json.dumps([code, err.getvalue()]), flush=True)
+"""
+
+
+def test_hanim_export_ends_every_hostile_recording_in_one_line(tmp_path):
+    """Every file of the corpus to hanim-export: exit 0 (what could be read, with a warning) or 2 (one
+    line); never a traceback, within 1.5 GB and 60 s of CPU for the corpus."""
+    import sys
+
+    names = sorted(CORPUS)
+    args = []
+    for k, name in enumerate(names):
+        (tmp_path / f"{k}.mcap").write_bytes(CORPUS[name])
+        args += [str(tmp_path / f"{k}.mcap"), str(tmp_path / f"{k}.bvh")]
+    done = subprocess.run([sys.executable, "-c", _EXPORT_EACH, *args], capture_output=True, text=True,
+                          preexec_fn=_limits, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    results = [json.loads(line) for line in done.stdout.splitlines()]
+    assert len(results) == len(names)
+    for name, (code, err) in zip(names, results):
+        assert "Traceback" not in err, (name, err[-2000:])
+        assert code in (0, 2), (name, code, err[-500:])
+        if code == 2:
+            errors = [x for x in err.splitlines() if ": error: " in x]
+            assert len(errors) == 1, (name, err)
+
+
+@pytest.mark.parametrize("command", ["hanim-replay", "hanim-view"])
 def test_the_commands_end_a_hostile_recording_in_one_line(command, tmp_path):
-    """Every file of the corpus, given to each command: exit 0 (what could be read, with a warning), 2 (one
+    """The files of the corpus that once ended in tracebacks there, given to each command: exit 0, 2 (one
     line), or serving what could be read; never a traceback, within 1.5 GB and 60 s of CPU each."""
     port = free_ports(1)
-    # hanim-export reads every file; the replay and the viewer share its reader, and take the kinds that
-    # once ended in tracebacks there
-    names = sorted(CORPUS) if command == "hanim-export" else [
-        "zstd bomb, small claim", "lz4 bomb", "a corrupt zstd header", "a layout that is a list",
-        "a layout nested 100,000 deep", "a reset with seq Infinity", "timestamps near 2^63", "an unknown reset kind",
-        "a layout rate of 1e-300"]
+    # the replay and the viewer share hanim-export's reader (every file, above)
+    names = ["zstd bomb, small claim", "lz4 bomb", "a corrupt zstd header", "a layout that is a list",
+             "a layout nested 100,000 deep", "a reset with seq Infinity", "timestamps near 2^63",
+             "an unknown reset kind", "a layout rate of 1e-300"]
     for name in names:
         data = CORPUS[name]
         path = tmp_path / "x.mcap"
         path.write_bytes(data)
-        args, ready = {"hanim-export": ([str(path), "-o", str(tmp_path / "x.bvh")], None),
-                       "hanim-replay": ([str(path), "--port", str(port), "-v"], "replaying"),
+        args, ready = {"hanim-replay": ([str(path), "--port", str(port), "-v"], "replaying"),
                        "hanim-view": ([str(path), "--http-port", str(port)], "viewer: ")}[command]
         code, err = _run([str(BIN / command), *args], ready)
         assert "Traceback" not in err, (name, err[-2000:])
