@@ -114,7 +114,8 @@ def test_split_by_time_gives_parts_that_each_start_with_the_layout(live, tmp_pat
         r = recording.read(p)
         assert r.complete and list(r.layout.names) == list(ANDY15_NAMES)
         counts.append(len(r.frames))
-        spans.append((int(r.received_ns[0]), int(r.received_ns[-1])))
+        if len(r.frames):  # the last part may end before a frame comes
+            spans.append((int(r.received_ns[0]), int(r.received_ns[-1])))
     # Split by the clock: each part but the last holds up to a second of what was received, and the next
     # part goes on from there (a loaded machine may lose frames on the way, not the split).
     assert sum(counts) >= 150 and min(counts[:-1]) >= 20, counts
