@@ -66,8 +66,13 @@ def playwright():
 
 
 def release_loop() -> None:
-    """After a test: Playwright's loop no longer marked running, for the next test's asyncio."""
+    """After a test: the pages a failed test left open closed (each would go on drawing, on the CPU,
+    beside every later test), and Playwright's loop no longer marked running, for the next test's
+    asyncio."""
     if "loop" in _SESSION:
+        asyncio._set_running_loop(_SESSION["loop"])
+        for shared in _SESSION.pop("open", []):
+            shared.close()
         asyncio._set_running_loop(None)
 
 
@@ -112,7 +117,9 @@ def launch(playwright):
     if browser is None or not browser.is_connected():  # the first test, or after a crash
         browser = _SESSION["browser"] = playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS,
                                                                    headless=True)
-    return _Browser(browser)
+    shared = _Browser(browser)
+    _SESSION.setdefault("open", []).append(shared)
+    return shared
 
 
 def open_viewer(playwright, url: str, viewport: dict | None = None):
