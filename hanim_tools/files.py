@@ -20,9 +20,9 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import secrets
 import stat
 import sys
-import tempfile
 import zlib
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
@@ -252,11 +252,15 @@ def atomic_writer(path: str | Path) -> Iterator[BinaryIO]:
     the target is untouched. Errors of the file system are one clear HanimError.
     """
     target = Path(path)
+    # The name is chosen before the file exists, so that a Ctrl-C at any moment after it is made (inside
+    # mkstemp, before its name came back, left a .part file once) is cleaned up by the finally below.
+    tmp: str | None = str(target.parent / f".{target.name}.{secrets.token_hex(6)}.part")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent)
-    except OSError as exc:
-        raise HanimError(f"{path}: cannot write: {exc.strerror or exc}") from exc
-    try:
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except OSError as exc:
+            tmp = None  # not made, or not ours: nothing to remove
+            raise HanimError(f"{path}: cannot write: {exc.strerror or exc}") from exc
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
