@@ -48,7 +48,7 @@ def require_browser():
 #
 # Playwright's sync API marks its event loop as the thread's running loop between its calls, which
 # makes asyncio.run() refuse to start: the loop is marked only inside ``playwright()`` and unmarked
-# after every test (:func:`release_loop`, from conftest.py).
+# after every test (:func:`after_test`, from conftest.py).
 _SESSION: dict = {}
 
 
@@ -65,7 +65,7 @@ def playwright():
     yield _SESSION["pw"]
 
 
-def release_loop() -> None:
+def after_test() -> None:
     """After a test: the pages a failed test left open closed (each would go on drawing, on the CPU,
     beside every later test), and Playwright's loop no longer marked running, for the next test's
     asyncio."""

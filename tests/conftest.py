@@ -18,15 +18,17 @@ settings.load_profile("hanim")
 
 
 def pytest_sessionfinish(session, exitstatus):
-    from .browser import stop_session  # the process's shared Chromium, if a browser test started it
+    # the process's shared Chromium, if a browser test started it
+    from .browser import stop_session
 
     stop_session()
 
 
 def pytest_runtest_teardown(item, nextitem):
-    from .browser import release_loop  # see browser.py: asyncio.run() works in the next test
+    # see browser.py: the pages a test left open closed, asyncio.run() free to start in the next
+    from .browser import after_test
 
-    release_loop()
+    after_test()
 
 
 @pytest.fixture

@@ -36,18 +36,11 @@ def _walk(frames: int = 300, still: int = 0) -> Clip:
 
 def _held_stage(clip: Clip, h, tolerance: float = 0.0):
     """The stage as usd-core holds it with every sample (what it writes without the splice)."""
-    from hanim_tools.motion.clip import keyframes
     from hanim_tools.motion.export import prepare
-    from hanim_tools.motion.export.skeleton import root_translation
+    from hanim_tools.motion.export.usd import usd_motion
 
     c = prepare(clip, h, ExportOptions())
-    place = root_translation(c, h)
-    times, rot = c.times, c.rotations
-    if tolerance:
-        keep = np.unique(np.concatenate([keyframes(rot[:, k], times, tolerance) for k in range(len(c.names))]))
-        times, rot, place = times[keep], rot[keep], place[keep]
-    stage = usd_writer.stage_from_humanoid(h, motion=(times, rot, place), fps=c.rate)
-    return stage
+    return usd_writer.stage_from_humanoid(h, motion=usd_motion(c, h, tolerance), fps=c.rate)
 
 
 def _open(data: bytes, tmp_path, name: str):

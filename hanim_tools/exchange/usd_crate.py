@@ -42,7 +42,6 @@ _ARRAY, _INLINED = 1 << 63, 1 << 62
 _PAYLOAD = (1 << 48) - 1
 _BOOTSTRAP = 88
 _LZ4_MAX_INPUT = 0x7E000000
-_COPY = 1 << 20  # bytes copied at a time
 
 
 class CrateError(HanimError):
@@ -158,9 +157,9 @@ class _Shared:
 
     def find(self, h1: np.ndarray, h2: np.ndarray) -> np.ndarray:
         """Each sample's rep if one equal to it was written, else 0."""
-        pos = np.minimum(np.searchsorted(self.h1, h1), max(len(self.h1) - 1, 0))
         if not len(self.h1):
             return np.zeros(len(h1), np.uint64)
+        pos = np.minimum(np.searchsorted(self.h1, h1), len(self.h1) - 1)
         hit = (self.h1[pos] == h1) & (self.h2[pos] == h2)
         return np.where(hit, self.reps[pos], np.uint64(0))
 
@@ -240,8 +239,8 @@ def splice_samples(template: str | os.PathLike, out: BinaryIO, times: np.ndarray
         o.write(struct.pack("<q", 0))  # the forward offset, known once the samples are written
         out_reps = list(_records(blocks, 4 if kind == QUATF else 3, o))
         reps = (np.concatenate(out_reps) if out_reps else np.zeros(0, np.uint64)) | np.uint64(_ARRAY | kind << 48)
-        if len(reps) != len(times):
-            raise CrateError(f"{len(reps)} samples for {len(times)} times")
+        if len(reps) != len(times):  # the caller's mistake, not the file's: no fallback, half written
+            raise ValueError(f"{len(reps)} samples for {len(times)} times")
         o.patch(nested, struct.pack("<q", o.pos - nested))
         o.write(struct.pack("<Q", len(reps)))
         o.write(reps.astype("<u8").tobytes())

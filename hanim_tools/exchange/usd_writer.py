@@ -87,12 +87,16 @@ def scene_losses(h: Humanoid) -> dict[str, list[int]]:
     return left
 
 
-def _joint_places(h: Humanoid) -> tuple[np.ndarray, np.ndarray]:
+def _rest_matrices(h: Humanoid) -> dict:
+    """Each joint's world matrix in the rest pose (no joint turned)."""
+    return h.world_matrices(rotations={j.name: (0.0, 0.0, 1.0, 0.0) for j in h.root.walk()})
+
+
+def _joint_places(h: Humanoid, mats: dict) -> tuple[np.ndarray, np.ndarray]:
     """Each joint's place in the rest pose (J, 3), in skeleton order: in the world, and in its parent's
-    frame (the translation UsdSkel gives it)."""
+    frame (the translation UsdSkel gives it); ``mats`` from :func:`_rest_matrices`."""
     joints = list(h.root.walk())
     index = {id(j): i for i, j in enumerate(joints)}
-    mats = h.world_matrices(rotations={j.name: (0.0, 0.0, 1.0, 0.0) for j in joints})
     # Rounded like the X3D writer's numbers, so the file shows 0.92 rather than 0.9199999999999999.
     world_pos = np.round(np.array([(mats[j.name] @ np.append(j.center, 1.0))[:3] for j in joints]), 12)
     parent_pos = np.array([world_pos[index[id(j.parent)]] if j.parent is not None else np.zeros(3) for j in joints])
@@ -124,8 +128,8 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     joints = list(h.root.walk())
     paths = joint_paths(h)
     index = {id(j): i for i, j in enumerate(joints)}
-    mats = h.world_matrices(rotations={j.name: (0.0, 0.0, 1.0, 0.0) for j in joints})
-    world_pos, local = _joint_places(h)
+    mats = _rest_matrices(h)
+    world_pos, local = _joint_places(h, mats)
 
     def translate(v) -> Gf.Matrix4d:
         m = Gf.Matrix4d(1.0)
@@ -437,7 +441,7 @@ def write_usd(h: Humanoid, out, fmt: str = "usda", **kw) -> None:
             place = motion[2] if len(motion) > 2 else None
             tracks = {QUATF: rotation_blocks(np.asarray(qs))}
             if place is not None:
-                tracks[VEC3F] = translation_blocks(np.asarray(place), _joint_places(h)[1])
+                tracks[VEC3F] = translation_blocks(np.asarray(place), _joint_places(h, _rest_matrices(h))[1])
             try:
                 splice_samples(tmp, out, np.asarray(times, dtype=float) * kw.get("fps", 100.0), tracks)
                 return

@@ -17,7 +17,7 @@ from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.motion.export.skeleton import root_translation
 
-__all__ = ["to_usd_motion", "write_usd_motion"]
+__all__ = ["to_usd_motion", "usd_motion", "write_usd_motion"]
 
 
 def to_usd_motion(clip: Clip, h: Humanoid, fmt: str = "usda", *, tolerance: float = 0.0) -> bytes:
@@ -26,14 +26,18 @@ def to_usd_motion(clip: Clip, h: Humanoid, fmt: str = "usda", *, tolerance: floa
     return buf.getvalue()
 
 
-def write_usd_motion(clip: Clip, h: Humanoid, out, fmt: str = "usda", *, tolerance: float = 0.0) -> None:
-    """The motion on the humanoid into the binary stream ``out`` (seekable for a crate file, whose
-    samples are streamed into it: an hour's never sit in usd-core)."""
+def usd_motion(clip: Clip, h: Humanoid, tolerance: float = 0.0) -> tuple:
+    """The ``motion`` the USD writer takes: (times, rotations, the root's translation or None), every
+    frame or, with a ``tolerance``, the frames some joint needs."""
     place = root_translation(clip, h)
     if tolerance > 0:
         keep = np.unique(np.concatenate([keyframes(clip.rotations[:, k], clip.times, tolerance)
                                          for k in range(len(clip.names))]))
-        motion = (clip.times[keep], clip.rotations[keep], None if place is None else place[keep])
-    else:  # every frame: the clip's own arrays, not a copy (an hour's rotations are 170 MB)
-        motion = (clip.times, clip.rotations, place)
-    write_usd(h, out, "usda" if fmt == "usda" else "usdc", motion=motion, fps=clip.rate)
+        return clip.times[keep], clip.rotations[keep], None if place is None else place[keep]
+    return clip.times, clip.rotations, place  # the clip's own arrays, not a copy (an hour's are 170 MB)
+
+
+def write_usd_motion(clip: Clip, h: Humanoid, out, fmt: str = "usda", *, tolerance: float = 0.0) -> None:
+    """The motion on the humanoid into the binary stream ``out`` (seekable for a crate file, whose
+    samples are streamed into it: an hour's never sit in usd-core)."""
+    write_usd(h, out, "usda" if fmt == "usda" else "usdc", motion=usd_motion(clip, h, tolerance), fps=clip.rate)
