@@ -314,9 +314,26 @@ def test_nats_logins_are_enforced_and_a_refusal_is_one_clear_error(tmp_path):
         c.stop()
 
 
+def _run_all(*arg_lists: list[str]) -> list[subprocess.CompletedProcess]:
+    """hanim-stream with each of ``arg_lists``, all at once; each one's outcome."""
+    procs = [subprocess.Popen([str(BIN / "hanim-stream"), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for args in arg_lists]
+    done = []
+    try:
+        for p in procs:
+            out, err = p.communicate(timeout=30)
+            done.append(subprocess.CompletedProcess(p.args, p.returncode, out, err))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return done
+
+
 def test_tls_and_token_logins_from_the_command_line(tmp_path):
     """A NATS node that speaks only TLS and wants a token: a direct subscriber with the CA and the token
-    streams; without the CA it is refused, with one clear line."""
+    streams; without the CA or the token it is refused at once, with one clear line."""
     cert, key = self_signed(tmp_path)
     c = Cluster(tmp_path, 1, token="t0ken", tls=(cert, key)).start_tls()
     base = free_ports(16)
@@ -327,21 +344,22 @@ def test_tls_and_token_logins_from_the_command_line(tmp_path):
     try:
         wait_port(base + 15)
         assert origin.poll() is None, origin.communicate()[1]
-        ok = subprocess.run([str(BIN / "hanim-stream"), "--nats", url, "--nats-tls-ca", str(cert), "--nats-token",
-                             "t0ken", "--events", "--format", "jsonl", "--count", "5", "-q"],
-                            capture_output=True, text=True, timeout=30)
-        no_ca = subprocess.run([str(BIN / "hanim-stream"), "--nats", url, "--nats-token", "t0ken", "--count", "1"],
-                               capture_output=True, text=True, timeout=30)
-        no_token = subprocess.run([str(BIN / "hanim-stream"), "--nats", url, "--nats-tls-ca", str(cert), "--count",
-                                   "1"], capture_output=True, text=True, timeout=30)
+        # the three subscribers at once
+        ok, no_ca, no_token = _run_all(
+            ["--nats", url, "--nats-tls-ca", str(cert), "--nats-token", "t0ken", "--events", "--format", "jsonl",
+             "--count", "5", "-q"],
+            ["--nats", url, "--nats-token", "t0ken", "--count", "1"],
+            ["--nats", url, "--nats-tls-ca", str(cert), "--count", "1"])
     finally:
         origin.send_signal(2)
         origin.communicate(timeout=10)
         c.stop()
     assert ok.returncode == 0, ok.stderr
     assert len(ok.stdout.splitlines()) == 5  # heartbeat frames: the origin has no sensors, its frames still flow
-    for bad in (no_ca, no_token):
-        assert bad.returncode == 2 and "cannot connect to NATS" in bad.stderr and "Traceback" not in bad.stderr
+    for bad in (no_ca, no_token):  # one line each, at once (neither is retried), no asyncio chatter
+        assert bad.returncode == 2 and bad.stderr.startswith("hanim-stream: error: cannot connect to NATS"), bad.stderr
+        assert len(bad.stderr.splitlines()) == 1, bad.stderr
+    assert "its TLS certificate is not trusted (self-signed certificate)" in no_ca.stderr
     assert "authorization" in no_token.stderr.lower()
 
 

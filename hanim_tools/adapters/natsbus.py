@@ -37,6 +37,18 @@ __all__ = ["NatsOptions", "connect", "Publisher", "subjects", "fetch_layout", "p
 
 log = logging.getLogger(__name__)
 
+
+class _QuietSslEof(logging.Filter):
+    """asyncio warns "returning true from eof_received() has no effect when using ssl" when the
+    NATS client's protocol meets the end of a TLS stream (a refused login's server hangs up): harmless,
+    and nothing a user can act on; every other asyncio record passes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("returning true from eof_received()")
+
+
+logging.getLogger("asyncio").addFilter(_QuietSslEof())
+
 LAYOUT_EVERY = 2.0  # seconds between layout events (a late joiner's longest wait without a request)
 
 
@@ -120,10 +132,15 @@ async def connect(opts: NatsOptions, *, watchers: list | None = None, on_down=No
     nc = nats.NATS()
     refused = asyncio.Event()
     errors_seen = errors
+    untrusted: list[str] = []
 
     async def error_or_refusal(exc):
         await error(exc)
-        if "authorization" in str(exc).lower() or "authentication" in str(exc).lower():
+        text = str(exc).lower()
+        if isinstance(exc, ssl.SSLCertVerificationError) or "certificate verify failed" in text:
+            untrusted.append(getattr(exc, "verify_message", None) or str(exc))
+            refused.set()  # nor an untrusted certificate: it is the same one next time
+        elif "authorization" in text or "authentication" in text:
             refused.set()  # retrying a refused login cannot help: say so at once
 
     task = asyncio.ensure_future(nc.connect(
@@ -152,7 +169,10 @@ async def connect(opts: NatsOptions, *, watchers: list | None = None, on_down=No
         "no answer" if not refused.is_set() else "refused")
     if errors_seen:
         text = f"{text} ({errors_seen[-1]})"
-    if "authorization" in text.lower() or refused.is_set():
+    if untrusted:
+        text = (f"its TLS certificate is not trusted ({untrusted[-1]}): give the CA that signed it "
+                "(--nats-tls-ca)")
+    elif "authorization" in text.lower() or refused.is_set():
         text = "authorization violation (user, password, token or NKey refused)"
     raise HanimError(f"cannot connect to NATS at {', '.join(opts.servers)}: {text}")
 
