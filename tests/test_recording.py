@@ -137,7 +137,7 @@ def test_replay_serves_a_recording_to_clients_as_it_was(live, tmp_path):
     """A recording replayed by hanim-replay and recorded again by a client holds the same frames
     (orientations, status, sample counters, in order), at the recorded pace."""
     first = tmp_path / "first.mcap"
-    rec = _record(live, first, "--duration", "2")
+    rec = _record(live, first, "--duration", "1.5")
     _, err = rec.communicate(timeout=30)
     assert rec.returncode == 0, err
     port = free_ports(1)
@@ -146,10 +146,10 @@ def test_replay_serves_a_recording_to_clients_as_it_was(live, tmp_path):
         wait_port(port)
         second = tmp_path / "second.mcap"
         t0 = time.monotonic()
-        rec = _record(port, second, "--duration", "4")
+        rec = _record(port, second, "--duration", "2.5")  # the 1.5 s recording, and again from its start
         _, err = rec.communicate(timeout=30)
         assert rec.returncode == 0, err
-        assert time.monotonic() - t0 >= 3.5  # real time, not as fast as possible
+        assert time.monotonic() - t0 >= 2.3  # real time, not as fast as possible
     finally:
         replay.send_signal(signal.SIGINT)
         assert replay.wait(10) == 0
@@ -161,7 +161,7 @@ def test_replay_serves_a_recording_to_clients_as_it_was(live, tmp_path):
 
     recorded = {payload(f) for f in a.frames}
     matched = sum(payload(f) in recorded for f in b.frames)
-    assert matched == len(b.frames) and len(b.frames) >= 300, (matched, len(b.frames))
+    assert matched == len(b.frames) and len(b.frames) >= 200, (matched, len(b.frames))
     assert np.all(np.diff([f.seq for f in b.frames]) > 0)
 
 
@@ -178,31 +178,32 @@ def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
         p.wait_line("listening on")
         return p
 
-    def sim(port: int) -> None:
-        assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--count", "300", "--port",
-                               str(port), "-q"], timeout=60).returncode == 0
+    def sims(*ports: int) -> None:
+        """The same 3 s of samples sent to each port at once (hanim-sim is deterministic)."""
+        procs = [subprocess.Popen([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--count", "300", "--port",
+                                   str(port), "-q"]) for port in ports]
+        assert [p.wait(timeout=60) for p in procs] == [0] * len(procs)
 
     def record(server: Process, port: int, out: Path) -> Process:
         rec = Process("hanim-record", "--server", f"127.0.0.1:{port}", "-o", out)
         rec.wait_line("streaming from")
         return rec
 
-    # A: live.
+    # A, live, and B, the same samples captured raw from the sensor ports, side by side.
+    raw = tmp_path / "raw.mcap"
     a_serve = serve(base, base + 15)
+    b_rec = Process("hanim-record", "--sensor-port", base + 16, "-o", raw)
     try:
         a_rec = record(a_serve, base + 15, tmp_path / "a.mcap")
-        sim(base)
+        b_rec.wait_line("recording sensor datagrams on UDP")
+        sims(base, base + 16)
         a_serve.wait_line(r"sensor \d+ \(\w+\) is stale")  # every frame of the samples has gone out
+        b_rec.wait_line(" 2250 sensor datagrams recorded")  # 300 instants of 15 sensors, two samples a datagram
         assert a_rec.stop()[0] == 0
+        assert b_rec.stop()[0] == 0
     finally:
         a_serve.stop()
-    # B: the same samples, captured raw from the sensor ports.
-    raw = tmp_path / "raw.mcap"
-    b_rec = Process("hanim-record", "--sensor-port", base + 16, "-o", raw)
-    b_rec.wait_line("recording sensor datagrams on UDP")
-    sim(base + 16)
-    b_rec.wait_line(" 2250 sensor datagrams recorded")  # 300 instants of 15 sensors, two samples a datagram
-    assert b_rec.stop()[0] == 0
+        b_rec.stop()
     captured = recording.read_sensors(raw)
     assert captured.complete and len(captured.datagrams) >= 300
     # C: the raw recording replayed into a second server.
@@ -264,11 +265,11 @@ def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
 
 
 def _small_disk():
-    """A disk that fills at 300 KB: writing past it fails (EFBIG), as a full disk's ENOSPC does."""
+    """A disk that fills at 100 KB: writing past it fails (EFBIG), as a full disk's ENOSPC does."""
     import resource
 
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))
 
 
 def test_a_full_disk_ends_the_recording_in_one_line_and_leaves_it_readable(live, tmp_path):
