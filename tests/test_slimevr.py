@@ -209,7 +209,8 @@ def test_trackers_drive_the_skeleton_through_the_server_and_survive_loss_and_rec
         source = SlimeVRInput(bind="127.0.0.1", port=base + 1,
                               assignments={("AA:BB:CC:00:00:01", 0): "l_shoulder"}, save_path=saved)
         server = MutupServer(ServerConfig(port=base, layout="none", calibrated=True, estimator="slimevr",
-                                          status_interval=60, panel_interval=0.2, reset_delay=0.3), [source])
+                                          status_interval=60, panel_interval=0.2, reset_delay=0.3,
+                                          assign_interval=0.0), [source])  # two assignments in a row
         await server.start()
         a = EmulatedTracker(MAC_A, 2, ("127.0.0.1", base + 1))  # one board, two IMUs (an extension)
         b = EmulatedTracker(MAC_B, 1, ("127.0.0.1", base + 1))
@@ -222,31 +223,44 @@ def test_trackers_drive_the_skeleton_through_the_server_and_survive_loss_and_rec
             return {0: qa0, 1: qa1} if tr is a else {0: qb0}
 
         out = {}
-        await _drive([a, b], 2.0, quats)
+
+        def rows():
+            return {r["id"]: r for r in (client.panel.rows if client.panel else [])}
+
+        def last(test, n=6):
+            """The newest ``n`` frames all pass ``test``."""
+            return len(frames) >= n and all(test(f) for f in frames[-n:])
+
+        ks, ke, kh = (ANDY15_NAMES.index(j) for j in ("l_shoulder", "l_elbow", "skullbase"))
+        # Each _drive sends at 100 Hz until what the step waits for has happened (its seconds: a deadline).
+        started = time.monotonic()
+        await _drive([a, b], 10.0, quats, lambda: len(frames) > 60 and len(rows()) == 3)
         out["welcome"] = client.layout
         out["panel1"] = client.panel
         # A client puts the extension (sensor 1 of A) on the left elbow and B on the head.
         await client.request_assign("AA:BB:CC:00:00:01/1", "l_elbow")
-        await asyncio.sleep(0.15)
         await client.request_assign("AA:BB:CC:00:00:02/0", "skullbase")
-        await _drive([a, b], 1.0, quats)
+        await _drive([a, b], 10.0, quats, lambda: last(lambda f: f.status[ke] == 0 and f.status[kh] == 0)
+                     and a.heartbeats > 0)
         out["mark_assigned"] = len(frames)
         out["acked"] = (set(a.acked), set(b.acked), a.heartbeats > 0)
         # B goes silent (lost): its joint turns stale; A keeps streaming.
-        await _drive([a], 1.0, quats)
+        await _drive([a], 10.0, quats, lambda: last(lambda f: f.status[kh] & STATUS_STALE))
         out["mark_b_silent"] = len(frames)
-        await _drive([a], 2.6, quats)
+        await _drive([a], 10.0, quats, lambda: rows()["AA:BB:CC:00:00:02/0"]["state"] == "lost")
         out["panel_lost"] = client.panel
         # B comes back from a new port (a reboot): the same MAC, a new handshake, live again.
         b.close()
         b = EmulatedTracker(MAC_B, 1, ("127.0.0.1", base + 1))
-        await _drive([a, b], 1.5, quats)
+        await _drive([a, b], 10.0, quats, lambda: last(lambda f: f.status[kh] == 0))
         out["mark_back"] = len(frames)
         # A's button asks for a yaw reset; the server counts down and resets every client.
         a.send(a.user_action(3))
-        await _drive([a, b], 1.0, quats)
-        out["resets"] = client.take_resets()
+        resets = []
+        await _drive([a, b], 10.0, quats, lambda: resets.extend(client.take_resets()) or resets)
+        out["resets"] = resets
         out["stats"] = source.trackers.stats
+        out["seconds"] = time.monotonic() - started
         got.cancel()
         await client.close()
         a.close()
@@ -283,8 +297,8 @@ def test_trackers_drive_the_skeleton_through_the_server_and_survive_loss_and_rec
     back = frames[out["mark_back"] - 5]
     assert back.status[kh] == 0 and np.allclose(back.quats[kh], _q((0, 0, 1), -0.6), atol=1e-6)
     assert out["stats"].reconnects >= 1
-    # Frames flow at the server's rate while trackers are live (100 Hz over about 9 s).
-    assert len(frames) > 600
+    # Frames flow at the server's rate while trackers are live (100 Hz; a loaded machine can delay some).
+    assert len(frames) > 60 * out["seconds"]
     (reset,) = out["resets"]
     assert reset.kind == "yaw" and reset.by == "tracker AA:BB:CC:00:00:01"
 
