@@ -518,11 +518,13 @@ def test_hellos_that_never_prove_hold_no_slot():
 
 
 FLOOD = """
-import asyncio, sys, time
+import asyncio, sys, threading, time
 port, seconds = int(sys.argv[1]), float(sys.argv[2])
+done = threading.Event()  # the test closes our stdin when it has seen what it waits for
+threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
 async def one(stop):
     n = 0
-    while time.monotonic() < stop:
+    while time.monotonic() < stop and not done.is_set():
         try:
             _, w = await asyncio.open_connection("127.0.0.1", port)
             w.transport.abort()
@@ -531,8 +533,9 @@ async def one(stop):
             await asyncio.sleep(0.001)
     return n
 async def main():
-    stop = time.monotonic() + seconds
-    print(sum(await asyncio.gather(*(one(stop) for _ in range(8)))) / seconds, flush=True)
+    t0 = time.monotonic()
+    n = sum(await asyncio.gather(*(one(t0 + seconds) for _ in range(8))))
+    print(n / (time.monotonic() - t0), flush=True)
 asyncio.run(main())
 """
 
@@ -546,15 +549,17 @@ def test_a_flood_of_silent_connections_does_not_keep_a_real_client_out():
         server, base, port = make_server()
         await server.start()
         feeder = Sensors(base).start()
-        flood = await asyncio.create_subprocess_exec(sys.executable, "-c", FLOOD, str(port), "8",
-                                                     stdout=asyncio.subprocess.PIPE)
+        flood = await asyncio.create_subprocess_exec(sys.executable, "-c", FLOOD, str(port), "30",
+                                                     stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
         try:
             await until(lambda: server.stats.pending_evicted + server.stats.busy > 200, 10, "the flood")
             t0 = time.monotonic()
             got = await collect(MutupClient("127.0.0.1", port, name="real"), 5, timeout=15)
             joined = time.monotonic() - t0
+            # the flood goes on a while with the client in (to the 500 connections checked below)
+            await until(lambda: server.stats.pending_evicted + server.stats.busy > 600, 20, "more of the flood")
         finally:
-            rate = float((await flood.communicate())[0] or 0)
+            rate = float((await flood.communicate(b""))[0] or 0)
         await feeder.stop()
         feeder.close()
         stats = server.stats
