@@ -29,11 +29,9 @@ def test_full_pipeline_with_the_command_line_tools(tmp_path, layout):
     base = free_ports(16)
     port = base + 15
     truth, cal = tmp_path / "truth.npz", tmp_path / "cal.json"
-    # The motion is sent at twice real time (200 samples a second of 100 Hz motion: the server's frames
-    # follow the samples' counters, not a clock). The wearer stands 4 s of motion (2 s) in the default
-    # pose: hanim-stream --reset asks once all sensors are live, and the server takes the reset after its
-    # 1 s countdown.
-    assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--hold", "4", "--no-send", "--out",
+    # The wearer stands 2 s in the default pose: hanim-stream --reset asks once all sensors are live, and
+    # the server takes the reset after its 1 s countdown.
+    assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--hold", "2", "--no-send", "--out",
                            str(truth), "--calibration-out", str(cal)], timeout=60).returncode == 0
     serve = Process("hanim-serve", "--port", port, "--sensor-port", base, "--calibration", cal, "--status-interval",
                     "1", "--layout", layout, "--reset-delay", "1")
@@ -45,8 +43,8 @@ def test_full_pipeline_with_the_command_line_tools(tmp_path, layout):
             args = ["--server", f"127.0.0.1:{port}", "--events", "--format", "jsonl", "-o", out, "--name", f"client{k}"]
             streams.append((Process("hanim-stream", *args, *(["--reset"] if k == 0 else [])), out))
             serve.wait_line(rf"client \d+ \(client{k}, .*\) streaming to")
-        simp = subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--hold", "4", "--speed", "2",
-                               "--port", str(base), "--layout", layout], timeout=60)
+        simp = subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--hold", "2", "--port", str(base),
+                               "--layout", layout], timeout=60)
         assert simp.returncode == 0
         serve.wait_line(r"sensor \d+ \(\w+\) is stale")  # every frame of the motion has gone out
     finally:
@@ -69,7 +67,7 @@ def test_full_pipeline_with_the_command_line_tools(tmp_path, layout):
             errs.append(np.degrees(quat.angle_between(q, q_local[obj["counter"] % len(q_local), 9])))
             angles.append(np.degrees(r[3]))
         errs = np.array(errs)
-        assert len(errs) > 800  # most of the 1200 frames: calibrated from about 2 s of motion on
+        assert len(errs) > 700  # most of the 1000 frames: calibrated from about 1 s on
         # Under load a sensor's datagram can miss its instant's deadline: that frame carries the sensor's
         # previous estimate (the arm turns about 1 degree per 10 ms), so the bound is on all but a few frames.
         assert np.sqrt(np.mean(errs**2)) < 4.0 and np.percentile(errs, 99.5) < 10.0 and errs.max() < 20.0

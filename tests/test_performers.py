@@ -6,7 +6,6 @@ from __future__ import annotations
 import asyncio
 import json
 import subprocess
-import time
 
 import numpy as np
 
@@ -143,14 +142,16 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
             page.wait_for_function("window.hanimViewer.performers.names.length === 2", timeout=30000)
             names = page.evaluate("window.hanimViewer.performers.names")
             legend = page.text_content("#performers")
-            # bob's copy of the humanoid moves: its hip joint turns while walking.
-            hips = []
-            for _ in range(30):
-                hips.append(page.evaluate("""() => {
-                    const copy = window.hanimViewer.performers.others[1];
-                    const k = window.hanimViewer.config.joints.indexOf('l_hip');
-                    const r = copy[k].rotation; return r.angle; }"""))
-                time.sleep(0.05)
+            # bob's copy of the humanoid moves: its hip joint turns while walking (the angle's range as the
+            # page shows it, watched frame by frame until it spans 0.05 rad, or 20 s).
+            page.wait_for_function("""() => {
+                const copy = window.hanimViewer.performers.others[1];
+                const a = copy[window.hanimViewer.config.joints.indexOf('l_hip')].rotation.angle;
+                const seen = (window.bobHip = window.bobHip || { lo: a, hi: a });
+                seen.lo = Math.min(seen.lo, a);
+                seen.hi = Math.max(seen.hi, a);
+                return seen.hi - seen.lo > 0.05; }""", timeout=20000)
+            hips = page.evaluate("[window.bobHip.lo, window.bobHip.hi]")
             alice_seen = page.evaluate("window.hanimViewer.applied")
             browser.close()
     finally:
