@@ -17,6 +17,9 @@ ARGS = [
     "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",  # software WebGL
     "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
     "--disable-quic",  # no network here
+    # the page composited in software too: compositing through SwiftShader kept the GPU process at 0.7
+    # of a core beside a streaming page (0.3 this way; the whole machine 1.36 cores, 0.83 this way)
+    "--disable-gpu-compositing",
 ]
 
 

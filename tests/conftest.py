@@ -62,3 +62,12 @@ def live(tmp_path):
         if sim is not None:
             sim.stop()
         serve.stop()
+
+
+def pytest_collection_modifyitems(config, items):
+    # The browser tests are one xdist group (make test runs --dist loadgroup): one worker runs them, one
+    # at a time. Software WebGL draws on the CPU: two pages streaming at once took most of both cores
+    # and slowed every test beside them; the other workers take the tests that wait on sockets.
+    for item in items:
+        if item.get_closest_marker("browser"):
+            item.add_marker(pytest.mark.xdist_group("browser"))

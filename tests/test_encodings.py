@@ -129,6 +129,7 @@ _SIGNATURE_JS = """async (url) => {
 }"""
 
 
+@pytest.mark.browser
 def test_x_ite_loads_the_three_encodings_into_the_same_scene(tmp_path):
     require_browser()
 

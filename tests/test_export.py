@@ -267,6 +267,7 @@ _SAMPLE_JS = """async ([url, joints, frames, mode, duration]) => {
 
 
 @pytest.mark.parametrize("version", ["4.0", "3.3"])
+@pytest.mark.browser
 def test_x_ite_plays_the_exported_x3d_as_the_clip(tmp_path, version):
     """The exported X3D in X_ITE: at several frames, the joints' rotations read through its scripting
     interface equal the clip's (HAnimMotion driven by frameIndex; interpolators by set_fraction)."""

@@ -363,6 +363,7 @@ def test_tls_and_token_logins_from_the_command_line(tmp_path):
     assert "authorization" in no_token.stderr.lower()
 
 
+@pytest.mark.browser
 def test_the_page_streams_a_performer_read_straight_from_nats(tmp_path):
     from .browser import open_viewer, playwright, require_browser
     from .helpers import start, stop, wait_url

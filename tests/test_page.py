@@ -10,6 +10,7 @@ import contextlib
 import subprocess
 
 import numpy as np
+import pytest
 
 from hanim_tools.marg import sim
 from hanim_tools.mutup import datagrams as D
@@ -109,6 +110,7 @@ def _replayed_recording(path, truth) -> None:
         w.finish()
 
 
+@pytest.mark.browser
 def test_each_page_state_at_1280x720(tmp_path):
     require_browser()
 

@@ -8,6 +8,7 @@ import json
 import subprocess
 
 import numpy as np
+import pytest
 
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.server import MutupServer, ServerConfig
@@ -110,6 +111,7 @@ def test_bad_performers_on_the_command_line_are_one_clear_error():
     assert done.returncode != 0 and "Traceback" not in done.stderr
 
 
+@pytest.mark.browser
 def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side(tmp_path):
     require_browser()
 

@@ -25,6 +25,7 @@ def png_array(data: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), dtype=np.int16)
 
 
+@pytest.mark.browser
 def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
     require_browser()
 
@@ -136,6 +137,7 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
     assert np.percentile(state["lat"], 50) < 500.0
 
 
+@pytest.mark.browser
 def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
     require_browser()
 
@@ -162,6 +164,7 @@ def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
     assert [c for c in console if c[0] == "pageerror"] == []
 
 
+@pytest.mark.browser
 def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
     """--x3d with no MotionUpdater: the page sets each joint's rotation itself. Then the
     viewer process is restarted and the page reconnects on its own."""
@@ -214,6 +217,7 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
     assert [c for c in console if c[0] == "pageerror"] == []
 
 
+@pytest.mark.browser
 def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
     """Each corpus humanoid, converted, opens in X_ITE without an error (missing Inline files of the
     corpus aside: they are not shipped with it), with its humanoid and joints: one page loads each."""
@@ -267,6 +271,7 @@ def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
     assert problems == {}
 
 
+@pytest.mark.browser
 def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     """hanim-view on hanim-sim ground truth: the page shows a timeline; setting a time puts the joints
     where the motion has them at that time; play moves the time on; the speed and slider exist."""
@@ -318,6 +323,7 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     assert [c for c in console if c[0] in ("error", "pageerror")] == []
 
 
+@pytest.mark.browser
 def test_the_page_says_when_the_server_runs_on_nominal_calibration(tmp_path):
     """hanim-serve without a calibration file: hanim-stream warns and the page shows the red badge;
     with one, the badge stays hidden."""
@@ -363,6 +369,7 @@ def _yellow(img: np.ndarray) -> int:
     return int(np.sum((r > 180) & (g > 130) & (b < 90) & (r - b > 120)))
 
 
+@pytest.mark.browser
 def test_the_stage_camera_presets_grid_skeleton_and_joint_names_on_hover(tmp_path):
     require_browser()
 
@@ -437,6 +444,7 @@ def test_the_stage_camera_presets_grid_skeleton_and_joint_names_on_hover(tmp_pat
     assert [c for c in console if c[0] in ("error", "pageerror", "warning")] == []
 
 
+@pytest.mark.browser
 def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(tmp_path):
     """hanim-serve --input slimevr with an emulated tracker -> hanim-stream --view: the tracker shows on
     the panel as not assigned; choosing a joint and clicking assign makes it drive that joint for every
@@ -488,6 +496,7 @@ def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(t
     assert [c for c in console if c[0] in ("error", "pageerror")] == []
 
 
+@pytest.mark.browser
 def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_are_named(tmp_path):
     """Six trackers' worth of sensors (lower6) walking: the page's root joint walks with the frames' root,
     the camera rig follows it (and stays when "follow" is off), and the header names the inferred joints."""
