@@ -8,10 +8,12 @@ PY := $(VENV)/bin/python
 .PHONY: demo live test model golden bench clean viewer
 
 # editable_mode=compat: a path entry instead of an import hook, which cost 20 ms of every command's start-up.
+# The packages' bytecode is compiled after, on every core (pip compiles on one: 12 s of the 26 s install,
+# 6 s this way); a file that does not compile is left to Python to read as source, as pip leaves it.
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
-	$(PY) -m pip install --quiet -e '.[test,bench]' --config-settings editable_mode=compat
-	$(PY) -m compileall -q hanim_tools
+	$(PY) -m pip install --quiet --no-compile -e '.[test,bench]' --config-settings editable_mode=compat
+	$(PY) -m compileall -q -j 0 $(VENV)/lib hanim_tools >/dev/null || true
 	touch $@
 
 # The viewer's X_ITE too, so that hanim-view Andy.x3d works right after.
@@ -27,10 +29,11 @@ viewer: node_modules/.package-lock.json
 live: $(VENV)/.installed node_modules/.package-lock.json
 	$(VENV)/bin/hanim-demo
 
-# Two workers (pytest-xdist): most tests wait on sockets and processes, so two cores share them well.
+# Three workers (pytest-xdist) on two cores: most tests wait on sockets and processes. The browser tests
+# are one group (--dist loadgroup; tests/conftest.py), run by one worker one at a time.
 test: $(VENV)/.installed node_modules/.package-lock.json
 	$(PY) -m compileall -q hanim_tools
-	$(PY) -m pytest -n 2
+	$(PY) -m pytest -n 3 --dist loadgroup
 
 # Regenerate the bundled model and the golden files after a deliberate change.
 model: $(VENV)/.installed
