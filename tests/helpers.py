@@ -37,8 +37,10 @@ BIN = Path(sys.executable).parent
 
 # Each pytest-xdist worker takes ports from its own range, below the kernel's ephemeral ports (32768 on):
 # two workers never probe the same port, and a port probed free is not handed out for a connection.
-_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0) % 2
-_RANGE = (10000 + 11000 * _WORKER, 21000 + 11000 * _WORKER)
+_WORKERS = max(int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1), 1)
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0) % _WORKERS
+_WIDTH = 22000 // _WORKERS
+_RANGE = (10000 + _WIDTH * _WORKER, 10000 + _WIDTH * (_WORKER + 1))
 _next_base = [_RANGE[0] + (os.getpid() % 50) * 100]
 
 
