@@ -177,10 +177,11 @@ class _Ready:
 
     def see(self, frame: Frame) -> bool:
         status = frame.status
-        if np.any(status & STATUS_STALE):
+        heard = (status & STATUS_NOT_SEEN) == 0  # a sensor never heard from is stale too: it has no tracker
+        if np.any((status & STATUS_STALE).astype(bool) & heard):
             self.seen, self.since = frozenset(), 0
             return False
-        live = frozenset(int(k) for k in np.flatnonzero((status & STATUS_NOT_SEEN) == 0))
+        live = frozenset(int(k) for k in np.flatnonzero(heard))
         if not live or live != self.seen:
             self.seen, self.since = live, 0
             return False

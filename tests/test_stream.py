@@ -6,6 +6,7 @@ import io
 import json
 
 import numpy as np
+import pytest
 
 from hanim_tools import quat
 from hanim_tools.marg import sim
@@ -147,16 +148,19 @@ def test_mounting_reset_finds_each_trackers_unknown_heading_from_a_bend():
     assert fresh.reset(readings(small), kind="mounting") == [k for k in range(15) if k != 4]
 
 
-def test_the_reset_countdown_goes_to_stderr_with_events_on_stdout(tmp_path):
+@pytest.mark.parametrize("sensors", [range(15), (0, 1, 2, 4, 5, 7)], ids=["full", "lower6"])
+def test_the_reset_countdown_goes_to_stderr_with_events_on_stdout(tmp_path, sensors):
     """Issue 23, item 2: `hanim-stream --events --reset` printed no countdown ("stand in the default
-    pose..."); without --events it did. The countdown and its result go to stderr in every mode."""
+    pose..."); without --events it did. The countdown and its result go to stderr in every mode. With a
+    sparse set (six trackers) the reset is asked too: the joints with no tracker, never heard from, are
+    stale as well, and --reset waited for them for ever."""
     import asyncio
 
     from .helpers import BIN, Sensors, serving
 
     async def main():
         async with serving(reset_delay=0.5) as (server, base, port):
-            async with Sensors(base):
+            async with Sensors(base, sensors=sensors):
                 proc = await asyncio.create_subprocess_exec(
                     str(BIN / "hanim-stream"), "--server", f"127.0.0.1:{port}", "--events", "--format", "jsonl",
                     "--reset", "--count", "150", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
