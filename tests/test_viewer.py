@@ -511,8 +511,10 @@ def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_a
     simp = view = None
     try:
         wait_port(port)
-        view = start(["hanim-stream", "--server", f"127.0.0.1:{port}", "--view", "--http-port", str(http), "-q"],
-                     stdout=subprocess.PIPE, text=True)
+        # --reset: the stream asks for the reset once the six sensors are live (the page's button would ask
+        # when the page has shown the frames, seconds late on a starved machine: the walk had begun)
+        view = start(["hanim-stream", "--server", f"127.0.0.1:{port}", "--view", "--http-port", str(http), "--reset",
+                      "-q"], stdout=subprocess.PIPE, text=True)
         url = wait_url(view)
         with playwright() as pw:
             browser, page, console = open_viewer(pw, url, {"width": 1280, "height": 720})
@@ -520,9 +522,8 @@ def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_a
             # standing 3 s in the default pose, then the walk: the reset is taken while it stands
             simp = start(["hanim-sim", "--motion", "walk", "--hold", "3", "--port", str(base), "--sensors", "lower6",
                           "-q"])
-            page.wait_for_function("window.hanimViewer.applied > 20", timeout=15000)
-            page.click("#reset")
-            page.wait_for_function("window.hanimViewer.lastFrame.calibrated", timeout=20000)  # 3 s countdown
+            page.wait_for_function("window.hanimViewer.lastFrame && window.hanimViewer.lastFrame.calibrated",
+                                   timeout=20000)
             start_z = page.evaluate("window.hanimViewer.translationOf('HumanoidRoot')[2]")
             page.wait_for_function("window.hanimViewer.translationOf('HumanoidRoot')[2] > 2.5", timeout=60000)
             moved = page.evaluate("window.hanimViewer.moved")
