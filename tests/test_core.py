@@ -271,6 +271,37 @@ def test_a_full_reset_calibrates_every_frame_after_it_for_every_client():
     assert max(np.degrees(np.max(np.abs(2 * np.arccos(np.clip(np.abs(f.local[:, 0]), 0, 1))))) for f in frames[:3]) < 5
 
 
+@pytest.mark.parametrize("silence", [0.4, 1.5])
+def test_a_reset_takes_a_sensor_that_is_late_and_names_one_that_is_gone(caplog, silence):
+    """l_shoulder's sensor (9) sends nothing for ``silence`` s before the reset: past the stale time
+    (0.2 s), as a starved machine's sample can be. Within a second it takes part with its last
+    orientation (it stayed uncalibrated: 19 degrees off for ever); silent longer, the reset names it."""
+    c = core(reset_delay=0.0)
+    peer = Peer(c, 0.0, port=1).stream(0.0)
+    others = [j for j in range(15) if j != 9]
+    for i in range(10):
+        samples(c, 0, i, 0.01 * i)
+    n = int(round(silence * 100))
+    for i in range(10, 10 + n):  # each instant sent on its coalescing deadline, as the server's timer does
+        samples(c, 0, i, 0.01 * i, sensors=others)
+        c.tick(0.01 * i + 0.005, int((0.01 * i + 0.005) * 1e6))
+    peer.conn.request_reset("full")
+    with caplog.at_level("WARNING", logger="hanim_tools.mutup.server"):
+        peer.send(0.01 * (10 + n))
+    sent = []
+    for i in range(10 + n, 20 + n):
+        sent += [f for a in samples(c, 0, i, 0.01 * i) if isinstance(a, SendFrames) for f in a.frames]
+    frames = [D.decode_frame(f) for f in sent]
+    assert frames and all(f.calibrated for f in frames)
+    shoulder = max(np.degrees(2 * np.arccos(np.clip(abs(f.local[9, 0]), 0, 1))) for f in frames)
+    warned = [r.getMessage() for r in caplog.records if "calibration is unchanged" in r.getMessage()]
+    if silence < 1.0:
+        assert shoulder < 5 and warned == []  # standing in the default pose: about the identity
+    else:
+        assert shoulder > 10 and warned == [
+            "full reset: nothing from sensor 9 (l_shoulder) in the last 1 s: its calibration is unchanged"]
+
+
 def test_an_edge_forwards_resets_and_relays_its_origins():
     c = core(layout="none")
     c.performers[0].upstream_resets = True

@@ -54,6 +54,11 @@ __all__ = [
 
 log = logging.getLogger("hanim_tools.mutup.server")
 
+# A reset takes each sensor heard from within this many seconds, with its latest orientation (the wearer
+# stands in the pose as the countdown ends). Longer than the stale time (0.2 s): a loaded machine can be
+# that late with a sample, and a sensor a reset leaves out keeps its old calibration.
+RESET_HEARD = 1.0
+
 
 class ServerCore:
     """The server's decisions. Every method takes ``now`` (monotonic seconds) where time matters and
@@ -289,10 +294,16 @@ class ServerCore:
                 continue
             if isinstance(a, Take):
                 # The body takes it now: the performer's next frame is the first it calibrates, for every client.
-                quats, live = p.latest(now)
+                quats, live = p.latest(now, within=RESET_HEARD)
                 changed = p.body.reset(quats, live, a.kind)
                 log.info("%s reset%s by %s taken at frame %d (%d sensors)", a.kind, self._of(p), a.by, p.next_seq,
                          len(changed))
+                if p.sensors:  # a sensor heard from before, silent now, is named (one never heard has no tracker)
+                    silent = np.flatnonzero(~live & np.isfinite(p.hub.last_seen))
+                    if len(silent):
+                        log.warning("%s reset%s: nothing from %s in the last %g s: %s calibration is unchanged",
+                                    a.kind, self._of(p), ", ".join(f"sensor {k} ({self.cfg.names[k]})" for k in silent),
+                                    RESET_HEARD, "its" if len(silent) == 1 else "their")
                 out += self._take(p, E.ResetNotice(p.next_seq, a.by, a.kind, p.name))
                 continue
             if a.state == "cancelled":

@@ -151,10 +151,11 @@ class Performer:
                 pass
         return out
 
-    def latest(self, now: float) -> tuple[np.ndarray, np.ndarray]:
-        """The latest sensor orientations (n, 4) and which are live."""
+    def latest(self, now: float, within: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The latest sensor orientations (n, 4) and which are live: each MARG sensor heard from within
+        ``within`` seconds (default the stale time)."""
         if self.sensors:
-            return self.hub.quats, now - self.hub.last_seen <= self.stale_after
+            return self.hub.quats, now - self.hub.last_seen <= (self.stale_after if within is None else within)
         live = (self.status & (D.STATUS_STALE | D.STATUS_NOT_SEEN)) == 0
         if now - self.heard > self.stale_after:
             live = np.zeros_like(live)
