@@ -145,8 +145,10 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
             names = page.evaluate("window.hanimViewer.performers.names")
             legend = page.text_content("#performers")
             # bob's copy of the humanoid moves: its hip joint turns while walking (the angle's range as the
-            # page shows it, watched frame by frame until it spans 0.05 rad, or 20 s).
+            # page shows it, watched frame by frame, once alice's copy has had 20 frames, until it spans
+            # 0.05 rad, or 20 s).
             page.wait_for_function("""() => {
+                if (window.hanimViewer.applied <= 20) return false;
                 const copy = window.hanimViewer.performers.others[1];
                 const a = copy[window.hanimViewer.config.joints.indexOf('l_hip')].rotation.angle;
                 const seen = (window.bobHip = window.bobHip || { lo: a, hi: a });
