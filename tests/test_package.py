@@ -106,3 +106,11 @@ def test_no_wait_for_that_can_swallow_a_cancellation():
     found = [f"{p.relative_to(ROOT)}:{n}" for p in sorted((ROOT / "hanim_tools").rglob("*.py"))
              for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if "wait_for(" in line]
     assert found == []
+
+
+def test_no_module_is_over_500_lines():
+    """Issue 19, item 8: a module a newcomer can read; past 500 lines it is split by concern (as
+    mutup/protocol.py was into the connections and their framing)."""
+    long = {str(p.relative_to(ROOT)): n for p in sorted((ROOT / "hanim_tools").rglob("*.py"))
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > 500}
+    assert long == {}

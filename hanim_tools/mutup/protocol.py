@@ -7,7 +7,7 @@ typed events; what they have to send is queued and taken with
 them, and the tests drive them directly.
 
 Control messages are JSON objects, each preceded by its length as a
-big-endian u16, at most :data:`MAX_CONTROL` bytes. A peer's violation raises
+big-endian u16, at most :data:`MAX_CONTROL` bytes (the framing: :mod:`.framing`). A peer's violation raises
 :class:`~hanim_tools.errors.RemoteProtocolError` (with the refusal code to
 answer with) and leaves the state as it was; asking a state machine for a
 transition its state does not allow raises
@@ -25,12 +25,8 @@ carries the performers in every welcome.
 from __future__ import annotations
 
 import enum
-import hashlib
 import hmac
-import json
-import re
 import secrets
-import struct
 from dataclasses import dataclass
 
 from hanim_tools.errors import LocalProtocolError, RemoteProtocolError
@@ -60,6 +56,15 @@ from hanim_tools.mutup.events import (
     Welcome,
     is_port,
 )
+from hanim_tools.mutup.framing import (
+    MAX_CONTROL,
+    ControlDecoder,
+    auth_digest,
+    encode_control,
+    printable,
+    shown,
+    unprintable,
+)
 
 __all__ = [
     "VERSION", "MAX_CONTROL", "encode_control", "ControlDecoder", "auth_digest", "State", "Timeouts",
@@ -68,71 +73,6 @@ __all__ = [
 
 VERSION = 3
 MAX_REASON = 512  # characters of an error's reason (what a peer sent is cut shorter still: shown())
-MAX_CONTROL = 4096
-_LEN = struct.Struct(">H")
-
-
-# --------------------------------------------------------------------------
-# Control framing
-
-
-def shown(value, limit: int = 40) -> str:
-    """What a peer sent, as it may go into a log line or an error reason: its repr (control characters,
-    quotes and non-ASCII escaped), cut to ``limit`` characters."""
-    text = ascii(value)
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
-_UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069]")
-
-
-def printable(text: str) -> str:
-    """``text`` with its control characters escaped (what a peer says may be shown on a terminal)."""
-    return _UNPRINTABLE.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256 else f"\\u{ord(m.group()):04x}",
-                            text)
-
-
-def encode_control(msg: dict) -> bytes:
-    """One control message on the wire: u16 length, then compact JSON."""
-    body = json.dumps(msg, separators=(",", ":"), sort_keys=True).encode("utf-8")
-    if len(body) > MAX_CONTROL:
-        raise LocalProtocolError(f"control message of {len(body)} bytes exceeds the {MAX_CONTROL}-byte limit")
-    return _LEN.pack(len(body)) + body
-
-
-class ControlDecoder:
-    """Split a TCP byte stream into control messages; raise RemoteProtocolError on any violation."""
-
-    def __init__(self, limit: int = MAX_CONTROL) -> None:
-        self._buf = bytearray()
-        self.limit = limit
-
-    def feed(self, data: bytes) -> list[dict]:
-        self._buf += data
-        out = []
-        while len(self._buf) >= 2:
-            (n,) = _LEN.unpack_from(self._buf)
-            if n > self.limit:
-                raise RemoteProtocolError(f"control message of {n} bytes exceeds the {self.limit}-byte limit")
-            if len(self._buf) < 2 + n:
-                break
-            body = bytes(self._buf[2:2 + n])
-            del self._buf[:2 + n]
-            try:
-                msg = json.loads(body.decode("utf-8"))
-            except (UnicodeDecodeError, ValueError) as exc:
-                raise RemoteProtocolError(f"control message is not JSON: {exc}") from exc
-            except RecursionError:
-                raise RemoteProtocolError("control message is nested too deeply") from None
-            if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
-                raise RemoteProtocolError("control message must be an object with a 'type'")
-            out.append(msg)
-        return out
-
-
-def auth_digest(secret: bytes, nonce: str, name: str) -> str:
-    """HMAC-SHA256 over the server's nonce and the client's name: the secret never crosses the wire."""
-    return hmac.new(secret, f"{nonce}|{name}".encode(), hashlib.sha256).hexdigest()
 
 
 # --------------------------------------------------------------------------
@@ -256,7 +196,7 @@ class ServerConnection(_Connection):
             name = msg.get("name", "")
             if not isinstance(name, str) or len(name) > MAX_NAME:
                 raise RemoteProtocolError(f"client name must be a string of at most {MAX_NAME} characters")
-            if _UNPRINTABLE.search(name):  # a name goes into log lines: no forged lines, no hidden text
+            if unprintable(name):  # a name goes into log lines: no forged lines, no hidden text
                 raise RemoteProtocolError(f"client name {shown(name)} holds control characters")
             if self.secret is not None:
                 auth = msg.get("auth")
