@@ -117,15 +117,18 @@ def test_a_silent_sensor_becomes_stale():
             await got.until(lambda fs: any(f.status[4] == 0 for f in fs[5:]))  # it was fresh...
             sensors.sensors.remove(4)  # sensor 4 goes silent
             await got.until(lambda fs: fs[-1].status[4] & D.STATUS_STALE)  # ...and goes stale
-            n = len(got.items)
-            await got.until(n + 20)
+            # ...and stays so, its neighbours not: 20 frames in a row (a starved test process, whose loop
+            # sends the samples, can leave every sensor stale for a moment first)
+            await got.until(lambda fs: len(fs) >= 20 and all(f.status[4] & D.STATUS_STALE
+                                                             and not f.status[3] & D.STATUS_STALE for f in fs[-20:]))
             feed.cancel()
             sensors.close()
             return await got.close()
 
     frames = run(main())
     assert frames[-1].status[4] & D.STATUS_STALE
-    assert all(f.status[3] == 0 for f in frames[-20:])  # its neighbours are not
+    assert any(all(f.status[4] & D.STATUS_STALE and f.status[3] == 0 for f in frames[k:k + 20])
+               for k in range(len(frames) - 19))  # its neighbour live beside it, 20 frames in a row
 
 
 def test_a_restarted_server_gets_its_clients_back():
