@@ -203,6 +203,7 @@ async def _drive(trackers, seconds, quats_of, stop=None):
 
 def test_trackers_drive_the_skeleton_through_the_server_and_survive_loss_and_reconnect(tmp_path):
     saved = tmp_path / "trackers.json"
+    ks, ke, kh = (ANDY15_NAMES.index(n) for n in ("l_shoulder", "l_elbow", "skullbase"))
 
     async def main():
         base = free_ports(2)
@@ -231,7 +232,6 @@ def test_trackers_drive_the_skeleton_through_the_server_and_survive_loss_and_rec
             """The newest ``n`` frames all pass ``test``."""
             return len(frames) >= n and all(test(f) for f in frames[-n:])
 
-        ks, ke, kh = (ANDY15_NAMES.index(j) for j in ("l_shoulder", "l_elbow", "skullbase"))
         # Each _drive sends at 100 Hz until what the step waits for has happened (its seconds: a deadline).
         started = time.monotonic()
         await _drive([a, b], 10.0, quats, lambda: len(frames) > 60 and len(rows()) == 3)
@@ -272,7 +272,6 @@ def test_trackers_drive_the_skeleton_through_the_server_and_survive_loss_and_rec
     out, frames = asyncio.run(asyncio.wait_for(main(), 40))
     lay = out["welcome"]
     assert lay.names == ANDY15_NAMES and lay.calibrated is True and lay.estimator == "slimevr"
-    ks, ke, kh = (ANDY15_NAMES.index(n) for n in ("l_shoulder", "l_elbow", "skullbase"))
     # Before the client's assignment: only the file's tracker drives a joint; the others are listed unassigned.
     early = frames[50]
     assert early.status[ks] == 0 and np.allclose(early.quats[ks], _q((1, 0, 0), 0.4), atol=1e-6)
