@@ -312,6 +312,23 @@ def start(cmd, **kw) -> subprocess.Popen:
     return subprocess.Popen([str(BIN / cmd[0]), *map(str, cmd[1:])], **kw)
 
 
+def run_together(*cmds, timeout: float = 60.0) -> list[subprocess.CompletedProcess]:
+    """Console scripts (each ``cmd[0]``, with its arguments) run at once, their output captured as
+    text; each one's outcome, in order. One still running after ``timeout`` is killed."""
+    procs = [start(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for cmd in cmds]
+    done = []
+    try:
+        for p in procs:
+            out, err = p.communicate(timeout=timeout)
+            done.append(subprocess.CompletedProcess(p.args, p.returncode, out, err))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    return done
+
+
 def stop(*procs) -> None:
     """End each process with SIGINT (SIGKILL after 10 s) and close its pipes."""
     from hanim_tools.cli.common import stop_processes

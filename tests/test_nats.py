@@ -24,7 +24,7 @@ from hanim_tools.mutup.core import ServerCore
 from hanim_tools.mutup.datagrams import STATUS_STALE, encode_frame
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
 
-from .helpers import BIN, Frames, Sensors, free_ports, until, wait_port
+from .helpers import BIN, Frames, Sensors, free_ports, run_together, until, wait_port
 from .nats_cluster import Cluster, self_signed
 
 
@@ -314,23 +314,6 @@ def test_nats_logins_are_enforced_and_a_refusal_is_one_clear_error(tmp_path):
         c.stop()
 
 
-def _run_all(*arg_lists: list[str]) -> list[subprocess.CompletedProcess]:
-    """hanim-stream with each of ``arg_lists``, all at once; each one's outcome."""
-    procs = [subprocess.Popen([str(BIN / "hanim-stream"), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True) for args in arg_lists]
-    done = []
-    try:
-        for p in procs:
-            out, err = p.communicate(timeout=30)
-            done.append(subprocess.CompletedProcess(p.args, p.returncode, out, err))
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-    return done
-
-
 def test_tls_and_token_logins_from_the_command_line(tmp_path):
     """A NATS node that speaks only TLS and wants a token: a direct subscriber with the CA and the token
     streams; without the CA or the token it is refused at once, with one clear line."""
@@ -345,11 +328,11 @@ def test_tls_and_token_logins_from_the_command_line(tmp_path):
         wait_port(base + 15)
         assert origin.poll() is None, origin.communicate()[1]
         # the three subscribers at once
-        ok, no_ca, no_token = _run_all(
-            ["--nats", url, "--nats-tls-ca", str(cert), "--nats-token", "t0ken", "--events", "--format", "jsonl",
-             "--count", "5", "-q"],
-            ["--nats", url, "--nats-token", "t0ken", "--count", "1"],
-            ["--nats", url, "--nats-tls-ca", str(cert), "--count", "1"])
+        ok, no_ca, no_token = run_together(
+            ["hanim-stream", "--nats", url, "--nats-tls-ca", cert, "--nats-token", "t0ken", "--events", "--format",
+             "jsonl", "--count", "5", "-q"],
+            ["hanim-stream", "--nats", url, "--nats-token", "t0ken", "--count", "1"],
+            ["hanim-stream", "--nats", url, "--nats-tls-ca", cert, "--count", "1"], timeout=30)
     finally:
         origin.send_signal(2)
         origin.communicate(timeout=10)

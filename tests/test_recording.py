@@ -19,7 +19,7 @@ from hanim_tools.mutup.datagrams import records
 from hanim_tools.recording import mcap_io as recording
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .helpers import BIN, Process, free_ports, reset_over, wait_port
+from .helpers import BIN, Process, free_ports, reset_over, run_together, wait_port
 
 
 def _record(port: int, out: Path, *extra: str) -> subprocess.Popen:
@@ -180,9 +180,9 @@ def test_a_raw_sensor_recording_replays_bit_exact_through_estimation(tmp_path):
 
     def sims(*ports: int) -> None:
         """The same 3 s of samples sent to each port at once (hanim-sim is deterministic)."""
-        procs = [subprocess.Popen([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--count", "300", "--port",
-                                   str(port), "-q"]) for port in ports]
-        assert [p.wait(timeout=60) for p in procs] == [0] * len(procs)
+        done = run_together(*(["hanim-sim", "--motion", "arm-raise", "--count", "300", "--port", port, "-q"]
+                              for port in ports))
+        assert [d.returncode for d in done] == [0] * len(ports), [d.stderr for d in done]
 
     def record(server: Process, port: int, out: Path) -> Process:
         rec = Process("hanim-record", "--server", f"127.0.0.1:{port}", "-o", out)
