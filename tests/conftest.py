@@ -64,6 +64,14 @@ def live(tmp_path):
         serve.stop()
 
 
+def pytest_runtest_setup(item):
+    # a browser test needs Chromium, Playwright and X_ITE: skipped without them, failed in CI (browser.py)
+    if item.get_closest_marker("browser"):
+        from .browser import require_browser
+
+        require_browser()
+
+
 def pytest_collection_modifyitems(config, items):
     # The browser tests are one xdist group (make test runs --dist loadgroup): one worker runs them, one
     # at a time. Software WebGL draws on the CPU: two pages streaming at once took most of both cores

@@ -19,7 +19,7 @@ from hanim_tools.exchange.json_reader import json_to_xml
 from hanim_tools.exchange.json_writer import xml_to_json
 from hanim_tools.humanoid.rebase import rebase
 
-from .browser import SITE_BASE, launch, open_site, playwright, require_browser, serve_site, x_ite_site
+from .browser import SITE_BASE, launch, open_site, playwright, serve_site, x_ite_site
 from .helpers import ANDYLOW, CORPUS, FILES, NANCY, PROTOS
 
 BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
@@ -131,8 +131,6 @@ _SIGNATURE_JS = """async (url) => {
 
 @pytest.mark.browser
 def test_x_ite_loads_the_three_encodings_into_the_same_scene(tmp_path):
-    require_browser()
-
     site = x_ite_site(tmp_path / "site")
     logging.disable(logging.WARNING)
     try:

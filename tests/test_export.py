@@ -271,11 +271,9 @@ _SAMPLE_JS = """async ([url, joints, frames, mode, duration]) => {
 def test_x_ite_plays_the_exported_x3d_as_the_clip(tmp_path, version):
     """The exported X3D in X_ITE: at several frames, the joints' rotations read through its scripting
     interface equal the clip's (HAnimMotion driven by frameIndex; interpolators by set_fraction)."""
-    from .browser import launch, playwright, require_browser
-
-    require_browser()
-
     from hanim_tools.viewer.server import xite_dir
+
+    from .browser import launch, playwright
 
     clip = _clip(40, 20.0)
     site = tmp_path / "site"

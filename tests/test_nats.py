@@ -348,10 +348,8 @@ def test_tls_and_token_logins_from_the_command_line(tmp_path):
 
 @pytest.mark.browser
 def test_the_page_streams_a_performer_read_straight_from_nats(tmp_path):
-    from .browser import open_viewer, playwright, require_browser
+    from .browser import open_viewer, playwright
     from .helpers import start, stop, wait_url
-
-    require_browser()
 
     c = Cluster(tmp_path, 1).start()
     base = free_ports(17)

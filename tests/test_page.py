@@ -18,7 +18,7 @@ from hanim_tools.mutup.events import Layout, ResetNotice
 from hanim_tools.recording import mcap_io as recording
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
-from .browser import launch, playwright, require_browser
+from .browser import launch, playwright
 from .helpers import BIN, ROOT, free_ports, start, stop, wait_port, wait_url
 
 VIEWPORT = {"width": 1280, "height": 720}
@@ -112,8 +112,6 @@ def _replayed_recording(path, truth) -> None:
 
 @pytest.mark.browser
 def test_each_page_state_at_1280x720(tmp_path):
-    require_browser()
-
     truth_path = tmp_path / "take.npz"
     motion = tmp_path / "motion.x3d"
     assert subprocess.run([str(BIN / "hanim-sim"), "--motion", "arm-raise", "--duration", "3", "--no-send",

@@ -14,7 +14,7 @@ from hanim_tools.mutup.client import MutupClient
 from hanim_tools.mutup.server import MutupServer, ServerConfig
 from hanim_tools.stream import stream
 
-from .browser import open_viewer, playwright, require_browser
+from .browser import open_viewer, playwright
 from .helpers import BIN, Frames, Process, Sensors, free_ports, reset_over, until
 
 
@@ -113,8 +113,6 @@ def test_bad_performers_on_the_command_line_are_one_clear_error():
 
 @pytest.mark.browser
 def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side(tmp_path):
-    require_browser()
-
     from .helpers import start, stop, wait_url
 
     base = free_ports(43)

@@ -15,7 +15,7 @@ import pytest
 from hanim_tools.cli.common import stop_processes
 from hanim_tools.skeleton import ANDY15_NAMES
 
-from .browser import launch, open_viewer, playwright, require_browser
+from .browser import launch, open_viewer, playwright
 from .helpers import BIN, ROOT, free_ports, start, stop, wait_port, wait_url
 
 
@@ -27,8 +27,6 @@ def png_array(data: bytes) -> np.ndarray:
 
 @pytest.mark.browser
 def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
-    require_browser()
-
     base = free_ports(17)
     port, http = base + 15, base + 16
     cal = tmp_path / "cal.json"
@@ -139,8 +137,6 @@ def test_live_avatar_follows_the_simulated_arm_raise(tmp_path):
 
 @pytest.mark.browser
 def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
-    require_browser()
-
     http = free_ports(1)
     view = start(["hanim-view", str(nancy_path), "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
     try:
@@ -168,8 +164,6 @@ def test_hanim_view_turns_a_joint_with_its_control(tmp_path, nancy_path):
 def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
     """--x3d with no MotionUpdater: the page sets each joint's rotation itself. Then the
     viewer process is restarted and the page reconnects on its own."""
-    require_browser()
-
     base = free_ports(17)
     port, http = base + 15, base + 16
     plain = tmp_path / "Andy-noscript.x3d"
@@ -221,8 +215,6 @@ def test_a_humanoid_without_the_script_and_a_page_that_reconnects(tmp_path):
 def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
     """Each corpus humanoid, converted, opens in X_ITE without an error (missing Inline files of the
     corpus aside: they are not shipped with it), with its humanoid and joints: one page loads each."""
-    require_browser()
-
     from hanim_tools import files
     from hanim_tools.humanoid.rebase import rebase
 
@@ -275,8 +267,6 @@ def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
 def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     """hanim-view on hanim-sim ground truth: the page shows a timeline; setting a time puts the joints
     where the motion has them at that time; play moves the time on; the speed and slider exist."""
-    require_browser()
-
     from hanim_tools import quat
     from hanim_tools.motion.clip import Clip, angle_between
 
@@ -327,8 +317,6 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
 def test_the_page_says_when_the_server_runs_on_nominal_calibration(tmp_path):
     """hanim-serve without a calibration file: hanim-stream warns and the page shows the red badge;
     with one, the badge stays hidden."""
-    require_browser()
-
     cal = tmp_path / "cal.json"
     assert subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--calibration-out", str(cal)]).returncode == 0
     seen = {}
@@ -371,8 +359,6 @@ def _yellow(img: np.ndarray) -> int:
 
 @pytest.mark.browser
 def test_the_stage_camera_presets_grid_skeleton_and_joint_names_on_hover(tmp_path):
-    require_browser()
-
     http = free_ports(1)
     view = start(["hanim-view", "--http-port", str(http)], stdout=subprocess.PIPE, text=True)
     try:
@@ -449,7 +435,6 @@ def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(t
     """hanim-serve --input slimevr with an emulated tracker -> hanim-stream --view: the tracker shows on
     the panel as not assigned; choosing a joint and clicking assign makes it drive that joint for every
     client, and the server saves the assignment to its trackers file."""
-    require_browser()
     import threading
 
     from .slimevr_emulator import EmulatedTracker, run_trackers
@@ -500,8 +485,6 @@ def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(t
 def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_are_named(tmp_path):
     """Six trackers' worth of sensors (lower6) walking: the page's root joint walks with the frames' root,
     the camera rig follows it (and stays when "follow" is off), and the header names the inferred joints."""
-    require_browser()
-
     base = free_ports(17)
     port, http = base + 15, base + 16
     cal = tmp_path / "cal.json"
