@@ -336,8 +336,10 @@ def test_the_client_is_back_within_two_seconds_after_each_of_five_restarts():
         await until(lambda: len(arrivals) > 10, what="the first frames")
         recover = []
         for _ in range(5):
+            tried = client.stats.reconnects
             await server.close()
-            await asyncio.sleep(0.5)  # the outage: half a second without a server
+            # the outage: the client has lost the server and tried again once in vain (it is in its backoff)
+            await until(lambda: client.stats.reconnects >= tried + 2, 10, "the client retrying a server that is gone")
             server = MutupServer(cfg)
             await server.start()
             back = time.monotonic()
