@@ -148,6 +148,7 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
             page.wait_for_function("""() => {
                 if (window.hanimViewer.applied <= 20) return false;
                 const copy = window.hanimViewer.performers.others[1];
+                if (!copy) return false;  // bob's copy still loading
                 const a = copy[window.hanimViewer.config.joints.indexOf('l_hip')].rotation.angle;
                 const seen = (window.bobHip = window.bobHip || { lo: a, hi: a });
                 seen.lo = Math.min(seen.lo, a);
