@@ -508,7 +508,8 @@ def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_a
             page.wait_for_function("window.hanimViewer.lastFrame && window.hanimViewer.lastFrame.calibrated",
                                    timeout=20000)
             start_z = page.evaluate("window.hanimViewer.translationOf('HumanoidRoot')[2]")
-            page.wait_for_function("window.hanimViewer.translationOf('HumanoidRoot')[2] > 2.5", timeout=60000)
+            # the page's move, the quantity checked below (the root joint's field can be a frame ahead of it)
+            page.wait_for_function("window.hanimViewer.moved && window.hanimViewer.moved[2] > 2.5", timeout=60000)
             moved = page.evaluate("window.hanimViewer.moved")
             root = page.evaluate("window.hanimViewer.lastFrame.root")
             rig = page.evaluate("[window.hanimViewer.rig.translation.x, window.hanimViewer.rig.translation.z]")
