@@ -334,14 +334,14 @@ def stop(*procs) -> None:
     from hanim_tools.cli.common import stop_processes
 
     running = [p for p in procs if p is not None and p.poll() is None]
-    for p, code in zip(running, stop_processes(running)):
-        if code == -signal.SIGKILL:
-            warnings.warn(f"{' '.join(map(str, p.args[:2]))} did not end on SIGINT within 10 s; killed", stacklevel=2)
-    for p in procs:
+    killed = [p for p, code in zip(running, stop_processes(running)) if code == -signal.SIGKILL]
+    for p in procs:  # closed before any warning: the suite turns warnings into errors, which skipped this
         if p is not None:
             for pipe in (p.stdout, p.stderr):
                 if pipe is not None:
                     pipe.close()
+    for p in killed:
+        warnings.warn(f"{' '.join(map(str, p.args[:2]))} did not end on SIGINT within 10 s; killed", stacklevel=2)
 
 
 def wait_url(proc: subprocess.Popen, timeout: float = 20.0) -> str:
