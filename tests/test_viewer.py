@@ -570,3 +570,31 @@ def test_an_ipv6_page_address_is_printed_in_brackets():
 
     assert ViewerServer(b"", [], False, mode="model", host="::1", port=8081).url == "http://[::1]:8081/"
     assert ViewerServer(b"", [], False, mode="model", host="127.0.0.1", port=8081).url == "http://127.0.0.1:8081/"
+
+
+def test_a_page_that_never_answers_does_not_hold_hanim_view_on_ctrl_c():
+    """A WebSocket peer that never reads (a frozen tab): hanim-view ends on SIGINT within 3 s (it waited
+    websockets' default 10 s for the closing handshake)."""
+    import base64
+    import os
+    import signal
+    import socket
+    import time
+
+    http = free_ports(1)
+    view = start(["hanim-view", "--http-port", str(http), "-q"], stdout=subprocess.PIPE, text=True)
+    try:
+        wait_url(view)
+        with socket.create_connection(("127.0.0.1", http)) as s:
+            key = base64.b64encode(os.urandom(16)).decode()
+            s.sendall((f"GET /ws HTTP/1.1\r\nHost: 127.0.0.1:{http}\r\nOrigin: http://127.0.0.1:{http}\r\n"
+                       f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                       "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+            assert s.recv(100).startswith(b"HTTP/1.1 101 ")
+            t0 = time.monotonic()
+            view.send_signal(signal.SIGINT)
+            rc = view.wait(30)
+            took = time.monotonic() - t0
+    finally:
+        stop(view)
+    assert rc == 0 and took < 3.0, took

@@ -162,8 +162,11 @@ class ViewerServer:
         return f"http://{host}:{self.port}/"
 
     async def start(self) -> None:
+        # close_timeout: on Ctrl-C a page that does not answer the closing handshake (a frozen tab) is
+        # dropped after a second; websockets' default, 10 s, held the command that long.
         self._server = await serve(self._ws, self.host, self.port, process_request=self._http,
-                                   compression=None, max_size=65536, ping_interval=10, ping_timeout=20)
+                                   compression=None, max_size=65536, ping_interval=10, ping_timeout=20,
+                                   close_timeout=1.0)
         self.port = self._server.sockets[0].getsockname()[1] if self.port == 0 else self.port
 
     async def close(self) -> None:
