@@ -40,6 +40,7 @@ from hanim_tools.humanoid.extract import from_scene
 __all__ = [
     "read_bytes", "open_binary", "create_binary", "read_text", "decode", "read_humanoid", "read_scene", "write_bytes", "write_humanoid", "output_format",
     "READERS", "WRITERS", "MAX_DECOMPRESSED", "bundled_model", "atomic_writer",
+    "display_name",
 ]
 
 log = logging.getLogger(__name__)
@@ -146,8 +147,12 @@ def read_text(path: str | Path, what: str = "", limit: int | None = None) -> str
     return decode(read_bytes(path, what, limit), _display(path), limit)
 
 
-def _display(path: str | Path) -> str:
+def display_name(path: str | Path) -> str:
+    """A path as messages name it: its file name ('<stdin>' for '-')."""
     return "<stdin>" if str(path) == "-" else Path(path).name
+
+
+_display = display_name
 
 
 def _parse_x3dj(text: str, name: str):

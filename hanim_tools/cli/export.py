@@ -25,7 +25,8 @@ from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip, export_to
 from hanim_tools.motion.export.skeleton import BONE_NAMES, REST_POSES
-from hanim_tools.recording.load import RawOptions, load_clip
+from hanim_tools.motion.bvh_reader import UNITS
+from hanim_tools.recording.load import BvhOptions, RawOptions, load_clip, read_mapping
 from hanim_tools.recording.raw import RAW_ESTIMATORS
 
 __all__ = ["parser", "main"]
@@ -36,12 +37,14 @@ log = logging.getLogger("hanim_tools")
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hanim-export",
-        description="Turn a recording (hanim-record's .mcap) or hanim-sim ground truth (.npz) into motion on a "
-        "humanoid, in the format the output's extension names: .bvh, .x3d, .usda/.usdc/.usd, .glb/.gltf.",
-        epilog="Example: hanim-export session.mcap -o session.bvh --unit cm",
+        description="Turn a recording (hanim-record's .mcap), captured motion (.bvh, retargeted) or hanim-sim "
+        "ground truth (.npz) into motion on a humanoid, in the format the output's extension names: .bvh, .x3d, "
+        ".usda/.usdc/.usd, .glb/.gltf.",
+        epilog="Examples: hanim-export session.mcap -o session.bvh --unit cm; "
+        "hanim-export walk.bvh --humanoid nancy.wrl -o walk.x3d --report",
     )
     p.add_argument("input", help="a frame recording (.mcap), a raw sensor recording (hanim-record --sensor-port's "
-                   ".mcap, hanim-sim --raw's stream) or hanim-sim --out ground truth (.npz)")
+                   ".mcap, hanim-sim --raw's stream), captured motion (.bvh) or hanim-sim --out ground truth (.npz)")
     p.add_argument("-o", "--output", required=True, help="the motion file: .bvh, .x3d, .usda, .usdc, .usd, .glb, .gltf")
     p.add_argument("--performer", metavar="NAME", help="a recording of several performers: whose motion (default "
                    "the first)")
@@ -50,9 +53,17 @@ def parser() -> argparse.ArgumentParser:
                    "by default)")
     p.add_argument("--humanoid", metavar="FILE", help="the humanoid to move (any file hanim-rebase reads; "
                    "default the bundled AndyLow, rebased: Andy)")
-    p.add_argument("--map", action="append", default=[], metavar="JOINT=CLIP_JOINT",
-                   help="drive a humanoid joint by a joint of the recording of another name (repeatable); "
-                   "joints are matched by name otherwise")
+    p.add_argument("--map", action="append", default=[], metavar="JOINT=CLIP_JOINT|FILE",
+                   help="drive a humanoid joint by a joint of the recording of another name (repeatable), or a JSON "
+                   "file of them ({\"l_hip\": \"LThigh\", ...}); joints are matched by name otherwise (for BVH "
+                   "through the tables of the usual conventions: H-Anim, Unity, Mixamo, CMU, Blender)")
+    bvh = p.add_argument_group("captured motion (BVH)")
+    bvh.add_argument("--bvh-unit", choices=sorted(UNITS), help="the unit of the file's lengths (default: by the "
+                     "rule in docs/body.md, from the skeleton's limbs)")
+    bvh.add_argument("--bvh-rest", default="auto", metavar="auto|rest|FRAME",
+                     help="the source pose aligned with the humanoid's default pose: its rest pose, a frame number, "
+                     "or auto (default: the rest pose when it is a person's, else the frame nearest the humanoid's)")
+    bvh.add_argument("--report", action="store_true", help="print which joints were matched, dropped and inferred")
     p.add_argument("--rate", type=rate_hz, help="resample to this rate in Hz (default: the recording's)")
     p.add_argument("--start", type=float, help="from this many seconds into the recording")
     p.add_argument("--end", type=float, help="up to this many seconds into the recording")
@@ -83,20 +94,20 @@ def parser() -> argparse.ArgumentParser:
 def _export(args) -> int:
     if Path(args.output).suffix.lower() not in EXPORTERS:
         raise HanimError(f"{args.output}: unknown motion format; expected one of {', '.join(sorted(EXPORTERS))}")
-    mapping = {}
-    for item in args.map:
-        a, sep, b = item.partition("=")
-        if not sep or not a or not b:
-            raise HanimError(f"--map expects JOINT=CLIP_JOINT, got {item!r}")
-        mapping[a] = b
+    mapping = read_mapping(args.map)
     t0 = time.perf_counter()
     raw = RawOptions(calibration_of(args.calibration), args.estimator, args.reset_at, body_of(args))
+    bvh = BvhOptions(unit=args.bvh_unit, mapping=mapping, reference=_reference(args.bvh_rest))
     # On a terminal, a line says which stage a long export is in and for how long (none with -q or piped).
-    with Progress(["read", "humanoid", "write"], enabled=not args.quiet) as bar:
-        bar.step("read")
-        clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated, raw=raw)
+    with Progress(["humanoid", "read", "write"], enabled=not args.quiet) as bar:
         bar.step("humanoid")
         h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
+        bar.step("read")
+        clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated, raw=raw, onto=h, bvh=bvh)
+        if bvh.report is not None:
+            mapping = {}  # the retargeting has put the clip on the humanoid's joints
+            if args.report:
+                print("\n".join(bvh.report.lines()), flush=True)
         options = ExportOptions(rate=args.rate, start=args.start, end=args.end, tolerance_deg=args.tolerance,
                                 unit=args.unit, x3d_version=args.x3d_version, mapping=mapping, rest=args.rest,
                                 names=args.names)
@@ -109,6 +120,15 @@ def _export(args) -> int:
     log.info("%s: %d frames (%.1f s at %g Hz) in %.2f s", args.output, clip.frames, clip.duration, clip.rate,
              time.perf_counter() - t0)
     return EXIT_OK
+
+
+def _reference(text: str):
+    if text in ("auto", "rest"):
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise HanimError(f"--bvh-rest expects auto, rest or a frame number, got {text!r}") from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,6 +16,7 @@ from hanim_tools.cli.common import (
 )
 from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
+from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.recording.load import load_clip
 from hanim_tools.viewer.playback import Playback
 from hanim_tools.viewer.server import ViewerServer, load_model
@@ -40,6 +41,16 @@ async def start_viewer(model_path: str | None, mode: str, args, on_message=None,
     return viewer
 
 
+MOTION_FILES = (".mcap", ".npz", ".bvh")
+
+
+def _onto(humanoid: str | None, path: str):
+    """The humanoid a BVH file is retargeted onto (the one the page shows); None for the others."""
+    if Path(path).suffix.lower() != ".bvh":
+        return None
+    return rebase(files.read_humanoid(humanoid or files.bundled_model()), RebaseOptions(layout="local"))
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hanim-view",
@@ -48,22 +59,24 @@ def parser() -> argparse.ArgumentParser:
         epilog="Example: hanim-view Andy.x3d   (then open the printed URL)",
     )
     p.add_argument("file", nargs="?", help="the humanoid: .x3d, or .wrl converted on the fly (default the bundled "
-                   "Andy); or a recording (.mcap) or hanim-sim ground truth (.npz) to play on a timeline")
-    p.add_argument("--humanoid", metavar="FILE", help="with a recording: the humanoid to play it on (default Andy)")
+                   "Andy); or a recording (.mcap), captured motion (.bvh, retargeted) or hanim-sim ground truth (.npz) "
+                   "to play on a timeline")
+    p.add_argument("--humanoid", metavar="FILE", help="with a recording or a BVH file: the humanoid to play it on "
+                   "(default Andy)")
     add_http(p)
     add_common(p)
     return p
 
 
 async def _view(args) -> int:
-    if args.file and Path(args.file).suffix.lower() in (".mcap", ".npz"):
+    if args.file and Path(args.file).suffix.lower() in MOTION_FILES:
         # A recording: the page shows the humanoid at once; the server reads the motion meanwhile and plays it
         # to the page, which drives the timeline.
         path = args.file
         files.open_binary(path, "recording").close()  # one line now if it cannot be read at all
         viewer = await start_viewer(args.humanoid, "playback", args, title=Path(path).stem)
         playback = Playback(viewer)
-        loading = asyncio.ensure_future(playback.load(lambda: load_clip(path)))
+        loading = asyncio.ensure_future(playback.load(lambda: load_clip(path, onto=_onto(args.humanoid, path))))
         stop = asyncio.ensure_future(until_signalled())
         try:
             await asyncio.wait({loading, stop}, return_when=asyncio.FIRST_COMPLETED)
@@ -77,7 +90,7 @@ async def _view(args) -> int:
             await viewer.close()
         return EXIT_OK
     if args.humanoid:
-        raise HanimError("--humanoid goes with a recording (.mcap or .npz)")
+        raise HanimError("--humanoid goes with a recording (.mcap, .bvh or .npz)")
     if args.file and Path(args.file).suffix.lower() in (".usd", ".usda", ".usdc", ".usdz"):
         raise HanimError(f"{args.file}: USD is not something the viewer shows (it is an X3D browser): give the "
                          ".x3d or .wrl the USD was made from, or a recording (.mcap)")
