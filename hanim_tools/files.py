@@ -23,6 +23,7 @@ import os
 import secrets
 import stat
 import sys
+import threading
 import zlib
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
@@ -40,7 +41,7 @@ from hanim_tools.humanoid.extract import from_scene
 __all__ = [
     "read_bytes", "open_binary", "create_binary", "read_text", "decode", "read_humanoid", "read_scene", "write_bytes", "write_humanoid", "output_format",
     "READERS", "WRITERS", "MAX_DECOMPRESSED", "bundled_model", "atomic_writer",
-    "display_name",
+    "display_name", "cancel_writes", "writes_cancelled",
 ]
 
 log = logging.getLogger(__name__)
@@ -248,6 +249,20 @@ def write_humanoid(h, path: str, **options) -> None:
     write_bytes(path, writer(h, path, **options))
 
 
+_cancelled = threading.Event()
+
+
+def cancel_writes() -> None:
+    """From now on no :func:`atomic_writer` commits its file (it raises KeyboardInterrupt instead): the
+    console scripts call it on Ctrl-C, so an interrupt that Python swallowed (one that lands in a weakref
+    callback of an import is printed as "Exception ignored" and lost) still leaves no file behind."""
+    _cancelled.set()
+
+
+def writes_cancelled() -> bool:
+    return _cancelled.is_set()
+
+
 @contextlib.contextmanager
 def atomic_writer(path: str | Path) -> Iterator[BinaryIO]:
     """A binary file that becomes ``path`` only when the ``with`` block ends without an error.
@@ -270,6 +285,8 @@ def atomic_writer(path: str | Path) -> Iterator[BinaryIO]:
             yield f
             f.flush()
             os.fsync(f.fileno())
+        if _cancelled.is_set():
+            raise KeyboardInterrupt
         if target.exists():
             os.chmod(tmp, target.stat().st_mode & 0o777)
         else:

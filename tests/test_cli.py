@@ -239,3 +239,52 @@ def test_stopping_a_command_at_any_moment_of_its_start_up_prints_no_traceback():
     assert stop_processes([serve]) == [0]
     assert "Traceback" not in serve.stderr.read()
     serve.stderr.close()
+
+
+def test_ctrl_c_stops_hanim_sim_whose_parent_ignored_sigint(tmp_path):
+    """Issue 31: a script's background job inherits SIGINT ignored, and Python then never raised
+    KeyboardInterrupt: Ctrl-C (SIGINT) during hanim-sim --out was ignored five times out of five, the
+    whole 39 MB file written and exit 0. The command installs its own handler."""
+    import signal as sig
+
+    out = tmp_path / "long.npz"
+    proc = subprocess.Popen([str(BIN / "hanim-sim"), "--no-send", "--duration", "900", "--out", str(out), "-v"],
+                            stderr=subprocess.PIPE, text=True, preexec_fn=lambda: sig.signal(sig.SIGINT, sig.SIG_IGN))
+    try:
+        line = proc.stderr.readline()
+        assert "simulating 900 s" in line, line
+        proc.send_signal(sig.SIGINT)
+        rc = proc.wait(timeout=120)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+    assert rc == 130 and "Traceback" not in err, err
+    assert not list(tmp_path.iterdir())
+
+
+def test_an_interrupt_python_swallowed_still_leaves_no_file(tmp_path):
+    """A KeyboardInterrupt raised in a weakref callback of an import is printed as "Exception ignored" and
+    lost, and hanim-sim ran on and wrote its file (exit 0). The handler first holds back every file not yet
+    committed: the atomic writer refuses to commit, and the command ends as interrupted."""
+    from hanim_tools import files
+    from hanim_tools.cli.common import run_command
+
+    target = tmp_path / "out.bin"
+
+    def body() -> int:
+        with files.atomic_writer(target) as f:
+            f.write(b"half")
+            files.cancel_writes()  # what the SIGINT handler does before the KeyboardInterrupt that is lost
+        return 0
+
+    try:
+        assert run_command("hanim-export", body) == 130
+        assert not target.exists() and not list(tmp_path.iterdir())
+    finally:
+        files._cancelled.clear()
+    with files.atomic_writer(target) as f:  # and, cleared, writes commit again
+        f.write(b"whole")
+    assert target.read_bytes() == b"whole"

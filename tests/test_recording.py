@@ -302,3 +302,18 @@ def test_a_full_disk_ends_a_raw_recording_in_one_line(tmp_path):
     assert rec.returncode == 2 and "Traceback" not in err, err
     assert "cannot write the recording" in err
     assert len(recording.read_sensors(out).datagrams) > 100
+
+
+def test_a_recorder_with_a_duration_ends_when_its_time_is_up_with_no_server(tmp_path):
+    """Issues 31 and 32: hanim-record --duration 2 with no server (or one that sends no frame) ran until
+    killed. Its time is up two seconds after the start when no frame has come; the refused connection is
+    named once, with the hint to start hanim-serve, not once a second."""
+    from .helpers import free_ports
+
+    port = free_ports(1)
+    out = tmp_path / "x.mcap"
+    r = subprocess.run([str(BIN / "hanim-record"), "--server", f"127.0.0.1:{port}", "-o", str(out), "--duration", "2"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "no frames arrived" in r.stderr and not out.exists()
+    assert r.stderr.count("is hanim-serve running there?") == 1, r.stderr

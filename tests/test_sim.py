@@ -77,9 +77,9 @@ def _free_base_port(n: int) -> tuple[int, list[socket.socket]]:
         try:
             for j in range(n):
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)  # before its bind: a port in use must not leave this socket open (a ResourceWarning)
                 s.bind(("127.0.0.1", base + j))
                 s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-                socks.append(s)
             return base, socks
         except OSError:
             for s in socks:

@@ -7,10 +7,11 @@ import logging
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Callable
 
-from hanim_tools import __version__
+from hanim_tools import __version__, files
 from hanim_tools.cli.progress import LineHandler, Progress
 from hanim_tools.errors import HanimError
 
@@ -39,14 +40,32 @@ def run_command(prog: str, body: Callable[[], int], *extra_errors: type[BaseExce
     """Run a console script's body: a user error is one line on stderr and exit status 2. Ctrl-C is
     ``interrupted`` (default 130 for the commands that make a file, whose atomic writes leave nothing
     behind, and 0 for the services, which it stops as they should)."""
+    code = interrupted if interrupted is not None else 130 if prog in BATCH else EXIT_OK
+    _catch_sigint()
     try:
-        return body()
+        result = body()
+        # a Ctrl-C that Python swallowed (files.cancel_writes) still ends the command as interrupted
+        return code if files.writes_cancelled() else result
     except (HanimError, *extra_errors) as exc:
         text = getattr(exc, "strerror", None) if isinstance(exc, OSError) else None
         print(f"{prog}: error: {text or exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        return interrupted if interrupted is not None else 130 if prog in BATCH else EXIT_OK
+        return code
+
+
+def _on_sigint(signum, frame) -> None:
+    files.cancel_writes()
+    raise KeyboardInterrupt
+
+
+def _catch_sigint() -> None:
+    """Ctrl-C stops the command: a handler of its own, which also holds back every file not yet written
+    (:func:`hanim_tools.files.cancel_writes`), installed even where the parent ignored SIGINT (a shell
+    script's background job inherits SIG_IGN, and Python then never raised KeyboardInterrupt: hanim-sim ran
+    on to its end and wrote its file). The services' event loops take SIGINT over while they run."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, _on_sigint)
 
 
 def setup_logging(verbosity: int) -> None:

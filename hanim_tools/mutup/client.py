@@ -253,6 +253,7 @@ class MutupClient:
 
     async def _run(self) -> None:
         backoff = 0.25
+        refused = 0
         where = f"{self.host}:{self.port}"
         while not self._closing:
             busy = False
@@ -271,12 +272,22 @@ class MutupClient:
                 if exc.code in ("auth", "version"):
                     raise HanimError(f"{where}: {exc}") from exc
                 raise HanimError(f"{where}: not a hanim-serve this client can talk to: {exc}") from exc
+            except ConnectionRefusedError as exc:
+                if not self.reconnect or self._closing:
+                    raise HanimError(f"{where}: nothing listens there ({exc.strerror or exc}): is hanim-serve "
+                                     "running at that address?") from exc
+                refused += 1
+                # said once, then every half minute: the same line each second told nothing new
+                (log.warning if refused % 30 == 1 else log.debug)(
+                    "nothing listens at %s (is hanim-serve running there? start it, or give --server HOST:PORT "
+                    "of one); retrying every %g s", where, self.max_backoff)
             except _RETRYABLE as exc:
                 if not self.reconnect or self._closing:
                     raise HanimError(f"{where}: {exc or exc.__class__.__name__}") from exc
                 log.warning("connection to %s: %s; retrying", where, exc or exc.__class__.__name__)
             if self.connected.is_set():
                 backoff = 0.25  # a session that streamed was a good one: start the backoff over
+                refused = 0
             self.connected.clear()
             if self._closing or not self.reconnect:
                 break

@@ -99,8 +99,9 @@ def _write_failed(path, exc: OSError) -> HanimError:
 async def record_frames(client, out: PartedOutput, *, duration: float | None = None,
                         progress: Callable[[float, int, int, float], None] | None = None) -> int:
     """Write every frame ``client`` receives (the datagram as the server sent it), every layout and
-    reset, into ``out`` until the client ends or ``duration`` seconds have been recorded; returns the
-    frames written. ``progress(seconds, frames, bytes, loss %)`` is called twice a second.
+    reset, into ``out`` until the client ends or ``duration`` seconds have been recorded (counted from the
+    first frame; when none has come ``duration`` seconds after the start, the time is up all the same:
+    no server, or one that sends nothing, never holds a recorder for ever); returns the frames written. ``progress(seconds, frames, bytes, loss %)`` is called twice a second.
 
     A :class:`~hanim_tools.mutup.client.MutupClient` hands each datagram over as it arrives
     (``on_raw``), undecoded and unqueued; any other client (a NATS subscriber) goes through its frames."""
@@ -149,14 +150,25 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
             if done.is_set():
                 break
 
+    async def clock() -> None:
+        began = time.monotonic()
+        while True:
+            await asyncio.sleep(0.1)
+            first = state["start"]
+            if time.monotonic() - (began if first is None else first) >= duration:
+                done.set()
+                return
+
     if hasattr(client, "on_raw"):
         client.on_raw = take
     task = asyncio.ensure_future(consume())
     stop = asyncio.ensure_future(done.wait())
+    timer = asyncio.ensure_future(clock()) if duration else None
     try:
         await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
     finally:
         stop.cancel()
+        await cancel_and_wait(timer)
         await cancel_and_wait(task)  # what ended the client (an error of its own) is raised here
     if state["error"] is not None:
         where, exc = state["error"]
