@@ -89,10 +89,11 @@ def fit_rows(seeds: int) -> list[str]:
 def _fit(samples: RawSamples, rec, reset_at: float) -> tuple[float, float]:
     """hanim-calibrate --body-out's pipeline on in-memory samples: VQF offline, Andy's body, the fit."""
     from hanim_tools.motion.body import Body
+    from hanim_tools.motion.root import RootOptions
 
     q, speed, force = fuse(samples, rec.calibration, "vqf-offline")
     default = BodyDescription().offsets()
-    body = Body(ANDY15_NAMES, ANDY15_PARENTS, default, rate=rec.rate_hz)
+    body = Body(ANDY15_NAMES, ANDY15_PARENTS, default, rate=rec.rate_hz, root_options=RootOptions(rolling=False))
     r = int(reset_at * rec.rate_hz)
     body.reset(q[r])
     world, contact = [], []

@@ -5,11 +5,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import logging
 from pathlib import Path
 
-import numpy as np
 
 from hanim_tools import files
 from hanim_tools.cli.common import (
@@ -30,6 +28,7 @@ from hanim_tools.errors import HanimError
 from hanim_tools.marg import sim
 from hanim_tools.marg.calibration import Calibration, dumps
 from hanim_tools.marg.sender import UdpSender, run_simulation
+from hanim_tools.recording.load import load_motion
 from hanim_tools.skeleton import ANDY15_NAMES
 
 __all__ = ["parser", "main"]
@@ -78,8 +77,9 @@ def parser() -> argparse.ArgumentParser:
         epilog="Example: hanim-sim --motion arm-raise --out truth.npz",
     )
     p.add_argument("--motion", default="arm-raise",
-                   help="still, arm-raise, walk, fast, calibration, or a .npz/.json file of per-joint "
-                   "rotations over time (default arm-raise)")
+                   help=f"a built-in motion ({', '.join(sim.MOTIONS)}), captured motion (.bvh: retargeted onto the "
+                   "simulated performer, each foot's contact found from its height and speed), or a .npz/.json file "
+                   "of per-joint rotations over time (default arm-raise)")
     p.add_argument("--duration", type=positive, help="seconds to simulate (default: the motion's own length)")
     p.add_argument("--hold", type=nonnegative, default=0.0, metavar="S",
                    help="stand in the motion's first pose for S seconds before it starts (time for a reset "
@@ -113,22 +113,6 @@ def parser() -> argparse.ArgumentParser:
     add_body(p, "the simulated performer's")
     add_common(p)
     return p
-
-
-def load_motion(spec: str, body=None):
-    """A built-in motion (on a performer of ``body``'s proportions, default Andy's) or a motion file."""
-    if spec in sim.MOTIONS:
-        return sim.builtin_motion(spec, None if body is None else body.offsets())
-    path = Path(spec)
-    if not path.exists():
-        raise HanimError(f"{spec}: no such motion (built in: {', '.join(sim.MOTIONS)}) and no such file")
-    try:
-        if path.suffix == ".npz":
-            with np.load(io.BytesIO(files.read_bytes(path, "motion"))) as data:
-                return sim.motion_from_file({k: data[k] for k in data.files}, path.name)
-        return sim.motion_from_file(json.loads(files.read_text(path, "motion")), path.name)
-    except (OSError, ValueError) as exc:
-        raise HanimError(f"{spec}: cannot read the motion: {exc}") from exc
 
 
 def _write_truth(args: argparse.Namespace, motion, model, duration: float) -> None:

@@ -42,6 +42,7 @@ __all__ = [
     "MOTIONS",
     "builtin_motion",
     "motion_from_file",
+    "smoothstep",
     "simulate",
     "udp_datagrams",
     "FIELD_UT",
@@ -94,10 +95,13 @@ class Motion:
     contact: Callable[[np.ndarray], np.ndarray] | None = None
 
 
-def _smooth(x: np.ndarray) -> np.ndarray:
+def smoothstep(x: np.ndarray) -> np.ndarray:
     """0 -> 1 smoothly (C2) for x in [0, 1], clamped outside."""
     x = np.clip(x, 0.0, 1.0)
     return x * x * x * (x * (6 * x - 15) + 10)
+
+
+_smooth = smoothstep
 
 
 def _rot(axis, angle: np.ndarray) -> np.ndarray:

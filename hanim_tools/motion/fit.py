@@ -84,7 +84,8 @@ def fit_legs(world: np.ndarray, pelvis_force: np.ndarray, stance: np.ndarray, *,
     the default pose's (only directions of the thigh and shank are used, and the hip and sole as they
     are); ``soles`` (k, 3) the sole's points in the foot's frame, from the ankle. ``window`` seconds:
     the derivative filter's length; ``margin`` samples (at least half the filter's window) left out at
-    each end of a stance and around each change of pivot (heel to ball).
+    each end of a stance and around each change of pivot (heel to ball). The stance wanted is of planted
+    feet (:class:`~.root.RootOptions` ``rolling=False``), whose pivot is one of the sole's points.
 
     Two stages. An orientation estimator's inclination correction bends the horizontal specific force:
     it tilts a little with every acceleration and so takes a share of it for gravity (VQF: a few per

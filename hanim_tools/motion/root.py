@@ -53,6 +53,13 @@ class RootOptions:
     lift: float = 0.06  # m: a foot this far above the other's lowest point does not stand
     velocity_tau: float = 0.3  # s: how fast the vertical velocity is drawn to the chain's (with an accelerometer)
     velocity_window: int = 7  # frames of the root's height fitted (a parabola) for the take-off velocity, without
+    roll: float = 0.003  # m: a standing foot's contact point this much lower than its anchor takes the anchor
+    coast: float = 0.4  # s: with no foot standing (and no flight), the root keeps its pace this long
+    strike_gap: float = 0.03  # m: with none standing, a foot this much lower than the other lands at once
+    handover: float = 0.02  # m: the other foot this much lower than the one standing takes the weight
+    strike_speed: float = 2.5  # m/s: ... and moving slower than this over the floor
+    rolling: bool = True  # the rules for real feet (above); False: a foot stands only while it keeps still
+    # (the leg fit wants planted feet, whose pivot is a sole point: motion.fit)
 
 
 def fk_positions(parents, offsets: np.ndarray, world: np.ndarray) -> np.ndarray:
@@ -103,6 +110,8 @@ class RootTracker:
         self._places: list = [deque(maxlen=self.options.speed_window + 1) for _ in self._feet]
         self._standing_set: tuple = ()
         self._clock = 0.0
+        self._coasting = 0.0  # seconds with no foot standing and no flight
+        self._walked = False  # the root's last pace came from standing feet
 
     @property
     def contact(self) -> list[bool]:
@@ -134,10 +143,31 @@ class RootTracker:
         high = heights - floor > o.lift
         # 1. Standing feet that lift: turning, accelerating, raised, or moving against another standing foot
         # (of two, the one that turns and accelerates more is the one that moves).
+        # A foot that turns while it is the only one standing rolls (heel strike to flat, heel off to the
+        # ball): it carries the root until another lands, its anchor passing to the point it rolls onto.
+        # The pelvis in free fall lifts every foot (a run's flight, a jump).
+        carried = sum(f.stance for f in feet) if o.rolling else 2
+        handed = -1  # the foot the weight passed to this frame
+        falling = o.rolling and pelvis_force is not None and pelvis_force < o.free_fall
         for k, f in enumerate(feet):
-            if f.stance and (w[k] > o.moving_rate or a[k] > 2 * o.still_force or high[k]):
+            if f.stance and (falling or high[k] or (carried > 1 and (w[k] > o.moving_rate or a[k] > 2 * o.still_force))):
                 f.stance, f.anchor, f.still = False, None, 0
         standing = [k for k, f in enumerate(feet) if f.stance]
+        if o.rolling and len(standing) == 1 and len(feet) > 1 and not falling:
+            # the weight passes: the other foot came lower than the standing one's contact (a heel that strikes
+            # as the trailing foot leaves on its toes), which no foot on the floor allows
+            k = standing[0]
+            j = int(np.argmin(heights))
+            if j != k and heights[k] - heights[j] > o.handover:
+                feet[k].stance, feet[k].anchor, feet[k].still = False, None, 0
+                standing = []
+                handed = j
+        for k in standing if o.rolling else ():
+            f = feet[k]
+            if lowest[k] != f.anchor_point and contacts[k][lowest[k], 1] < contacts[k][f.anchor_point, 1] - o.roll:
+                # rolled onto another contact point: it is on the floor now, where the anchored one put it
+                f.anchor = f.anchor + (contacts[k][lowest[k]] - contacts[k][f.anchor_point]) * np.array([1, 0, 1])
+                f.anchor_point = lowest[k]
         if len(standing) >= 2 and self._prev_low is not None:
             k, j = standing[:2]
             apart = (low[k] - low[j]) - (self._prev_low[k] - self._prev_low[j])
@@ -166,14 +196,22 @@ class RootTracker:
                 continue
             speed = np.nan
             past = self._places[k]
-            if standing and past:
+            if past:
                 p0, t0 = past[0]
                 d = (root + low[k]) - p0
                 speed = float(np.hypot(d[0], d[2])) / (self._clock + dt - t0)
+            placed = speed if standing else np.nan  # placed by a standing foot: a still foot shows it
             calm = w[k] < o.still_rate and a[k] < o.still_force and not high[k] and (
-                np.isnan(speed) or speed < o.still_speed)
+                np.isnan(placed) or placed < o.still_speed)
             f.still = f.still + 1 if calm else 0
-            if f.still >= 2:
+            # With nothing standing and nothing flying, the clearly lowest foot takes the weight at once, where
+            # it is: a real heel strikes and rolls (turning fast) for a tenth of a second before it calms.
+            # (and slow over the floor, the root going on at its pace: a foot swinging through a run's flight
+            # is the lower one too)
+            struck = (o.rolling and not standing and not falling and len(feet) > 1
+                      and heights[k] == floor and (np.sort(heights)[1] - floor > o.strike_gap or k == handed)
+                      and (np.isnan(speed) or speed < o.strike_speed))
+            if f.still >= 2 or struck:
                 f.stance = True
                 f.since = self._clock
                 f.anchor_point = lowest[k]
@@ -198,9 +236,19 @@ class RootTracker:
             root = root + step
             root[1] = max(root[1], -floor)  # never under the floor
         else:
+            # between one foot's lift and the next one's landing (a real heel strike rolls before it calms)
+            # the body goes on as it went, for up to ``coast`` seconds, then stops: the root stood still here,
+            # and a captured walk came out a third short
+            self._coasting += dt
+            if o.rolling and self._coasting <= o.coast and self._walked:
+                root[0] += self.velocity[0] * dt
+                root[2] += self.velocity[2] * dt
             root[1] = -floor
             self.flying = False
-        if not self.flying:
+        if standing or self.flying:
+            self._coasting = 0.0
+            self._walked = bool(standing)  # a pace to keep comes from feet, not from a flight
+        if not self.flying and (standing or self._coasting > o.coast):
             self.velocity = (root - self._prev_root) / dt
         if lift is not None:
             if self._vz is None or self.flying:
@@ -251,6 +299,7 @@ class RootTracker:
         self.root = self.rest.copy()
         self._prev_root = self.root.copy()
         self.velocity = np.zeros(3)
+        self._coasting = 0.0
         self._vz = self._up = None
         for f in self._feet:
             f.stance, f.anchor, f.still = False, None, 0

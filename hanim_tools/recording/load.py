@@ -17,7 +17,8 @@ from hanim_tools.motion.clip import Clip
 from hanim_tools.motion.proportions import BodyDescription
 from hanim_tools.recording.mcap_io import clip_of, kind_of, read
 
-__all__ = ["load_clip", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh"]
+__all__ = ["load_clip", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
+           "read_mapping"]
 
 log = logging.getLogger(__name__)
 
@@ -128,3 +129,119 @@ def _raw(path: str, o: RawOptions) -> Clip:
     from hanim_tools.recording.raw import raw_clip
 
     return raw_clip(path, o.calibration, estimator=o.estimator, reset_at=o.reset_at, body=o.body, rate=o.rate)
+
+
+def load_motion(spec: str, body: BodyDescription | None = None, bvh: BvhOptions | None = None):
+    """What the simulator plays (a :class:`hanim_tools.marg.sim.Motion`): a built-in motion or a motion file
+    (per-joint rotations as .npz or JSON, or captured motion as BVH: :func:`captured_motion`), on a
+    performer of ``body``'s proportions (default Andy's)."""
+    import json
+    from pathlib import Path
+
+    from hanim_tools.marg import sim
+
+    offsets = None if body is None else body.offsets()
+    if spec in sim.MOTIONS:
+        return sim.builtin_motion(spec, offsets)
+    path = Path(spec)
+    if not path.exists():
+        raise HanimError(f"{spec}: no such motion (built in: {', '.join(sim.MOTIONS)}) and no such file")
+    with files.open_binary(path, "motion") as f:
+        head = f.read(64)
+    if looks_like_bvh(head):
+        return captured_motion(path, offsets, bvh)
+    try:
+        if path.suffix == ".npz":
+            with np.load(io.BytesIO(files.read_bytes(path, "motion"))) as data:
+                return sim.motion_from_file({k: data[k] for k in data.files}, path.name)
+        return sim.motion_from_file(json.loads(files.read_text(path, "motion")), path.name)
+    except (OSError, ValueError, RecursionError) as exc:
+        raise HanimError(f"{spec}: cannot read the motion: {exc}") from exc
+
+
+STAND, BLEND = 1.0, 1.0  # seconds a captured motion starts with: the default pose, then the way into the clip
+
+
+SMOOTH_HZ = 6.0
+
+
+def captured_motion(path, offsets=None, bvh: BvhOptions | None = None, *, stand: float = STAND,
+                    blend: float = BLEND, smooth_hz: float | None = SMOOTH_HZ):
+    """Captured motion (BVH) as the simulator's motion: retargeted onto the 15-joint skeleton of ``offsets``
+    (the simulated performer's proportions; default Andy's), slerped between the capture's frames, the
+    root's path scaled by leg length and set on the floor the feet stand on, each foot's contact found from
+    its height and speed (:func:`hanim_tools.motion.retarget.foot_contacts`).
+
+    A capture starts wherever its take does (mid-stride), and a reset needs the default pose: the motion
+    first stands ``stand`` seconds in the default pose where the clip starts, then turns into the clip's
+    first pose over ``blend`` seconds (no foot counted as standing then: the feet move), then plays it."""
+    from hanim_tools import quat
+    from hanim_tools.marg import sim
+    from hanim_tools.motion.retarget import foot_contacts, lock_feet, pose_of, retarget, skeleton_target
+    from hanim_tools.skeleton import ANDY15_OFFSETS, sole_points
+
+    o = bvh or BvhOptions()
+    off = np.array(ANDY15_OFFSETS if offsets is None else offsets, dtype=float)
+    tgt = skeleton_target(off)
+    clip, report = retarget(read_bvh(str(path)), tgt, mapping=o.mapping, unit=o.unit, reference=o.reference)
+    o.report = report
+    name = files.display_name(path)
+    for line in report.lines():
+        log.info("%s: %s", name, line)
+    W, P = pose_of(clip, tgt)
+    contact, floor = foot_contacts(W, P, tgt, sole_points(off), clip.rate)
+    root = lock_feet(W, P, tgt, sole_points(off), contact) - tgt.places[0] - np.array([0.0, floor, 0.0])
+    rots = clip.rotations.copy()
+    # The performer starts where every simulated motion does: at the room's origin, facing +z (the take's
+    # own place and heading in its studio mean nothing to a body reset in the room).
+    fwd = quat.rotate(rots[0, 0], np.array([0.0, 0.0, 1.0]))
+    turn = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), -float(np.arctan2(fwd[0], fwd[2])))
+    rots[:, 0] = quat.multiply(turn, rots[:, 0])
+    root = quat.rotate(turn, root - np.array([root[0, 0], 0.0, root[0, 2]]))
+    t = clip.times
+    if clip.frames < 2:
+        t, rots, root, contact = (np.array([0.0, 1.0]), np.repeat(rots, 2, 0), np.repeat(root, 2, 0),
+                                  np.repeat(contact, 2, 0))
+    lead = stand + blend
+    standing = np.array([root[0, 0], 0.0, root[0, 2]])  # the default pose's root, where the clip begins
+    J = rots.shape[1]
+    # Cubic splines through the frames (the quaternions' components made continuous in sign, then
+    # normalised): the sensors' rates and accelerations are derivatives of the motion, and slerp's corners
+    # at each captured frame gave the accelerometers spikes of tens of m/s² 30 times a second.
+    # Before that, a zero-phase low-pass at SMOOTH_HZ, as biomechanics filters marker data: the capture's
+    # jitter, differentiated twice, gave the pelvis "free falls" in a walk.
+    from scipy.interpolate import CubicSpline
+    from scipy.signal import butter, filtfilt
+
+    q = rots.copy()
+    for i in range(1, len(q)):
+        flip = np.sum(q[i] * q[i - 1], axis=-1) < 0
+        q[i, flip] = -q[i, flip]
+    flat = q.reshape(len(t), -1)
+    if smooth_hz and clip.rate > 2.5 * smooth_hz and len(t) > 15:
+        b, a = butter(2, smooth_hz / (0.5 * clip.rate))
+        flat = filtfilt(b, a, flat, axis=0)
+        root = filtfilt(b, a, root, axis=0)
+    rot_spline = CubicSpline(t, flat, axis=0, bc_type="natural")
+    root_spline = CubicSpline(t, root, axis=0, bc_type="natural")
+
+    def fn(tq: np.ndarray):
+        tq = np.asarray(tq, dtype=float)
+        c = np.clip(tq - lead, t[0], t[-1])
+        local = quat.normalize(rot_spline(c).reshape(len(tq), J, 4))
+        place = root_spline(c)
+        w = sim.smoothstep((tq - stand) / blend) if blend > 0 else (tq >= stand).astype(float)
+        early = tq < lead
+        if early.any():
+            local[early] = quat.slerp(np.broadcast_to(quat.identity(), (int(early.sum()), J, 4)), local[early],
+                                      np.broadcast_to(w[early, None], (int(early.sum()), J)))
+            place[early] = standing + (place[early] - standing) * w[early, None]
+        return local, place
+
+    def contacts(tq: np.ndarray) -> np.ndarray:
+        tq = np.asarray(tq, dtype=float)
+        out = contact[np.clip(np.rint((tq - lead) * clip.rate).astype(int), 0, len(t) - 1)]
+        out[tq < lead] = (tq < stand)[tq < lead, None]
+        return out
+
+    return sim.Motion(name, float(lead + t[-1] - t[0]), fn, off, contacts)

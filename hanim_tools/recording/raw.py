@@ -156,7 +156,7 @@ class RawBody:
 
 def solve_raw(path: str, calibration: Calibration | None = None, *, estimator: str = "vqf-offline",
               reset_at: float | None = None, body: BodyDescription | None = None, smoothing: float = 0.0,
-              rate: float | None = None) -> RawBody:
+              rate: float | None = None, root_options=None) -> RawBody:
     """A raw recording fused by ``estimator`` and solved by a body of ``body``'s proportions, with a full
     reset at ``reset_at`` seconds (default: the end of the first second in which every sensor keeps
     still, the default pose)."""
@@ -174,7 +174,8 @@ def solve_raw(path: str, calibration: Calibration | None = None, *, estimator: s
             raise HanimError(f"--reset-at {reset_at:g} s is outside the recording (0 to "
                              f"{(samples.instants - 1) / fs:.2f} s)")
     desc = body or BodyDescription()
-    b = Body(ANDY15_NAMES, ANDY15_PARENTS, desc.offsets(), rate=fs, filter=FilterParams(smoothing))
+    b = Body(ANDY15_NAMES, ANDY15_PARENTS, desc.offsets(), rate=fs, filter=FilterParams(smoothing),
+             root_options=root_options)
     live = samples.present.any(axis=0)
     b.reset(quats[r], live)
     n = samples.instants - r
@@ -207,9 +208,12 @@ def fit_body(path: str, calibration: Calibration | None = None, *, estimator: st
     (:func:`hanim_tools.motion.fit.fit_legs`): (their body description, the fit). ``body`` gives the
     height and the lengths to start from (default Andy's)."""
     from hanim_tools.motion.fit import fit_legs
+    from hanim_tools.motion.root import RootOptions
 
     desc = body or BodyDescription()
-    got = solve_raw(path, calibration, estimator=estimator, reset_at=reset_at, body=desc, rate=rate)
+    # planted feet: the fit's equations hold where a sole point keeps still
+    got = solve_raw(path, calibration, estimator=estimator, reset_at=reset_at, body=desc, rate=rate,
+                    root_options=RootOptions(rolling=False))
     off = desc.offsets()
     j = {n: k for k, n in enumerate(ANDY15_NAMES)}
     legs = [(j[f"{s}_hip"], j[f"{s}_knee"], j[f"{s}_ankle"]) for s in ("l", "r")]
