@@ -26,6 +26,7 @@ from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip, export_to
 from hanim_tools.motion.export.skeleton import BONE_NAMES, REST_POSES
 from hanim_tools.motion.bvh_reader import UNITS
+from hanim_tools.recording.imu import AXES, ImuOptions
 from hanim_tools.recording.load import BvhOptions, RawOptions, load_clip, read_mapping
 from hanim_tools.recording.raw import RAW_ESTIMATORS
 
@@ -63,7 +64,8 @@ def parser() -> argparse.ArgumentParser:
     bvh.add_argument("--bvh-rest", default="auto", metavar="auto|rest|FRAME",
                      help="the source pose aligned with the humanoid's default pose: its rest pose, a frame number, "
                      "or auto (default: the rest pose when it is a person's, else the frame nearest the humanoid's)")
-    bvh.add_argument("--report", action="store_true", help="print which joints were matched, dropped and inferred")
+    bvh.add_argument("--report", action="store_true", help="print which joints were matched, dropped and inferred "
+                     "(BVH), or how each device's fused orientation compares with its own (IMU logs)")
     p.add_argument("--rate", type=rate_hz, help="resample to this rate in Hz (default: the recording's)")
     p.add_argument("--start", type=float, help="from this many seconds into the recording")
     p.add_argument("--end", type=float, help="up to this many seconds into the recording")
@@ -87,6 +89,12 @@ def parser() -> argparse.ArgumentParser:
                      help="when the performer stood in the default pose (the full reset), seconds into the "
                      "recording (default: the end of the first second in which every sensor keeps still)")
     add_body(raw, "the performer's")
+    imu = p.add_argument_group("IMU logs (an x-io log folder, or the generic IMU CSV of docs/recording.md)")
+    imu.add_argument("--sensor-map", action="append", default=[], metavar="DEVICE=JOINT|FILE",
+                     help="put a device (by its name or serial) on a joint (repeatable), or a JSON file of them; "
+                     "by default a device's name says its joint (\"Left Upper Leg\" -> l_hip)")
+    imu.add_argument("--forward", choices=sorted(AXES), default="-z",
+                     help="the pelvis sensor's axis that points forward (default -z, as x-io's examples wear it)")
     add_common(p)
     return p
 
@@ -98,16 +106,20 @@ def _export(args) -> int:
     t0 = time.perf_counter()
     raw = RawOptions(calibration_of(args.calibration), args.estimator, args.reset_at, body_of(args))
     bvh = BvhOptions(unit=args.bvh_unit, mapping=mapping, reference=_reference(args.bvh_rest))
+    imu = ImuOptions(mapping=read_mapping(args.sensor_map), reset_at=args.reset_at, forward=args.forward,
+                     estimator=args.estimator if args.estimator != "quest" else "vqf-offline", body=body_of(args))
     # On a terminal, a line says which stage a long export is in and for how long (none with -q or piped).
     with Progress(["humanoid", "read", "write"], enabled=not args.quiet) as bar:
         bar.step("humanoid")
         h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
         bar.step("read")
-        clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated, raw=raw, onto=h, bvh=bvh)
+        clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated, raw=raw, onto=h, bvh=bvh,
+                         imu=imu)
         if bvh.report is not None:
             mapping = {}  # the retargeting has put the clip on the humanoid's joints
-            if args.report:
-                print("\n".join(bvh.report.lines()), flush=True)
+        for report in (bvh.report, imu.report):
+            if report is not None and args.report:
+                print("\n".join(report.lines()), flush=True)
         options = ExportOptions(rate=args.rate, start=args.start, end=args.end, tolerance_deg=args.tolerance,
                                 unit=args.unit, x3d_version=args.x3d_version, mapping=mapping, rest=args.rest,
                                 names=args.names)

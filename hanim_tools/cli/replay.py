@@ -20,7 +20,8 @@ from hanim_tools.errors import HanimError
 from hanim_tools.mutup.events import MAX_NAME
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
 from hanim_tools.recording.mcap_io import kind_of, read, read_sensors
-from hanim_tools.recording.replay import ReplaySource, send_sensor_datagrams
+from hanim_tools.recording.imu import is_imu_log
+from hanim_tools.recording.replay import ReplaySource, recording_of_clip, send_sensor_datagrams
 
 __all__ = ["parser", "main"]
 
@@ -32,11 +33,13 @@ def parser() -> argparse.ArgumentParser:
         prog="hanim-replay",
         description="Play a frame recording (hanim-record's .mcap) back as a server: MUTUP clients "
         "(hanim-stream, the viewer, another hanim-record) get its frames and resets at the pace they were "
-        "recorded, as from a live hanim-serve, with no sensors at all.",
+        "recorded, as from a live hanim-serve, with no sensors at all. Captured motion (.bvh, retargeted onto "
+        "Andy), an IMU log (an x-io folder, the generic .csv) or hanim-sim's truth (.npz) is served the same way.",
         epilog="Example: hanim-replay session.mcap --port 7000 --loop",
     )
     p.add_argument("input", help="a recording (.mcap): of frames (served to clients) or of raw sensor "
-                   "datagrams (sent to a hanim-serve's sensor ports: --sensor-port)")
+                   "datagrams (sent to a hanim-serve's sensor ports: --sensor-port); or motion to serve as frames: "
+                   ".bvh, an IMU log, .npz")
     p.add_argument("--to", default="127.0.0.1", help="raw recordings: the host of the hanim-serve (default 127.0.0.1)")
     p.add_argument("--sensor-port", type=int, default=8000,
                    help="raw recordings: its first sensor port (default 8000)")
@@ -63,15 +66,33 @@ async def _replay_sensors(args) -> int:
     return EXIT_OK
 
 
+def _is_mcap(path: str) -> bool:
+    from hanim_tools import files
+    from hanim_tools.recording.load import MCAP_MAGIC
+
+    with files.open_binary(path, "recording") as f:
+        return f.read(8) == MCAP_MAGIC
+
+
 def _shown_name(path: str) -> str:
     """The recording's file name as the welcome says it (printable, at most MAX_NAME characters)."""
     return "".join(c for c in Path(path).name if c.isprintable())[:MAX_NAME]
 
 
+def _motion_recording(path: str):
+    """Captured motion, an IMU log or hanim-sim's truth as the frames a replay serves (on Andy's joints)."""
+    from hanim_tools.recording.load import load_clip
+
+    return recording_of_clip(load_clip(path), _shown_name(path))
+
+
 async def _replay(args) -> int:
-    if kind_of(args.input) == "sensors":
+    if is_imu_log(args.input) or not _is_mcap(args.input):
+        rec = await asyncio.to_thread(_motion_recording, args.input)
+    elif kind_of(args.input) == "sensors":
         return await _replay_sensors(args)
-    rec = read(args.input)
+    else:
+        rec = read(args.input)
     if not rec.frames:
         raise HanimError(f"{args.input}: the recording holds no frames")
     source = ReplaySource(rec, speed=args.speed, start=args.start, end=args.end, loop=args.loop)

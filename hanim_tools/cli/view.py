@@ -17,6 +17,7 @@ from hanim_tools.cli.common import (
 from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
+from hanim_tools.recording.imu import is_imu_log
 from hanim_tools.recording.load import load_clip
 from hanim_tools.viewer.playback import Playback
 from hanim_tools.viewer.server import ViewerServer, load_model
@@ -41,7 +42,7 @@ async def start_viewer(model_path: str | None, mode: str, args, on_message=None,
     return viewer
 
 
-MOTION_FILES = (".mcap", ".npz", ".bvh")
+MOTION_FILES = (".mcap", ".npz", ".bvh", ".csv")
 
 
 def _onto(humanoid: str | None, path: str):
@@ -59,8 +60,8 @@ def parser() -> argparse.ArgumentParser:
         epilog="Example: hanim-view Andy.x3d   (then open the printed URL)",
     )
     p.add_argument("file", nargs="?", help="the humanoid: .x3d, or .wrl converted on the fly (default the bundled "
-                   "Andy); or a recording (.mcap), captured motion (.bvh, retargeted) or hanim-sim ground truth (.npz) "
-                   "to play on a timeline")
+                   "Andy); or a recording (.mcap), captured motion (.bvh, retargeted), an IMU log (an x-io folder, the "
+                   "generic .csv) or hanim-sim ground truth (.npz) to play on a timeline")
     p.add_argument("--humanoid", metavar="FILE", help="with a recording or a BVH file: the humanoid to play it on "
                    "(default Andy)")
     add_http(p)
@@ -69,11 +70,12 @@ def parser() -> argparse.ArgumentParser:
 
 
 async def _view(args) -> int:
-    if args.file and Path(args.file).suffix.lower() in MOTION_FILES:
+    if args.file and (Path(args.file).suffix.lower() in MOTION_FILES or is_imu_log(args.file)):
         # A recording: the page shows the humanoid at once; the server reads the motion meanwhile and plays it
         # to the page, which drives the timeline.
         path = args.file
-        files.open_binary(path, "recording").close()  # one line now if it cannot be read at all
+        if not is_imu_log(path):
+            files.open_binary(path, "recording").close()  # one line now if it cannot be read at all
         viewer = await start_viewer(args.humanoid, "playback", args, title=Path(path).stem)
         playback = Playback(viewer)
         loading = asyncio.ensure_future(playback.load(lambda: load_clip(path, onto=_onto(args.humanoid, path))))

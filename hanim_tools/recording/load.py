@@ -79,17 +79,25 @@ def read_bvh(path: str):
 
 
 def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = False,
-              raw: RawOptions | None = None, onto=None, bvh: BvhOptions | None = None) -> Clip:
+              raw: RawOptions | None = None, onto=None, bvh: BvhOptions | None = None, imu=None) -> Clip:
     """A recording (of one performer: ``performer``, default the first), a raw sensor recording, captured
     motion (BVH) or a ground truth file as a clip, told apart by their first bytes (never by the
     extension); a frame recording's frames before its first full reset are left out unless
     ``uncalibrated``; a raw one is fused and solved as ``raw`` says; a BVH file is retargeted onto the
-    humanoid ``onto`` (a rebased humanoid in the local layout; default the bundled Andy) as ``bvh`` says."""
-    with files.open_binary(path, "recording") as f:
-        head = f.read(64)
+    humanoid ``onto`` (a rebased humanoid in the local layout; default the bundled Andy) as ``bvh`` says; a
+    log of commercial IMUs (an x-io folder, the generic IMU CSV: :mod:`hanim_tools.recording.imu`) is
+    fused and solved as ``imu`` (:class:`~hanim_tools.recording.imu.ImuOptions`) says."""
+    from hanim_tools.recording.imu import imu_clip, is_imu_log, looks_like_imu_csv
+
     raw = raw or RawOptions()
+    if is_imu_log(path):
+        return imu_clip(path, imu or _imu_from(raw))
+    with files.open_binary(path, "recording") as f:
+        head = f.read(256)
     if looks_like_bvh(head):
         return _bvh(path, onto, bvh or BvhOptions())
+    if looks_like_imu_csv(head):
+        return imu_clip(path, imu or _imu_from(raw))
     head = head[:8]
     if head == MCAP_MAGIC:
         if kind_of(path) == "sensors":
@@ -109,6 +117,13 @@ def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = F
     except NoSamples:
         raise HanimError(f"{path}: neither an MCAP recording, hanim-sim ground truth (.npz) nor a raw MARG "
                          "byte stream") from None
+
+
+def _imu_from(raw: RawOptions):
+    from hanim_tools.recording.imu import ImuOptions
+
+    estimator = raw.estimator if raw.estimator in ("vqf-offline", "vqf") else "vqf-offline"
+    return ImuOptions(reset_at=raw.reset_at, estimator=estimator, body=raw.body, rate=raw.rate)
 
 
 def _bvh(path: str, onto, o: BvhOptions) -> Clip:

@@ -24,8 +24,8 @@ from hanim_tools.motion.clip import Clip
 from hanim_tools.motion.proportions import BodyDescription
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS, sole_points
 
-__all__ = ["NoSamples", "RawSamples", "RawBody", "raw_samples", "fuse", "still_instant", "solve_raw", "raw_clip", "fit_body",
-           "RAW_ESTIMATORS"]
+__all__ = ["NoSamples", "RawSamples", "RawBody", "raw_samples", "fuse", "still_instant", "solve_raw", "solve_fused",
+           "raw_clip", "fit_body", "RAW_ESTIMATORS"]
 
 log = logging.getLogger(__name__)
 
@@ -173,12 +173,23 @@ def solve_raw(path: str, calibration: Calibration | None = None, *, estimator: s
         if not 0 <= r < samples.instants:
             raise HanimError(f"--reset-at {reset_at:g} s is outside the recording (0 to "
                              f"{(samples.instants - 1) / fs:.2f} s)")
+    got = solve_fused(quats, samples.present, speed, force, fs, r, body, smoothing=smoothing,
+                      root_options=root_options)
+    log.info("%s: %d instants at %g Hz fused by %s, reset at %.2f s", path, samples.instants, fs, estimator, r / fs)
+    return got
+
+
+def solve_fused(quats: np.ndarray, present: np.ndarray, speed: np.ndarray, force: np.ndarray, fs: float, r: int,
+                body: BodyDescription | None = None, *, smoothing: float = 0.0, root_options=None) -> RawBody:
+    """Fused sensors (orientations (N, 15, 4) ENU, which are there (N, 15), angular speeds (N, 15), specific
+    forces in the earth frame (N, 15, 3)) solved by a body of ``body``'s proportions with a full reset at
+    instant ``r``, from it on."""
     desc = body or BodyDescription()
     b = Body(ANDY15_NAMES, ANDY15_PARENTS, desc.offsets(), rate=fs, filter=FilterParams(smoothing),
              root_options=root_options)
-    live = samples.present.any(axis=0)
+    live = present.any(axis=0)
     b.reset(quats[r], live)
-    n = samples.instants - r
+    n = len(quats) - r
     J = len(ANDY15_NAMES)
     world, local = np.empty((n, J, 4)), np.empty((n, J, 4))
     root, contact = np.empty((n, 3)), np.zeros((n, 2), dtype=bool)
@@ -186,7 +197,6 @@ def solve_raw(path: str, calibration: Calibration | None = None, *, estimator: s
         k = r + i
         pose = b.solve(quats[k], live, 1.0 / fs, speed[k], force[k])
         world[i], local[i], root[i], contact[i] = pose.world, pose.local, pose.root, pose.contact
-    log.info("%s: %d instants at %g Hz fused by %s, reset at %.2f s", path, samples.instants, fs, estimator, r / fs)
     return RawBody(world, local, root, contact, b.earth_to_world(force[r:, 0]), fs, r, b)
 
 

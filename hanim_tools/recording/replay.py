@@ -21,7 +21,7 @@ from hanim_tools.errors import HanimError
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.recording.mcap_io import Recording, SensorRecording, sample_times
 
-__all__ = ["ReplaySource", "send_sensor_datagrams", "window"]
+__all__ = ["recording_of_clip", "ReplaySource", "send_sensor_datagrams", "window"]
 
 log = logging.getLogger(__name__)
 
@@ -134,3 +134,31 @@ async def send_sensor_datagrams(rec: SensorRecording, host: str, base_port: int,
     finally:
         sock.close()
     return sent, errors
+
+
+def recording_of_clip(clip, name: str = "") -> Recording:
+    """A clip on the 15 joints (a BVH file retargeted onto Andy, an IMU log, hanim-sim's truth) as a frame
+    recording a replay serves: one calibrated frame per sample carrying the pose, its counter the sample's
+    number at the clip's rate, the performer's body (its rest root) in the layout."""
+    from hanim_tools.mutup.events import BodyShape, Layout
+    from hanim_tools.recording.table import FrameTable
+    from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_OFFSETS
+
+    if list(clip.names) != list(ANDY15_NAMES):
+        raise HanimError(f"{name or 'the clip'}: a replay serves the 15 joints of the thesis's skeleton; this clip "
+                         f"has {len(clip.names)} ({', '.join(clip.names[:4])}...)")
+    offsets = np.array(ANDY15_OFFSETS, dtype=float)
+    rest = np.zeros(3) if clip.rest_root is None else np.asarray(clip.rest_root, dtype=float)
+    offsets[0] = rest
+    layout = Layout(tuple(clip.names), tuple(clip.parents), rate=float(clip.rate), estimator="",
+                    calibrated=True, bodies=(("default", BodyShape(1.75, (), tuple(map(tuple, offsets)))),),
+                    replay=name)
+    table = FrameTable(len(clip.names), sensors=False)
+    status = np.zeros(len(clip.names), dtype=np.uint8)
+    t0 = time.time_ns()
+    for i in range(clip.frames):
+        root = rest + (clip.translation[i] if clip.translation is not None else 0.0)
+        data = D.encode_frame(i, i, (t0 // 1000) + int(clip.times[i] * 1e6), None, status,
+                              local=clip.rotations[i], root=root, calibrated=True)
+        table.append(data, t0 + int(clip.times[i] * 1e9))
+    return Recording(layout, table)
