@@ -598,3 +598,69 @@ def test_a_page_that_never_answers_does_not_hold_hanim_view_on_ctrl_c():
     finally:
         stop(view)
     assert rc == 0 and took < 3.0, took
+
+
+@pytest.mark.browser
+@pytest.mark.parametrize("humanoid", ["andy", "nancy"])
+def test_hanim_view_plays_a_captured_clip_on_andy_and_nancy(tmp_path, humanoid):
+    """hanim-view on a captured BVH clip (retargeted onto the humanoid the page shows): at set times the
+    page's joints are the retargeted clip's, and the screenshot shows the humanoid (HANIM_SCREENSHOT_DIR
+    keeps it for looking at)."""
+    from hanim_tools import files, quat
+    from hanim_tools.humanoid.rebase import RebaseOptions, rebase
+    from hanim_tools.motion.clip import angle_between
+    from hanim_tools.recording.load import load_clip
+
+    from .helpers import NANCY, SHARED
+
+    clip_path = SHARED / "data" / "motion" / "bandai" / "dataset-2_raise-up-left-hand_normal_001.bvh"
+    if not clip_path.exists() or (humanoid == "nancy" and not NANCY.exists()):
+        pytest.skip("../shared's captured clips (and Nancy) are absent")
+    model = str(NANCY) if humanoid == "nancy" else None
+    h = rebase(files.read_humanoid(model or files.bundled_model()), RebaseOptions(layout="local"))
+    clip = load_clip(str(clip_path), onto=h)
+    http = free_ports(1)
+    cmd = ["hanim-view", str(clip_path), "--http-port", str(http)] + (["--humanoid", model] if model else [])
+    view = start(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        with playwright() as pw:
+            browser, page, console = open_viewer(pw, wait_url(view))
+            page.wait_for_function("window.hanimViewer.timeline !== undefined", timeout=30000)
+            frames = page.evaluate("window.hanimViewer.timeline.frames")
+            got = {}
+            joint = "l_shoulder"
+            k = clip.names.index(joint)
+            for t in (0.0, 1.0, 1.5):
+                page.evaluate(f"window.hanimViewer.timeline.setTime({t})")
+                page.wait_for_function(f"Math.abs(window.hanimViewer.timeline.t - {t}) < 1e-6", timeout=5000)
+                # the server's frame of that time reaches the page a moment after: read until it shows (5 s)
+                want = clip.rotations[int(np.searchsorted(clip.times, t + 1e-9, side="right") - 1), k]
+                deadline = time.monotonic() + 5
+                while True:
+                    got[t] = page.evaluate(f"""async () => {{
+                        await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
+                        return window.hanimViewer.rotationOf('{joint}');
+                    }}""")
+                    q = quat.from_axis_angle(np.array(got[t][:3], dtype=float), float(got[t][3]))
+                    if angle_between(q, want) < 2e-4 or time.monotonic() > deadline:
+                        break
+                if t == 1.0:
+                    shot = page.screenshot()  # the arm raised
+            browser.close()
+    finally:
+        stop(view)
+    assert frames == clip.frames
+    for t, r in got.items():
+        q = quat.from_axis_angle(np.array(r[:3], dtype=float), float(r[3]))
+        i = int(np.searchsorted(clip.times, t + 1e-9, side="right") - 1)
+        best = int(np.argmin(angle_between(q, clip.rotations[:, k])))
+        assert angle_between(q, clip.rotations[i, k]) < 2e-4, (t, i, best)
+    # the arm raised at 1 s (the shoulder turned 1.66 rad), lowered again by 1.5 s
+    assert float(got[1.0][3]) > 1.5 and float(got[1.5][3]) < 0.6 and float(got[0.0][3]) < 0.4
+    picture = png_array(shot)
+    assert picture.std() > 5  # a humanoid drawn, not a blank canvas
+    keep = os.environ.get("HANIM_SCREENSHOT_DIR")
+    if keep:
+        (__import__("pathlib").Path(keep) / f"bvh_{humanoid}.png").write_bytes(shot)
+    # (Nancy's file names image textures that are not beside it: their 404s are not the page's errors)
+    assert [c for c in console if c[0] == "pageerror" or (c[0] == "error" and "404" not in c[1])] == []
