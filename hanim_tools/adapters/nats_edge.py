@@ -17,6 +17,7 @@ import logging
 import time
 
 
+from hanim_tools import jsonin
 from hanim_tools.adapters import cancel_and_wait
 from hanim_tools.adapters.nats_trust import Bucket, Complaints, Signer
 from hanim_tools.adapters.natsbus import NatsOptions, connect, fetch_layout, parse_event, subjects
@@ -201,7 +202,7 @@ async def _ask_reset(nc, subject: str, kind: str, by: str, signer: Signer | None
     data = json.dumps({"type": "reset", "kind": kind, "by": by}).encode()
     try:
         reply = await nc.request(subject, data, timeout=1.0, headers=signer.headers(subject, data) if signer else None)
-        answer = json.loads(reply.data) if 0 < len(reply.data) < 4096 else None
+        answer = jsonin.loads(reply.data) if 0 < len(reply.data) < 4096 else None
         if isinstance(answer, dict) and answer.get("ok") is False:
             log.warning("%s refused by the origin: %s", what, str(answer.get("error", ""))[:200])
     except Exception as exc:  # noqa: BLE001 - the origin is away: say so, do not fail the client

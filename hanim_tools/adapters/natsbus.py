@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import nats
 
+from hanim_tools import jsonin
 from hanim_tools.adapters import cancel_and_wait
 from hanim_tools.adapters.nats_trust import Bucket, Complaints, Signer
 from hanim_tools.errors import HanimError, RemoteProtocolError
@@ -287,7 +288,7 @@ class Publisher:
                 self.refused("requests over the rate refused", now, f"one per {self._server.cfg.reset_interval:g} s")
                 return await answer(msg, b'{"ok":false,"error":"rate limited"}')
             try:
-                req = json.loads(msg.data)
+                req = jsonin.loads(msg.data)
                 kind, by = req.get("kind", "full"), str(req.get("by", "nats"))[:E.MAX_NAME]
                 if req.get("type") != "reset" or kind not in E.RESET_KINDS:
                     raise ValueError("expected {type: reset, kind: full|yaw|mounting}")
@@ -305,7 +306,7 @@ def parse_event(data: bytes) -> dict | None:
     if len(data) > 65536:
         return None
     try:
-        ev = json.loads(data)
+        ev = jsonin.loads(data)
     except (ValueError, RecursionError):
         return None
     return ev if isinstance(ev, dict) and isinstance(ev.get("type"), str) else None
@@ -322,7 +323,7 @@ async def fetch_layout(nc, prefix: str, performer: str, timeout: float = 3.0, si
     try:
         msg = await nc.request(subj["layout"], b"", timeout=1.0)
         if trusted(msg):
-            return E.Layout.from_json(json.loads(msg.data))
+            return E.Layout.from_json(jsonin.loads(msg.data))
         log.warning("NATS: a layout reply for %s not signed with the origin's key: ignored", performer)
     except (RemoteProtocolError, ValueError, RecursionError, TypeError) as exc:
         raise HanimError(f"NATS: the layout of {performer} is not usable: {exc}") from None

@@ -37,6 +37,7 @@ import struct
 from dataclasses import dataclass
 
 
+from hanim_tools import jsonin
 from hanim_tools.errors import HanimError
 
 __all__ = [
@@ -247,7 +248,7 @@ def parse_tracker_id(text: str) -> TrackerId:
 def load_assignments(text: str, source: str = "trackers file") -> dict[TrackerId, str]:
     """A tracker file: ``{"trackers": [{"tracker": "AA:BB:CC:DD:EE:FF/0", "joint": "l_elbow"}, ...]}``."""
     try:
-        doc = json.loads(text)
+        doc = jsonin.loads(text)
         rows = doc["trackers"]
         if not isinstance(rows, list):
             raise TypeError

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 # would only cost start-up (a third of the CPU of a small conversion). Set before numpy is imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+from hanim_tools import jsonin
 from hanim_tools import __version__, files  # noqa: E402
 from hanim_tools.cli.common import (  # noqa: E402
     EXIT_OK,
@@ -103,7 +103,7 @@ def read_pose(path: str) -> dict:
     """A pose file: JSON {joint name: [x, y, z, angle]} (SFRotation, radians)."""
 
     try:
-        data = json.loads(read_text(path, "pose"))
+        data = jsonin.loads(read_text(path, "pose"))
     except ValueError as exc:
         raise HanimError(f"{path}: the pose is not JSON: {exc}") from exc
     if not isinstance(data, dict):

@@ -15,6 +15,7 @@ from typing import Any
 
 from lxml import etree
 
+from hanim_tools import jsonin
 from hanim_tools.errors import X3DInputError
 from hanim_tools.exchange.vrml_reader import MAX_DEPTH
 from hanim_tools.exchange.x3d_fields import quote
@@ -124,7 +125,7 @@ def _json_element(parent: etree._Element, tag: str, body: Any, container: str | 
 def json_to_xml(text: str, filename: str = "<x3dj>") -> bytes:
     """An X3D JSON document as X3D XML bytes, for the XML reader."""
     try:
-        doc = json.loads(text)
+        doc = jsonin.loads(text)
     except json.JSONDecodeError as exc:
         raise X3DInputError(f"{filename}:{exc.lineno}:{exc.colno}: not valid JSON: {exc.msg}") from None
     except ValueError as exc:  # an integer past Python's digit limit

@@ -27,7 +27,6 @@ joints, never over vertices.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import tomllib
 from dataclasses import dataclass, field
@@ -35,6 +34,7 @@ from typing import Literal
 
 import numpy as np
 
+from hanim_tools import jsonin
 from hanim_tools import scene
 from hanim_tools.errors import RebaseError
 from hanim_tools.humanoid.model import Humanoid, Joint, Segment, baked
@@ -91,7 +91,7 @@ def load_rig(text: str, filename: str = "<rig>") -> dict[str, tuple[float, float
         skull = 0.05
     """
     try:
-        data = json.loads(text) if filename.endswith(".json") else tomllib.loads(text)
+        data = jsonin.loads(text) if filename.endswith(".json") else tomllib.loads(text)
     except (ValueError, tomllib.TOMLDecodeError) as exc:
         raise RebaseError(f"{filename}: cannot read rig file: {exc}") from exc
     table = data.get("ratios")

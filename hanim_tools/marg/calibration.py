@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hanim_tools import jsonin
 from hanim_tools.errors import CalibrationError
 from hanim_tools.marg.frames import Decoder
 
@@ -268,7 +269,7 @@ def dumps(cal: Calibration) -> str:
 def loads(text: str, where: str = "<calibration>") -> Calibration:
     """Parse a calibration file; raises :class:`CalibrationError` with what is wrong."""
     try:
-        data = json.loads(text)
+        data = jsonin.loads(text)
     except ValueError as exc:
         raise CalibrationError(f"{where}: not JSON: {exc}") from exc
     if not isinstance(data, dict) or data.get("format") != FORMAT:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hanim_tools import jsonin
 from hanim_tools.errors import HanimError
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_OFFSETS
 
@@ -96,7 +97,7 @@ class BodyDescription:
     @classmethod
     def loads(cls, text: str, where: str = "body description") -> BodyDescription:
         try:
-            data = json.loads(text)
+            data = jsonin.loads(text)
         except (ValueError, RecursionError) as exc:
             raise HanimError(f"{where}: not JSON: {exc}") from None
         return cls.from_json(data, where)

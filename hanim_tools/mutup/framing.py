@@ -10,6 +10,7 @@ import json
 import re
 import struct
 
+from hanim_tools import jsonin
 from hanim_tools.errors import LocalProtocolError, RemoteProtocolError
 
 __all__ = ["MAX_CONTROL", "encode_control", "ControlDecoder", "auth_digest", "shown", "printable", "unprintable"]
@@ -66,7 +67,7 @@ class ControlDecoder:
             body = bytes(self._buf[2:2 + n])
             del self._buf[:2 + n]
             try:
-                msg = json.loads(body.decode("utf-8"))
+                msg = jsonin.loads(body.decode("utf-8"))
             except (UnicodeDecodeError, ValueError) as exc:
                 raise RemoteProtocolError(f"control message is not JSON: {exc}") from exc
             except RecursionError:

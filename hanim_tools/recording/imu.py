@@ -11,7 +11,6 @@ while they stand.
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hanim_tools import jsonin
 from hanim_tools import files, quat
 from hanim_tools.errors import HanimError
 from hanim_tools.marg.estimators import estimate_orientation
@@ -67,7 +67,7 @@ def _device(folder: Path) -> DeviceLog:
     command = folder / "Command.json"
     if command.is_file():  # the name the device was given, where the folder's differs
         try:
-            for item in json.loads(files.read_text(command, "IMU log", 1 << 20)):
+            for item in jsonin.loads(files.read_text(command, "IMU log", 1 << 20)):
                 ping = item.get("ping") if isinstance(item, dict) else None
                 if isinstance(ping, dict) and isinstance(ping.get("sn"), str):
                     d.serial = d.serial or ping["sn"][:32]

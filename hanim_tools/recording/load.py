@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hanim_tools import jsonin
 from hanim_tools import files
 from hanim_tools.errors import HanimError
 from hanim_tools.marg.calibration import Calibration
@@ -51,7 +52,6 @@ class BvhOptions:
 def read_mapping(items: list[str]) -> dict[str, str]:
     """``--map`` values as one mapping of humanoid joints to a clip's: ``JOINT=CLIP_JOINT`` pairs, or JSON
     files of an object of them."""
-    import json
 
     out: dict[str, str] = {}
     for item in items:
@@ -63,7 +63,7 @@ def read_mapping(items: list[str]) -> dict[str, str]:
             continue
         text = files.read_text(item, "joint map", limit=1 << 20)
         try:
-            data = json.loads(text)
+            data = jsonin.loads(text)
         except (ValueError, RecursionError) as exc:
             raise HanimError(f"{item}: not a JSON joint map: {exc}") from None
         if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
@@ -150,7 +150,6 @@ def load_motion(spec: str, body: BodyDescription | None = None, bvh: BvhOptions 
     """What the simulator plays (a :class:`hanim_tools.marg.sim.Motion`): a built-in motion or a motion file
     (per-joint rotations as .npz or JSON, or captured motion as BVH: :func:`captured_motion`), on a
     performer of ``body``'s proportions (default Andy's)."""
-    import json
     from pathlib import Path
 
     from hanim_tools.marg import sim
@@ -169,7 +168,7 @@ def load_motion(spec: str, body: BodyDescription | None = None, bvh: BvhOptions 
         if path.suffix == ".npz":
             with np.load(io.BytesIO(files.read_bytes(path, "motion"))) as data:
                 return sim.motion_from_file({k: data[k] for k in data.files}, path.name)
-        return sim.motion_from_file(json.loads(files.read_text(path, "motion")), path.name)
+        return sim.motion_from_file(jsonin.loads(files.read_text(path, "motion")), path.name)
     except (OSError, ValueError, RecursionError) as exc:
         raise HanimError(f"{spec}: cannot read the motion: {exc}") from exc
 

@@ -29,6 +29,7 @@ from typing import BinaryIO
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from hanim_tools import jsonin
 from hanim_tools import files
 from hanim_tools.errors import HanimError, RemoteProtocolError
 from hanim_tools.motion.body import PoseSolver
@@ -172,7 +173,7 @@ def _messages(path: str | Path):
 
 def _json(data: bytes, what: str, path):
     try:
-        return json.loads(data)
+        return jsonin.loads(data)
     except (ValueError, RecursionError):
         raise HanimError(f"{path}: its {what} is not JSON (or nests too deep)") from None
 
@@ -295,7 +296,7 @@ def read(path: str | Path, *, sensors: bool = True) -> Recording:
 def _reset(data: bytes) -> ResetNotice | None:
     """A recorded reset (an older recording's names no performer: its one performer's); None if it is not one."""
     try:
-        msg = json.loads(data)
+        msg = jsonin.loads(data)
         return ResetNotice.from_json(msg) if isinstance(msg, dict) else None
     except (ValueError, RecursionError, RemoteProtocolError, TypeError, OverflowError):
         return None

@@ -9,9 +9,9 @@ writers, so any MCAP reader takes the result.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
+from hanim_tools import jsonin
 from hanim_tools import files
 from hanim_tools.errors import HanimError
 from hanim_tools.recording.mcap_io import (
@@ -40,7 +40,7 @@ def repair(src: str | Path, dst: str | Path) -> tuple[int, str | None]:
             if writer is None:
                 if e.topic == SENSORS_TOPIC:
                     try:
-                        setup = json.loads(e.data)
+                        setup = jsonin.loads(e.data)
                         writer = SensorRecorder(out, setup)
                     except (ValueError, TypeError, KeyError) as exc:
                         raise HanimError(f"{src}: its sensor set-up is not readable ({exc})") from None

@@ -27,6 +27,7 @@ from websockets.asyncio.server import serve
 from websockets.datastructures import Headers
 from websockets.http11 import Response
 
+from hanim_tools import jsonin
 from hanim_tools import files
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange import x3d_writer as x3d
@@ -258,7 +259,7 @@ class ViewerServer:
                     log.info("a page sent %d requests too fast; they were dropped", dropped)
                     dropped = 0
                 try:
-                    msg = json.loads(text)
+                    msg = jsonin.loads(text)
                 except (ValueError, RecursionError):
                     continue
                 if isinstance(msg, dict) and self.on_message is not None:
