@@ -270,8 +270,29 @@ def atomic_writer(path: str | Path) -> Iterator[BinaryIO]:
     It is a temporary file beside the target, synced and renamed over it at
     the end (keeping the target's permissions); on any error it is removed and
     the target is untouched. Errors of the file system are one clear HanimError.
+    A path that names no regular file (a FIFO, a device, a terminal) is written into directly, never
+    replaced; a symlink to a file keeps the link and replaces the file it names.
     """
     target = Path(path)
+    try:
+        st = os.stat(target)  # through symlinks: what the path names
+    except OSError:
+        st = None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        if stat.S_ISDIR(st.st_mode):
+            raise HanimError(f"{path}: is a folder; give a file name")
+        # a FIFO, a device, a terminal: written into as it is (never replaced: renaming over /dev/full as root
+        # once made it a regular file)
+        if _cancelled.is_set():
+            raise KeyboardInterrupt
+        try:
+            with open(target, "wb") as f:
+                yield f
+        except OSError as exc:
+            raise HanimError(f"{path}: cannot write: {exc.strerror or exc}") from exc
+        return
+    if target.is_symlink():
+        target = Path(os.path.realpath(target))  # the link stays; the file it names is written
     # The name is chosen before the file exists, so that a Ctrl-C at any moment after it is made (inside
     # mkstemp, before its name came back, left a .part file once) is cleaned up by the finally below.
     tmp: str | None = str(target.parent / f".{target.name}.{secrets.token_hex(6)}.part")

@@ -572,3 +572,62 @@ def test_a_flood_of_silent_connections_does_not_keep_a_real_client_out():
     assert len(got) >= 5 and joined < 2.0, (joined, rate)
     # it was a flood: hundreds of connections a second, far past the 64 places of the pre-login pool
     assert rate > 100 and stats.pending_evicted + stats.busy > 500, (rate, stats)
+
+
+def test_writing_never_replaces_what_is_not_a_regular_file(tmp_path):
+    """Issue 31, item 1: the atomic writer renamed its temporary file over FIFOs, devices and symlinks
+    (as root, hanim-record --repair X -o /dev/full turned /dev/full into a 230 KB file). A FIFO or device is
+    written into; a symlink keeps pointing where it did; /dev/full is one line, and stays a device."""
+    import os
+    import stat
+    import threading
+
+    from hanim_tools import files
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got = []
+    def read() -> None:
+        with open(fifo, "rb") as fh:
+            got.append(fh.read())
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    with files.atomic_writer(fifo) as f:
+        f.write(b"through the pipe")
+    reader.join(10)
+    assert got == [b"through the pipe"] and stat.S_ISFIFO(os.stat(fifo).st_mode)
+    real = tmp_path / "real.x3d"
+    real.write_bytes(b"old")
+    link = tmp_path / "link.x3d"
+    link.symlink_to(real)
+    files.write_bytes(link, b"new")
+    assert link.is_symlink() and real.read_bytes() == b"new"
+    if os.path.exists("/dev/full"):
+        with pytest.raises(HanimError, match="^/dev/full: cannot write: No space left on device$"):
+            files.write_bytes("/dev/full", b"x" * 100_000)
+        assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
+    with pytest.raises(HanimError, match="is a folder"):
+        files.write_bytes(tmp_path, b"x")
+
+
+def test_a_raw_recorder_on_a_port_in_use_leaves_its_output_as_it_was(tmp_path):
+    """Issue 31, item 8: hanim-record --sensor-port on a port in use exited 2 after it had replaced the -o
+    file (502 KB became 2.1 KB). The ports are bound first; the message names them."""
+    import socket
+
+    from .helpers import free_ports
+
+    base = free_ports(1)
+    out = tmp_path / "raw.mcap"
+    out.write_bytes(b"precious" * 1000)
+    hold = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        hold.bind(("0.0.0.0", base))
+        r = subprocess.run([str(BIN / "hanim-record"), "--sensor-port", str(base), "--layout", "frame", "-o", str(out),
+                            "--duration", "1"], capture_output=True, text=True, timeout=60)
+    finally:
+        hold.close()
+    assert r.returncode == 2, r.stderr
+    assert f"cannot listen on the sensor ports 0.0.0.0:{base}:" in r.stderr
+    assert out.read_bytes() == b"precious" * 1000

@@ -96,8 +96,13 @@ async def _record(args) -> int:
 
 async def _record_sensors(args) -> int:
     """Every datagram that reaches the sensor ports, with its arrival time (raw recording)."""
-    f = files.create_binary(args.output, "recording")
-    capture = SensorCapture(f, layout=args.layout, base_port=args.sensor_port, sensors=args.sensors,
+    opened: list = []
+
+    def open_output():
+        opened.append(files.create_binary(args.output, "recording"))
+        return opened[0]
+
+    capture = SensorCapture(open_output, layout=args.layout, base_port=args.sensor_port, sensors=args.sensors,
                             bind=args.sensor_bind, sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"))
     try:
         capture.start()
@@ -121,7 +126,8 @@ async def _record_sensors(args) -> int:
     finally:
         capture.finish()
         try:
-            f.close()
+            for f in opened:
+                f.close()
         except OSError as exc:
             capture.failed = capture.failed or exc
     if capture.failed is not None:

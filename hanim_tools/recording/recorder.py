@@ -178,7 +178,9 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
 
 class SensorCapture:
     """Every datagram that reaches the sensor ports, with its arrival time (a raw recording): ``ports``
-    ports from ``base_port`` on ``bind``, from the allowed ``sources`` (addresses or networks)."""
+    ports from ``base_port`` on ``bind``, from the allowed ``sources`` (addresses or networks). ``out`` is
+    the file, or a function that opens it, called once the ports are bound: a port in use then leaves the
+    output as it was (it replaced a 502 KB recording with a 2.1 KB one before saying so)."""
 
     def __init__(self, out, *, layout: str, base_port: int, sensors: int = 15, bind: str = "0.0.0.0",
                  sources=("127.0.0.1", "::1"), rate: float = 100.0) -> None:
@@ -186,8 +188,10 @@ class SensorCapture:
         self.base_port = base_port
         self.bind = bind
         self.sources = SourceFilter(sources)
-        self.rec = SensorRecorder(out, {"layout": layout, "ports": self.ports, "base_port": base_port,
-                                        "sensors": sensors, "rate": rate})
+        self._out = out
+        self._setup = {"layout": layout, "ports": self.ports, "base_port": base_port, "sensors": sensors,
+                       "rate": rate}
+        self.rec: SensorRecorder | None = None if callable(out) else SensorRecorder(out, self._setup)
         self.rejected = 0
         self.failed: OSError | None = None  # the write that failed (a full disk)
         self.on_failure = None  # called once when a write fails
@@ -203,7 +207,15 @@ class SensorCapture:
                 self._loop.add_reader(sock.fileno(), self._readable, sock, k)
         except OSError as exc:
             self.close()
-            raise HanimError(f"cannot listen on the sensor ports: {exc.strerror or exc}") from exc
+            last = self.base_port + self.ports - 1
+            ports = f"{self.base_port}" if last == self.base_port else f"{self.base_port}-{last}"
+            raise HanimError(f"cannot listen on the sensor ports {self.bind}:{ports}: {exc.strerror or exc}") from exc
+        if self.rec is None:
+            try:
+                self.rec = SensorRecorder(self._out(), self._setup)
+            except BaseException:
+                self.close()
+                raise
 
     def _readable(self, sock: socket.socket, k: int) -> None:
         drain(sock, lambda data, addr: self._datagram(k, data, addr))
@@ -224,7 +236,7 @@ class SensorCapture:
 
     @property
     def datagrams(self) -> int:
-        return self.rec.datagrams
+        return 0 if self.rec is None else self.rec.datagrams
 
     def close(self) -> None:
         for sock in self._socks:
@@ -235,6 +247,8 @@ class SensorCapture:
 
     def finish(self) -> None:
         self.close()
+        if self.rec is None:
+            return
         try:
             self.rec.finish()
         except OSError as exc:
