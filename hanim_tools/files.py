@@ -41,7 +41,7 @@ from hanim_tools.humanoid.extract import from_scene
 __all__ = [
     "read_bytes", "open_binary", "create_binary", "read_text", "decode", "read_humanoid", "read_scene", "write_bytes", "write_humanoid", "output_format",
     "READERS", "WRITERS", "MAX_DECOMPRESSED", "bundled_model", "atomic_writer",
-    "display_name", "cancel_writes", "writes_cancelled",
+    "display_name", "cancel_writes", "writes_cancelled", "read_config",
 ]
 
 log = logging.getLogger(__name__)
@@ -146,6 +146,25 @@ def create_binary(path: str | Path, what: str = "") -> BinaryIO:
 def read_text(path: str | Path, what: str = "", limit: int | None = None) -> str:
     """A file's text: read, decompressed (at most ``limit`` bytes, default MAX_DECOMPRESSED) and decoded."""
     return decode(read_bytes(path, what, limit), _display(path), limit)
+
+
+CONFIG_LIMIT = 16 * 1024 * 1024
+
+
+def read_config(path: str | Path, what: str) -> str:
+    """A settings file's text (a body, a calibration, a tracker table): a regular file of at most 16 MiB.
+    A FIFO or a device is refused at once, in one line (one named by ``--body`` held hanim-serve for ever,
+    waiting for a writer that never came)."""
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        raise HanimError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from exc
+    if not stat.S_ISREG(st.st_mode):
+        raise HanimError(f"{path}: the {what} must be a regular file (this is a "
+                         f"{'folder' if stat.S_ISDIR(st.st_mode) else 'FIFO, device or socket'})")
+    if st.st_size > CONFIG_LIMIT:
+        raise HanimError(f"{path}: the {what} is {st.st_size} bytes; at most {CONFIG_LIMIT} are read")
+    return read_text(path, what, CONFIG_LIMIT)
 
 
 def display_name(path: str | Path) -> str:

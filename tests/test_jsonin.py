@@ -40,3 +40,33 @@ def test_a_body_or_calibration_file_with_one_is_one_line(tmp_path, value):
                 ["hanim-export", str(tmp_path / "nothing.npz"), "-o", str(tmp_path / "x.bvh"), "--body", str(body)]):
         r = subprocess.run([str(BIN / cmd[0]), *cmd[1:]], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "1e308", "-1"])
+def test_reset_at_must_be_a_time(tmp_path, value):
+    """Issue 31, item 11: --reset-at nan, inf or 1e308 in hanim-export and hanim-calibrate was a ValueError
+    or OverflowError traceback."""
+    for cmd in ("hanim-export", "hanim-calibrate"):
+        args = [str(tmp_path / "x.raw"), "--reset-at", value] + (["-o", str(tmp_path / "x.bvh")]
+                                                                 if cmd == "hanim-export" else [])
+        r = subprocess.run([str(BIN / cmd), *args], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "Traceback" not in r.stderr and "--reset-at" in r.stderr, r.stderr
+
+
+def test_a_settings_file_that_is_a_fifo_or_nested_too_deep_is_one_line(tmp_path):
+    """Issue 31, item 11: --body naming a FIFO held hanim-serve for ever; a deeply nested --calibration was
+    a RecursionError."""
+    import os
+
+    fifo = tmp_path / "body.json"
+    os.mkfifo(fifo)
+    deep = tmp_path / "cal.json"
+    deep.write_text("[" * 200_000 + "]" * 200_000)
+    for cmd in (["hanim-serve", "--body", str(fifo), "--port", "1"], ["hanim-sim", "--no-send", "--body", str(fifo)],
+                ["hanim-serve", "--calibration", str(deep), "--port", "1"],
+                ["hanim-export", str(deep), "-o", str(tmp_path / "o.bvh"), "--calibration", str(deep)]):
+        r = subprocess.run([str(BIN / cmd[0]), *cmd[1:]], capture_output=True, text=True, timeout=30)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, (cmd, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        if str(fifo) in cmd:
+            assert "must be a regular file" in r.stderr

@@ -100,7 +100,8 @@ def test_hanim_export_shows_its_stages_on_a_terminal(tmp_path):
     assert subprocess.run([str(BIN / "hanim-sim"), "--duration", "2", "--no-send", "--out", str(truth), "-q"]).returncode == 0
     code, shown = _on_a_terminal([str(BIN / "hanim-export"), str(truth), "-o", str(tmp_path / "a.bvh")])
     text = shown.decode()
-    assert code == 0 and "1/3 read" in text and "3/3 write" in text, text
+    # the humanoid first: captured motion (BVH) is retargeted onto it as it is read
+    assert code == 0 and "1/3 humanoid" in text and "2/3 read" in text and "3/3 write" in text, text
 
 
 def test_a_long_truth_file_is_the_simulation_a_minute_at_a_time(tmp_path):

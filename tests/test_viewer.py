@@ -263,6 +263,26 @@ def test_x_ite_loads_every_converted_corpus_humanoid(tmp_path):
     assert problems == {}
 
 
+def _rotation_at(page, t: float, joint: str, want, timeout: float = 10.0):
+    """Set the page's timeline to ``t`` and read the joint's rotation (x, y, z, angle) once it shows the
+    server's frame of that time (``want``, w x y z), which reaches the page a moment after the timeline
+    moves; the last reading after ``timeout`` seconds otherwise (the caller's assert then says so)."""
+    from hanim_tools import quat
+    from hanim_tools.motion.clip import angle_between
+
+    page.evaluate(f"window.hanimViewer.timeline.setTime({t})")
+    page.wait_for_function(f"Math.abs(window.hanimViewer.timeline.t - {t}) < 1e-6", timeout=5000)
+    deadline = time.monotonic() + timeout
+    while True:
+        r = page.evaluate(f"""async () => {{
+            await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
+            return window.hanimViewer.rotationOf('{joint}');
+        }}""")
+        q = quat.from_axis_angle(np.array(r[:3], dtype=float), float(r[3]))
+        if angle_between(q, want) < 2e-4 or time.monotonic() > deadline:
+            return r
+
+
 @pytest.mark.browser
 def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
     """hanim-view on hanim-sim ground truth: the page shows a timeline; setting a time puts the joints
@@ -283,14 +303,10 @@ def test_hanim_view_plays_a_recording_on_its_timeline(tmp_path):
             page.wait_for_function("window.hanimViewer.timeline !== undefined", timeout=20000)
             tl = page.evaluate("({d: window.hanimViewer.timeline.duration, n: window.hanimViewer.timeline.frames})")
             got = {}
+            k = clip.names.index("l_shoulder")
             for t in (0.5, 1.2, 2.0):
                 # Set the time: the server sends the frame of that time, the page shows it; read the joint.
-                page.evaluate(f"window.hanimViewer.timeline.setTime({t})")
-                page.wait_for_function(f"Math.abs(window.hanimViewer.timeline.t - {t}) < 1e-6", timeout=5000)
-                got[t] = page.evaluate("""async () => {
-                    await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
-                    return window.hanimViewer.rotationOf('l_shoulder');
-                }""")
+                got[t] = _rotation_at(page, t, "l_shoulder", clip.rotations[int(round(t * clip.rate)), k])
             title = page.text_content("#title")
             visible = page.is_visible("#timeline") and page.is_visible("#scrub") and page.is_visible("#speed")
             # A quarter speed: 2.0 s to the end (3 s) is 4 s of play, time enough to pause on a busy machine.
@@ -631,19 +647,8 @@ def test_hanim_view_plays_a_captured_clip_on_andy_and_nancy(tmp_path, humanoid):
             joint = "l_shoulder"
             k = clip.names.index(joint)
             for t in (0.0, 1.0, 1.5):
-                page.evaluate(f"window.hanimViewer.timeline.setTime({t})")
-                page.wait_for_function(f"Math.abs(window.hanimViewer.timeline.t - {t}) < 1e-6", timeout=5000)
-                # the server's frame of that time reaches the page a moment after: read until it shows (5 s)
                 want = clip.rotations[int(np.searchsorted(clip.times, t + 1e-9, side="right") - 1), k]
-                deadline = time.monotonic() + 5
-                while True:
-                    got[t] = page.evaluate(f"""async () => {{
-                        await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
-                        return window.hanimViewer.rotationOf('{joint}');
-                    }}""")
-                    q = quat.from_axis_angle(np.array(got[t][:3], dtype=float), float(got[t][3]))
-                    if angle_between(q, want) < 2e-4 or time.monotonic() > deadline:
-                        break
+                got[t] = _rotation_at(page, t, joint, want)
                 if t == 1.0:
                     shot = page.screenshot()  # the arm raised
             browser.close()

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from hanim_tools import files
 from hanim_tools.cli.common import (
+    seconds,
     EXIT_OK,
     add_body,
     add_common,
@@ -44,7 +45,7 @@ def parser() -> argparse.ArgumentParser:
                       "second standing still in the default pose) and write the body description")
     body.add_argument("--calibration", metavar="FILE.json",
                       help="with --body-out: the sensors' calibration (default nominal)")
-    body.add_argument("--reset-at", type=float, metavar="S",
+    body.add_argument("--reset-at", type=seconds, metavar="S",
                       help="with --body-out: when the performer stood in the default pose (default: the first "
                       "still second)")
     add_body(body, "with --body-out: the performer's")

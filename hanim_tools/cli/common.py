@@ -15,7 +15,7 @@ from hanim_tools import __version__, files
 from hanim_tools.cli.progress import LineHandler, Progress
 from hanim_tools.errors import HanimError
 
-__all__ = ["EXIT_OK", "EXIT_USAGE", "run_command", "setup_logging", "add_common", "Progress", "stop_processes",
+__all__ = ["seconds", "EXIT_OK", "EXIT_USAGE", "run_command", "setup_logging", "add_common", "Progress", "stop_processes",
            "verbosity"]
 
 EXIT_OK, EXIT_USAGE = 0, 2
@@ -112,8 +112,7 @@ def body_of(args):
     if args.body:
         from hanim_tools import files
 
-        desc = BodyDescription.loads(files.read_bytes(args.body, "body description").decode("utf-8", "replace"),
-                                     args.body)
+        desc = BodyDescription.loads(files.read_config(args.body, "body description"), args.body)
         if args.height is not None:
             desc = BodyDescription(args.height, desc.lengths)
         return desc
@@ -129,7 +128,7 @@ def calibration_of(path: str | None):
     from hanim_tools import files
     from hanim_tools.marg.calibration import loads
 
-    return loads(files.read_text(path, "calibration"), path)
+    return loads(files.read_config(path, "calibration"), path)
 
 
 def _number(text: str, kind, low: float, low_ok: bool, high: float = float("inf")):
@@ -141,6 +140,12 @@ def _number(text: str, kind, low: float, low_ok: bool, high: float = float("inf"
         bound = f"{'at least' if low_ok else 'more than'} {low:g}" + (f" and at most {high:g}" if high != float("inf") else "")
         raise argparse.ArgumentTypeError(f"{text} is out of range: it must be {bound}")
     return value
+
+
+def seconds(text: str) -> float:
+    """argparse type: a time into a recording, in seconds: 0 or more, finite (nan, inf and 1e308 were
+    tracebacks)."""
+    return _number(text, float, 0.0, True, 1e7)
 
 
 def positive(text: str) -> float:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from hanim_tools import files
 from hanim_tools.cli.common import (
+    seconds,
     EXIT_OK,
     Progress,
     add_body,
@@ -85,7 +86,7 @@ def parser() -> argparse.ArgumentParser:
                      help="how the sensors are fused: vqf-offline (default: VQF looking ahead, as only a recording "
                      "allows), vqf (the live server's) or quest (the thesis's)")
     raw.add_argument("--calibration", metavar="FILE.json", help="the sensors' calibration (default nominal)")
-    raw.add_argument("--reset-at", type=float, metavar="S",
+    raw.add_argument("--reset-at", type=seconds, metavar="S",
                      help="when the performer stood in the default pose (the full reset), seconds into the "
                      "recording (default: the end of the first second in which every sensor keeps still)")
     add_body(raw, "the performer's")

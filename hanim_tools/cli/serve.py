@@ -142,7 +142,7 @@ def _bodies(args):
     own: dict = {}
     for item in args.body:
         name, sep, path = item.rpartition("=")
-        desc = BodyDescription.loads(files.read_text(path, "body description"), path)
+        desc = BodyDescription.loads(files.read_config(path, "body description"), path)
         if args.height is not None and not sep:
             desc = BodyDescription(args.height, desc.lengths)
         if sep:
@@ -213,7 +213,7 @@ async def _serve(args) -> int:
     if trackers:
         assignments = None
         if args.trackers and Path(args.trackers).exists():
-            assignments = load_assignments(files.read_text(args.trackers, "trackers file"), args.trackers)
+            assignments = load_assignments(files.read_config(args.trackers, "trackers file"), args.trackers)
         sources.append(SlimeVRInput(bind=cfg.sensor_bind, port=args.tracker_port, assignments=assignments,
                                     save_path=args.trackers, pin=args.pin_trackers))
     server = MutupServer(cfg, sources)

@@ -191,7 +191,8 @@ def captured_motion(path, offsets=None, bvh: BvhOptions | None = None, *, stand:
     first pose over ``blend`` seconds (no foot counted as standing then: the feet move), then plays it."""
     from hanim_tools import quat
     from hanim_tools.marg import sim
-    from hanim_tools.motion.retarget import foot_contacts, lock_feet, pose_of, retarget, skeleton_target
+    from hanim_tools.motion.feet import foot_contacts, lock_feet
+    from hanim_tools.motion.retarget import pose_of, retarget, skeleton_target
     from hanim_tools.skeleton import ANDY15_OFFSETS, sole_points
 
     o = bvh or BvhOptions()
