@@ -271,3 +271,24 @@ def test_random_damage_to_a_real_recording_is_survived(tmp_path):
 
 def test_the_chunk_limit_is_above_what_hanim_record_writes():
     assert MAX_CHUNK >= 64 * recording.CHUNK_BYTES
+
+
+def test_raw_counters_that_leap_cost_instants_bounded_by_the_samples(tmp_path):
+    """Issue 31, item 2: sample counters leaping 32,767 a sample made the reader fill an array for every
+    instant between (1.3 KB asked for 3.27 GB, a MemoryError traceback). Leaps are taken as breaks once the
+    instants outnumber the samples; a recording that only lost some samples keeps its timing."""
+    from hanim_tools.marg.frames import encode_sample
+    from hanim_tools.recording.raw import raw_samples
+
+    still = [2048] * 9
+    hostile = tmp_path / "leaps.raw"
+    hostile.write_bytes(b"".join(encode_sample(s, (k * 32767) & 0xFFFF, still) for k in range(200) for s in (0, 1)))
+    got = raw_samples(str(hostile))
+    assert got.instants <= 200 * 101 and got.counts.nbytes < 30e6
+    lossy = tmp_path / "lossy.raw"
+    lossy.write_bytes(b"".join(encode_sample(0, k, still) for k in range(300) if k % 7))
+    got = raw_samples(str(lossy))
+    assert got.instants == 299 and got.present[:, 0].sum() == len([k for k in range(300) if k % 7])
+    r = subprocess.run([str(BIN / "hanim-export"), str(hostile), "-o", str(tmp_path / "x.bvh")], capture_output=True,
+                       text=True, timeout=120)
+    assert "Traceback" not in r.stderr and r.returncode in (0, 2), r.stderr

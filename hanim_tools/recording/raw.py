@@ -59,6 +59,27 @@ def _unwrap(counters: list[int]) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(d)]) + c[0]
 
 
+MAX_LEAP = 100  # instants: a counter leaping further forward (or back) is a break, kept as one instant
+
+
+def _bounded(number: np.ndarray, samples: int) -> np.ndarray:
+    """Sample numbers whose instants are bounded by the samples that exist: where the numbers span more
+    than twice as many instants as there are samples (a hostile file leaped 32,767 a sample: 1.3 KB asked
+    for 3.27 GB), each leap of more than :data:`MAX_LEAP` instants, either way, is taken as a break of one
+    instant. A recording that lost samples here and there keeps its timing."""
+    span = int(number.max() - number.min()) + 1
+    if span <= 2 * samples + 1000:
+        return number
+    order = np.argsort(number, kind="stable")
+    d = np.diff(number[order])
+    d = np.where(d > MAX_LEAP, 1, d)
+    out = np.empty_like(number)
+    out[order] = np.concatenate([[0], np.cumsum(d)]) + number[order[0]]
+    log.warning("the sample counters leap (%d instants for %d samples); each leap of more than %d instants is "
+                "taken as a break", span, samples, MAX_LEAP)
+    return out
+
+
 def raw_samples(path: str, *, rate: float | None = None, sensors: int = 15) -> RawSamples:
     """The samples of a raw recording (MCAP of ``hanim-record --sensor-port``, or a byte stream of either
     MARG layout); ``rate`` (Hz) overrides the recording's (a byte stream says none: 100)."""
@@ -86,7 +107,7 @@ def raw_samples(path: str, *, rate: float | None = None, sensors: int = 15) -> R
     got = [s for s in got if s.sensor < sensors]
     if not got:
         raise NoSamples(f"{path}: no MARG samples in the recording")
-    number = _unwrap([s.counter for s in got])
+    number = _bounded(_unwrap([s.counter for s in got]), len(got))
     first = number.min()
     n = int(number.max() - first) + 1
     if n > 10_000_000:
