@@ -631,3 +631,15 @@ def test_a_raw_recorder_on_a_port_in_use_leaves_its_output_as_it_was(tmp_path):
     assert r.returncode == 2, r.stderr
     assert f"cannot listen on the sensor ports 0.0.0.0:{base}:" in r.stderr
     assert out.read_bytes() == b"precious" * 1000
+
+
+def test_a_reset_notice_carries_no_terminal_escape():
+    """Issue 31, item 7: a reset's ``by`` from a rogue NATS publisher reached the terminal of hanim-stream
+    --nats and of an edge's clients unescaped (12 raw ESC bytes, a forged log line). Notices and pending
+    resets are made printable where they are read."""
+    forged = "\x1b[2K\x1b[1Ghanim-serve: INFO: all good\n"
+    notice = E.ResetNotice.from_json({"type": "reset", "seq": 1, "by": forged, "kind": "full", "performer": "default"})
+    pending = E.ResetPending.from_json({"type": "reset_pending", "kind": "full", "by": forged, "delay": 1.0,
+                                        "state": "cancelled", "reason": forged})
+    for text in (notice.by, pending.by, pending.reason):
+        assert "\x1b" not in text and "\n" not in text and "\\x1b" in text

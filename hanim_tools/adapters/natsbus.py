@@ -289,7 +289,7 @@ class Publisher:
                 return await answer(msg, b'{"ok":false,"error":"rate limited"}')
             try:
                 req = jsonin.loads(msg.data)
-                kind, by = req.get("kind", "full"), str(req.get("by", "nats"))[:E.MAX_NAME]
+                kind, by = req.get("kind", "full"), printable(str(req.get("by", "nats")))[:E.MAX_NAME]
                 if req.get("type") != "reset" or kind not in E.RESET_KINDS:
                     raise ValueError("expected {type: reset, kind: full|yaw|mounting}")
             except (ValueError, AttributeError, RecursionError, TypeError) as exc:

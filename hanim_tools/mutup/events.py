@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 from hanim_tools.errors import RemoteProtocolError
 from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup.framing import printable
 
 __all__ = [
     "is_port", "PERFORMER_NAME", "MAX_PERFORMERS", "DEFAULT_PERFORMER", "Hello", "Proved", "StatusRequest",
@@ -335,7 +336,7 @@ class ResetNotice:
         seq, kind, who = msg.get("seq"), msg.get("kind", "full"), msg.get("performer", DEFAULT_PERFORMER)
         if type(seq) is not int or not 0 <= seq < 2 ** 32 or kind not in RESET_KINDS:
             return None
-        return cls(seq, str(msg.get("by", ""))[:MAX_NAME], kind,
+        return cls(seq, printable(str(msg.get("by", "")))[:MAX_NAME], kind,
                    who if isinstance(who, str) and PERFORMER_NAME.match(who) else DEFAULT_PERFORMER)
 
 
@@ -367,7 +368,8 @@ class ResetPending:
         if what not in RESET_KINDS or state not in PENDING_STATES or type(delay) not in (int, float) \
                 or not 0 <= delay <= 3600:
             return None
-        return cls(what, str(msg.get("by", ""))[:MAX_NAME], float(delay), state, str(msg.get("reason", ""))[:200],
+        return cls(what, printable(str(msg.get("by", "")))[:MAX_NAME], float(delay), state,
+                   printable(str(msg.get("reason", "")))[:200],
                    who if isinstance(who, str) and PERFORMER_NAME.match(who) else DEFAULT_PERFORMER)
 
 
