@@ -643,3 +643,37 @@ def test_a_reset_notice_carries_no_terminal_escape():
                                         "state": "cancelled", "reason": forged})
     for text in (notice.by, pending.by, pending.reason):
         assert "\x1b" not in text and "\n" not in text and "\\x1b" in text
+
+
+def test_the_viewer_serves_a_bounded_number_of_pages():
+    """Issue 31, item 10: 1,500 WebSocket pages were all accepted, and an honest page then got 17 frames in
+    2 s instead of 201. Past ``max_pages`` a page is refused (503) before its handshake; one that leaves
+    makes room."""
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
+
+    from hanim_tools.viewer.server import ViewerServer
+
+    async def main():
+        v = ViewerServer(b"<X3D/>", ["a"], False, mode="stream", port=0, max_pages=3)
+        await v.start()
+        base = f"ws://127.0.0.1:{v.port}/ws"
+        origin = f"http://127.0.0.1:{v.port}"
+        pages = [await connect(base, origin=origin) for _ in range(3)]
+        for ws in pages:
+            json.loads(await ws.recv())
+        with pytest.raises(InvalidStatus) as info:
+            async with connect(base, origin=origin):
+                pass
+        refused = info.value.response.status_code
+        await pages[0].close()
+        await until(lambda: len(v.clients) == 2, 5, "the page gone")
+        async with connect(base, origin=origin) as ws:
+            again = json.loads(await ws.recv())["type"]
+        for ws in pages[1:]:
+            await ws.close()
+        await v.close()
+        return refused, again
+
+    refused, again = asyncio.run(main())
+    assert refused == 503 and again == "hello"

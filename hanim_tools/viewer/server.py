@@ -34,7 +34,9 @@ from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.humanoid.model import baked, transform_matrix
 from hanim_tools.humanoid.rebase import rebase
 
-__all__ = ["ViewerServer", "Model", "xite_dir", "load_model", "model_bounds", "model_placement", "frame_message",
+MAX_PAGES = 64
+
+__all__ = ["MAX_PAGES", "ViewerServer", "Model", "xite_dir", "load_model", "model_bounds", "model_placement", "frame_message",
            "XITE_HINT"]
 
 log = logging.getLogger(__name__)
@@ -135,8 +137,10 @@ class ViewerServer:
                  bounds: list | None = None, placement: dict | None = None,
                  port: int = 8080, on_message=None, title: str = "Andy", frame_joints: list[str] | None = None,
                  allow_origins: list[str] | None = None, allow_hosts: list[str] | None = None,
-                 message_rate: float = 10.0) -> None:
+                 message_rate: float = 10.0, max_pages: int = MAX_PAGES) -> None:
         self.model = model
+        self.max_pages = max_pages  # an honest page got 17 frames in 2 s beside 1,500 others; at most this many
+        self.refused_pages = 0
         self.config = {"mode": mode, "joints": joints, "script": has_script, "title": title,
                        "frame_joints": list(frame_joints or joints),
                        "bounds": bounds or [[-0.5, 0.0, -0.3], [0.5, 1.8, 0.3]],
@@ -218,6 +222,13 @@ class ViewerServer:
                 log.warning("refused a WebSocket from origin %s (use --allow-origin to permit it)",
                             request.headers.get("Origin"))
                 return connection.respond(403, "cross-origin WebSocket refused\n")
+            if len(self.clients) >= self.max_pages:
+                self.refused += 1
+                if self.refused_pages % 100 == 0:
+                    log.warning("refused a page: %d are open, the most this viewer serves",
+                                len(self.clients))
+                self.refused_pages += 1
+                return connection.respond(503, "this viewer serves no more pages now\n")
             return None  # the WebSocket handshake goes on
         body, ctype = None, "application/octet-stream"
         if path == "/favicon.ico":
