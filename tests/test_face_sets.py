@@ -71,3 +71,27 @@ def test_triangle_and_quad_sets_are_read_rebased_written_back_and_faced_in_usd(l
     faces = {p.GetName(): list(UsdGeom.Mesh(p).GetFaceVertexCountsAttr().Get()) for p in stage.Traverse()
              if p.IsA(UsdGeom.Mesh)}
     assert faces == {"sacrum": [3, 3], "sacrum_1": [3, 3], "sacrum_2": [4], "skin_0": [3, 3]}
+
+
+@pytest.mark.parametrize("ext", [".x3d", ".usda"])
+def test_huge_counts_cost_no_more_than_the_points(tmp_path, ext):
+    """Issue 31, item 9: fanCount="2147483647" (and a LineSet's vertexCount of 2^31-1, to USD) built a list
+    of 2^31 Python ints: a MemoryError traceback after a minute. A count is of the points there are."""
+    import subprocess
+    import time
+
+    from .helpers import BIN
+
+    text = SETS.replace('fanCount="4"', 'fanCount="2147483647 5"').replace(
+        '<Shape><IndexedQuadSet', '<Shape><LineSet vertexCount="2147483647"><Coordinate point="0 1 0 0 1.1 0"/>'
+        '</LineSet></Shape><Shape><IndexedQuadSet')
+    src = tmp_path / "huge.x3d"
+    src.write_text(text)
+    t0 = time.monotonic()
+    r = subprocess.run([str(BIN / "hanim-rebase"), str(src), "-o", str(tmp_path / f"out{ext}")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert time.monotonic() - t0 < 60
+    fan = Node("TriangleFanSet")
+    fan.fields["fanCount"] = [2147483647]
+    assert face_index("TriangleFanSet", fan, 4).tolist() == [0, 1, 2, -1, 0, 2, 3, -1]

@@ -57,13 +57,14 @@ def _shape_mesh(node: scene.Node, M: np.ndarray) -> Mesh | str:
         kind = geom.type
         if kind == "LineSet":  # its polylines by vertexCount: as the IndexedLineSet they stand for
             given = geom.get("vertexCount")
-            runs, at = [], 0
-            for c in (given if given is not None else []):
-                runs += [*range(at, at + int(c)), -1]
-                at += int(c)
-            index, kind = np.asarray(runs, dtype=np.int64), "IndexedLineSet"
-            if at > len(points):
+            counts = np.asarray(given if given is not None else [], dtype=np.int64).reshape(-1)
+            if np.any(counts < 0) or counts.sum() > len(points):  # (a count of 2^31-1 was a list of 2^31 ints)
                 return "LineSet"
+            runs, at = [], 0
+            for c in counts.tolist():
+                runs += [*range(at, at + c), -1]
+                at += c
+            index, kind = np.asarray(runs, dtype=np.int64), "IndexedLineSet"
         else:
             given = geom.get("coordIndex")
             index = np.asarray(given if given is not None else [], dtype=np.int64)

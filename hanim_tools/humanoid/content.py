@@ -50,7 +50,15 @@ def face_index(kind: str, geom: scene.Node, n_points: int) -> np.ndarray:
         runs.append(cur)
     else:
         given = geom.get("fanCount" if "Fan" in kind else "stripCount")
-        counts = [int(c) for c in (given if given is not None else [])]
+        counts, left = [], n_points
+        # each count is of the points still unused: a count of 2^31-1 built a list of 2^31 ints (a
+        # MemoryError after a minute); past the points there is nothing to draw
+        for c in (given if given is not None else []):
+            c = max(0, min(int(c), left))
+            if c == 0:
+                break
+            counts.append(c)
+            left -= c
         starts = np.cumsum([0, *counts[:-1]]) if counts else []
         runs = [list(range(a, a + c)) for a, c in zip(starts, counts)]
     tris: list[tuple[int, int, int]] = []
