@@ -95,3 +95,19 @@ def test_huge_counts_cost_no_more_than_the_points(tmp_path, ext):
     fan = Node("TriangleFanSet")
     fan.fields["fanCount"] = [2147483647]
     assert face_index("TriangleFanSet", fan, 4).tolist() == [0, 1, 2, -1, 0, 2, 3, -1]
+
+
+def test_a_joint_far_beyond_any_humanoid_is_refused_in_one_line(tmp_path):
+    """Issue 31, item 13: centers at +-3.4e38 with --pivot auto wrote -6.8e+38 to X3D and inf to USD, exit 0."""
+    import subprocess
+
+    from .helpers import BIN
+
+    src = tmp_path / "far.x3d"
+    src.write_text(SETS.replace('center="0 1 0"', 'center="3.4e38 -3.4e38 0"').replace(
+        'center="0.1 0.9 0"', 'center="-3.4e38 0.9 0"'))
+    for ext in (".x3d", ".usda"):
+        out = tmp_path / f"out{ext}"
+        r = subprocess.run([str(BIN / "hanim-rebase"), str(src), "-o", str(out)], capture_output=True, text=True)
+        assert r.returncode == 2 and "beyond 1e+15 units" in r.stderr and len(r.stderr.splitlines()) == 1
+        assert not out.exists()

@@ -242,6 +242,7 @@ def _copy_humanoid(h: Humanoid, root: Joint) -> Humanoid:
 
 # How close (relative) a connection point must be to the joint's own place for the place to be kept.
 _SNAP = 1e-8
+MAX_COORDINATE = 1e15  # units: a joint farther from the origin overflows single precision arithmetic (USD)
 
 
 def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
@@ -291,6 +292,12 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
             world[i] = j.center
         else:
             world[i] = conn[i]
+    far = np.abs(world).max(axis=1) > MAX_COORDINATE
+    if far.any() or not np.isfinite(world).all():
+        k = int(np.flatnonzero(far | ~np.isfinite(world).all(axis=1))[0])
+        # (centers at +-3.4e38 wrote -6.8e+38 to X3D and inf to USD, exit 0)
+        raise RebaseError(f"{h.source}: joint {joints[k].name!r} sits at {world[k].tolist()}: beyond "
+                          f"{MAX_COORDINATE:g} units, no place a humanoid can be written at")
     new_joints: list[Joint] = []
     for i, j in enumerate(joints):
         parent_world = world[index[id(j.parent)]] if j.parent is not None else np.zeros(3)
