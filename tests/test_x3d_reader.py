@@ -215,3 +215,39 @@ def test_displacers_are_read_rebased_and_written():
     d = skull.find("HAnimDisplacer")
     assert d.get("name") == "l_eyebrow_raiser_action" and d.get("coordIndex") == "1 2" and d.get("weight") == "0.5"
     assert write(read_x3d(data.decode(), "again.x3d")) == data  # and the round trip stays lossless
+
+
+def test_a_proto_whose_script_has_an_is_converts_to_schema_valid_x3d(tmp_path):
+    """Issue 31: an X3D 3.1 humanoid with a PROTO whose Script has an IS converted to X3D whose Script had
+    its field elements after its IS, which the X3D 4.0 XML Schema refuses."""
+    import subprocess
+
+    from lxml import etree
+
+    from .helpers import BIN, x3d_schema
+
+    src = tmp_path / "proto.x3d"
+    src.write_text("""<?xml version="1.0" encoding="UTF-8"?>
+<X3D profile="Immersive" version="3.1"><head><component name="H-Anim" level="1"/></head><Scene>
+<ProtoDeclare name="Blinker"><ProtoInterface>
+  <field name="rate" type="SFFloat" accessType="initializeOnly" value="1"/>
+</ProtoInterface><ProtoBody>
+  <Script DEF="S"><field name="rate" type="SFFloat" accessType="initializeOnly"/>
+    <field name="out" type="SFBool" accessType="outputOnly"/>
+    <IS><connect nodeField="rate" protoField="rate"/></IS><![CDATA[ecmascript: function initialize() {}]]></Script>
+</ProtoBody></ProtoDeclare>
+<ProtoInstance name="Blinker"><fieldValue name="rate" value="2"/></ProtoInstance>
+<HAnimHumanoid name="h" version="2.0">
+ <HAnimJoint DEF="root" name="humanoid_root" center="0 1 0" containerField="skeleton">
+  <HAnimSegment name="sacrum"><Shape><IndexedFaceSet coordIndex="0 1 2 -1"><Coordinate point="0 1 0 0.1 1 0 0 1.1 0"/></IndexedFaceSet></Shape></HAnimSegment>
+ </HAnimJoint>
+ <HAnimJoint USE="root" containerField="joints"/>
+</HAnimHumanoid></Scene></X3D>""")
+    schema = x3d_schema("4.0")
+    out = tmp_path / "out.x3d"
+    r = subprocess.run([str(BIN / "hanim-rebase"), str(src), "-o", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    doc = etree.parse(str(out))
+    assert schema.validate(doc), schema.error_log.last_error
+    script = doc.find(".//ProtoBody//Script")
+    assert [c.tag for c in script if isinstance(c.tag, str)] == ["field", "field", "IS"]

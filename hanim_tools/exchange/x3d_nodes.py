@@ -207,9 +207,9 @@ class NodeWriter:
         """A Script of the source: its interface as X3D <field>s, inline code as ecmascript: in CDATA."""
         links = [(k, v.name) for k, v in node.fields.items() if isinstance(v, scene.IsLink)]
         links += [(d.name, d.is_link) for d in node.interface if d.is_link]
-        self.is_connects(el, links)
-        for d in node.interface:
+        for d in node.interface:  # the schema's order: the fields, then IS (X3DScriptNode's sequence)
             self.field_decl(el, d, with_value=not d.is_link)
+        self.is_connects(el, links)
         for key, value in node.fields.items():
             if key == "url" or isinstance(value, (scene.Node, scene.IsLink)) or value is None:
                 continue
