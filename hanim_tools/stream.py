@@ -177,7 +177,9 @@ class _Ready:
 
     def see(self, frame: Frame) -> bool:
         status = frame.status
-        heard = (status & STATUS_NOT_SEEN) == 0  # a sensor never heard from is stale too: it has no tracker
+        # a sensor never heard from is stale too: it has no tracker; nor has one the server's body infers
+        # (stale so long it is taken as gone: one stray datagram to an unworn sensor's port)
+        heard = ((status & STATUS_NOT_SEEN) == 0) & ((status & STATUS_INFERRED) == 0)
         if np.any((status & STATUS_STALE).astype(bool) & heard):
             self.seen, self.since = frozenset(), 0
             return False

@@ -303,3 +303,26 @@ def test_hanim_serve_states_each_performers_body_in_the_welcome(tmp_path):
     done = subprocess.run([str(BIN / "hanim-serve"), "--port", "1", "--smoothing", "zed=0.5"], capture_output=True,
                           text=True)
     assert done.returncode == 2 and "--smoothing names a performer that is not one: zed" in done.stderr
+
+
+def test_one_stray_datagram_does_not_make_an_unworn_joint_tracked_for_ever():
+    """Issue 31, item 6: in a lower6 performer, one sample to l_elbow's port made l_elbow "tracked" for
+    ever: never inferred again (0 of 100 frames), and hanim-stream --reset waited for it. A sensor stale for
+    a second is taken as gone: its joint is inferred again."""
+    from hanim_tools.marg import sim
+    from hanim_tools.mutup.offline import run_core
+
+    truth = sim.simulate(sim.held(sim.builtin_motion("walk"), HOLD), duration=6.0, model=sim.SensorModel(seed=2))
+    sensors = tuple(sorted(_J[n] for n in TRACKER_SETS["lower6"]))
+    elbow = _J["l_elbow"]
+    datagrams = [(float(truth.t[i]), k, d) for i, items in sim.udp_datagrams(truth, "sensor", sensors=sensors)
+                 for k, d in items]
+    stray = next(d for i, items in sim.udp_datagrams(truth, "sensor", sensors=(elbow,)) for k, d in items)
+    datagrams.append((0.5, elbow, stray))  # one sample on the elbow's port, at 0.5 s
+    datagrams.sort(key=lambda x: x[0])
+    frames = run_core(ServerConfig(calibration=truth.calibration, status_interval=1e9), datagrams,
+                      resets=[(HOLD - 0.2, "full")])
+    late = [f for f in frames if f.local is not None and f.counter > 300]  # from 3 s on: long after the stray
+    assert len(late) > 100
+    inferred = sum(bool(f.status[elbow] & D.STATUS_INFERRED) for f in late)
+    assert inferred == len(late)

@@ -26,6 +26,8 @@ from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
 __all__ = ["Performer"]
 
+LOST_AFTER = 1.0  # seconds stale after which a sensor is taken as gone (its joint inferred again)
+
 
 class Performer:
     """One performer's side of the core: its hub (sensors decoded here) or the frames made elsewhere."""
@@ -65,6 +67,7 @@ class Performer:
         self.rows: list[dict] = []  # the panel rows its source gave
         self.stale_after = cfg.stale_after
         self.n_sensors = n
+        self._stale_run: np.ndarray | None = None  # consecutive frames each sensor has been stale
 
     @property
     def next_seq(self) -> int:
@@ -104,7 +107,14 @@ class Performer:
     def pose_frame(self, seq: int, counter: int, us: int, quats: np.ndarray, bits: np.ndarray,
                    rate=None, force=None) -> bytes:
         """A frame of this performer with its body's pose, solved from the sensors' orientations."""
-        present = (bits & D.STATUS_NOT_SEEN) == 0
+        # A sensor is there while it is heard: one stale for a second (LOST_AFTER) is taken as gone, and its
+        # joint follows the body's rules again. One stray datagram to an unworn sensor's port made that
+        # joint "tracked" for ever, never inferred, and hanim-stream --reset waited for it for ever.
+        stale = (bits & D.STATUS_STALE) != 0
+        if self._stale_run is None or len(self._stale_run) != len(bits):
+            self._stale_run = np.zeros(len(bits), dtype=np.int64)
+        self._stale_run = np.where(stale, self._stale_run + 1, 0)
+        present = ((bits & D.STATUS_NOT_SEEN) == 0) & (self._stale_run < LOST_AFTER * self.rate_hz)
         dt = self._dt(counter)
         pose = self.body.solve(quats, present, dt, rate, force)
         bits = bits.copy()
