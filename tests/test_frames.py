@@ -188,3 +188,22 @@ def test_compact_never_raises_and_never_grows_on_hostile_bytes(data):
     for k in range(0, len(data), 37):
         dec.feed(data[k:k + 37])
     assert len(dec._buf) <= frames.COMPACT_SIZE
+
+
+def test_one_sample_numbered_far_ahead_does_not_freeze_its_sensor():
+    """Issue 31, item 12: one MARG sample numbered 250 ahead made every true sample after it "late" and the
+    live sensor stale from 0.21 s to 2.45 s. A leap is taken only when the next sample continues from it."""
+    from hanim_tools.marg.frames import Decoder, encode_sample
+
+    dec = Decoder()
+    c = [2048] * 9
+    got = []
+    for k in range(30):
+        got += dec.feed(encode_sample(3, k, c))
+        if k == 20:
+            got += dec.feed(encode_sample(3, k + 250, c))  # the rogue one
+    assert [s.counter for s in got] == list(range(30)) and dec.stats.leaps == 1
+    # a real leap (a sensor that lost a second) is taken at its second sample
+    for k in (200, 201, 202):
+        got += dec.feed(encode_sample(3, k, c))
+    assert [s.counter for s in got][-2:] == [201, 202]

@@ -202,6 +202,7 @@ class DecoderStats:
     lost: int = 0  # samples missing according to the counters (and never delivered)
     duplicates: int = 0  # dropped: the same counter again
     late: int = 0  # dropped: behind the newest counter of their sensor (reordered)
+    leaps: int = 0  # dropped: ahead by more than Decoder.LEAP with no sample after to confirm it
     lost_by_sensor: dict[int, int] = field(default_factory=dict)
 
 
@@ -216,6 +217,7 @@ class Decoder:
 
     _MAX = frame_size(MAX_SENSORS)
     REORDER_WINDOW = 256  # samples: a counter less than this far behind is late, further is a restart
+    LEAP = 50  # samples: a counter further ahead than this waits for the next sample to confirm it
     _WINDOW_MASK = (1 << REORDER_WINDOW) - 1
 
     def __init__(self, compact_sensor: int | None = None, clock: CounterClock | None = None) -> None:
@@ -228,12 +230,14 @@ class Decoder:
         self._last_counter: dict[int, int] = {}
         # per sensor: (bit k set = counter newest - k was skipped and has not come, samples since the first)
         self._missing: dict[int, tuple[int, int]] = {}
+        self._leap: dict[int, int] = {}  # per sensor: a counter that leaped ahead, not yet confirmed
 
     def _accept(self, sensor: int, counter: int) -> bool:
         """Whether a sample is new, by its sensor's 16-bit counter; counts loss, duplicates and late ones.
 
         A counter ahead of the newest (by less than half the counter range) is
-        new, and the counters it skips are counted lost. The same counter again
+        new, and the counters it skips are counted lost; one more than :attr:`LEAP` ahead only once the
+        next sample continues from it (a lone sample numbered far ahead is dropped, as ``leaps``). The same counter again
         is a duplicate. One up to :attr:`REORDER_WINDOW` behind is a duplicate
         of one already seen, or a late arrival: late ones are dropped too (the
         filters need samples in order) but are no longer lost. One further
@@ -260,6 +264,15 @@ class Decoder:
                     st.duplicates += 1
                 return False
             if ahead < 0x8000:
+                if ahead > self.LEAP:
+                    # A leap ahead is taken once a second sample confirms it (it continues from it): one sample
+                    # numbered 250 ahead made every true one after it "late" for 2.45 s, the sensor stale.
+                    cand = self._leap.get(sensor)
+                    if cand is None or not 0 < (counter - cand) & 0xFFFF <= self.LEAP:
+                        self._leap[sensor] = counter
+                        st.leaps += 1
+                        return False
+                self._leap.pop(sensor, None)
                 gap = ahead - 1
                 if gap:
                     st.lost += gap
