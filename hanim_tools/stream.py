@@ -41,7 +41,7 @@ from hanim_tools.mutup.events import Layout, ResetPending, SensorPanel
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
 __all__ = ["StreamFrame", "EventWriter", "stream", "solve", "server_address", "Sink", "EventSink", "CountdownSink",
-           "StatusLogSink", "run", "POSES"]
+           "StatusLogSink", "LayoutNoticeSink", "run", "POSES"]
 
 log = logging.getLogger(__name__)
 
@@ -324,12 +324,6 @@ class StatusLogSink(Sink):
 
     def on_layout(self, layout: Layout) -> None:
         self.names = layout.names
-        if layout.replay:
-            log.info("the server replays the recording %s%s", layout.replay,
-                     " (made on nominal sensor calibration)" if layout.calibrated is False else "")
-        elif layout.calibrated is False:
-            log.warning("the hanim-serve runs on nominal sensor calibration: orientations may drift "
-                        "or be off (start it with --calibration FILE)")
 
     def on_frame(self, f: StreamFrame) -> None:
         now = time.monotonic()
@@ -340,6 +334,19 @@ class StatusLogSink(Sink):
         log.info("frames %d | gaps %d | old %d | bad %d | stale %s | %s", r.received, r.gaps, r.old, r.bad,
                  ",".join(self.names[k] for k in f.stale if k < len(self.names)) or "none",
                  "calibrated" if f.calibrated else "uncalibrated")
+
+
+class LayoutNoticeSink(Sink):
+    """What the welcome says that a user must hear whatever the output: a replay, a server on nominal
+    calibration (said with --events too, where the status lines are not: it was lost there)."""
+
+    def on_layout(self, layout: Layout) -> None:
+        if layout.replay:
+            log.info("the server replays the recording %s%s", layout.replay,
+                     " (made on nominal sensor calibration)" if layout.calibrated is False else "")
+        elif layout.calibrated is False:
+            log.warning("the hanim-serve runs on nominal sensor calibration: orientations may drift "
+                        "or be off (start it with --calibration FILE)")
 
 
 def _upstream_of(client, where: str) -> tuple[str, str]:

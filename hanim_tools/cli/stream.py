@@ -37,6 +37,7 @@ from hanim_tools.mutup.client import MutupClient
 from hanim_tools.stream import (
     CountdownSink,
     EventSink,
+    LayoutNoticeSink,
     StatusLogSink,
     run,
     server_address,
@@ -65,10 +66,11 @@ def parser() -> argparse.ArgumentParser:
                    "(default); the page shows each as its own humanoid, side by side")
     add_secret(p, "if the server asks for one")
     p.add_argument("--events", action="store_true", help="write the joint updates (ROUTE events) to stdout")
-    p.add_argument("--format", choices=("text", "jsonl"), default="text",
-                   help="text: 'hanim_l_elbow set_rotation x y z angle' per changed joint; jsonl: one object per frame")
+    p.add_argument("--format", choices=("text", "jsonl"),
+                   help="text (default): 'hanim_l_elbow set_rotation x y z angle' per changed joint; jsonl: one "
+                   "object per frame (either implies --events)")
     p.add_argument("-o", "--output", help="write the events to a file instead of stdout (it appears when the "
-                   "stream ends)")
+                   "stream ends; implies --events)")
     p.add_argument("--reset", action="store_true",
                    help="pose calibration: once every sensor is live, ask for a full reset (the current pose "
                    "becomes the default pose, for every client of the server); the server takes it after its "
@@ -108,14 +110,14 @@ async def _stream(args) -> int:
         client = MutupClient(host, port, name=args.name, secret=secret_of(args), reconnect=not args.no_reconnect,
                              multicast=args.multicast, performers=performers)
         where = f"{host}:{port}"
-    sinks: list = [CountdownSink(sys.stderr)]
+    sinks: list = [CountdownSink(sys.stderr), LayoutNoticeSink()]
     with contextlib.ExitStack() as stack:
         if args.events:
             out = sys.stdout
             if args.output:
                 out = io.TextIOWrapper(stack.enter_context(files.atomic_writer(args.output)), encoding="utf-8")
                 stack.callback(out.detach)
-            sinks.append(EventSink(out, args.format))
+            sinks.append(EventSink(out, args.format or "text"))
         else:
             sinks.append(StatusLogSink(lambda: client.receiver))
         if args.vmc:
@@ -139,6 +141,7 @@ def _vmc_places(x3d: str | None) -> dict:
 def main(argv: list[str] | None = None) -> int:
     """hanim-stream --server HOST [--port P] [--events] [--format text|jsonl] [--reset]."""
     args = parser().parse_args(argv)
+    args.events = args.events or args.format is not None or args.output is not None
     setup_logging(verbosity(args, 0 if args.events else 1))
     if bool(args.server) == bool(args.nats):
         print("hanim-stream: error: give --server HOST or --nats URL (one of them)", file=sys.stderr)
