@@ -26,8 +26,12 @@ node_modules/.package-lock.json: package.json package-lock.json
 
 viewer: node_modules/.package-lock.json
 
+# make live PORT=7100 SENSOR_PORT=8100 HTTP_PORT=8180 for other ports (another server on 7000, say)
+PORT ?= 7000
+SENSOR_PORT ?= 8000
+HTTP_PORT ?= 8080
 live: $(VENV)/.installed node_modules/.package-lock.json
-	$(VENV)/bin/hanim-demo
+	$(VENV)/bin/hanim-demo --port $(PORT) --sensor-port $(SENSOR_PORT) --http-port $(HTTP_PORT)
 
 # Three workers (pytest-xdist) on two cores: most tests wait on sockets and processes. The browser tests
 # are one group (--dist loadgroup; tests/conftest.py), run by one worker one at a time.

@@ -288,3 +288,23 @@ def test_an_interrupt_python_swallowed_still_leaves_no_file(tmp_path):
     with files.atomic_writer(target) as f:  # and, cleared, writes commit again
         f.write(b"whole")
     assert target.read_bytes() == b"whole"
+
+
+def test_hanim_demo_refuses_a_port_in_use_instead_of_using_a_strangers_server():
+    """Issue 32, item 3: with another hanim-serve on its port, hanim-demo logged "cannot listen", kept running,
+    streamed from the other server and reset it. It now names the port in use and ends, exit 2."""
+    import socket as sk
+
+    from .helpers import free_ports
+
+    base = free_ports(18)
+    stranger = sk.socket(sk.AF_INET, sk.SOCK_STREAM)
+    try:
+        stranger.bind(("127.0.0.1", base + 15))
+        stranger.listen()
+        r = subprocess.run([str(BIN / "hanim-demo"), "--port", str(base + 15), "--sensor-port", str(base),
+                            "--http-port", str(base + 16)], capture_output=True, text=True, timeout=60)
+    finally:
+        stranger.close()
+    assert r.returncode == 2, r.stderr
+    assert f"port {base + 15}, hanim-serve's client port (--port), is in use" in r.stderr

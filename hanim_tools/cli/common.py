@@ -74,6 +74,9 @@ def setup_logging(verbosity: int) -> None:
     handler = LineHandler(sys.stderr)  # records on their own lines, above a progress line
     handler.setFormatter(logging.Formatter(f"{name}: %(levelname)s: %(message)s"))
     logging.basicConfig(level=max(level, logging.DEBUG), handlers=[handler])
+    # websockets' "connection open" and "HTTP response sent" for every page: 88 of hanim-demo's 112 lines on
+    # stderr once a browser connected; its warnings and errors still show, its chatter with -vv
+    logging.getLogger("websockets").setLevel(logging.DEBUG if verbosity >= 2 else logging.WARNING)
 
 
 def stop_processes(procs, timeout: float = 10.0) -> list[int | None]:

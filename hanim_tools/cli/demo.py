@@ -28,14 +28,33 @@ def parser() -> argparse.ArgumentParser:
         prog="hanim-demo",
         description="The whole live system on this machine: hanim-sim (15 simulated sensors) -> hanim-serve -> "
         "hanim-stream --view. Prints the URL of the page where Andy moves.",
+        epilog="Examples: hanim-demo; hanim-demo --motion walk --port 7100 --sensor-port 8100 --http-port 8180 "
+        "(make live PORT=7100 SENSOR_PORT=8100 HTTP_PORT=8180)",
     )
-    p.add_argument("--motion", default="arm-raise", help="the simulated motion (default arm-raise; also walk, fast)")
+    p.add_argument("--motion", default="arm-raise", help="the simulated motion: a built-in one (default arm-raise; "
+                   "also walk, walk-turns, crouch, jump, fast, still) or a captured clip (.bvh)")
     p.add_argument("--port", type=int, default=7000, help="hanim-serve's client port (default 7000)")
     p.add_argument("--sensor-port", type=int, default=8000, help="first sensor port (default 8000)")
     p.add_argument("--http-port", type=int, default=8080, help="port of the page (default 8080)")
     p.add_argument("--x3d", metavar="FILE", help="the humanoid to show (default the bundled Andy)")
     add_common(p)
     return p
+
+
+def _free(args) -> None:
+    """The demo's ports are free, or one line says which is not: with another hanim-serve on its port, the
+    demo streamed from that stranger's server and reset it."""
+    wanted = [(args.port, socket.SOCK_STREAM, "hanim-serve's client port (--port)"),
+              (args.port, socket.SOCK_DGRAM, "hanim-serve's data port (--port)"),
+              (args.http_port, socket.SOCK_STREAM, "the page's port (--http-port)")]
+    wanted += [(args.sensor_port + k, socket.SOCK_DGRAM, "a sensor port (--sensor-port)") for k in range(15)]
+    for port, kind, what in wanted:
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError as exc:
+                raise HanimError(f"port {port}, {what}, is in use ({exc.strerror or exc}): another hanim-serve or "
+                                 "demo runs; stop it, or give other ports") from None
 
 
 def _wait_for_port(port: int, serve: subprocess.Popen, timeout: float = 15.0) -> bool:
@@ -52,6 +71,7 @@ def _wait_for_port(port: int, serve: subprocess.Popen, timeout: float = 15.0) ->
 
 def _demo(args) -> int:
     bin_dir = Path(sys.executable).parent
+    _free(args)
     with tempfile.TemporaryDirectory() as tmp:
         cal = Path(tmp) / "calibration.json"
         # The simulated sensors' own calibration, as hanim-calibrate would fit it.
@@ -64,7 +84,7 @@ def _demo(args) -> int:
                                   str(args.sensor_port), "--calibration", str(cal), "-q"], process_group=0)
         sim = None
         try:
-            if not _wait_for_port(args.port, serve):
+            if not _wait_for_port(args.port, serve) or serve.poll() is not None:
                 raise HanimError(f"hanim-serve did not start (is port {args.port} in use?)")
             # The simulated wearer stands in the H-Anim default pose for the reset's 3 s countdown.
             sim = subprocess.Popen([str(bin_dir / "hanim-sim"), "--motion", args.motion, "--loop", "--hold", "5",

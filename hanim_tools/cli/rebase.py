@@ -143,6 +143,11 @@ def convert(args: argparse.Namespace) -> int:
                              pose=read_pose(args.pose) if args.pose else None)
     finally:
         progress.close()  # on an error too: the error's line is not drawn over
+    if args.output != "-" and not args.quiet and not args.report and sys.stderr.isatty():
+        # on a terminal, one line of what was written (piped or scripted it says nothing, as before)
+        joints = list(result.root.walk())
+        vertices = sum(j.segment.vertex_count for j in joints if j.segment is not None)
+        print(f"hanim-rebase: wrote {args.output}: {len(joints)} joints, {vertices} vertices", file=sys.stderr)
     if args.report:
         stream = sys.stderr if args.output == "-" else sys.stdout
         _report(result, stream)

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import io
 import logging
+import sys
 from pathlib import Path
 
 
@@ -158,6 +159,13 @@ def simulate_and_send(args: argparse.Namespace) -> int:
     sender = None if args.no_send else UdpSender(args.host, args.port)
     packet = args.packet_size if args.packet_size is not None else {"sensor": 42, "compact": 32, "frame": 200}[args.layout]
     total = None if args.loop else int(round(duration * args.rate))
+    if sender is not None and not args.quiet:
+        # said at the default verbosity: a sender that runs for seconds in silence told the user nothing
+        n = len(args.sensors)
+        where = (f"{args.host}:{args.port}-{args.port + 14}" if args.layout in ("sensor", "compact")
+                 else f"{args.host}:{args.port}")
+        print(f"hanim-sim: sending {motion.name} ({n} sensors, {args.layout} layout) to {where}, "
+              f"{'until Ctrl-C' if total is None else f'{total / args.rate:g} s'}", file=sys.stderr, flush=True)
     log.info("sending %s to %s:%d (%s layout, %d-byte packets, %s samples)", motion.name, args.host, args.port,
              args.layout, packet, "endless" if total is None else total)
     try:

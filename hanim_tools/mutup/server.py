@@ -117,6 +117,18 @@ class Feed:
         return self._core.latest(pid, time.monotonic())
 
 
+def _ranges(ports) -> str:
+    """Port numbers as runs: 8000-8014,8020."""
+    ports = sorted(set(ports))
+    out, start = [], None
+    for a, b in zip(ports, ports[1:] + [None]):
+        start = a if start is None else start
+        if b != a + 1:
+            out.append(str(start) if start == a else f"{start}-{a}")
+            start = None
+    return ",".join(out)
+
+
 class MutupServer:
     """The server: ``async with MutupServer(config, sources) as server: ...``, or ``await start()`` then
     ``await serve_forever()`` or ``close()``. Without ``sources``, a server with sensor ports
@@ -186,9 +198,11 @@ class MutupServer:
         self._started = True
         self._arm()
         ports = [p for s in self.sources for p in getattr(s, "ports", [])]
-        log.info("listening on %s:%d (TCP control, UDP data); sensors on UDP %s %s, from %s",
-                 cfg.bind, cfg.port, ",".join(map(str, ports)) or "none", cfg.layout,
-                 ", ".join(sorted(self.core.sources)))
+        if ports:
+            log.info("listening on %s:%d (TCP control, UDP data); sensors on UDP %s (%s layout), from %s",
+                     cfg.bind, cfg.port, _ranges(ports), cfg.layout, ", ".join(sorted(self.core.sources)))
+        else:  # a replay, an edge: no sensors ("sensors on UDP none none" said nothing)
+            log.info("listening on %s:%d (TCP control, UDP data)", cfg.bind, cfg.port)
         if not self.roster.single:
             specs = {s.name: s for s in cfg.performer_specs()}
             log.info("performers: %s", ", ".join(n if cfg.layout == "none" else
