@@ -308,3 +308,30 @@ def test_hanim_demo_refuses_a_port_in_use_instead_of_using_a_strangers_server():
         stranger.close()
     assert r.returncode == 2, r.stderr
     assert f"port {base + 15}, hanim-serve's client port (--port), is in use" in r.stderr
+
+
+def test_the_help_agrees_with_itself_and_a_port_in_use_is_named():
+    """Issue 32, item 8: hanim-sim's help listed 5 of its 8 motions; hanim-stream's NATS group named
+    --publish and --source, which it has not; the sensor port was --port in hanim-sim, the client port in
+    hanim-serve; hanim-serve's limits showed no defaults; "Address already in use" named no port."""
+    import socket as sk
+
+    from hanim_tools.marg.sim import MOTIONS
+
+    from .helpers import free_ports
+
+    sim_help = run(str(BIN / "hanim-sim"), "--help").stdout
+    assert all(m in sim_help for m in MOTIONS) and "--sensor-port" in sim_help
+    stream_help = run(str(BIN / "hanim-stream"), "--help").stdout
+    assert "--publish" not in stream_help and "--source" not in stream_help
+    serve_help = " ".join(run(str(BIN / "hanim-serve"), "--help").stdout.split())
+    assert "(default 64)" in serve_help and "(default 16)" in serve_help and "(default 4)" in serve_help
+    assert "--host" in run(str(BIN / "hanim-replay"), "--help").stdout
+    base = free_ports(17)
+    held = sk.socket(sk.AF_INET, sk.SOCK_DGRAM)
+    try:
+        held.bind(("0.0.0.0", base + 3))
+        r = run(str(BIN / "hanim-serve"), "--port", str(base + 16), "--sensor-port", str(base))
+    finally:
+        held.close()
+    assert r.returncode == 2 and f":{base + 3}: Address already in use" in r.stderr, r.stderr

@@ -15,7 +15,7 @@ from hanim_tools.cli.common import (
     setup_logging,
     verbosity,
 )
-from hanim_tools.cli.network import add_secret, on_signals, secret_of, until_signalled
+from hanim_tools.cli.network import add_secret, listen_error, on_signals, secret_of, until_signalled
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup.events import MAX_NAME
 from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
@@ -35,12 +35,14 @@ def parser() -> argparse.ArgumentParser:
         "(hanim-stream, the viewer, another hanim-record) get its frames and resets at the pace they were "
         "recorded, as from a live hanim-serve, with no sensors at all. Captured motion (.bvh, retargeted onto "
         "Andy), an IMU log (an x-io folder, the generic .csv) or hanim-sim's truth (.npz) is served the same way.",
-        epilog="Example: hanim-replay session.mcap --port 7000 --loop",
+        epilog="Examples: hanim-replay session.mcap --port 7001 --loop; hanim-replay walk.bvh --port 7001",
     )
     p.add_argument("input", help="a recording (.mcap): of frames (served to clients) or of raw sensor "
                    "datagrams (sent to a hanim-serve's sensor ports: --sensor-port); or motion to serve as frames: "
                    ".bvh, an IMU log, .npz")
-    p.add_argument("--to", default="127.0.0.1", help="raw recordings: the host of the hanim-serve (default 127.0.0.1)")
+    p.add_argument("--host", "--to", dest="to", default="127.0.0.1",
+                   help="raw recordings: the host of the hanim-serve to send to (default 127.0.0.1; --to is the "
+                   "older name)")
     p.add_argument("--sensor-port", type=int, default=8000,
                    help="raw recordings: its first sensor port (default 8000)")
     p.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
@@ -105,7 +107,7 @@ async def _replay(args) -> int:
     try:
         await server.start()
     except OSError as exc:
-        raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
+        raise HanimError(f"cannot listen: {listen_error(exc, args.bind, args.port)}") from exc
     log.info("replaying %s: %d frames, %.1f s%s", args.input, len(source.frames), source.duration,
              ", looping" if args.loop else "")
     stop = asyncio.ensure_future(until_signalled())

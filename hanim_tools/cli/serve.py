@@ -26,6 +26,7 @@ from hanim_tools.cli.common import (
 from hanim_tools.cli.network import (
     add_nats,
     add_secret,
+    listen_error,
     nats_options,
     secret_of,
     signalled,
@@ -87,16 +88,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", metavar="FILE.json", help="the sensors' calibration file (default nominal)")
     p.add_argument("--estimator", choices=("vqf", "quest"), default="vqf", help="orientation estimator (default vqf)")
     p.add_argument("--rate", type=rate_hz, default=100.0, help="sensor sample rate in Hz (default 100)")
-    p.add_argument("--max-clients", type=int, default=64, help="client limit; more get a 'busy' answer")
-    p.add_argument("--per-address", type=int, default=16, help="client limit per client address")
+    p.add_argument("--max-clients", type=int, default=64, help="client limit; more get a 'busy' answer (default 64)")
+    p.add_argument("--per-address", type=int, default=16, help="client limit per client address (default 16)")
     p.add_argument("--max-pending", type=int, default=64,
-                   help="connections still logging in (their own pool, the oldest dropped when full)")
-    p.add_argument("--pending-per-address", type=int, default=4, help="connections logging in per address")
-    p.add_argument("--handshake-timeout", type=float, default=5.0, help="seconds to finish the handshake")
+                   help="connections still logging in (their own pool, the oldest dropped when full; default 64)")
+    p.add_argument("--pending-per-address", type=int, default=4, help="connections logging in per address (default 4)")
+    p.add_argument("--handshake-timeout", type=float, default=5.0, help="seconds to finish the handshake (default 5)")
     add_secret(p, "clients must prove it")
     p.add_argument("--multicast", metavar="GROUP",
                    help="also send every frame to this multicast group, on the client port + 1 (LANs)")
-    p.add_argument("--status-interval", type=float, default=5.0, help="seconds between status lines")
+    p.add_argument("--status-interval", type=float, default=5.0, help="seconds between status lines (default 5)")
     p.add_argument("--reset-delay", type=nonnegative, default=3.0, metavar="S",
                    help="take a requested reset (full, yaw, mounting) this many seconds after it is asked for, "
                    "with a countdown on every page, so the wearer can get into the pose (default 3; 0: at once)")
@@ -221,7 +222,7 @@ async def _serve(args) -> int:
     try:
         await server.start()
     except OSError as exc:
-        raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
+        raise HanimError(f"cannot listen: {listen_error(exc, args.bind, args.port)}") from exc
     publisher = None
     try:
         if args.publish:
@@ -271,7 +272,7 @@ async def _edge(args) -> int:
     try:
         await server.start()
     except OSError as exc:
-        raise HanimError(f"cannot listen: {exc.strerror or exc}") from exc
+        raise HanimError(f"cannot listen: {listen_error(exc, args.bind, args.port)}") from exc
     try:
         await stop.wait()
         log.info("shutting down")

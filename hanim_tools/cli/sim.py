@@ -94,8 +94,9 @@ def parser() -> argparse.ArgumentParser:
                    help="write the simulated sensors' true calibration file")
     p.add_argument("--raw", metavar="FILE", help="also write the raw byte stream to a file")
     p.add_argument("--host", default="127.0.0.1", help="where to send (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000,
-                   help="UDP port; with --layout sensor, sensor N goes to port+N (default 8000)")
+    p.add_argument("--sensor-port", "--port", dest="port", type=int, default=8000,
+                   help="the first sensor port of the hanim-serve it sends to: with --layout sensor, sensor N goes "
+                   "to port+N (default 8000; --port is the older name, the client port in hanim-serve)")
     p.add_argument("--layout", choices=("sensor", "frame", "compact"), default="sensor",
                    help="sensor: one stream and port per sensor (the 3-channel unit); "
                    "frame: one stream of 15-channel frames; compact: a stream per sensor of 16-byte samples")

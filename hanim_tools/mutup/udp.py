@@ -57,9 +57,10 @@ def udp_socket(host: str, port: int, buf_opt: int = socket.SO_RCVBUF, size: int 
     try:
         sock.setsockopt(socket.SOL_SOCKET, buf_opt, size)
         sock.bind((host, port))
-    except OSError:
+    except OSError as exc:
         sock.close()
-        raise
+        # the port named: "Address already in use" alone did not say which of a suit's 15
+        raise OSError(exc.errno, f"UDP {host}:{port}: {exc.strerror or exc}") from exc
     sock.setblocking(False)
     return sock
 
