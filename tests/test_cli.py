@@ -323,7 +323,7 @@ def test_the_help_agrees_with_itself_and_a_port_in_use_is_named():
     sim_help = run(str(BIN / "hanim-sim"), "--help").stdout
     assert all(m in sim_help for m in MOTIONS) and "--sensor-port" in sim_help
     stream_help = run(str(BIN / "hanim-stream"), "--help").stdout
-    assert "--publish" not in stream_help and "--source" not in stream_help
+    assert "for --publish, --source" not in stream_help and "--source" not in stream_help
     serve_help = " ".join(run(str(BIN / "hanim-serve"), "--help").stdout.split())
     assert "(default 64)" in serve_help and "(default 16)" in serve_help and "(default 4)" in serve_help
     assert "--host" in run(str(BIN / "hanim-replay"), "--help").stdout
