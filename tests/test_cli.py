@@ -335,3 +335,13 @@ def test_the_help_agrees_with_itself_and_a_port_in_use_is_named():
     finally:
         held.close()
     assert r.returncode == 2 and f":{base + 3}: Address already in use" in r.stderr, r.stderr
+
+
+def test_a_leg_fit_without_a_standing_start_says_what_to_record(tmp_path):
+    """Issue 32, item 1: the documented leg fit (a walk with no standing start) exited 2 with "the fitted legs
+    are not a person's (thigh 0.007 m...)": its first still second was the walk's end. It now says so, and
+    what to record."""
+    raw = tmp_path / "walk.raw"
+    assert run(str(BIN / "hanim-sim"), "--motion", "walk", "--no-send", "--raw", str(raw), "-q").returncode == 0
+    r = run(str(BIN / "hanim-calibrate"), str(raw), "--body-out", str(tmp_path / "body.json"))
+    assert r.returncode == 2 and "follow its reset" in r.stderr and "--hold 3" in r.stderr, r.stderr

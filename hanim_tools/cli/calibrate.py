@@ -33,7 +33,7 @@ def parser() -> argparse.ArgumentParser:
         "recording in which the sensors are turned through many orientations, and write one "
         "calibration file for all sensors.",
         epilog="Examples: hanim-sim --motion calibration --no-send --raw cal.raw && "
-        "hanim-calibrate cal.raw -o calibration.json; hanim-sim --motion walk --no-send --raw walk.raw && "
+        "hanim-calibrate cal.raw -o calibration.json; hanim-sim --motion walk --hold 3 --no-send --raw walk.raw && "
         "hanim-calibrate walk.raw --calibration calibration.json --body-out body.json",
     )
     p.add_argument("recording", help="raw MARG byte stream (either layout), e.g. from hanim-sim --raw, or (with "

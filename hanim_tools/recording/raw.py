@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 
 RAW_ESTIMATORS = (*OFFLINE_ESTIMATORS, *ESTIMATORS)
 STILL_RATE = 0.15  # rad/s: every sensor turning slower than this is standing still
+MIN_WALK = 8.0  # seconds of walking after the reset that a leg fit needs
 _MCAP = b"\x89MCAP0\r\n"
 
 
@@ -245,6 +246,14 @@ def fit_body(path: str, calibration: Calibration | None = None, *, estimator: st
     # planted feet: the fit's equations hold where a sole point keeps still
     got = solve_raw(path, calibration, estimator=estimator, reset_at=reset_at, body=desc, rate=rate,
                     root_options=RootOptions(rolling=False))
+    after = len(got.local) / got.rate
+    if after < MIN_WALK:
+        # the first still second was the walk's end: the documented command, without a standing start, reset
+        # there and fitted nothing ("the fitted legs are not a person's")
+        raise HanimError(f"{path}: only {after:.1f} s of the recording follow its reset at {got.reset_index / got.rate:.2f} s "
+                         "(the first second in which every sensor keeps still): record a standing start in the "
+                         f"default pose (hanim-sim --hold 3), then {MIN_WALK:g} s or more of walking, or give "
+                         "--reset-at")
     off = desc.offsets()
     j = {n: k for k, n in enumerate(ANDY15_NAMES)}
     legs = [(j[f"{s}_hip"], j[f"{s}_knee"], j[f"{s}_ankle"]) for s in ("l", "r")]
