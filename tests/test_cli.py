@@ -344,4 +344,9 @@ def test_a_leg_fit_without_a_standing_start_says_what_to_record(tmp_path):
     raw = tmp_path / "walk.raw"
     assert run(str(BIN / "hanim-sim"), "--motion", "walk", "--no-send", "--raw", str(raw), "-q").returncode == 0
     r = run(str(BIN / "hanim-calibrate"), str(raw), "--body-out", str(tmp_path / "body.json"))
+    assert r.returncode == 2 and "--hold 3" in r.stderr, r.stderr
+    cal = tmp_path / "cal.json"
+    assert run(str(BIN / "hanim-sim"), "--motion", "walk", "--no-send", "--calibration-out", str(cal), "--count", "1",
+               "-q").returncode == 0
+    r = run(str(BIN / "hanim-calibrate"), str(raw), "--calibration", str(cal), "--body-out", str(tmp_path / "body.json"))
     assert r.returncode == 2 and "follow its reset" in r.stderr and "--hold 3" in r.stderr, r.stderr

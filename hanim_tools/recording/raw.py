@@ -189,7 +189,9 @@ def solve_raw(path: str, calibration: Calibration | None = None, *, estimator: s
         r = still_instant(speed, samples.present, fs)
         if r is None:
             raise HanimError(f"{path}: no second in which every sensor keeps still (the default pose for the "
-                             "reset); say when the performer stood in it with --reset-at SECONDS")
+                             "reset): record a standing start (hanim-sim --hold 3), give the sensors' --calibration "
+                             "(a gyroscope's bias looks like turning), or say when the performer stood in it with "
+                             "--reset-at SECONDS")
     else:
         r = int(round(reset_at * fs))
         if not 0 <= r < samples.instants:
