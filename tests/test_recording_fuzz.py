@@ -292,3 +292,34 @@ def test_raw_counters_that_leap_cost_instants_bounded_by_the_samples(tmp_path):
     r = subprocess.run([str(BIN / "hanim-export"), str(hostile), "-o", str(tmp_path / "x.bvh")], capture_output=True,
                        text=True, timeout=120)
     assert "Traceback" not in r.stderr and r.returncode in (0, 2), r.stderr
+
+
+def test_a_file_of_tiny_messages_is_capped_as_a_whole(tmp_path):
+    """Issue 31, item 3: 30 chunks of 1.4 KB in a 185 KB MCAP held 14.8 million messages, each chunk under its
+    cap: hanim-export took 178 s, --repair 277 s and wrote 256 MB. The whole file's messages are capped by its
+    size (10,000 and one per 8 bytes), a damage read up to there."""
+    import time
+
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    from hanim_tools.recording.mcap_safe import Damage, messages
+
+    path = tmp_path / "tiny.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=16 << 20, compression=CompressionType.ZSTD, index_types=IndexType.NONE)
+        w.start()
+        schema = w.register_schema("x", "none", b"")
+        ch = w.register_channel("hanim/frames", "none", schema)
+        for k in range(150_000):
+            w.add_message(ch, log_time=0, publish_time=0, data=b"")  # identical: they compress to nothing
+        w.finish()
+    size = path.stat().st_size
+    t0 = time.monotonic()
+    with open(path, "rb") as f:
+        got = list(messages(f))
+    assert isinstance(got[-1], Damage) and "more than a file of its size holds" in got[-1].reason
+    assert len(got) - 1 == 10_000 + size // 8 < 150_000
+    assert time.monotonic() - t0 < 30
+    r = subprocess.run([str(BIN / "hanim-export"), str(path), "-o", str(tmp_path / "x.bvh")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "more than a file of its size holds" in r.stderr

@@ -10,6 +10,7 @@ the result must be the size the chunk claims, its CRC right), and a message may 
 
 from __future__ import annotations
 
+import os
 import zlib
 from dataclasses import dataclass
 from io import BytesIO
@@ -113,14 +114,35 @@ def _entry(m: Message, channels: dict) -> Entry:
     return Entry(channels.get(m.channel_id, ""), int(m.log_time), int(m.publish_time), bytes(m.data))
 
 
+BYTES_PER_MESSAGE = 8  # a recording's messages take at least this many bytes of its file each, compressed
+
+
+def _message_budget(f: BinaryIO) -> int:
+    """The most messages the whole file may hold: 10,000 and one per BYTES_PER_MESSAGE bytes of it (a raw
+    sensor datagram of 21 bytes compresses to no less; 14.8 million tiny messages in 185 KB took hanim-export
+    178 s). A stream of unknown size is not capped."""
+    try:
+        size = os.fstat(f.fileno()).st_size
+    except (OSError, AttributeError, ValueError):
+        return 1 << 62
+    return 10_000 + size // BYTES_PER_MESSAGE
+
+
 def messages(f: BinaryIO) -> Iterator[Entry | Damage]:
     """Every message of an MCAP stream in file order (not sorted by time: sorting would read the whole
     file first, and a killed recording has no end to read); a :class:`Damage` last if it is damaged."""
     channels: dict[int, str] = {}
+    budget = _message_budget(f)
+    count = 0
     try:
         for record in StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=MAX_RECORD).records:
             if isinstance(record, Chunk):
-                yield from _inner(_decompress(record), channels)
+                for entry in _inner(_decompress(record), channels):
+                    count += 1
+                    if count > budget:
+                        raise _Bad(f"more than {budget} messages, more than a file of its size holds (a file of "
+                                   "tiny messages: each chunk under its cap, the whole past any recording's)")
+                    yield entry
             elif isinstance(record, Channel):
                 _channel(record, channels)
             elif isinstance(record, Message):
