@@ -12,6 +12,7 @@ import sys
 from hanim_tools import files
 from hanim_tools.adapters.nats_edge import NatsClient
 from hanim_tools.adapters.vmc import VmcSink, joint_places
+from hanim_tools.adapters.vrchat import DEFAULT_TRACKERS, VRCHAT_PORT, VrchatSink
 from hanim_tools.cli.common import (
     EXIT_OK,
     add_common,
@@ -88,6 +89,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--vmc-rest", choices=("tpose", "model"), default="tpose",
                    help="tpose: rotations relative to a T-pose, as VRM avatars expect (default); model: relative "
                    "to the humanoid's own default pose")
+    p.add_argument("--vrchat", metavar="HOST[:PORT]", type=_vrchat_address,
+                   help="send the body as VRChat's OSC trackers (/tracking/trackers/1..8, and the head for "
+                   "alignment) to VRChat, which listens on port 9000 (docs/interop.md)")
+    p.add_argument("--vrchat-trackers", default=",".join(DEFAULT_TRACKERS), metavar="LIST",
+                   help="which trackers: hip, chest, feet, knees, elbows, or left_foot, right_knee, ... "
+                   f"(default {','.join(DEFAULT_TRACKERS)}; fewer often work better)")
+    p.add_argument("--vrchat-height", type=positive, metavar="M",
+                   help="the wearer's height in metres: the trackers' places are scaled from the body's to it")
     p.add_argument("--x3d", metavar="FILE", help="with --view: the humanoid to show; with --vmc: the humanoid whose "
                    "joint places give the bone positions (.x3d, or .wrl converted on the fly; default the bundled "
                    "Andy)")
@@ -122,6 +131,13 @@ async def _stream(args) -> int:
             sinks.append(StatusLogSink(lambda: client.receiver))
         if args.vmc:
             sinks.append(VmcSink(*args.vmc, _vmc_places(args.x3d), args.vmc_rest, performers))
+        if args.vrchat:
+            try:
+                trackers = [t.strip() for t in args.vrchat_trackers.split(",") if t.strip()]
+                sinks.append(VrchatSink(*args.vrchat, trackers=trackers, height=args.vrchat_height,
+                                        follows=performers))
+            except ValueError as exc:
+                raise HanimError(f"--vrchat-trackers: {exc}") from None
         if args.view:
             sinks.append(ViewerSink(await start_viewer(args.x3d, "stream", args), client))
         on_signals(asyncio.current_task().cancel)
@@ -130,6 +146,14 @@ async def _stream(args) -> int:
         except asyncio.CancelledError:
             pass
     return EXIT_OK
+
+
+def _vrchat_address(text: str) -> tuple[str, int]:
+    """HOST or HOST:PORT (VRChat's port, 9000, by default)."""
+    bracketed = text.startswith("[")
+    if (bracketed and "]:" in text) or (not bracketed and text.count(":") == 1):
+        return host_port(text)
+    return text.strip("[]"), VRCHAT_PORT
 
 
 def _vmc_places(x3d: str | None) -> dict:
