@@ -8,6 +8,8 @@ import logging
 import resource
 from pathlib import Path
 
+import numpy as np
+
 from hanim_tools import files
 from hanim_tools.adapters.nats_edge import Edge
 from hanim_tools.adapters.natsbus import Publisher, connect, fetch_layout
@@ -70,9 +72,12 @@ def parser() -> argparse.ArgumentParser:
                    help="several performers (suits) on one server: each its name, the first sensor port of its "
                    "suit (default --sensor-port + 20 x its number) and its own calibration file (default "
                    "--calibration); repeat for each. Clients follow one or all (hanim-stream --performer)")
-    p.add_argument("--input", choices=("marg", "slimevr"), default="marg",
+    p.add_argument("--input", choices=("marg", "slimevr", "vmc"), default="marg",
                    help="marg: raw MARG samples on the sensor ports, estimated here (default); slimevr: SlimeVR "
-                   "trackers (ESP trackers, owoTrack phones) on UDP --tracker-port, which fuse their own orientation")
+                   "trackers (ESP trackers, owoTrack phones) on UDP --tracker-port, which fuse their own orientation; "
+                   "vmc: a performer another app sends as VMC (VSeeFace, XR Animator, Warudo) on UDP --vmc-port")
+    p.add_argument("--vmc-port", type=int, default=39539, help="with --input vmc: the UDP port VMC arrives on "
+                   "(default 39539, where VMC receivers listen)")
     p.add_argument("--tracker-port", type=int, default=6969, help="with --input slimevr: the trackers' UDP port "
                    "(default 6969, where SlimeVR trackers look)")
     p.add_argument("--pin-trackers", action="store_true",
@@ -175,6 +180,8 @@ def _per_performer(items: list[str], option: str, low: float, high: float) -> tu
 async def _serve(args) -> int:
     if args.source:
         return await _edge(args)
+    if args.input == "vmc":
+        return await _vmc(args)
     trackers = args.input == "slimevr"
     if not trackers and args.trackers:
         raise HanimError("--trackers goes with --input slimevr")
@@ -235,6 +242,42 @@ async def _serve(args) -> int:
     finally:
         if publisher is not None:
             await publisher.close()
+        await server.close()
+    return EXIT_OK
+
+
+async def _vmc(args) -> int:
+    """hanim-serve --input vmc: one performer whose pose another app solves and sends as VMC."""
+    from hanim_tools.adapters.vmc_input import VmcInput
+    from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_OFFSETS, ANDY15_PARENTS
+
+    if args.calibration or args.performer or args.body or args.height is not None:
+        raise HanimError("--input vmc takes a pose solved by its sender: no --calibration, --performer, --body or "
+                         "--height")
+    offsets = np.array(ANDY15_OFFSETS)
+    places = np.zeros_like(offsets)
+    for k, p in enumerate(ANDY15_PARENTS):
+        places[k] = offsets[k] + (places[p] if p >= 0 else 0.0)
+    shape = E.BodyShape(1.75, (), tuple(map(tuple, offsets)))
+    cfg = ServerConfig(bind=args.bind, port=args.port, layout="none", names=ANDY15_NAMES, parents=ANDY15_PARENTS,
+                       rate_hz=args.rate, estimator="vmc", calibrated=True, max_clients=args.max_clients,
+                       per_address=args.per_address, max_pending=args.max_pending,
+                       pending_per_address=args.pending_per_address, handshake_timeout=args.handshake_timeout,
+                       secret=secret_of(args), status_interval=args.status_interval, multicast=args.multicast,
+                       sensor_sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"),
+                       performers=(PerformerSpec(E.DEFAULT_PERFORMER, shape=shape),))
+    _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
+    server = MutupServer(cfg, [VmcInput(bind=cfg.sensor_bind, port=args.vmc_port,
+                                        places=dict(zip(ANDY15_NAMES, places)))])
+    stop = signalled()
+    try:
+        await server.start()
+    except OSError as exc:
+        raise HanimError(f"cannot listen: {listen_error(exc, args.bind, args.port)}") from exc
+    try:
+        await stop.wait()
+        log.info("shutting down")
+    finally:
         await server.close()
     return EXIT_OK
 
