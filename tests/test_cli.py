@@ -350,3 +350,11 @@ def test_a_leg_fit_without_a_standing_start_says_what_to_record(tmp_path):
                "-q").returncode == 0
     r = run(str(BIN / "hanim-calibrate"), str(raw), "--calibration", str(cal), "--body-out", str(tmp_path / "body.json"))
     assert r.returncode == 2 and "follow its reset" in r.stderr and "--hold 3" in r.stderr, r.stderr
+
+
+def test_hanim_view_takes_the_reset_time_its_message_suggests(tmp_path):
+    """Issue 32, item 7: hanim-view raw.mcap suggested --reset-at SECONDS, which hanim-view rejected."""
+    view_help = run(str(BIN / "hanim-view"), "--help").stdout
+    assert "--reset-at" in view_help and "--calibration" in view_help
+    r = run(str(BIN / "hanim-view"), str(tmp_path / "x.raw"), "--reset-at", "inf")
+    assert r.returncode == 2 and "--reset-at" in r.stderr and "Traceback" not in r.stderr

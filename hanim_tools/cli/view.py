@@ -9,6 +9,8 @@ from pathlib import Path
 from hanim_tools import files
 from hanim_tools.cli.common import (
     EXIT_OK,
+    calibration_of,
+    seconds,
     add_common,
     run_command,
     setup_logging,
@@ -18,7 +20,7 @@ from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.recording.imu import is_imu_log
-from hanim_tools.recording.load import load_clip
+from hanim_tools.recording.load import RawOptions, load_clip
 from hanim_tools.viewer.playback import Playback
 from hanim_tools.viewer.server import ViewerServer, load_model
 
@@ -42,7 +44,7 @@ async def start_viewer(model_path: str | None, mode: str, args, on_message=None,
     return viewer
 
 
-MOTION_FILES = (".mcap", ".npz", ".bvh", ".csv")
+MOTION_FILES = (".mcap", ".npz", ".bvh", ".csv", ".raw")
 
 
 def _onto(humanoid: str | None, path: str):
@@ -64,6 +66,11 @@ def parser() -> argparse.ArgumentParser:
                    "generic .csv) or hanim-sim ground truth (.npz) to play on a timeline")
     p.add_argument("--humanoid", metavar="FILE", help="with a recording or a BVH file: the humanoid to play it on "
                    "(default Andy)")
+    raw = p.add_argument_group("raw sensor recordings and IMU logs")
+    raw.add_argument("--calibration", metavar="FILE.json", help="the sensors' calibration (default nominal)")
+    raw.add_argument("--reset-at", type=seconds, metavar="S",
+                     help="when the performer stood in the default pose, seconds in (default: the first second in "
+                     "which every sensor keeps still)")
     add_http(p)
     add_common(p)
     return p
@@ -78,7 +85,9 @@ async def _view(args) -> int:
             files.open_binary(path, "recording").close()  # one line now if it cannot be read at all
         viewer = await start_viewer(args.humanoid, "playback", args, title=Path(path).stem)
         playback = Playback(viewer)
-        loading = asyncio.ensure_future(playback.load(lambda: load_clip(path, onto=_onto(args.humanoid, path))))
+        raw = RawOptions(calibration_of(args.calibration), reset_at=args.reset_at)
+        loading = asyncio.ensure_future(playback.load(lambda: load_clip(path, onto=_onto(args.humanoid, path),
+                                                                        raw=raw)))
         stop = asyncio.ensure_future(until_signalled())
         try:
             await asyncio.wait({loading, stop}, return_when=asyncio.FIRST_COMPLETED)
