@@ -220,7 +220,21 @@ def read_humanoid(path: str | Path, *, max_decompressed: int | None = None, inli
 
 def _write_x3d(h, path: str, *, x3d_version: str = "4.0", script: bool = True, pose=None, **_) -> bytes:
     title = Path(path).name if path != "-" else f"{h.name}.x3d"
-    return to_x3d(h, X3DOptions(version=x3d_version, script=script, title=title))
+    if not pose:
+        return to_x3d(h, X3DOptions(version=x3d_version, script=script, title=title))
+    # --pose: each named joint's rotation set to it (it was silently ignored for X3D output)
+    joints = {j.name: j for j in h.root.walk()}
+    unknown = sorted(set(pose) - set(joints))
+    if unknown:
+        raise HanimError(f"the pose names joints the humanoid does not have: {', '.join(unknown[:5])}")
+    kept = {n: joints[n].rotation for n in pose}
+    try:
+        for n, rot in pose.items():
+            joints[n].rotation = tuple(float(v) for v in rot)
+        return to_x3d(h, X3DOptions(version=x3d_version, script=script, title=title))
+    finally:
+        for n, rot in kept.items():
+            joints[n].rotation = rot
 
 
 def _write_x3dv(h, path: str, **options) -> bytes:

@@ -358,3 +358,20 @@ def test_hanim_view_takes_the_reset_time_its_message_suggests(tmp_path):
     assert "--reset-at" in view_help and "--calibration" in view_help
     r = run(str(BIN / "hanim-view"), str(tmp_path / "x.raw"), "--reset-at", "inf")
     assert r.returncode == 2 and "--reset-at" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_pose_reaches_x3d_output_too(tmp_path):
+    """Issue 32, item 10: --pose was silently ignored for X3D output (the unposed file was written)."""
+    import json as js
+
+    pose = tmp_path / "pose.json"
+    pose.write_text(js.dumps({"l_elbow": [1, 0, 0, 1.2]}))
+    out = tmp_path / "p.x3d"
+    r = run(str(BIN / "hanim-rebase"), "models/AndyLow.wrl", "-o", str(out), "--pose", str(pose))
+    assert r.returncode == 0, r.stderr
+    el = etree.parse(str(out)).find(".//HAnimJoint[@name='l_elbow']")
+    assert [float(v) for v in el.get("rotation").split()] == pytest.approx([1, 0, 0, 1.2])
+    assert x3d_schema("4.0").validate(etree.parse(str(out)))
+    pose.write_text(js.dumps({"l_tail": [1, 0, 0, 1.2]}))
+    r = run(str(BIN / "hanim-rebase"), "models/AndyLow.wrl", "-o", str(out), "--pose", str(pose))
+    assert r.returncode == 2 and "l_tail" in r.stderr

@@ -74,7 +74,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--x3d-version", choices=("4.0", "3.3"), default="4.0", help="X3D version (default 4.0)")
     p.add_argument("--no-script", action="store_true", help="leave out the MotionUpdater Script and ROUTEs")
     p.add_argument("--pose", metavar="FILE.json",
-                   help="USD output: pose the SkelAnimation, JSON {joint: [x, y, z, angle]} (default: rest pose)")
+                   help="a pose, JSON {joint: [x, y, z, angle]}: USD output poses its SkelAnimation, X3D output its "
+                   "joints' rotations (default: the rest pose)")
     p.add_argument("--max-decompressed", type=int, metavar="BYTES",
                    help="largest size a .wrl.gz may decompress to (default 512 MiB, or $HANIM_MAX_DECOMPRESSED)")
     p.add_argument("--inline", choices=("keep", "embed", "embed-anywhere"), default="keep",
