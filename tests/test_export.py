@@ -113,7 +113,11 @@ def test_x3d_40_hanim_motion_holds_every_frame():
     assert m.get("containerField") == "motions" and float(m.get("frameDuration")) == pytest.approx(1 / clip.rate)
     joints = m.get("joints").split()
     groups = [g.split() for g in __import__("re").split(r"\s*\b\d+\b\s*", m.get("channels")) if g.strip()]
-    assert joints == ["humanoid_root"] + clip.names[1:] and clip.names[0] == "HumanoidRoot"  # its H-Anim 2.0 name
+    from hanim_tools.skeleton import to_hanim20
+
+    # every joint by its H-Anim 2.0 name (the root humanoid_root, the ankles l_talocrural), none by its 1.1 name
+    assert joints == [to_hanim20(n) for n in clip.names] and clip.names[0] == "HumanoidRoot"
+    assert "l_talocrural" in joints and "l_ankle" not in joints
     assert all(g == ["Zrotation", "Xrotation", "Yrotation"] for g in groups)
     assert root.find(".//HAnimJoint[@name='humanoid_root']").get("DEF") == "hanim_humanoid_root"
     values = floats(m.get("values"), ()).reshape(clip.frames, len(joints), 3)

@@ -4,8 +4,8 @@ X3D 4.0: an ``HAnimMotion`` (ISO/IEC 19775-1 26.3.x, H-Anim 2.0 motion data) in 
 ``motions``: ``joints`` names the animated joints, ``channels`` gives each ``3 Zrotation Xrotation
 Yrotation`` (the root ``6 Xposition Yposition Zposition ...`` when the clip moves it), ``values``
 holds one frame after another in degrees (as BVH does), ``frameDuration`` is one sample
-period; the clip is resampled to an even rate first. The root is named ``humanoid_root``, its
-H-Anim 2.0 name, which is how an HAnimMotion can reach it. X3D 3.3: a ``TimeSensor`` (``cycleInterval``
+period; the clip is resampled to an even rate first. Every joint has its H-Anim 2.0 name there (the root
+``humanoid_root``, which is how an HAnimMotion can reach it; the ankles ``l_talocrural``). X3D 3.3: a ``TimeSensor`` (``cycleInterval``
 the clip's duration, looping) with one ``OrientationInterpolator`` per animated joint, its keys
 reduced to the ``tolerance`` (radians, 0: every sample), each ROUTEd to ``hanim_<joint>.set_rotation``.
 """
@@ -27,6 +27,7 @@ from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.motion.export.bvh import euler_degrees
 from hanim_tools.motion.export.skeleton import root_translation
+from hanim_tools.skeleton import to_hanim20
 
 __all__ = ["to_x3d_motion", "write_x3d_motion", "CLOCK"]
 
@@ -59,9 +60,12 @@ def write_x3d_motion(clip: Clip, h: Humanoid, out, *, version: str = "4.0", tole
         # H-Anim 2.0 (X3D 4.0) names the root humanoid_root, and an HAnimMotion addresses joints by
         # name: browsers take the 1.1 name HumanoidRoot as that one (X_ITE maps it so), which leaves
         # a root actually named HumanoidRoot unreachable. The 4.0 file names it as H-Anim 2.0 does.
+        # Every joint takes its 2.0 name then, not the root alone: a file that named the root humanoid_root
+        # and the others l_ankle, l_wrist mixed the two versions.
         h = copy.deepcopy(h)
-        h.root.name = "humanoid_root"
-        clip = dataclasses.replace(clip, names=["humanoid_root" if n == "HumanoidRoot" else n for n in clip.names])
+        for j in h.root.walk():
+            j.name = to_hanim20(j.name)
+        clip = dataclasses.replace(clip, names=[to_hanim20(n) for n in clip.names])
     doc = etree.fromstring(to_x3d(h, X3DOptions(version=version, title=title)))
     scene = doc.find("Scene")
     hum = scene.find(".//HAnimHumanoid")
