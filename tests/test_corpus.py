@@ -216,3 +216,35 @@ def test_every_corpus_file_reduces_to_andy15(name, caplog):
     assert all(_schema_gap(e) for e in errors), errors[:3]  # the official schema's known gaps only
     said = [m for m in caplog.messages if "differs from the thesis's" in m]
     assert len(said) <= 1
+
+
+def test_a_humanoid_in_lods_reaches_usd_and_gltf(tmp_path):
+    """Issue 32, item 4: marvin_005.wrl keeps its geometry in 36 LODs; USD got no mesh (one warning that -q
+    hid) and glTF no mesh and no warning. The finest level of each now reaches both."""
+    import json
+    import struct
+    import subprocess
+
+    from pxr import Usd, UsdGeom
+
+    from .helpers import BIN
+
+    src = CORPUS / "marvin_005.wrl"
+    if not src.exists():
+        pytest.skip(f"{src} is absent (it comes with ../shared, beside the checkout)")
+    usd = tmp_path / "m.usda"
+    r = subprocess.run([str(BIN / "hanim-rebase"), str(src), "-o", str(usd), "-q"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    stage = Usd.Stage.Open(str(usd))
+    meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    assert len(meshes) >= 30 and sum(len(UsdGeom.Mesh(p).GetPointsAttr().Get()) for p in meshes) > 1000
+    truth = tmp_path / "t.npz"
+    assert subprocess.run([str(BIN / "hanim-sim"), "--duration", "1", "--no-send", "--out", str(truth), "-q"]).returncode == 0
+    glb = tmp_path / "m.glb"
+    r = subprocess.run([str(BIN / "hanim-export"), str(truth), "--humanoid", str(src), "-o", str(glb)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    data = glb.read_bytes()
+    n = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + n])
+    assert doc.get("meshes") and len(doc["meshes"][0]["primitives"]) >= 30

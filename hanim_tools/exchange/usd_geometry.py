@@ -2,8 +2,9 @@
 
 USD skins any point-based prim, so an IndexedLineSet becomes a linear ``UsdGeom.BasisCurves``
 (one curve per polyline of its coordIndex) and a PointSet a ``UsdGeom.Points``, bound to their
-joint like the meshes. A Site's children (markers, coordinate axes) are flattened through their
-Transforms and Groups into meshes placed in the segment's frame. Whatever is left (Text, other
+joint like the meshes. A Site's children (markers, coordinate axes), and kept segment content (an LOD's
+finest level, a Switch's choice, a group too shared to expand) are flattened through their Transforms and
+Groups into meshes placed in the segment's frame. Whatever is left (Text, other
 node types) is named by kind, for one warning each.
 """
 
@@ -13,10 +14,10 @@ import numpy as np
 
 from hanim_tools import scene
 from hanim_tools.humanoid.content import node_matrix
-from hanim_tools.humanoid.model import Mesh, Site, transform_matrix
+from hanim_tools.humanoid.model import Appearance, Mesh, Site, transform_matrix
 from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
 
-__all__ = ["polylines", "site_meshes", "kept_geometry"]
+__all__ = ["polylines", "site_meshes", "kept_geometry", "subtree_meshes"]
 
 _GROUPS = ("Group", "Transform")
 
@@ -71,16 +72,18 @@ def _shape_mesh(node: scene.Node, M: np.ndarray) -> Mesh | str:
     else:
         return geom.type
     fields = {"solid": bool(geom.get("solid", True)), "ccw": bool(geom.get("ccw", True))}
-    return Mesh(kind, points @ M[:3, :3].T + M[:3, 3], index, fields, name=geom.def_name)
+    app = node.get("appearance")
+    return Mesh(kind, points @ M[:3, :3].T + M[:3, 3], index, fields, name=geom.def_name,
+                appearance=Appearance(app) if isinstance(app, scene.Node) else None)
 
 
-def site_meshes(site: Site) -> tuple[list[Mesh], list[str]]:
-    """The geometry under a Site, in its segment's frame; and the kinds it holds that are not geometry
-    USD takes (each once per occurrence)."""
-    M0 = transform_matrix(site.translation, site.rotation, (1, 1, 1), (0, 0, 1, 0), (0, 0, 0))
+def subtree_meshes(nodes, M0: np.ndarray, where: str = "") -> tuple[list[Mesh], list[str]]:
+    """The geometry of scene subtrees as meshes under ``M0``, through Transforms and Groups, an LOD's
+    finest level (its first) and a Switch's chosen child; and the kinds held that are no geometry USD takes
+    (``where`` added to each). At most 100,000 nodes are visited."""
     meshes: list[Mesh] = []
     left: list[str] = []
-    stack = [(c, M0) for c in reversed(site.children) if isinstance(c, scene.Node)]  # in the file's order
+    stack = [(c, M0) for c in reversed(list(nodes)) if isinstance(c, scene.Node)]  # in the file's order
     seen = 0
     while stack and seen < 100_000:
         node, M = stack.pop()
@@ -89,21 +92,43 @@ def site_meshes(site: Site) -> tuple[list[Mesh], list[str]]:
             if node.type == "Transform":
                 M = M @ node_matrix(node)
             stack.extend((c, M) for c in reversed(node.get("children") or []) if isinstance(c, scene.Node))
+        elif node.type == "LOD":  # the finest level: a humanoid in LODs (marvin's 36) kept its geometry there
+            levels = [c for c in (node.get("level") or node.get("children") or []) if isinstance(c, scene.Node)]
+            if levels:
+                stack.append((levels[0], M))
+        elif node.type == "Switch":
+            kids = [c for c in (node.get("choice") or node.get("children") or []) if isinstance(c, scene.Node)]
+            which = node.get("whichChoice", -1)
+            if isinstance(which, (int, float)) and 0 <= int(which) < len(kids):
+                stack.append((kids[int(which)], M))
         elif node.type == "Shape":
             got = _shape_mesh(node, M)
             if isinstance(got, Mesh):
                 meshes.append(got)
             elif got:
-                left.append(f"{got} under a Site")
+                left.append(f"{got}{where}")
         else:
-            left.append(f"{node.type} under a Site")
+            left.append(f"{node.type}{where}")
     return meshes, left
 
 
-def kept_geometry(kept) -> Mesh | None:
-    """A kept Shape of line or point geometry (an X3D LineSet, which the rebase keeps as it is) as a
-    Mesh in its segment's frame, or None."""
-    if kept.node.type != "Shape":
-        return None
-    got = _shape_mesh(kept.node, kept.matrix)
-    return got if isinstance(got, Mesh) else None
+def site_meshes(site: Site) -> tuple[list[Mesh], list[str]]:
+    """The geometry under a Site, in its segment's frame; and the kinds it holds that are not geometry
+    USD takes (each once per occurrence)."""
+    M0 = transform_matrix(site.translation, site.rotation, (1, 1, 1), (0, 0, 1, 0), (0, 0, 0))
+    return subtree_meshes(site.children, M0, " under a Site")
+
+
+def kept_geometry(kept) -> list[Mesh]:
+    """The meshes of a kept segment child in its segment's frame: a Shape of line or point geometry (an X3D
+    LineSet, which the rebase keeps as it is), or a grouping node's (an LOD's finest level, a Switch's
+    choice, a Transform's children); empty when it holds no geometry USD takes."""
+    if kept.node.type == "Shape":
+        got = _shape_mesh(kept.node, kept.matrix)
+        return [got] if isinstance(got, Mesh) else []
+    if kept.node.type in (*_GROUPS, "LOD", "Switch", "Billboard", "Collision", "Anchor"):
+        node = kept.node
+        if node.type in ("Billboard", "Collision", "Anchor"):  # their children, placed as they are
+            return subtree_meshes(node.get("children") or [], kept.matrix)[0]
+        return subtree_meshes([node], kept.matrix)[0]
+    return []

@@ -299,12 +299,13 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         M = mats[j.name]
         meshes = list(j.segment.meshes)
         for kept in j.segment.kept:
-            m = kept_mesh(kept) or kept_geometry(kept)
-            if m is None:
-                what = kept.node.fields.get("geometry").type if kept.node.type == "Shape" else kept.node.type
+            m = kept_mesh(kept)
+            got = [m] if m is not None else kept_geometry(kept)
+            if not got:
+                geom = kept.node.fields.get("geometry") if kept.node.type == "Shape" else None
+                what = geom.type if isinstance(geom, scene.Node) else kept.node.type
                 left_out.setdefault(what, []).append(kept.node.line)
-            else:
-                meshes.append(m)
+            meshes += got
         for site in j.segment.sites:  # markers under sites, placed in the segment's frame
             got, left = site_meshes(site)
             meshes += got

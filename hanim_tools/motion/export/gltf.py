@@ -20,12 +20,15 @@ from __future__ import annotations
 import base64
 import io
 import json
+import logging
 import struct
+from collections import Counter
 
 import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.exchange.appearance import material_values
+from hanim_tools.exchange.usd_geometry import kept_geometry
 from hanim_tools.humanoid.content import FACE_SETS
 from hanim_tools.humanoid.model import Humanoid, Mesh
 from hanim_tools.humanoid.primitives import kept_mesh
@@ -33,6 +36,8 @@ from hanim_tools.motion.clip import Clip, keyframes
 from hanim_tools.motion.export.skeleton import rig_of, root_track
 
 __all__ = ["to_gltf", "write_gltf"]
+
+log = logging.getLogger(__name__)
 
 _FLOAT, _USHORT, _UINT = 5126, 5123, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -126,11 +131,18 @@ def write_gltf(clip: Clip, h: Humanoid, out, *, binary: bool = True, tolerance: 
             node["children"] = kids
         nodes.append(node)
     primitives, materials, cache = [], [], {}
+    dropped: list[str] = []
     for k, j in enumerate(joints):
         if j.segment is None:
             continue
         meshes = [m for m in j.segment.meshes if m.kind == "IndexedFaceSet" or m.kind in FACE_SETS]
-        meshes += [pm for pm in (kept_mesh(kept) for kept in j.segment.kept) if pm is not None]
+        for kept in j.segment.kept:  # primitives tessellated; an LOD's finest level, a Switch's choice
+            pm = kept_mesh(kept)
+            got = [pm] if pm is not None else [m for m in kept_geometry(kept)
+                                               if m.kind == "IndexedFaceSet" or m.kind in FACE_SETS]
+            if not got:
+                dropped.append(kept.node.type)
+            meshes += got
         turn = quat.multiply(rig.rotation, quat.conjugate(rig.rest[k]))  # the segment in the written rest pose
         for m in meshes:
             tris = _triangles(m)
@@ -155,6 +167,12 @@ def write_gltf(clip: Clip, h: Humanoid, out, *, binary: bool = True, tolerance: 
     ibm = buf.add(inverse_bind.transpose(0, 2, 1).reshape(J, 16), _FLOAT, "MAT4")  # column-major
     doc: dict = {"asset": {"version": "2.0", "generator": "hanim-tools"}, "scene": 0}
     scene_nodes = [0]
+    if dropped:  # told plainly: the humanoid's glTF leaves them out (marvin's glb had no mesh and no word)
+        log.warning("glTF: %s left out (no faces glTF takes)%s", ", ".join(f"{n} {k}" for k, n in
+                                                                         Counter(dropped).most_common()),
+                    "; the file has no mesh" if not primitives else "")
+    elif not primitives:
+        log.warning("glTF: the humanoid has no faces to write; the file holds its skeleton and motion only")
     if primitives:
         nodes.append({"name": f"{h.name}_mesh", "mesh": 0, "skin": 0})
         scene_nodes.append(len(nodes) - 1)
