@@ -348,3 +348,28 @@ def test_assignments_are_rate_limited_and_the_upstream_is_pushed():
     actions = c.shutdown()
     a.feed(actions)
     assert any(isinstance(x, E.ServerBye) for x in a.events) and Close(a.session, "server shutting down") in actions
+
+
+def test_the_core_says_when_the_server_is_behind(caplog):
+    """Issue 32, item 6 and issue 31: overload looked like a handshake problem, the server never said it was
+    behind. The core measures how late its timers come (the time it is given against the deadline it
+    asked for), states it in the status (behind_ms), warns in the status line, and says it in the reason a
+    handshake that timed out is refused with."""
+    import logging
+
+    c = ServerCore(ServerConfig(status_interval=1.0))
+    c.tick(0.0, 0)
+    due = c.next_deadline()
+    c.tick(due + 0.8, 0)  # a loop held 0.8 s past the deadline
+    assert c.status(due + 0.8).behind_ms == pytest.approx(800, abs=1)
+    assert c.links.behind == pytest.approx(0.8, abs=1e-6)
+    with caplog.at_level(logging.WARNING, logger="hanim_tools.mutup.core"):
+        while True:
+            d = c.next_deadline()
+            c.tick(d, 0)
+            if any("behind" in r.message for r in caplog.records):
+                break
+    assert any("the server is behind" in r.message and "800 ms late" in r.message for r in caplog.records)
+    d = c.next_deadline()
+    c.tick(d, 0)
+    assert c.status(d).behind_ms < 1  # the next interval starts over

@@ -52,6 +52,8 @@ __all__ = [
     "SendControl", "SendDatagram", "SendFrames", "Close", "Refuse", "Notify", "ForwardReset", "Assign",
 ]
 
+BEHIND_WARN = 0.1  # seconds late past which the status line says the server is behind
+
 log = logging.getLogger("hanim_tools.mutup.server")
 
 # A reset takes each sensor heard from within this many seconds, with its latest orientation (the wearer
@@ -78,6 +80,8 @@ class ServerCore:
         self._next_panel = 0.0
         self._next_status = 0.0
         self._rate = (0.0, 0, 0)  # (time, samples, frames) of the last status line
+        self._asked = float("inf")  # the deadline next_deadline last gave
+        self._behind = 0.0
         self._reset_peers: dict[tuple, float] = {}  # (address, performer) -> its last reset request
         self._reset_started: dict[int, float] = {}  # performer -> when its last countdown started
 
@@ -337,12 +341,23 @@ class ServerCore:
                 when = min(when, p.hub.next_deadline())
             if p.resets.pending:
                 when = min(when, p.resets.next_poll)
+        self._asked = when
         return when
+
+    @property
+    def behind(self) -> float:
+        """How late (seconds) the server's timers came, at most, since the last status line: a busy machine
+        or a flood holds the loop, and its frames and handshakes wait (it looked like a handshake problem)."""
+        return self._behind
 
     def tick(self, now: float, now_us: int) -> list:
         """What is due at ``now``: hub heartbeats and coalesced instants, reset countdowns, panels, the
         status line."""
         out: list = []
+        if self._asked <= now:
+            late = now - self._asked
+            self._behind = max(self._behind, late)
+            self.links.behind = late
         for p in self.performers:
             if p.sensors and now >= p.hub.next_deadline():
                 out += self._hub_frames(p, p.hub.tick(now, now_us))
@@ -422,7 +437,7 @@ class ServerCore:
             protocol_errors=st.protocol_errors, send_drops=st.send_drops, busy=st.busy,
             slow_dropped=st.slow_dropped,
             stale={p.name: self.stale(p.pid, now) for p in self.performers},
-            calibrated=self.calibrated)
+            calibrated=self.calibrated, behind_ms=round(1000 * self._behind, 1))
 
     def _status_line(self, now: float) -> None:
         st = self.status(now)
@@ -433,4 +448,9 @@ class ServerCore:
                  st.lost_samples, st.duplicate_samples, st.late_samples, st.crc_errors,
                  st.rejected_sensor_datagrams, st.send_drops, stale or "none",
                  "" if st.calibrated else " | NOMINAL calibration")
+        if st.behind_ms > BEHIND_WARN * 1000:
+            log.warning("the server is behind: its timers came up to %.0f ms late in the last %g s (the machine "
+                        "is busy, or a flood holds it): frames go out late and logins may time out",
+                        st.behind_ms, self.cfg.status_interval)
+        self._behind = 0.0
         self._rate = (now, self._samples(), self._frames_out())

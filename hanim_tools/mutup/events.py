@@ -280,6 +280,7 @@ class ServerStatus:
     slow_dropped: int = 0
     stale: dict = field(default_factory=dict)  # performer name -> stale sensor numbers
     calibrated: bool = True
+    behind_ms: float = 0.0  # how late the server's timers came at most in the last status interval
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)

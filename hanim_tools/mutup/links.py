@@ -56,6 +56,7 @@ class ClientLinks:
         self.roster = roster
         self.layout = layout
         self.udp_port = 0
+        self.behind = 0.0  # seconds the server's last timer came late (the core says)
         self.timeouts = P.Timeouts(login=c.login_timeout, handshake=c.handshake_timeout, keepalive=c.keepalive,
                                    pong=c.pong_timeout, client=c.client_timeout)
         self._clients: dict[int, Client] = {}
@@ -235,7 +236,10 @@ class ClientLinks:
             self.stats.timed_out += 1
             return self._drop(client, "client stopped answering", code="timeout")
         self.stats.handshake_timeouts += 1
-        return self._drop(client, "handshake timeout", code="timeout")
+        why = "handshake timeout"
+        if self.behind > 0.5:  # the server's own loop is late: say so, not a handshake problem
+            why += f" (the server is behind: overloaded, its loop {1000 * self.behind:.0f} ms late; retry shortly)"
+        return self._drop(client, why, code="timeout")
 
     def lost(self, session: int, reason: str) -> list:
         client = self._clients.get(session)
