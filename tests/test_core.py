@@ -373,3 +373,22 @@ def test_the_core_says_when_the_server_is_behind(caplog):
     d = c.next_deadline()
     c.tick(d, 0)
     assert c.status(d).behind_ms < 1  # the next interval starts over
+
+
+def test_a_flooded_performer_takes_its_share_and_not_another_performers():
+    """Issue 31, item 5: 71,000-98,000 valid datagrams a second on alice's ports took bob from 100 to 60-92
+    frames/s and his median latency to 0.7-0.96 s. Each performer's intake is capped at four times its
+    suit's rate (with a second's burst): alice's flood is dropped before it is decoded, bob's frames go on."""
+    c = core(performers=(PerformerSpec("alice", 8000), PerformerSpec("bob", 8020)), status_interval=1e9)
+    bob_frames = 0
+    for i in range(300):  # 3 s at 100 Hz
+        now = 0.01 * i
+        for _ in range(50):  # alice: 50 times her instant, 75,000 datagrams a second
+            samples(c, 0, i, now)
+        got = samples(c, 1, i, now)
+        bob_frames += sum(1 for a in got if isinstance(a, SendFrames) and a.performer == 1)
+    flooded = c.stats.flooded_sensor_datagrams
+    # alice may send 6,000 a second (and a burst of 6,000 at first): of 225,000, all but about 24,000 dropped
+    assert 190_000 < flooded < 205_000, flooded
+    assert bob_frames >= 295  # one per instant: bob unhurt
+    assert c.status(3.0).flooded_sensor_datagrams == flooded

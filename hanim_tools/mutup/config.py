@@ -110,6 +110,7 @@ class ServerStats:
     datagrams_out: int = 0
     send_drops: int = 0
     rejected_sensor_datagrams: int = 0
+    flooded_sensor_datagrams: int = 0  # past a performer's share (Performer.intake)
     bad_data_datagrams: int = 0
     protocol_errors: int = 0
     busy: int = 0

@@ -210,6 +210,12 @@ class ServerCore:
             self.stats.rejected_sensor_datagrams += 1
             return []
         p = self.performers[pid]
+        if not p.intake.take(now):
+            # a performer's share: past four times its suit's own rate (and a second's burst) its datagrams are
+            # dropped before they are decoded; 71,000-98,000 a second on alice's ports took bob from 100 to
+            # 60-92 frames/s and his median latency to 0.7-0.96 s
+            self.stats.flooded_sensor_datagrams += 1
+            return []
         samples = p.decoders[port_index].feed(data)
         if not samples:
             return []
@@ -434,6 +440,7 @@ class ServerCore:
             rejected_samples=sum(int(p.bank.rejected.sum()) for p in self.performers),
             estimator_resets=sum(int(p.bank.resets.sum()) for p in self.performers),
             rejected_sensor_datagrams=st.rejected_sensor_datagrams, bad_data_datagrams=st.bad_data_datagrams,
+            flooded_sensor_datagrams=st.flooded_sensor_datagrams,
             protocol_errors=st.protocol_errors, send_drops=st.send_drops, busy=st.busy,
             slow_dropped=st.slow_dropped,
             stale={p.name: self.stale(p.pid, now) for p in self.performers},

@@ -273,6 +273,7 @@ class ServerStatus:
     rejected_samples: int = 0
     estimator_resets: int = 0
     rejected_sensor_datagrams: int = 0
+    flooded_sensor_datagrams: int = 0
     bad_data_datagrams: int = 0
     protocol_errors: int = 0
     send_drops: int = 0

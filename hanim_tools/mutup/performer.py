@@ -29,6 +29,24 @@ __all__ = ["Performer"]
 LOST_AFTER = 1.0  # seconds stale after which a sensor is taken as gone (its joint inferred again)
 
 
+class TokenBucket:
+    """``rate`` tokens a second up to ``burst``; :meth:`take` spends one if there is one (time passed in)."""
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate, self.burst = rate, burst
+        self.tokens = burst
+        self.at = None
+
+    def take(self, now: float) -> bool:
+        if self.at is not None:
+            self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
+        self.at = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
 class Performer:
     """One performer's side of the core: its hub (sensors decoded here) or the frames made elsewhere."""
 
@@ -68,6 +86,9 @@ class Performer:
         self.stale_after = cfg.stale_after
         self.n_sensors = n
         self._stale_run: np.ndarray | None = None  # consecutive frames each sensor has been stale
+        # its share of the intake: four times what its suit sends (every sensor at the rate, a sample a datagram)
+        share = 4.0 * cfg.n_sensors * cfg.rate_hz
+        self.intake = TokenBucket(share, share)
 
     @property
     def next_seq(self) -> int:
