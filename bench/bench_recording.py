@@ -32,7 +32,7 @@ from bench._report import machine, write_section  # noqa: E402
 from hanim_tools import files, quat  # noqa: E402
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase  # noqa: E402
 from hanim_tools.motion.clip import Clip  # noqa: E402
-from hanim_tools.motion.export import ExportOptions, export_clip, skeleton_of  # noqa: E402
+from hanim_tools.export import ExportOptions, export_clip, skeleton_of  # noqa: E402
 
 BIN = Path(sys.executable).parent
 

@@ -18,7 +18,7 @@ from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.motion.bvh_reader import BvhError, guess_unit, parse_bvh
 from hanim_tools.motion.clip import Clip
-from hanim_tools.motion.export import ExportOptions, export_clip, skeleton_of
+from hanim_tools.export import ExportOptions, export_clip, skeleton_of
 from hanim_tools.motion.retarget import canonical, pose_of, retarget, target_of
 
 from .helpers import BIN, NANCY, SHARED, andy

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from hanim_tools import quat
 from hanim_tools.motion.clip import Clip, angle_between, keyframes, slerp
-from hanim_tools.motion.export import ExportOptions, export_clip, skeleton_of
+from hanim_tools.export import ExportOptions, export_clip, skeleton_of
 
 from .helpers import ROOT, andy, floats, x3d_schema, x3d_world_points
 
@@ -316,7 +316,7 @@ def test_a_rotation_at_gimbal_lock_gives_bvh_angles_without_a_warning():
     from scipy.spatial.transform import Rotation
 
     from hanim_tools import quat as q
-    from hanim_tools.motion.export.bvh import euler_degrees
+    from hanim_tools.export.bvh import euler_degrees
 
     locked = q.from_axis_angle(np.array([[1.0, 0.0, 0.0], [0.6, 0.0, 0.8]]), np.array([np.pi / 2, 0.4]))
     with warnings.catch_warnings():

@@ -16,7 +16,7 @@ import pytest
 
 from hanim_tools import quat
 from hanim_tools.motion.clip import Clip
-from hanim_tools.motion.export import ExportOptions, export_clip, skeleton_of
+from hanim_tools.export import ExportOptions, export_clip, skeleton_of
 from hanim_tools.errors import HanimError
 from hanim_tools.skeleton import UNITY_BONES
 

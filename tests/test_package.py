@@ -114,3 +114,46 @@ def test_no_module_is_over_500_lines():
     long = {str(p.relative_to(ROOT)): n for p in sorted((ROOT / "hanim_tools").rglob("*.py"))
             if (n := len(p.read_text(encoding="utf-8").splitlines())) > 500}
     assert long == {}
+
+
+# The seven floors of docs/architecture.md: a package imports only packages on floors below its own (the
+# bottom floor's modules may import each other, without a circle). Every import counts, those inside
+# functions too.
+FLOORS = {
+    "errors": 0, "quat": 0, "skeleton": 0, "scene": 0, "aio": 0, "jsonin": 0,
+    "humanoid": 1, "marg": 1,
+    "exchange": 2, "motion": 2,
+    "files": 3, "mutup": 3, "export": 3,
+    "recording": 4, "stream": 4,
+    "adapters": 5, "viewer": 5,
+    "cli": 6, "__main__": 7, "__init__": 7,  # the entry points, above every floor
+}
+
+
+def _imports(path):
+    import ast
+
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("hanim_tools"):
+            if node.module == "hanim_tools":
+                yield from (a.name for a in node.names)
+            else:
+                yield node.module.split(".")[1]
+        elif isinstance(node, ast.Import):
+            yield from (a.name.split(".")[1] for a in node.names if a.name.startswith("hanim_tools."))
+
+
+def test_every_import_keeps_to_the_seven_floors():
+    pkg = ROOT / "hanim_tools"
+    wrong = []
+    for path in sorted(pkg.rglob("*.py")):
+        rel = path.relative_to(pkg)
+        home = rel.parts[0][:-3] if len(rel.parts) == 1 else rel.parts[0]
+        assert home in FLOORS, f"{rel}: a package the floors do not name; add it to docs/architecture.md and here"
+        for target in _imports(path):
+            if target == "__version__" or target == home:
+                continue
+            assert target in FLOORS, f"{rel} imports hanim_tools.{target}, which the floors do not name"
+            if FLOORS[target] > FLOORS[home] or (FLOORS[target] == FLOORS[home] and FLOORS[home] != 0):
+                wrong.append(f"{rel} (floor {FLOORS[home]}) imports {target} (floor {FLOORS[target]})")
+    assert wrong == [], "\n".join(wrong)

@@ -12,7 +12,7 @@ import pytest
 from hanim_tools import quat
 from hanim_tools.exchange import usd_crate, usd_writer
 from hanim_tools.motion.clip import Clip
-from hanim_tools.motion.export import ExportOptions, export_clip, export_to, skeleton_of
+from hanim_tools.export import ExportOptions, export_clip, export_to, skeleton_of
 
 from .helpers import andy
 
@@ -36,8 +36,8 @@ def _walk(frames: int = 300, still: int = 0) -> Clip:
 
 def _held_stage(clip: Clip, h, tolerance: float = 0.0):
     """The stage as usd-core holds it with every sample (what it writes without the splice)."""
-    from hanim_tools.motion.export import prepare
-    from hanim_tools.motion.export.usd import usd_motion
+    from hanim_tools.export import prepare
+    from hanim_tools.export.usd import usd_motion
 
     c = prepare(clip, h, ExportOptions())
     return usd_writer.stage_from_humanoid(h, motion=usd_motion(c, h, tolerance), fps=c.rate)

@@ -24,8 +24,8 @@ from hanim_tools.cli.common import (
 )
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
-from hanim_tools.motion.export import EXPORTERS, ExportOptions, export_clip, export_to
-from hanim_tools.motion.export.skeleton import BONE_NAMES, REST_POSES
+from hanim_tools.export import EXPORTERS, ExportOptions, export_clip, export_to
+from hanim_tools.export.skeleton import BONE_NAMES, REST_POSES
 from hanim_tools.motion.bvh_reader import UNITS
 from hanim_tools.recording.imu import AXES, ImuOptions
 from hanim_tools.recording.load import BvhOptions, RawOptions, load_clip, read_mapping

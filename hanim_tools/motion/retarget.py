@@ -42,6 +42,7 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
+from hanim_tools.humanoid.bones import end_site, humanoid_scale, skeleton_of
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.bvh_reader import UNITS, Bvh, guess_unit
 from hanim_tools.motion.clip import Clip
@@ -132,8 +133,6 @@ class Target:
 
 def target_of(h: Humanoid) -> Target:
     """The :class:`Target` of a rebased humanoid in the local layout."""
-    from hanim_tools.motion.export.bvh import end_site
-    from hanim_tools.motion.export.skeleton import humanoid_scale, skeleton_of
 
     names, parents, offsets = skeleton_of(h)
     s = humanoid_scale(h)

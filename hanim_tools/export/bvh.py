@@ -21,10 +21,10 @@ import warnings
 
 import numpy as np
 
-from hanim_tools import quat
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
-from hanim_tools.motion.export.skeleton import rig_of, root_track
+from hanim_tools.export.skeleton import rig_of, root_track
+from hanim_tools.humanoid.bones import end_site
 
 __all__ = ["to_bvh", "write_bvh", "ROTATION_ORDER"]
 
@@ -48,25 +48,6 @@ def euler_degrees(q: np.ndarray) -> np.ndarray:
         warnings.filterwarnings("ignore", message="Gimbal lock detected", category=UserWarning)
         e = Rotation.from_quat(flat[:, [1, 2, 3, 0]]).as_euler(ROTATION_ORDER, degrees=True)
     return e.reshape(*np.shape(q)[:-1], 3)
-
-
-_FEET = ("ankle", "talocrural", "subtalar", "midtarsal", "tarsometatarsal", "metatarsophalangeal",
-         "tarsal_interphalangeal", "foot")
-
-
-def end_site(joint, rest: np.ndarray, scale: float) -> np.ndarray:
-    """A leaf joint's End Site offset (metres, its rest frame): a foot forward to its toes (its
-    segment's most forward point), any other joint to its segment's farthest point; 5 cm up without one."""
-    seg = joint.segment
-    if seg is not None and seg.vertex_count:
-        pts = np.asarray(seg.points, dtype=float)
-        if any(f in joint.name for f in _FEET):
-            far = pts[np.argmax(pts[:, 2])]
-        else:
-            far = pts[np.argmax(np.linalg.norm(pts, axis=1))]
-        if np.linalg.norm(far) > 1e-6:
-            return quat.rotate(quat.conjugate(rest), far * scale)
-    return np.array([0.0, 0.05, 0.0])
 
 
 BLOCK = 20_000  # frames written at a time: an hour at 100 Hz never sits in memory as text

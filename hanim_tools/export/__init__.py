@@ -22,11 +22,11 @@ import numpy as np
 from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
-from hanim_tools.motion.export.bvh import to_bvh, write_bvh
-from hanim_tools.motion.export.gltf import to_gltf, write_gltf
-from hanim_tools.motion.export.skeleton import skeleton_of
-from hanim_tools.motion.export.usd import to_usd_motion, write_usd_motion
-from hanim_tools.motion.export.x3d_anim import to_x3d_motion, write_x3d_motion
+from hanim_tools.export.bvh import to_bvh, write_bvh
+from hanim_tools.export.gltf import to_gltf, write_gltf
+from hanim_tools.export.skeleton import skeleton_of
+from hanim_tools.export.usd import to_usd_motion, write_usd_motion
+from hanim_tools.export.x3d_anim import to_x3d_motion, write_x3d_motion
 
 __all__ = ["EXPORTERS", "ExportOptions", "prepare", "export_clip", "export_to", "skeleton_of"]
 

@@ -25,8 +25,8 @@ from hanim_tools.exchange.numfmt import format_floats
 from hanim_tools.exchange.x3d_writer import X3DOptions, joint_def, to_x3d
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip, keyframes
-from hanim_tools.motion.export.bvh import euler_degrees
-from hanim_tools.motion.export.skeleton import root_translation
+from hanim_tools.export.bvh import euler_degrees
+from hanim_tools.export.skeleton import root_translation
 from hanim_tools.skeleton import to_hanim20
 
 __all__ = ["to_x3d_motion", "write_x3d_motion", "CLOCK"]

@@ -33,7 +33,7 @@ from hanim_tools.humanoid.content import FACE_SETS
 from hanim_tools.humanoid.model import Humanoid, Mesh
 from hanim_tools.humanoid.primitives import kept_mesh
 from hanim_tools.motion.clip import Clip, keyframes
-from hanim_tools.motion.export.skeleton import rig_of, root_track
+from hanim_tools.export.skeleton import rig_of, root_track
 
 __all__ = ["to_gltf", "write_gltf"]
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
+from hanim_tools.humanoid.bones import humanoid_scale, skeleton_of
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
 from hanim_tools.skeleton import UNITY_BONES, to_hanim11, tpose_rest
@@ -23,23 +24,6 @@ __all__ = ["skeleton_of", "Rig", "rig_of", "root_track", "humanoid_scale", "REST
 
 REST_POSES = ("model", "tpose")
 BONE_NAMES = ("hanim", "unity")
-
-
-def skeleton_of(h: Humanoid) -> tuple[list[str], list[int], np.ndarray]:
-    """Joint names (parents first), parent numbers and each joint's offset from its parent (J, 3),
-    of a humanoid in the ``local`` layout, in its own units."""
-    joints = list(h.root.walk())
-    index = {id(j): k for k, j in enumerate(joints)}
-    if any(np.any(j.center != 0) for j in joints):
-        raise HanimError("motion export needs the humanoid in the local layout (joint places as translations)")
-    parents = [index[id(j.parent)] if j.parent is not None else -1 for j in joints]
-    return [j.name for j in joints], parents, np.array([j.translation for j in joints], dtype=float)
-
-
-def humanoid_scale(h: Humanoid) -> float:
-    """Metres per unit of the humanoid's own frame: its ``scale`` (the mean, when it is not uniform)."""
-    s = np.asarray(h.scale, dtype=float)
-    return float(np.mean(np.abs(s))) if np.all(s != 0) else 1.0
 
 
 @dataclass

@@ -15,7 +15,7 @@ import numpy as np
 from hanim_tools.exchange.usd_writer import write_usd
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip, keyframes
-from hanim_tools.motion.export.skeleton import root_translation
+from hanim_tools.export.skeleton import root_translation
 
 __all__ = ["to_usd_motion", "usd_motion", "write_usd_motion"]
 
