@@ -6,6 +6,8 @@ from __future__ import annotations
 import io
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -18,7 +20,7 @@ from hanim_tools.motion.clip import Clip
 from hanim_tools.motion.proportions import BodyDescription
 from hanim_tools.recording.mcap_io import clip_of, kind_of, read
 
-__all__ = ["load_clip", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
+__all__ = ["load_clip", "MOTION_FORMATS", "MotionFormat", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
            "read_mapping"]
 
 log = logging.getLogger(__name__)
@@ -78,45 +80,98 @@ def read_bvh(path: str):
     return parse_bvh(files.read_text(path, "motion"), files.display_name(path))
 
 
-def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = False,
-              raw: RawOptions | None = None, onto=None, bvh: BvhOptions | None = None, imu=None) -> Clip:
-    """A recording (of one performer: ``performer``, default the first), a raw sensor recording, captured
-    motion (BVH) or a ground truth file as a clip, told apart by their first bytes (never by the
-    extension); a frame recording's frames before its first full reset are left out unless
-    ``uncalibrated``; a raw one is fused and solved as ``raw`` says; a BVH file is retargeted onto the
-    humanoid ``onto`` (a rebased humanoid in the local layout; default the bundled Andy) as ``bvh`` says; a
-    log of commercial IMUs (an x-io folder, the generic IMU CSV: :mod:`hanim_tools.recording.imu`) is
-    fused and solved as ``imu`` (:class:`~hanim_tools.recording.imu.ImuOptions`) says."""
-    from hanim_tools.recording.imu import imu_clip, is_imu_log, looks_like_imu_csv
+@dataclass(frozen=True)
+class MotionFormat:
+    """A motion file format the commands read: its ``name``, ``sniff(path, head)`` whether a file is one (by
+    its content: never by its extension), and ``read(path, request)`` the clip of it."""
 
-    raw = raw or RawOptions()
-    if is_imu_log(path):
-        return imu_clip(path, imu or _imu_from(raw))
-    with files.open_binary(path, "recording") as f:
-        head = f.read(256)
-    if looks_like_bvh(head):
-        return _bvh(path, onto, bvh or BvhOptions())
-    if looks_like_imu_csv(head):
-        return imu_clip(path, imu or _imu_from(raw))
-    head = head[:8]
-    if head == MCAP_MAGIC:
-        if kind_of(path) == "sensors":
-            return _raw(path, raw)
-        return clip_of(read(path, sensors=False), performer, uncalibrated=uncalibrated)
-    if head[:2] == b"PK":
-        data = files.read_bytes(path, "ground truth")
-        try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-                return Clip.from_truth({k: npz[k] for k in npz.files})
-        except ValueError as exc:
-            raise HanimError(f"{path}: not readable ground truth: {exc}") from None
+    name: str
+    sniff: Callable[[str, bytes], bool]
+    read: Callable[[str, "_Request"], Clip]
+
+
+@dataclass
+class _Request:
+    performer: str | None
+    uncalibrated: bool
+    raw: RawOptions
+    onto: object
+    bvh: BvhOptions
+    imu: object
+
+
+def _read_truth(path: str, r: _Request) -> Clip:
+    data = files.read_bytes(path, "ground truth")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            return Clip.from_truth({k: npz[k] for k in npz.files})
+    except ValueError as exc:
+        raise HanimError(f"{path}: not readable ground truth: {exc}") from None
+
+
+def _read_mcap(path: str, r: _Request) -> Clip:
+    if kind_of(path) == "sensors":
+        return _raw(path, r.raw)
+    return clip_of(read(path, sensors=False), r.performer, uncalibrated=r.uncalibrated)
+
+
+def _read_imu(path: str, r: _Request) -> Clip:
+    from hanim_tools.recording.imu import imu_clip
+
+    return imu_clip(path, r.imu or _imu_from(r.raw))
+
+
+def _is_imu_csv(path: str, head: bytes) -> bool:
+    from hanim_tools.recording.imu import looks_like_imu_csv
+
+    return looks_like_imu_csv(head)
+
+
+def _is_imu_folder(path: str, head: bytes) -> bool:
+    from hanim_tools.recording.imu import is_imu_log
+
+    return is_imu_log(path)
+
+
+def _read_raw_stream(path: str, r: _Request) -> Clip:
     from hanim_tools.recording.raw import NoSamples
 
     try:
-        return _raw(path, raw)
+        return _raw(path, r.raw)
     except NoSamples:
-        raise HanimError(f"{path}: neither an MCAP recording, hanim-sim ground truth (.npz) nor a raw MARG "
-                         "byte stream") from None
+        raise HanimError(f"{path}: not a motion file this project reads ({', '.join(f.name for f in MOTION_FORMATS)})"
+                         ) from None
+
+
+# The one table of motion formats read, in the order they are tried (a raw MARG byte stream has no
+# signature: it is last). Writers are hanim_tools.export.EXPORTERS, by extension; scenes are files.READERS.
+MOTION_FORMATS: tuple[MotionFormat, ...] = (
+    MotionFormat("x-io IMU log folder", _is_imu_folder, _read_imu),
+    MotionFormat("BVH", lambda path, head: looks_like_bvh(head), lambda path, r: _bvh(path, r.onto, r.bvh)),
+    MotionFormat("generic IMU CSV", _is_imu_csv, _read_imu),
+    MotionFormat("MCAP recording", lambda path, head: head[:8] == MCAP_MAGIC, _read_mcap),
+    MotionFormat("hanim-sim ground truth (.npz)", lambda path, head: head[:2] == b"PK", _read_truth),
+    MotionFormat("raw MARG byte stream", lambda path, head: True, _read_raw_stream),
+)
+
+
+def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = False,
+              raw: RawOptions | None = None, onto=None, bvh: BvhOptions | None = None, imu=None) -> Clip:
+    """A motion file as a clip, its format (:data:`MOTION_FORMATS`) told by its content, never its extension:
+    a frame recording (of one performer: ``performer``, default the first; its frames before the first full
+    reset left out unless ``uncalibrated``), a raw sensor recording (fused and solved as ``raw`` says),
+    captured motion (BVH, retargeted onto the humanoid ``onto``: a rebased humanoid in the local layout,
+    default the bundled Andy; as ``bvh`` says), a log of commercial IMUs (an x-io folder, the generic IMU CSV:
+    fused and solved as ``imu`` (:class:`~hanim_tools.recording.imu.ImuOptions`) says), or ground truth."""
+    request = _Request(performer, uncalibrated, raw or RawOptions(), onto, bvh or BvhOptions(), imu)
+    head = b""
+    if not Path(path).is_dir():
+        with files.open_binary(path, "recording") as f:
+            head = f.read(256)
+    for fmt in MOTION_FORMATS:
+        if fmt.sniff(path, head):
+            return fmt.read(path, request)
+    raise HanimError(f"{path}: not a motion file")  # the raw stream takes anything: not reached
 
 
 def _imu_from(raw: RawOptions):
@@ -150,7 +205,6 @@ def load_motion(spec: str, body: BodyDescription | None = None, bvh: BvhOptions 
     """What the simulator plays (a :class:`hanim_tools.marg.sim.Motion`): a built-in motion or a motion file
     (per-joint rotations as .npz or JSON, or captured motion as BVH: :func:`captured_motion`), on a
     performer of ``body``'s proportions (default Andy's)."""
-    from pathlib import Path
 
     from hanim_tools.marg import sim
 
