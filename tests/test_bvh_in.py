@@ -392,3 +392,38 @@ def test_hanim_export_refuses_a_broken_bvh_in_one_line(tmp_path):
                         "--report"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "l_hip <- Left Up Leg" in r.stdout
+
+
+@pytest.mark.skipif(not CLIPS, reason=f"{BANDAI} is absent (it comes with ../shared, beside the checkout)")
+def test_hanim_replay_serves_a_captured_clip_to_a_mutup_client(tmp_path):
+    """hanim-replay walk.bvh: a MUTUP client gets the clip retargeted onto Andy, frame for frame."""
+    import json as js
+
+    from hanim_tools.recording.load import load_clip
+
+    from .helpers import Process, free_ports
+
+    clip_path = next(p for p in CLIPS if "raise-up-left-hand" in p.name)
+    clip = load_clip(str(clip_path))
+    port = free_ports(2)
+    replay = Process("hanim-replay", clip_path, "--port", port)
+    try:
+        replay.wait_line("listening on")
+        r = subprocess.run([str(BIN / "hanim-stream"), "--server", f"127.0.0.1:{port}", "--format", "jsonl",
+                            "--count", "40"], capture_output=True, text=True, timeout=60)
+    finally:
+        replay.stop()
+    assert r.returncode == 0, r.stderr
+    lines = [js.loads(x) for x in r.stdout.splitlines()]
+    assert len(lines) == 40
+    state: dict = {}
+    worst = 0.0
+    for line in lines:
+        state.update(line["set_rotation"])
+        i = int(line["counter"]) % clip.frames
+        for k, n in enumerate(clip.names):
+            if "hanim_" + n in state:
+                x, y, z, a = state["hanim_" + n]
+                q = quat.from_axis_angle(np.array([x, y, z], dtype=float), float(a))
+                worst = max(worst, float(np.degrees(quat.angle_between(q, clip.rotations[i, k]))))
+    assert worst < 0.01, worst
