@@ -85,6 +85,24 @@ class _Foot:
 
 
 @dataclass
+class _FrameState:
+    """One frame's feet, root-relative (:meth:`RootTracker._frame`)."""
+
+    dt: float
+    gyr: np.ndarray | None
+    contacts: list  # (k, 3) each foot's contact points
+    lowest: list  # each foot's lowest point's index
+    low: list  # each foot's lowest point (3,)
+    heights: np.ndarray
+    floor: float
+    w: np.ndarray  # each foot's turning, rad/s
+    a: np.ndarray  # each foot's specific force off gravity, m/s^2
+    high: np.ndarray  # each foot raised above the other
+    pelvis_force: float | None
+    falling: bool
+
+
+@dataclass
 class RootTracker:
     """The root's world place (metres, X3D frame, the floor at y = 0) frame by frame."""
 
@@ -123,11 +141,21 @@ class RootTracker:
         (J,): each segment's sensor's angular speed (rad/s) where known (NaN where not), else from
         the orientations; ``force`` (J,): the magnitude of each sensor's specific force (m/s², NaN
         where unknown); ``pelvis_up``: the root sensor's specific force along the vertical (m/s²)."""
-        o = self.options
         dt = 1.0 / self.rate if dt is None or dt <= 0 else dt
-        pelvis_force = None if force is None or np.isnan(force[0]) else float(force[0])
+        fr = self._frame(world, dt, gyr, force)
         # the pelvis's vertical acceleration over the frame (the mean of its two ends' specific force, less g)
         lift = None if pelvis_up is None else 0.5 * (pelvis_up + (pelvis_up if self._up is None else self._up)) - GRAVITY
+        standing, handed = self._lifts(fr)
+        root = self._carried(fr, standing)
+        root = self._landings(fr, root, standing, handed)
+        standing = [k for k, f in enumerate(self._feet) if f.stance]
+        root = self._unsupported(fr, root, standing, lift)
+        self._remember(fr, root, standing, lift, pelvis_up)
+        return root
+
+    def _frame(self, world: np.ndarray, dt: float, gyr, force) -> _FrameState:
+        """What one frame's feet are doing, root-relative: their contact points, heights, turning, force."""
+        o = self.options
         rel = fk_positions(self.parents, self.offsets, world)
         R = quat.to_matrix(world)
         contacts = [rel[f.ankle] + f.points @ R[f.ankle].T for f in self._feet]  # (k, 3) each, root-relative
@@ -136,94 +164,121 @@ class RootTracker:
         heights = np.array([p[1] for p in low])
         floor = heights.min() if len(heights) else 0.0
         rates = self._rates(world, dt, gyr)
-        feet = self._feet
-        w = np.array([rates[f.ankle] for f in feet])
+        w = np.array([rates[f.ankle] for f in self._feet])
         a = np.array([0.0 if force is None or np.isnan(force[f.ankle]) else abs(force[f.ankle] - GRAVITY)
-                      for f in feet])
-        high = heights - floor > o.lift
-        # 1. Standing feet that lift: turning, accelerating, raised, or moving against another standing foot
-        # (of two, the one that turns and accelerates more is the one that moves).
-        # A foot that turns while it is the only one standing rolls (heel strike to flat, heel off to the
-        # ball): it carries the root until another lands, its anchor passing to the point it rolls onto.
-        # The pelvis in free fall lifts every foot (a run's flight, a jump).
-        carried = sum(f.stance for f in feet) if o.rolling else 2
-        handed = -1  # the foot the weight passed to this frame
+                      for f in self._feet])
+        pelvis_force = None if force is None or np.isnan(force[0]) else float(force[0])
         falling = o.rolling and pelvis_force is not None and pelvis_force < o.free_fall
+        return _FrameState(dt, gyr, contacts, lowest, low, heights, floor, w, a, heights - floor > o.lift,
+                           pelvis_force, falling)
+
+    def _lifts(self, fr: _FrameState) -> tuple[list[int], int]:
+        """1. Standing feet that lift: turning, accelerating, raised, or moving against another standing
+        foot (of two, the one that turns and accelerates more is the one that moves). A foot that turns while
+        it is the only one standing rolls (heel strike to flat, heel off to the ball): it carries the root
+        until another lands, its anchor passing to the point it rolls onto. The pelvis in free fall lifts
+        every foot (a run's flight, a jump). Returns the feet still standing and the one the weight passed to
+        (-1: none)."""
+        o, feet = self.options, self._feet
+        carried = sum(f.stance for f in feet) if o.rolling else 2
+        handed = -1
         for k, f in enumerate(feet):
-            if f.stance and (falling or high[k] or (carried > 1 and (w[k] > o.moving_rate or a[k] > 2 * o.still_force))):
+            if f.stance and (fr.falling or fr.high[k] or (carried > 1 and (fr.w[k] > o.moving_rate
+                                                                          or fr.a[k] > 2 * o.still_force))):
                 f.stance, f.anchor, f.still = False, None, 0
         standing = [k for k, f in enumerate(feet) if f.stance]
-        if o.rolling and len(standing) == 1 and len(feet) > 1 and not falling:
+        if o.rolling and len(standing) == 1 and len(feet) > 1 and not fr.falling:
             # the weight passes: the other foot came lower than the standing one's contact (a heel that strikes
             # as the trailing foot leaves on its toes), which no foot on the floor allows
             k = standing[0]
-            j = int(np.argmin(heights))
-            if j != k and heights[k] - heights[j] > o.handover:
+            j = int(np.argmin(fr.heights))
+            if j != k and fr.heights[k] - fr.heights[j] > o.handover:
                 feet[k].stance, feet[k].anchor, feet[k].still = False, None, 0
                 standing = []
                 handed = j
         for k in standing if o.rolling else ():
-            f = feet[k]
-            if lowest[k] != f.anchor_point and contacts[k][lowest[k], 1] < contacts[k][f.anchor_point, 1] - o.roll:
+            f, c = feet[k], fr.contacts[k]
+            if fr.lowest[k] != f.anchor_point and c[fr.lowest[k], 1] < c[f.anchor_point, 1] - o.roll:
                 # rolled onto another contact point: it is on the floor now, where the anchored one put it
-                f.anchor = f.anchor + (contacts[k][lowest[k]] - contacts[k][f.anchor_point]) * np.array([1, 0, 1])
-                f.anchor_point = lowest[k]
+                f.anchor = f.anchor + (c[fr.lowest[k]] - c[f.anchor_point]) * np.array([1, 0, 1])
+                f.anchor_point = fr.lowest[k]
         if len(standing) >= 2 and self._prev_low is not None:
-            k, j = standing[:2]
-            apart = (low[k] - low[j]) - (self._prev_low[k] - self._prev_low[j])
-            if np.hypot(apart[0], apart[2]) / dt > o.moving_speed:
-                # the one that moves: the one that turns and accelerates more, as its sensor says; without a
-                # sensor on either (inferred feet, level) the one clearly higher, else the one that has stood
-                # longer (in a walk the trailing foot leaves, the one that landed last stays)
-                sensed = gyr is not None and not np.isnan(gyr[feet[k].ankle]) and not np.isnan(gyr[feet[j].ankle])
-                if sensed and abs((w[k] + a[k]) - (w[j] + a[j])) > 1e-3:
-                    m = k if w[k] + a[k] > w[j] + a[j] else j
-                elif abs(heights[k] - heights[j]) > 0.01:
-                    m = k if heights[k] > heights[j] else j
-                else:
-                    m = k if feet[k].since <= feet[j].since else j
-                feet[m].stance, feet[m].anchor, feet[m].still = False, None, 0
-                standing.remove(m)
-        # 2. The root where the standing feet put it.
+            self._apart(fr, standing)
+        return standing, handed
+
+    def _apart(self, fr: _FrameState, standing: list[int]) -> None:
+        """Two standing feet moving apart: the one that moves lifts (removed from ``standing``)."""
+        o, feet = self.options, self._feet
+        k, j = standing[:2]
+        apart = (fr.low[k] - fr.low[j]) - (self._prev_low[k] - self._prev_low[j])
+        if np.hypot(apart[0], apart[2]) / fr.dt <= o.moving_speed:
+            return
+        # the one that moves: the one that turns and accelerates more, as its sensor says; without a sensor on
+        # either (inferred feet, level) the one clearly higher, else the one that has stood longer (in a walk
+        # the trailing foot leaves, the one that landed last stays)
+        gyr, w, a, heights = fr.gyr, fr.w, fr.a, fr.heights
+        sensed = gyr is not None and not np.isnan(gyr[feet[k].ankle]) and not np.isnan(gyr[feet[j].ankle])
+        if sensed and abs((w[k] + a[k]) - (w[j] + a[j])) > 1e-3:
+            m = k if w[k] + a[k] > w[j] + a[j] else j
+        elif abs(heights[k] - heights[j]) > 0.01:
+            m = k if heights[k] > heights[j] else j
+        else:
+            m = k if feet[k].since <= feet[j].since else j
+        feet[m].stance, feet[m].anchor, feet[m].still = False, None, 0
+        standing.remove(m)
+
+    def _carried(self, fr: _FrameState, standing: list[int]) -> np.ndarray:
+        """2. The root where the standing feet put it (its place as it was without one)."""
         root = self.root.copy()
         if standing:
-            horiz = np.mean([feet[k].anchor - contacts[k][feet[k].anchor_point] for k in standing], axis=0)
+            feet = self._feet
+            horiz = np.mean([feet[k].anchor - fr.contacts[k][feet[k].anchor_point] for k in standing], axis=0)
             root[0], root[2] = horiz[0], horiz[2]
-            root[1] = -min(heights[k] for k in standing)
-        # 3. Feet that land: calm for two frames, and (another foot standing) still where it puts them.
-        for k, f in enumerate(feet):
+            root[1] = -min(fr.heights[k] for k in standing)
+        return root
+
+    def _landings(self, fr: _FrameState, root: np.ndarray, standing: list[int], handed: int) -> np.ndarray:
+        """3. Feet that land: calm for two frames, and (another foot standing) still where it puts them; with
+        nothing standing, the clearly lowest foot at once."""
+        o = self.options
+        for k, f in enumerate(self._feet):
             if f.stance:
                 continue
             speed = np.nan
             past = self._places[k]
             if past:
                 p0, t0 = past[0]
-                d = (root + low[k]) - p0
-                speed = float(np.hypot(d[0], d[2])) / (self._clock + dt - t0)
+                d = (root + fr.low[k]) - p0
+                speed = float(np.hypot(d[0], d[2])) / (self._clock + fr.dt - t0)
             placed = speed if standing else np.nan  # placed by a standing foot: a still foot shows it
-            calm = w[k] < o.still_rate and a[k] < o.still_force and not high[k] and (
+            calm = fr.w[k] < o.still_rate and fr.a[k] < o.still_force and not fr.high[k] and (
                 np.isnan(placed) or placed < o.still_speed)
             f.still = f.still + 1 if calm else 0
             # With nothing standing and nothing flying, the clearly lowest foot takes the weight at once, where
-            # it is: a real heel strikes and rolls (turning fast) for a tenth of a second before it calms.
-            # (and slow over the floor, the root going on at its pace: a foot swinging through a run's flight
-            # is the lower one too)
-            struck = (o.rolling and not standing and not falling and len(feet) > 1
-                      and heights[k] == floor and (np.sort(heights)[1] - floor > o.strike_gap or k == handed)
+            # it is: a real heel strikes and rolls (turning fast) for a tenth of a second before it calms (and
+            # slow over the floor, the root going on at its pace: a foot swinging through a run's flight is the
+            # lower one too)
+            struck = (o.rolling and not standing and not fr.falling and len(self._feet) > 1
+                      and fr.heights[k] == fr.floor
+                      and (np.sort(fr.heights)[1] - fr.floor > o.strike_gap or k == handed)
                       and (np.isnan(speed) or speed < o.strike_speed))
             if f.still >= 2 or struck:
                 f.stance = True
                 f.since = self._clock
-                f.anchor_point = lowest[k]
-                place = root + contacts[k][f.anchor_point]
+                f.anchor_point = fr.lowest[k]
+                place = root + fr.contacts[k][f.anchor_point]
                 f.anchor = np.array([place[0], 0.0, place[2]])
                 if not standing:
-                    root[1] = -heights[k]
-        standing = [k for k, f in enumerate(feet) if f.stance]
-        # 4. Nothing stands: a flight (the pelvis in free fall), or the lowest foot on the floor.
+                    root[1] = -fr.heights[k]
+        return root
+
+    def _unsupported(self, fr: _FrameState, root: np.ndarray, standing: list[int], lift) -> np.ndarray:
+        """4. Nothing stands: a flight (the pelvis in free fall), or the lowest foot on the floor, the root
+        keeping its pace a while."""
+        o, dt = self.options, fr.dt
         if standing:
             self.flying = False
-        elif pelvis_force is not None and pelvis_force < o.free_fall:
+        elif fr.pelvis_force is not None and fr.pelvis_force < o.free_fall:
             if not self.flying:  # the take-off: the vertical velocity the legs gave it
                 self.flying = True
                 self.velocity = self._takeoff_velocity(dt)
@@ -234,7 +289,7 @@ class RootTracker:
             step = self.velocity * dt
             step[1] = 0.5 * (v0 + self.velocity[1]) * dt
             root = root + step
-            root[1] = max(root[1], -floor)  # never under the floor
+            root[1] = max(root[1], -fr.floor)  # never under the floor
         else:
             # between one foot's lift and the next one's landing (a real heel strike rolls before it calms)
             # the body goes on as it went, for up to ``coast`` seconds, then stops: the root stood still here,
@@ -243,8 +298,13 @@ class RootTracker:
             if o.rolling and self._coasting <= o.coast and self._walked:
                 root[0] += self.velocity[0] * dt
                 root[2] += self.velocity[2] * dt
-            root[1] = -floor
+            root[1] = -fr.floor
             self.flying = False
+        return root
+
+    def _remember(self, fr: _FrameState, root: np.ndarray, standing: list[int], lift, pelvis_up) -> None:
+        """The frame's velocity, the vertical velocity's filter, and what the next frame compares with."""
+        o, dt = self.options, fr.dt
         if standing or self.flying:
             self._coasting = 0.0
             self._walked = bool(standing)  # a pace to keep comes from feet, not from a flight
@@ -260,16 +320,15 @@ class RootTracker:
         self._up = pelvis_up
         self._heights.append((root[1], dt))
         self._prev_root = root.copy()
-        self._prev_low = low
+        self._prev_low = fr.low
         self._clock += dt
-        now_standing = tuple(k for k, f in enumerate(feet) if f.stance)
+        now_standing = tuple(k for k, f in enumerate(self._feet) if f.stance)
         for k, past in enumerate(self._places):
             if now_standing != self._standing_set:
                 past.clear()  # placed by other feet now: a new baseline
-            past.append((root + low[k], self._clock))
+            past.append((root + fr.low[k], self._clock))
         self._standing_set = now_standing
         self.root = root
-        return root
 
     def _rates(self, world: np.ndarray, dt: float, gyr: np.ndarray | None) -> np.ndarray:
         """Each segment's angular speed: the sensor's where known, else from the change of its orientation."""
