@@ -85,7 +85,7 @@ def main() -> None:
     lines = [f"Command: `python bench/bench_startup.py --repeat {args.repeat}` on {machine()}.",
              "Median of fresh processes: wall seconds, and CPU seconds (user + system of the process).", "",
              "| command | wall s | CPU s |", "| --- | ---: | ---: |", *rows, ""]
-    verdict = f"Target: the bundled conversion under 0.25 s as a whole process (got {andy_wall:.3f} s)."
+    verdict = f"Target: the bundled conversion at most 0.2 s as a whole process (got {andy_wall:.3f} s)."
     if NANCY.exists():
         ours = run([str(BIN / "hanim-rebase"), str(NANCY), "-o", f"{out}/nancy.x3d", "-q"], args.repeat)
         tidy = x3d_tidy(args.x3d_tidy)
