@@ -559,3 +559,20 @@ DEF TS TouchSensor {}
 ROUTE TS.isActive TO B2.set_on
 ROUTE TS.isOver TO F1.go
 """
+
+
+def jsonl_of_replay(path, count: int, *replay_args) -> list[dict]:
+    """What `hanim-stream --format jsonl --count COUNT` prints of a `hanim-replay PATH` (a recording, a BVH
+    file, a truth file), parsed: a line a frame."""
+    import json
+
+    port = free_ports(2)
+    replay = Process("hanim-replay", path, "--port", port, *replay_args)
+    try:
+        replay.wait_line("listening on")
+        r = subprocess.run([str(BIN / "hanim-stream"), "--server", f"127.0.0.1:{port}", "--format", "jsonl",
+                            "--count", str(count)], capture_output=True, text=True, timeout=60)
+    finally:
+        replay.stop()
+    assert r.returncode == 0, r.stderr
+    return [json.loads(x) for x in r.stdout.splitlines()]

@@ -18,7 +18,7 @@ from hanim_tools.errors import HanimError
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.motion.bvh_reader import BvhError, guess_unit, parse_bvh
 from hanim_tools.motion.clip import Clip
-from hanim_tools.export import ExportOptions, export_clip, skeleton_of
+from hanim_tools.export import ExportOptions, export_clip
 from hanim_tools.motion.retarget import canonical, pose_of, retarget, target_of
 
 from .helpers import BIN, NANCY, SHARED, andy
@@ -36,19 +36,14 @@ def _nancy():
 
 
 def _clip_on(h, frames: int = 90, rate: float = 30.0, walk: bool = True) -> Clip:
-    """A clip on the humanoid's joints: every joint turns about an axis of its own, the root walks."""
-    names, parents, _ = skeleton_of(h)
-    t = np.arange(frames) / rate
-    rng = np.random.default_rng(11)
-    rot = np.zeros((frames, len(names), 4))
-    for k in range(len(names)):
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        angle = (0.2 + 0.04 * k) * np.sin(2 * np.pi * (0.4 + 0.03 * k) * t) + 0.1
-        rot[:, k] = quat.from_axis_angle(np.tile(axis, (frames, 1)), angle)
-    tr = np.stack([0.3 * np.sin(t), 0.02 * np.cos(3 * t), 1.2 * t], axis=1) if walk else None
-    root = np.array([0.0, float(target_of(h).places[0][1]), 0.0])
-    return Clip(names, parents, rate, t, rot, tr, root)
+    """test_export_body's clip on the humanoid (every joint turning, the root walking and bobbing), its rest
+    root at the humanoid's own hip height, and a constant turn added so no joint rests at the identity."""
+    from .test_export_body import _clip
+
+    c = _clip(h, frames, rate, walk)
+    c.rotations = quat.multiply(c.rotations, quat.from_axis_angle(np.array([0.3, 1.0, 0.2]), 0.1))
+    c.rest_root = np.array([0.0, float(target_of(h).places[0][1]), 0.0])
+    return c
 
 
 def _parse(text: str):
@@ -397,24 +392,13 @@ def test_hanim_export_refuses_a_broken_bvh_in_one_line(tmp_path):
 @pytest.mark.skipif(not CLIPS, reason=f"{BANDAI} is absent (it comes with ../shared, beside the checkout)")
 def test_hanim_replay_serves_a_captured_clip_to_a_mutup_client(tmp_path):
     """hanim-replay walk.bvh: a MUTUP client gets the clip retargeted onto Andy, frame for frame."""
-    import json as js
-
     from hanim_tools.recording.load import load_clip
 
-    from .helpers import Process, free_ports
+    from .helpers import jsonl_of_replay
 
     clip_path = next(p for p in CLIPS if "raise-up-left-hand" in p.name)
     clip = load_clip(str(clip_path))
-    port = free_ports(2)
-    replay = Process("hanim-replay", clip_path, "--port", port)
-    try:
-        replay.wait_line("listening on")
-        r = subprocess.run([str(BIN / "hanim-stream"), "--server", f"127.0.0.1:{port}", "--format", "jsonl",
-                            "--count", "40"], capture_output=True, text=True, timeout=60)
-    finally:
-        replay.stop()
-    assert r.returncode == 0, r.stderr
-    lines = [js.loads(x) for x in r.stdout.splitlines()]
+    lines = jsonl_of_replay(clip_path, 40)
     assert len(lines) == 40
     state: dict = {}
     worst = 0.0

@@ -179,24 +179,15 @@ def test_jsonl_implies_events_and_the_nominal_warning_survives_events(tmp_path):
     """Issue 32, items 2 and 7: `--format jsonl` printed nothing without --events (exit 0), and with
     --events hanim-stream no longer warned of a server on nominal calibration. Served here by hanim-replay of
     hanim-sim's truth (a motion file served as frames) and a hanim-serve with no calibration."""
-    import json
     import subprocess
 
-    from .helpers import BIN, Process, free_ports
+    from .helpers import BIN, Process, free_ports, jsonl_of_replay
 
     truth = tmp_path / "truth.npz"
     assert subprocess.run([str(BIN / "hanim-sim"), "--duration", "3", "--no-send", "--out", str(truth), "-q"]).returncode == 0
+    lines = jsonl_of_replay(truth, 20, "--loop")
+    assert len(lines) == 20 and all("set_rotation" in x for x in lines)
     port = free_ports(2)
-    replay = Process("hanim-replay", truth, "--port", port, "--loop")
-    try:
-        replay.wait_line("listening on")
-        r = subprocess.run([str(BIN / "hanim-stream"), "--server", f"127.0.0.1:{port}", "--format", "jsonl",
-                            "--count", "20"], capture_output=True, text=True, timeout=60)
-    finally:
-        replay.stop()
-    lines = r.stdout.splitlines()
-    assert r.returncode == 0 and len(lines) == 20, r.stderr
-    assert all(isinstance(json.loads(x), dict) for x in lines)
     serve = Process("hanim-serve", "--port", port + 1, "--sensor-port", free_ports(16))
     try:
         serve.wait_line("listening on")

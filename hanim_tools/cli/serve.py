@@ -266,20 +266,8 @@ async def _vmc(args) -> int:
                        secret=secret_of(args), status_interval=args.status_interval, multicast=args.multicast,
                        sensor_sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"),
                        performers=(PerformerSpec(E.DEFAULT_PERFORMER, shape=shape),))
-    _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
-    server = MutupServer(cfg, [VmcInput(bind=cfg.sensor_bind, port=args.vmc_port,
-                                        places=dict(zip(ANDY15_NAMES, places)))])
-    stop = signalled()
-    try:
-        await server.start()
-    except OSError as exc:
-        raise HanimError(f"cannot listen: {listen_error(exc, args.bind, args.port)}") from exc
-    try:
-        await stop.wait()
-        log.info("shutting down")
-    finally:
-        await server.close()
-    return EXIT_OK
+    source = VmcInput(bind=cfg.sensor_bind, port=args.vmc_port, places=dict(zip(ANDY15_NAMES, places)))
+    return await _serve_until_stopped(cfg, [source], args)
 
 
 async def _edge(args) -> int:
@@ -307,10 +295,15 @@ async def _edge(args) -> int:
                        max_clients=args.max_clients, per_address=args.per_address, max_pending=args.max_pending,
                        pending_per_address=args.pending_per_address, handshake_timeout=args.handshake_timeout,
                        secret=secret_of(args), status_interval=args.status_interval, multicast=args.multicast)
-    _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
     origin_ids = {n: la.roster.id_of(n) for n, la in zip(names, layouts)}
-    server = MutupServer(cfg, [Edge(nc, names, args.nats_prefix, watchers, origin_ids=origin_ids,
-                                    signer=opts.signer())])
+    return await _serve_until_stopped(cfg, [Edge(nc, names, args.nats_prefix, watchers, origin_ids=origin_ids,
+                                                 signer=opts.signer())], args)
+
+
+async def _serve_until_stopped(cfg, sources: list, args) -> int:
+    """A server of ``cfg`` with ``sources``, listening until SIGINT or SIGTERM."""
+    _raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
+    server = MutupServer(cfg, sources)
     stop = signalled()
     try:
         await server.start()
