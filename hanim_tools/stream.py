@@ -352,7 +352,8 @@ class LayoutNoticeSink(Sink):
 def _upstream_of(client, where: str) -> tuple[str, str]:
     up = getattr(client, "upstream", None)
     if not client.connected.is_set():
-        return "down", f"no connection to the hanim-serve at {where}"
+        why = getattr(client, "last_refusal", "")  # "the server is behind" reaches the page, not only the log
+        return "down", f"no connection to the hanim-serve at {where}" + (f": {why}" if why else "")
     if up is not None and up.state != "connected":
         return "down", f"the hanim-serve at {where} has lost its source: {up.reason}"
     return "connected", ""

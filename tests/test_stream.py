@@ -196,3 +196,18 @@ def test_jsonl_implies_events_and_the_nominal_warning_survives_events(tmp_path):
     finally:
         serve.stop()
     assert r.returncode == 0 and "nominal sensor calibration" in r.stderr, r.stderr
+
+
+def test_the_page_hears_why_the_server_turned_the_client_away():
+    """Issue 32, item 6: overload looked like "no connection" on the page; the server's reason for a refusal
+    (handshake timeout: the server is behind) now reaches the page's connection state."""
+    import asyncio
+
+    from hanim_tools.stream import _upstream_of
+
+    class Client:
+        connected = asyncio.Event()
+        last_refusal = "handshake timeout (the server is behind: overloaded, its loop 900 ms late; retry shortly)"
+
+    state, reason = _upstream_of(Client(), "127.0.0.1:7000")
+    assert state == "down" and "the server is behind" in reason and "127.0.0.1:7000" in reason

@@ -121,6 +121,7 @@ class MutupClient:
         self.layout: E.Layout | None = None
         self.session: int | None = None
         self.connected = asyncio.Event()
+        self.last_refusal = ""  # why the server last turned this client away (the page says it)
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=queue_size)
         self._conn: P.ClientConnection | None = None
         self._writer: asyncio.StreamWriter | None = None
@@ -263,6 +264,7 @@ class MutupClient:
                 if exc.fatal or not self.reconnect:
                     raise HanimError(f"{where}: {exc}") from exc
                 busy = exc.code == "busy"
+                self.last_refusal = str(exc)
                 log.warning("%s: %s; retrying in %.2f s", where, exc, min(backoff, 0.25) if busy else backoff)
             except socket.gaierror as exc:  # a name that does not resolve: an error, unless it streamed before
                 if not self._streamed or not self.reconnect:
@@ -339,6 +341,7 @@ class MutupClient:
                         self.stats.connects += 1
                         self.receiver.forget()  # a (re)started server numbers frames anew
                         self.connected.set()
+                        self.last_refusal = ""
                         self._streamed = True
                         log.info("streaming from %s:%d (session %s)", self.host, self.port, self.session)
                     elif isinstance(ev, E.Refused):
