@@ -331,7 +331,7 @@ def run_together(*cmds, timeout: float = 60.0) -> list[subprocess.CompletedProce
 
 def stop(*procs) -> None:
     """End each process with SIGINT (SIGKILL after 10 s) and close its pipes."""
-    from hanim_tools.cli.common import stop_processes
+    from hanim_tools.processes import stop_processes
 
     running = [p for p in procs if p is not None and p.poll() is None]
     killed = [p for p, code in zip(running, stop_processes(running)) if code == -signal.SIGKILL]

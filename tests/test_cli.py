@@ -222,7 +222,7 @@ def test_stopping_a_command_at_any_moment_of_its_start_up_prints_no_traceback():
     failed so once). With SIGTERM a command still starting ends silently, and a started one cleanly."""
     import time
 
-    from hanim_tools.cli.common import stop_processes
+    from hanim_tools.processes import stop_processes
 
     for k in range(12):
         p = subprocess.Popen([str(BIN / "hanim-serve"), "--port", "0", "--sensor-port", "0"],

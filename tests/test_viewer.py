@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from hanim_tools.cli.common import stop_processes
+from hanim_tools.processes import stop_processes
 from hanim_tools.skeleton import ANDY15_NAMES
 
 from .browser import launch, open_viewer, playwright

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import subprocess
 import sys
 import threading
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import Callable
 from hanim_tools import __version__, files
 from hanim_tools.cli.progress import LineHandler, Progress
 from hanim_tools.errors import HanimError
+from hanim_tools.processes import stop_processes
 
 __all__ = ["seconds", "EXIT_OK", "EXIT_USAGE", "run_command", "setup_logging", "add_common", "Progress", "stop_processes",
            "verbosity"]
@@ -77,27 +77,6 @@ def setup_logging(verbosity: int) -> None:
     # websockets' "connection open" and "HTTP response sent" for every page: 88 of hanim-demo's 112 lines on
     # stderr once a browser connected; its warnings and errors still show, its chatter with -vv
     logging.getLogger("websockets").setLevel(logging.DEBUG if verbosity >= 2 else logging.WARNING)
-
-
-def stop_processes(procs, timeout: float = 10.0) -> list[int | None]:
-    """SIGTERM each running process, wait for all, SIGKILL what does not end; their exit codes.
-
-    SIGTERM, not SIGINT: a command still starting (Python importing its modules) ends silently on
-    SIGTERM, where SIGINT raised KeyboardInterrupt in its imports and printed a traceback (18 of 20
-    hanim-serves stopped 0-95 ms after they started); once started, each command ends on SIGTERM as on
-    Ctrl-C."""
-    procs = [p for p in procs if p is not None]
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    codes = []
-    for p in procs:
-        try:
-            codes.append(p.wait(timeout=timeout))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            codes.append(p.wait())
-    return codes
 
 
 def add_body(p: argparse.ArgumentParser, whose: str) -> None:
