@@ -246,7 +246,7 @@ def test_hanim_export_from_ground_truth_on_the_command_line(tmp_path):
     junk.write_bytes(b"not a recording")
     bad = subprocess.run([str(BIN / "hanim-export"), str(junk), "-o", str(tmp_path / "x.bvh")],
                          capture_output=True, text=True)
-    assert bad.returncode == 2 and "neither an MCAP recording" in bad.stderr
+    assert bad.returncode == 2 and "not a motion file this project reads" in bad.stderr and "MCAP recording" in bad.stderr
     logging.getLogger(__name__).info("exported")
 
 
