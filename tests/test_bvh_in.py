@@ -398,7 +398,7 @@ def test_hanim_replay_serves_a_captured_clip_to_a_mutup_client(tmp_path):
 
     clip_path = next(p for p in CLIPS if "raise-up-left-hand" in p.name)
     clip = load_clip(str(clip_path))
-    lines = jsonl_of_replay(clip_path, 40)
+    lines = jsonl_of_replay(clip_path, 40, "--loop")  # looping: a client that joins late still gets 40
     assert len(lines) == 40
     state: dict = {}
     worst = 0.0

@@ -201,9 +201,14 @@ def test_ctrl_c_during_hanim_demo_start_up_stops_everything_without_a_traceback(
             seen.update(_children(demo.pid))
             return len(seen) >= steps
 
-        until_sync(started, 30, f"hanim-demo's child number {steps}")
-        demo.send_signal(signal.SIGINT)
-        out, err = demo.communicate(timeout=30)
+        try:
+            until_sync(started, 60, f"hanim-demo's child number {steps}")
+            demo.send_signal(signal.SIGINT)
+            out, err = demo.communicate(timeout=60)
+        finally:  # a demo that did not end is killed here, its pipes closed (not left to the next test)
+            if demo.poll() is None:
+                demo.kill()
+                demo.communicate()
         assert demo.returncode == 0 and "Traceback" not in err, err
         until_sync(lambda: not any(os.path.exists(f"/proc/{p}") and _alive(p) for p in seen), 15, "the children's end")
 

@@ -41,7 +41,7 @@ def run_command(prog: str, body: Callable[[], int], *extra_errors: type[BaseExce
     ``interrupted`` (default 130 for the commands that make a file, whose atomic writes leave nothing
     behind, and 0 for the services, which it stops as they should)."""
     code = interrupted if interrupted is not None else 130 if prog in BATCH else EXIT_OK
-    _catch_sigint()
+    _catch_sigint(makes_files=code == 130)
     try:
         result = body()
         # a Ctrl-C that Python swallowed (files.cancel_writes) still ends the command as interrupted
@@ -59,13 +59,18 @@ def _on_sigint(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def _catch_sigint() -> None:
-    """Ctrl-C stops the command: a handler of its own, which also holds back every file not yet written
-    (:func:`hanim_tools.files.cancel_writes`), installed even where the parent ignored SIGINT (a shell
-    script's background job inherits SIG_IGN, and Python then never raised KeyboardInterrupt: hanim-sim ran
-    on to its end and wrote its file). The services' event loops take SIGINT over while they run."""
-    if threading.current_thread() is threading.main_thread():
+def _catch_sigint(makes_files: bool) -> None:
+    """Ctrl-C stops the command, even where the parent ignored SIGINT (a shell script's background job
+    inherits SIG_IGN, and Python then never raised KeyboardInterrupt: hanim-sim ran on to its end and wrote
+    its file). A command that makes a file gets a handler of its own, which also holds back every file not
+    yet written (:func:`hanim_tools.files.cancel_writes`: an interrupt Python swallows in an import leaves no
+    file); a service gets Python's own back, so that asyncio.run's graceful Ctrl-C stays its."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if makes_files:
         signal.signal(signal.SIGINT, _on_sigint)
+    elif signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def setup_logging(verbosity: int) -> None:
