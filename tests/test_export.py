@@ -118,6 +118,9 @@ def test_x3d_40_hanim_motion_holds_every_frame():
     # every joint by its H-Anim 2.0 name (the root humanoid_root, the ankles l_talocrural), none by its 1.1 name
     assert joints == [to_hanim20(n) for n in clip.names] and clip.names[0] == "HumanoidRoot"
     assert "l_talocrural" in joints and "l_ankle" not in joints
+    # and the humanoid's joints list keeps the skeleton's order, the root first (it had gone last)
+    listed = [u.get("USE") for u in root.find(".//HAnimHumanoid").findall("HAnimJoint[@containerField='joints']")]
+    assert listed[0] == "hanim_humanoid_root" and len(listed) == len(clip.names)
     assert all(g == ["Zrotation", "Xrotation", "Yrotation"] for g in groups)
     assert root.find(".//HAnimJoint[@name='humanoid_root']").get("DEF") == "hanim_humanoid_root"
     values = floats(m.get("values"), ()).reshape(clip.frames, len(joints), 3)

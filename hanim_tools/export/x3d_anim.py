@@ -65,6 +65,8 @@ def write_x3d_motion(clip: Clip, h: Humanoid, out, *, version: str = "4.0", tole
         h = copy.deepcopy(h)
         for j in h.root.walk():
             j.name = to_hanim20(j.name)
+        if h.order is not None:  # the joints list keeps its order (renamed, the root had gone last)
+            h.order = [to_hanim20(n) for n in h.order]
         clip = dataclasses.replace(clip, names=[to_hanim20(n) for n in clip.names])
     doc = etree.fromstring(to_x3d(h, X3DOptions(version=version, title=title)))
     scene = doc.find("Scene")
