@@ -44,13 +44,48 @@ _RANGE = (10000 + _WIDTH * _WORKER, 10000 + _WIDTH * (_WORKER + 1))
 _next_base = [_RANGE[0] + (os.getpid() % 50) * 100]
 
 
+_LOCKS: list = []  # the lock files of the ports this process took lately (its last 16 claims)
+_LOCK_DIR = Path(os.environ.get("TMPDIR", "/tmp")) / "hanim-test-ports"
+_LOCK_BLOCK = 32  # ports a lock file stands for
+
+
+def _claim(base: int, n: int) -> bool:
+    """Hold locks on the blocks of ports base..base+n-1: another suite on the same machine (its workers
+    number their port ranges alike) skips them, where a probe alone raced it (a hanim-serve found its
+    port taken by the other suite's). A worker runs one test at a time, so its 16 latest claims are kept
+    and older ones released."""
+    import fcntl
+
+    _LOCK_DIR.mkdir(exist_ok=True)
+    got = []
+    for block in range(base // _LOCK_BLOCK, (base + n - 1) // _LOCK_BLOCK + 1):
+        fd = os.open(_LOCK_DIR / str(block), os.O_CREAT | os.O_RDWR, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            for f in got:
+                os.close(f)
+            return False
+        got.append(fd)
+    _LOCKS.append(got)
+    while len(_LOCKS) > 16:
+        for f in _LOCKS.pop(0):
+            os.close(f)
+    return True
+
+
 def free_ports(n: int) -> int:
     """A base port with n consecutive free UDP (and TCP) ports; each call starts past the last, so two
-    test processes (pytest-xdist) and two calls in one test do not collide."""
+    test processes (pytest-xdist) and two calls in one test do not collide, and the ports are locked for
+    this process's life, so a second suite beside it does not take them either."""
     base = _next_base[0]
     if base + n >= _RANGE[1]:
         base = _RANGE[0]
     while base + n < _RANGE[1]:
+        if not _claim(base, n):
+            base = (base // _LOCK_BLOCK + 1) * _LOCK_BLOCK  # the next block
+            continue
         socks = []
         try:
             for k in range(n):
@@ -357,8 +392,9 @@ def wait_url(proc: subprocess.Popen, timeout: float = 20.0) -> str:
     raise AssertionError("the viewer did not print its URL")
 
 
-def wait_port(port: int, timeout: float = 15.0, host: str = "127.0.0.1") -> None:
-    """Until something accepts TCP connections on ``port``."""
+def wait_port(port: int, timeout: float = 30.0, host: str = "127.0.0.1") -> None:
+    """Until something accepts TCP connections on ``port`` (30 s: a server starting beside a loaded
+    machine's other suite took more than 15)."""
     def up() -> bool:
         try:
             with socket.create_connection((host, port), timeout=0.2):

@@ -121,5 +121,7 @@ def test_hanim_stream_vrchat_sends_trackers_from_a_server(tmp_path):
     assert r.returncode == 0, r.stderr
     hips = [args for a, args in got if a == "/tracking/trackers/1/position"]
     assert len(hips) >= 40 and {a.split("/")[3] for a, _ in got} == {"1", "2", "3", "4", "5", "head"}
-    # the walk moves the hip forward (+z, in Unity too)
-    assert hips[-1][2] > hips[0][2]
+    # the walk moves the hip along z (+z, in Unity too); the replay loops, so where it is at the first and
+    # the last frame received depends on when the client joined: the span is what it checks
+    zs = [h[2] for h in hips]
+    assert max(zs) - min(zs) > 0.2
