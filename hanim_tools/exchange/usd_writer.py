@@ -30,6 +30,7 @@ import os
 import re
 import shutil
 import tempfile
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -113,41 +114,77 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     recorded one. Without ``samples`` the motion's attributes get two placeholder samples each, for
     :mod:`.usd_crate` to replace in the saved file.
     """
-    # usd-core (pxr) takes 0.3 s or more to import: only what writes USD pays for it.
-    from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
+    b = _StageBuilder(h)
+    trans_attr, rot_attr = b.skeleton()
+    if motion is not None:
+        b.motion(trans_attr, rot_attr, motion, fps, samples)
+    else:
+        b.pose(rot_attr, pose or {})
+    b.bind()
+    b.segments()
+    if h.skin is not None:
+        px = b.px
+        _skin(h, b.joints, b.index, b.define_mesh, px.UsdSkel, px.Gf, px.Vt)
+    b.report()
+    return b.stage
 
-    stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    root_path = Sdf.Path("/" + _ident(h.name))
-    root = UsdSkel.Root.Define(stage, root_path)
-    stage.SetDefaultPrim(root.GetPrim())
-    if h.translation.any() or h.rotation[3] != 0 or tuple(h.scale) != (1.0, 1.0, 1.0):
-        M = transform_matrix(h.translation, h.rotation, h.scale, h.scale_orientation, h.center)
-        root.AddTransformOp().Set(Gf.Matrix4d(M.T.tolist()))
-    joints = list(h.root.walk())
-    paths = joint_paths(h)
-    index = {id(j): i for i, j in enumerate(joints)}
-    mats = _rest_matrices(h)
-    world_pos, local = _joint_places(h, mats)
 
-    def translate(v) -> Gf.Matrix4d:
-        m = Gf.Matrix4d(1.0)
-        m.SetTranslateOnly(Gf.Vec3d(*map(float, v)))
+class _StageBuilder:
+    """One humanoid's USD stage as it is built: the SkelRoot, its skeleton and animation, the geometry
+    bound to the joints, the materials, and what USD could not carry (said once at the end)."""
+
+    def __init__(self, h: Humanoid) -> None:
+        # usd-core (pxr) takes 0.3 s or more to import: only what writes USD pays for it.
+        from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
+
+        self.px = SimpleNamespace(Gf=Gf, Sdf=Sdf, Usd=Usd, UsdGeom=UsdGeom, UsdShade=UsdShade, UsdSkel=UsdSkel,
+                                  Vt=Vt)
+        self.h = h
+        self.stage = stage = Usd.Stage.CreateInMemory()
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        self.root_path = Sdf.Path("/" + _ident(h.name))
+        self.root = UsdSkel.Root.Define(stage, self.root_path)
+        stage.SetDefaultPrim(self.root.GetPrim())
+        if h.translation.any() or h.rotation[3] != 0 or tuple(h.scale) != (1.0, 1.0, 1.0):
+            M = transform_matrix(h.translation, h.rotation, h.scale, h.scale_orientation, h.center)
+            self.root.AddTransformOp().Set(Gf.Matrix4d(M.T.tolist()))
+        self.joints = list(h.root.walk())
+        self.paths = joint_paths(h)
+        self.index = {id(j): i for i, j in enumerate(self.joints)}
+        self.mats = _rest_matrices(h)
+        self.world_pos, self.local = _joint_places(h, self.mats)
+        self.materials: dict[int, Any] = {}
+        self.used_names: set[str] = set()
+        self.textures: dict[str, list[str]] = {}  # texture kind and url -> the appearances that use it
+        self.left_out = scene_losses(h)  # what USD cannot carry, by kind, with source lines
+        self._width: float | None = None
+        self.geom_scope = None
+
+    def _translate(self, v):
+        m = self.px.Gf.Matrix4d(1.0)
+        m.SetTranslateOnly(self.px.Gf.Vec3d(*map(float, v)))
         return m
 
-    skel = UsdSkel.Skeleton.Define(stage, root_path.AppendChild("Skeleton"))
-    skel.CreateJointsAttr(Vt.TokenArray(paths))
-    skel.CreateJointNamesAttr(Vt.TokenArray([j.name for j in joints]))
-    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([translate(v) for v in local]))
-    skel.CreateBindTransformsAttr(Vt.Matrix4dArray([translate(v) for v in world_pos]))
+    def skeleton(self):
+        """The Skeleton (rest and bind transforms) and the Animation's prim; its translations and rotations
+        attributes."""
+        px, joints = self.px, self.joints
+        Vt = px.Vt
+        self.skel = skel = px.UsdSkel.Skeleton.Define(self.stage, self.root_path.AppendChild("Skeleton"))
+        skel.CreateJointsAttr(Vt.TokenArray(self.paths))
+        skel.CreateJointNamesAttr(Vt.TokenArray([j.name for j in joints]))
+        skel.CreateRestTransformsAttr(Vt.Matrix4dArray([self._translate(v) for v in self.local]))
+        skel.CreateBindTransformsAttr(Vt.Matrix4dArray([self._translate(v) for v in self.world_pos]))
+        self.anim = anim = px.UsdSkel.Animation.Define(self.stage, self.root_path.AppendChild("Animation"))
+        anim.CreateJointsAttr(Vt.TokenArray(self.paths))
+        trans_attr = anim.CreateTranslationsAttr(Vt.Vec3fArray.FromNumpy(self.local.astype(np.float32)))
+        anim.CreateScalesAttr(Vt.Vec3hArray([px.Gf.Vec3h(1, 1, 1)] * len(joints)))
+        return trans_attr, anim.CreateRotationsAttr()
 
-    anim = UsdSkel.Animation.Define(stage, root_path.AppendChild("Animation"))
-    anim.CreateJointsAttr(Vt.TokenArray(paths))
-    trans_attr = anim.CreateTranslationsAttr(Vt.Vec3fArray.FromNumpy(local.astype(np.float32)))
-    anim.CreateScalesAttr(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * len(joints)))
-    rot_attr = anim.CreateRotationsAttr()
-    if motion is not None:
+    def motion(self, trans_attr, rot_attr, motion: tuple, fps: float, samples: bool) -> None:
+        """A recorded motion's samples (or, without ``samples``, two placeholders of each attribute)."""
+        Vt, stage, joints, local = self.px.Vt, self.stage, self.joints, self.local
         times, qs = motion[:2]
         place = motion[2] if len(motion) > 2 else None
         qs = np.asarray(qs)
@@ -158,98 +195,101 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
         stage.SetEndTimeCode(float(times[-1] * fps))
         if not samples:  # placeholders, of the attributes' types, at the first two time codes
             for code in (float(times[0] * fps), float(times[0] * fps) + 1.0):
-                rot_attr.Set(Vt.QuatfArray([Gf.Quatf(1.0)] * len(joints)), code)
+                rot_attr.Set(Vt.QuatfArray([self.px.Gf.Quatf(1.0)] * len(joints)), code)
                 if place is not None:
                     trans_attr.Set(Vt.Vec3fArray.FromNumpy(local.astype(np.float32)), code)
-        else:
-            # Vt takes the (x, y, z, w) rows of a block straight from numpy (usd-core's own copy of each
-            # sample is what stays).
+            return
+        # Vt takes the (x, y, z, w) rows of a block straight from numpy (usd-core's own copy of each sample
+        # is what stays).
+        codes = iter(np.asarray(times, dtype=float) * fps)
+        for rot in rotation_blocks(qs):
+            for q in rot:
+                rot_attr.Set(Vt.QuatfArray.FromNumpy(q), float(next(codes)))
+        if place is not None:
             codes = iter(np.asarray(times, dtype=float) * fps)
-            for rot in rotation_blocks(qs):
-                for q in rot:
-                    rot_attr.Set(Vt.QuatfArray.FromNumpy(q), float(next(codes)))
-            if place is not None:
-                codes = iter(np.asarray(times, dtype=float) * fps)
-                for moved in translation_blocks(np.asarray(place), local):
-                    for v in moved:
-                        trans_attr.Set(Vt.Vec3fArray.FromNumpy(v), float(next(codes)))
-    else:
-        pose = pose or {}
-        unknown = set(pose) - {j.name for j in joints}
+            for moved in translation_blocks(np.asarray(place), local):
+                for v in moved:
+                    trans_attr.Set(Vt.Vec3fArray.FromNumpy(v), float(next(codes)))
+
+    def pose(self, rot_attr, pose: dict) -> None:
+        """The rest pose, or ``pose`` (joint name -> SFRotation), as the animation's one sample."""
+        unknown = set(pose) - {j.name for j in self.joints}
         if unknown:
             raise HanimError(f"the pose names joints the humanoid does not have: {', '.join(sorted(unknown))}")
         rots = []
-        for j in joints:
+        for j in self.joints:
             r = pose.get(j.name, j.rotation)
             q = quat.from_axis_angle(np.asarray(r[:3], dtype=float), float(r[3]))
-            rots.append(Gf.Quatf(*map(float, q)))
-        rot_attr.Set(Vt.QuatfArray(rots))
-    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
-    UsdSkel.BindingAPI.Apply(root.GetPrim()).CreateSkeletonRel().SetTargets([skel.GetPath()])
+            rots.append(self.px.Gf.Quatf(*map(float, q)))
+        rot_attr.Set(self.px.Vt.QuatfArray(rots))
 
-    geom_scope = UsdGeom.Scope.Define(stage, root_path.AppendChild("Geometry"))
-    mat_scope_path = root_path.AppendChild("Materials")
-    materials: dict[int, Any] = {}
-    used_names: set[str] = set()
-    textures: dict[str, list[str]] = {}  # texture kind and url -> the appearances that use it
+    def bind(self) -> None:
+        UsdSkel = self.px.UsdSkel
+        UsdSkel.BindingAPI.Apply(self.skel.GetPrim()).CreateAnimationSourceRel().SetTargets([self.anim.GetPath()])
+        UsdSkel.BindingAPI.Apply(self.root.GetPrim()).CreateSkeletonRel().SetTargets([self.skel.GetPath()])
+        self.geom_scope = self.px.UsdGeom.Scope.Define(self.stage, self.root_path.AppendChild("Geometry"))
+        self.mat_scope_path = self.root_path.AppendChild("Materials")
 
-    def name_of(node) -> str:
+    @staticmethod
+    def _name_of(node) -> str:
         return node.def_name or f"line {node.line}"
 
-    def unique(name: str) -> str:
+    def _unique(self, name: str) -> str:
         base, k, n = _ident(name), 2, _ident(name)
-        while n in used_names:
+        while n in self.used_names:
             n = f"{base}_{k}"
             k += 1
-        used_names.add(n)
+        self.used_names.add(n)
         return n
 
-    def material_for(m: Mesh, hint: str):
+    def material_for(self, m: Mesh, hint: str):
+        """The UsdPreviewSurface material of a mesh's appearance (one per appearance), or None."""
         if m.appearance is None:
             return None
         key = id(m.appearance.node)
-        if key in materials:
-            return materials[key]
+        if key in self.materials:
+            return self.materials[key]
+        px = self.px
         values = material_values(m.appearance.node)
         tex = m.appearance.node.get("texture")
         if isinstance(tex, scene.Node):
             url = tex.get("url")
             url = url[0] if isinstance(url, list) and url else url if isinstance(url, str) else ""
-            textures.setdefault(f"{tex.type}{f' {url}' if url else ''}", []).append(name_of(m.appearance.node))
-        if not materials:
-            UsdGeom.Scope.Define(stage, mat_scope_path)
-        name = unique(m.appearance.node.def_name or (m.appearance.node.get("material").def_name
-                                                     if isinstance(m.appearance.node.get("material"), scene.Node)
-                                                     and m.appearance.node.get("material").def_name
-                                                     else f"{hint}_material"))
-        mat = UsdShade.Material.Define(stage, mat_scope_path.AppendChild(name))
-        shader = UsdShade.Shader.Define(stage, mat.GetPath().AppendChild("PreviewSurface"))
+            self.textures.setdefault(f"{tex.type}{f' {url}' if url else ''}", []).append(
+                self._name_of(m.appearance.node))
+        if not self.materials:
+            px.UsdGeom.Scope.Define(self.stage, self.mat_scope_path)
+        material = m.appearance.node.get("material")
+        name = self._unique(m.appearance.node.def_name or (material.def_name if isinstance(material, scene.Node)
+                                                           and material.def_name else f"{hint}_material"))
+        mat = px.UsdShade.Material.Define(self.stage, self.mat_scope_path.AppendChild(name))
+        shader = px.UsdShade.Shader.Define(self.stage, mat.GetPath().AppendChild("PreviewSurface"))
         shader.CreateIdAttr("UsdPreviewSurface")
         for key_, value in values.items():
             if key_ == "useSpecularWorkflow":
-                shader.CreateInput(key_, Sdf.ValueTypeNames.Int).Set(int(value))
+                shader.CreateInput(key_, px.Sdf.ValueTypeNames.Int).Set(int(value))
             elif isinstance(value, tuple):
-                shader.CreateInput(key_, Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*map(float, value)))
+                shader.CreateInput(key_, px.Sdf.ValueTypeNames.Color3f).Set(px.Gf.Vec3f(*map(float, value)))
             else:
-                shader.CreateInput(key_, Sdf.ValueTypeNames.Float).Set(float(value))
+                shader.CreateInput(key_, px.Sdf.ValueTypeNames.Float).Set(float(value))
         mat.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
-        materials[key] = mat
+        self.materials[key] = mat
         return mat
 
-    extent_of = [None]
-
-    def width() -> float:
+    def width(self) -> float:
         """A line's or a point's width: a two-hundredth of the humanoid's size."""
-        if extent_of[0] is None:
-            pts = [m.points for j in joints if j.segment is not None for m in j.segment.meshes]
+        if self._width is None:
+            pts = [m.points for j in self.joints if j.segment is not None for m in j.segment.meshes]
             pts = np.concatenate(pts) if pts else np.zeros((1, 3))
-            extent_of[0] = max(float(np.ptp(pts, axis=0).max()) / 200.0, 1e-4)
-        return extent_of[0]
+            self._width = max(float(np.ptp(pts, axis=0).max()) / 200.0, 1e-4)
+        return self._width
 
-    def define_mesh(name: str, m: Mesh, points: np.ndarray):
+    def define_mesh(self, name: str, m: Mesh, points: np.ndarray):
         """The prim of a mesh (IndexedFaceSet), curves (IndexedLineSet) or points (PointSet), or None;
         and the source points' order in it (None: as they are)."""
-        path = geom_scope.GetPath().AppendChild(unique(name))
+        px, stage = self.px, self.stage
+        UsdGeom, Vt = px.UsdGeom, px.Vt
+        path = self.geom_scope.GetPath().AppendChild(self._unique(name))
         order = None
         if m.kind == "IndexedLineSet":
             counts, order = polylines(m.coord_index)
@@ -273,30 +313,24 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
             if m.normals is not None and len(m.normals):
                 _normals(prim, m, counts, UsdGeom, Vt)
         else:
-            left_out.setdefault(f"{m.kind} geometry", []).append(0)
+            self.left_out.setdefault(f"{m.kind} geometry", []).append(0)
             return None, None
         if not len(points):
             stage.RemovePrim(path)
             return None, None
         prim.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, dtype=np.float32)))
         if m.kind in ("IndexedLineSet", "PointSet"):
-            prim.CreateWidthsAttr(Vt.FloatArray([width()]))
+            prim.CreateWidthsAttr(Vt.FloatArray([self.width()]))
             prim.SetWidthsInterpolation(UsdGeom.Tokens.constant)
         lo, hi = points.min(axis=0), points.max(axis=0)
-        prim.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
-        mat = material_for(m, name)
+        prim.CreateExtentAttr(Vt.Vec3fArray([px.Gf.Vec3f(*map(float, lo)), px.Gf.Vec3f(*map(float, hi))]))
+        mat = self.material_for(m, name)
         if mat is not None:
-            UsdShade.MaterialBindingAPI.Apply(prim.GetPrim()).Bind(mat)
+            px.UsdShade.MaterialBindingAPI.Apply(prim.GetPrim()).Bind(mat)
         return prim, order
 
-    left_out = scene_losses(h)  # what USD cannot carry, by kind, with source lines
-    for j in joints:
-        if j.segment is None:
-            continue
-        if j.segment.displacers:
-            log.warning("segment %s: its displacers are not written to USD (they would be blend shapes)",
-                        j.segment.name)
-        M = mats[j.name]
+    def _segment_meshes(self, j: Joint) -> list[Mesh]:
+        """A segment's meshes: its own, its kept content's, its sites'; what is none noted as left out."""
         meshes = list(j.segment.meshes)
         for kept in j.segment.kept:
             m = kept_mesh(kept)
@@ -304,34 +338,47 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
             if not got:
                 geom = kept.node.fields.get("geometry") if kept.node.type == "Shape" else None
                 what = geom.type if isinstance(geom, scene.Node) else kept.node.type
-                left_out.setdefault(what, []).append(kept.node.line)
+                self.left_out.setdefault(what, []).append(kept.node.line)
             meshes += got
         for site in j.segment.sites:  # markers under sites, placed in the segment's frame
             got, left = site_meshes(site)
             meshes += got
             for what in left:
-                left_out.setdefault(what, []).append(0)
-        for k, m in enumerate(meshes):
-            pts = m.points @ M[:3, :3].T + M[:3, 3]
-            mesh, _ = define_mesh(j.segment.name if k == 0 else f"{j.segment.name}_{k}", m, pts)
-            if mesh is None:
+                self.left_out.setdefault(what, []).append(0)
+        return meshes
+
+    def segments(self) -> None:
+        """Every segment's geometry, rigidly bound to its joint."""
+        px = self.px
+        for j in self.joints:
+            if j.segment is None:
                 continue
-            binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
-            binding.CreateJointIndicesPrimvar(True, 1).Set(Vt.IntArray([index[id(j)]]))
-            binding.CreateJointWeightsPrimvar(True, 1).Set(Vt.FloatArray([1.0]))
-            binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
-    if h.skin is not None:
-        _skin(h, joints, index, define_mesh, UsdSkel, Gf, Vt)
-    for what, lines in sorted(left_out.items()):
-        shown = [str(x) for x in lines if x][:5]
-        # Nodes that draw nothing (WorldInfo, NavigationInfo) are told with -v and in --report, not each time.
-        (log.info if what.split()[0] in QUIET else log.warning)(
-            "%s: %d %s not written to USD, which cannot bind it to a joint%s", h.source, len(lines), what,
-            f" (lines {', '.join(shown)}{', ...' if len(lines) > 5 else ''})" if shown else "")
-    for what, users in sorted(textures.items()):
-        log.warning("%s: textures are not written to USD: %s on %d appearance(s) (%s%s)", h.source, what, len(users),
-                    ", ".join(users[:3]), ", ..." if len(users) > 3 else "")
-    return stage
+            if j.segment.displacers:
+                log.warning("segment %s: its displacers are not written to USD (they would be blend shapes)",
+                            j.segment.name)
+            M = self.mats[j.name]
+            for k, m in enumerate(self._segment_meshes(j)):
+                pts = m.points @ M[:3, :3].T + M[:3, 3]
+                mesh, _ = self.define_mesh(j.segment.name if k == 0 else f"{j.segment.name}_{k}", m, pts)
+                if mesh is None:
+                    continue
+                binding = px.UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+                binding.CreateJointIndicesPrimvar(True, 1).Set(px.Vt.IntArray([self.index[id(j)]]))
+                binding.CreateJointWeightsPrimvar(True, 1).Set(px.Vt.FloatArray([1.0]))
+                binding.CreateGeomBindTransformAttr(px.Gf.Matrix4d(1.0))
+
+    def report(self) -> None:
+        """One line per kind of what USD did not take."""
+        h = self.h
+        for what, lines in sorted(self.left_out.items()):
+            shown = [str(x) for x in lines if x][:5]
+            # Nodes that draw nothing (WorldInfo, NavigationInfo) are told with -v and in --report, not each time.
+            (log.info if what.split()[0] in QUIET else log.warning)(
+                "%s: %d %s not written to USD, which cannot bind it to a joint%s", h.source, len(lines), what,
+                f" (lines {', '.join(shown)}{', ...' if len(lines) > 5 else ''})" if shown else "")
+        for what, users in sorted(self.textures.items()):
+            log.warning("%s: textures are not written to USD: %s on %d appearance(s) (%s%s)", h.source, what,
+                        len(users), ", ".join(users[:3]), ", ..." if len(users) > 3 else "")
 
 
 def _normals(mesh, m: Mesh, counts: np.ndarray, UsdGeom, Vt) -> None:
