@@ -114,25 +114,58 @@ def write_gltf(clip: Clip, h: Humanoid, out, *, binary: bool = True, tolerance: 
     """The glTF into a binary stream: the JSON, then the buffer's pieces as they are (a .glb), or the JSON
     with the buffer as a base64 data URI encoded a piece at a time (a .gltf)."""
     rig = rig_of(h, rest=rest, names=names)
-    parents, offsets = rig.parents, rig.offsets
-    joints = list(h.root.walk())
+    buf = _Buffer()
+    nodes = _joint_nodes(rig)
+    primitives, materials = _primitives(h, rig, buf)
     J = len(rig.names)
     world = rig.places()
-    buf = _Buffer()
+    inverse_bind = np.tile(np.eye(4), (J, 1, 1))  # each joint's rest: at its place, turned as the root is
+    r_inv = quat.to_matrix(quat.conjugate(rig.rotation))
+    inverse_bind[:, :3, :3] = r_inv
+    inverse_bind[:, :3, 3] = -(world @ r_inv.T)
+    inverse_bind = inverse_bind.astype(np.float32)
+    ibm = buf.add(inverse_bind.transpose(0, 2, 1).reshape(J, 16), _FLOAT, "MAT4")  # column-major
+    doc: dict = {"asset": {"version": "2.0", "generator": "hanim-tools"}, "scene": 0}
+    scene_nodes = [0]
+    if primitives:
+        nodes.append({"name": f"{h.name}_mesh", "mesh": 0, "skin": 0})
+        scene_nodes.append(len(nodes) - 1)
+        doc["meshes"] = [{"name": h.name, "primitives": primitives}]
+        doc["materials"] = materials
+    doc["skins"] = [{"name": h.name, "joints": list(range(J)), "inverseBindMatrices": ibm, "skeleton": 0}]
+    samplers, channels = _animation(clip, h, rig, buf, tolerance)
+    if channels:
+        doc["animations"] = [{"name": "motion", "samplers": samplers, "channels": channels}]
+    doc["nodes"] = nodes
+    doc["scenes"] = [{"name": h.name, "nodes": scene_nodes}]
+    doc["accessors"] = buf.accessors
+    doc["bufferViews"] = buf.views
+    _write(doc, buf, out, binary)
+
+
+def _joint_nodes(rig) -> list[dict]:
+    """A node per joint: its name, its offset from its parent, the root's turn, its children."""
     nodes: list[dict] = []
     for k, n in enumerate(rig.names):
         node: dict = {"name": n}
-        if np.any(offsets[k]):
-            node["translation"] = [float(v) for v in offsets[k]]
+        if np.any(rig.offsets[k]):
+            node["translation"] = [float(v) for v in rig.offsets[k]]
         if k == 0 and rig.rotation[0] < 1.0 - 1e-12:
             node["rotation"] = [float(v) for v in rig.rotation[[1, 2, 3, 0]]]
-        kids = [c for c, p in enumerate(parents) if p == k]
+        kids = [c for c, p in enumerate(rig.parents) if p == k]
         if kids:
             node["children"] = kids
         nodes.append(node)
+    return nodes
+
+
+def _primitives(h: Humanoid, rig, buf: _Buffer) -> tuple[list[dict], list[dict]]:
+    """Each segment's faces as primitives rigidly weighted to their joint, in the bind pose (metres), and
+    their materials; what glTF leaves out is said in one warning."""
+    world = rig.places()
     primitives, materials, cache = [], [], {}
     dropped: list[str] = []
-    for k, j in enumerate(joints):
+    for k, j in enumerate(h.root.walk()):
         if j.segment is None:
             continue
         meshes = [m for m in j.segment.meshes if m.kind == "IndexedFaceSet" or m.kind in FACE_SETS]
@@ -159,26 +192,19 @@ def write_gltf(clip: Clip, h: Humanoid, out, *, binary: bool = True, tolerance: 
                                           "VEC4", _ARRAY_BUFFER)}
             idx = buf.add(remap[tris].astype(np.uint32).reshape(-1), _UINT, "SCALAR", _ELEMENT_ARRAY_BUFFER)
             primitives.append({"attributes": attrs, "indices": idx, "material": _material(m, cache, materials)})
-    inverse_bind = np.tile(np.eye(4), (J, 1, 1))  # each joint's rest: at its place, turned as the root is
-    r_inv = quat.to_matrix(quat.conjugate(rig.rotation))
-    inverse_bind[:, :3, :3] = r_inv
-    inverse_bind[:, :3, 3] = -(world @ r_inv.T)
-    inverse_bind = inverse_bind.astype(np.float32)
-    ibm = buf.add(inverse_bind.transpose(0, 2, 1).reshape(J, 16), _FLOAT, "MAT4")  # column-major
-    doc: dict = {"asset": {"version": "2.0", "generator": "hanim-tools"}, "scene": 0}
-    scene_nodes = [0]
     if dropped:  # told plainly: the humanoid's glTF leaves them out (marvin's glb had no mesh and no word)
         log.warning("glTF: %s left out (no faces glTF takes)%s", ", ".join(f"{n} {k}" for k, n in
                                                                          Counter(dropped).most_common()),
                     "; the file has no mesh" if not primitives else "")
     elif not primitives:
         log.warning("glTF: the humanoid has no faces to write; the file holds its skeleton and motion only")
-    if primitives:
-        nodes.append({"name": f"{h.name}_mesh", "mesh": 0, "skin": 0})
-        scene_nodes.append(len(nodes) - 1)
-        doc["meshes"] = [{"name": h.name, "primitives": primitives}]
-        doc["materials"] = materials
-    doc["skins"] = [{"name": h.name, "joints": list(range(J)), "inverseBindMatrices": ibm, "skeleton": 0}]
+    return primitives, materials
+
+
+def _animation(clip: Clip, h: Humanoid, rig, buf: _Buffer, tolerance: float) -> tuple[list[dict], list[dict]]:
+    """The samplers and channels of the clip: each turning joint's rotations (keyframes within
+    ``tolerance``), and the root's walk."""
+    J = len(rig.names)
     samplers, channels = [], []
     every = None  # one time accessor for every channel that keeps every sample (the default, no tolerance)
     for k in sorted(set(clip.turning()) | {k for k in range(J) if np.any(rig.rest[k, 0] < 1.0 - 1e-12)}):
@@ -197,15 +223,14 @@ def write_gltf(clip: Clip, h: Humanoid, out, *, binary: bool = True, tolerance: 
     if track is not None:
         if every is None:
             every = buf.add(clip.times.astype(np.float32), _FLOAT, "SCALAR", minmax=True)
-        v = buf.add((track + offsets[0]).astype(np.float32), _FLOAT, "VEC3")
+        v = buf.add((track + rig.offsets[0]).astype(np.float32), _FLOAT, "VEC3")
         samplers.append({"input": every, "output": v, "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": 0, "path": "translation"}})
-    if channels:
-        doc["animations"] = [{"name": "motion", "samplers": samplers, "channels": channels}]
-    doc["nodes"] = nodes
-    doc["scenes"] = [{"name": h.name, "nodes": scene_nodes}]
-    doc["accessors"] = buf.accessors
-    doc["bufferViews"] = buf.views
+    return samplers, channels
+
+
+def _write(doc: dict, buf: _Buffer, out, binary: bool) -> None:
+    """The document and its buffer: a .glb's chunks, or a .gltf with the buffer as a data URI."""
     if not binary:
         doc["buffers"] = [{"byteLength": buf.length, "uri": "@@hanim-buffer@@"}]
         head, tail = (json.dumps(doc, indent=1) + "\n").encode("utf-8").split(b"@@hanim-buffer@@")
