@@ -145,6 +145,42 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
     the file has no joint for is refused. Works on a humanoid-frame model (as
     :func:`~hanim_tools.humanoid.extract.from_scene` gives).
     """
+    chosen, differences = _choose_andy15(h)
+    kept: dict[str, Joint] = {}
+    stack: list[tuple[Joint, Joint | None]] = [(h.root, None)]
+    while stack:
+        src, keeper = stack.pop()
+        name = chosen.get(id(src))
+        if name is not None:
+            new = _kept_joint(src, name, keeper)
+            if keeper is not None:
+                if keeper.name != _SPECS[name].parent:  # kept under its nearest kept ancestor, as the file has it
+                    differences.append(f"{name} under {keeper.name} (the thesis: under {_SPECS[name].parent})")
+                keeper.children.append(new)
+            kept[name] = new
+            keeper = new
+        else:
+            assert keeper is not None
+            _absorb(keeper, src)
+        stack.extend((c, keeper) for c in reversed(src.children))
+    for j in kept.values():
+        j.children.sort(key=lambda c: _SPECS[c.name].number)
+    out = _copy_humanoid(h, kept["HumanoidRoot"])
+    out.order = [s.joint for s in ANDY15]
+    if differences:
+        text = f"{h.source}: reduced to andy15 as its skeleton is, which differs from the thesis's: " + \
+            "; ".join(differences)
+        log.warning("%s", text)
+        out.warnings.append(text)
+    return out
+
+
+_SPECS = {s.joint: s for s in ANDY15}
+
+
+def _choose_andy15(h: Humanoid) -> tuple[dict[int, str], list[str]]:
+    """Which of the file's joints stands for each of the 15 (by ``id``), and
+    the differences from the thesis's hierarchy found while choosing."""
     present = {to_hanim11(j.name): j for j in h.root.walk()}
     chosen: dict[int, str] = {}
     differences: list[str] = []
@@ -159,7 +195,6 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
             looked = ", ".join(ANDY15_CANDIDATES[spec.joint][:4])
             raise RebaseError(f"cannot reduce {h.name} to andy15: it has no joint for "
                               f"{spec.joint} (looked for {looked}{'...' if len(ANDY15_CANDIDATES[spec.joint]) > 4 else ''})")
-    specs = {s.joint: s for s in ANDY15}
     if chosen.get(id(h.root)) != "HumanoidRoot":
         # The file's own root is the humanoid's root; a joint named for HumanoidRoot below it is merged into it.
         for key in [k for k, v in chosen.items() if v == "HumanoidRoot"]:
@@ -169,70 +204,50 @@ def reduce_to_andy15(h: Humanoid) -> Humanoid:
                               f"{chosen[id(h.root)]}, which cannot be HumanoidRoot")
         chosen[id(h.root)] = "HumanoidRoot"
         differences.append(f"HumanoidRoot is the file's root {h.root.name}")
-    kept: dict[str, Joint] = {}
+    return chosen, differences
 
-    def absorb(target: Joint, src: Joint) -> None:
-        if src.skin_index is not None and len(src.skin_index):
-            idx = np.concatenate([target.skin_index if target.skin_index is not None else [], src.skin_index])
-            w = np.concatenate([target.skin_weight if target.skin_weight is not None else [],
-                                src.skin_weight if src.skin_weight is not None else np.ones(len(src.skin_index))])
-            uniq, inv = np.unique(idx.astype(np.int64), return_inverse=True)
-            target.skin_index, target.skin_weight = uniq, np.bincount(inv, weights=w)
-        if src.segment is None:
-            return
-        if target.segment is None:
-            target.segment = Segment(specs[target.name].segment)
-        t, s = target.segment, src.segment
-        t.meshes.extend(s.meshes)
-        t.kept.extend(s.kept)
-        t.sites.extend(s.sites)
-        if s.coord is not None:
-            # The merged displacers index the concatenated coord points.
-            offset = 0 if t.coord is None else len(t.coord)
-            t.coord = s.coord.copy() if t.coord is None else np.concatenate([t.coord, s.coord])
-            for d in s.displacers:
-                moved = scene.Node(d.type, def_name=d.def_name, line=d.line, column=d.column)
-                moved.fields = dict(d.fields)
-                if "coordIndex" in moved.fields:
-                    moved.fields["coordIndex"] = np.asarray(moved.fields["coordIndex"], dtype=np.int64) + offset
-                t.displacers.append(moved)
 
-    stack: list[tuple[Joint, Joint | None]] = [(h.root, None)]
-    while stack:
-        src, keeper = stack.pop()
-        name = chosen.get(id(src))
-        if name is not None:
-            new = Joint(name=name, center=src.center.copy(), has_center=src.has_center,
-                        llimit=src.llimit, ulimit=src.ulimit, stiffness=src.stiffness,
-                        limit_orientation=src.limit_orientation, parent=keeper,
-                        skin_index=src.skin_index, skin_weight=src.skin_weight, source_def=src.source_def,
-                        displacers=list(src.displacers), extras=dict(src.extras))
-            if src.segment is not None:
-                s = src.segment
-                new.segment = dataclasses.replace(s, name=specs[name].segment, meshes=list(s.meshes),
-                                                  sites=list(s.sites), displacers=list(s.displacers),
-                                                  kept=list(s.kept))
-            if keeper is not None:
-                if keeper.name != specs[name].parent:  # kept under its nearest kept ancestor, as the file has it
-                    differences.append(f"{name} under {keeper.name} (the thesis: under {specs[name].parent})")
-                keeper.children.append(new)
-            kept[name] = new
-            keeper = new
-        else:
-            assert keeper is not None
-            absorb(keeper, src)
-        stack.extend((c, keeper) for c in reversed(src.children))
-    order = {s.joint: s.number for s in ANDY15}
-    for j in kept.values():
-        j.children.sort(key=lambda c: order[c.name])
-    out = _copy_humanoid(h, kept["HumanoidRoot"])
-    out.order = [s.joint for s in ANDY15]
-    if differences:
-        text = f"{h.source}: reduced to andy15 as its skeleton is, which differs from the thesis's: " + \
-            "; ".join(differences)
-        log.warning("%s", text)
-        out.warnings.append(text)
-    return out
+def _kept_joint(src: Joint, name: str, keeper: Joint | None) -> Joint:
+    """A copy of the file's joint ``src`` under its andy15 name and segment name."""
+    new = Joint(name=name, center=src.center.copy(), has_center=src.has_center,
+                llimit=src.llimit, ulimit=src.ulimit, stiffness=src.stiffness,
+                limit_orientation=src.limit_orientation, parent=keeper,
+                skin_index=src.skin_index, skin_weight=src.skin_weight, source_def=src.source_def,
+                displacers=list(src.displacers), extras=dict(src.extras))
+    if src.segment is not None:
+        s = src.segment
+        new.segment = dataclasses.replace(s, name=_SPECS[name].segment, meshes=list(s.meshes),
+                                          sites=list(s.sites), displacers=list(s.displacers),
+                                          kept=list(s.kept))
+    return new
+
+
+def _absorb(target: Joint, src: Joint) -> None:
+    """A dropped joint's skin and segment merged into the kept joint ``target``."""
+    if src.skin_index is not None and len(src.skin_index):
+        idx = np.concatenate([target.skin_index if target.skin_index is not None else [], src.skin_index])
+        w = np.concatenate([target.skin_weight if target.skin_weight is not None else [],
+                            src.skin_weight if src.skin_weight is not None else np.ones(len(src.skin_index))])
+        uniq, inv = np.unique(idx.astype(np.int64), return_inverse=True)
+        target.skin_index, target.skin_weight = uniq, np.bincount(inv, weights=w)
+    if src.segment is None:
+        return
+    if target.segment is None:
+        target.segment = Segment(_SPECS[target.name].segment)
+    t, s = target.segment, src.segment
+    t.meshes.extend(s.meshes)
+    t.kept.extend(s.kept)
+    t.sites.extend(s.sites)
+    if s.coord is not None:
+        # The merged displacers index the concatenated coord points.
+        offset = 0 if t.coord is None else len(t.coord)
+        t.coord = s.coord.copy() if t.coord is None else np.concatenate([t.coord, s.coord])
+        for d in s.displacers:
+            moved = scene.Node(d.type, def_name=d.def_name, line=d.line, column=d.column)
+            moved.fields = dict(d.fields)
+            if "coordIndex" in moved.fields:
+                moved.fields["coordIndex"] = np.asarray(moved.fields["coordIndex"], dtype=np.int64) + offset
+            t.displacers.append(moved)
 
 
 def _copy_humanoid(h: Humanoid, root: Joint) -> Humanoid:
