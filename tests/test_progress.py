@@ -11,6 +11,7 @@ import select
 import subprocess
 
 import numpy as np
+import pytest
 
 from hanim_tools.cli.progress import LineHandler, Progress
 from hanim_tools.marg import sim
@@ -122,3 +123,28 @@ def test_a_long_truth_file_is_the_simulation_a_minute_at_a_time(tmp_path):
         motion = sim.builtin_motion("walk")
         local, _ = motion.fn(np.array([120.0, 149.99]))
         np.testing.assert_allclose(npz["q_local"][[12000, 14999]], local, atol=1e-12)
+
+
+@pytest.mark.parametrize("moment", ["after mkdir", "while simulating"])
+def test_an_interrupt_at_any_moment_leaves_no_scratch_folder(tmp_path, monkeypatch, moment):
+    """A Ctrl-C landed inside tempfile.mkdtemp, after the folder was made but before its name came back,
+    and left a hanim-truth-* folder beside the output (seen once in the suite on a busy machine)."""
+    from hanim_tools.marg import truth_file
+
+    real_mkdir = os.mkdir
+
+    def mkdir_then_interrupt(path, *args, **kwargs):
+        real_mkdir(path, *args, **kwargs)
+        raise KeyboardInterrupt
+
+    def simulate_then_interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    if moment == "after mkdir":
+        monkeypatch.setattr(os, "mkdir", mkdir_then_interrupt)
+    else:
+        monkeypatch.setattr(truth_file.sim, "simulate", simulate_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        truth_file.write_truth(io.BytesIO(), sim.builtin_motion("walk"), rate_hz=100.0, duration=1.0,
+                               model=sim.SensorModel(), scratch=tmp_path)
+    assert list(tmp_path.iterdir()) == []

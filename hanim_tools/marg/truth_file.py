@@ -10,9 +10,13 @@ one piece, the same truth :func:`sim.simulate` gives.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import secrets
+import shutil
 import tempfile
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -37,6 +41,28 @@ def _member(zf: zipfile.ZipFile, name: str):
     return zf.open(name + ".npy", "w", force_zip64=True)
 
 
+@contextlib.contextmanager
+def _scratch_folder(scratch: str | Path | None) -> Iterator[Path]:
+    """A fresh folder for the scratch files, removed however the block ends.
+
+    Its name is chosen before it is made, so that a Ctrl-C at any moment after ``mkdir`` (inside
+    ``tempfile.mkdtemp``, before its name came back, it left a ``hanim-truth-*`` folder beside the
+    output once) is cleaned up by the ``finally``.
+    """
+    folder = Path(scratch if scratch is not None else tempfile.gettempdir()) / f"hanim-truth-{secrets.token_hex(6)}"
+    ours = True
+    try:
+        try:
+            os.mkdir(folder, 0o700)
+        except OSError:
+            ours = False  # not made, or not ours: nothing to remove
+            raise
+        yield folder
+    finally:
+        if ours:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
 def write_truth(out: BinaryIO, motion: sim.Motion, *, rate_hz: float, duration: float, model: sim.SensorModel,
                 disturbance=None, progress: Callable[[str, float, float], None] | None = None,
                 scratch: str | Path | None = None, compresslevel: int = 1) -> int:
@@ -46,7 +72,7 @@ def write_truth(out: BinaryIO, motion: sim.Motion, *, rate_hz: float, duration: 
     compressed ("write"). ``scratch``: the folder for the scratch files (default the system's).
     """
     total = max(1, int(round(duration * rate_hz)))
-    with tempfile.TemporaryDirectory(prefix="hanim-truth-", dir=scratch) as tmp:
+    with _scratch_folder(scratch) as tmp:
         rows = {name: open(Path(tmp) / name, "wb") for name in _PER_SAMPLE}
         headers: dict[str, dict] = {}
         static: dict[str, np.ndarray] = {}
