@@ -10,14 +10,18 @@ node types) is named by kind, for one warning each.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from hanim_tools import scene
 from hanim_tools.humanoid.content import node_matrix
-from hanim_tools.humanoid.model import Appearance, Mesh, Site, transform_matrix
+from hanim_tools.humanoid.model import Appearance, Humanoid, Joint, Mesh, Site, transform_matrix
 from hanim_tools.humanoid.primitives import PRIMITIVES, tessellate
 
-__all__ = ["polylines", "site_meshes", "kept_geometry", "subtree_meshes"]
+__all__ = ["polylines", "site_meshes", "kept_geometry", "subtree_meshes", "mesh_normals", "skin_binding"]
+
+log = logging.getLogger("hanim_tools.exchange.usd_writer")  # its warnings are the writer's
 
 _GROUPS = ("Group", "Transform")
 
@@ -132,3 +136,60 @@ def kept_geometry(kept) -> list[Mesh]:
             return subtree_meshes(node.get("children") or [], kept.matrix)[0]
         return subtree_meshes([node], kept.matrix)[0]
     return []
+
+
+def mesh_normals(mesh, m: Mesh, counts: np.ndarray, UsdGeom, Vt) -> None:
+    """The X3D normals of ``m`` on the USD mesh, with the interpolation their index and normalPerVertex give."""
+    normals = np.asarray(m.normals, dtype=np.float32)
+    per_vertex = bool(m.fields.get("normalPerVertex", True))
+    nidx = m.fields.get("normalIndex")
+    if per_vertex:
+        if nidx is not None and len(nidx):
+            idx = np.asarray(nidx, dtype=np.int64)
+            idx = idx[idx != -1]
+            if len(idx) != counts.sum():
+                log.warning("normalIndex does not match the faces; normals not written")
+                return
+            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals[idx]))
+            mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
+        elif len(normals) == len(m.points):
+            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals))
+            mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    else:
+        idx = np.asarray(nidx, dtype=np.int64) if nidx is not None and len(nidx) else np.arange(len(counts))
+        idx = idx[idx != -1]
+        if len(idx) == len(counts):
+            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals[idx]))
+            mesh.SetNormalsInterpolation(UsdGeom.Tokens.uniform)
+
+
+def skin_binding(h: Humanoid, joints: list[Joint], index: dict[int, int], define_mesh, UsdSkel, Gf, Vt) -> None:
+    """Per-vertex joint influences of the skin, padded to the largest influence count."""
+    n = len(h.skin.points)
+    influences: list[list[tuple[int, float]]] = [[] for _ in range(n)]
+    for j in joints:
+        if j.skin_index is None:
+            continue
+        for v, w in zip(j.skin_index.tolist(), j.skin_weight.tolist()):
+            if 0 <= v < n and w > 0:
+                influences[v].append((index[id(j)], w))
+    size = max(1, max((len(i) for i in influences), default=1))
+    ji = np.zeros((n, size), dtype=np.int32)
+    jw = np.zeros((n, size), dtype=np.float32)
+    for v, inf in enumerate(influences):
+        if not inf:
+            jw[v, 0] = 1.0  # an unweighted vertex follows the root
+            continue
+        total = sum(w for _, w in inf)
+        for k, (jj, w) in enumerate(sorted(inf, key=lambda p: -p[1])):
+            ji[v, k] = jj
+            jw[v, k] = w / total
+    for k, m in enumerate(h.skin.meshes):
+        mesh, order = define_mesh(f"skin_{k}", m, h.skin.points)
+        if mesh is None:
+            continue
+        mi, mw = (ji, jw) if order is None else (ji[order], jw[order])  # curves list their points in order
+        binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+        binding.CreateJointIndicesPrimvar(False, size).Set(Vt.IntArray.FromNumpy(np.ascontiguousarray(mi).reshape(-1)))
+        binding.CreateJointWeightsPrimvar(False, size).Set(Vt.FloatArray.FromNumpy(np.ascontiguousarray(mw).reshape(-1)))
+        binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))

@@ -39,7 +39,7 @@ from hanim_tools import quat, scene
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange.appearance import material_values
 from hanim_tools.exchange.usd_crate import QUATF, VEC3F, CrateError, splice_samples
-from hanim_tools.exchange.usd_geometry import kept_geometry, polylines, site_meshes
+from hanim_tools.exchange.usd_geometry import kept_geometry, mesh_normals, polylines, site_meshes, skin_binding
 from hanim_tools.humanoid.content import FACE_SETS
 from hanim_tools.humanoid.model import Humanoid, Joint, Mesh, transform_matrix
 from hanim_tools.humanoid.primitives import kept_mesh
@@ -124,7 +124,7 @@ def stage_from_humanoid(h: Humanoid, *, pose: dict[str, Any] | None = None,
     b.segments()
     if h.skin is not None:
         px = b.px
-        _skin(h, b.joints, b.index, b.define_mesh, px.UsdSkel, px.Gf, px.Vt)
+        skin_binding(h, b.joints, b.index, b.define_mesh, px.UsdSkel, px.Gf, px.Vt)
     b.report()
     return b.stage
 
@@ -311,7 +311,7 @@ class _StageBuilder:
                                        else UsdGeom.Tokens.leftHanded)
             prim.CreateDoubleSidedAttr(not bool(m.fields.get("solid", True)))
             if m.normals is not None and len(m.normals):
-                _normals(prim, m, counts, UsdGeom, Vt)
+                mesh_normals(prim, m, counts, UsdGeom, Vt)
         else:
             self.left_out.setdefault(f"{m.kind} geometry", []).append(0)
             return None, None
@@ -379,62 +379,6 @@ class _StageBuilder:
         for what, users in sorted(self.textures.items()):
             log.warning("%s: textures are not written to USD: %s on %d appearance(s) (%s%s)", h.source, what,
                         len(users), ", ".join(users[:3]), ", ..." if len(users) > 3 else "")
-
-
-def _normals(mesh, m: Mesh, counts: np.ndarray, UsdGeom, Vt) -> None:
-    normals = np.asarray(m.normals, dtype=np.float32)
-    per_vertex = bool(m.fields.get("normalPerVertex", True))
-    nidx = m.fields.get("normalIndex")
-    if per_vertex:
-        if nidx is not None and len(nidx):
-            idx = np.asarray(nidx, dtype=np.int64)
-            idx = idx[idx != -1]
-            if len(idx) != counts.sum():
-                log.warning("normalIndex does not match the faces; normals not written")
-                return
-            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals[idx]))
-            mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
-        elif len(normals) == len(m.points):
-            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals))
-            mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-    else:
-        idx = np.asarray(nidx, dtype=np.int64) if nidx is not None and len(nidx) else np.arange(len(counts))
-        idx = idx[idx != -1]
-        if len(idx) == len(counts):
-            mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals[idx]))
-            mesh.SetNormalsInterpolation(UsdGeom.Tokens.uniform)
-
-
-def _skin(h: Humanoid, joints: list[Joint], index: dict[int, int], define_mesh, UsdSkel, Gf, Vt) -> None:
-    """Per-vertex joint influences of the skin, padded to the largest influence count."""
-    n = len(h.skin.points)
-    influences: list[list[tuple[int, float]]] = [[] for _ in range(n)]
-    for j in joints:
-        if j.skin_index is None:
-            continue
-        for v, w in zip(j.skin_index.tolist(), j.skin_weight.tolist()):
-            if 0 <= v < n and w > 0:
-                influences[v].append((index[id(j)], w))
-    size = max(1, max((len(i) for i in influences), default=1))
-    ji = np.zeros((n, size), dtype=np.int32)
-    jw = np.zeros((n, size), dtype=np.float32)
-    for v, inf in enumerate(influences):
-        if not inf:
-            jw[v, 0] = 1.0  # an unweighted vertex follows the root
-            continue
-        total = sum(w for _, w in inf)
-        for k, (jj, w) in enumerate(sorted(inf, key=lambda p: -p[1])):
-            ji[v, k] = jj
-            jw[v, k] = w / total
-    for k, m in enumerate(h.skin.meshes):
-        mesh, order = define_mesh(f"skin_{k}", m, h.skin.points)
-        if mesh is None:
-            continue
-        mi, mw = (ji, jw) if order is None else (ji[order], jw[order])  # curves list their points in order
-        binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
-        binding.CreateJointIndicesPrimvar(False, size).Set(Vt.IntArray.FromNumpy(np.ascontiguousarray(mi).reshape(-1)))
-        binding.CreateJointWeightsPrimvar(False, size).Set(Vt.FloatArray.FromNumpy(np.ascontiguousarray(mw).reshape(-1)))
-        binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
 
 
 def validate_stage(stage) -> list[str]:
