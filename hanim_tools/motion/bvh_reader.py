@@ -261,22 +261,7 @@ def _hierarchy(lines: _Lines):
             offsets.append(lines.numbers(3, f"the OFFSET of {name!r}"))
             channels.append(())
             if (lines.peek() or "").upper() == "CHANNELS":
-                cline = lines.line
-                lines.take("CHANNELS")
-                w = lines.take("the channel count")
-                if not w.isdigit() or int(w) > 6:
-                    raise lines.error(f"the CHANNELS of {name!r}: a count of 0 to 6 expected, got {w[:40]!r}", cline)
-                chans = []
-                for _ in range(int(w)):
-                    c = lines.take("a channel name")
-                    canon = _CHANNEL_OF.get(c.lower())
-                    if canon is None:
-                        raise lines.error(f"the CHANNELS of {name!r}: unknown channel {c[:40]!r} (expected "
-                                          f"{', '.join(_CHANNELS)}; {w} were announced)", cline)
-                    if canon in chans:
-                        raise lines.error(f"the CHANNELS of {name!r} list {canon} twice", cline)
-                    chans.append(canon)
-                channels[k] = tuple(chans)
+                channels[k] = _channels(lines, name)
         elif up == "END":
             line = lines.line
             lines.take("End Site")
@@ -300,6 +285,26 @@ def _hierarchy(lines: _Lines):
     if not names:
         raise lines.error("no joints")
     return names, parents, np.array(offsets), channels, ends, where
+
+
+def _channels(lines: _Lines, name: str) -> tuple[str, ...]:
+    """A joint's CHANNELS line: a count of 0 to 6 and that many known channel names, none twice."""
+    cline = lines.line
+    lines.take("CHANNELS")
+    w = lines.take("the channel count")
+    if not w.isdigit() or int(w) > 6:
+        raise lines.error(f"the CHANNELS of {name!r}: a count of 0 to 6 expected, got {w[:40]!r}", cline)
+    chans: list[str] = []
+    for _ in range(int(w)):
+        c = lines.take("a channel name")
+        canon = _CHANNEL_OF.get(c.lower())
+        if canon is None:
+            raise lines.error(f"the CHANNELS of {name!r}: unknown channel {c[:40]!r} (expected "
+                              f"{', '.join(_CHANNELS)}; {w} were announced)", cline)
+        if canon in chans:
+            raise lines.error(f"the CHANNELS of {name!r} list {canon} twice", cline)
+        chans.append(canon)
+    return tuple(chans)
 
 
 _HEADER = re.compile(r"\s*frames\s*:\s*(\S+)\s*\n\s*frame\s+time\s*:\s*(\S+)[ \t]*\r?(?:\n|$)", re.IGNORECASE)

@@ -260,13 +260,7 @@ def captured_motion(path, offsets=None, bvh: BvhOptions | None = None, *, stand:
     W, P = pose_of(clip, tgt)
     contact, floor = foot_contacts(W, P, tgt, sole_points(off), clip.rate)
     root = lock_feet(W, P, tgt, sole_points(off), contact) - tgt.places[0] - np.array([0.0, floor, 0.0])
-    rots = clip.rotations.copy()
-    # The performer starts where every simulated motion does: at the room's origin, facing +z (the take's
-    # own place and heading in its studio mean nothing to a body reset in the room).
-    fwd = quat.rotate(rots[0, 0], np.array([0.0, 0.0, 1.0]))
-    turn = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), -float(np.arctan2(fwd[0], fwd[2])))
-    rots[:, 0] = quat.multiply(turn, rots[:, 0])
-    root = quat.rotate(turn, root - np.array([root[0, 0], 0.0, root[0, 2]]))
+    rots, root = _at_the_origin(clip.rotations, root)
     t = clip.times
     if clip.frames < 2:
         t, rots, root, contact = (np.array([0.0, 1.0]), np.repeat(rots, 2, 0), np.repeat(root, 2, 0),
@@ -274,25 +268,7 @@ def captured_motion(path, offsets=None, bvh: BvhOptions | None = None, *, stand:
     lead = stand + blend
     standing = np.array([root[0, 0], 0.0, root[0, 2]])  # the default pose's root, where the clip begins
     J = rots.shape[1]
-    # Cubic splines through the frames (the quaternions' components made continuous in sign, then
-    # normalised): the sensors' rates and accelerations are derivatives of the motion, and slerp's corners
-    # at each captured frame gave the accelerometers spikes of tens of m/s² 30 times a second.
-    # Before that, a zero-phase low-pass at SMOOTH_HZ, as biomechanics filters marker data: the capture's
-    # jitter, differentiated twice, gave the pelvis "free falls" in a walk.
-    from scipy.interpolate import CubicSpline
-    from scipy.signal import butter, filtfilt
-
-    q = rots.copy()
-    for i in range(1, len(q)):
-        flip = np.sum(q[i] * q[i - 1], axis=-1) < 0
-        q[i, flip] = -q[i, flip]
-    flat = q.reshape(len(t), -1)
-    if smooth_hz and clip.rate > 2.5 * smooth_hz and len(t) > 15:
-        b, a = butter(2, smooth_hz / (0.5 * clip.rate))
-        flat = filtfilt(b, a, flat, axis=0)
-        root = filtfilt(b, a, root, axis=0)
-    rot_spline = CubicSpline(t, flat, axis=0, bc_type="natural")
-    root_spline = CubicSpline(t, root, axis=0, bc_type="natural")
+    rot_spline, root_spline = _splines(t, rots, root, clip.rate, smooth_hz)
 
     def fn(tq: np.ndarray):
         tq = np.asarray(tq, dtype=float)
@@ -314,3 +290,39 @@ def captured_motion(path, offsets=None, bvh: BvhOptions | None = None, *, stand:
         return out
 
     return sim.Motion(name, float(lead + t[-1] - t[0]), fn, off, contacts)
+
+
+def _at_the_origin(rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The capture turned and moved to start where every simulated motion does: at the room's origin,
+    facing +z (the take's own place and heading in its studio mean nothing to a body reset in the room)."""
+    from hanim_tools import quat
+
+    rots = rotations.copy()
+    fwd = quat.rotate(rots[0, 0], np.array([0.0, 0.0, 1.0]))
+    turn = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), -float(np.arctan2(fwd[0], fwd[2])))
+    rots[:, 0] = quat.multiply(turn, rots[:, 0])
+    return rots, quat.rotate(turn, root - np.array([root[0, 0], 0.0, root[0, 2]]))
+
+
+def _splines(t: np.ndarray, rots: np.ndarray, root: np.ndarray, rate: float, smooth_hz: float | None):
+    """Cubic splines through the frames of the joints' quaternions and of the root's place.
+
+    The quaternions' components are made continuous in sign (and normalised where the spline is read):
+    the sensors' rates and accelerations are derivatives of the motion, and slerp's corners at each
+    captured frame gave the accelerometers spikes of tens of m/s² 30 times a second. Before that, a
+    zero-phase low-pass at ``smooth_hz``, as biomechanics filters marker data: the capture's jitter,
+    differentiated twice, gave the pelvis "free falls" in a walk.
+    """
+    from scipy.interpolate import CubicSpline
+    from scipy.signal import butter, filtfilt
+
+    q = rots.copy()
+    for i in range(1, len(q)):
+        flip = np.sum(q[i] * q[i - 1], axis=-1) < 0
+        q[i, flip] = -q[i, flip]
+    flat = q.reshape(len(t), -1)
+    if smooth_hz and rate > 2.5 * smooth_hz and len(t) > 15:
+        b, a = butter(2, smooth_hz / (0.5 * rate))
+        flat = filtfilt(b, a, flat, axis=0)
+        root = filtfilt(b, a, root, axis=0)
+    return CubicSpline(t, flat, axis=0, bc_type="natural"), CubicSpline(t, root, axis=0, bc_type="natural")
