@@ -271,7 +271,6 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
     if options.pivot == "ratio" and any(j.source_def in animated and j.has_center for j in h.root.walk()):
         log.warning("%s: the scene animates joints; with --pivot ratio they turn about the rebased joint "
                     "positions, not the source's centers (--pivot center keeps the motion exact)", h.source)
-    options = options or RebaseOptions()
     h = baked(h)
     if options.joints == "andy15":
         h = reduce_to_andy15(h)
@@ -280,6 +279,24 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
         j.segment.name for j in joints if j.segment is not None}
     if unused:
         raise RebaseError(f"ratios given for segments the humanoid does not have: {', '.join(sorted(unused))}")
+    index = {id(j): i for i, j in enumerate(joints)}
+    world = _joint_places(h, joints, index, options)
+    new_joints = [_rebased_joint(j, world[i], world[index[id(j.parent)]] if j.parent is not None else np.zeros(3),
+                                 options) for i, j in enumerate(joints)]
+    for i, j in enumerate(joints):
+        for c in j.children:
+            child = new_joints[index[id(c)]]
+            child.parent = new_joints[i]
+            new_joints[i].children.append(child)
+    out = _copy_humanoid(h, new_joints[0])
+    if h.order is not None:
+        rename = {j.name: new_joints[i].name for i, j in enumerate(joints)}
+        out.order = [rename.get(n, n) for n in h.order]
+    return out
+
+
+def _bounds(joints: list[Joint]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each joint's segment's lowest and highest vertex coordinates, and whether it has any."""
     n = len(joints)
     lo = np.zeros((n, 3))
     hi = np.zeros((n, 3))
@@ -291,10 +308,15 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
             lo[i] = np.min([p.min(axis=0) for p in pts], axis=0)
             hi[i] = np.max([p.max(axis=0) for p in pts], axis=0)
             has_geom[i] = True
-    ratios = np.array([_ratio_for(j, options) for j in joints], dtype=float)
-    conn = connection_points(lo, hi, ratios)
-    index = {id(j): i for i, j in enumerate(joints)}
-    world = np.zeros((n, 3))
+    return lo, hi, has_geom
+
+
+def _joint_places(h: Humanoid, joints: list[Joint], index: dict[int, int], options: RebaseOptions) -> np.ndarray:
+    """Where each joint goes in the humanoid frame: its connection point, or its center as ``--pivot``
+    and the geometry say; (n, 3). A place beyond :data:`MAX_COORDINATE` is refused."""
+    lo, hi, has_geom = _bounds(joints)
+    conn = connection_points(lo, hi, np.array([_ratio_for(j, options) for j in joints], dtype=float))
+    world = np.zeros((len(joints), 3))
     for i, j in enumerate(joints):  # parents come before children (depth first)
         use_center = (options.pivot != "ratio" and j.has_center) or not has_geom[i]
         if use_center and (j.has_center or j.parent is None):
@@ -313,40 +335,33 @@ def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:
         # (centers at +-3.4e38 wrote -6.8e+38 to X3D and inf to USD, exit 0)
         raise RebaseError(f"{h.source}: joint {joints[k].name!r} sits at {world[k].tolist()}: beyond "
                           f"{MAX_COORDINATE:g} units, no place a humanoid can be written at")
-    new_joints: list[Joint] = []
-    for i, j in enumerate(joints):
-        parent_world = world[index[id(j.parent)]] if j.parent is not None else np.zeros(3)
-        if options.layout == "local":
-            translation, center, shift = world[i] - parent_world, np.zeros(3), -world[i]
-        else:
-            translation, center, shift = np.zeros(3), world[i].copy(), np.zeros(3)
-        seg = None
-        if j.segment is not None:
-            s = j.segment
-            T = np.eye(4)
-            T[:3, 3] = shift
-            seg = s.moved(T, [m.shifted(shift) if shift.any() else m for m in s.meshes],
-                          [dataclasses.replace(t, translation=t.translation + shift) for t in s.sites])
-        name = j.name
-        if options.names == "2.0":
-            name = to_hanim20(name)
-        elif options.names == "1.1":
-            name = to_hanim11(name)
-        new_joints.append(Joint(
-            name=name, center=center, translation=translation, rotation=j.rotation, scale=j.scale,
-            scale_orientation=j.scale_orientation, llimit=j.llimit, ulimit=j.ulimit,
-            limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
-            has_center=options.layout == "centers", skin_index=j.skin_index, skin_weight=j.skin_weight,
-            source_def=j.source_def, displacers=list(j.displacers), extras=dict(j.extras),
-            translation_offset=translation + j.translation_offset,
-        ))
-    for i, j in enumerate(joints):
-        for c in j.children:
-            child = new_joints[index[id(c)]]
-            child.parent = new_joints[i]
-            new_joints[i].children.append(child)
-    out = _copy_humanoid(h, new_joints[0])
-    if h.order is not None:
-        rename = {j.name: new_joints[i].name for i, j in enumerate(joints)}
-        out.order = [rename.get(n, n) for n in h.order]
-    return out
+    return world
+
+
+def _rebased_joint(j: Joint, place: np.ndarray, parent_place: np.ndarray, options: RebaseOptions) -> Joint:
+    """The joint at ``place`` in the layout and with the names ``options`` ask for; its segment moved
+    into its frame (children are linked by the caller)."""
+    if options.layout == "local":
+        translation, center, shift = place - parent_place, np.zeros(3), -place
+    else:
+        translation, center, shift = np.zeros(3), place.copy(), np.zeros(3)
+    seg = None
+    if j.segment is not None:
+        s = j.segment
+        T = np.eye(4)
+        T[:3, 3] = shift
+        seg = s.moved(T, [m.shifted(shift) if shift.any() else m for m in s.meshes],
+                      [dataclasses.replace(t, translation=t.translation + shift) for t in s.sites])
+    name = j.name
+    if options.names == "2.0":
+        name = to_hanim20(name)
+    elif options.names == "1.1":
+        name = to_hanim11(name)
+    return Joint(
+        name=name, center=center, translation=translation, rotation=j.rotation, scale=j.scale,
+        scale_orientation=j.scale_orientation, llimit=j.llimit, ulimit=j.ulimit,
+        limit_orientation=j.limit_orientation, stiffness=j.stiffness, segment=seg,
+        has_center=options.layout == "centers", skin_index=j.skin_index, skin_weight=j.skin_weight,
+        source_def=j.source_def, displacers=list(j.displacers), extras=dict(j.extras),
+        translation_offset=translation + j.translation_offset,
+    )
