@@ -57,22 +57,8 @@ def write_x3d_motion(clip: Clip, h: Humanoid, out, *, version: str = "4.0", tole
     """The X3D file into a binary stream: the document with a mark in each long attribute, then the numbers
     a block at a time where the marks are."""
     if version == "4.0" and h.root.name == "HumanoidRoot":
-        # H-Anim 2.0 (X3D 4.0) names the root humanoid_root, and an HAnimMotion addresses joints by
-        # name: browsers take the 1.1 name HumanoidRoot as that one (X_ITE maps it so), which leaves
-        # a root actually named HumanoidRoot unreachable. The 4.0 file names it as H-Anim 2.0 does.
-        # Every joint takes its 2.0 name then, not the root alone: a file that named the root humanoid_root
-        # and the others l_ankle, l_wrist mixed the two versions.
-        h = copy.deepcopy(h)
-        for j in h.root.walk():
-            j.name = to_hanim20(j.name)
-        if h.order is not None:  # the joints list keeps its order (renamed, the root had gone last)
-            h.order = [to_hanim20(n) for n in h.order]
-        clip = dataclasses.replace(clip, names=[to_hanim20(n) for n in clip.names])
+        clip, h = _with_hanim20_names(clip, h)
     doc = etree.fromstring(to_x3d(h, X3DOptions(version=version, title=title)))
-    scene = doc.find("Scene")
-    hum = scene.find(".//HAnimHumanoid")
-    animated = clip.turning() or [0]  # an HAnimMotion needs one joint at least
-    place = root_translation(clip, h)  # the root joint's translation per sample, humanoid units
     streams: dict[str, object] = {}
 
     def mark(generator) -> str:
@@ -81,54 +67,10 @@ def write_x3d_motion(clip: Clip, h: Humanoid, out, *, version: str = "4.0", tole
         return key
 
     if version == "4.0":
-        if not np.allclose(np.diff(clip.times), 1.0 / clip.rate, rtol=1e-6, atol=1e-9):
-            clip = clip.resampled(clip.rate)
-            place = root_translation(clip, h)
-        channels = ["6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if k == 0 and place is not None
-                    else "3 Zrotation Xrotation Yrotation" for k in animated]
-
-        def values(a: int, b: int) -> np.ndarray:
-            angles = euler_degrees(clip.rotations[a:b][:, animated])  # (n, A, 3) Z, X, Y
-            cols = [np.concatenate([place[a:b], angles[:, i]], axis=1) if k == 0 and place is not None
-                    else angles[:, i] for i, k in enumerate(animated)]
-            return np.concatenate(cols, axis=1).reshape(-1)
-
-        motion = etree.Element("HAnimMotion", DEF="hanim_motion", description="motion", containerField="motions")
-        motion.set("joints", " ".join(clip.names[k] for k in animated))
-        motion.set("channels", " ".join(channels))
-        motion.set("values", mark(_floats(values, clip.frames)))
-        motion.set("frameDuration", format_floats([1.0 / clip.rate]))
-        motion.set("loop", "true")
-        motion.set("enabled", "true")
         # After the skeleton and the lists (the schema puts motions among the humanoid's node fields).
-        hum.append(motion)
+        doc.find("Scene").find(".//HAnimHumanoid").append(_hanim_motion(clip, h, mark))
     else:
-        duration = max(clip.duration, 1.0 / clip.rate)
-        clock = etree.Element("TimeSensor", DEF=CLOCK, cycleInterval=format_floats([duration]), loop="true")
-        script = scene.find("Script")
-        at = list(scene).index(script) if script is not None else len(scene)
-        scene.insert(at, clock)
-        at += 1
-        routes = []
-        for k in animated:
-            keep = keyframes(clip.rotations[:, k], clip.times, tolerance)
-            interp = etree.Element("OrientationInterpolator", DEF=f"{joint_def(clip.names[k])}_motion")
-            interp.set("key", mark(_floats(lambda a, b, keep=keep: clip.times[keep[a:b]] / duration, len(keep))))
-            interp.set("keyValue", mark(_floats(lambda a, b, keep=keep, k=k: quat.to_axis_angle(
-                clip.rotations[keep[a:b], k]), len(keep), group=4)))
-            scene.insert(at, interp)
-            at += 1
-            routes.append((CLOCK, "fraction_changed", interp.get("DEF"), "set_fraction"))
-            routes.append((interp.get("DEF"), "value_changed", joint_def(clip.names[k]), "set_rotation"))
-        if place is not None:
-            pos = etree.Element("PositionInterpolator", DEF=f"{joint_def(clip.names[0])}_motion_position")
-            pos.set("key", mark(_floats(lambda a, b: clip.times[a:b] / duration, clip.frames)))
-            pos.set("keyValue", mark(_floats(lambda a, b: place[a:b], clip.frames, group=3)))
-            scene.insert(at, pos)
-            routes.append((CLOCK, "fraction_changed", pos.get("DEF"), "set_fraction"))
-            routes.append((pos.get("DEF"), "value_changed", joint_def(clip.names[0]), "set_translation"))
-        for a, b, c, d in routes:
-            etree.SubElement(scene, "ROUTE", fromNode=a, fromField=b, toNode=c, toField=d)
+        _interpolators(doc.find("Scene"), clip, h, tolerance, mark)
     text = etree.tostring(doc.getroottree(), xml_declaration=True, encoding="UTF-8", pretty_print=True)
     for piece in re.split(rb"(@@hanim-values-\d+@@)", text):
         gen = streams.get(piece.decode("ascii", "replace")) if piece.startswith(b"@@hanim-values-") else None
@@ -137,3 +79,78 @@ def write_x3d_motion(clip: Clip, h: Humanoid, out, *, version: str = "4.0", tole
         else:
             for block in gen:
                 out.write(block)
+
+
+def _with_hanim20_names(clip: Clip, h: Humanoid) -> tuple[Clip, Humanoid]:
+    """The clip and the humanoid with every joint under its H-Anim 2.0 name.
+
+    H-Anim 2.0 (X3D 4.0) names the root humanoid_root, and an HAnimMotion addresses joints by name:
+    browsers take the 1.1 name HumanoidRoot as that one (X_ITE maps it so), which leaves a root actually
+    named HumanoidRoot unreachable. The 4.0 file names it as H-Anim 2.0 does. Every joint takes its 2.0
+    name then, not the root alone: a file that named the root humanoid_root and the others l_ankle,
+    l_wrist mixed the two versions.
+    """
+    h = copy.deepcopy(h)
+    for j in h.root.walk():
+        j.name = to_hanim20(j.name)
+    if h.order is not None:  # the joints list keeps its order (renamed, the root had gone last)
+        h.order = [to_hanim20(n) for n in h.order]
+    return dataclasses.replace(clip, names=[to_hanim20(n) for n in clip.names]), h
+
+
+def _hanim_motion(clip: Clip, h: Humanoid, mark):
+    """X3D 4.0: one HAnimMotion of the turning joints (and the root's place), evenly sampled."""
+    animated = clip.turning() or [0]  # an HAnimMotion needs one joint at least
+    if not np.allclose(np.diff(clip.times), 1.0 / clip.rate, rtol=1e-6, atol=1e-9):
+        clip = clip.resampled(clip.rate)
+    place = root_translation(clip, h)  # the root joint's translation per sample, humanoid units
+    channels = ["6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if k == 0 and place is not None
+                else "3 Zrotation Xrotation Yrotation" for k in animated]
+
+    def values(a: int, b: int) -> np.ndarray:
+        angles = euler_degrees(clip.rotations[a:b][:, animated])  # (n, A, 3) Z, X, Y
+        cols = [np.concatenate([place[a:b], angles[:, i]], axis=1) if k == 0 and place is not None
+                else angles[:, i] for i, k in enumerate(animated)]
+        return np.concatenate(cols, axis=1).reshape(-1)
+
+    motion = etree.Element("HAnimMotion", DEF="hanim_motion", description="motion", containerField="motions")
+    motion.set("joints", " ".join(clip.names[k] for k in animated))
+    motion.set("channels", " ".join(channels))
+    motion.set("values", mark(_floats(values, clip.frames)))
+    motion.set("frameDuration", format_floats([1.0 / clip.rate]))
+    motion.set("loop", "true")
+    motion.set("enabled", "true")
+    return motion
+
+
+def _interpolators(scene, clip: Clip, h: Humanoid, tolerance: float, mark) -> None:
+    """X3D 3.3: a TimeSensor, an interpolator per turning joint (keyframes within ``tolerance``) and the
+    root's PositionInterpolator, ROUTEd to the joints, put into ``scene`` before its Script."""
+    animated = clip.turning() or [0]
+    place = root_translation(clip, h)
+    duration = max(clip.duration, 1.0 / clip.rate)
+    clock = etree.Element("TimeSensor", DEF=CLOCK, cycleInterval=format_floats([duration]), loop="true")
+    script = scene.find("Script")
+    at = list(scene).index(script) if script is not None else len(scene)
+    scene.insert(at, clock)
+    at += 1
+    routes = []
+    for k in animated:
+        keep = keyframes(clip.rotations[:, k], clip.times, tolerance)
+        interp = etree.Element("OrientationInterpolator", DEF=f"{joint_def(clip.names[k])}_motion")
+        interp.set("key", mark(_floats(lambda a, b, keep=keep: clip.times[keep[a:b]] / duration, len(keep))))
+        interp.set("keyValue", mark(_floats(lambda a, b, keep=keep, k=k: quat.to_axis_angle(
+            clip.rotations[keep[a:b], k]), len(keep), group=4)))
+        scene.insert(at, interp)
+        at += 1
+        routes.append((CLOCK, "fraction_changed", interp.get("DEF"), "set_fraction"))
+        routes.append((interp.get("DEF"), "value_changed", joint_def(clip.names[k]), "set_rotation"))
+    if place is not None:
+        pos = etree.Element("PositionInterpolator", DEF=f"{joint_def(clip.names[0])}_motion_position")
+        pos.set("key", mark(_floats(lambda a, b: clip.times[a:b] / duration, clip.frames)))
+        pos.set("keyValue", mark(_floats(lambda a, b: place[a:b], clip.frames, group=3)))
+        scene.insert(at, pos)
+        routes.append((CLOCK, "fraction_changed", pos.get("DEF"), "set_fraction"))
+        routes.append((pos.get("DEF"), "value_changed", joint_def(clip.names[0]), "set_translation"))
+    for a, b, c, d in routes:
+        etree.SubElement(scene, "ROUTE", fromNode=a, fromField=b, toNode=c, toField=d)
