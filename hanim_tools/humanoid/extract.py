@@ -277,17 +277,7 @@ class _Extractor:
             has_center=bool(np.any(_vec3(node.get("center")) != 0.0)),
         )
         if node.get("skinCoordIndex") is not None:
-            j.skin_index = np.asarray(node.get("skinCoordIndex"), dtype=np.int64).reshape(-1)
-            weights = node.get("skinCoordWeight")
-            j.skin_weight = (np.ones(len(j.skin_index)) if weights is None
-                             else np.asarray(weights, dtype=float).reshape(-1))
-            if len(j.skin_weight) not in (len(j.skin_index), 1):
-                # Real exporters write this and browsers take the common length: so do we, and say so.
-                self.weight_mismatches.append((j.name, node.line, len(j.skin_index), len(j.skin_weight)))
-                n = min(len(j.skin_index), len(j.skin_weight))
-                j.skin_index, j.skin_weight = j.skin_index[:n], j.skin_weight[:n]
-            if len(j.skin_weight) == 1:
-                j.skin_weight = np.full(len(j.skin_index), float(j.skin_weight[0]))
+            self.skin_of(j, node)
         j.displacers = [d for d in (node.get("displacers") or []) if role(d) == "Displacer"]
         j.extras = self.extras(node, "Joint")
         # The model keeps the joint as authored and its geometry in the joint's own
@@ -328,6 +318,20 @@ class _Extractor:
             j.segment.kept.extend(loose_kept)
             j.segment.sites.extend(loose_sites)
         return j
+
+    def skin_of(self, j: Joint, node: scene.Node) -> None:
+        """The joint's skinCoordIndex and skinCoordWeight; one weight stands for every vertex."""
+        j.skin_index = np.asarray(node.get("skinCoordIndex"), dtype=np.int64).reshape(-1)
+        weights = node.get("skinCoordWeight")
+        j.skin_weight = (np.ones(len(j.skin_index)) if weights is None
+                         else np.asarray(weights, dtype=float).reshape(-1))
+        if len(j.skin_weight) not in (len(j.skin_index), 1):
+            # Real exporters write this and browsers take the common length: so do we, and say so.
+            self.weight_mismatches.append((j.name, node.line, len(j.skin_index), len(j.skin_weight)))
+            n = min(len(j.skin_index), len(j.skin_weight))
+            j.skin_index, j.skin_weight = j.skin_index[:n], j.skin_weight[:n]
+        if len(j.skin_weight) == 1:
+            j.skin_weight = np.full(len(j.skin_index), float(j.skin_weight[0]))
 
     def segment(self, node: scene.Node, joint: Joint) -> Segment:
         """A segment, in its joint's frame."""
