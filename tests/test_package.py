@@ -116,6 +116,18 @@ def test_no_module_is_over_500_lines():
     assert long == {}
 
 
+def test_no_function_is_over_80_lines():
+    """Issue 28, item 6: seven functions ran past 80 lines (stage_from_humanoid 228, RootTracker.update 114,
+    write_gltf 103, reduce_to_andy15 101, ...); each is cut along its seams, and none grows back."""
+    import ast
+
+    long = {f"{p.relative_to(ROOT)}:{n.name}": n.end_lineno - n.lineno + 1
+            for p in sorted((ROOT / "hanim_tools").rglob("*.py"))
+            for n in ast.walk(ast.parse(p.read_text(encoding="utf-8")))
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 80}
+    assert long == {}
+
+
 # The seven floors of docs/architecture.md: a package imports only packages on floors below its own (the
 # bottom floor's modules may import each other, without a circle). Every import counts, those inside
 # functions too.

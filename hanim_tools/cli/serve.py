@@ -115,6 +115,20 @@ def parser() -> argparse.ArgumentParser:
                    help="a client name (hanim-stream --name) whose reset replaces any pending countdown; others "
                    "join a pending reset of their kind or a weaker one (yaw < mounting < full). Names are only "
                    "as trustworthy as the clients who know --secret")
+    _add_body(p)
+    p.add_argument("--publish", metavar="NATS_URL",
+                   help="also publish every frame to NATS (nats://HOST:PORT, several comma-separated): "
+                   "hanim.<performer>.frames, with events and the layout beside them")
+    p.add_argument("--source", metavar="NATS_URL",
+                   help="an edge: no sensors; serve the frames an origin publishes on NATS (its performers: "
+                   "--performer NAME, default 'default')")
+    add_nats(p)
+    add_common(p)
+    return p
+
+
+def _add_body(p: argparse.ArgumentParser) -> None:
+    """The options of the body: its size, smoothing, prediction and root motion."""
     body = p.add_argument_group("the body (docs/body.md)")
     body.add_argument("--height", type=float, metavar="M",
                       help="the performers' height in metres (segment lengths from it by Andy's ratios; default 1.75)")
@@ -129,15 +143,6 @@ def parser() -> argparse.ArgumentParser:
                       "every performer, or NAME's; repeatable")
     body.add_argument("--no-root-motion", action="store_true",
                       help="keep the root at its rest place (no walking, crouching, jumping through the room)")
-    p.add_argument("--publish", metavar="NATS_URL",
-                   help="also publish every frame to NATS (nats://HOST:PORT, several comma-separated): "
-                   "hanim.<performer>.frames, with events and the layout beside them")
-    p.add_argument("--source", metavar="NATS_URL",
-                   help="an edge: no sensors; serve the frames an origin publishes on NATS (its performers: "
-                   "--performer NAME, default 'default')")
-    add_nats(p)
-    add_common(p)
-    return p
 
 
 def _bodies(args):
