@@ -22,6 +22,7 @@ __all__ = [
     "default_ratio",
     "UNITY_BONES",
     "tpose_rest",
+    "world_pose",
     "SOLE",
     "ankle_height",
     "sole_points",
@@ -251,6 +252,29 @@ def ankle_height(offsets) -> float:
     (the floor is where the soles are)."""
     j = {n: k for k, n in enumerate(ANDY15_NAMES)}
     return float(sum(offsets[j[n]][1] for n in ("HumanoidRoot", "l_hip", "l_knee", "l_ankle")))
+
+
+def world_pose(local, places, parents):
+    """World orientations (..., J, 4) and world places (..., J, 3) of a skeleton given by its ``parents``
+    (parents first, -1 for the root): ``local`` each joint's rotation in its parent's frame (..., J, 4),
+    ``places`` each joint's place in its parent's frame (..., J, 3, or (J, 3) for every instant; the
+    root's in the world). The one forward kinematics of the simulator, the BVH reader and the retargeter."""
+    import numpy as np
+
+    from hanim_tools import quat
+
+    local = np.asarray(local, dtype=float)
+    world = np.empty_like(local)
+    pos = np.empty(local.shape[:-1] + (3,))
+    places = np.broadcast_to(np.asarray(places, dtype=float), pos.shape)
+    for k, p in enumerate(parents):
+        if p < 0:
+            world[..., k, :] = local[..., k, :]
+            pos[..., k, :] = places[..., k, :]
+        else:
+            world[..., k, :] = quat.multiply(world[..., p, :], local[..., k, :])
+            pos[..., k, :] = pos[..., p, :] + quat.rotate(world[..., p, :], places[..., k, :])
+    return world, pos
 
 
 def sole_points(offsets):

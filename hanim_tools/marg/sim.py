@@ -33,7 +33,7 @@ from hanim_tools.errors import HanimError
 from hanim_tools.marg.calibration import FULL_SCALE, GRAVITY, MIDSCALE, Calibration, SensorCalibration, Triad, dumps
 from hanim_tools.marg.frames import LAYOUTS, encode_compact, encode_frame, encode_sample
 from hanim_tools.marg import gait
-from hanim_tools.skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS
+from hanim_tools.skeleton import ANDY15, ANDY15_OFFSETS, ANDY15_PARENTS, world_pose
 
 __all__ = [
     "Motion",
@@ -253,17 +253,9 @@ def forward_kinematics(local: np.ndarray, root: np.ndarray, offsets=None) -> tup
     """World orientations (N, 15, 4) and joint positions (N, 15, 3), X3D frame, for the skeleton's
     ``offsets`` (default Andy's)."""
     off = _OFFSETS if offsets is None else np.asarray(offsets, dtype=float)
-    n = len(local)
-    world = np.empty_like(local)
-    pos = np.empty((n, N_SENSORS, 3))
-    for j, parent in enumerate(ANDY15_PARENTS):  # parents come first
-        if parent < 0:
-            world[:, j] = local[:, j]
-            pos[:, j] = off[j] + root
-        else:
-            world[:, j] = quat.multiply(world[:, parent], local[:, j])
-            pos[:, j] = pos[:, parent] + quat.rotate(world[:, parent], off[j])
-    return world, pos
+    places = np.broadcast_to(off, (len(local), N_SENSORS, 3)).copy()
+    places[:, 0] = off[0] + root
+    return world_pose(local, places, ANDY15_PARENTS)
 
 
 @dataclass

@@ -33,6 +33,7 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
+from hanim_tools.skeleton import world_pose
 
 __all__ = ["Bvh", "BvhError", "parse_bvh", "looks_like_bvh", "guess_unit", "UNITS", "MAX_JOINTS", "MAX_FRAMES",
            "MAX_VALUES"]
@@ -118,15 +119,7 @@ class Bvh:
     def world(self, a: int = 0, b: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Frames ``a`` to ``b``: each joint's world orientation (T, J, 4; its frame to the world) and
         world place (T, J, 3, file units)."""
-        rot, place = self.local(a, b)
-        G = np.empty_like(rot)
-        P = np.empty_like(place)
-        for k, p in enumerate(self.parents):
-            if p < 0:
-                G[:, k], P[:, k] = rot[:, k], place[:, k]
-            else:
-                G[:, k] = quat.multiply(G[:, p], rot[:, k])
-                P[:, k] = P[:, p] + quat.rotate(G[:, p], place[:, k])
+        G, P = world_pose(*self.local(a, b), self.parents)
         return quat.normalize(G), P
 
     def rest_places(self) -> np.ndarray:

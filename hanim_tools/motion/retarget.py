@@ -46,7 +46,7 @@ from hanim_tools.humanoid.bones import end_site, humanoid_scale, skeleton_of
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.bvh_reader import UNITS, Bvh, guess_unit
 from hanim_tools.motion.clip import Clip
-from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS, sole_points, to_hanim11
+from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS, sole_points, to_hanim11, world_pose
 
 __all__ = ["canonical", "retarget", "RetargetReport", "Target", "target_of", "skeleton_target", "pose_of",
            "MAX_REST_SWING"]
@@ -477,16 +477,13 @@ def pose_of(clip: Clip, tgt: Target) -> tuple[np.ndarray, np.ndarray]:
     root at its rest place plus the clip's translation scaled as the exporters scale it (the target's hip
     height over ``clip.rest_root``'s)."""
     T, J = clip.rotations.shape[:2]
-    W = np.empty((T, J, 4))
-    P = np.empty((T, J, 3))
     ratio = 1.0
     if clip.rest_root is not None and clip.rest_root[1] > 0.1 and tgt.places[0][1] > 0.01:
         ratio = tgt.places[0][1] / clip.rest_root[1]
+    places = np.empty((T, J, 3))
     for k, p in enumerate(tgt.parents):
-        if p < 0:
-            W[:, k] = clip.rotations[:, k]
-            P[:, k] = tgt.places[k] + (0.0 if clip.translation is None else clip.translation * ratio)
+        if p >= 0:
+            places[:, k] = tgt.places[k] - tgt.places[p]
         else:
-            W[:, k] = quat.multiply(W[:, p], clip.rotations[:, k])
-            P[:, k] = P[:, p] + quat.rotate(W[:, p], np.broadcast_to(tgt.places[k] - tgt.places[p], (T, 3)))
-    return W, P
+            places[:, k] = tgt.places[k] + (0.0 if clip.translation is None else clip.translation * ratio)
+    return world_pose(clip.rotations, places, tgt.parents)
