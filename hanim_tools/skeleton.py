@@ -23,6 +23,7 @@ __all__ = [
     "UNITY_BONES",
     "tpose_rest",
     "world_pose",
+    "children_of",
     "SOLE",
     "ankle_height",
     "sole_points",
@@ -252,6 +253,15 @@ def ankle_height(offsets) -> float:
     (the floor is where the soles are)."""
     j = {n: k for k, n in enumerate(ANDY15_NAMES)}
     return float(sum(offsets[j[n]][1] for n in ("HumanoidRoot", "l_hip", "l_knee", "l_ankle")))
+
+
+def children_of(parents) -> list[list[int]]:
+    """Each joint's children, in order, from a skeleton's parent numbers (-1 for the root)."""
+    out: list[list[int]] = [[] for _ in parents]
+    for k, p in enumerate(parents):
+        if p >= 0:
+            out[p].append(k)
+    return out
 
 
 def world_pose(local, places, parents):

@@ -25,6 +25,7 @@ from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
 from hanim_tools.export.skeleton import rig_of, root_track
 from hanim_tools.humanoid.bones import end_site
+from hanim_tools.skeleton import children_of
 
 __all__ = ["to_bvh", "write_bvh", "ROTATION_ORDER"]
 
@@ -64,10 +65,7 @@ def write_bvh(clip: Clip, h: Humanoid, out, *, unit: str = "m", rest: str = "mod
     rig = rig_of(h, rest=rest, names=names)
     parents, offsets = rig.parents, rig.offsets
     scale = {"m": 1.0, "cm": 100.0}[unit]
-    children: dict[int, list[int]] = {k: [] for k in range(len(rig.names))}
-    for k, p in enumerate(parents):
-        if p >= 0:
-            children[p].append(k)
+    children = children_of(parents)
     joints = list(h.root.walk())
     lines: list[str] = ["HIERARCHY"]
 

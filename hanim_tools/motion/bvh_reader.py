@@ -33,7 +33,7 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
-from hanim_tools.skeleton import world_pose
+from hanim_tools.skeleton import children_of, world_pose
 
 __all__ = ["Bvh", "BvhError", "parse_bvh", "looks_like_bvh", "guess_unit", "UNITS", "MAX_JOINTS", "MAX_FRAMES",
            "MAX_VALUES"]
@@ -87,11 +87,7 @@ class Bvh:
         return 1.0 / self.frame_time
 
     def children(self) -> list[list[int]]:
-        out: list[list[int]] = [[] for _ in self.names]
-        for k, p in enumerate(self.parents):
-            if p >= 0:
-                out[p].append(k)
-        return out
+        return children_of(self.parents)
 
     def local(self, a: int = 0, b: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Frames ``a`` to ``b``: each joint's rotation (T, J, 4, w x y z, its parent's frame) and place

@@ -46,7 +46,7 @@ from hanim_tools.humanoid.bones import end_site, humanoid_scale, skeleton_of
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.bvh_reader import UNITS, Bvh, guess_unit
 from hanim_tools.motion.clip import Clip
-from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS, sole_points, to_hanim11, world_pose
+from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS, children_of, sole_points, to_hanim11, world_pose
 
 __all__ = ["canonical", "retarget", "RetargetReport", "Target", "target_of", "skeleton_target", "pose_of",
            "MAX_REST_SWING"]
@@ -288,10 +288,7 @@ class _Solve:
 
     def __init__(self, tgt: Target, match: dict[int, int], src_children: list[list[int]], src: Bvh, unit_scale):
         self.tgt, self.match, self.src = tgt, match, src
-        self.tchildren: list[list[int]] = [[] for _ in tgt.names]
-        for k, p in enumerate(tgt.parents):
-            if p >= 0:
-                self.tchildren[p].append(k)
+        self.tchildren = children_of(tgt.parents)
         self.src_children = src_children
 
     def _matched_children(self, k: int) -> list[int]:
