@@ -36,6 +36,7 @@ from pythonosc.osc_packet import OscPacket, ParseError
 from hanim_tools import quat
 from hanim_tools.adapters.vmc import to_unity_points, to_unity_quats
 from hanim_tools.errors import HanimError
+from hanim_tools.motion.body import local_of
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup.udp import SourceFilter, drain, udp_socket
 from hanim_tools.skeleton import UNITY_BONES, to_hanim11, tpose_rest
@@ -150,10 +151,7 @@ class VmcDecoder:
 
     def local(self, W: np.ndarray) -> np.ndarray:
         """Joint-local rotations (J, 4) of segment world orientations."""
-        out = np.empty_like(W)
-        for k, p in enumerate(self.parents):
-            out[k] = W[k] if p < 0 else quat.multiply(quat.conjugate(W[p]), W[k])
-        return quat.canonical(out)
+        return local_of(W, self.parents)
 
 
 class VmcInput:

@@ -30,7 +30,7 @@ import numpy as np
 from hanim_tools import quat
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS, sole_points
 
-__all__ = ["PoseSolver", "heading_of", "Body", "Pose", "PoseFilter", "FilterParams", "yaw_of", "TRACKER_SETS", "world_of"]
+__all__ = ["PoseSolver", "heading_of", "Body", "Pose", "PoseFilter", "FilterParams", "yaw_of", "TRACKER_SETS", "world_of", "local_of"]
 
 _FORWARD = np.array([0.0, 0.0, 1.0])  # the avatar's forward (+Z) in a segment (= sensor) frame
 
@@ -42,6 +42,16 @@ def world_of(local: np.ndarray, parents) -> np.ndarray:
         if p >= 0:
             w[..., j, :] = quat.multiply(w[..., p, :], w[..., j, :])
     return w
+
+
+def local_of(world: np.ndarray, parents) -> np.ndarray:
+    """Joint-local rotations (J, 4), canonical, from segment world orientations (J, 4): inverse(parent's
+    world) ⊗ own world; the root keeps its world. The inverse of :func:`world_of`."""
+    parent = np.array([p if p >= 0 else j for j, p in enumerate(parents)])
+    loc = quat.multiply(quat.conjugate(world[parent]), world)
+    roots = np.array([p < 0 for p in parents])
+    loc[roots] = world[roots]
+    return quat.canonical(loc)
 
 
 def heading_of(q_sensor: np.ndarray) -> np.ndarray:
@@ -151,11 +161,7 @@ class PoseSolver:
 
     def local(self, world: np.ndarray) -> np.ndarray:
         """Joint-local rotations: inverse(parent's world) ⊗ own world; the root keeps its world."""
-        parent = np.array([p if p >= 0 else j for j, p in enumerate(self.parents)])
-        loc = quat.multiply(quat.conjugate(world[parent]), world)
-        roots = np.array([p < 0 for p in self.parents])
-        loc[roots] = world[roots]
-        return quat.canonical(loc)
+        return local_of(world, self.parents)
 
     def pose(self, sensors: np.ndarray, present: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(segment world orientations, joint-local rotations), each (n, 4), of the sensors' orientations."""
