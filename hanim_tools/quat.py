@@ -22,6 +22,7 @@ import numpy as np
 
 __all__ = [
     "multiply",
+    "continuous",
     "conjugate",
     "normalize",
     "rotate",
@@ -217,6 +218,16 @@ def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     q = normalize(q)
     q = np.where(np.sum(p * q, axis=-1, keepdims=True) < 0, -q, q)
     return 4.0 * np.arctan2(np.linalg.norm(p - q, axis=-1), np.linalg.norm(p + q, axis=-1))
+
+
+def continuous(q: np.ndarray) -> np.ndarray:
+    """The same rotations (T, ..., 4), each one's sign chosen nearest the one before along the first axis
+    (q and -q are one rotation): what linear or spline interpolation of the components needs."""
+    q = np.array(q, dtype=float)
+    for i in range(1, len(q)):
+        flip = np.sum(q[i] * q[i - 1], axis=-1) < 0
+        q[i] = np.where(flip[..., None], -q[i], q[i])
+    return q
 
 
 def slerp(p: np.ndarray, q: np.ndarray, t: np.ndarray) -> np.ndarray:

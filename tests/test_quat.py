@@ -75,3 +75,20 @@ def test_every_conversion_agrees_with_scipy(qs, v):
     assert np.all(quat.angle_between(quat.from_matrix(r.as_matrix()), q) < 1e-7)
     small = np.array([[1e-10, -2e-10, 3e-11]])
     np.testing.assert_allclose(quat.to_rotvec(quat.from_rotvec(small)), small, rtol=1e-6)
+
+
+def test_continuous_keeps_each_rotation_and_picks_the_nearer_sign():
+    """A turn sampled with random signs comes back one sign per step: each row is ± its input, and
+    neighbours are in one hemisphere, per joint of a (T, J, 4) array and for a (T, 4) one."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 6.0, 200)
+    turn = quat.from_axis_angle(np.broadcast_to([0.3, 1.0, -0.2], (200, 3)) / np.linalg.norm([0.3, 1.0, -0.2]), t)
+    signs = rng.choice([-1.0, 1.0], size=(200, 2, 1))
+    q = np.stack([turn, quat.conjugate(turn)], axis=1) * signs
+    got = quat.continuous(q)
+    assert np.allclose(np.abs(np.sum(got * q, axis=-1)), 1.0)  # the same rotations
+    assert (np.sum(got[1:] * got[:-1], axis=-1) > 0).all()
+    assert not (np.sum(q[1:] * q[:-1], axis=-1) > 0).all()  # the input was not
+    one = quat.continuous(q[:, 0])
+    assert np.array_equal(one, got[:, 0])
+    assert np.array_equal(got[0], q[0])  # the first keeps its sign

@@ -289,11 +289,7 @@ def on_one_clock(log: ImuLog, rate: float | None = None) -> OnClock:
         if len(d.t_mag) >= 2:
             mag[:, k], _ = _interp(t, d.t_mag - o, d.mag, max(MAX_GAP, 3.0 / rate, 0.5))
         if len(d.t_quat) >= 2:
-            q = d.quat.copy()
-            for i in range(1, len(q)):  # one hemisphere, for the linear interpolation's sake
-                if np.dot(q[i], q[i - 1]) < 0:
-                    q[i] = -q[i]
-            qi, okq = _interp(t, d.t_quat - o, q, MAX_GAP)
+            qi, okq = _interp(t, d.t_quat - o, quat.continuous(d.quat), MAX_GAP)
             qi[okq] = quat.normalize(qi[okq])
             own[:, k] = qi
     return OnClock(t - begin, gyr, acc, mag, present, own, rate, shared)

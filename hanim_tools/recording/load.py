@@ -316,11 +316,9 @@ def _splines(t: np.ndarray, rots: np.ndarray, root: np.ndarray, rate: float, smo
     from scipy.interpolate import CubicSpline
     from scipy.signal import butter, filtfilt
 
-    q = rots.copy()
-    for i in range(1, len(q)):
-        flip = np.sum(q[i] * q[i - 1], axis=-1) < 0
-        q[i, flip] = -q[i, flip]
-    flat = q.reshape(len(t), -1)
+    from hanim_tools import quat
+
+    flat = quat.continuous(rots).reshape(len(t), -1)
     if smooth_hz and rate > 2.5 * smooth_hz and len(t) > 15:
         b, a = butter(2, smooth_hz / (0.5 * rate))
         flat = filtfilt(b, a, flat, axis=0)
