@@ -29,8 +29,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import machine, write_section  # noqa: E402
-from hanim_tools import files, quat  # noqa: E402
-from hanim_tools.humanoid.rebase import RebaseOptions, rebase  # noqa: E402
+from hanim_tools import quat  # noqa: E402
+from hanim_tools.recording.load import motion_humanoid  # noqa: E402
 from hanim_tools.motion.clip import Clip  # noqa: E402
 from hanim_tools.export import ExportOptions, export_clip, skeleton_of  # noqa: E402
 
@@ -215,7 +215,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         hour = hour_rows(Path(d))
     rc = record_cost(args.seconds)
-    h = rebase(files.read_humanoid(files.bundled_model()), RebaseOptions(layout="local"))
+    h = motion_humanoid()
     clip = hour_clip(h)
     rows = []
     for name, ext, opts in (("BVH", ".bvh", ExportOptions()),

@@ -23,12 +23,11 @@ from hanim_tools.cli.common import (
     verbosity,
 )
 from hanim_tools.errors import HanimError
-from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.export import EXPORTERS, ExportOptions, export_clip, export_to
 from hanim_tools.export.skeleton import BONE_NAMES, REST_POSES
 from hanim_tools.motion.bvh_reader import UNITS
 from hanim_tools.recording.imu import AXES, ImuOptions
-from hanim_tools.recording.load import BvhOptions, RawOptions, load_clip, read_mapping
+from hanim_tools.recording.load import BvhOptions, RawOptions, load_clip, motion_humanoid, read_mapping
 from hanim_tools.recording.raw import RAW_ESTIMATORS
 
 __all__ = ["parser", "main"]
@@ -112,7 +111,7 @@ def _export(args) -> int:
     # On a terminal, a line says which stage a long export is in and for how long (none with -q or piped).
     with Progress(["humanoid", "read", "write"], enabled=not args.quiet) as bar:
         bar.step("humanoid")
-        h = rebase(files.read_humanoid(args.humanoid or files.bundled_model()), RebaseOptions(layout="local"))
+        h = motion_humanoid(args.humanoid)
         bar.step("read")
         clip = load_clip(args.input, args.performer, uncalibrated=args.uncalibrated, raw=raw, onto=h, bvh=bvh,
                          imu=imu)

@@ -18,9 +18,8 @@ from hanim_tools.cli.common import (
 )
 from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
-from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 from hanim_tools.recording.imu import is_imu_log
-from hanim_tools.recording.load import RawOptions, load_clip
+from hanim_tools.recording.load import RawOptions, load_clip, motion_humanoid
 from hanim_tools.viewer.playback import Playback
 from hanim_tools.viewer.server import ViewerServer, load_model
 
@@ -51,7 +50,7 @@ def _onto(humanoid: str | None, path: str):
     """The humanoid a BVH file is retargeted onto (the one the page shows); None for the others."""
     if Path(path).suffix.lower() != ".bvh":
         return None
-    return rebase(files.read_humanoid(humanoid or files.bundled_model()), RebaseOptions(layout="local"))
+    return motion_humanoid(humanoid)
 
 
 def parser() -> argparse.ArgumentParser:

@@ -20,7 +20,7 @@ from hanim_tools.motion.clip import Clip
 from hanim_tools.motion.proportions import BodyDescription
 from hanim_tools.recording.mcap_io import clip_of, kind_of, read
 
-__all__ = ["load_clip", "MOTION_FORMATS", "MotionFormat", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
+__all__ = ["load_clip", "motion_humanoid", "MOTION_FORMATS", "MotionFormat", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
            "read_mapping"]
 
 log = logging.getLogger(__name__)
@@ -181,13 +181,19 @@ def _imu_from(raw: RawOptions):
     return ImuOptions(reset_at=raw.reset_at, estimator=estimator, body=raw.body, rate=raw.rate)
 
 
+def motion_humanoid(path: str | None = None):
+    """The humanoid motion is put on: the file at ``path`` (default the bundled Andy), rebased to the local
+    layout (each joint's translation from its parent), as the exporters and the viewer take it."""
+    from hanim_tools.humanoid.rebase import RebaseOptions, rebase
+
+    return rebase(files.read_humanoid(path or files.bundled_model()), RebaseOptions(layout="local"))
+
+
 def _bvh(path: str, onto, o: BvhOptions) -> Clip:
     from hanim_tools.motion.retarget import retarget, target_of
 
     if onto is None:
-        from hanim_tools.humanoid.rebase import RebaseOptions, rebase
-
-        onto = rebase(files.read_humanoid(files.bundled_model()), RebaseOptions(layout="local"))
+        onto = motion_humanoid()
     clip, report = retarget(read_bvh(path), target_of(onto), mapping=o.mapping, unit=o.unit, reference=o.reference)
     o.report = report
     for line in report.lines():
