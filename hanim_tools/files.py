@@ -145,7 +145,7 @@ def create_binary(path: str | Path, what: str = "") -> BinaryIO:
 
 def read_text(path: str | Path, what: str = "", limit: int | None = None) -> str:
     """A file's text: read, decompressed (at most ``limit`` bytes, default MAX_DECOMPRESSED) and decoded."""
-    return decode(read_bytes(path, what, limit), _display(path), limit)
+    return decode(read_bytes(path, what, limit), display_name(path), limit)
 
 
 CONFIG_LIMIT = 16 * 1024 * 1024
@@ -172,9 +172,6 @@ def display_name(path: str | Path) -> str:
     return "<stdin>" if str(path) == "-" else Path(path).name
 
 
-_display = display_name
-
-
 def _parse_x3dj(text: str, name: str):
     return parse_x3d(json_to_xml(text, name).decode("utf-8"), name)
 
@@ -197,7 +194,7 @@ def read_scene(path: str | Path, *, max_decompressed: int | None = None, sizes: 
     head = text.lstrip("\ufeff \t\r\n")[:200]
     for fmt, test, parse, _ in READERS:
         if test(head):
-            return fmt, parse(text, _display(path))
+            return fmt, parse(text, display_name(path))
     raise AssertionError("the last reader takes everything")  # pragma: no cover
 
 
