@@ -42,7 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import machine, write_section  # noqa: E402
-from hanim_tools.cli.common import stop_processes  # noqa: E402
+from hanim_tools.processes import stop_processes  # noqa: E402
 from hanim_tools.mutup import datagrams as D  # noqa: E402
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P  # noqa: E402

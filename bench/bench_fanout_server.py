@@ -42,7 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import machine, write_section  # noqa: E402
-from hanim_tools.cli.common import stop_processes  # noqa: E402
+from hanim_tools.processes import stop_processes  # noqa: E402
 from hanim_tools.mutup import protocol as P  # noqa: E402
 from hanim_tools.mutup.core import SendControl, SendDatagram  # noqa: E402
 from hanim_tools.mutup.server import MutupServer, ServerConfig  # noqa: E402

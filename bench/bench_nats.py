@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import machine, write_section  # noqa: E402
 from bench.bench_fanout import WARMUP, cpu_seconds  # noqa: E402
-from hanim_tools.cli.common import stop_processes  # noqa: E402
+from hanim_tools.processes import stop_processes  # noqa: E402
 
 BIN = Path(sys.executable).parent
 FANOUT = Path(__file__).resolve().parent / "bench_fanout.py"

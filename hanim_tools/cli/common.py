@@ -13,9 +13,8 @@ from typing import Callable
 from hanim_tools import __version__, files
 from hanim_tools.cli.progress import LineHandler, Progress
 from hanim_tools.errors import HanimError
-from hanim_tools.processes import stop_processes
 
-__all__ = ["seconds", "EXIT_OK", "EXIT_USAGE", "run_command", "setup_logging", "add_common", "Progress", "stop_processes",
+__all__ = ["seconds", "EXIT_OK", "EXIT_USAGE", "run_command", "setup_logging", "add_common", "Progress",
            "verbosity"]
 
 EXIT_OK, EXIT_USAGE = 0, 2
@@ -97,8 +96,6 @@ def body_of(args):
     from hanim_tools.motion.proportions import BodyDescription
 
     if args.body:
-        from hanim_tools import files
-
         desc = BodyDescription.loads(files.read_config(args.body, "body description"), args.body)
         if args.height is not None:
             desc = BodyDescription(args.height, desc.lengths)
@@ -112,7 +109,6 @@ def calibration_of(path: str | None):
     """The sensors' calibration file (None: none given)."""
     if not path:
         return None
-    from hanim_tools import files
     from hanim_tools.marg.calibration import loads
 
     return loads(files.read_config(path, "calibration"), path)

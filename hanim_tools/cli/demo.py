@@ -14,11 +14,11 @@ from hanim_tools.cli.common import (
     add_common,
     run_command,
     setup_logging,
-    stop_processes,
     verbosity,
 )
 from hanim_tools.cli.stream import main as stream_main
 from hanim_tools.errors import HanimError
+from hanim_tools.processes import stop_processes
 
 __all__ = ["parser", "main"]
 
