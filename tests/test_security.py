@@ -479,7 +479,7 @@ def test_resets_are_rate_limited_at_the_server_per_client():
 
 def test_sensor_sources_may_be_networks_and_nothing_else_gets_in():
     from hanim_tools.errors import HanimError
-    from hanim_tools.mutup.udp import SourceFilter
+    from hanim_tools.mutup.limits import SourceFilter
 
     f = SourceFilter(["192.168.1.0/24", "::1", "10.0.0.7"])
     assert "192.168.1.40" in f and "10.0.0.7" in f and "::1" in f

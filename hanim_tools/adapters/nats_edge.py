@@ -19,11 +19,13 @@ import time
 
 from hanim_tools import jsonin
 from hanim_tools.adapters import cancel_and_wait
-from hanim_tools.adapters.nats_trust import Bucket, Complaints, Signer
+from hanim_tools.adapters.nats_trust import Complaints, Signer
 from hanim_tools.adapters.natsbus import NatsOptions, connect, fetch_layout, parse_event, subjects
 from hanim_tools.errors import RemoteProtocolError
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup import events as E
+from hanim_tools.mutup.client import FrameSource
+from hanim_tools.mutup.limits import TokenBucket
 
 __all__ = ["Edge", "NatsClient"]
 
@@ -136,7 +138,7 @@ class Edge:
     def _events(self, pid: int):
         name = self._feed.roster.name_of(pid)
         subject = self.subjects[name]["events"]
-        resets, countdowns, last = Bucket(2.0, 4.0), Bucket(2.0, 4.0), [None]
+        resets, countdowns, last = TokenBucket(2.0, 4.0), TokenBucket(2.0, 4.0), [None]
 
         async def on(msg) -> None:
             now = time.monotonic()
@@ -209,9 +211,9 @@ async def _ask_reset(nc, subject: str, kind: str, by: str, signer: Signer | None
         log.warning("%s not passed to the origin: %s", what, exc)
 
 
-class NatsClient:
-    """A direct subscriber: frames of one performer straight from NATS, with the interface of a
-    :class:`~hanim_tools.mutup.client.MutupClient` that :func:`hanim_tools.stream.stream` uses."""
+class NatsClient(FrameSource):
+    """A direct subscriber: frames of one performer straight from NATS, a
+    :class:`~hanim_tools.mutup.client.FrameSource` as a MUTUP client is."""
 
     def __init__(self, opts: NatsOptions, performer: str) -> None:
         self.opts = opts
@@ -224,6 +226,7 @@ class NatsClient:
         self.panel = None
         self.upstream = E.Upstream("connected")
         self.multicast_joined = False
+        self.last_refusal = ""
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=256)
         self._resets: list[E.ResetNotice] = []
         self._pending: list[E.ResetPending] = []
@@ -232,6 +235,10 @@ class NatsClient:
         self.nc = None
         self.signer = opts.signer()
         self.complain = Complaints(log, "NATS")
+
+    @property
+    def where(self) -> str:
+        return ", ".join(self.opts.servers)
 
     async def start(self) -> None:
         self.nc = await connect(self.opts, on_down=self.connected.clear, on_up=self.connected.set)

@@ -8,8 +8,6 @@ subscriber takes nothing on trust (docs/scaling.md, docs/security.md):
   publishes (frames, events, layout replies), and edges and direct subscribers refuse what does not
   carry a good one; edges sign their reset requests, and a keyed origin refuses unsigned ones.
   Anyone who holds the key can sign, so it belongs to the origin and its edges only;
-* :class:`Bucket`: a token bucket, for what is relayed to every client (resets, countdowns) and for
-  what an origin takes from ``.control``;
 * :class:`Complaints`: one log line per kind of bad message per 10 s, with the count since the
   last, so a flood of garbage is survived without a flood of lines.
 """
@@ -20,7 +18,7 @@ import hashlib
 import hmac
 import logging
 
-__all__ = ["Signer", "Bucket", "Complaints", "HEADER"]
+__all__ = ["Signer", "Complaints", "HEADER"]
 
 HEADER = "Hanim-Sig"
 
@@ -40,23 +38,6 @@ class Signer:
     def verify(self, subject: str, data: bytes, headers: dict | None) -> bool:
         got = (headers or {}).get(HEADER)
         return isinstance(got, str) and hmac.compare_digest(got, self.tag(subject, data))
-
-
-class Bucket:
-    """``rate`` a second, a burst of ``burst``."""
-
-    def __init__(self, rate: float, burst: float) -> None:
-        self.rate, self.burst = rate, burst
-        self._left, self._when = burst, None
-
-    def take(self, now: float) -> bool:
-        if self._when is not None:
-            self._left = min(self.burst, self._left + (now - self._when) * self.rate)
-        self._when = now
-        if self._left < 1.0:
-            return False
-        self._left -= 1.0
-        return True
 
 
 class Complaints:

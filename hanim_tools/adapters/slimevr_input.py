@@ -25,7 +25,8 @@ from hanim_tools.adapters.slimevr import PORT, dump_assignments, parse_tracker_i
 from hanim_tools.adapters.trackers import TrackerSet
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import datagrams as D
-from hanim_tools.mutup.udp import SourceFilter, drain, udp_socket
+from hanim_tools.mutup.limits import SourceFilter
+from hanim_tools.mutup.udp import drain, udp_socket
 
 __all__ = ["SlimeVRInput"]
 

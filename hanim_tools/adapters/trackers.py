@@ -47,6 +47,7 @@ from hanim_tools.adapters.slimevr import (
     tracker_key,
 )
 from hanim_tools.errors import HanimError
+from hanim_tools.mutup.limits import TokenBucket
 
 __all__ = ["TrackerSet", "TrackerStats", "MAX_DEVICES", "NUMBER_JUMP", "RESYNC"]
 
@@ -130,7 +131,7 @@ class TrackerSet:
         self.stats = TrackerStats()
         self.user_resets: list[tuple[str, str]] = []  # (kind, tracker) asked by a tracker's button
         self._last_beat = -math.inf
-        self._allowance: dict[str, tuple[float, float]] = {}  # address -> (handshakes left, when)
+        self._allowance: dict[str, TokenBucket] = {}  # address -> its handshakes
 
     # -- assignment ------------------------------------------------------------------------------
     def assign(self, tracker: TrackerId, joint: str | None) -> None:
@@ -223,16 +224,12 @@ class TrackerSet:
 
     def _may_handshake(self, host: str, now: float) -> bool:
         """The per-address handshake rate (a token bucket, a burst of two seconds' worth)."""
-        burst = 2.0 * self.handshake_rate
-        left, when = self._allowance.get(host, (burst, now))
-        left = min(burst, left + (now - when) * self.handshake_rate)
-        if left < 1.0:
-            self._allowance[host] = (left, now)
-            return False
-        if len(self._allowance) >= 4096 and host not in self._allowance:
-            self._allowance = {h: v for h, v in self._allowance.items() if now - v[1] < 2.0}
-        self._allowance[host] = (left - 1.0, now)
-        return True
+        bucket = self._allowance.get(host)
+        if bucket is None:
+            if len(self._allowance) >= 4096:  # the addresses heard from in the last two seconds, no more
+                self._allowance = {h: b for h, b in self._allowance.items() if now - b.at < 2.0}
+            bucket = self._allowance[host] = TokenBucket(self.handshake_rate, 2.0 * self.handshake_rate)
+        return bucket.take(now)
 
     def _handshake(self, h: Handshake, addr: tuple, now: float) -> _Device | None:
         ident = h.mac or f"{addr[0]}:{addr[1]}"

@@ -38,7 +38,8 @@ from hanim_tools.adapters.vmc import to_unity_points, to_unity_quats
 from hanim_tools.errors import HanimError
 from hanim_tools.motion.body import local_of
 from hanim_tools.mutup import datagrams as D
-from hanim_tools.mutup.udp import SourceFilter, drain, udp_socket
+from hanim_tools.mutup.limits import SourceFilter
+from hanim_tools.mutup.udp import drain, udp_socket
 from hanim_tools.skeleton import UNITY_BONES, to_hanim11, tpose_rest
 
 __all__ = ["VmcDecoder", "VmcStats", "VmcInput", "VMC_PORT", "MAX_RATE"]

@@ -21,30 +21,13 @@ from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup.config import PerformerSpec, ServerConfig
 from hanim_tools.mutup.hub import Hub, HubConfig
+from hanim_tools.mutup.limits import TokenBucket
 from hanim_tools.mutup.resets import ResetScheduler
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
 __all__ = ["Performer"]
 
 LOST_AFTER = 1.0  # seconds stale after which a sensor is taken as gone (its joint inferred again)
-
-
-class TokenBucket:
-    """``rate`` tokens a second up to ``burst``; :meth:`take` spends one if there is one (time passed in)."""
-
-    def __init__(self, rate: float, burst: float) -> None:
-        self.rate, self.burst = rate, burst
-        self.tokens = burst
-        self.at = None
-
-    def take(self, now: float) -> bool:
-        if self.at is not None:
-            self.tokens = min(self.burst, self.tokens + (now - self.at) * self.rate)
-        self.at = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            return True
-        return False
 
 
 class Performer:

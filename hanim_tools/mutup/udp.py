@@ -4,51 +4,21 @@ Sensor ports, the SlimeVR tracker port and the raw recorder all read their socke
 straight from the selector (at 1,500 datagrams a second the transport layer's bookkeeping shows),
 every queued datagram per wake-up up to a bound, so one flooded port cannot starve the others
 (:func:`drain`); datagrams from addresses outside the allowed sources (addresses or networks,
-:class:`SourceFilter`) are counted and dropped by whoever decides (the server's core).
+:class:`~.limits.SourceFilter`) are counted and dropped by whoever decides (the server's core).
 """
 
 from __future__ import annotations
 
-import ipaddress
 import logging
 import socket
 from typing import Callable
 
-from hanim_tools.errors import HanimError
 
-__all__ = ["SourceFilter", "udp_socket", "drain", "DRAIN_LIMIT"]
+__all__ = ["udp_socket", "drain", "DRAIN_LIMIT"]
 
 log = logging.getLogger(__name__)
 
 DRAIN_LIMIT = 64  # datagrams read from one socket per wake-up
-
-
-class SourceFilter:
-    """The addresses sensor (and tracker) datagrams may come from: addresses or networks ("10.0.0.0/24")."""
-
-    def __init__(self, specs) -> None:
-        self.specs = tuple(specs)
-        try:
-            self.nets = [ipaddress.ip_network(s, strict=False) for s in self.specs]
-        except ValueError as exc:
-            raise HanimError(f"sensor source: {exc}") from None
-        self._cache: dict[str, bool] = {}
-
-    def __contains__(self, host: str) -> bool:
-        hit = self._cache.get(host)
-        if hit is None:
-            try:
-                ip = ipaddress.ip_address(host.split("%", 1)[0])
-                hit = any(ip in net for net in self.nets)
-            except ValueError:
-                hit = False
-            if len(self._cache) > 4096:  # a spoofing flood cannot grow it
-                self._cache.clear()
-            self._cache[host] = hit
-        return hit
-
-    def __iter__(self):
-        return iter(self.specs)
 
 
 def udp_socket(host: str, port: int, buf_opt: int = socket.SO_RCVBUF, size: int = 1 << 20) -> socket.socket:

@@ -19,7 +19,9 @@ from typing import Callable
 from hanim_tools import files
 from hanim_tools.aio import cancel_and_wait
 from hanim_tools.errors import HanimError
-from hanim_tools.mutup.udp import SourceFilter, drain, udp_socket
+from hanim_tools.mutup.client import MutupClient
+from hanim_tools.mutup.limits import SourceFilter
+from hanim_tools.mutup.udp import drain, udp_socket
 from hanim_tools.recording.mcap_io import FrameRecorder, SensorRecorder
 
 __all__ = ["PartedOutput", "record_frames", "SensorCapture", "part_path"]
@@ -159,7 +161,7 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
                 done.set()
                 return
 
-    if hasattr(client, "on_raw"):
+    if isinstance(client, MutupClient):  # its datagrams straight to the recording (a NATS subscriber decodes)
         client.on_raw = take
     task = asyncio.ensure_future(consume())
     stop = asyncio.ensure_future(done.wait())
