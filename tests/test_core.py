@@ -101,7 +101,8 @@ def test_admission_the_pool_the_limits_and_drops():
     for p in (p3, p4, p5):
         p.send(1.5)
     session, refused = c.accept("10.0.0.6", 1.6)
-    assert session is None and isinstance(refused[0], Refuse) and b"pre-login pool full" in refused[0].data
+    assert not c.has(session) and refused == [Refuse(session, refused[0].data)]
+    assert b"pre-login pool full" in refused[0].data
     # ... one welcomed that has said nothing for a second does make room
     p6 = Peer(c, 2.6, "10.0.0.6")
     assert c.has(p6.session) and c.stats.pending_evicted == 3

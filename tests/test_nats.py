@@ -44,7 +44,7 @@ async def _origin(nats_urls, performers=(("alice", None),)):
                                       reset_delay=0.3))
     await server.start()
     nc = await connect(NatsOptions(nats_urls, name="origin"))
-    pub = Publisher(server, nc)
+    pub = Publisher(server.feed, nc)
     await pub.start()
     sensors = [Sensors(base + 20 * k) for k in range(len(performers))]
     return server, pub, sensors
@@ -443,7 +443,7 @@ def test_with_the_origins_key_an_edge_takes_only_what_the_origin_signed(cluster)
         server = MutupServer(ServerConfig(port=base + 21, sensor_port=base, status_interval=60, reset_delay=0.2))
         await server.start()
         nc = await connect(NatsOptions([cluster.urls[0]], name="origin", key=key))
-        pub = Publisher(server, nc, signer=Signer(key))
+        pub = Publisher(server.feed, nc, signer=Signer(key))
         await pub.start()
         sensors = Sensors(base)
         watchers: list = []

@@ -3,6 +3,7 @@ every console script run from a temporary directory."""
 
 from __future__ import annotations
 
+import ast
 import os
 import shutil
 import subprocess
@@ -119,7 +120,6 @@ def test_no_module_is_over_500_lines():
 def test_no_function_is_over_80_lines():
     """Issue 28, item 6: seven functions ran past 80 lines (stage_from_humanoid 228, RootTracker.update 114,
     write_gltf 103, reduce_to_andy15 101, ...); each is cut along its seams, and none grows back."""
-    import ast
 
     long = {f"{p.relative_to(ROOT)}:{n.name}": n.end_lineno - n.lineno + 1
             for p in sorted((ROOT / "hanim_tools").rglob("*.py"))
@@ -143,7 +143,6 @@ FLOORS = {
 
 
 def _imports(path):
-    import ast
 
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("hanim_tools"):
@@ -169,3 +168,46 @@ def test_every_import_keeps_to_the_seven_floors():
             if FLOORS[target] > FLOORS[home] or (FLOORS[target] == FLOORS[home] and FLOORS[home] != 0):
                 wrong.append(f"{rel} (floor {FLOORS[home]}) imports {target} (floor {FLOORS[target]})")
     assert wrong == [], "\n".join(wrong)
+
+
+# The server's core and what it owns (docs/architecture.md, "The server"): everything else may call the
+# core's methods and read what it shows, never write its state.
+_CORE_SIDE = {"core.py", "links.py", "performer.py", "hub.py", "resets.py", "config.py", "limits.py", "actions.py",
+              "events.py", "protocol.py", "offline.py"}
+
+
+def _written_chains(tree):
+    """Each attribute chain an assignment writes through (``self._core.stats.x += 1``: self, _core, stats, x)."""
+    for node in ast.walk(tree):
+        targets = node.targets if isinstance(node, ast.Assign) else (
+            [node.target] if isinstance(node, (ast.AugAssign, ast.AnnAssign)) else [])
+        for t in targets:
+            for sub in ast.walk(t):
+                if isinstance(sub, ast.Attribute) and not isinstance(getattr(sub, "ctx", None), ast.Load):
+                    chain, x = [sub.attr], sub.value
+                    while isinstance(x, (ast.Attribute, ast.Subscript)):
+                        chain.append(x.attr if isinstance(x, ast.Attribute) else "[]")
+                        x = x.value
+                    if isinstance(x, ast.Name):
+                        chain.append(x.id)
+                    yield node.lineno, list(reversed(chain))
+
+
+def test_nothing_outside_the_core_writes_its_state():
+    pkg = ROOT / "hanim_tools"
+    wrong = []
+    for path in sorted(pkg.rglob("*.py")):
+        if path.parent.name == "mutup" and path.name in _CORE_SIDE:
+            continue
+        for line, chain in _written_chains(ast.parse(path.read_text())):
+            if any(name in ("core", "_core") for name in chain[:-1]):
+                wrong.append(f"{path.relative_to(pkg)}:{line} writes {'.'.join(chain)}")
+    assert wrong == [], "\n".join(wrong)
+
+
+def test_the_check_for_core_writes_sees_them():
+    tree = ast.parse("self._core.stats.rejected += n\ncore.links.udp_port = 5\nself.core = c\nx = core.stats\n"
+                     "self.core.performers[k].upstream = True\n")
+    found = [chain for _, chain in _written_chains(tree) if any(n in ("core", "_core") for n in chain[:-1])]
+    assert found == [["self", "_core", "stats", "rejected"], ["core", "links", "udp_port"],
+                     ["self", "core", "performers", "[]", "upstream"]]

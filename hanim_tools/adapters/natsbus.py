@@ -29,7 +29,7 @@ import nats
 
 from hanim_tools import jsonin
 from hanim_tools.adapters import cancel_and_wait
-from hanim_tools.adapters.nats_trust import Bucket, Complaints, Signer
+from hanim_tools.adapters.nats_trust import Complaints, Signer
 from hanim_tools.errors import HanimError, RemoteProtocolError
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup.protocol import printable
@@ -185,21 +185,21 @@ def _layout_json(layout: E.Layout) -> bytes:
 class Publisher:
     """The origin's side: a MUTUP server's frames and events onto NATS, and resets from NATS back.
 
-    It listens to the server (``server.listeners``); frames go into a queue that one task publishes,
-    so the server's data path never waits on NATS. A full queue drops the oldest (counted): NATS
-    being slow must not hold the sensors. Resets asked for on ``.control`` go to the server's feed,
-    whose countdown decides, as for any client: at most one a performer per reset interval (the rest
-    answered "rate limited"), and with a ``signer`` only signed ones (what goes out is signed too).
+    It is given the server's :class:`~hanim_tools.mutup.server.Feed` and listens through it; frames
+    go into a queue that one task publishes, so the server's data path never waits on NATS. A full
+    queue drops the oldest (counted): NATS being slow must not hold the sensors. Resets asked for on
+    ``.control`` go to the feed, and the server's core decides, as for any client: at most one a
+    performer per reset interval (the rest answered with the core's reason), and with a ``signer``
+    only signed ones are passed on (what goes out is signed too).
     """
 
-    def __init__(self, server, nc, prefix: str = "hanim", queue_size: int = 4096, signer: Signer | None = None) -> None:
+    def __init__(self, feed, nc, prefix: str = "hanim", queue_size: int = 4096, signer: Signer | None = None) -> None:
         self.nc = nc
         self.signer = signer
         self.refused = Complaints(log, "NATS control")
         self.prefix = prefix
-        self._server = server
-        self._feed = server.feed
-        self.roster = server.roster
+        self._feed = feed
+        self.roster = feed.roster
         self.subjects = {pid: subjects(prefix, name) for pid, name in self.roster.members}
         self._queue: asyncio.Queue = asyncio.Queue(maxsize=queue_size)
         self._tasks: list[asyncio.Task] = []
@@ -209,7 +209,7 @@ class Publisher:
         self.errors = 0
 
     async def start(self) -> None:
-        self._server.listeners.append(self)
+        self._feed.listen(self)
         for pid, _ in self.roster.members:
             subj = self.subjects[pid]
             self._subs.append(await self.nc.subscribe(subj["layout"], cb=self._layout_request))
@@ -219,8 +219,7 @@ class Publisher:
         log.info("publishing to NATS: %s", ", ".join(f"{s['frames']}" for s in self.subjects.values()))
 
     async def close(self) -> None:
-        if self in self._server.listeners:
-            self._server.listeners.remove(self)
+        self._feed.unlisten(self)
         await cancel_and_wait(*self._tasks)
         try:
             await self.nc.drain()
@@ -273,7 +272,6 @@ class Publisher:
     def _control(self, pid: int):
         name = self.roster.name_of(pid)
         subject = self.subjects[pid]["control"]
-        bucket = Bucket(1.0 / max(self._server.cfg.reset_interval, 0.05), 2.0)
 
         async def answer(msg, text: bytes) -> None:
             if msg.reply:
@@ -284,9 +282,6 @@ class Publisher:
             if self.signer is not None and not self.signer.verify(subject, msg.data, msg.headers):
                 self.refused("unsigned or badly signed requests refused", now)
                 return await answer(msg, b'{"ok":false,"error":"not signed with the origin\'s key"}')
-            if not bucket.take(now):
-                self.refused("requests over the rate refused", now, f"one per {self._server.cfg.reset_interval:g} s")
-                return await answer(msg, b'{"ok":false,"error":"rate limited"}')
             try:
                 req = jsonin.loads(msg.data)
                 kind, by = req.get("kind", "full"), printable(str(req.get("by", "nats")))[:E.MAX_NAME]
@@ -294,8 +289,11 @@ class Publisher:
                     raise ValueError("expected {type: reset, kind: full|yaw|mounting}")
             except (ValueError, AttributeError, RecursionError, TypeError) as exc:
                 return await answer(msg, json.dumps({"ok": False, "error": str(exc)[:200]}).encode())
+            refused = self._feed.remote_reset(pid, kind, by)
+            if refused:
+                self.refused("requests over the rate refused", now, refused)
+                return await answer(msg, json.dumps({"ok": False, "error": refused}).encode())
             log.info("%s reset of %s asked for over NATS by %s", kind, name, printable(by))
-            self._feed.request_reset(pid, kind, by)
             if msg.reply:
                 await msg.respond(b'{"ok":true}')
 

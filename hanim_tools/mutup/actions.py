@@ -1,4 +1,8 @@
-"""What the server's core (:mod:`.core`) returns for the asyncio layer to do, in order."""
+"""What the server's core (:mod:`.core`) returns for the asyncio layer to do, in order: one
+:data:`Action` union, which the layer dispatches in one place (``MutupServer._run``).
+
+A performer is its id (an int, byte 5 of a frame) everywhere inside the server; its name is for
+what goes on the wire and in logs, through :class:`~.events.Roster`."""
 
 from __future__ import annotations
 
@@ -6,7 +10,8 @@ from dataclasses import dataclass
 
 from hanim_tools.mutup import events as E
 
-__all__ = ["SendControl", "Refuse", "SendDatagram", "SendFrames", "Close", "Notify", "ForwardReset", "Assign"]
+__all__ = ["Action", "SendControl", "Refuse", "SendDatagram", "SendFrames", "Close", "Notify", "ForwardReset",
+           "Assign"]
 
 
 @dataclass(frozen=True)
@@ -21,6 +26,7 @@ class SendControl:
 class Refuse:
     """A connection that was not admitted: write these bytes to it and close it."""
 
+    session: int
     data: bytes
 
 
@@ -74,3 +80,6 @@ class Assign:
     session: int
     tracker: str
     joint: str
+
+
+Action = SendControl | Refuse | SendDatagram | SendFrames | Close | Notify | ForwardReset | Assign

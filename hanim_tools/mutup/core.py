@@ -45,7 +45,7 @@ from hanim_tools.mutup.links import ClientLinks
 from hanim_tools.mutup.performer import Performer
 from hanim_tools.mutup.protocol import shown
 from hanim_tools.mutup.resets import Joined, Take
-from hanim_tools.mutup.udp import SourceFilter
+from hanim_tools.mutup.limits import SourceFilter, TokenBucket
 
 __all__ = [
     "ServerConfig", "ServerCore", "ServerStats", "PerformerSpec",
@@ -84,10 +84,29 @@ class ServerCore:
         self._behind = 0.0
         self._reset_peers: dict[tuple, float] = {}  # (address, performer) -> its last reset request
         self._reset_started: dict[int, float] = {}  # performer -> when its last countdown started
+        # resets asked for from outside the clients (NATS's .control): at most one a performer per interval
+        remote = 1.0 / max(c.reset_interval, 0.05)
+        self._remote_resets = [TokenBucket(remote, 2.0) for _ in self.performers]
+
+    # -- what the I/O layer found when it started, and what it counted -----------------------------------
+    def bound(self, udp_port: int) -> None:
+        """The data socket is bound to ``udp_port`` (the welcome names it; the multicast port follows)."""
+        self.links.udp_port = udp_port
+
+    def resets_decided_upstream(self) -> None:
+        """Every performer's resets are decided where its frames come from (an edge's origin, a replay,
+        an app that solves the pose): requests are forwarded, not counted down here."""
+        for p in self.performers:
+            p.upstream_resets = True
+
+    def rejected(self, n: int = 1) -> None:
+        """Datagrams a source refused before the core saw them (from outside the allowed sources)."""
+        self.stats.rejected_sensor_datagrams += n
 
     # -- the clients' links (the link table decides what is theirs; requests come back here) ---------------
-    def accept(self, peer: str, now: float) -> tuple[int | None, list]:
-        """A new TCP connection from ``peer``: its session (None: refused) and the actions."""
+    def accept(self, peer: str, now: float) -> tuple[int, list]:
+        """A new TCP connection from ``peer``: its session and the actions (a refused one's are a
+        :class:`Refuse`, and :meth:`has` is false for it)."""
         return self.links.accept(peer, now)
 
     def has(self, session: int) -> bool:
@@ -136,22 +155,17 @@ class ServerCore:
         """What a logged-in client asked for: the status, a reset, an assignment."""
         conn = client.conn
         if isinstance(ev, E.StatusRequest):
-            rate = self.cfg.status_rate
-            client.status_allowance = min(rate, client.status_allowance + (now - client.status_time) * rate)
-            client.status_time = now
-            if client.status_allowance < 1.0:  # a flood of requests gets no flood of replies
+            if not client.may_ask_status(now):
                 self.stats.status_limited += 1
                 return []
-            client.status_allowance -= 1.0
             conn.status(self.status(now).to_json())
             return []
         if isinstance(ev, E.ResetRequest):
             return self._reset_request(client, ev, now)
         if isinstance(ev, E.AssignRequest):
-            if now - client.last_assign < self.cfg.assign_interval:
+            if not client.may_assign(now, self.cfg.assign_interval):
                 self.stats.assigns_limited += 1
                 return []
-            client.last_assign = now
             return [Assign(conn.session, ev.tracker, ev.joint)]
         return []
 
@@ -161,8 +175,9 @@ class ServerCore:
         request while a countdown is pending joins it unless it is stronger (:mod:`.resets`)."""
         conn, interval = client.conn, self.cfg.reset_interval
         operator = conn.name in self.cfg.reset_operators
-        if now - client.last_reset < interval:
-            return self._reset_dropped(client)
+        if not client.may_reset(now, interval):
+            self.stats.resets_limited += 1
+            return []
         if ev.performer:
             pid = self.roster.id_of(ev.performer)
             if pid is None:
@@ -174,12 +189,13 @@ class ServerCore:
             pids = [p.pid for p in self.performers if self.links.follows(client, p.pid)]
         pids = [pid for pid in pids if now - self._reset_peers.get((client.peer, pid), -interval) >= interval]
         if not pids:
-            return self._reset_dropped(client)
-        if client.resets_dropped:
+            client.drop_reset()
+            self.stats.resets_limited += 1
+            return []
+        dropped = client.reset_taken(now)
+        if dropped:
             log.info("client %d (%s): %d reset requests dropped (at most one per %.1f s)", conn.session,
-                     conn.name, client.resets_dropped, interval)
-            client.resets_dropped = 0
-        client.last_reset = now
+                     conn.name, dropped, interval)
         if len(self._reset_peers) >= 4096:  # the addresses heard from lately, no more
             self._reset_peers = {k: t for k, t in self._reset_peers.items() if now - t < interval}
         out: list = []
@@ -194,11 +210,6 @@ class ServerCore:
                      conn.name, f", taken in {self.cfg.reset_delay:g} s" if self.cfg.reset_delay else "")
             out += self.request_reset(pid, ev.kind, conn.name, now, operator=operator, requester=client)
         return out
-
-    def _reset_dropped(self, client) -> list:
-        self.stats.resets_limited += 1
-        client.resets_dropped += 1
-        return []
 
     # -- the performers' data ------------------------------------------------------------------------------
     def performer(self, name: str) -> int | None:
@@ -276,6 +287,14 @@ class ServerCore:
         if any(not isinstance(a, Joined) for a in actions):
             self._reset_started[pid] = now
         return self._reset_actions(p, actions, now, requester)
+
+    def remote_reset(self, pid: int, kind: str, by: str, now: float) -> tuple[str, list]:
+        """A reset asked for from outside the clients (NATS's ``.control``): why it is refused (empty:
+        it is not) and the actions. At most one a performer per reset interval, a burst of two."""
+        if not self._remote_resets[pid].take(now):
+            self.stats.resets_limited += 1
+            return f"rate limited: one per {self.cfg.reset_interval:g} s", []
+        return "", self.request_reset(pid, kind, by, now)
 
     def take_reset(self, pid: int, kind: str, by: str, now: float) -> list:
         """A reset taken now, with no countdown (a recording's, replayed at the frame it was taken at)."""
@@ -410,6 +429,10 @@ class ServerCore:
         return E.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
                         calibrated=calibrated, roster=self.roster,
                         bodies=tuple((p.name, p.shape) for p in self.performers), replay=self.cfg.replay)
+
+    @property
+    def udp_port(self) -> int:
+        return self.links.udp_port
 
     @property
     def multicast_port(self) -> int:

@@ -19,6 +19,7 @@ from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P
 from hanim_tools.mutup.actions import Close, Refuse, SendControl, SendDatagram
 from hanim_tools.mutup.config import ServerConfig, ServerStats
+from hanim_tools.mutup.limits import TokenBucket
 
 __all__ = ["ClientLinks", "Client"]
 
@@ -31,9 +32,9 @@ class Client:
     """One client's state in the core: its control link, address, the performers it follows, its rates."""
 
     __slots__ = ("conn", "peer", "logged_in", "performers", "last_reset", "resets_dropped", "last_assign",
-                 "status_allowance", "status_time")
+                 "_status")
 
-    def __init__(self, conn: P.ServerConnection, peer: str) -> None:
+    def __init__(self, conn: P.ServerConnection, peer: str, status_rate: float = 10.0) -> None:
         self.conn = conn
         self.peer = peer
         self.logged_in = False
@@ -41,8 +42,31 @@ class Client:
         self.last_reset = -float("inf")
         self.resets_dropped = 0
         self.last_assign = -float("inf")
-        self.status_allowance = 10.0  # status requests: ten a second at most (a token bucket)
-        self.status_time = -float("inf")
+        self._status = TokenBucket(status_rate, status_rate)  # a flood of requests gets no flood of replies
+
+    def may_ask_status(self, now: float) -> bool:
+        return self._status.take(now)
+
+    def may_assign(self, now: float, interval: float) -> bool:
+        if now - self.last_assign < interval:
+            return False
+        self.last_assign = now
+        return True
+
+    def may_reset(self, now: float, interval: float) -> bool:
+        """At most one reset request per ``interval``; the ones dropped are counted until the next."""
+        if now - self.last_reset < interval:
+            self.drop_reset()
+            return False
+        return True
+
+    def drop_reset(self) -> None:
+        self.resets_dropped += 1
+
+    def reset_taken(self, now: float) -> int:
+        """Its request goes on: the number dropped since the last one (then zero)."""
+        dropped, self.resets_dropped, self.last_reset = self.resets_dropped, 0, now
+        return dropped
 
 
 class ClientLinks:
@@ -63,8 +87,7 @@ class ClientLinks:
         self._pending_by_ip: dict[str, int] = {}
         self._sessions = 0
         self._targets: dict[int, tuple] = {}
-        self._token_budget = c.token_rate
-        self._token_time = -float("inf")
+        self._tokens = TokenBucket(c.token_rate, c.token_rate)
 
     # -- who is here --------------------------------------------------------------------------------
     def has(self, session: int) -> bool:
@@ -100,8 +123,9 @@ class ClientLinks:
         return out
 
     # -- control links ------------------------------------------------------------------------------
-    def accept(self, peer: str, now: float) -> tuple[int | None, list]:
-        """A new TCP connection from ``peer``: its session (None: refused) and the actions.
+    def accept(self, peer: str, now: float) -> tuple[int, list]:
+        """A new TCP connection from ``peer``: its session and the actions (a :class:`Refuse` of that
+        session when it is not admitted: then it is no client, :meth:`has` says so).
 
         Connections that have not proven their data address are a pool of their own, per address and
         in all. When either is full, room is made by dropping a member that has made the least progress:
@@ -120,17 +144,21 @@ class ClientLinks:
             victim = self._evictable(pool, now)
             if victim is None:
                 self.stats.busy += 1
-                return None, [Refuse(P.encode_control({"type": "error", "code": "busy", "reason": what}))]
+                session = self._next_session()
+                return session, [Refuse(session, P.encode_control({"type": "error", "code": "busy", "reason": what}))]
             self.stats.pending_evicted += 1
             out += self._drop(victim, f"{what}; made room for a newer connection", code="busy")
             pending.remove(victim)
-        self._sessions = (self._sessions + 1) & 0xFFFFFFFF or 1
-        conn = P.ServerConnection(secret=cfg.secret, now=now, session=self._sessions, timeouts=self.timeouts)
-        client = Client(conn, peer)
+        conn = P.ServerConnection(secret=cfg.secret, now=now, session=self._next_session(), timeouts=self.timeouts)
+        client = Client(conn, peer, cfg.status_rate)
         self._clients[conn.session] = client
         self._pending_by_ip[peer] = self._pending_by_ip.get(peer, 0) + 1
         self.stats.clients_total += 1
         return conn.session, out + self._flush(client)
+
+    def _next_session(self) -> int:
+        self._sessions = (self._sessions + 1) & 0xFFFFFFFF or 1
+        return self._sessions
 
     @staticmethod
     def _evictable(pool: list, now: float):
@@ -297,13 +325,9 @@ class ClientLinks:
         if token is None:
             return []
         # Tokens go to unproven addresses: no larger than the probe (both 24 bytes), and rate-limited.
-        rate = self.cfg.token_rate
-        self._token_budget = min(rate, self._token_budget + (now - self._token_time) * rate)
-        self._token_time = now
-        if self._token_budget < 1.0:
+        if not self._tokens.take(now):
             self.stats.tokens_limited += 1
             return []
-        self._token_budget -= 1.0
         self.stats.tokens_sent += 1
         return [SendDatagram(addr, token)]
 

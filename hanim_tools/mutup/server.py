@@ -18,6 +18,7 @@ import time
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P
+from hanim_tools.mutup.actions import Action
 from hanim_tools.mutup.core import (
     Assign,
     Close,
@@ -109,9 +110,24 @@ class Feed:
     def upstream(self, state: str, reason: str = "") -> None:
         self._server._run(self._core.set_upstream(state, reason))
 
+    def remote_reset(self, pid: int, kind: str, by: str) -> str:
+        """A reset asked for from outside the clients (NATS): why the core refused it, or ''."""
+        refused, actions = self._core.remote_reset(pid, kind, by, time.monotonic())
+        self._server._run(actions)
+        return refused
+
     def rejected(self, n: int = 1) -> None:
         """Datagrams a source refused (from an address outside the allowed sources)."""
-        self._core.stats.rejected_sensor_datagrams += n
+        self._core.rejected(n)
+
+    def listen(self, listener) -> None:
+        """Hear every frame (``on_frames(frames, performer)``) and reset (``on_event(event, performer)``)."""
+        if listener not in self._server.listeners:
+            self._server.listeners.append(listener)
+
+    def unlisten(self, listener) -> None:
+        if listener in self._server.listeners:
+            self._server.listeners.remove(listener)
 
     def latest(self, pid: int):
         return self._core.latest(pid, time.monotonic())
@@ -185,11 +201,10 @@ class MutupServer:
                 if cfg.bind not in ("", "0.0.0.0"):
                     # Send the group's datagrams out of the interface the server is bound to.
                     sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(cfg.bind))
-            self.core.links.udp_port = sock.getsockname()[1]
+            self.core.bound(sock.getsockname()[1])
+            if any(getattr(source, "decides_resets", False) for source in self.sources):
+                self.core.resets_decided_upstream()
             for source in self.sources:
-                if getattr(source, "decides_resets", False):
-                    for pid in self.roster.ids:
-                        self.core.performers[pid].upstream_resets = True
                 await source.start(self.feed)
             self._tcp = await asyncio.start_server(self._handle, cfg.bind, cfg.port, limit=P.MAX_CONTROL * 4)
         except BaseException:
@@ -217,7 +232,7 @@ class MutupServer:
     def ports(self) -> tuple[int, int]:
         """(TCP control port, UDP data port) actually bound (useful with port 0)."""
         tcp = self._tcp.sockets[0].getsockname()[1] if self._tcp else 0
-        return tcp, self.core.links.udp_port
+        return tcp, self.core.udp_port
 
     async def serve_forever(self) -> None:
         await self._closed.wait()
@@ -248,28 +263,35 @@ class MutupServer:
         await asyncio.sleep(0)  # a transport closes its socket on the loop's next turn: then the ports are free
 
     # -- what the core decided -------------------------------------------------------------------
-    def _run(self, actions: list) -> None:
+    def _run(self, actions: list[Action]) -> None:
+        """Do what the core decided, in order: the one place every action is dispatched."""
         for a in actions:
-            if isinstance(a, SendFrames):
-                self._send_frames(a)
-            elif isinstance(a, SendControl):
-                self._write(a.session, a.data)
-            elif isinstance(a, Close):
-                self._close_client(a.session)
-            elif isinstance(a, SendDatagram):
-                try:
-                    self._data_sock.sendto(a.data, a.addr)
-                except OSError:
-                    self.core.sent(0, 1)
-            elif isinstance(a, Notify):
-                for listener in self.listeners:
-                    listener.on_event(a.event, a.performer)
-            elif isinstance(a, ForwardReset):
-                for source in self.sources:
-                    if getattr(source, "decides_resets", False):
-                        source.reset(a.performer, a.kind, a.by)
-            elif isinstance(a, Assign):
-                self._assign(a)
+            match a:
+                case SendFrames():
+                    self._send_frames(a)
+                case SendControl(session, data):
+                    self._write(session, data)
+                case Refuse(session, data):
+                    self._write(session, data)
+                    self._close_client(session)
+                case Close(session):
+                    self._close_client(session)
+                case SendDatagram(addr, data):
+                    try:
+                        self._data_sock.sendto(data, addr)
+                    except OSError:
+                        self.core.sent(0, 1)
+                case Notify(performer, event):
+                    for listener in self.listeners:
+                        listener.on_event(event, performer)
+                case ForwardReset(performer, kind, by):
+                    for source in self.sources:
+                        if getattr(source, "decides_resets", False):
+                            source.reset(performer, kind, by)
+                case Assign():
+                    self._assign(a)
+                case _:
+                    raise TypeError(f"the core returned {a!r}, which is no action")
         if self._started and not self._closed.is_set():
             self._arm()
 
@@ -345,15 +367,12 @@ class MutupServer:
         peer = writer.get_extra_info("peername")
         core = self.core
         session, actions = core.accept(peer[0] if peer else "?", time.monotonic())
-        if session is None:
-            for a in actions:
-                if isinstance(a, Refuse):
-                    writer.write(a.data)
-            writer.close()
-            return
         self._writers[session] = writer
         self._tasks_by_session[session] = asyncio.current_task()
         self._run(actions)
+        if not core.has(session):  # refused
+            self._close_client(session)
+            return
         try:
             while core.has(session):
                 now = time.monotonic()
