@@ -1,4 +1,7 @@
-"""What a MUTUP server is set up with: its configuration, its performers, and its counters."""
+"""What a MUTUP server is set up with: its configuration, its performers, and its counters.
+
+:class:`ServerConfig` is where every default of the server is set: the protocol's timeouts, the hub's
+times and hanim-serve's options take theirs from it."""
 
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ class PerformerSpec:
     """One performer: its name, the first port of its suit of sensors, its own calibration (or None)."""
 
     name: str
-    sensor_port: int = 8000
+    sensor_port: int = 8000  # ServerConfig's (set below it)
     calibration: Calibration | None = None
     body: BodyDescription | None = None  # the performer's proportions (None: the server's, else Andy's)
     shape: E.BodyShape | None = None  # frames made elsewhere (an edge, a replay): the body as their origin states it

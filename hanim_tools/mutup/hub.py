@@ -20,16 +20,19 @@ import numpy as np
 from hanim_tools.marg.bank import SensorBank
 from hanim_tools.marg.frames import Sample
 from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup.config import ServerConfig
 
 __all__ = ["HubConfig", "Hub", "SensorChange"]
 
 
 @dataclass(frozen=True)
 class HubConfig:
-    n_sensors: int = 15
-    stale_after: float = 0.2  # seconds without a sample before a sensor is stale
-    coalesce: float = 0.002  # longest wait, after an instant's first sample, for the rest
-    heartbeat: float = 0.1  # a frame at least this often, samples or not
+    """One performer's hub; the defaults are the server's (:class:`~.config.ServerConfig`)."""
+
+    n_sensors: int = len(ServerConfig.names)
+    stale_after: float = ServerConfig.stale_after  # seconds without a sample before a sensor is stale
+    coalesce: float = ServerConfig.coalesce  # longest wait, after an instant's first sample, for the rest
+    heartbeat: float = ServerConfig.heartbeat  # a frame at least this often, samples or not
     performer: int = 0  # carried in every frame (byte 5)
 
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 from hanim_tools.errors import LocalProtocolError, RemoteProtocolError
 from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup.config import ServerConfig
 from hanim_tools.mutup.events import (
     MAX_NAME,
     MAX_PERFORMERS,
@@ -100,13 +101,14 @@ _CLIENT_TRANSITIONS = {
 
 @dataclass(frozen=True)
 class Timeouts:
-    """Server-side deadlines of one control link, seconds."""
+    """Server-side deadlines of one control link, seconds; the defaults are the server's
+    (:class:`~.config.ServerConfig`, where every default of the server is set)."""
 
-    login: float = 2.0  # challenge to hello: the pre-login pool's deadline
-    handshake: float = 5.0  # challenge to streaming
-    keepalive: float = 1.5  # a ping this often while streaming
-    pong: float = 2.4  # a ping unanswered this long: the client does not read its control link (dropped)
-    client: float = 6.0  # silence (TCP and UDP) after which the client is dropped
+    login: float = ServerConfig.login_timeout  # challenge to hello: the pre-login pool's deadline
+    handshake: float = ServerConfig.handshake_timeout  # challenge to streaming
+    keepalive: float = ServerConfig.keepalive  # a ping this often while streaming
+    pong: float = ServerConfig.pong_timeout  # a ping unanswered this long: the client does not read (dropped)
+    client: float = ServerConfig.client_timeout  # silence (TCP and UDP) after which the client is dropped
     token_interval: float = 0.25  # at most one token datagram per this interval and session
 
 
