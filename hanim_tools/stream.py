@@ -1,24 +1,11 @@
-"""The streaming driver: sensor orientations -> joint rotations -> outputs.
+"""The client's driver: a server's frames as joint rotations per performer, and the sinks they feed.
 
-The thesis's client kept three layers of data, and so does :class:`PoseSolver`:
-
-1. the sensors' own orientations (sensor-to-earth, ENU, as the server sends them);
-2. the joint-local rotations of the nested skeleton: for each joint,
-   ``c = inverse(t) ⊗ h`` with ``t`` the world orientation of its parent's
-   segment and ``h`` its own (thesis chapter III); a joint without a sensor
-   takes its parent's orientation;
-3. the X3D SFRotation values (unit axis, angle in [0, pi], identity ``0 0 1 0``)
-   sent as ``set_rotation`` to each ``hanim_<joint>`` (the ROUTE updates).
-
-Pose calibration (:meth:`PoseSolver.reset`): with the wearer standing in the
-H-Anim default pose, the current sensor orientations become the reference.
-A segment's world orientation in the X3D frame is then
-``W = C^-1 ⊗ S ⊗ S0^-1 ⊗ C``, with ``S0`` the reference and ``C`` the
-rotation from the avatar's frame into ENU (:data:`~hanim_tools.quat.Q_ENU_FROM_X3D`
-turned about the vertical by the wearer's heading, taken from the root
-sensor, which is worn facing forward). Each sensor's mounting on its segment
-and the wearer's heading drop out. Until then each sensor is assumed aligned
-with its segment and the wearer to face north: ``W = Q_ENU_FROM_X3D^-1 ⊗ S``.
+The server solves each performer's body (docs/architecture.md: resets, joints, the root's place) and
+every frame carries it; :func:`stream` turns each frame into a :class:`StreamFrame` (the sensors'
+orientations, the segments' world orientations, the joint-local rotations and their X3D SFRotation
+values, the root's place, which joints are stale, inferred or standing) with the reset notices taken
+at it. :func:`run` feeds them to :class:`Sink` objects: ROUTE events or JSON lines
+(:class:`EventSink`), the reset countdown, a status log, and the adapters' and the page's sinks.
 """
 
 from __future__ import annotations
@@ -34,13 +21,13 @@ import numpy as np
 
 from hanim_tools import quat
 from hanim_tools.errors import HanimError
-from hanim_tools.motion.body import PoseSolver, world_of
-from hanim_tools.mutup.client import MutupClient
+from hanim_tools.motion.body import world_of
+from hanim_tools.mutup.client import FrameSource, MutupClient
 from hanim_tools.mutup.datagrams import STATUS_CONTACT, STATUS_INFERRED, STATUS_NOT_SEEN, STATUS_STALE, Frame
 from hanim_tools.mutup.events import Layout, ResetPending, SensorPanel
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
 
-__all__ = ["StreamFrame", "EventWriter", "stream", "solve", "server_address", "Sink", "EventSink", "CountdownSink",
+__all__ = ["StreamFrame", "EventWriter", "stream", "server_address", "Sink", "EventSink", "CountdownSink",
            "StatusLogSink", "LayoutNoticeSink", "run", "POSES"]
 
 log = logging.getLogger(__name__)
@@ -63,15 +50,6 @@ class StreamFrame:
     root: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the root joint's place, metres (floor y = 0)
     inferred: list[int] = field(default_factory=list)  # joints without a sensor, following the body's rules
     contact: list[int] = field(default_factory=list)  # ankle joints whose foot stands on the floor
-
-
-def solve(solver: PoseSolver, frame: Frame) -> StreamFrame:
-    """One frame of an older server (sensor orientations alone) through the three layers, here."""
-    present = frame.present & ((frame.status & STATUS_NOT_SEEN) == 0)
-    w, loc = solver.pose(frame.quats, present)
-    stale = [int(k) for k in np.flatnonzero(frame.status & (STATUS_STALE | STATUS_NOT_SEEN))]
-    return StreamFrame(frame.seq, frame.timestamp_us, frame.counter, frame.quats, w, loc,
-                       quat.to_axis_angle(loc), stale, solver.calibrated)
 
 
 def posed(frame: Frame, parents) -> StreamFrame:
@@ -157,8 +135,8 @@ def server_address(text: str, default_port: int = 7000) -> tuple[str, int]:
     return host, port
 
 
-def _client(source, name: str, secret: bytes | None) -> MutupClient:
-    if isinstance(source, MutupClient) or hasattr(source, "frames"):  # or a NATS subscriber, alike
+def _client(source, name: str, secret: bytes | None) -> FrameSource:
+    if isinstance(source, FrameSource):  # a MUTUP client, or a NATS subscriber
         return source
     if isinstance(source, tuple):
         host, port = source
@@ -191,51 +169,35 @@ class _Ready:
         return self.since >= 50 or len(live) == len(status)
 
 
-async def stream(source: MutupClient | str | tuple[str, int], *, name: str = "hanim-stream",
+async def stream(source: FrameSource | str | tuple[str, int], *, name: str = "hanim-stream",
                  secret: bytes | None = None, reset: bool = False) -> AsyncIterator[StreamFrame]:
     """Joint rotations from a hanim-serve, frame by frame: ``async for f in stream("host"): ...``.
 
     ``source`` is a :class:`MutupClient` (connected or not), ``"host"``,
-    ``"host:port"``, ``"[v6]:port"`` or ``(host, port)``. The pose solver is built for the
-    skeleton the server's welcome names. The server solves the body (its resets, the joints, the root's
-    place) and every frame carries it; an older server's frames (sensor orientations alone) are solved
-    here, each reset applied at its frame. ``reset``: ask for a full reset as soon as the sensors are
+    ``"host:port"``, ``"[v6]:port"`` or ``(host, port)``. The server solves the body (its resets, the
+    joints, the root's place) and every frame carries it, on the skeleton its welcome names; each frame
+    comes with the reset notices taken at it. ``reset``: ask for a full reset as soon as the sensors are
     all there (none stale); the server takes it after its countdown (``reset_delay``).
     """
     client = _client(source, name, secret)
-    solvers: dict[int, PoseSolver] = {}  # one per performer
-    pending: dict[int, list] = {}  # per performer: reset notices to take at its next frame
-    parents: tuple | None = None
+    pending: dict[int, list] = {}  # per performer: reset notices to tell with its next frame
     asked = not reset
     ready = _Ready()
     frames = client.frames()
     try:
         async for frame in frames:
+            if frame.local is None:  # no server of this protocol sends one; a frame without the body is no pose
+                continue
             layout = client.layout
-            if layout is not None and layout.parents != parents:
-                parents = layout.parents
-                solvers.clear()
             pid = frame.performer
-            solver = solvers.get(pid)
-            if solver is None:
-                solver = solvers[pid] = PoseSolver(parents or ANDY15_PARENTS)
             if not asked and ready.see(frame):
                 asked = True
                 await client.request_reset()
             for notice in client.take_resets():
                 target = layout.roster.id_of(notice.performer) if layout is not None else None
                 pending.setdefault(pid if target is None else target, []).append(notice)
-            notices = pending.pop(pid, [])
-            if frame.local is not None:  # the server solved the body: every client sees the same pose
-                out = posed(frame, parents or ANDY15_PARENTS)
-            else:
-                for notice in notices:
-                    live = frame.present & ((frame.status & STATUS_NOT_SEEN) == 0)
-                    changed = solver.reset(frame.quats, live, notice.kind)
-                    log.info("%s reset by %s at frame %d (%d sensors)", notice.kind, notice.by or "?", frame.seq,
-                             len(changed))
-                out = solve(solver, frame)
-            out.resets = notices
+            out = posed(frame, layout.parents if layout is not None else ANDY15_PARENTS)
+            out.resets = pending.pop(pid, [])
             out.performer = pid
             yield out
     finally:
@@ -350,11 +312,11 @@ class LayoutNoticeSink(Sink):
 
 
 def _upstream_of(client, where: str) -> tuple[str, str]:
-    up = getattr(client, "upstream", None)
+    up = client.upstream
     if not client.connected.is_set():
-        why = getattr(client, "last_refusal", "")  # "the server is behind" reaches the page, not only the log
+        why = client.last_refusal  # "the server is behind" reaches the page, not only the log
         return "down", f"no connection to the hanim-serve at {where}" + (f": {why}" if why else "")
-    if up is not None and up.state != "connected":
+    if up.state != "connected":
         return "down", f"the hanim-serve at {where} has lost its source: {up.reason}"
     return "connected", ""
 
@@ -364,15 +326,15 @@ async def run(client, sinks: list[Sink], *, reset: bool = False, count: int | No
     """Stream from ``client`` into every sink until it ends, ``count`` frames or ``duration`` seconds;
     returns the frames streamed. The server's presence (and its source's) is watched and told to the
     sinks as it changes; a lost source is logged."""
-    where = where or f"{getattr(client, 'host', '?')}:{getattr(client, 'port', '?')}"
+    where = where or client.where
     state: tuple | None = None
 
     def watch() -> None:
         nonlocal state
         now = _upstream_of(client, where)
         if now != state:
-            up = getattr(client, "upstream", None)
-            if state is not None and ((up is not None and up.state != "connected")
+            up = client.upstream
+            if state is not None and (up.state != "connected"
                                       or state[1].startswith("the hanim-serve")):
                 (log.warning if now[0] != "connected" else log.info)("%s", now[1] or f"streaming from {where} again")
             state = now

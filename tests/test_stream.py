@@ -11,9 +11,18 @@ import pytest
 from hanim_tools import quat
 from hanim_tools.marg import sim
 from hanim_tools.motion.body import PoseSolver
-from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, Frame
+from hanim_tools.mutup.datagrams import STATUS_NOT_SEEN, STATUS_STALE, Frame
 from hanim_tools.skeleton import ANDY15
-from hanim_tools.stream import EventWriter, solve
+from hanim_tools.stream import EventWriter, StreamFrame
+
+
+def solve(solver: PoseSolver, frame: Frame) -> StreamFrame:
+    """A frame of sensor orientations through the solver's three layers, as the server's body solves it."""
+    present = frame.present & ((frame.status & STATUS_NOT_SEEN) == 0)
+    w, loc = solver.pose(frame.quats, present)
+    stale = [int(k) for k in np.flatnonzero(frame.status & (STATUS_STALE | STATUS_NOT_SEEN))]
+    return StreamFrame(frame.seq, frame.timestamp_us, frame.counter, frame.quats, w, loc,
+                       quat.to_axis_angle(loc), stale, solver.calibrated)
 
 
 def frame(q, present=None, seq=1):
@@ -201,13 +210,11 @@ def test_jsonl_implies_events_and_the_nominal_warning_survives_events(tmp_path):
 def test_the_page_hears_why_the_server_turned_the_client_away():
     """Issue 32, item 6: overload looked like "no connection" on the page; the server's reason for a refusal
     (handshake timeout: the server is behind) now reaches the page's connection state."""
-    import asyncio
-
+    from hanim_tools.mutup.client import MutupClient
     from hanim_tools.stream import _upstream_of
 
-    class Client:
-        connected = asyncio.Event()
-        last_refusal = "handshake timeout (the server is behind: overloaded, its loop 900 ms late; retry shortly)"
+    client = MutupClient("127.0.0.1", 7000)  # never connected
+    client.last_refusal = "handshake timeout (the server is behind: overloaded, its loop 900 ms late; retry shortly)"
 
-    state, reason = _upstream_of(Client(), "127.0.0.1:7000")
+    state, reason = _upstream_of(client, client.where)
     assert state == "down" and "the server is behind" in reason and "127.0.0.1:7000" in reason

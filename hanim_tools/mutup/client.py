@@ -18,7 +18,7 @@ import random
 import socket
 import struct
 from dataclasses import dataclass
-from typing import AsyncIterator
+from typing import AsyncIterator, Protocol, runtime_checkable
 
 from hanim_tools.errors import HanimError, ProtocolError, RefusedError
 from hanim_tools.mutup import datagrams as D
@@ -94,7 +94,45 @@ class _Batched:
         self.sock.close()
 
 
-class MutupClient:
+@runtime_checkable
+class FrameSource(Protocol):
+    """What every client of a server's frames is, over MUTUP (:class:`MutupClient`) or straight from NATS
+    (:class:`~hanim_tools.adapters.nats_edge.NatsClient`): what :func:`hanim_tools.stream.stream` and
+    :func:`~hanim_tools.stream.run` use, and the page's and the adapters' sinks read."""
+
+    layout: E.Layout | None  # the welcome's (or the origin's) layout, once known
+    receiver: D.FrameReceiver  # its counters: frames, gaps, bad datagrams
+    connected: asyncio.Event  # set while frames can arrive
+    panel: E.SensorPanel | None  # the latest sensor (tracker) panel
+    upstream: E.Upstream  # the state of the server's own source
+    last_refusal: str  # why it was last turned away ('' when it was not)
+    performers: list[str] | None  # the performers it follows (None: all)
+    multicast_joined: bool
+
+    @property
+    def where(self) -> str:
+        """What it reads from, for people: HOST:PORT, or the NATS servers."""
+
+    def frames(self) -> AsyncIterator[D.Frame]:
+        """The frames as they arrive, until :meth:`close`."""
+
+    def take_resets(self) -> list[E.ResetNotice]:
+        """The reset notices since the last call."""
+
+    def take_pending(self) -> list[E.ResetPending]:
+        """The countdowns since the last call."""
+
+    async def request_reset(self, kind: str = "full", performer: str = "") -> None:
+        """Ask for a reset (the server's countdown decides)."""
+
+    async def request_assign(self, tracker: str, joint: str) -> None:
+        """Ask for a tracker to go on a joint (empty: off)."""
+
+    async def close(self) -> None:
+        """Stop and release what it opened."""
+
+
+class MutupClient(FrameSource):
     """Frames from a hanim-serve; ``async for frame in client.frames(): ...``.
 
     ``reconnect``: keep trying (backoff 0.25 s doubling to ``max_backoff``,
@@ -139,6 +177,10 @@ class MutupClient:
 
     def __repr__(self) -> str:
         return f"<MutupClient {self.host}:{self.port}>"
+
+    @property
+    def where(self) -> str:
+        return f"{self.host}:{self.port}"
 
     # -- public API --------------------------------------------------------
     async def frames(self) -> AsyncIterator[D.Frame]:
