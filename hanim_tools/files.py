@@ -28,6 +28,7 @@ import zlib
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
 
+from hanim_tools import jsonin
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange.classic_writer import xml_to_classic
 from hanim_tools.exchange.inline import embed
@@ -165,6 +166,51 @@ def read_config(path: str | Path, what: str) -> str:
     if st.st_size > CONFIG_LIMIT:
         raise HanimError(f"{path}: the {what} is {st.st_size} bytes; at most {CONFIG_LIMIT} are read")
     return read_text(path, what, CONFIG_LIMIT)
+
+
+def read_pose(path: str | Path) -> dict:
+    """A pose file: JSON {joint name: [x, y, z, angle]} (SFRotation, radians), as hanim-rebase --pose reads."""
+    try:
+        data = jsonin.loads(read_text(path, "pose"))
+    except ValueError as exc:
+        raise HanimError(f"{path}: the pose is not JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise HanimError(f"{path}: a pose is an object of joint names to [x, y, z, angle]")
+    pose = {}
+    for name, rot in data.items():
+        if not (isinstance(rot, list) and len(rot) == 4 and all(isinstance(v, (int, float)) for v in rot)):
+            raise HanimError(f"{path}: the rotation of {name} must be [x, y, z, angle], got {rot!r}")
+        pose[name] = tuple(float(v) for v in rot)
+    return pose
+
+
+def shown_humanoid(path: str | Path | None = None) -> tuple[object, bool]:
+    """The humanoid as the viewer shows it and VMC places its bones: X3D as it is, anything else (VRML97)
+    rebased with the default options; ``None`` is the bundled Andy. Also whether it is the file as read."""
+    from hanim_tools.humanoid.rebase import rebase
+
+    h = read_humanoid(path or bundled_model())
+    return (h, True) if h.source_format == "x3d" else (rebase(h), False)
+
+
+def read_calibration(path: str | Path | None):
+    """A sensors' calibration file (``None``: none given, the converters' nominal scale)."""
+    if not path:
+        return None
+    from hanim_tools.marg.calibration import loads
+
+    return loads(read_config(path, "calibration"), str(path))
+
+
+def read_body(path: str | Path | None, height: float | None = None):
+    """A body description file, its height replaced by ``height`` if given; without a file, Andy's ratios
+    at ``height``; neither: ``None`` (the default body)."""
+    from hanim_tools.motion.proportions import BodyDescription
+
+    if path:
+        desc = BodyDescription.loads(read_config(path, "body description"), str(path))
+        return BodyDescription(height, desc.lengths) if height is not None else desc
+    return BodyDescription(height) if height is not None else None
 
 
 def display_name(path: str | Path) -> str:

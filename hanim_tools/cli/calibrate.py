@@ -13,7 +13,6 @@ from hanim_tools.cli.common import (
     add_body,
     add_common,
     body_of,
-    calibration_of,
     rate_hz,
     run_command,
     setup_logging,
@@ -63,7 +62,7 @@ def calibrate(args: argparse.Namespace) -> int:
     if args.body_out:
         from hanim_tools.recording.raw import fit_body
 
-        desc, fit = fit_body(args.recording, calibration_of(args.calibration), reset_at=args.reset_at,
+        desc, fit = fit_body(args.recording, files.read_calibration(args.calibration), reset_at=args.reset_at,
                              body=body_of(args), rate=args.rate)
         if not args.quiet:
             print(f"thigh {fit.thigh:.3f} m, shank {fit.shank:.3f} m from {fit.samples} standing samples "

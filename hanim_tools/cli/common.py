@@ -93,25 +93,7 @@ def add_body(p: argparse.ArgumentParser, whose: str) -> None:
 
 def body_of(args):
     """The body description ``--height`` and ``--body`` give (None when neither)."""
-    from hanim_tools.motion.proportions import BodyDescription
-
-    if args.body:
-        desc = BodyDescription.loads(files.read_config(args.body, "body description"), args.body)
-        if args.height is not None:
-            desc = BodyDescription(args.height, desc.lengths)
-        return desc
-    if args.height is not None:
-        return BodyDescription(args.height)
-    return None
-
-
-def calibration_of(path: str | None):
-    """The sensors' calibration file (None: none given)."""
-    if not path:
-        return None
-    from hanim_tools.marg.calibration import loads
-
-    return loads(files.read_config(path, "calibration"), path)
+    return files.read_body(args.body, args.height)
 
 
 def _number(text: str, kind, low: float, low_ok: bool, high: float = float("inf")):

@@ -15,7 +15,6 @@ from hanim_tools.cli.common import (
     add_body,
     add_common,
     body_of,
-    calibration_of,
     nonnegative,
     rate_hz,
     run_command,
@@ -104,7 +103,7 @@ def _export(args) -> int:
         raise HanimError(f"{args.output}: unknown motion format; expected one of {', '.join(sorted(EXPORTERS))}")
     mapping = read_mapping(args.map)
     t0 = time.perf_counter()
-    raw = RawOptions(calibration_of(args.calibration), args.estimator, args.reset_at, body_of(args))
+    raw = RawOptions(files.read_calibration(args.calibration), args.estimator, args.reset_at, body_of(args))
     bvh = BvhOptions(unit=args.bvh_unit, mapping=mapping, reference=_reference(args.bvh_rest))
     imu = ImuOptions(mapping=read_mapping(args.sensor_map), reset_at=args.reset_at, forward=args.forward,
                      estimator=args.estimator if args.estimator != "quest" else "vqf-offline", body=body_of(args))

@@ -14,7 +14,7 @@ from hanim_tools.adapters.natsbus import NatsOptions
 from hanim_tools.errors import HanimError
 from hanim_tools.files import read_bytes
 
-__all__ = ["listen_error", "add_secret", "secret_of", "add_nats", "nats_options", "add_http", "host_port", "on_signals",
+__all__ = ["add_secret", "secret_of", "add_nats", "nats_options", "add_http", "host_port", "on_signals",
            "signalled", "until_signalled"]
 
 
@@ -27,14 +27,6 @@ def secret_of(args) -> bytes | None:
     if getattr(args, "secret_file", None):
         return read_bytes(args.secret_file, "secret").strip()
     return args.secret.encode() if getattr(args, "secret", None) else None
-
-
-def listen_error(exc: OSError, bind: str, port: int) -> str:
-    """Why a server could not listen, naming the address (a UDP sensor port names itself)."""
-    text = exc.strerror or str(exc)
-    if "UDP " in text or "address (" in str(exc):
-        return str(exc) if "address (" in str(exc) else text
-    return f"{bind}:{port} (TCP control and UDP data): {text}"
 
 
 def add_nats(p: argparse.ArgumentParser) -> None:

@@ -5,13 +5,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 
 # The conversion does no heavy linear algebra: OpenBLAS's thread pool, made when numpy is imported,
 # would only cost start-up (a third of the CPU of a small conversion). Set before numpy is imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from hanim_tools import jsonin
 from hanim_tools import __version__, files  # noqa: E402
 from hanim_tools.cli.common import (  # noqa: E402
     EXIT_OK,
@@ -21,10 +19,8 @@ from hanim_tools.cli.common import (  # noqa: E402
     setup_logging,
     verbosity,
 )
-from hanim_tools.errors import HanimError  # noqa: E402
 from hanim_tools.exchange.numfmt import format_floats  # noqa: E402
-from hanim_tools.files import read_text  # noqa: E402
-from hanim_tools.humanoid.rebase import RebaseOptions, load_rig, parse_ratio, rebase  # noqa: E402
+from hanim_tools.humanoid.rebase import RebaseOptions, load_rig, note_conversion, parse_ratio, rebase  # noqa: E402
 
 __all__ = ["parser", "main", "convert"]
 
@@ -100,23 +96,6 @@ def _report(h, stream) -> None:
                      f"{format_floats(j.translation.round(6)):<30} {verts}\n")
 
 
-def read_pose(path: str) -> dict:
-    """A pose file: JSON {joint name: [x, y, z, angle]} (SFRotation, radians)."""
-
-    try:
-        data = jsonin.loads(read_text(path, "pose"))
-    except ValueError as exc:
-        raise HanimError(f"{path}: the pose is not JSON: {exc}") from exc
-    if not isinstance(data, dict):
-        raise HanimError(f"{path}: a pose is an object of joint names to [x, y, z, angle]")
-    pose = {}
-    for name, rot in data.items():
-        if not (isinstance(rot, list) and len(rot) == 4 and all(isinstance(v, (int, float)) for v in rot)):
-            raise HanimError(f"{path}: the rotation of {name} must be [x, y, z, angle], got {rot!r}")
-        pose[name] = tuple(float(v) for v in rot)
-    return pose
-
-
 def convert(args: argparse.Namespace) -> int:
     files.output_format(args.output)
     size = 0 if args.input == "-" else os.path.getsize(args.input) if os.path.exists(args.input) else 0
@@ -132,16 +111,10 @@ def convert(args: argparse.Namespace) -> int:
         progress.step("rebase")
         result = rebase(source, options)
 
-        # The rule the joints got: auto is the ratio rule for a source that sets no center.
-        pivot = "ratio" if args.pivot == "auto" and not any(j.has_center for j in source.root.walk()) else args.pivot
-        # One conversion entry: converting hanim-rebase's own output again replaces it, so the bytes repeat.
-        result.info = [i for i in result.info if not i.startswith("conversion=hanim-rebase ")]
-        result.info.append(
-            f"conversion=hanim-rebase {__version__} from {Path(source.source).name}: layout={args.layout} "
-            f"pivot={pivot} joints={args.joints}")
+        note_conversion(result, source, options, __version__)
         progress.step("write")
         files.write_humanoid(result, args.output, x3d_version=args.x3d_version, script=not args.no_script,
-                             pose=read_pose(args.pose) if args.pose else None)
+                             pose=files.read_pose(args.pose) if args.pose else None)
     finally:
         progress.close()  # on an error too: the error's line is not drawn over
     if args.output != "-" and not args.quiet and not args.report and sys.stderr.isatty():

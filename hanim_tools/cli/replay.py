@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
-from pathlib import Path
 
 from hanim_tools.cli.common import (
     EXIT_OK,
@@ -15,13 +14,12 @@ from hanim_tools.cli.common import (
     setup_logging,
     verbosity,
 )
-from hanim_tools.cli.network import add_secret, listen_error, on_signals, secret_of, until_signalled
-from hanim_tools.errors import HanimError
-from hanim_tools.mutup.events import MAX_NAME
-from hanim_tools.mutup.server import MutupServer, PerformerSpec, ServerConfig
-from hanim_tools.recording.mcap_io import kind_of, read, read_sensors
-from hanim_tools.recording.imu import is_imu_log
-from hanim_tools.recording.replay import ReplaySource, recording_of_clip, send_sensor_datagrams
+from hanim_tools.adapters import serving
+from hanim_tools.cli.network import add_secret, on_signals, secret_of, signalled
+from hanim_tools.mutup.config import ServerConfig
+from hanim_tools.recording.load import served_recording
+from hanim_tools.recording.mcap_io import read_sensors
+from hanim_tools.recording.replay import replay_server, send_sensor_datagrams, shown_name
 
 __all__ = ["parser", "main"]
 
@@ -68,56 +66,16 @@ async def _replay_sensors(args) -> int:
     return EXIT_OK
 
 
-def _is_mcap(path: str) -> bool:
-    from hanim_tools import files
-    from hanim_tools.recording.load import MCAP_MAGIC
-
-    with files.open_binary(path, "recording") as f:
-        return f.read(8) == MCAP_MAGIC
-
-
-def _shown_name(path: str) -> str:
-    """The recording's file name as the welcome says it (printable, at most MAX_NAME characters)."""
-    return "".join(c for c in Path(path).name if c.isprintable())[:MAX_NAME]
-
-
-def _motion_recording(path: str):
-    """Captured motion, an IMU log or hanim-sim's truth as the frames a replay serves (on Andy's joints)."""
-    from hanim_tools.recording.load import load_clip
-
-    return recording_of_clip(load_clip(path), _shown_name(path))
-
-
 async def _replay(args) -> int:
-    if is_imu_log(args.input) or not _is_mcap(args.input):
-        rec = await asyncio.to_thread(_motion_recording, args.input)
-    elif kind_of(args.input) == "sensors":
+    rec = await asyncio.to_thread(served_recording, args.input)
+    if rec is None:
         return await _replay_sensors(args)
-    else:
-        rec = read(args.input)
-    if not rec.frames:
-        raise HanimError(f"{args.input}: the recording holds no frames")
-    source = ReplaySource(rec, speed=args.speed, start=args.start, end=args.end, loop=args.loop)
-    lay = rec.layout
-    cfg = ServerConfig(bind=args.bind, port=args.port, layout="none", names=lay.names, parents=lay.parents,
-                       rate_hz=lay.rate, estimator=lay.estimator, calibrated=lay.calibrated,
-                       replay=_shown_name(args.input), max_clients=args.max_clients, secret=secret_of(args),
-                       performers=tuple(PerformerSpec(name, shape=lay.body_of(name)) for name in lay.roster.names))
-    server = MutupServer(cfg, [source])
-    try:
-        await server.start()
-    except OSError as exc:
-        raise HanimError(f"cannot listen: {listen_error(exc, args.bind, args.port)}") from exc
+    base = ServerConfig(bind=args.bind, port=args.port, max_clients=args.max_clients, secret=secret_of(args))
+    cfg, source = replay_server(rec, base, shown_name(args.input), speed=args.speed, start=args.start, end=args.end,
+                                loop=args.loop)
     log.info("replaying %s: %d frames, %.1f s%s", args.input, len(source.frames), source.duration,
              ", looping" if args.loop else "")
-    stop = asyncio.ensure_future(until_signalled())
-    done = asyncio.ensure_future(source.done.wait())
-    await asyncio.wait({done, stop}, return_when=asyncio.FIRST_COMPLETED)
-    for task in (done, stop):
-        task.cancel()
-    if source.done.is_set():
-        await asyncio.sleep(0.2)  # the last frames leave before the clients are told goodbye
-    await server.close()
+    await serving.serve(cfg, [source], signalled(), done=source.done)
     return EXIT_OK
 
 

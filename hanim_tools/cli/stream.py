@@ -33,7 +33,6 @@ from hanim_tools.cli.network import (
 )
 from hanim_tools.cli.view import start_viewer
 from hanim_tools.errors import HanimError
-from hanim_tools.humanoid.rebase import rebase
 from hanim_tools.mutup.client import MutupClient
 from hanim_tools.stream import (
     CountdownSink,
@@ -113,12 +112,10 @@ async def _stream(args) -> int:
             raise HanimError("--nats reads one performer (--performer NAME)")
         client = NatsClient(nats_options(args, args.nats, args.name), performers[0] if performers else "default")
         await client.start()
-        where = args.nats
     else:
         host, port = server_address(args.server, args.port)
         client = MutupClient(host, port, name=args.name, secret=secret_of(args), reconnect=not args.no_reconnect,
                              multicast=args.multicast, performers=performers)
-        where = f"{host}:{port}"
     sinks: list = [CountdownSink(sys.stderr), LayoutNoticeSink()]
     with contextlib.ExitStack() as stack:
         if args.events:
@@ -130,7 +127,7 @@ async def _stream(args) -> int:
         else:
             sinks.append(StatusLogSink(lambda: client.receiver))
         if args.vmc:
-            sinks.append(VmcSink(*args.vmc, _vmc_places(args.x3d), args.vmc_rest, performers))
+            sinks.append(VmcSink(*args.vmc, joint_places(files.shown_humanoid(args.x3d)[0]), args.vmc_rest, performers))
         if args.vrchat:
             try:
                 trackers = [t.strip() for t in args.vrchat_trackers.split(",") if t.strip()]
@@ -142,7 +139,7 @@ async def _stream(args) -> int:
             sinks.append(ViewerSink(await start_viewer(args.x3d, "stream", args), client))
         on_signals(asyncio.current_task().cancel)
         try:
-            await run(client, sinks, reset=args.reset, count=args.count, duration=args.duration, where=where)
+            await run(client, sinks, reset=args.reset, count=args.count, duration=args.duration)
         except asyncio.CancelledError:
             pass
     return EXIT_OK
@@ -154,12 +151,6 @@ def _vrchat_address(text: str) -> tuple[str, int]:
     if (bracketed and "]:" in text) or (not bracketed and text.count(":") == 1):
         return host_port(text)
     return text.strip("[]"), VRCHAT_PORT
-
-
-def _vmc_places(x3d: str | None) -> dict:
-    """The joint places of the humanoid whose bones VMC moves (default the bundled Andy)."""
-    h = files.read_humanoid(x3d or files.bundled_model())
-    return joint_places(h if h.source_format == "x3d" else rebase(h))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,7 +9,6 @@ from pathlib import Path
 from hanim_tools import files
 from hanim_tools.cli.common import (
     EXIT_OK,
-    calibration_of,
     seconds,
     add_common,
     run_command,
@@ -84,7 +83,7 @@ async def _view(args) -> int:
             files.open_binary(path, "recording").close()  # one line now if it cannot be read at all
         viewer = await start_viewer(args.humanoid, "playback", args, title=Path(path).stem)
         playback = Playback(viewer)
-        raw = RawOptions(calibration_of(args.calibration), reset_at=args.reset_at)
+        raw = RawOptions(files.read_calibration(args.calibration), reset_at=args.reset_at)
         loading = asyncio.ensure_future(playback.load(lambda: load_clip(path, onto=_onto(args.humanoid, path),
                                                                         raw=raw)))
         stop = asyncio.ensure_future(until_signalled())

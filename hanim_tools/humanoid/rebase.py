@@ -30,6 +30,7 @@ import dataclasses
 import logging
 import tomllib
 from dataclasses import dataclass, field
+from pathlib import PurePath
 from typing import Literal
 
 import numpy as np
@@ -258,6 +259,16 @@ def _copy_humanoid(h: Humanoid, root: Joint) -> Humanoid:
 # How close (relative) a connection point must be to the joint's own place for the place to be kept.
 _SNAP = 1e-8
 MAX_COORDINATE = 1e15  # units: a joint farther from the origin overflows single precision arithmetic (USD)
+
+
+def note_conversion(result: Humanoid, source: Humanoid, options: RebaseOptions, version: str) -> None:
+    """Put in ``result``'s info the one conversion entry hanim-rebase writes: the tool's version, the
+    source file and the rule each joint got (``auto`` is the ratio rule for a source that sets no center).
+    Converting hanim-rebase's own output again replaces the entry, so the bytes repeat."""
+    pivot = "ratio" if options.pivot == "auto" and not any(j.has_center for j in source.root.walk()) else options.pivot
+    result.info = [i for i in result.info if not i.startswith("conversion=hanim-rebase ")]
+    result.info.append(f"conversion=hanim-rebase {version} from {PurePath(source.source).name}: layout={options.layout} "
+                       f"pivot={pivot} joints={options.joints}")
 
 
 def rebase(h: Humanoid, options: RebaseOptions | None = None) -> Humanoid:

@@ -181,6 +181,21 @@ def _imu_from(raw: RawOptions):
     return ImuOptions(reset_at=raw.reset_at, estimator=estimator, body=raw.body, rate=raw.rate)
 
 
+def served_recording(path: str):
+    """What hanim-replay serves from ``path``: a frame recording as recorded; captured motion, an IMU log
+    or hanim-sim's truth as frames on Andy's joints; ``None`` for a raw sensor recording (its datagrams
+    go to a server's sensor ports instead)."""
+    from hanim_tools.recording.imu import is_imu_log
+    from hanim_tools.recording.replay import recording_of_clip, shown_name
+
+    if not is_imu_log(path):
+        with files.open_binary(path, "recording") as f:
+            mcap = f.read(8) == MCAP_MAGIC
+        if mcap:
+            return None if kind_of(path) == "sensors" else read(path)
+    return recording_of_clip(load_clip(path), shown_name(path))
+
+
 def motion_humanoid(path: str | None = None):
     """The humanoid motion is put on: the file at ``path`` (default the bundled Andy), rebased to the local
     layout (each joint's translation from its parent), as the exporters and the viewer take it."""

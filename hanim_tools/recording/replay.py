@@ -10,18 +10,22 @@ recording's datagrams to a hanim-serve's sensor ports, where they become the sam
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import socket
 import time
+from pathlib import Path
 
 import numpy as np
 
 from hanim_tools.aio import cancel_and_wait
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import datagrams as D
+from hanim_tools.mutup import events as E
+from hanim_tools.mutup.config import PerformerSpec, ServerConfig
 from hanim_tools.recording.mcap_io import Recording, SensorRecording, sample_times
 
-__all__ = ["recording_of_clip", "ReplaySource", "send_sensor_datagrams", "window"]
+__all__ = ["recording_of_clip", "ReplaySource", "replay_server", "send_sensor_datagrams", "window", "shown_name"]
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +38,24 @@ def window(t: np.ndarray, start: float | None, end: float | None) -> np.ndarray:
 def _check_speed(speed: float) -> None:
     if not speed > 0 or speed != speed or speed == float("inf"):
         raise HanimError(f"--speed must be a positive number, got {speed}")
+
+
+def shown_name(path: str) -> str:
+    """A recording's file name as a replay's welcome says it (printable, at most MAX_NAME characters)."""
+    return "".join(c for c in Path(path).name if c.isprintable())[:E.MAX_NAME]
+
+
+def replay_server(rec: Recording, base: ServerConfig, name: str, **play) -> tuple[ServerConfig, ReplaySource]:
+    """A server that replays ``rec`` (named ``name`` in its welcome): ``base`` for its addresses and limits,
+    the recording's skeleton, rate, estimator and bodies; ``play``: :class:`ReplaySource`'s pace and window."""
+    if not rec.frames:
+        raise HanimError(f"{name}: the recording holds no frames")
+    lay = rec.layout
+    cfg = dataclasses.replace(
+        base, layout="none", names=lay.names, parents=lay.parents, rate_hz=lay.rate, estimator=lay.estimator,
+        calibrated=lay.calibrated, replay=name,
+        performers=tuple(PerformerSpec(n, shape=lay.body_of(n)) for n in lay.roster.names))
+    return cfg, ReplaySource(rec, **play)
 
 
 class ReplaySource:

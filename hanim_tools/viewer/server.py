@@ -32,7 +32,6 @@ from hanim_tools import files
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange import x3d_writer as x3d
 from hanim_tools.humanoid.model import baked, transform_matrix
-from hanim_tools.humanoid.rebase import rebase
 
 MAX_PAGES = 64
 
@@ -87,10 +86,9 @@ def load_model(path: str | None) -> Model:
     is; anything else (VRML97) is rebased with the default options. ``None`` means the bundled Andy."""
 
     src = Path(path) if path else files.bundled_model()
-    h = files.read_humanoid(src)
-    if h.source_format == "x3d":
+    h, as_read = files.shown_humanoid(src)
+    if as_read:
         return Model(files.read_bytes(src), x3d.pose_order(h), h.motion_updater, model_bounds(h), model_placement(h))
-    h = rebase(h)
     return Model(x3d.to_x3d(h), x3d.pose_order(h), True, model_bounds(h), model_placement(h))
 
 
