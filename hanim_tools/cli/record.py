@@ -7,7 +7,6 @@ import asyncio
 import logging
 import sys
 
-from hanim_tools import files
 from hanim_tools.cli.common import (
     EXIT_OK,
     add_common,
@@ -17,9 +16,9 @@ from hanim_tools.cli.common import (
     verbosity,
 )
 from hanim_tools.cli.network import add_secret, on_signals, secret_of
-from hanim_tools.errors import HanimError
 from hanim_tools.mutup.client import MutupClient
-from hanim_tools.recording.recorder import PartedOutput, SensorCapture, record_frames
+from hanim_tools.mutup.config import ServerConfig
+from hanim_tools.recording.recorder import PartedOutput, record_frames, record_sensors
 from hanim_tools.stream import server_address
 
 __all__ = ["parser", "main"]
@@ -96,44 +95,11 @@ async def _record(args) -> int:
 
 async def _record_sensors(args) -> int:
     """Every datagram that reaches the sensor ports, with its arrival time (raw recording)."""
-    opened: list = []
-
-    def open_output():
-        opened.append(files.create_binary(args.output, "recording"))
-        return opened[0]
-
-    capture = SensorCapture(open_output, layout=args.layout, base_port=args.sensor_port, sensors=args.sensors,
-                            bind=args.sensor_bind, sources=tuple(args.sensor_source) or ("127.0.0.1", "::1"))
-    try:
-        capture.start()
-        log.info("recording sensor datagrams on UDP %s:%d-%d", args.sensor_bind, args.sensor_port,
-                 args.sensor_port + capture.ports - 1)
-        stop = asyncio.Event()
-        capture.on_failure = stop.set
-        on_signals(stop.set)
-        start, said = asyncio.get_running_loop().time(), 0
-        while not stop.is_set():
-            try:
-                async with asyncio.timeout(1.0):
-                    await stop.wait()
-            except asyncio.TimeoutError:
-                pass
-            if capture.datagrams != said:  # once a second while datagrams come
-                said = capture.datagrams
-                log.info("%d sensor datagrams recorded", said)
-            if args.duration and asyncio.get_running_loop().time() - start >= args.duration:
-                break
-    finally:
-        capture.finish()
-        try:
-            for f in opened:
-                f.close()
-        except OSError as exc:
-            capture.failed = capture.failed or exc
-    if capture.failed is not None:
-        raise HanimError(f"{args.output}: cannot write the recording: {capture.failed.strerror or capture.failed} "
-                         f"({capture.datagrams} datagrams written; it is closed, and reads up to its last complete "
-                         "chunk)")
+    stop = asyncio.Event()
+    on_signals(stop.set)
+    capture = await record_sensors(args.output, stop, layout=args.layout, base_port=args.sensor_port,
+                                   sensors=args.sensors, bind=args.sensor_bind, duration=args.duration,
+                                   sources=tuple(args.sensor_source) or ServerConfig.sensor_sources)
     log.info("wrote %s: %d sensor datagrams%s", args.output, capture.datagrams,
              f" ({capture.rejected} from other addresses refused)" if capture.rejected else "")
     return EXIT_OK

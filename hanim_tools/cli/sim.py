@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import io
 import logging
 import sys
-from pathlib import Path
 
 
 from hanim_tools import files
@@ -128,12 +126,9 @@ def _write_truth(args: argparse.Namespace, motion, model, duration: float) -> No
                 bar.step(stage)
             bar.update(done, total)
 
-        to_stdout = args.out == "-"
-        with contextlib.nullcontext(io.BytesIO()) if to_stdout else files.atomic_writer(args.out) as fh:
-            write_truth(fh, motion, rate_hz=args.rate, duration=duration, model=model, disturbance=args.disturbance,
-                        progress=progress, scratch=None if to_stdout else Path(args.out).resolve().parent)
-        if to_stdout:
-            files.write_bytes("-", fh.getvalue())
+        files.write_streamed(args.out, lambda fh, scratch: write_truth(
+            fh, motion, rate_hz=args.rate, duration=duration, model=model, disturbance=args.disturbance,
+            progress=progress, scratch=scratch))
 
 
 def simulate_and_send(args: argparse.Namespace) -> int:

@@ -24,7 +24,7 @@ from hanim_tools.mutup.limits import SourceFilter
 from hanim_tools.mutup.udp import drain, udp_socket
 from hanim_tools.recording.mcap_io import FrameRecorder, SensorRecorder
 
-__all__ = ["PartedOutput", "record_frames", "SensorCapture", "part_path"]
+__all__ = ["PartedOutput", "record_frames", "record_sensors", "SensorCapture", "part_path"]
 
 log = logging.getLogger(__name__)
 
@@ -255,3 +255,44 @@ class SensorCapture:
             self.rec.finish()
         except OSError as exc:
             self.failed = self.failed or exc
+
+
+async def record_sensors(output: str, stop: asyncio.Event, *, duration: float | None = None, **capture) -> SensorCapture:
+    """Every datagram that reaches the sensor ports into the raw recording ``output``, with its arrival
+    time, until ``stop`` is set or ``duration`` seconds have passed (``capture``: :class:`SensorCapture`'s
+    layout, ports, sensors, address and sources). A recording that cannot be written ends in one line."""
+    opened: list = []
+
+    def open_output():
+        opened.append(files.create_binary(output, "recording"))
+        return opened[0]
+
+    cap = SensorCapture(open_output, **capture)
+    try:
+        cap.start()
+        log.info("recording sensor datagrams on UDP %s:%d-%d", cap.bind, cap.base_port, cap.base_port + cap.ports - 1)
+        cap.on_failure = stop.set
+        loop = asyncio.get_running_loop()
+        start, said = loop.time(), 0
+        while not stop.is_set():
+            try:
+                async with asyncio.timeout(1.0):
+                    await stop.wait()
+            except asyncio.TimeoutError:
+                pass
+            if cap.datagrams != said:  # once a second while datagrams come
+                said = cap.datagrams
+                log.info("%d sensor datagrams recorded", said)
+            if duration and loop.time() - start >= duration:
+                break
+    finally:
+        cap.finish()
+        try:
+            for f in opened:
+                f.close()
+        except OSError as exc:
+            cap.failed = cap.failed or exc
+    if cap.failed is not None:
+        raise HanimError(f"{output}: cannot write the recording: {cap.failed.strerror or cap.failed} "
+                         f"({cap.datagrams} datagrams written; it is closed, and reads up to its last complete chunk)")
+    return cap
