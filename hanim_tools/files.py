@@ -1,8 +1,9 @@
 """The one place that turns paths into models and models into files.
 
-Readers and writers are looked up in tables (as trimesh looks up its
-exporters): :data:`READERS` by content (gzip, then X3D XML or VRML97, never
-trusting the extension), :data:`WRITERS` by the output's extension.
+Readers and writers are looked up in the scenes' registry, :data:`SCENES`
+(:mod:`hanim_tools.formats`, the one kind of table motion's uses too): readers
+by content (gzip, then X3D XML, JSON, ClassicVRML or VRML97, never trusting the
+extension), writers by the output's extension.
 :func:`read_humanoid` and :func:`write_humanoid` are what the commands call;
 :func:`read_bytes`, :func:`read_text` and :func:`write_bytes` serve every
 other path the package opens (calibrations, rigs, poses, motions, secrets).
@@ -18,6 +19,7 @@ streamed, so a small hostile ``.wrl.gz`` cannot take the memory.
 from __future__ import annotations
 
 import contextlib
+import io
 import logging
 import os
 import secrets
@@ -30,6 +32,7 @@ from typing import BinaryIO, Callable, Iterator
 
 from hanim_tools import jsonin
 from hanim_tools.errors import HanimError
+from hanim_tools.formats import Reader, Registry, Writer
 from hanim_tools.exchange.classic_writer import xml_to_classic
 from hanim_tools.exchange.inline import embed
 from hanim_tools.exchange.json_reader import json_to_xml
@@ -41,7 +44,7 @@ from hanim_tools.humanoid.extract import from_scene
 
 __all__ = [
     "read_bytes", "open_binary", "create_binary", "read_text", "decode", "read_humanoid", "read_scene", "write_bytes", "write_humanoid", "output_format",
-    "READERS", "WRITERS", "MAX_DECOMPRESSED", "bundled_model", "atomic_writer",
+    "SCENES", "MAX_DECOMPRESSED", "bundled_model", "atomic_writer",
     "display_name", "cancel_writes", "writes_cancelled", "read_config",
 ]
 
@@ -222,12 +225,11 @@ def _parse_x3dj(text: str, name: str):
     return parse_x3d(json_to_xml(text, name).decode("utf-8"), name)
 
 
-# name, content test, parser(text, name) -> Scene, humanoid(Scene) -> Humanoid
-READERS: list[tuple[str, Callable[[str], bool], Callable, Callable]] = [
-    ("x3d", lambda head: head.startswith("<"), parse_x3d, humanoid_of_x3d),
-    ("x3dj", lambda head: head.startswith("{"), _parse_x3dj, humanoid_of_x3d),
-    ("x3dv", lambda head: head.startswith("#X3D"), parse_vrml, humanoid_of_x3d),
-    ("vrml", lambda head: True, parse_vrml, from_scene),
+_SCENE_READERS = [  # read(text, name) -> Scene; finish(Scene) -> Humanoid; sniff on the text's head
+    Reader("x3d", lambda path, head: head.startswith("<"), parse_x3d, humanoid_of_x3d),
+    Reader("x3dj", lambda path, head: head.startswith("{"), _parse_x3dj, humanoid_of_x3d),
+    Reader("x3dv", lambda path, head: head.startswith("#X3D"), parse_vrml, humanoid_of_x3d),
+    Reader("vrml", lambda path, head: True, parse_vrml, from_scene),
 ]
 
 
@@ -237,11 +239,8 @@ def read_scene(path: str | Path, *, max_decompressed: int | None = None, sizes: 
     text = read_text(path, limit=max_decompressed)
     if sizes is not None:
         sizes.append(len(text))
-    head = text.lstrip("\ufeff \t\r\n")[:200]
-    for fmt, test, parse, _ in READERS:
-        if test(head):
-            return fmt, parse(text, display_name(path))
-    raise AssertionError("the last reader takes everything")  # pragma: no cover
+    reader = SCENES.reader(str(path), text.lstrip("\ufeff \t\r\n")[:200])  # the last takes everything
+    return reader.name, reader.read(text, display_name(path))
 
 
 def read_humanoid(path: str | Path, *, max_decompressed: int | None = None, inline: str = "keep"):
@@ -255,8 +254,7 @@ def read_humanoid(path: str | Path, *, max_decompressed: int | None = None, inli
         embed(graph, Path(path) if str(path) != "-" else Path.cwd() / "<stdin>", read_scene,
               max_decompressed=MAX_DECOMPRESSED if max_decompressed is None else max_decompressed,
               anywhere=inline == "embed-anywhere", used=sum(sizes))
-    finish = next(f for name, _, _, f in READERS if name == fmt)
-    h = finish(graph)
+    h = SCENES.reader_named(fmt).finish(graph)
     h.source_format = fmt
     return h
 
@@ -295,34 +293,25 @@ def _write_usd(h, path: str, *, pose=None, **_) -> bytes:
     return to_usd(h, Path(path).suffix.lower().lstrip(".") or "usda", pose=pose)
 
 
-# extension -> (format name, writer(humanoid, path, **options) -> bytes)
-WRITERS: dict[str, tuple[str, Callable]] = {
-    ".x3d": ("x3d", _write_x3d),
-    ".x3dv": ("x3dv", _write_x3dv),
-    ".x3dj": ("x3dj", _write_x3dj),
-    ".usda": ("usd", _write_usd),
-    ".usd": ("usd", _write_usd),
-    ".usdc": ("usd", _write_usd),
-}
+# The scenes' registry: readers by content (read_scene, read_humanoid), writers by extension
+# (write(humanoid, path, **options) -> bytes). Motion's is hanim_tools.recording.load.MOTION.
+SCENES = Registry("output", _SCENE_READERS, [
+    Writer("x3d", (".x3d",), _write_x3d),
+    Writer("x3dv", (".x3dv",), _write_x3dv),
+    Writer("x3dj", (".x3dj",), _write_x3dj),
+    Writer("usd", (".usda", ".usd", ".usdc"), _write_usd),
+])
 
 
 def output_format(path: str) -> str:
     """The format name ('x3d', 'usd') of an output path's extension; '-' is X3D on stdout."""
-    if path == "-":
-        return "x3d"
-    entry = WRITERS.get(Path(path).suffix.lower())
-    if entry is None:
-        known = ", ".join(sorted(WRITERS))
-        raise HanimError(f"{path}: unknown output format {Path(path).suffix or '(no extension)'!r}; "
-                         f"expected one of {known}")
-    return entry[0]
+    return "x3d" if path == "-" else SCENES.writer(path).name
 
 
 def write_humanoid(h, path: str, **options) -> None:
     """Write a humanoid with the writer its extension names ('-': X3D on stdout), atomically."""
-    output_format(path)
-    _, writer = WRITERS[".x3d" if path == "-" else Path(path).suffix.lower()]
-    write_bytes(path, writer(h, path, **options))
+    writer = SCENES.writer("stdout.x3d" if path == "-" else path)
+    write_bytes(path, writer.write(h, path, **options))
 
 
 _cancelled = threading.Event()
@@ -400,6 +389,18 @@ def atomic_writer(path: str | Path) -> Iterator[BinaryIO]:
                 os.unlink(tmp)
             except OSError:
                 pass
+
+
+def write_streamed(path: str | Path, write: Callable[[BinaryIO, Path | None], None]) -> None:
+    """``write(file, scratch)`` makes the file at ``path`` ('-': standard output, held in memory until it is
+    whole), atomically; ``scratch`` is a folder beside the target for its temporary parts (None for stdout)."""
+    if str(path) == "-":
+        buf = io.BytesIO()
+        write(buf, None)
+        write_bytes("-", buf.getvalue())
+        return
+    with atomic_writer(path) as fh:
+        write(fh, Path(path).resolve().parent)
 
 
 def write_bytes(path: str | Path, data: bytes) -> None:

@@ -132,7 +132,7 @@ def test_no_function_is_over_80_lines():
 # bottom floor's modules may import each other, without a circle). Every import counts, those inside
 # functions too.
 FLOORS = {
-    "errors": 0, "quat": 0, "skeleton": 0, "scene": 0, "aio": 0, "jsonin": 0, "processes": 0,
+    "errors": 0, "quat": 0, "skeleton": 0, "scene": 0, "aio": 0, "jsonin": 0, "processes": 0, "formats": 0,
     "humanoid": 1, "marg": 1,
     "exchange": 2, "motion": 2,
     "files": 3, "mutup": 3, "export": 3,

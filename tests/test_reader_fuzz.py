@@ -18,7 +18,7 @@ from hanim_tools import files
 from hanim_tools.errors import HanimError
 from hanim_tools.exchange import vrml_reader as vrml
 from hanim_tools.exchange import x3d_writer as x3d
-from hanim_tools.files import READERS
+from hanim_tools.files import SCENES
 from hanim_tools.humanoid import extract
 from hanim_tools.humanoid.rebase import RebaseOptions, rebase
 
@@ -31,11 +31,8 @@ _TOKENS = ["USE", "DEF A", "DEF A Group { children [ USE A ] }", "[", "]", "{", 
 
 
 def _read(text: str, name: str):
-    head = text.lstrip("\ufeff \t\r\n")[:200]
-    for _, test, parse, finish in READERS:
-        if test(head):
-            return finish(parse(text, name))
-    raise AssertionError("unreachable")
+    reader = SCENES.reader(name, text.lstrip("\ufeff \t\r\n")[:200])
+    return reader.finish(reader.read(text, name))
 
 
 def mutations(text: str):

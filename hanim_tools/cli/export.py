@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import time
-from pathlib import Path
 
 from hanim_tools import files
 from hanim_tools.cli.common import (
@@ -22,11 +21,11 @@ from hanim_tools.cli.common import (
     verbosity,
 )
 from hanim_tools.errors import HanimError
-from hanim_tools.export import EXPORTERS, ExportOptions, export_clip, export_to
+from hanim_tools.export import ExportOptions, export_to
 from hanim_tools.export.skeleton import BONE_NAMES, REST_POSES
 from hanim_tools.motion.bvh_reader import UNITS
 from hanim_tools.recording.imu import AXES, ImuOptions
-from hanim_tools.recording.load import BvhOptions, RawOptions, load_clip, motion_humanoid, read_mapping
+from hanim_tools.recording.load import MOTION, BvhOptions, RawOptions, load_clip, motion_humanoid, read_mapping
 from hanim_tools.recording.raw import RAW_ESTIMATORS
 
 __all__ = ["parser", "main"]
@@ -99,8 +98,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _export(args) -> int:
-    if Path(args.output).suffix.lower() not in EXPORTERS:
-        raise HanimError(f"{args.output}: unknown motion format; expected one of {', '.join(sorted(EXPORTERS))}")
+    MOTION.writer(args.output)  # an unknown format is said before the input is read
     mapping = read_mapping(args.map)
     t0 = time.perf_counter()
     raw = RawOptions(files.read_calibration(args.calibration), args.estimator, args.reset_at, body_of(args))
@@ -123,11 +121,7 @@ def _export(args) -> int:
                                 unit=args.unit, x3d_version=args.x3d_version, mapping=mapping, rest=args.rest,
                                 names=args.names)
         bar.step("write")
-        if args.output == "-":
-            files.write_bytes("-", export_clip(clip, h, args.output, options))
-        else:
-            with files.atomic_writer(args.output) as out:
-                export_to(clip, h, args.output, out, options)
+        files.write_streamed(args.output, lambda out, _: export_to(clip, h, args.output, out, options))
     log.info("%s: %d frames (%.1f s at %g Hz) in %.2f s", args.output, clip.frames, clip.duration, clip.rate,
              time.perf_counter() - t0)
     return EXIT_OK

@@ -1,6 +1,6 @@
 """Motion out: a clip (:class:`~hanim_tools.motion.clip.Clip`) on a humanoid, to the tools people animate with.
 
-One writer module per format, chosen by the output's extension (:data:`EXPORTERS`):
+One writer module per format, chosen by the output's extension (:data:`WRITERS`):
 ``.bvh`` (:mod:`.bvh`), ``.x3d`` (:mod:`.x3d_anim`: X3D 4.0 HAnimMotion, or for 3.3 a TimeSensor
 with an OrientationInterpolator per joint), ``.usda``/``.usdc``/``.usd`` (:mod:`.usd`: a
 UsdSkel SkelAnimation of time samples) and ``.glb``/``.gltf`` (:mod:`.gltf`: a skinned mesh, its
@@ -13,22 +13,23 @@ metres (the humanoid's own scale applied), X3D and USD in the humanoid's own fra
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from hanim_tools.errors import HanimError
+from hanim_tools.formats import Registry, Writer
 from hanim_tools.humanoid.model import Humanoid
 from hanim_tools.motion.clip import Clip
-from hanim_tools.export.bvh import to_bvh, write_bvh
-from hanim_tools.export.gltf import to_gltf, write_gltf
+from hanim_tools.export.bvh import write_bvh
+from hanim_tools.export.gltf import write_gltf
 from hanim_tools.export.skeleton import skeleton_of
-from hanim_tools.export.usd import to_usd_motion, write_usd_motion
-from hanim_tools.export.x3d_anim import to_x3d_motion, write_x3d_motion
+from hanim_tools.export.usd import write_usd_motion
+from hanim_tools.export.x3d_anim import write_x3d_motion
 
-__all__ = ["EXPORTERS", "ExportOptions", "prepare", "export_clip", "export_to", "skeleton_of"]
+__all__ = ["WRITERS", "ExportOptions", "prepare", "export_clip", "export_to", "skeleton_of"]
 
 
 @dataclass
@@ -54,24 +55,23 @@ def prepare(clip: Clip, h: Humanoid, options: ExportOptions) -> Clip:
     return clip.on(names, parents, options.mapping)
 
 
-def _bvh(clip, h, path, o):
-    return to_bvh(clip, h, unit=o.unit, rest=o.rest, names=o.names)
+def _bvh(clip, h, path, out, o):
+    write_bvh(clip, h, out, unit=o.unit, rest=o.rest, names=o.names)
 
 
-def _x3d(clip, h, path, o):
+def _x3d(clip, h, path, out, o):
     _humanoid_rest(path, o)
-    return to_x3d_motion(clip, h, version=o.x3d_version, tolerance=np.radians(o.tolerance_deg),
-                         title=Path(path).name)
+    write_x3d_motion(clip, h, out, version=o.x3d_version, tolerance=np.radians(o.tolerance_deg), title=Path(path).name)
 
 
-def _usd(clip, h, path, o):
+def _usd(clip, h, path, out, o):
     _humanoid_rest(path, o)
-    return to_usd_motion(clip, h, Path(path).suffix.lower().lstrip("."), tolerance=np.radians(o.tolerance_deg))
+    write_usd_motion(clip, h, out, Path(path).suffix.lower().lstrip("."), tolerance=np.radians(o.tolerance_deg))
 
 
-def _gltf(clip, h, path, o):
-    return to_gltf(clip, h, binary=Path(path).suffix.lower() == ".glb", tolerance=np.radians(o.tolerance_deg),
-                   rest=o.rest, names=o.names)
+def _gltf(clip, h, path, out, o):
+    write_gltf(clip, h, out, binary=Path(path).suffix.lower() == ".glb", tolerance=np.radians(o.tolerance_deg),
+               rest=o.rest, names=o.names)
 
 
 def _humanoid_rest(path, o) -> None:
@@ -81,38 +81,28 @@ def _humanoid_rest(path, o) -> None:
                          "names); a T-pose rest and Unity names are for BVH and glTF")
 
 
-# extension -> writer(clip on the humanoid, humanoid, path, options) -> bytes
-EXPORTERS: dict[str, Callable] = {".bvh": _bvh, ".x3d": _x3d, ".usda": _usd, ".usdc": _usd, ".usd": _usd,
-                                  ".glb": _gltf, ".gltf": _gltf}
+# Motion's writers, by extension: write(clip on the humanoid, humanoid, path, binary stream, options). They are
+# the writers of the motion registry (hanim_tools.recording.load.MOTION, beside its readers).
+WRITERS = (
+    Writer("bvh", (".bvh",), _bvh),
+    Writer("x3d", (".x3d",), _x3d),
+    Writer("usd", (".usda", ".usdc", ".usd"), _usd),
+    Writer("gltf", (".glb", ".gltf"), _gltf),
+)
+_WRITERS = Registry("motion", [], list(WRITERS))
 
 
 def export_to(clip: Clip, h: Humanoid, path: str, out, options: ExportOptions | None = None) -> None:
     """``path``'s format for the clip on the humanoid, into the binary stream ``out`` (seekable for USD):
     BVH, X3D and glTF a block of frames at a time (an hour of motion never sits in memory as text), a USD
-    crate file with its samples streamed into it."""
+    crate file with its samples streamed into it. An unknown extension is a one-line error."""
     o = options or ExportOptions()
-    ext = Path(path).suffix.lower()
-    if ext == ".bvh":
-        write_bvh(prepare(clip, h, o), h, out, unit=o.unit, rest=o.rest, names=o.names)
-    elif ext == ".x3d":
-        _humanoid_rest(path, o)
-        write_x3d_motion(prepare(clip, h, o), h, out, version=o.x3d_version, tolerance=np.radians(o.tolerance_deg),
-                         title=Path(path).name)
-    elif ext in (".glb", ".gltf"):
-        write_gltf(prepare(clip, h, o), h, out, binary=ext == ".glb", tolerance=np.radians(o.tolerance_deg),
-                   rest=o.rest, names=o.names)
-    elif ext in (".usda", ".usdc", ".usd"):
-        _humanoid_rest(path, o)
-        write_usd_motion(prepare(clip, h, o), h, out, ext.lstrip("."), tolerance=np.radians(o.tolerance_deg))
-    else:
-        out.write(export_clip(clip, h, path, o))
+    _WRITERS.writer(path).write(prepare(clip, h, o), h, path, out, o)
 
 
 def export_clip(clip: Clip, h: Humanoid, path: str, options: ExportOptions | None = None) -> bytes:
     """The bytes of ``path``'s format for the clip on the (rebased, local layout) humanoid."""
-    options = options or ExportOptions()
-    ext = Path(path).suffix.lower()
-    if ext not in EXPORTERS:
-        raise HanimError(f"{path}: unknown motion format {ext or '(no extension)'!r}; expected one of "
-                         f"{', '.join(sorted(EXPORTERS))}")
-    return EXPORTERS[ext](prepare(clip, h, options), h, path, options)
+    buf = io.BytesIO()
+    export_to(clip, h, path, buf, options)
+    return buf.getvalue()
+

@@ -7,20 +7,21 @@ import io
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from hanim_tools import jsonin
 from hanim_tools import files
 from hanim_tools.errors import HanimError
+from hanim_tools.export import WRITERS
+from hanim_tools.formats import Reader, Registry
 from hanim_tools.marg.calibration import Calibration
 from hanim_tools.motion.bvh_reader import looks_like_bvh, parse_bvh
 from hanim_tools.motion.clip import Clip
 from hanim_tools.motion.proportions import BodyDescription
 from hanim_tools.recording.mcap_io import clip_of, kind_of, read
 
-__all__ = ["load_clip", "motion_humanoid", "MOTION_FORMATS", "MotionFormat", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
+__all__ = ["load_clip", "motion_humanoid", "MOTION", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
            "read_mapping"]
 
 log = logging.getLogger(__name__)
@@ -80,16 +81,6 @@ def read_bvh(path: str):
     return parse_bvh(files.read_text(path, "motion"), files.display_name(path))
 
 
-@dataclass(frozen=True)
-class MotionFormat:
-    """A motion file format the commands read: its ``name``, ``sniff(path, head)`` whether a file is one (by
-    its content: never by its extension), and ``read(path, request)`` the clip of it."""
-
-    name: str
-    sniff: Callable[[str, bytes], bool]
-    read: Callable[[str, "_Request"], Clip]
-
-
 @dataclass
 class _Request:
     performer: str | None
@@ -139,25 +130,26 @@ def _read_raw_stream(path: str, r: _Request) -> Clip:
     try:
         return _raw(path, r.raw)
     except NoSamples:
-        raise HanimError(f"{path}: not a motion file this project reads ({', '.join(f.name for f in MOTION_FORMATS)})"
+        raise HanimError(f"{path}: not a motion file this project reads ({', '.join(r.name for r in MOTION.readers)})"
                          ) from None
 
 
-# The one table of motion formats read, in the order they are tried (a raw MARG byte stream has no
-# signature: it is last). Writers are hanim_tools.export.EXPORTERS, by extension; scenes are files.READERS.
-MOTION_FORMATS: tuple[MotionFormat, ...] = (
-    MotionFormat("x-io IMU log folder", _is_imu_folder, _read_imu),
-    MotionFormat("BVH", lambda path, head: looks_like_bvh(head), lambda path, r: _bvh(path, r.onto, r.bvh)),
-    MotionFormat("generic IMU CSV", _is_imu_csv, _read_imu),
-    MotionFormat("MCAP recording", lambda path, head: head[:8] == MCAP_MAGIC, _read_mcap),
-    MotionFormat("hanim-sim ground truth (.npz)", lambda path, head: head[:2] == b"PK", _read_truth),
-    MotionFormat("raw MARG byte stream", lambda path, head: True, _read_raw_stream),
-)
+# The motion registry (hanim_tools.formats, the one kind of table the scenes' files.SCENES is too): readers
+# by content, read(path, request) -> Clip, in the order they are tried (a raw MARG byte stream has no
+# signature: it is last); writers by extension, hanim_tools.export's.
+MOTION = Registry("motion", [
+    Reader("x-io IMU log folder", _is_imu_folder, _read_imu),
+    Reader("BVH", lambda path, head: looks_like_bvh(head), lambda path, r: _bvh(path, r.onto, r.bvh)),
+    Reader("generic IMU CSV", _is_imu_csv, _read_imu),
+    Reader("MCAP recording", lambda path, head: head[:8] == MCAP_MAGIC, _read_mcap),
+    Reader("hanim-sim ground truth (.npz)", lambda path, head: head[:2] == b"PK", _read_truth),
+    Reader("raw MARG byte stream", lambda path, head: True, _read_raw_stream),
+], list(WRITERS))
 
 
 def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = False,
               raw: RawOptions | None = None, onto=None, bvh: BvhOptions | None = None, imu=None) -> Clip:
-    """A motion file as a clip, its format (:data:`MOTION_FORMATS`) told by its content, never its extension:
+    """A motion file as a clip, its format (:data:`MOTION`'s readers) told by its content, never its extension:
     a frame recording (of one performer: ``performer``, default the first; its frames before the first full
     reset left out unless ``uncalibrated``), a raw sensor recording (fused and solved as ``raw`` says),
     captured motion (BVH, retargeted onto the humanoid ``onto``: a rebased humanoid in the local layout,
@@ -168,10 +160,7 @@ def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = F
     if not Path(path).is_dir():
         with files.open_binary(path, "recording") as f:
             head = f.read(256)
-    for fmt in MOTION_FORMATS:
-        if fmt.sniff(path, head):
-            return fmt.read(path, request)
-    raise HanimError(f"{path}: not a motion file")  # the raw stream takes anything: not reached
+    return MOTION.reader(path, head).read(path, request)  # the raw stream takes anything
 
 
 def _imu_from(raw: RawOptions):
