@@ -1,5 +1,6 @@
 """The server's sans-I/O data path, driven with a fake clock: grouping per instant, coalescing,
-heartbeats, stale and invalid sensors. No sockets, no sleeps."""
+heartbeats, stale and invalid sensors. No sockets, no sleeps. (The hub gives instants; the performer
+encodes them, tested through the core.)"""
 
 from __future__ import annotations
 
@@ -37,15 +38,15 @@ def test_one_frame_per_instant_as_soon_as_every_sensor_reported(rec):
         assert len(got) == 1
         out += got
         t += 0.01
-    frames = [D.decode_frame(f) for f in out]
+    frames = out
     assert [f.seq for f in frames] == [0, 1, 2, 3, 4] and [f.counter for f in frames] == [0, 1, 2, 3, 4]
-    assert all((f.status == 0).all() for f in frames)
+    assert all((f.bits == 0).all() for f in frames)
 
 
 def test_two_instants_in_one_batch_give_two_frames_in_order(rec):
     hub = hub_for(rec)
     got = hub.add(samples(rec, 0) + samples(rec, 1), 1.0, 0)
-    assert [D.decode_frame(f).counter for f in got] == [0, 1]
+    assert [f.counter for f in got] == [0, 1]
 
 
 def test_a_missing_sensor_is_waited_for_only_the_coalescing_time_then_goes_stale(rec):
@@ -60,7 +61,7 @@ def test_a_missing_sensor_is_waited_for_only_the_coalescing_time_then_goes_stale
             assert hub.tick(deadline - 1e-4, 0) == []  # not yet
             frames += hub.tick(deadline, 0)
         t += 0.01
-    status = [D.decode_frame(f).status for f in frames]
+    status = [f.bits for f in frames]
     assert status[0][4] == 0 and status[-1][4] & D.STATUS_STALE and status[-1][3] == 0
     assert SensorChange(4, "stale") in hub.take_events()
     # Once stale, the silent sensor is no longer waited for: frames go out at once.
@@ -73,9 +74,9 @@ def test_heartbeats_while_every_sensor_is_silent(rec):
     assert hub.next_deadline() == pytest.approx(0.1)
     assert hub.tick(0.05, 0) == []
     beats = hub.tick(0.1, 123) + hub.tick(0.2, 456) + hub.tick(0.31, 789)
-    frames = [D.decode_frame(f) for f in beats]
+    frames = beats
     assert [f.timestamp_us for f in frames] == [123, 456, 789]
-    assert frames[-1].status.tolist() == [D.STATUS_STALE] * 15
+    assert frames[-1].bits.tolist() == [D.STATUS_STALE] * 15
 
 
 def test_a_degenerate_sample_is_flagged_and_never_reaches_a_frame_as_nan(rec):
@@ -83,19 +84,18 @@ def test_a_degenerate_sample_is_flagged_and_never_reaches_a_frame_as_nan(rec):
     hub.add(samples(rec, 0), 0.0, 0)
     bad = samples(rec, 1)
     bad[6] = Sample(6, 1, (2048,) * 9)  # zero gyro, acceleration and field on nominal calibration
-    (frame,) = hub.add(bad, 0.01, 0)
-    f = D.decode_frame(frame)
-    assert f.status[6] & D.STATUS_INVALID and np.isfinite(f.quats).all()
+    (f,) = hub.add(bad, 0.01, 0)
+    assert f.bits[6] & D.STATUS_INVALID and np.isfinite(f.quats).all()
     assert SensorChange(6, "invalid") in hub.take_events()
-    (frame,) = hub.add(samples(rec, 2), 0.02, 0)
-    assert D.decode_frame(frame).status[6] == 0
+    (f,) = hub.add(samples(rec, 2), 0.02, 0)
+    assert f.bits[6] == 0
 
 
 def test_sensor_numbers_beyond_the_skeleton_are_ignored_and_counted(rec):
     hub = Hub(SensorBank(rec.calibration, 100.0, n_sensors=4), HubConfig(n_sensors=4))
     got = hub.add(samples(rec, 0, range(6)), 0.0, 0)
     assert len(got) == 1 and hub.ignored == 2
-    assert len(D.decode_frame(got[0], n_sensors=4).quats) == 4
+    assert got[0].quats.shape == (4, 4) and got[0].bits.shape == (4,)
 
 
 def test_stragglers_of_a_sent_instant_ride_with_the_next_frame(rec):
@@ -110,8 +110,7 @@ def test_stragglers_of_a_sent_instant_ride_with_the_next_frame(rec):
     assert hub.add(parts[10:], 0.013, 0) == []  # the stragglers: no frame of their own
     assert hub.stragglers == 5
     (second,) = hub.add(samples(rec, 2), 0.02, 0)
-    f1, f2 = D.decode_frame(first), D.decode_frame(second)
-    assert (f1.counter, f2.counter) == (1, 2) and hub.frames == 3
+    assert (first.counter, second.counter) == (1, 2) and hub.frames == 3
 
 
 def test_a_restarted_sensor_counter_is_not_taken_for_stragglers(rec):

@@ -38,7 +38,7 @@ class SensorBank:
         self.rejected = np.zeros(n_sensors, dtype=np.int64)  # degenerate samples kept out of the filter
         self.resets = np.zeros(n_sensors, dtype=np.int64)  # estimates gone bad and reset
         self.invalid = np.zeros(n_sensors, dtype=bool)  # the sensor's last sample was not taken
-        self.rate = np.full(n_sensors, np.nan)  # each sensor's last angular speed (rad/s), for the body's stance
+        self.angular_speed = np.full(n_sensors, np.nan)  # each sensor's last angular speed (rad/s), for the body's stance
         self.acc = np.full((n_sensors, 3), np.nan)  # ... and its last specific force (m/s², sensor frame)
         cal = [self.calibration[j] for j in range(n_sensors)]
         # Stacked calibration for vectorized unit conversion: value = (c - bias) @ M^T.
@@ -69,7 +69,7 @@ class SensorBank:
         if sensors.size and (sensors.min() < 0 or sensors.max() >= self.n):
             raise ValueError(f"sensor numbers must be 0..{self.n - 1}")
         u = self.units(sensors, np.asarray(counts, dtype=float).reshape(-1, 9))
-        self.rate[sensors] = np.linalg.norm(u[:, 0:3], axis=1)
+        self.angular_speed[sensors] = np.linalg.norm(u[:, 0:3], axis=1)
         self.acc[sensors] = u[:, 3:6]
         q = self.filter.step(u[:, 0:3], u[:, 3:6], u[:, 6:9], sensors)
         ok = self.filter.last_valid

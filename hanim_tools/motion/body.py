@@ -391,7 +391,7 @@ class Body:
         return quat.from_axis_angle(_Y, np.arctan2(f[0], f[2]))
 
     def solve(self, sensors: np.ndarray, present: np.ndarray | None = None, dt: float | None = None,
-              gyr: np.ndarray | None = None, force: np.ndarray | None = None) -> Pose:
+              angular_speed: np.ndarray | None = None, force: np.ndarray | None = None) -> Pose:
         """The pose of one frame: the sensors' orientations (n, 4) (sensor-to-earth, ENU), which joints
         have a sensor (n,); optionally each sensor's angular speed (n,) and specific force in the earth
         frame (n, 3), m/s² (NaN where unknown), for the root's stance and flight."""
@@ -405,7 +405,7 @@ class Body:
             if dt > 0:  # a new instant (a heartbeat of the same one moves nothing)
                 mag = None if force is None else np.linalg.norm(np.asarray(force, dtype=float), axis=1)
                 up = None if force is None or not np.isfinite(force[0]).all() else float(force[0][2])
-                root = self.tracker.update(w, dt, gyr, mag, up)
+                root = self.tracker.update(w, dt, angular_speed, mag, up)
             contact = self.tracker.contact
         if self.filter.active and dt > 0:
             w, root = self.filter.update(w, root, dt)

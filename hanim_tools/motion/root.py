@@ -89,7 +89,7 @@ class _FrameState:
     """One frame's feet, root-relative (:meth:`RootTracker._frame`)."""
 
     dt: float
-    gyr: np.ndarray | None
+    angular_speed: np.ndarray | None
     contacts: list  # (k, 3) each foot's contact points
     lowest: list  # each foot's lowest point's index
     low: list  # each foot's lowest point (3,)
@@ -135,14 +135,14 @@ class RootTracker:
     def contact(self) -> list[bool]:
         return [f.stance for f in self._feet]
 
-    def update(self, world: np.ndarray, dt: float | None = None, gyr: np.ndarray | None = None,
+    def update(self, world: np.ndarray, dt: float | None = None, angular_speed: np.ndarray | None = None,
                force: np.ndarray | None = None, pelvis_up: float | None = None) -> np.ndarray:
-        """The root's place after one frame: segment world orientations (J, 4) (X3D frame); ``gyr``
+        """The root's place after one frame: segment world orientations (J, 4) (X3D frame); ``angular_speed``
         (J,): each segment's sensor's angular speed (rad/s) where known (NaN where not), else from
         the orientations; ``force`` (J,): the magnitude of each sensor's specific force (m/s², NaN
         where unknown); ``pelvis_up``: the root sensor's specific force along the vertical (m/s²)."""
         dt = 1.0 / self.rate if dt is None or dt <= 0 else dt
-        fr = self._frame(world, dt, gyr, force)
+        fr = self._frame(world, dt, angular_speed, force)
         # the pelvis's vertical acceleration over the frame (the mean of its two ends' specific force, less g)
         lift = None if pelvis_up is None else 0.5 * (pelvis_up + (pelvis_up if self._up is None else self._up)) - GRAVITY
         standing, handed = self._lifts(fr)
@@ -153,7 +153,7 @@ class RootTracker:
         self._remember(fr, root, standing, lift, pelvis_up)
         return root
 
-    def _frame(self, world: np.ndarray, dt: float, gyr, force) -> _FrameState:
+    def _frame(self, world: np.ndarray, dt: float, angular_speed, force) -> _FrameState:
         """What one frame's feet are doing, root-relative: their contact points, heights, turning, force."""
         o = self.options
         rel = fk_positions(self.parents, self.offsets, world)
@@ -163,13 +163,13 @@ class RootTracker:
         low = [c[i] for c, i in zip(contacts, lowest)]
         heights = np.array([p[1] for p in low])
         floor = heights.min() if len(heights) else 0.0
-        rates = self._rates(world, dt, gyr)
+        rates = self._rates(world, dt, angular_speed)
         w = np.array([rates[f.ankle] for f in self._feet])
         a = np.array([0.0 if force is None or np.isnan(force[f.ankle]) else abs(force[f.ankle] - GRAVITY)
                       for f in self._feet])
         pelvis_force = None if force is None or np.isnan(force[0]) else float(force[0])
         falling = o.rolling and pelvis_force is not None and pelvis_force < o.free_fall
-        return _FrameState(dt, gyr, contacts, lowest, low, heights, floor, w, a, heights - floor > o.lift,
+        return _FrameState(dt, angular_speed, contacts, lowest, low, heights, floor, w, a, heights - floor > o.lift,
                            pelvis_force, falling)
 
     def _lifts(self, fr: _FrameState) -> tuple[list[int], int]:
@@ -216,8 +216,8 @@ class RootTracker:
         # the one that moves: the one that turns and accelerates more, as its sensor says; without a sensor on
         # either (inferred feet, level) the one clearly higher, else the one that has stood longer (in a walk
         # the trailing foot leaves, the one that landed last stays)
-        gyr, w, a, heights = fr.gyr, fr.w, fr.a, fr.heights
-        sensed = gyr is not None and not np.isnan(gyr[feet[k].ankle]) and not np.isnan(gyr[feet[j].ankle])
+        speed, w, a, heights = fr.angular_speed, fr.w, fr.a, fr.heights
+        sensed = speed is not None and not np.isnan(speed[feet[k].ankle]) and not np.isnan(speed[feet[j].ankle])
         if sensed and abs((w[k] + a[k]) - (w[j] + a[j])) > 1e-3:
             m = k if w[k] + a[k] > w[j] + a[j] else j
         elif abs(heights[k] - heights[j]) > 0.01:
@@ -330,16 +330,16 @@ class RootTracker:
         self._standing_set = now_standing
         self.root = root
 
-    def _rates(self, world: np.ndarray, dt: float, gyr: np.ndarray | None) -> np.ndarray:
+    def _rates(self, world: np.ndarray, dt: float, angular_speed: np.ndarray | None) -> np.ndarray:
         """Each segment's angular speed: the sensor's where known, else from the change of its orientation."""
         if self._prev_world is None:
             est = np.zeros(len(world))
         else:
             est = quat.angle_between(world, self._prev_world) / dt
         self._prev_world = world.copy()
-        if gyr is None:
+        if angular_speed is None:
             return est
-        return np.where(np.isnan(gyr), est, gyr)
+        return np.where(np.isnan(angular_speed), est, angular_speed)
 
     def _takeoff_velocity(self, dt: float) -> np.ndarray:
         """The root's velocity at take-off: horizontal as the last frames had it, vertical from a parabola

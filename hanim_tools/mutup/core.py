@@ -227,10 +227,7 @@ class ServerCore:
             # 60-92 frames/s and his median latency to 0.7-0.96 s
             self.stats.flooded_sensor_datagrams += 1
             return []
-        samples = p.decoders[port_index].feed(data)
-        if not samples:
-            return []
-        return self._hub_frames(p, p.hub.add(samples, now, now_us))
+        return self._hub_frames(p, p.take_datagram(port_index, data, now, now_us))
 
     def frames(self, pid: int, frames: list[bytes], now: float, *, renumber: bool = False) -> list:
         """Frames made elsewhere (encoded data datagrams: trackers, a replay, an edge), sent as performer
@@ -385,7 +382,7 @@ class ServerCore:
             self.links.behind = late
         for p in self.performers:
             if p.sensors and now >= p.hub.next_deadline():
-                out += self._hub_frames(p, p.hub.tick(now, now_us))
+                out += self._hub_frames(p, p.tick(now, now_us))
             if p.resets.pending and now >= p.resets.next_poll:
                 quats, live = self.latest(p.pid, now)
                 out += self._reset_actions(p, p.resets.poll(now, quats, live), now)

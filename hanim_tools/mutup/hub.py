@@ -1,12 +1,13 @@
-"""The server's data path, sans-I/O: sensor samples and the time in; frames, sensor events, deadlines out.
+"""A suit's samples grouped by instant, sans-I/O: decoded samples and the time in; instants, sensor
+events, deadlines out.
 
 The hub is the thesis's "shared array": the latest orientation and status
-of every sensor, encoded once per sample instant and handed to the I/O layer
-to send to every streaming client. It groups the samples of one instant
-(the per-sensor datagrams of one sample counter) into one frame, sent as soon
-as every sensor heard from lately has reported, or :attr:`HubConfig.coalesce`
-after the first; while sensors are silent it still sends a frame every
-:attr:`HubConfig.heartbeat`, so clients see them go stale. Nothing here
+of every sensor, handed out once per sample instant (an :class:`Instant`) to
+the performer, which solves the body and encodes the frame. It groups the
+samples of one instant (the per-sensor datagrams of one sample counter), out
+as soon as every sensor heard from lately has reported, or
+:attr:`HubConfig.coalesce` after the first; while sensors are silent it still
+gives an instant every :attr:`HubConfig.heartbeat`, so clients see them go stale. Nothing here
 touches a socket or reads a clock: the caller passes ``now`` (monotonic
 seconds) and ``now_us`` (wall-clock microseconds, the frame's timestamp).
 """
@@ -14,6 +15,7 @@ seconds) and ``now_us`` (wall-clock microseconds, the frame's timestamp).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -33,7 +35,6 @@ class HubConfig:
     stale_after: float = ServerConfig.stale_after  # seconds without a sample before a sensor is stale
     coalesce: float = ServerConfig.coalesce  # longest wait, after an instant's first sample, for the rest
     heartbeat: float = ServerConfig.heartbeat  # a frame at least this often, samples or not
-    performer: int = 0  # carried in every frame (byte 5)
 
 
 @dataclass(frozen=True)
@@ -44,15 +45,27 @@ class SensorChange:
     state: str
 
 
-class Hub:
-    """Samples in, encoded frames out. ``add()`` and ``tick()`` return the datagrams to send now."""
+class Instant(NamedTuple):
+    """One sample instant of a suit, as its frame will carry it: the frame's sequence number, the sensors'
+    sample counter, when its first sample arrived (µs), each sensor's orientation (n, 4) and status bits
+    (n,), and, for the body's stance, each sensor's angular speed (n,, rad/s) and specific force (n, 3,
+    m/s², sensor frame), NaN where none has come yet. Copies: the hub goes on."""
 
-    def __init__(self, bank: SensorBank, config: HubConfig | None = None, encode=None) -> None:
-        """``encode(seq, counter, timestamp_us, quats, status bits) -> bytes`` makes each frame (default:
-        the sensors' orientations alone; the server's core adds the body's pose)."""
+    seq: int
+    counter: int
+    timestamp_us: int
+    quats: np.ndarray
+    bits: np.ndarray
+    angular_speed: np.ndarray
+    acc: np.ndarray
+
+
+class Hub:
+    """Samples in, instants out: ``add()`` and ``tick()`` return the instants due now, which the
+    performer (:class:`~.performer.Performer`) solves and encodes as frames."""
+
+    def __init__(self, bank: SensorBank, config: HubConfig | None = None) -> None:
         self.cfg = config or HubConfig(n_sensors=bank.n)
-        self.encode = encode or (lambda seq, counter, us, quats, bits: D.encode_frame(
-            seq, counter, us, quats, bits, performer=self.cfg.performer))
         n = self.cfg.n_sensors
         if bank.n != n:
             raise ValueError(f"the bank has {bank.n} sensors, the hub {n}")
@@ -78,8 +91,8 @@ class Hub:
         self._events: list[SensorChange] = []
 
     # -- in ------------------------------------------------------------------
-    def add(self, samples: list[Sample], now: float, now_us: int) -> list[bytes]:
-        """Take decoded samples; the frames to send now (when every active sensor has reported)."""
+    def add(self, samples: list[Sample], now: float, now_us: int) -> list[Instant]:
+        """Take decoded samples; the instants to send now (when every active sensor has reported)."""
         n = self.cfg.n_sensors
         fresh = [s for s in samples if s.sensor < n]
         self.ignored += len(samples) - len(fresh)
@@ -110,8 +123,8 @@ class Hub:
             return self._pending_since + self.cfg.coalesce
         return self._last_frame + self.cfg.heartbeat
 
-    def tick(self, now: float, now_us: int) -> list[bytes]:
-        """The frames due at ``now``: a pending instant past its coalescing time, or a heartbeat."""
+    def tick(self, now: float, now_us: int) -> list[Instant]:
+        """The instants due at ``now``: a pending one past its coalescing time, or a heartbeat."""
         if self._pending:
             if now >= self._pending_since + self.cfg.coalesce:
                 return self._flush(now)
@@ -138,8 +151,8 @@ class Hub:
     def stale(self, now: float) -> list[int]:
         return [int(k) for k in np.flatnonzero(self.status_bits(now) & (D.STATUS_STALE | D.STATUS_NOT_SEEN))]
 
-    def _flush(self, now: float) -> list[bytes]:
-        """The pending samples as frames: one per sample instant (sample counter), in order.
+    def _flush(self, now: float) -> list[Instant]:
+        """The pending samples as instants: one per sample counter, in order.
 
         Adapters may deliver several samples of a sensor in one datagram (two in
         the thesis's setup), so a batch can span instants; each instant gets its
@@ -167,14 +180,16 @@ class Hub:
         if advance:
             self.counter = samples[-1].counter
 
-    def _frame(self, now: float) -> bytes:
+    def _frame(self, now: float) -> Instant:
         self._last_frame = now
         bits = self.status_bits(now)
         self._note_states(bits)
-        frame = self.encode(self.seq, self.counter, self._pending_us, self.quats, bits)
+        bank = self.bank
+        instant = Instant(self.seq, self.counter, self._pending_us, self.quats.copy(), bits,
+                          bank.angular_speed.copy(), bank.acc.copy())
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         self.frames += 1
-        return frame
+        return instant
 
     def _note_states(self, bits: np.ndarray) -> None:
         for k, b in enumerate(bits.tolist()):

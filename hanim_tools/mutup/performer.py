@@ -20,7 +20,7 @@ from hanim_tools.motion.proportions import ANDY_HEIGHT, SEGMENTS, BodyDescriptio
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup.config import PerformerSpec, ServerConfig
-from hanim_tools.mutup.hub import Hub, HubConfig
+from hanim_tools.mutup.hub import Hub, HubConfig, Instant
 from hanim_tools.mutup.limits import TokenBucket
 from hanim_tools.mutup.resets import ResetScheduler
 from hanim_tools.skeleton import ANDY15_NAMES, ANDY15_PARENTS
@@ -42,8 +42,7 @@ class Performer:
         # Without sensor ports the bank estimates nothing; the welcome names the source's estimator.
         self.bank = SensorBank(cal, cfg.rate_hz, estimator=cfg.estimator if self.sensors else "quest",
                                n_sensors=cfg.n_sensors)
-        self.hub = Hub(self.bank, HubConfig(cfg.n_sensors, cfg.stale_after, cfg.coalesce, cfg.heartbeat,
-                                            performer=pid), encode=self._encode_hub)
+        self.hub = Hub(self.bank, HubConfig(cfg.n_sensors, cfg.stale_after, cfg.coalesce, cfg.heartbeat))
         self.description = spec.body or cfg.body or BodyDescription()
         andy = tuple(cfg.names) == ANDY15_NAMES and tuple(cfg.parents) == ANDY15_PARENTS
         offsets = self.description.offsets() if andy and cfg.root_motion else None
@@ -108,8 +107,22 @@ class Performer:
             steps = 1
         return steps / self.rate_hz
 
+    # -- its sensors: datagrams in, frames out (decoded, grouped by instant in the hub, solved, encoded) -----
+    def take_datagram(self, port_index: int, data: bytes, now: float, now_us: int) -> list[bytes]:
+        """A datagram of sensor port ``port_index`` of this performer's suit: the frames it completes."""
+        samples = self.decoders[port_index].feed(data)
+        return [self._solved(i) for i in self.hub.add(samples, now, now_us)] if samples else []
+
+    def tick(self, now: float, now_us: int) -> list[bytes]:
+        """The frames due at ``now`` (an instant past its coalescing time, a heartbeat)."""
+        return [self._solved(i) for i in self.hub.tick(now, now_us)]
+
+    def _solved(self, i: Instant) -> bytes:
+        force = quat.rotate(i.quats, i.acc)  # each sensor's specific force in the earth frame (NaN: none yet)
+        return self.pose_frame(i.seq, i.counter, i.timestamp_us, i.quats, i.bits, i.angular_speed, force)
+
     def pose_frame(self, seq: int, counter: int, us: int, quats: np.ndarray, bits: np.ndarray,
-                   rate=None, force=None) -> bytes:
+                   angular_speed=None, force=None) -> bytes:
         """A frame of this performer with its body's pose, solved from the sensors' orientations."""
         # A sensor is there while it is heard: one stale for a second (LOST_AFTER) is taken as gone, and its
         # joint follows the body's rules again. One stray datagram to an unworn sensor's port made that
@@ -120,7 +133,7 @@ class Performer:
         self._stale_run = np.where(stale, self._stale_run + 1, 0)
         present = ((bits & D.STATUS_NOT_SEEN) == 0) & (self._stale_run < LOST_AFTER * self.rate_hz)
         dt = self._dt(counter)
-        pose = self.body.solve(quats, present, dt, rate, force)
+        pose = self.body.solve(quats, present, dt, angular_speed, force)
         bits = bits.copy()
         bits[pose.inferred] |= D.STATUS_INFERRED
         for k, on in zip(self.body.ankles, pose.contact):
@@ -128,10 +141,6 @@ class Performer:
                 bits[k] |= D.STATUS_CONTACT
         return D.encode_frame(seq, counter, us, quats, bits, performer=self.pid, local=pose.local, root=pose.root,
                               calibrated=pose.calibrated)
-
-    def _encode_hub(self, seq: int, counter: int, us: int, quats: np.ndarray, bits: np.ndarray) -> bytes:
-        force = quat.rotate(quats, self.bank.acc)  # each sensor's specific force in the earth frame (NaN: none yet)
-        return self.pose_frame(seq, counter, us, quats, bits, self.bank.rate, force)
 
     def take_orientations(self, quats: np.ndarray, status: np.ndarray, counter: int, us: int,
                           now: float) -> bytes:
