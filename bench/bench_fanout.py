@@ -28,7 +28,6 @@ import argparse
 import gc
 import json
 import os
-import resource
 import select
 import socket
 import struct
@@ -46,6 +45,7 @@ from hanim_tools.processes import stop_processes  # noqa: E402
 from hanim_tools.mutup import datagrams as D  # noqa: E402
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P  # noqa: E402
+from hanim_tools.adapters.serving import raise_file_limit  # noqa: E402
 
 BIN = Path(sys.executable).parent
 WARMUP = 2.0  # seconds of receiving, once every client is connected, before measuring
@@ -276,8 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sensor-port", type=int, default=18000)
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 65536), hard))
+    raise_file_limit(65536)
     import tempfile
 
     load = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(args.load)]

@@ -47,6 +47,7 @@ from hanim_tools.mutup import protocol as P  # noqa: E402
 from hanim_tools.mutup.core import SendControl, SendDatagram  # noqa: E402
 from hanim_tools.mutup.server import MutupServer, ServerConfig  # noqa: E402
 from hanim_tools.mutup.sources import MargSensors  # noqa: E402
+from hanim_tools.adapters.serving import raise_file_limit  # noqa: E402
 
 BIN = Path(sys.executable).parent
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
@@ -211,8 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sensor-port", type=int, default=18100)
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    raise_file_limit(65536)
     rows = []
     for n in args.clients:
         out = subprocess.run([sys.executable, __file__, "--one", str(n), str(args.seconds), str(args.port),

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -35,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._report import machine, write_section  # noqa: E402
 from bench.bench_fanout import WARMUP, cpu_seconds  # noqa: E402
 from hanim_tools.processes import stop_processes  # noqa: E402
+from hanim_tools.adapters.serving import raise_file_limit  # noqa: E402
 
 BIN = Path(sys.executable).parent
 FANOUT = Path(__file__).resolve().parent / "bench_fanout.py"
@@ -123,8 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--base-port", type=int, default=21000)
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 65536), hard))
+    raise_file_limit(65536)
     with tempfile.TemporaryDirectory() as tmp:
         r = run(args.edges, args.clients, args.seconds, Path(tmp), args.base_port)
     print(json.dumps(r), flush=True)

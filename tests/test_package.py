@@ -128,18 +128,32 @@ def test_no_function_is_over_80_lines():
     assert long == {}
 
 
-# The seven floors of docs/architecture.md: a package imports only packages on floors below its own (the
-# bottom floor's modules may import each other, without a circle). Every import counts, those inside
-# functions too.
-FLOORS = {
-    "errors": 0, "quat": 0, "skeleton": 0, "scene": 0, "aio": 0, "jsonin": 0, "processes": 0, "formats": 0,
-    "humanoid": 1, "marg": 1,
-    "exchange": 2, "motion": 2,
-    "files": 3, "mutup": 3, "export": 3,
-    "recording": 4, "stream": 4,
-    "adapters": 5, "viewer": 5,
-    "cli": 6, "__main__": 7, "__init__": 7,  # the entry points, above every floor
-}
+# The seven floors, read from docs/architecture.md's drawing (so the page and the code cannot part): a package
+# imports only packages on floors below its own (the bottom floor's modules may import each other, without
+# a circle). Every import counts, those inside functions too.
+def _floors_of_the_page() -> dict[str, int]:
+    import re
+
+    pkg = ROOT / "hanim_tools"
+    floors: dict[str, int] = {}
+    for line in (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8").splitlines():
+        m = re.match(r"\s*floor (\d)\s+(.*)", line)
+        if not m:
+            continue
+        for token in m.group(2).split():  # the names, up to the words that say what the floor holds
+            name = token.rstrip("/").removesuffix(".py")
+            if not ((pkg / name).is_dir() or (pkg / f"{name}.py").is_file()):
+                break
+            floors[name] = int(m.group(1))
+    return floors
+
+
+FLOORS = {**_floors_of_the_page(), "__main__": 7, "__init__": 7}  # the entry points, above every floor
+
+
+def test_the_page_draws_seven_floors():
+    assert sorted(set(FLOORS.values()) - {7}) == list(range(7))
+    assert {"cli", "adapters", "recording", "files", "motion", "humanoid", "errors", "formats"} <= set(FLOORS)
 
 
 def _imports(path):

@@ -134,7 +134,7 @@ class _StageBuilder:
     bound to the joints, the materials, and what USD could not carry (said once at the end)."""
 
     def __init__(self, h: Humanoid) -> None:
-        # usd-core (pxr) takes 0.3 s or more to import: only what writes USD pays for it.
+        # usd-core (pxr) takes 0.13 s to import (AMD EPYC, warm cache): only what writes USD pays for it.
         from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
         self.px = SimpleNamespace(Gf=Gf, Sdf=Sdf, Usd=Usd, UsdGeom=UsdGeom, UsdShade=UsdShade, UsdSkel=UsdSkel,

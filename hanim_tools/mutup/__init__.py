@@ -1,5 +1,10 @@
 """MUTUP, multicasting using TCP and UDP: the thesis's server-to-many-clients transport.
 
-``protocol`` (the control link), ``datagrams`` (the UDP datagrams) and ``hub`` (the
-server's data path) are sans-I/O; ``server`` and ``client`` are their asyncio layers.
+Sans-I/O: ``core`` (every decision of the server: the time and what arrived in, ``actions`` out) with
+what it owns, ``links`` (the clients' links), ``performer`` (a performer's suit, hub and body), ``hub``
+(a suit's samples by instant), ``resets``, ``limits`` (the rates and allowed sources) and ``config``;
+``protocol`` (the control link's state machines, with ``framing`` and ``events``) and ``datagrams``
+(the UDP datagrams); ``offline`` (the core run without sockets). Asyncio and sockets: ``server`` (the
+core's shell), ``sources`` (what feeds it), ``fanout`` (frames to many addresses), ``udp`` (sockets and
+their bounded drain) and ``client`` (a client, and the protocol every client of frames keeps).
 """
