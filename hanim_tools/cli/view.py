@@ -17,8 +17,7 @@ from hanim_tools.cli.common import (
 )
 from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
-from hanim_tools.recording.imu import is_imu_log
-from hanim_tools.recording.load import RawOptions, load_clip, motion_humanoid
+from hanim_tools.recording.load import RawOptions, is_motion, load_clip, motion_humanoid
 from hanim_tools.viewer.playback import Playback
 from hanim_tools.viewer.server import ViewerServer, load_model
 
@@ -40,9 +39,6 @@ async def start_viewer(model_path: str | None, mode: str, args, on_message=None,
                          f"{exc.strerror or exc}") from exc
     print(f"viewer: {viewer.url}", flush=True)
     return viewer
-
-
-MOTION_FILES = (".mcap", ".npz", ".bvh", ".csv", ".raw")
 
 
 def _onto(humanoid: str | None, path: str):
@@ -75,12 +71,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 async def _view(args) -> int:
-    if args.file and (Path(args.file).suffix.lower() in MOTION_FILES or is_imu_log(args.file)):
+    if args.file and is_motion(args.file):
         # A recording: the page shows the humanoid at once; the server reads the motion meanwhile and plays it
         # to the page, which drives the timeline.
         path = args.file
-        if not is_imu_log(path):
-            files.open_binary(path, "recording").close()  # one line now if it cannot be read at all
         viewer = await start_viewer(args.humanoid, "playback", args, title=Path(path).stem)
         playback = Playback(viewer)
         raw = RawOptions(files.read_calibration(args.calibration), reset_at=args.reset_at)

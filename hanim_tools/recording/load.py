@@ -21,7 +21,7 @@ from hanim_tools.motion.clip import Clip
 from hanim_tools.motion.proportions import BodyDescription
 from hanim_tools.recording.mcap_io import clip_of, kind_of, read
 
-__all__ = ["load_clip", "motion_humanoid", "MOTION", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
+__all__ = ["load_clip", "is_motion", "motion_humanoid", "MOTION", "load_motion", "captured_motion", "MCAP_MAGIC", "RawOptions", "BvhOptions", "read_bvh",
            "read_mapping"]
 
 log = logging.getLogger(__name__)
@@ -145,6 +145,20 @@ MOTION = Registry("motion", [
     Reader("hanim-sim ground truth (.npz)", lambda path, head: head[:2] == b"PK", _read_truth),
     Reader("raw MARG byte stream", lambda path, head: True, _read_raw_stream),
 ], list(WRITERS))
+
+
+MOTION_EXTENSIONS = (".mcap", ".npz", ".bvh", ".csv", ".raw")  # what a motion file is named, content aside
+
+
+def is_motion(path: str) -> bool:
+    """Whether ``path`` is motion (a recording, BVH, an IMU log, ground truth) rather than a humanoid: by
+    its content as :data:`MOTION`'s readers tell it, or by a motion file's extension (a raw MARG byte
+    stream has no signature; a damaged recording still gets the motion readers' own error)."""
+    if Path(path).is_dir():
+        return MOTION.readers[0].sniff(path, b"")
+    with files.open_binary(path, "file") as f:  # one line now if it cannot be read at all
+        head = f.read(256)
+    return Path(path).suffix.lower() in MOTION_EXTENSIONS or any(r.sniff(path, head) for r in MOTION.readers[1:-1])
 
 
 def load_clip(path: str, performer: str | None = None, *, uncalibrated: bool = False,
