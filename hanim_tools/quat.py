@@ -53,19 +53,56 @@ def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
     return q
 
 
+def _hamilton_table() -> np.ndarray:
+    """The Hamilton product as a bilinear form: ``(p ⊗ q)_i = Σ_jk p_j q_k T[4j + k, i]``, (16, 4)."""
+    t = np.zeros((4, 4, 4))
+    # (j, k, i, sign): e_j ⊗ e_k = sign e_i for the units 1, i, j, k
+    for j, k, i, sign in ((0, 0, 0, 1), (0, 1, 1, 1), (0, 2, 2, 1), (0, 3, 3, 1), (1, 0, 1, 1), (1, 1, 0, -1),
+                          (1, 2, 3, 1), (1, 3, 2, -1), (2, 0, 2, 1), (2, 1, 3, -1), (2, 2, 0, -1), (2, 3, 1, 1),
+                          (3, 0, 3, 1), (3, 1, 2, 1), (3, 2, 1, -1), (3, 3, 0, -1)):
+        t[j, k, i] = sign
+    return t.reshape(16, 4)
+
+
+def _matrix_table() -> np.ndarray:
+    """A rotation matrix as a quadratic form of its quaternion: ``R = Σ_jk q_j q_k K[4j + k]`` for a unit
+    ``q``, (16, 9) (so a quaternion of any length gives ``|q|² R``)."""
+    k = np.zeros((4, 4, 3, 3))
+    w, x, y, z = range(4)
+    for (a, b), sign, r, c in (
+            ((w, w), 1, 0, 0), ((x, x), 1, 0, 0), ((y, y), -1, 0, 0), ((z, z), -1, 0, 0),
+            ((w, w), 1, 1, 1), ((x, x), -1, 1, 1), ((y, y), 1, 1, 1), ((z, z), -1, 1, 1),
+            ((w, w), 1, 2, 2), ((x, x), -1, 2, 2), ((y, y), -1, 2, 2), ((z, z), 1, 2, 2),
+            ((x, y), 2, 0, 1), ((z, w), -2, 0, 1), ((x, z), 2, 0, 2), ((y, w), 2, 0, 2),
+            ((x, y), 2, 1, 0), ((z, w), 2, 1, 0), ((y, z), 2, 1, 2), ((x, w), -2, 1, 2),
+            ((x, z), 2, 2, 0), ((y, w), -2, 2, 0), ((y, z), 2, 2, 1), ((x, w), 2, 2, 1)):
+        k[a, b, r, c] += sign
+    return k.reshape(16, 9)
+
+
+_HAMILTON = _hamilton_table()
+_MATRIX = _matrix_table()
+
+
 def multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product ``p ⊗ q`` (apply q, then p), (..., 4)."""
+    """Hamilton product ``p ⊗ q`` (apply q, then p), (..., 4): one outer product and one matrix product,
+    where sixteen element-wise operations cost more than the arithmetic for the body's 15 joints."""
     p = np.asarray(p, dtype=float)
     q = np.asarray(q, dtype=float)
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    # written into one array (np.stack of moveaxis views cost more than the arithmetic for the body's
-    # per-instant handful of quaternions)
-    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
-    out[..., 0] = pw * qw - px * qx - py * qy - pz * qz
-    out[..., 1] = pw * qx + px * qw + py * qz - pz * qy
-    out[..., 2] = pw * qy - px * qz + py * qw + pz * qx
-    out[..., 3] = pw * qz + px * qy - py * qx + pz * qw
+    outer = p[..., :, None] * q[..., None, :]
+    return outer.reshape(*outer.shape[:-2], 16) @ _HAMILTON
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a × b`` of (..., 3) vectors (numpy's ``cross`` costs three times as much on a handful of them)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
     return out
 
 
@@ -75,9 +112,15 @@ def conjugate(q: np.ndarray) -> np.ndarray:
     return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
+def norm(v: np.ndarray) -> np.ndarray:
+    """The length of each (..., n) vector, (...) (linalg.norm's checks cost more than the sum here)."""
+    v = np.asarray(v, dtype=float)
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
+
+
 def normalize(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=float)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return q / norm(q)[..., None]
 
 
 def canonical(q: np.ndarray) -> np.ndarray:
@@ -93,8 +136,8 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     w = q[..., :1]
     u = q[..., 1:]
-    c = np.cross(u, v)
-    return v + 2.0 * (w * c + np.cross(u, c))
+    c = cross(u, v)
+    return v + 2.0 * (w * c + cross(u, c))
 
 
 def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -150,20 +193,12 @@ def to_rotvec(q: np.ndarray) -> np.ndarray:
 
 
 def to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of quaternions (..., 4), normalised first."""
-    q = normalize(q)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    m = np.empty((*q.shape[:-1], 3, 3))
-    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    m[..., 0, 1] = 2 * (x * y - z * w)
-    m[..., 0, 2] = 2 * (x * z + y * w)
-    m[..., 1, 0] = 2 * (x * y + z * w)
-    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    m[..., 1, 2] = 2 * (y * z - x * w)
-    m[..., 2, 0] = 2 * (x * z - y * w)
-    m[..., 2, 1] = 2 * (y * z + x * w)
-    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return m
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4), normalised first (the quadratic form over
+    ``|q|²``)."""
+    q = np.asarray(q, dtype=float)
+    outer = q[..., :, None] * q[..., None, :]
+    m = outer.reshape(*q.shape[:-1], 16) @ _MATRIX
+    return (m / np.einsum("...i,...i->...", q, q)[..., None]).reshape(*q.shape[:-1], 3, 3)
 
 
 def from_matrix(m: np.ndarray) -> np.ndarray:
@@ -217,7 +252,7 @@ def angle_between(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     p = normalize(p)
     q = normalize(q)
     q = np.where(np.sum(p * q, axis=-1, keepdims=True) < 0, -q, q)
-    return 4.0 * np.arctan2(np.linalg.norm(p - q, axis=-1), np.linalg.norm(p + q, axis=-1))
+    return 4.0 * np.arctan2(norm(p - q), norm(p + q))
 
 
 def continuous(q: np.ndarray) -> np.ndarray:

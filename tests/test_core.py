@@ -31,7 +31,7 @@ REC = sim.simulate(sim.builtin_motion("arm-raise"), duration=2.0)
 def core(**kw) -> ServerCore:
     kw.setdefault("reset_delay", 1.0)
     c = ServerCore(ServerConfig(**kw))
-    c.links.udp_port = 7000
+    c.bound(7000)
     return c
 
 
@@ -393,3 +393,24 @@ def test_a_flooded_performer_takes_its_share_and_not_another_performers():
     assert 190_000 < flooded < 205_000, flooded
     assert bob_frames >= 295  # one per instant: bob unhurt
     assert c.status(3.0).flooded_sensor_datagrams == flooded
+
+
+def test_a_batch_of_datagrams_gives_the_frames_one_at_a_time_would():
+    """The sensor ports hand the core what arrived in one turn of the loop as one batch: the same frames,
+    bit for bit, as the datagrams one by one at that time, in one SendFrames a performer."""
+    rec = sim.simulate(sim.builtin_motion("walk"), duration=1.0, model=sim.SensorModel(seed=2))
+    grams = [(float(rec.t[i]), k, d) for i, items in sim.udp_datagrams(rec, "sensor") for k, d in items]
+    one, batched = core(calibration=rec.calibration), core(calibration=rec.calibration)
+    src = ("127.0.0.1", 5000)
+    singly, together = [], []
+    for at in range(0, len(grams), 15):  # a suit's datagrams of one instant arrive in one turn
+        now = grams[at][0]
+        group = grams[at:at + 15]
+        for _, k, d in group:
+            singly += [f for a in one.sensor_datagram(0, k, d, src, now, 0) if isinstance(a, SendFrames)
+                       for f in a.frames]
+        sends = [a for a in batched.sensor_datagrams([(0, k, d, src) for _, k, d in group], now, 0)
+                 if isinstance(a, SendFrames)]
+        assert len(sends) <= 1
+        together += [f for a in sends for f in a.frames]
+    assert len(singly) > 40 and together == singly

@@ -92,3 +92,17 @@ def test_continuous_keeps_each_rotation_and_picks_the_nearer_sign():
     one = quat.continuous(q[:, 0])
     assert np.array_equal(one, got[:, 0])
     assert np.array_equal(got[0], q[0])  # the first keeps its sign
+
+
+def test_cross_and_norm_are_numpys_on_any_shape():
+    rng = np.random.default_rng(11)
+    a, b = rng.normal(size=(7, 5, 3)), rng.normal(size=(5, 3))
+    np.testing.assert_allclose(quat.cross(a, b), np.cross(a, b), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(quat.norm(a), np.linalg.norm(a, axis=-1), rtol=1e-15, atol=0)
+    assert quat.cross([1.0, 0.0, 0.0], [0.0, 1.0, 0.0]).tolist() == [0.0, 0.0, 1.0]
+    q = rng.normal(size=(6, 4))  # not unit: to_matrix normalises
+    r = quat.to_matrix(q)
+    np.testing.assert_allclose(r @ np.swapaxes(r, -1, -2), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
+    v = rng.normal(size=(6, 3))
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", r, v), quat.rotate(q, v), atol=1e-12)

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hanim_tools import quat
+
 from hanim_tools.marg.calibration import Calibration
 from hanim_tools.marg.estimators import DEFAULT_ESTIMATOR, make_estimator
 
@@ -69,11 +71,11 @@ class SensorBank:
         if sensors.size and (sensors.min() < 0 or sensors.max() >= self.n):
             raise ValueError(f"sensor numbers must be 0..{self.n - 1}")
         u = self.units(sensors, np.asarray(counts, dtype=float).reshape(-1, 9))
-        self.angular_speed[sensors] = np.linalg.norm(u[:, 0:3], axis=1)
+        self.angular_speed[sensors] = quat.norm(u[:, 0:3])
         self.acc[sensors] = u[:, 3:6]
         q = self.filter.step(u[:, 0:3], u[:, 3:6], u[:, 6:9], sensors)
         ok = self.filter.last_valid
-        bad = ~np.isfinite(q).all(axis=1) | (np.abs(np.linalg.norm(q, axis=1) - 1.0) > 1e-6)
+        bad = ~np.isfinite(q).all(axis=1) | (np.abs(quat.norm(q) - 1.0) > 1e-6)
         if bad.any():
             gone = sensors[bad]
             self.filter.reset(gone)

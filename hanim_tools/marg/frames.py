@@ -286,18 +286,24 @@ class Decoder:
         self._last_counter[sensor] = counter
         return True
 
-    def _one_sample(self, data: bytes) -> list[Sample] | None:
-        """Fast path: a datagram that is exactly one valid sample, with nothing buffered."""
-        if binascii.crc_hqx(data[2:SAMPLE_SIZE - 2], 0xFFFF) != int.from_bytes(data[SAMPLE_SIZE - 2:], "little"):
-            return None
-        sensor = data[2]
-        counter = data[3] | data[4] << 8
+    def _whole_samples(self, data: bytes) -> list[Sample] | None:
+        """Fast path: a datagram of whole valid samples (one, or the adapter's two), nothing buffered; None
+        when any is not, for the general path to take it byte by byte."""
+        crc = binascii.crc_hqx
+        for at in range(0, len(data), SAMPLE_SIZE):
+            if data[at] != 0xAA or data[at + 1] != 0x55 or crc(data[at + 2:at + SAMPLE_SIZE - 2], 0xFFFF) != (
+                    data[at + SAMPLE_SIZE - 2] | data[at + SAMPLE_SIZE - 1] << 8):
+                return None
         st = self.stats
-        st.bytes_in += SAMPLE_SIZE
-        if not self._accept(sensor, counter):
-            return []
-        st.samples += 1
-        return [Sample(sensor, counter, *unpack_counts(data[5:5 + PAYLOAD_SIZE]))]
+        st.bytes_in += len(data)
+        out = []
+        for at in range(0, len(data), SAMPLE_SIZE):
+            sensor = data[at + 2]
+            counter = data[at + 3] | data[at + 4] << 8
+            if self._accept(sensor, counter):
+                st.samples += 1
+                out.append(Sample(sensor, counter, *unpack_counts(data[at + 5:at + 5 + PAYLOAD_SIZE])))
+        return out
 
     def _feed_compact(self, data: bytes) -> list[Sample]:
         buf = self._buf
@@ -343,8 +349,8 @@ class Decoder:
     def feed(self, data: bytes) -> list[Sample]:
         if self.compact_sensor is not None:
             return self._feed_compact(data)
-        if not self._buf and len(data) == SAMPLE_SIZE and data[0] == 0xAA and data[1] == 0x55:
-            fast = self._one_sample(data)
+        if not self._buf and data and len(data) % SAMPLE_SIZE == 0:
+            fast = self._whole_samples(data)
             if fast is not None:
                 return fast
         buf = self._buf

@@ -29,6 +29,8 @@ Sans-I/O and numpy: one :meth:`RootTracker.update` per frame.
 
 from __future__ import annotations
 
+import functools
+
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -62,15 +64,28 @@ class RootOptions:
     # (the leg fit wants planted feet, whose pivot is a sole point: motion.fit)
 
 
-def fk_positions(parents, offsets: np.ndarray, world: np.ndarray) -> np.ndarray:
+@functools.lru_cache(maxsize=16)
+def _chains(parents: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's parent (the root its own) and which joints' offsets add up to its place: ``A[j, i]``
+    is 1 where ``i`` is ``j`` or an ancestor below the root."""
+    n = len(parents)
+    a = np.zeros((n, n))
+    for j in range(n):
+        i = j
+        while parents[i] >= 0:
+            a[j, i] = 1.0
+            i = parents[i]
+    return np.array([max(p, 0) for p in parents]), a
+
+
+def fk_positions(parents, offsets: np.ndarray, world: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
     """Joint places (J, 3) relative to the root joint, from segment world orientations (J, 4) (X3D
-    frame) and each joint's default-pose offset from its parent (J, 3); parents first."""
-    R = quat.to_matrix(world)
-    pos = np.zeros((len(parents), 3))
-    for j, p in enumerate(parents):
-        if p >= 0:
-            pos[j] = pos[p] + R[p] @ offsets[j]
-    return pos
+    frame) and each joint's default-pose offset from its parent (J, 3); parents first. Each offset turned
+    by its parent's segment at once, then summed along the chains (a loop of 15 small products cost more).
+    ``R``: the segments' rotation matrices, when the caller has them."""
+    up, chains = _chains(tuple(parents))
+    R = quat.to_matrix(world) if R is None else R
+    return chains @ np.einsum("jab,jb->ja", R[up], offsets)
 
 
 @dataclass
@@ -156,8 +171,8 @@ class RootTracker:
     def _frame(self, world: np.ndarray, dt: float, angular_speed, force) -> _FrameState:
         """What one frame's feet are doing, root-relative: their contact points, heights, turning, force."""
         o = self.options
-        rel = fk_positions(self.parents, self.offsets, world)
         R = quat.to_matrix(world)
+        rel = fk_positions(self.parents, self.offsets, world, R)
         contacts = [rel[f.ankle] + f.points @ R[f.ankle].T for f in self._feet]  # (k, 3) each, root-relative
         lowest = [int(np.argmin(c[:, 1])) for c in contacts]
         low = [c[i] for c, i in zip(contacts, lowest)]
@@ -332,14 +347,12 @@ class RootTracker:
 
     def _rates(self, world: np.ndarray, dt: float, angular_speed: np.ndarray | None) -> np.ndarray:
         """Each segment's angular speed: the sensor's where known, else from the change of its orientation."""
-        if self._prev_world is None:
-            est = np.zeros(len(world))
-        else:
-            est = quat.angle_between(world, self._prev_world) / dt
-        self._prev_world = world.copy()
-        if angular_speed is None:
-            return est
-        return np.where(np.isnan(angular_speed), est, angular_speed)
+        prev, self._prev_world = self._prev_world, world.copy()
+        unknown = None if angular_speed is None else np.isnan(angular_speed)
+        if unknown is not None and not unknown.any():
+            return angular_speed  # every segment's sensor says it: nothing to estimate
+        est = np.zeros(len(world)) if prev is None else quat.angle_between(world, prev) / dt
+        return est if unknown is None else np.where(unknown, est, angular_speed)
 
     def _takeoff_velocity(self, dt: float) -> np.ndarray:
         """The root's velocity at take-off: horizontal as the last frames had it, vertical from a parabola

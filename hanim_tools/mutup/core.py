@@ -229,6 +229,19 @@ class ServerCore:
             return []
         return self._hub_frames(p, p.take_datagram(port_index, data, now, now_us))
 
+    def sensor_datagrams(self, batch: list[tuple], now: float, now_us: int) -> list:
+        """Datagrams that arrived together, each (performer, port index, data, address), in order: each
+        performer's frames of the batch go out in one :class:`SendFrames`."""
+        out: list = []
+        frames: dict[int, list[bytes]] = {}
+        for pid, port_index, data, addr in batch:
+            for a in self.sensor_datagram(pid, port_index, data, addr, now, now_us):
+                if isinstance(a, SendFrames):
+                    frames.setdefault(a.performer, []).extend(a.frames)
+                else:
+                    out.append(a)
+        return out + [SendFrames(pid, tuple(f), self.targets(pid)) for pid, f in frames.items()]
+
     def frames(self, pid: int, frames: list[bytes], now: float, *, renumber: bool = False) -> list:
         """Frames made elsewhere (encoded data datagrams: trackers, a replay, an edge), sent as performer
         ``pid``'s (its byte 5); ``renumber``: give them this server's sequence numbers (an edge, whose

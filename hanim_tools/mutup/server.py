@@ -82,6 +82,10 @@ class Feed:
     def sensor_datagram(self, pid: int, port_index: int, data: bytes, addr: tuple) -> None:
         self._server._run(self._core.sensor_datagram(pid, port_index, data, addr, time.monotonic(), _now_us()))
 
+    def sensor_datagrams(self, batch: list[tuple]) -> None:
+        """Datagrams that arrived together, each (performer, port index, data, address): one call."""
+        self._server._run(self._core.sensor_datagrams(batch, time.monotonic(), _now_us()))
+
     def orientations(self, pid: int, quats, status, counter: int) -> None:
         """Orientations fused elsewhere (trackers, an older recording): the performer's body solves them."""
         self._server._run(self._core.orientations(pid, quats, status, counter, time.monotonic(), _now_us()))

@@ -43,6 +43,8 @@ class MargSensors:
         self.ports: list[int] = []
         self._socks: list[socket.socket] = []
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._batch: list[tuple] = []  # (performer, port index, data, address) read in this turn of the loop
+        self._flush_due = False
 
     async def start(self, feed) -> None:
         cfg = feed.config
@@ -61,7 +63,19 @@ class MargSensors:
             raise
 
     def _readable(self, sock: socket.socket, feed, pid: int, k: int) -> None:
-        drain(sock, lambda data, addr: feed.sensor_datagram(pid, k, data, addr))
+        # What every readable port holds in this turn of the loop goes to the core as one batch, after the
+        # last port's callback: one call, one set of actions and one timer for the suits' instant, where a
+        # call per datagram (1,500 a second a performer) cost more than the decoding.
+        batch = self._batch
+        drain(sock, lambda data, addr: batch.append((pid, k, data, addr)))
+        if not self._flush_due:
+            self._flush_due = True
+            self._loop.call_soon(self._flush, feed)
+
+    def _flush(self, feed) -> None:
+        batch, self._batch, self._flush_due = self._batch, [], False
+        if batch:
+            feed.sensor_datagrams(batch)
 
     async def close(self) -> None:
         for sock in self._socks:
