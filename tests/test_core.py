@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from hanim_tools.errors import HanimError
 from hanim_tools.marg import sim
 from hanim_tools.marg.frames import encode_sample
 from hanim_tools.mutup import datagrams as D
@@ -37,7 +38,7 @@ def core(**kw) -> ServerCore:
 
 def control(actions, session) -> list[dict]:
     """The control messages the actions write to one session."""
-    dec = P.ControlDecoder()
+    dec = P.ControlDecoder(P.MAX_SERVER_CONTROL)
     return [m for a in actions if isinstance(a, SendControl) and a.session == session for m in dec.feed(a.data)]
 
 
@@ -414,3 +415,17 @@ def test_a_batch_of_datagrams_gives_the_frames_one_at_a_time_would():
         assert len(sends) <= 1
         together += [f for a in sends for f in a.frames]
     assert len(singly) > 40 and together == singly
+
+
+def test_a_server_of_thirty_two_performers_welcomes_its_clients_and_shows_every_sensor():
+    """Ten performers' welcome was 4,548 bytes, past the 4,096-byte control limit: the server raised on
+    every login and no client got in. A server's messages may take the u16 length's 65,535 bytes."""
+    names = [f"performer-{k:02d}" for k in range(E.MAX_PERFORMERS)]
+    c = core(performers=tuple(PerformerSpec(n, 9000 + 20 * k) for k, n in enumerate(names)), panel_interval=0.5)
+    p = Peer(c, 0.0).stream(0.01)
+    assert list(p.conn.layout.roster.names) == names
+    told = control(c.tick(1.0, 0), p.session)  # the panel: every sensor of every performer
+    panel = [m for m in told if m["type"] == "sensors"]
+    assert panel and len(panel[0]["rows"]) == 15 * len(names)
+    with pytest.raises(HanimError, match="at most 32"):
+        ServerConfig(performers=tuple((f"p{k}", 9000 + 20 * k) for k in range(E.MAX_PERFORMERS + 1))).performer_specs()

@@ -24,13 +24,13 @@ __all__ = [
 ]
 
 MAX_NAME = 64
-MAX_PERFORMERS = 16
+MAX_PERFORMERS = 32  # on one server (a welcome of 32 performers' bodies is 14 KB)
 DEFAULT_PERFORMER = "default"  # the name of a server's performer when it has one
 PERFORMER_NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")  # also a NATS subject token
 RESET_KINDS = ("full", "yaw", "mounting")
 PENDING_STATES = ("counting", "waiting", "cancelled")
 PANEL_STATES = ("live", "stale", "not seen", "waiting", "lost", "error")
-MAX_PANEL = 64
+MAX_PANEL = MAX_PERFORMERS * 15  # rows: every sensor of every performer
 
 
 

@@ -1,5 +1,7 @@
 """MUTUP's control framing: each message a JSON object after its length (a big-endian u16), at most
-:data:`MAX_CONTROL` bytes; the client's login digest; and how what a peer sent is shown in a log line.
+:data:`MAX_CONTROL` bytes from a client and :data:`MAX_SERVER_CONTROL` from a server (a welcome names
+every performer's body, a panel every sensor of them); the client's login digest; and how what a peer
+sent is shown in a log line.
 The connections of :mod:`.protocol` speak through these."""
 
 from __future__ import annotations
@@ -13,9 +15,10 @@ import struct
 from hanim_tools import jsonin
 from hanim_tools.errors import LocalProtocolError, RemoteProtocolError
 
-__all__ = ["MAX_CONTROL", "encode_control", "ControlDecoder", "auth_digest", "shown", "printable", "unprintable"]
+__all__ = ["MAX_CONTROL", "MAX_SERVER_CONTROL", "encode_control", "ControlDecoder", "auth_digest", "shown", "printable", "unprintable"]
 
-MAX_CONTROL = 4096
+MAX_CONTROL = 4096  # a client's messages (hello, requests): what a server takes from anyone
+MAX_SERVER_CONTROL = 65535  # a server's (welcome, panel, status): the u16 length's most; 20 performers' welcome is 9 KB
 _LEN = struct.Struct(">H")
 
 
@@ -40,11 +43,11 @@ def unprintable(text: str) -> bool:
     return _UNPRINTABLE.search(text) is not None
 
 
-def encode_control(msg: dict) -> bytes:
-    """One control message on the wire: u16 length, then compact JSON."""
+def encode_control(msg: dict, limit: int = MAX_CONTROL) -> bytes:
+    """One control message on the wire: u16 length, then compact JSON (at most ``limit`` bytes)."""
     body = json.dumps(msg, separators=(",", ":"), sort_keys=True).encode("utf-8")
-    if len(body) > MAX_CONTROL:
-        raise LocalProtocolError(f"control message of {len(body)} bytes exceeds the {MAX_CONTROL}-byte limit")
+    if len(body) > limit:
+        raise LocalProtocolError(f"control message of {len(body)} bytes exceeds the {limit}-byte limit")
     return _LEN.pack(len(body)) + body
 
 

@@ -59,6 +59,7 @@ from hanim_tools.mutup.events import (
 )
 from hanim_tools.mutup.framing import (
     MAX_CONTROL,
+    MAX_SERVER_CONTROL,
     ControlDecoder,
     auth_digest,
     encode_control,
@@ -68,7 +69,7 @@ from hanim_tools.mutup.framing import (
 )
 
 __all__ = [
-    "VERSION", "MAX_CONTROL", "encode_control", "ControlDecoder", "auth_digest", "State", "Timeouts",
+    "VERSION", "MAX_CONTROL", "MAX_SERVER_CONTROL", "encode_control", "ControlDecoder", "auth_digest", "State", "Timeouts",
     "ServerConnection", "ClientConnection",
 ]
 
@@ -114,11 +115,13 @@ class Timeouts:
 
 class _Connection:
     _table: dict = {}
+    _sends = MAX_CONTROL  # the longest message this side sends; the peer's decoder takes as much
+    _takes = MAX_CONTROL
 
     def __init__(self) -> None:
         self.state = State.CHALLENGED
         self._out = bytearray()
-        self._decoder = ControlDecoder()
+        self._decoder = ControlDecoder(self._takes)
 
     def _go(self, trigger: str) -> None:
         nxt = self._table.get((self.state, trigger))
@@ -128,7 +131,7 @@ class _Connection:
 
     def _send(self, msg: dict) -> None:
         if self.state is not State.CLOSED:
-            self._out += encode_control(msg)
+            self._out += encode_control(msg, self._sends)
 
     def data_to_send(self) -> bytes:
         out = bytes(self._out)
@@ -152,6 +155,7 @@ class ServerConnection(_Connection):
     """
 
     _table = _SERVER_TRANSITIONS
+    _sends = MAX_SERVER_CONTROL
 
     def __init__(self, *, secret: bytes | None, now: float, session: int = 0, nonce: str | None = None,
                  timeouts: Timeouts | None = None) -> None:
@@ -346,6 +350,7 @@ class ClientConnection(_Connection):
     """The client's side of the control link; it waits for the server's challenge."""
 
     _table = _CLIENT_TRANSITIONS
+    _takes = MAX_SERVER_CONTROL
 
     def __init__(self, *, name: str, secret: bytes | None = None, performers: list[str] | None = None) -> None:
         super().__init__()
