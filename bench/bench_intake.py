@@ -160,6 +160,21 @@ def profile(items, rec) -> str:
     return f"in-process, one performer: {100 * share:.2f}% of a core\n" + "\n".join(lines[:14])
 
 
+def _verdict(rows: list[dict]) -> str:
+    """What the table says against the targets: 3% of a core a performer, and none stale."""
+    first, last = rows[0], rows[-1]
+    span = last["performers"] - first["performers"]
+    marginal = (last["cpu"] - first["cpu"]) / span if span else first["cpu"]
+    worst = max(r["stale"] for r in rows)
+    met = [int(r["performers"]) for r in rows if r["per_performer"] <= 0.03]
+    return (f"Each performer past the first adds {100 * marginal:.2f}% of a core (from {int(first['performers'])} "
+            f"to {int(last['performers'])}); the first pays the server's own {100 * (first['cpu'] - marginal):.1f}% "
+            "too (its timers, the client's pings and panel). Target, at most 3% of a core a performer: "
+            + (f"met at {', '.join(map(str, met))} performers, **not met** below" if met and met[0] != first["performers"]
+               else "met everywhere" if met else "**not met**")
+            + f". Stale share at worst {100 * worst:.2f}% (target: none stale at 20 performers).")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--performers", default="1,2,5,10,20")
@@ -208,6 +223,7 @@ def main(argv=None) -> int:
                 "sensor.\n\n"
                 "| performers | server CPU | per performer | stale share | frames/s to the client |\n"
                 "| ---: | ---: | ---: | ---: | ---: |\n" + table + "\n")
+        body += "\n" + _verdict(rows) + "\n"
         if notes:
             body += "\nProfile (one performer, in-process, by own time):\n\n```\n" + notes + "\n```\n"
         write_section("bench_intake" + (f"_load{args.load}" if args.load else ""), body)
