@@ -429,3 +429,37 @@ def test_a_server_of_thirty_two_performers_welcomes_its_clients_and_shows_every_
     assert panel and len(panel[0]["rows"]) == 15 * len(names)
     with pytest.raises(HanimError, match="at most 32"):
         ServerConfig(performers=tuple((f"p{k}", 9000 + 20 * k) for k in range(E.MAX_PERFORMERS + 1))).performer_specs()
+
+
+def test_late_and_out_of_step_datagrams_do_not_shorten_the_walk():
+    """Issue 31: on a machine at load 4 to 8 the live walk came out 10.88 m for 12.00 m. A loaded machine
+    delivers a suit's datagrams late and out of step (here each 0 to 50 ms late, each port in its order,
+    the timers every 2 ms): instants went out 2 ms after their first sample, the body solved half of
+    them on sensors one sample old, and the walk came out 1.3 m short. Instants now wait to be whole."""
+    from hanim_tools.mutup.offline import pose_arrays
+
+    rec = sim.simulate(sim.builtin_motion("walk"), duration=8.0, model=sim.SensorModel(seed=1))
+    grams = [(float(rec.t[i]), k, d) for i, items in sim.udp_datagrams(rec, "sensor") for k, d in items]
+    rng = np.random.default_rng(0)
+
+    def walked(jitter: float) -> float:
+        c = core(calibration=rec.calibration, status_interval=1e9)
+        frames, last, events = [], {}, []
+        for t, k, d in grams:
+            t = max(t + rng.uniform(0.0, jitter), last.get(k, 0.0))  # one port's datagrams stay in order
+            last[k] = t
+            events.append((t, 1, k, d))
+        events += [(t, 0, 0, b"") for t in np.arange(0.0, 8.5, 0.002)]
+        reset = False
+        for t, kind, k, d in sorted(events, key=lambda e: (e[0], e[1])):
+            if not reset and t >= 1.0:
+                c.take_reset(0, "full", "test", t)
+                reset = True
+            acts = c.tick(t, int(t * 1e6)) if kind == 0 else c.sensor_datagram(0, k, d, ("127.0.0.1", 1), t,
+                                                                                int(t * 1e6))
+            frames += [D.decode_frame(f, 15) for a in acts if isinstance(a, SendFrames) for f in a.frames]
+        root = pose_arrays(frames)["root"]
+        return float(np.hypot(*(root[-1] - root[0])[[0, 2]]))
+
+    steady, late = walked(0.0), walked(0.05)
+    assert steady > 5.0 and abs(late - steady) < 0.01 * steady, (steady, late)

@@ -85,7 +85,7 @@ class ServerConfig:
     status_rate: float = 10.0  # status replies a second to one client at most
     client_timeout: float = 6.0
     status_interval: float = 5.0
-    coalesce: float = 0.002
+    coalesce: float = 0.1  # longest an instant waits for a sensor heard from lately (its later samples end the wait)
     heartbeat: float = 0.1
     token_rate: float = 1000.0  # token datagrams per second, all sessions together
     assign_interval: float = 0.1  # each assignment sends every client a panel: at most 10 a second

@@ -82,8 +82,9 @@ class Hub:
         self.stragglers = 0  # samples that came after their instant's frame; sent with the next one
         self._sent_counter: int | None = None  # the sample counter of the last instant sent
         self._pending: list[Sample] = []
+        self._arrivals: list[tuple[float, int]] = []  # each pending sample's (now, now_us) as it came
         self._pending_sensors: set[int] = set()
-        self._pending_since = 0.0
+        self._pending_since = 0.0  # when the oldest pending sample came: the deadline counts from it
         self._pending_us = 0
         self._active: set[int] = set(range(n))  # sensors heard from lately
         self._last_frame = -np.inf
@@ -108,9 +109,9 @@ class Hub:
         if not fresh:
             return []
         if not self._pending:
-            self._pending_since, self._pending_us = now, now_us
-            self._pending_sensors = set()
+            self._pending_since = now
         self._pending.extend(fresh)
+        self._arrivals.extend([(now, now_us)] * len(fresh))
         self._pending_sensors.update(s.sensor for s in fresh)
         self.samples += len(fresh)
         if self._pending_sensors >= self._active:
@@ -127,7 +128,7 @@ class Hub:
         """The instants due at ``now``: a pending one past its coalescing time, or a heartbeat."""
         if self._pending:
             if now >= self._pending_since + self.cfg.coalesce:
-                return self._flush(now)
+                return self._flush(now, due=True)
             return []
         if now >= self._last_frame + self.cfg.heartbeat:
             self._pending_us = now_us
@@ -151,24 +152,44 @@ class Hub:
     def stale(self, now: float) -> list[int]:
         return [int(k) for k in np.flatnonzero(self.status_bits(now) & (D.STATUS_STALE | D.STATUS_NOT_SEEN))]
 
-    def _flush(self, now: float) -> list[Instant]:
-        """The pending samples as instants: one per sample counter, in order.
+    def _flush(self, now: float, due: bool = False) -> list[Instant]:
+        """The pending instants that are whole, as instants: one per sample counter, in order.
 
-        Adapters may deliver several samples of a sensor in one datagram (two in
-        the thesis's setup), so a batch can span instants; each instant gets its
-        own frame, so clients still see the sensor rate.
+        Adapters may deliver several samples of a sensor in one datagram (two in the thesis's setup), so
+        the pending samples can span instants; each instant gets its own frame, so clients still see the
+        sensor rate. An instant is whole when every sensor heard from lately has given its sample, or a
+        later one (a sensor's samples come in order: a later one means this one is lost). One that is not
+        waits, with every instant after it, until its deadline (``due``: then it goes as it is). A loaded
+        machine delivers a suit's datagrams late and out of step with each other: solving the body on
+        half an instant's sensors, the rest one sample old, made a 11.6 m walk come out 9.8 m.
         """
-        pending, self._pending = self._pending, []
+        pending, arrivals = self._pending, self._arrivals
         first = pending[0].counter
         groups: dict[int, dict[int, Sample]] = {}
-        for smp in pending:  # a sensor twice in one instant: the later sample wins
-            groups.setdefault((smp.counter - first) & 0xFFFF, {})[smp.sensor] = smp
-        out = []
+        came: dict[int, tuple[float, int]] = {}
+        newest: dict[int, int] = {}
+        for smp, arrival in zip(pending, arrivals):  # a sensor twice in one instant: the later sample wins
+            key = (smp.counter - first) & 0xFFFF
+            groups.setdefault(key, {})[smp.sensor] = smp
+            came.setdefault(key, arrival)
+            newest[smp.sensor] = max(newest.get(smp.sensor, -1), key)
+        out, sent = [], set()
         for key in sorted(groups):
+            if not due and any(newest.get(k, -1) < key for k in self._active):
+                break
+            due = False  # the deadline lets the oldest go; the ones after it go when they are whole
             group = list(groups[key].values())
+            self._pending_us = came[key][1]
             self._apply(group, now)
             out.append(self._frame(now))
             self._sent_counter = group[-1].counter
+            sent.add(key)
+        keep = [i for i, smp in enumerate(pending) if (smp.counter - first) & 0xFFFF not in sent]
+        self._pending = [pending[i] for i in keep]
+        self._arrivals = [arrivals[i] for i in keep]
+        self._pending_sensors = {smp.sensor for smp in self._pending}
+        if self._pending:
+            self._pending_since = self._arrivals[0][0]
         self._active = set(np.flatnonzero(now - self.last_seen <= self.cfg.stale_after).tolist())
         return out
 
