@@ -410,3 +410,30 @@ def test_two_tracker_sets_on_one_port_each_a_performer():
     assert np.allclose(last[1].quats[k], _q((0, 0, 1), 1.0), atol=1e-6) and last[1].status[k] == 0
     assert [(r.kind, r.performer) for r in resets] == [("full", "bob")]
     assert {r["joint"] for r in panel.rows} == {"alice/l_elbow", "bob/l_elbow"}
+
+
+def test_a_handshake_flood_from_one_address_keeps_no_real_tracker_there_out():
+    """Issue 31, item 14: 100 handshakes from one address (its 16 boards full, none of them ever
+    streaming) kept an unassigned tracker at the same address out for 27 s, until the flood's boards
+    were forgotten. A board that shook hands and never sent a rotation makes room after a second."""
+    ts = trackers.TrackerSet(ANDY15_NAMES)
+    junk = [_board(k) for k in range(100)]
+    real = EmulatedTracker(MAC_A)
+    try:
+        for k, b in enumerate(junk):
+            ts.feed(b.handshake(), ("10.0.0.66", 20000 + k), k * 0.01)
+        assert sum(d.addr[0] == "10.0.0.66" for d in ts.devices.values()) == 16
+        admitted = None
+        for t in np.arange(1.0, 30.0, 1.0):  # the tracker asks once a second, as the firmware does
+            if ts.feed(real.handshake(), ("10.0.0.66", 5000), float(t)):
+                admitted = float(t)
+                break
+        assert admitted is not None and admitted <= 3.0, admitted
+        # a board that streams keeps its place: the flood again cannot push the real one out
+        ts.feed(real.rotation(0, (1, 0, 0, 0)), ("10.0.0.66", 5000), admitted + 0.01)
+        for k, b in enumerate(junk):
+            ts.feed(b.handshake(), ("10.0.0.66", 21000 + k), admitted + 5.0 + k * 0.01)
+        assert ts.devices[("10.0.0.66", 5000)].ident == "AA:BB:CC:00:00:01" and len(ts._by_ident) == 16
+    finally:
+        for b in [*junk, real]:
+            b.close()

@@ -56,6 +56,7 @@ log = logging.getLogger(__name__)
 MAX_DEVICES = 64
 NUMBER_JUMP = 1000  # packets a number may move ahead at once (10 s of a tracker at 100 Hz)
 RESYNC = 20  # packets in a row, numbered below the last, after which their numbering is followed
+IDLE_AFTER = 1.0  # seconds a board that never streamed may stay silent before it may make room for another
 
 
 @dataclass
@@ -254,7 +255,7 @@ class TrackerSet:
             self.stats.reconnects += 1
         else:
             if sum(1 for d in self._by_ident.values() if d.addr[0] == addr[0]) >= self.per_address \
-                    and not self._assigned(ident):
+                    and not self._assigned(ident) and not self._evict_idle(addr[0], now):
                 self.stats.refused += 1
                 return None
             if len(self._by_ident) >= self.max_devices and not self._make_room(ident, now):
@@ -272,11 +273,27 @@ class TrackerSet:
             dev.sensors.setdefault(0, _Sensor())
         return dev
 
+    def _idle(self, d: _Device, now: float) -> bool:
+        """A board that shook hands and never sent a rotation, silent for a second: a real tracker streams
+        at once, so this one is a handshake alone (a flood's, or one that went away)."""
+        return now - d.last_heard > IDLE_AFTER and not any(s.rotations for s in d.sensors.values())
+
+    def _evict_idle(self, host: str, now: float) -> bool:
+        """An address at its limit of boards: forget its longest-silent idle unassigned one, if it has one.
+        A flood of handshakes from one address kept a real tracker there out until the flood's boards were
+        forgotten (27 s)."""
+        idle = [d for d in self._by_ident.values()
+                if d.addr[0] == host and not self._assigned(d.ident) and self._idle(d, now)]
+        if not idle:
+            return False
+        self._forget(min(idle, key=lambda d: d.last_heard))
+        return True
+
     def _make_room(self, ident: str, now: float) -> bool:
-        """A full table: forget the longest-silent unassigned board that is lost, or, for a MAC the
+        """A full table: forget the longest-silent unassigned board that is lost or idle, or, for a MAC the
         assignments name, the longest-silent unassigned board at all."""
         unassigned = [d for d in self._by_ident.values() if not self._assigned(d.ident)]
-        lost = [d for d in unassigned if now - d.last_heard > self.timeout]
+        lost = [d for d in unassigned if now - d.last_heard > self.timeout or self._idle(d, now)]
         pool = lost or (unassigned if self._assigned(ident) else [])
         if not pool:
             return False
