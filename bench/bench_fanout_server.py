@@ -16,7 +16,7 @@ core, its fan-out with sendmmsg, its timers) on loopback, with:
   the server's own MARG source with the kernel's receive timestamp (SO_TIMESTAMPNS) enabled.
 
 Latency: the kernel's receipt timestamp of the datagram that completed a frame, to the return of
-the last ``sendmmsg`` that handed the frame to the kernel for the last client (CLOCK_REALTIME
+the last ``sendmmsg`` (in the data plane's thread) that handed the frame to the kernel for the last client (CLOCK_REALTIME
 both). CPU: this process's user + system time over the window, as a share of one core; *per
 1,000 clients* is the share above the same server with no client, scaled.
 
@@ -123,15 +123,23 @@ async def measure(n: int, seconds: float, port: int, base: int) -> dict:
     server._write = to_fake
     lat: list[int] = []
     window = [float("inf"), 0.0]
-    send_frames = server._send_frames
+    # The data plane's thread sends the frames: the time each was handed over for the last client, from
+    # the kernel's receipt of the datagram that completed it (noted when the loop queued it).
+    received: dict[int, int] = {}
+    submit = server._fanout.submit
 
-    def timed(a) -> None:
-        send_frames(a)
-        t0 = sensors.t0
-        if t0 is not None and window[0] <= time.monotonic() < window[1]:
-            lat.append(time.time_ns() - t0)
+    def queued(frames, targets) -> None:
+        if sensors.t0 is not None and window[0] <= time.monotonic() < window[1]:
+            received[id(frames)] = sensors.t0
+        submit(frames, targets)
 
-    server._send_frames = timed
+    def sent(frames, ns: int) -> None:
+        t0 = received.pop(id(frames), None)
+        if t0 is not None:
+            lat.append(ns - t0)
+
+    server._fanout.submit = queued
+    server._fanout.on_sent = sent
     simp = None
     try:
         # The clients, through the core's handshake: tokens are rate-limited (1,000/s in all), so a

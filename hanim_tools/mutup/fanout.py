@@ -13,15 +13,19 @@ import ctypes
 import ctypes.util
 import errno
 import logging
+import queue
 import socket
 import struct
 import sys
+import threading
+import time
 
-__all__ = ["Fanout"]
+__all__ = ["Fanout", "FanoutThread"]
 
 log = logging.getLogger(__name__)
 
 _BATCH = 1024
+BACKLOG = 8  # queued items the data plane's thread may be behind before the older ones are skipped
 
 
 class _IoVec(ctypes.Structure):
@@ -134,3 +138,89 @@ class Fanout:
                 continue
             done += r
         return n - dropped, dropped
+
+
+class FanoutThread:
+    """The data plane: frames handed over by the event loop and sent from a thread of its own, so what
+    the loop does between frames (logins, pings, panels, status) cannot hold them back. The thread's
+    ``sendmmsg`` runs without the GIL; the loop only queues ``(frames, targets)``.
+
+    ``counts()`` gives (sent, dropped) since the last call, for the core's status; ``on_sent(frames, ns)``,
+    if set, is called from the thread with each item's frames and the wall-clock time (ns) its last
+    frame was handed to the kernel for the last address (the benchmark's clock). ``close()`` sends what is queued and ends the thread."""
+
+    def __init__(self, sock: socket.socket, multicast: tuple | None = None) -> None:
+        self._fanout = Fanout(sock)
+        self._sock = sock
+        self._multicast = multicast
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._sent = self._dropped = 0
+        self.skipped = 0  # items (a performer's frames of one instant) skipped as the thread fell behind
+        self.on_sent = None
+        self._thread = threading.Thread(target=self._run, name="hanim-fanout", daemon=True)
+        self._thread.start()
+
+    def submit(self, frames: tuple, targets) -> None:
+        self._queue.put((frames, targets))
+
+    def counts(self) -> tuple[int, int]:
+        with self._lock:
+            out = (self._sent, self._dropped)
+            self._sent = self._dropped = 0
+        return out
+
+    def close(self, timeout: float = 2.0) -> None:
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join(timeout)
+
+    def _take(self) -> list | None:
+        """What is queued, at least one item (None: closed). Behind by more than :data:`BACKLOG` items
+        (the thread cannot keep up with this many clients), the older ones are skipped and counted as
+        dropped: a client wants the newest pose, and a queue that only grows made it seconds late."""
+        first = self._queue.get()
+        items = [first]
+        while True:
+            try:
+                items.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        if None in items:
+            return None
+        if len(items) > BACKLOG:
+            skipped, items = items[:-BACKLOG], items[-BACKLOG:]
+            lost = sum(len(frames) * len(targets) for frames, targets in skipped)
+            with self._lock:
+                self._dropped += lost
+                self.skipped += len(skipped)
+        return items
+
+    def _run(self) -> None:
+        while True:
+            items = self._take()
+            if items is None:
+                return
+            for frames, targets in items:
+                self._send(frames, targets)
+
+    def _send(self, frames: tuple, targets) -> None:
+        sent = dropped = 0
+        for frame in frames:
+            try:
+                s, d = self._fanout.send(frame, targets)
+            except Exception as exc:  # noqa: BLE001 - the data plane must outlive any one frame
+                log.warning("fan-out: %s", exc)
+                s, d = 0, len(targets)
+            sent, dropped = sent + s, dropped + d
+            if self._multicast is not None:
+                try:
+                    self._sock.sendto(frame, self._multicast)
+                    sent += 1
+                except OSError:
+                    dropped += 1
+        if self.on_sent is not None:
+            self.on_sent(frames, time.time_ns())
+        with self._lock:
+            self._sent += sent
+            self._dropped += dropped

@@ -33,7 +33,7 @@ from hanim_tools.mutup.core import (
     ServerCore,
     ServerStats,
 )
-from hanim_tools.mutup.fanout import Fanout
+from hanim_tools.mutup.fanout import FanoutThread
 from hanim_tools.mutup.sources import MargSensors, Source
 from hanim_tools.mutup.udp import udp_socket
 
@@ -166,7 +166,7 @@ class MutupServer:
         self._tasks_by_session: dict[int, asyncio.Task] = {}
         self._transports: list[asyncio.BaseTransport] = []
         self._data_sock: socket.socket | None = None
-        self._fanout: Fanout | None = None
+        self._fanout: FanoutThread | None = None
         self._tcp: asyncio.Server | None = None
         self._timer: asyncio.TimerHandle | None = None
         self._timer_when = float("inf")
@@ -198,14 +198,15 @@ class MutupServer:
         try:
             t, _ = await loop.create_datagram_endpoint(lambda: _DataPort(self), sock=sock)
             self._transports.append(t)
-            self._fanout = Fanout(sock)
+            self.core.bound(sock.getsockname()[1])  # before the multicast group's port, which follows it
+            group = (cfg.multicast, self.core.multicast_port) if cfg.multicast else None
+            self._fanout = FanoutThread(sock, group)
             if cfg.multicast:
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, cfg.multicast_ttl)
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
                 if cfg.bind not in ("", "0.0.0.0"):
                     # Send the group's datagrams out of the interface the server is bound to.
                     sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(cfg.bind))
-            self.core.bound(sock.getsockname()[1])
             if any(getattr(source, "decides_resets", False) for source in self.sources):
                 self.core.resets_decided_upstream()
             for source in self.sources:
@@ -255,6 +256,8 @@ class MutupServer:
                 log.warning("closing %s: %s", type(source).__name__, exc)
         if self._timer is not None:
             self._timer.cancel()
+        if self._fanout is not None:
+            self._fanout.close()  # what is queued goes out before the socket closes
         for t in self._transports:
             t.close()
         tasks = [t for t in self._tasks_by_session.values() if t is not asyncio.current_task()]
@@ -296,23 +299,16 @@ class MutupServer:
                     self._assign(a)
                 case _:
                     raise TypeError(f"the core returned {a!r}, which is no action")
+        if self._fanout is not None:
+            self.core.sent(*self._fanout.counts())
         if self._started and not self._closed.is_set():
             self._arm()
 
     def _send_frames(self, a: SendFrames) -> None:
+        # The data plane's thread sends them (fanout.FanoutThread): nothing the loop does holds them back.
+        self._fanout.submit(a.frames, a.targets)
         for listener in self.listeners:
             listener.on_frames(a.frames, a.performer)
-        sent = drops = 0
-        for frame in a.frames:
-            s, d = self._fanout.send(frame, a.targets)
-            sent, drops = sent + s, drops + d
-            if self.cfg.multicast:
-                try:
-                    self._data_sock.sendto(frame, (self.cfg.multicast, self.core.multicast_port))
-                    sent += 1
-                except OSError:
-                    drops += 1
-        self.core.sent(sent, drops)
 
     def _write(self, session: int, data: bytes) -> None:
         w = self._writers.get(session)
@@ -411,4 +407,6 @@ class MutupServer:
 
     # -- for the command line and the tests -----------------------------------------------------
     def status(self) -> E.ServerStatus:
+        if self._fanout is not None:
+            self.core.sent(*self._fanout.counts())
         return self.core.status(time.monotonic())
