@@ -265,3 +265,38 @@ def test_any_skeleton_streams_end_to_end():
     assert c.layout.names == names and c.layout.parents == parents
     assert all(f.rotations.shape == (4, 4) and f.local.shape == (4, 4) for f in got)
     assert not got[-1].stale and c.receiver.bad == 0
+
+
+def test_the_data_plane_thread_sends_every_frame_and_skips_the_old_when_behind():
+    """The fan-out runs in a thread of its own: what it is handed reaches every address, counted; a
+    thread behind by more than BACKLOG items skips the older ones (counted as dropped) instead of
+    sending seconds-old poses."""
+    import socket
+
+    from hanim_tools.mutup import fanout
+
+    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(5)]
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for r in receivers:
+            r.bind(("127.0.0.1", 0))
+            r.settimeout(2)
+        sender.setblocking(False)
+        addrs = tuple(r.getsockname() for r in receivers)
+        plane = fanout.FanoutThread(sender)
+        stamps = []
+        plane.on_sent = lambda frames, ns: stamps.append((frames, ns))
+        plane.submit((b"one", b"two"), addrs)
+        assert all([r.recv(64), r.recv(64)] == [b"one", b"two"] for r in receivers)
+        plane.close()
+        assert plane.counts() == (10, 0) and stamps and stamps[0][0] == (b"one", b"two")
+        # behind: 20 items queued at once, the 8 newest go
+        for k in range(20):
+            plane._queue.put(((bytes([k]),), addrs))
+        items = plane._take()
+        assert [f[0] for f, _ in items] == [bytes([k]) for k in range(20 - fanout.BACKLOG, 20)]
+        assert plane.counts() == (0, (20 - fanout.BACKLOG) * 5) and plane.skipped == 20 - fanout.BACKLOG
+    finally:
+        sender.close()
+        for r in receivers:
+            r.close()
