@@ -339,7 +339,8 @@ class MutupClient(FrameSource):
             if busy:  # a busy server answers in a moment: its pool makes room for newcomers (jittered)
                 await asyncio.sleep(0.15 + 0.1 * random.random())
                 continue
-            await asyncio.sleep(backoff)
+            # jittered: a crowd turned away together (a restarted or busy server) must not come back together
+            await asyncio.sleep(backoff * (0.5 + random.random()))
             backoff = min(backoff * 2, self.max_backoff)
         if not self._queue.full():
             self._queue.put_nowait(None)
