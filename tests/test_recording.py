@@ -317,3 +317,24 @@ def test_a_recorder_with_a_duration_ends_when_its_time_is_up_with_no_server(tmp_
     assert r.returncode == 0, r.stderr
     assert "no frames arrived" in r.stderr and not out.exists()
     assert r.stderr.count("is hanim-serve running there?") == 1, r.stderr
+
+
+def test_ground_truth_is_read_for_the_arrays_the_clip_takes(tmp_path):
+    """Issue 31, item 14: exporting an hour of hanim-sim's truth peaked at 1.59 GB, every array of the
+    file decompressed (the sensors' counts and orientations the clip never uses: 1.1 GB of it); now
+    about 0.5 GB. Here two minutes: the reader's peak stays below the arrays it does not take."""
+    import tracemalloc
+
+    out = tmp_path / "truth.npz"
+    subprocess.run([str(BIN / "hanim-sim"), "--no-send", "--motion", "walk", "--duration", "120", "--out", str(out),
+                    "-q"], check=True, timeout=120)
+    with np.load(out) as npz:
+        unused = sum(npz[k].nbytes for k in ("q_sensor", "q_segment", "gyr", "acc", "mag", "counts"))
+    tracemalloc.start()
+    try:
+        clip = load_clip(str(out))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert clip.frames == 12000 and clip.translation is not None
+    assert peak < unused, (peak, unused)

@@ -95,7 +95,9 @@ def _read_truth(path: str, r: _Request) -> Clip:
     data = files.read_bytes(path, "ground truth")
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            return Clip.from_truth({k: npz[k] for k in npz.files})
+            # the arrays the clip takes, each decompressed when it is read: all of an hour's (the sensors'
+            # counts and orientations too) were 1.4 GB, and export peaked at 1.65 GB
+            return Clip.from_truth(npz)
     except ValueError as exc:
         raise HanimError(f"{path}: not readable ground truth: {exc}") from None
 
