@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 from pathlib import Path
 
 from hanim_tools import files
@@ -17,6 +18,7 @@ from hanim_tools.cli.common import (
 )
 from hanim_tools.cli.network import add_http, until_signalled
 from hanim_tools.errors import HanimError
+from hanim_tools.mutup import events as E
 from hanim_tools.recording.load import RawOptions, is_motion, load_clip, motion_humanoid
 from hanim_tools.viewer.playback import Playback
 from hanim_tools.viewer.server import ViewerServer, load_model
@@ -65,6 +67,15 @@ def parser() -> argparse.ArgumentParser:
     raw.add_argument("--reset-at", type=seconds, metavar="S",
                      help="when the performer stood in the default pose, seconds in (default: the first second in "
                      "which every sensor keeps still)")
+    nats = p.add_argument_group("a live performer straight from NATS (docs/scaling.md)")
+    nats.add_argument("--nats", metavar="WS_URL",
+                      help="show a performer that an origin hanim-serve --publish puts on NATS, read by the page itself "
+                      "from NATS's WebSocket listener (ws://HOST:PORT or wss://): no process per page")
+    nats.add_argument("--performer", default=E.DEFAULT_PERFORMER, help="with --nats: whose frames (default 'default')")
+    nats.add_argument("--nats-prefix", default="hanim", help="with --nats: the subject prefix (default hanim)")
+    nats.add_argument("--nats-user", help="with --nats: a viewer's user (give it read-only permissions: it reaches "
+                      "every page)")
+    nats.add_argument("--nats-password", help="with --nats: its password (or $HANIM_NATS_PASSWORD)")
     add_http(p)
     add_common(p)
     return p
@@ -97,6 +108,17 @@ async def _view(args) -> int:
     if args.file and Path(args.file).suffix.lower() in (".usd", ".usda", ".usdc", ".usdz"):
         raise HanimError(f"{args.file}: USD is not something the viewer shows (it is an X3D browser): give the "
                          ".x3d or .wrl the USD was made from, or a recording (.mcap)")
+    if args.nats:
+        if not args.nats.startswith(("ws://", "wss://")) or not E.PERFORMER_NAME.match(args.performer):
+            raise HanimError("--nats takes NATS's WebSocket URL (ws://HOST:PORT or wss://HOST:PORT) and --performer "
+                             "a performer's name")
+        viewer = await start_viewer(args.file, "stream", args, title=f"{args.performer} (NATS)")
+        viewer.config["nats"] = {"url": args.nats, "performer": args.performer, "prefix": args.nats_prefix,
+                                 "user": args.nats_user or "",
+                                 "password": args.nats_password or os.environ.get("HANIM_NATS_PASSWORD", "")}
+        await until_signalled()
+        await viewer.close()
+        return EXIT_OK
     viewer = await start_viewer(args.file, "view", args)
     await until_signalled()
     await viewer.close()

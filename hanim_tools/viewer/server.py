@@ -53,6 +53,16 @@ def _user_xite() -> Path:
     return base / "hanim-tools" / "node_modules" / "x_ite" / "dist"
 
 
+def nats_ws_dir() -> Path | None:
+    """nats.ws's browser bundle (the page's NATS client for ``hanim-view --nats``), beside X_ITE: the
+    checkout's node_modules or the per-user place; None when it is not installed."""
+    for base in (_CHECKOUT / "node_modules", _user_xite().parents[1]):
+        path = base / "nats.ws" / "esm"
+        if (path / "nats.js").exists():
+            return path
+    return None
+
+
 def xite_dir() -> Path:
     """X_ITE's dist folder: $HANIM_XITE_DIR, else the checkout's node_modules, else the per-user place."""
     env = os.environ.get("HANIM_XITE_DIR")
@@ -237,9 +247,9 @@ class ViewerServer:
             body, ctype = json.dumps(self.config).encode(), "application/json"
         elif path == "/model.x3d":
             body, ctype = self.model, "model/x3d+xml"
-        elif path.startswith("/static/") or path.startswith("/x_ite/"):
-            base = STATIC if path.startswith("/static/") else self.xite
-            f = self._file(base, path.split("/", 2)[2])
+        elif path.startswith(("/static/", "/x_ite/", "/nats/")):
+            base = {"static": STATIC, "x_ite": self.xite, "nats": nats_ws_dir()}[path.split("/", 2)[1]]
+            f = self._file(base, path.split("/", 2)[2]) if base is not None else None
             if f is not None:
                 body = f.read_bytes()
                 ctype = "text/javascript" if f.suffix in (".js", ".mjs") else mimetypes.guess_type(f.name)[0] or ctype

@@ -154,6 +154,14 @@ async function main() {
   let ws = null, backoff = 250, window_frames = 0, lastRate = performance.now();
   const send = (msg) => { if (ws && ws.readyState === 1) ws.send(JSON.stringify(msg)); };
   const connect = () => {
+    if (config.nats) {  // straight from NATS's WebSocket listener: no viewer process between (natsview.js)
+      showResets(false);  // a viewer's NATS credentials are read-only
+      import("/static/natsview.js").then((nv) => nv.follow(config.nats, handle, (up) => {
+        state.connected = up;
+        showConnection();
+      }));
+      return;
+    }
     ws = new WebSocket(`ws://${location.host}/ws`);
     ws.onopen = () => { state.connected = true; backoff = 250; showConnection(); };
     ws.onclose = () => {
@@ -162,8 +170,9 @@ async function main() {
       setTimeout(connect, backoff);
       backoff = Math.min(backoff * 2, 2000);  // a local viewer comes back within seconds: try every 2 s at most
     };
-    ws.onmessage = (ev) => {
-      const msg = JSON.parse(ev.data);
+    ws.onmessage = (ev) => handle(JSON.parse(ev.data));
+  };
+  const handle = (msg) => {
       if (msg.type === "hello") {
         state.frameJoints = msg.frame_joints;
         frameIndex = null;
@@ -221,7 +230,6 @@ async function main() {
         $("inferred").title = `${text}: their rotations follow the body's rules (docs/body.md)`;
       }
       if (!state.paused) apply(msg);
-    };
   };
   // The badge says what is true now: the page's link, the hanim-serve behind it, and whether data arrives.
   const showConnection = () => {
