@@ -483,3 +483,24 @@ def test_with_the_origins_key_an_edge_takes_only_what_the_origin_signed(cluster)
     assert edge.complain.counts.get("frames not signed with the origin's key refused") == 100
     assert pub.refused.counts.get("unsigned or badly signed requests refused") == 1
     assert notices[0].by == "viewer"
+
+
+def test_an_edge_places_a_reset_told_after_its_frames_at_the_first_of_them():
+    """Beside another suite an edge's client saw a calibrated frame numbered before the relayed reset: the
+    origin's calibrated frames came over NATS before the event telling of the reset (two subjects, no
+    order between them), and the edge took the reset at its next frame. It is now placed at the first
+    frame from the origin's reset on."""
+    from collections import deque
+
+    from hanim_tools.adapters.nats_edge import frames_since
+
+    assert frames_since(deque([10, 11, 12, 13]), 12) == 2  # 12 and 13 came before the word
+    assert frames_since(deque([10, 11, 12, 13]), 14) == 0  # the word came first: the next frame
+    assert frames_since(deque([900000, 1, 49, 50, 51]), 50) == 2  # an origin that restarted
+    assert frames_since(deque([5, 6, None]), 6) == 2 and frames_since(deque([5, None]), 6) == 0
+    core = ServerCore(ServerConfig(layout="none", performers=(PerformerSpec("default"),)))
+    frames = [encode_frame(s, s, 0, np.tile([1.0, 0, 0, 0], (15, 1)), np.zeros(15, np.uint8),
+                           local=np.tile([1.0, 0, 0, 0], (15, 1)), root=np.zeros(3)) for s in range(1, 6)]
+    core.frames(0, frames, 0.0, renumber=True)  # the edge's frames 1 to 5
+    notice = next(a.event for a in core.relay_reset(0, "full", "origin", 2) if hasattr(a, "event"))
+    assert notice.seq == 4  # frames 4 and 5 were the origin's first after its reset

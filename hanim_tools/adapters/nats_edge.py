@@ -12,6 +12,7 @@ line per kind per 10 s. docs/scaling.md says what NATS permissions must still gu
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
 import time
@@ -30,6 +31,21 @@ from hanim_tools.mutup.limits import TokenBucket
 __all__ = ["Edge", "NatsClient"]
 
 log = logging.getLogger(__name__)
+
+
+RELAYED = 256  # the origin's frame numbers an edge remembers, to place a reset told after its frames
+
+
+def frames_since(relayed, seq: int) -> int:
+    """How many of the last frames relayed (the origin's numbers, in order; None for the edge's own
+    stale copies) are the origin's frame ``seq`` and the ones after it: the run at the end at or past
+    ``seq`` (32-bit numbers; an origin that restarted numbers again from 1, which ends the run)."""
+    n = 0
+    for s in reversed(relayed):
+        if s is not None and (s - seq) & 0xFFFFFFFF >= 0x80000000:
+            break
+        n += 1
+    return n if any(s is not None for s in list(relayed)[len(relayed) - n:]) else 0
 
 
 class Edge:
@@ -60,6 +76,7 @@ class Edge:
         self._stale_after = 0.2
         self._last: dict[int, bytes] = {}
         self._heard: dict[int, float] = {}
+        self._relayed: dict[int, collections.deque] = {}  # the origin's numbers of the frames relayed lately
         self._subs: list = []
         self._task: asyncio.Task | None = None
         self.frames = 0
@@ -132,6 +149,7 @@ class Edge:
         self._heard[pid] = now
         self._last[pid] = data
         self._feed.frames(pid, [data], renumber=True)  # the origin's timestamp kept
+        self._relayed.setdefault(pid, collections.deque(maxlen=RELAYED)).append(f.seq)
         self.frames += 1
         return ""
 
@@ -165,8 +183,11 @@ class Edge:
                 if not resets.take(now):
                     return "resets over two a second not relayed"
                 last[0] = (notice.seq, notice.kind)
-                # The origin's frame number: the edge renumbers, so the reset is taken at its next frame.
-                self._feed.relay_reset(pid, notice.kind, notice.by)
+                # The origin's frame number, in the edge's: the edge renumbers, and the frames from the
+                # origin's reset on may have come before the event that tells it (two subjects, no order
+                # between them): the reset is placed at the first of them, else at the edge's next frame.
+                behind = frames_since(self._relayed.get(pid, ()), notice.seq)
+                self._feed.relay_reset(pid, notice.kind, notice.by, behind)
             elif kind == "reset_pending":
                 pending = E.ResetPending.from_json(ev)
                 if pending is None:
@@ -188,6 +209,7 @@ class Edge:
                     continue
                 stale = D.restamp(D.with_status(last, D.STATUS_STALE), 0, time.time_ns() // 1000)
                 self._feed.frames(pid, [stale], renumber=True)
+                self._relayed.setdefault(pid, collections.deque(maxlen=RELAYED)).append(None)
                 self.stale_frames += 1
 
     def reset(self, pid: int, kind: str, by: str) -> None:

@@ -310,11 +310,12 @@ class ServerCore:
         """A reset taken now, with no countdown (a recording's, replayed at the frame it was taken at)."""
         return self._reset_actions(self.performers[pid], [Take(kind, by)], now)
 
-    def relay_reset(self, pid: int, kind: str, by: str) -> list:
+    def relay_reset(self, pid: int, kind: str, by: str, behind: int = 0) -> list:
         """A reset taken where this performer's frames come from (an edge's origin): told to its clients,
-        taken at the performer's next frame here."""
+        taken at the performer's next frame here, or ``behind`` frames before it (the origin's frames from
+        its reset on came before the word of it)."""
         p = self.performers[pid]
-        return self._take(p, E.ResetNotice(p.next_seq, by, kind, p.name))
+        return self._take(p, E.ResetNotice((p.next_seq - behind) & 0xFFFFFFFF, by, kind, p.name))
 
     def relay_pending(self, pid: int, pending: E.ResetPending) -> list:
         return self._tell_pending(self.performers[pid], pending)

@@ -101,8 +101,8 @@ class Feed:
         """A reset taken at once (a recording's, at its frame)."""
         self._server._run(self._core.take_reset(pid, kind, by, time.monotonic()))
 
-    def relay_reset(self, pid: int, kind: str, by: str) -> None:
-        self._server._run(self._core.relay_reset(pid, kind, by))
+    def relay_reset(self, pid: int, kind: str, by: str, behind: int = 0) -> None:
+        self._server._run(self._core.relay_reset(pid, kind, by, behind))
 
     def relay_pending(self, pid: int, pending: E.ResetPending) -> None:
         self._server._run(self._core.relay_pending(pid, pending))
