@@ -40,12 +40,14 @@ def frames_since(relayed, seq: int) -> int:
     """How many of the last frames relayed (the origin's numbers, in order; None for the edge's own
     stale copies) are the origin's frame ``seq`` and the ones after it: the run at the end at or past
     ``seq`` (32-bit numbers; an origin that restarted numbers again from 1, which ends the run)."""
-    n = 0
+    n = counted = 0
     for s in reversed(relayed):
         if s is not None and (s - seq) & 0xFFFFFFFF >= 0x80000000:
             break
         n += 1
-    return n if any(s is not None for s in list(relayed)[len(relayed) - n:]) else 0
+        if s is not None:
+            counted = n  # a stale copy counts only when a frame of the run came before it
+    return counted
 
 
 class Edge:

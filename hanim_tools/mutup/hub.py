@@ -85,7 +85,6 @@ class Hub:
         self._arrivals: list[tuple[float, int]] = []  # each pending sample's (now, now_us) as it came
         self._pending_sensors: set[int] = set()
         self._pending_since = 0.0  # when the oldest pending sample came: the deadline counts from it
-        self._pending_us = 0
         self._active: set[int] = set(range(n))  # sensors heard from lately
         self._last_frame = -np.inf
         self._state = ["not seen"] * n
@@ -131,8 +130,7 @@ class Hub:
                 return self._flush(now, due=True)
             return []
         if now >= self._last_frame + self.cfg.heartbeat:
-            self._pending_us = now_us
-            return [self._frame(now)]
+            return [self._frame(now, now_us)]
         return []
 
     def take_events(self) -> list[SensorChange]:
@@ -179,9 +177,8 @@ class Hub:
                 break
             due = False  # the deadline lets the oldest go; the ones after it go when they are whole
             group = list(groups[key].values())
-            self._pending_us = came[key][1]
             self._apply(group, now)
-            out.append(self._frame(now))
+            out.append(self._frame(now, came[key][1]))
             self._sent_counter = group[-1].counter
             sent.add(key)
         keep = [i for i, smp in enumerate(pending) if (smp.counter - first) & 0xFFFF not in sent]
@@ -201,12 +198,13 @@ class Hub:
         if advance:
             self.counter = samples[-1].counter
 
-    def _frame(self, now: float) -> Instant:
+    def _frame(self, now: float, timestamp_us: int) -> Instant:
+        """The instant now, stamped ``timestamp_us`` (when its first sample came, or the heartbeat's time)."""
         self._last_frame = now
         bits = self.status_bits(now)
         self._note_states(bits)
         bank = self.bank
-        instant = Instant(self.seq, self.counter, self._pending_us, self.quats.copy(), bits,
+        instant = Instant(self.seq, self.counter, timestamp_us, self.quats.copy(), bits,
                           bank.angular_speed.copy(), bank.acc.copy())
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         self.frames += 1
