@@ -14,7 +14,7 @@ from hanim_tools.adapters.natsbus import NatsOptions
 from hanim_tools.errors import HanimError
 from hanim_tools.files import read_bytes
 
-__all__ = ["add_secret", "secret_of", "add_nats", "nats_options", "add_http", "host_port", "on_signals",
+__all__ = ["add_secret", "secret_of", "add_nats", "nats_options", "nats_password", "add_http", "host_port", "on_signals",
            "signalled", "until_signalled"]
 
 
@@ -61,10 +61,15 @@ def nats_options(args, url: str, name: str):
     if key is not None and len(key) < 16:
         raise HanimError("the NATS key needs 16 bytes or more")
     return NatsOptions(servers, key=key, user=args.nats_user,
-                       password=args.nats_password or os.environ.get("HANIM_NATS_PASSWORD"),
+                       password=nats_password(args),
                        token=args.nats_token or os.environ.get("HANIM_NATS_TOKEN"), nkey_seed=args.nats_nkey,
                        creds=args.nats_creds, tls_ca=args.nats_tls_ca, tls_cert=args.nats_tls_cert,
                        tls_key=args.nats_tls_key, prefix=args.nats_prefix, name=name)
+
+
+def nats_password(args) -> str | None:
+    """--nats-password, else $HANIM_NATS_PASSWORD (None: neither)."""
+    return args.nats_password or os.environ.get("HANIM_NATS_PASSWORD")
 
 
 def add_http(p: argparse.ArgumentParser, prefix: str = "") -> None:

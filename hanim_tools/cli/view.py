@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
 from pathlib import Path
 
 from hanim_tools import files
@@ -16,7 +15,7 @@ from hanim_tools.cli.common import (
     setup_logging,
     verbosity,
 )
-from hanim_tools.cli.network import add_http, until_signalled
+from hanim_tools.cli.network import add_http, nats_password, until_signalled
 from hanim_tools.errors import HanimError
 from hanim_tools.mutup import events as E
 from hanim_tools.recording.load import RawOptions, is_motion, load_clip, motion_humanoid
@@ -115,7 +114,7 @@ async def _view(args) -> int:
         viewer = await start_viewer(args.file, "stream", args, title=f"{args.performer} (NATS)")
         viewer.config["nats"] = {"url": args.nats, "performer": args.performer, "prefix": args.nats_prefix,
                                  "user": args.nats_user or "",
-                                 "password": args.nats_password or os.environ.get("HANIM_NATS_PASSWORD", "")}
+                                 "password": nats_password(args) or ""}
         await until_signalled()
         await viewer.close()
         return EXIT_OK
