@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import socket
 import subprocess
@@ -213,17 +214,9 @@ def test_multicast_transport():
 
 @pytest.mark.parametrize("batched", [True, False])
 def test_fanout_reaches_every_address(batched):
-    import socket
-
     from hanim_tools.mutup.fanout import Fanout
 
-    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(40)]
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        for r in receivers:
-            r.bind(("127.0.0.1", 0))
-            r.settimeout(2)
-        sender.setblocking(False)
+    with _loopback(40) as (sender, receivers):
         fan = Fanout(sender)
         fan.enabled = fan.enabled and batched
         addrs = [r.getsockname() for r in receivers]
@@ -232,6 +225,19 @@ def test_fanout_reaches_every_address(batched):
             assert fan.send(data, addrs) == (40, 0)
             assert all(r.recv(4096) == data for r in receivers)
         assert fan.send(b"x", []) == (0, 0)
+
+
+@contextlib.contextmanager
+def _loopback(n: int):
+    """A non-blocking sender and ``n`` bound receivers (2 s timeouts) on loopback, closed after."""
+    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for r in receivers:
+            r.bind(("127.0.0.1", 0))
+            r.settimeout(2)
+        sender.setblocking(False)
+        yield sender, receivers
     finally:
         sender.close()
         for r in receivers:
@@ -271,17 +277,9 @@ def test_the_data_plane_thread_sends_every_frame_and_skips_the_old_when_behind()
     """The fan-out runs in a thread of its own: what it is handed reaches every address, counted; a
     thread behind by more than BACKLOG items skips the older ones (counted as dropped) instead of
     sending seconds-old poses."""
-    import socket
-
     from hanim_tools.mutup import fanout
 
-    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(5)]
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        for r in receivers:
-            r.bind(("127.0.0.1", 0))
-            r.settimeout(2)
-        sender.setblocking(False)
+    with _loopback(5) as (sender, receivers):
         addrs = tuple(r.getsockname() for r in receivers)
         plane = fanout.FanoutThread(sender)
         stamps = []
@@ -296,7 +294,3 @@ def test_the_data_plane_thread_sends_every_frame_and_skips_the_old_when_behind()
         items = plane._take()
         assert [f[0] for f, _ in items] == [bytes([k]) for k in range(20 - fanout.BACKLOG, 20)]
         assert plane.counts() == (0, (20 - fanout.BACKLOG) * 5) and plane.skipped == 20 - fanout.BACKLOG
-    finally:
-        sender.close()
-        for r in receivers:
-            r.close()

@@ -6,13 +6,12 @@ from __future__ import annotations
 import asyncio
 import json
 import subprocess
-import time
 
 import numpy as np
 import pytest
 
 from .browser import open_viewer, playwright, require_browser
-from .helpers import BIN, free_ports, start, wait_port, wait_url
+from .helpers import free_ports, start, wait_port, wait_url
 from .nats_cluster import nats_server
 
 VIEWER_PERMISSIONS = {"publish": {"allow": ["hanim.*.layout"]}, "subscribe": {"allow": ["hanim.*.frames",
@@ -91,12 +90,11 @@ def test_a_page_reads_nats_itself_and_shows_what_a_mutup_client_gets(tmp_path):
             stream = start(["hanim-stream", "--server", "127.0.0.1", "--port", str(port), "--events", "--format",
                             "jsonl", "--output", str(events), "--duration", "6", "-q"])
             procs.append(stream)
-            shown = []
-            deadline = time.time() + 6
-            while time.time() < deadline:
+            shown = []  # a frame the page shows, each time it has moved on 30 frames, while the stream runs
+            while stream.poll() is None and len(shown) < 20:
                 shown.append(page.evaluate("(() => { const f = window.hanimViewer.lastFrame;"
                                            " return {seq: f.seq, rot: f.rot, performer: f.performer}; })()"))
-                time.sleep(0.3)
+                page.wait_for_function(f"window.hanimViewer.lastFrame.seq >= {shown[-1]['seq'] + 30}", timeout=10000)
             joints = page.evaluate("window.hanimViewer.frameJoints")
             connected = page.evaluate("window.hanimViewer.connected")
             browser.close()
