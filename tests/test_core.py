@@ -13,6 +13,7 @@ from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup import events as E
 from hanim_tools.mutup import protocol as P
 from hanim_tools.mutup.core import (
+    PANEL_SLICES,
     Assign,
     Close,
     ForwardReset,
@@ -417,6 +418,28 @@ def test_a_batch_of_datagrams_gives_the_frames_one_at_a_time_would():
     assert len(singly) > 40 and together == singly
 
 
+def test_the_panel_goes_to_a_slice_of_the_clients_at_a_time_and_to_each_once_an_interval():
+    """At 10,000 clients the panel to every client at once held the loop for half a second each second
+    (sensor datagrams waited; pongs came late and clients were dropped). Now a tenth of them get it at a
+    time, encoded once, and every client still gets one each interval."""
+    c = core(panel_interval=1.0, per_address=100)
+    peers = [Peer(c, 0.0, ip=f"10.0.{k // 10}.{k % 10 + 1}", port=40000 + k).stream(0.01) for k in range(35)]
+    got: dict[int, int] = {}
+    per_tick = []
+    for k in range(PANEL_SLICES):
+        told = {a.session: a.data for a in c.tick(2.0 + 0.101 * k, 0)
+                if isinstance(a, SendControl) and b'"sensors"' in a.data}
+        per_tick.append(len(told))
+        for session in told:
+            got[session] = got.get(session, 0) + 1
+        assert len(set(told.values())) <= 1  # one encoding for the slice
+    assert got == {p.session: 1 for p in peers}
+    assert max(per_tick) <= -(-len(peers) // PANEL_SLICES)
+    # a pushed panel (an assignment changed it) goes to everyone at once
+    pushed = {a.session for a in c.set_panel([{"sensor": 0}], 3.5, push=True) if isinstance(a, SendControl)}
+    assert pushed == {p.session for p in peers}
+
+
 def test_a_server_of_thirty_two_performers_welcomes_its_clients_and_shows_every_sensor():
     """Ten performers' welcome was 4,548 bytes, past the 4,096-byte control limit: the server raised on
     every login and no client got in. A server's messages may take the u16 length's 65,535 bytes."""
@@ -424,7 +447,8 @@ def test_a_server_of_thirty_two_performers_welcomes_its_clients_and_shows_every_
     c = core(performers=tuple(PerformerSpec(n, 9000 + 20 * k) for k, n in enumerate(names)), panel_interval=0.5)
     p = Peer(c, 0.0).stream(0.01)
     assert list(p.conn.layout.roster.names) == names
-    told = control(c.tick(1.0, 0), p.session)  # the panel: every sensor of every performer
+    # the panel, every sensor of every performer (the clients get it in slices over its interval)
+    told = [m for k in range(PANEL_SLICES) for m in control(c.tick(1.0 + 0.051 * k, 0), p.session)]
     panel = [m for m in told if m["type"] == "sensors"]
     assert panel and len(panel[0]["rows"]) == 15 * len(names)
     with pytest.raises(HanimError, match="at most 32"):

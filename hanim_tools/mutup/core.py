@@ -30,20 +30,11 @@ import logging
 import numpy as np
 
 from hanim_tools.mutup import events as E
-from hanim_tools.mutup.actions import (
-    Assign,
-    Close,
-    ForwardReset,
-    Notify,
-    Refuse,
-    SendControl,
-    SendDatagram,
-    SendFrames,
-)
+from hanim_tools.mutup.actions import Assign, Close, ForwardReset, Notify, Refuse, SendControl, SendDatagram, SendFrames
 from hanim_tools.mutup.config import PerformerSpec, ServerConfig, ServerStats
 from hanim_tools.mutup.links import ClientLinks
 from hanim_tools.mutup.performer import Performer
-from hanim_tools.mutup.protocol import shown
+from hanim_tools.mutup.protocol import encode_panel, shown
 from hanim_tools.mutup.resets import Joined, Take
 from hanim_tools.mutup.limits import SourceFilter, TokenBucket
 
@@ -52,6 +43,7 @@ __all__ = [
     "SendControl", "SendDatagram", "SendFrames", "Close", "Refuse", "Notify", "ForwardReset", "Assign",
 ]
 
+PANEL_SLICES = 10  # the streaming clients get the panel in this many slices over its interval
 BEHIND_WARN = 0.1  # seconds late past which the status line says the server is behind
 
 log = logging.getLogger("hanim_tools.mutup.server")
@@ -78,6 +70,7 @@ class ServerCore:
         self.upstream = E.Upstream("connected", "")
         self.links = ClientLinks(c, self.stats, self.roster, self.layout)
         self._next_panel = 0.0
+        self._panel_slice = 0
         self._next_status = 0.0
         self._rate = (0.0, 0, 0)  # (time, samples, frames) of the last status line
         self._asked = float("inf")  # the deadline next_deadline last gave
@@ -260,7 +253,7 @@ class ServerCore:
         """The panel rows of a source (its trackers), sent with the next panel, or at once (``push``:
         an assignment changed them)."""
         self.performers[0].rows = list(rows)
-        return self._panels(now) if push else []
+        return self._panels(now, push=True) if push else []
 
     def _hub_frames(self, p: Performer, frames: list[bytes]) -> list:
         out: list = []
@@ -410,12 +403,15 @@ class ServerCore:
             self._next_status = now + self.cfg.status_interval
         return out
 
-    def _panels(self, now: float) -> list:
-        self._next_panel = now + self.cfg.panel_interval
-        rows = self.panel(now)[:E.MAX_PANEL]
-        out: list = []
-        out += self.links.tell(self.links.streaming(), lambda conn: conn.panel(rows))
-        return out
+    def _panels(self, now: float, push: bool = False) -> list:
+        """The panel, encoded once, to a slice of the streaming clients in turn (``push``: to all now): sent
+        to 10,000 at once, it held the loop half a second each second, and their pongs came too late."""
+        if not push:
+            self._next_panel = now + self.cfg.panel_interval / PANEL_SLICES
+            self._panel_slice = (self._panel_slice + 1) % PANEL_SLICES
+        clients = self.links.streaming() if push else self.links.streaming(self._panel_slice, PANEL_SLICES)
+        data = encode_panel(self.panel(now)[:E.MAX_PANEL]) if clients else b""
+        return self.links.tell(clients, lambda conn: conn.panel_encoded(data))
 
     def panel(self, now: float) -> list[dict]:
         """The sensor panel: each MARG sensor's state, or the rows the performers' source gave."""

@@ -85,6 +85,11 @@ class ClientLinks:
                                    pong=c.pong_timeout, client=c.client_timeout)
         self._clients: dict[int, Client] = {}
         self._pending_by_ip: dict[str, int] = {}
+        self._pending: dict[int, Client] = {}  # the connections still logging in, oldest first
+        # the clients holding a slot (their data address proven), in all and by address: counted, not
+        # searched, so that the 10,000th login costs what the first did
+        self._logged = 0
+        self._logged_by_ip: dict[str, int] = {}
         self._sessions = 0
         self._targets: dict[int, tuple] = {}
         self._tokens = TokenBucket(c.token_rate, c.token_rate)
@@ -99,7 +104,10 @@ class ClientLinks:
     def follows(self, client: Client, pid: int) -> bool:
         return client.performers is None or pid in client.performers
 
-    def streaming(self) -> list[Client]:
+    def streaming(self, part: int = 0, parts: int = 1) -> list[Client]:
+        """The streaming clients; of ``parts`` slices by session, slice ``part``."""
+        if parts > 1:
+            return [c for s, c in self._clients.items() if s % parts == part and c.conn.state is P.State.STREAMING]
         return [c for c in self._clients.values() if c.conn.state is P.State.STREAMING]
 
     def followers(self, pid: int) -> list[Client]:
@@ -135,7 +143,7 @@ class ClientLinks:
         """
         cfg = self.cfg
         out: list = []
-        pending = [cl for cl in self._clients.values() if not cl.logged_in]
+        pending = list(self._pending.values())
         for pool, limit, what in (([cl for cl in pending if cl.peer == peer], cfg.pending_per_address,
                                    f"too many connections logging in from {peer}"),
                                   (pending, cfg.max_pending, "pre-login pool full")):
@@ -152,6 +160,7 @@ class ClientLinks:
         conn = P.ServerConnection(secret=cfg.secret, now=now, session=self._next_session(), timeouts=self.timeouts)
         client = Client(conn, peer, cfg.status_rate)
         self._clients[conn.session] = client
+        self._pending[conn.session] = client
         self._pending_by_ip[peer] = self._pending_by_ip.get(peer, 0) + 1
         self.stats.clients_total += 1
         return conn.session, out + self._flush(client)
@@ -221,10 +230,10 @@ class ClientLinks:
         """Why there is no room for ``client`` among the clients that stream (None: there is): only a
         client whose data address is proven holds a slot, so hellos that never prove hold none."""
         cfg = self.cfg
-        streaming = [c for c in self._clients.values() if c.logged_in and c is not client]
-        if len(streaming) >= cfg.max_clients:
+        itself = 1 if client.logged_in else 0
+        if self._logged - itself >= cfg.max_clients:
             return f"the server is full ({cfg.max_clients} clients)"
-        if sum(1 for c in streaming if c.peer == client.peer) >= cfg.per_address:
+        if self._logged_by_ip.get(client.peer, 0) - itself >= cfg.per_address:
             return f"too many clients from {client.peer} (limit {cfg.per_address})"
         return None
 
@@ -246,6 +255,8 @@ class ClientLinks:
             return self._drop(client, reason, code="busy")
         self._unpend(client)
         client.logged_in = True
+        self._logged += 1
+        self._logged_by_ip[client.peer] = self._logged_by_ip.get(client.peer, 0) + 1
         return []
 
     def expire(self, session: int, now: float) -> list:
@@ -292,6 +303,13 @@ class ClientLinks:
             return []
         if not client.logged_in:
             self._unpend(client)
+        else:
+            self._logged -= 1
+            n = self._logged_by_ip[client.peer] - 1
+            if n:
+                self._logged_by_ip[client.peer] = n
+            else:
+                del self._logged_by_ip[client.peer]
         self._targets = {}
         out: list = []
         if say and code is not None and client.conn.state is not P.State.CLOSED:
@@ -307,6 +325,7 @@ class ClientLinks:
         return out + [Close(client.conn.session, reason)]
 
     def _unpend(self, client: Client) -> None:
+        self._pending.pop(client.conn.session, None)
         n = self._pending_by_ip.get(client.peer, 0) - 1
         if n > 0:
             self._pending_by_ip[client.peer] = n

@@ -81,6 +81,11 @@ MAX_REASON = 512  # characters of an error's reason (what a peer sent is cut sho
 # Connection state machines
 
 
+def encode_panel(rows: list[dict]) -> bytes:
+    """A ``sensors`` message (the panel) on the wire, encoded once for all the clients it goes to."""
+    return encode_control({"type": "sensors", "rows": rows}, MAX_SERVER_CONTROL)
+
+
 class State(enum.Enum):
     CHALLENGED = "challenged"  # server sent its challenge, awaits hello
     HELLO_SENT = "hello_sent"  # client sent hello, awaits welcome
@@ -307,8 +312,12 @@ class ServerConnection(_Connection):
             self._send(p.to_json())
 
     def panel(self, rows: list[dict]) -> None:
+        self.panel_encoded(encode_panel(rows))
+
+    def panel_encoded(self, data: bytes) -> None:
+        """The panel as :func:`encode_panel` made it (once, for every client it goes to)."""
         if self.state is State.STREAMING:
-            self._send({"type": "sensors", "rows": rows})
+            self._out += data
 
     def error(self, code: str, reason: str) -> None:
         self._send({"type": "error", "code": code, "reason": reason[:MAX_REASON]})
