@@ -275,7 +275,7 @@ def test_any_skeleton_streams_end_to_end():
 
 def test_the_data_plane_thread_sends_every_frame_and_skips_the_old_when_behind():
     """The fan-out runs in a thread of its own: what it is handed reaches every address, counted; a
-    thread behind by more than BACKLOG items skips the older ones (counted as dropped) instead of
+    thread behind by more than BACKLOG items of a performer skips its older ones (counted as dropped) instead of
     sending seconds-old poses."""
     from hanim_tools.mutup import fanout
 
@@ -288,9 +288,12 @@ def test_the_data_plane_thread_sends_every_frame_and_skips_the_old_when_behind()
         assert all([r.recv(64), r.recv(64)] == [b"one", b"two"] for r in receivers)
         plane.close()
         assert plane.counts() == (10, 0) and stamps and stamps[0][0] == (b"one", b"two")
-        # behind: 20 items queued at once, the 8 newest go
+        # behind: 20 items of performer 0 queued at once, and one of performer 1 among them: the BACKLOG
+        # newest of performer 0 go, and performer 1's one
         for k in range(20):
-            plane._queue.put(((bytes([k]),), addrs))
+            plane._queue.put(((bytes([k]),), addrs, 0))
+            if k == 3:
+                plane._queue.put(((b"p1",), addrs, 1))
         items = plane._take()
-        assert [f[0] for f, _ in items] == [bytes([k]) for k in range(20 - fanout.BACKLOG, 20)]
+        assert [f[0] for f, _, _ in items] == [b"p1"] + [bytes([k]) for k in range(20 - fanout.BACKLOG, 20)]
         assert plane.counts() == (0, (20 - fanout.BACKLOG) * 5) and plane.skipped == 20 - fanout.BACKLOG

@@ -83,8 +83,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--handshake-timeout", type=float, default=D.handshake_timeout,
                    help=f"seconds to finish the handshake (default {D.handshake_timeout:g})")
     add_secret(p, "clients must prove it")
-    p.add_argument("--multicast", metavar="GROUP",
-                   help="also send every frame to this multicast group, on the client port + 1 (LANs)")
+    p.add_argument("--multicast", metavar="GROUP", help="also send every frame to this multicast group, on the client port + 1 (LANs)")
+    p.add_argument("--data-plane", choices=("auto", "thread", "process"), default=D.data_plane, help="who sends "
+                   f"the frames (default auto: a thread until a performer has {D.data_plane_process_at} clients, then a process)")
     p.add_argument("--status-interval", type=float, default=D.status_interval,
                    help=f"seconds between status lines (default {D.status_interval:g})")
     p.add_argument("--reset-delay", type=nonnegative, default=D.reset_delay, metavar="S",
@@ -167,7 +168,7 @@ def _base(args) -> ServerConfig:
         bind=args.bind, port=args.port, rate_hz=args.rate, max_clients=args.max_clients,
         per_address=args.per_address, max_pending=args.max_pending, pending_per_address=args.pending_per_address,
         handshake_timeout=args.handshake_timeout, secret=secret_of(args), status_interval=args.status_interval,
-        multicast=args.multicast, sensor_sources=tuple(args.sensor_source) or ServerConfig.sensor_sources)
+        multicast=args.multicast, data_plane=args.data_plane, sensor_sources=tuple(args.sensor_source) or ServerConfig.sensor_sources)
 
 
 def _sensors(args) -> tuple[ServerConfig, list]:

@@ -92,6 +92,10 @@ class ServerConfig:
     multicast: str | None = None
     multicast_port: int = 0  # 0: the client port + 1
     multicast_ttl: int = 1
+    # Who sends the frames (mutup.dataplane): "auto", a thread until a performer has data_plane_process_at
+    # clients, then a process of its own; "thread"; "process".
+    data_plane: str = "auto"
+    data_plane_process_at: int = 64
 
     @property
     def n_sensors(self) -> int:

@@ -19,13 +19,29 @@ import struct
 import sys
 import threading
 import time
+from array import array
 
-__all__ = ["Fanout", "FanoutThread"]
+__all__ = ["Fanout", "FanoutThread", "Batch", "sockaddr"]
 
 log = logging.getLogger(__name__)
 
 _BATCH = 1024
-BACKLOG = 8  # queued items the data plane's thread may be behind before the older ones are skipped
+BACKLOG = 4  # a performer's queued instants the data plane may be behind before its older ones are skipped
+
+
+def behind(performers: list) -> set[int]:
+    """Of queued items, in order, of these performers: the ones to skip, all but each performer's
+    :data:`BACKLOG` newest. A client wants the newest pose; one queue for all made a server of twenty
+    performers skip some of them on a busy turn, and one that only grows made frames seconds late."""
+    kept: dict = {}
+    skip = set()
+    for i in range(len(performers) - 1, -1, -1):
+        n = kept.get(performers[i], 0)
+        if n >= BACKLOG:
+            skip.add(i)
+        else:
+            kept[performers[i]] = n + 1
+    return skip
 
 
 class _IoVec(ctypes.Structure):
@@ -52,15 +68,23 @@ def _load_sendmmsg():
         fn = libc.sendmmsg
     except (OSError, AttributeError):
         return None
-    fn.argtypes = [ctypes.c_int, ctypes.POINTER(_MMsgHdr), ctypes.c_uint, ctypes.c_int]
+    fn.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int]
     fn.restype = ctypes.c_int
     return fn
 
 
-_SENDMMSG = _load_sendmmsg()
+# The message headers of a batch are written as one array of machine words, not built field by field as
+# ctypes objects (10,000 of those took the data plane ~50 ms a rebuild): where the headers are not laid out
+# as 64-bit words (msg_name, msg_namelen, msg_iov, msg_iovlen, ... at 0, 8, 16, 24), sendto is used.
+_WORDS = ctypes.sizeof(_MMsgHdr) // 8
+_LAID_OUT = (sys.byteorder == "little" and ctypes.sizeof(ctypes.c_void_p) == 8 and ctypes.sizeof(_MMsgHdr) % 8 == 0
+             and [getattr(_MsgHdr, f).offset for f in ("msg_name", "msg_namelen", "msg_iov", "msg_iovlen")]
+             == [0, 8, 16, 24])
+_SENDMMSG = _load_sendmmsg() if _LAID_OUT else None
 
 
-def _sockaddr(family: int, addr: tuple) -> bytes:
+def sockaddr(family: int, addr: tuple) -> bytes:
+    """The C ``sockaddr_in``/``sockaddr_in6`` of an address tuple, as sendmmsg takes it."""
     if family == socket.AF_INET:
         return struct.pack("<H", socket.AF_INET) + struct.pack(">H", addr[1]) + socket.inet_aton(addr[0]) + b"\0" * 8
     flowinfo = addr[2] if len(addr) > 2 else 0
@@ -69,38 +93,80 @@ def _sockaddr(family: int, addr: tuple) -> bytes:
             + socket.inet_pton(socket.AF_INET6, addr[0]) + struct.pack("<I", scope))
 
 
+def name_size(family: int) -> int:
+    return 16 if family == socket.AF_INET else 28
+
+
+class Batch:
+    """A list of destinations made ready for ``sendmmsg``: their sockaddrs (``names``, each
+    ``namelen`` bytes, side by side) and one message header each, every header pointing at the
+    sender's one frame buffer (``iov``)."""
+
+    __slots__ = ("count", "_names", "headers", "address")
+
+    def __init__(self, names: bytes, namelen: int, iov: int) -> None:
+        self.count = len(names) // namelen
+        self._names = ctypes.create_string_buffer(names, max(1, len(names)))
+        n = max(1, self.count)
+        headers = array("Q", bytes(8 * _WORDS * n))
+        base = ctypes.addressof(self._names)
+        headers[0::_WORDS] = array("Q", range(base, base + namelen * n, namelen))
+        headers[1::_WORDS] = array("Q", [namelen]) * n
+        headers[2::_WORDS] = array("Q", [iov]) * n
+        headers[3::_WORDS] = array("Q", [1]) * n
+        self.headers = headers
+        self.address = headers.buffer_info()[0]
+
+
 class Fanout:
-    """Sends a datagram to a list of addresses from one (non-blocking) socket."""
+    """Sends a datagram to a list of addresses from one (non-blocking) socket.
+
+    The lists are made ready once each (:class:`Batch`) and kept while they are in use: the core
+    hands over the same tuple of addresses for a performer until a client comes or goes, and with
+    several performers each has its own (the last :data:`KEPT` lists are kept)."""
+
+    KEPT = 64
 
     def __init__(self, sock: socket.socket, max_size: int = 2048) -> None:
         self.sock = sock
         self.family = sock.family
+        self.namelen = name_size(self.family)
         self._buf = ctypes.create_string_buffer(max_size)
         self._iov = _IoVec(ctypes.cast(self._buf, ctypes.c_void_p), 0)
-        self._addrs: list | None = None
-        self._names: list = []
-        self._msgs = None
+        self._batches: dict[int, tuple] = {}  # id(addrs) -> (addrs, Batch)
+        self._names: dict[tuple, bytes] = {}  # address -> its sockaddr
         self.enabled = _SENDMMSG is not None and self.family in (socket.AF_INET, socket.AF_INET6)
 
-    def _prepare(self, addrs: list) -> None:
-        self._addrs = addrs
-        self._names = [ctypes.create_string_buffer(_sockaddr(self.family, a)) for a in addrs]
-        msgs = (_MMsgHdr * max(1, len(addrs)))()
-        for m, name in zip(msgs, self._names):
-            m.msg_hdr.msg_name = ctypes.cast(name, ctypes.c_void_p)
-            m.msg_hdr.msg_namelen = len(name.raw) - 1  # create_string_buffer adds a NUL
-            m.msg_hdr.msg_iov = ctypes.pointer(self._iov)
-            m.msg_hdr.msg_iovlen = 1
-        self._msgs = msgs
+    def batch(self, names: bytes) -> Batch:
+        """A :class:`Batch` of sockaddrs laid side by side (as :meth:`names` gives them)."""
+        return Batch(names, self.namelen, ctypes.addressof(self._iov))
 
-    def send(self, data: bytes, addrs: list) -> tuple[int, int]:
+    def names(self, addrs) -> bytes:
+        """The sockaddrs of ``addrs``, side by side (each made once)."""
+        cache = self._names
+        if len(cache) > 4 * len(addrs) + 4096:
+            cache.clear()
+        out = []
+        for a in addrs:
+            name = cache.get(a)
+            if name is None:
+                name = cache[a] = sockaddr(self.family, a)
+            out.append(name)
+        return b"".join(out)
+
+    def send(self, data: bytes, addrs) -> tuple[int, int]:
         """Send ``data`` to every address; returns (sent, dropped)."""
         if not addrs:
             return 0, 0
         if self.enabled and len(data) <= len(self._buf):
             try:
-                return self._sendmmsg(data, addrs)
-            except (OSError, ValueError, TypeError) as exc:
+                kept = self._batches.get(id(addrs))
+                if kept is None or kept[0] is not addrs:
+                    if len(self._batches) >= self.KEPT:
+                        del self._batches[next(iter(self._batches))]
+                    kept = self._batches[id(addrs)] = (addrs, self.batch(self.names(addrs)))
+                return self.send_batch(data, kept[1])
+            except (OSError, ValueError, TypeError, struct.error) as exc:
                 log.warning("sendmmsg failed (%s); falling back to sendto", exc)
                 self.enabled = False
         sent = dropped = 0
@@ -113,21 +179,18 @@ class Fanout:
                 dropped += 1
         return sent, dropped
 
-    def _sendmmsg(self, data: bytes, addrs: list) -> tuple[int, int]:
-        if addrs is not self._addrs:
-            self._prepare(addrs)
+    def send_batch(self, data: bytes, batch: Batch) -> tuple[int, int]:
+        """Send ``data`` (at most the buffer's size) to every destination of ``batch``: (sent, dropped)."""
         ctypes.memmove(self._buf, data, len(data))
         self._iov.iov_len = len(data)
         fd = self.sock.fileno()
-        n = len(addrs)
+        n = batch.count
         done = dropped = 0
-        msgs = self._msgs
-        size = ctypes.sizeof(_MMsgHdr)
-        base = ctypes.addressof(msgs)
+        size = 8 * _WORDS
+        base = batch.address
         while done < n:
             count = min(_BATCH, n - done)
-            ptr = ctypes.cast(base + done * size, ctypes.POINTER(_MMsgHdr))
-            r = _SENDMMSG(fd, ptr, count, 0)
+            r = _SENDMMSG(fd, base + done * size, count, 0)
             if r < 0:
                 err = ctypes.get_errno()
                 if err == errno.EINTR:
@@ -161,8 +224,8 @@ class FanoutThread:
         self._thread = threading.Thread(target=self._run, name="hanim-fanout", daemon=True)
         self._thread.start()
 
-    def submit(self, frames: tuple, targets) -> None:
-        self._queue.put((frames, targets))
+    def submit(self, frames: tuple, targets, performer: int = 0) -> None:
+        self._queue.put((frames, targets, performer))
 
     def counts(self) -> tuple[int, int]:
         with self._lock:
@@ -176,9 +239,9 @@ class FanoutThread:
             self._thread.join(timeout)
 
     def _take(self) -> list | None:
-        """What is queued, at least one item (None: closed). Behind by more than :data:`BACKLOG` items
-        (the thread cannot keep up with this many clients), the older ones are skipped and counted as
-        dropped: a client wants the newest pose, and a queue that only grows made it seconds late."""
+        """What is queued, at least one item (None: closed); behind by more than :data:`BACKLOG` of a
+        performer's items (the thread cannot keep up with this many clients), its older ones are skipped
+        and counted as dropped (:func:`behind`)."""
         first = self._queue.get()
         items = [first]
         while True:
@@ -188,12 +251,13 @@ class FanoutThread:
                 break
         if None in items:
             return None
-        if len(items) > BACKLOG:
-            skipped, items = items[:-BACKLOG], items[-BACKLOG:]
-            lost = sum(len(frames) * len(targets) for frames, targets in skipped)
+        skip = behind([performer for _, _, performer in items])
+        if skip:
+            lost = sum(len(items[i][0]) * len(items[i][1]) for i in skip)
+            items = [item for i, item in enumerate(items) if i not in skip]
             with self._lock:
                 self._dropped += lost
-                self.skipped += len(skipped)
+                self.skipped += len(skip)
         return items
 
     def _run(self) -> None:
@@ -201,7 +265,7 @@ class FanoutThread:
             items = self._take()
             if items is None:
                 return
-            for frames, targets in items:
+            for frames, targets, _ in items:
                 self._send(frames, targets)
 
     def _send(self, frames: tuple, targets) -> None:

@@ -33,7 +33,7 @@ from hanim_tools.mutup.core import (
     ServerCore,
     ServerStats,
 )
-from hanim_tools.mutup.fanout import FanoutThread
+from hanim_tools.mutup.dataplane import DataPlane
 from hanim_tools.mutup.sources import MargSensors, Source
 from hanim_tools.mutup.udp import udp_socket
 
@@ -166,7 +166,7 @@ class MutupServer:
         self._tasks_by_session: dict[int, asyncio.Task] = {}
         self._transports: list[asyncio.BaseTransport] = []
         self._data_sock: socket.socket | None = None
-        self._fanout: FanoutThread | None = None
+        self._fanout: DataPlane | None = None
         self._tcp: asyncio.Server | None = None
         self._timer: asyncio.TimerHandle | None = None
         self._timer_when = float("inf")
@@ -200,7 +200,7 @@ class MutupServer:
             self._transports.append(t)
             self.core.bound(sock.getsockname()[1])  # before the multicast group's port, which follows it
             group = (cfg.multicast, self.core.multicast_port) if cfg.multicast else None
-            self._fanout = FanoutThread(sock, group)
+            self._fanout = DataPlane(sock, group, cfg.data_plane, cfg.data_plane_process_at)
             if cfg.multicast:
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, cfg.multicast_ttl)
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
@@ -305,8 +305,9 @@ class MutupServer:
             self._arm()
 
     def _send_frames(self, a: SendFrames) -> None:
-        # The data plane's thread sends them (fanout.FanoutThread): nothing the loop does holds them back.
-        self._fanout.submit(a.frames, a.targets)
+        # The data plane sends them (dataplane.DataPlane: a thread, or a process of its own): nothing the
+        # loop does holds them back.
+        self._fanout.submit(a.frames, a.targets, a.performer)
         for listener in self.listeners:
             listener.on_frames(a.frames, a.performer)
 
