@@ -23,7 +23,26 @@ def median_time(fn, repeat: int) -> float:
     return statistics.median(times)
 
 
+def yardstick() -> float:
+    """Milliseconds this machine takes, now, for a fixed piece of pure Python (2,000,000 additions in a
+    loop; the median of 5): machines of one kind differ (one AMD EPYC ran the test suite in 6 min 34 s
+    where another took 2 min 37 s), so every section says how fast its machine was when it ran."""
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        total = 0
+        for i in range(2_000_000):
+            total += i
+        times.append(time.perf_counter() - t0)
+    return 1000 * statistics.median(times)
+
+
+_YARDSTICK: list[float] = []
+
+
 def machine() -> str:
+    if not _YARDSTICK:
+        _YARDSTICK.append(yardstick())
     cpu = "unknown CPU"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -32,7 +51,8 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()} "
+            f"(yardstick {_YARDSTICK[0]:.0f} ms: see the top of this page)")
 
 
 def write_section(name: str, body: str) -> None:

@@ -42,6 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import machine, write_section  # noqa: E402
+from bench.bench_fanout import cpu_seconds  # noqa: E402
 from hanim_tools.processes import stop_processes  # noqa: E402
 from hanim_tools.mutup import protocol as P  # noqa: E402
 from hanim_tools.mutup.core import SendControl, SendDatagram  # noqa: E402
@@ -96,15 +97,44 @@ class TimedSensors(MargSensors):
             self.t0 = None
 
 
-async def measure(n: int, seconds: float, port: int, base: int) -> dict:
+def kernel_alone(ports: list[int], repeat: int = 100) -> float:
+    """The median time (ms) this machine's kernel takes to take one 535-byte frame for every one of
+    ``ports`` from one sendmmsg loop with nothing else running (no server, no GIL shared): the floor
+    under the data plane's latency."""
+    from hanim_tools.mutup.fanout import Fanout
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+    sock.setblocking(False)
+    fan, addrs, data = Fanout(sock), tuple(("127.0.0.1", p) for p in ports), bytes(535)
+    times = []
+    try:
+        for _ in range(repeat):
+            t0 = time.perf_counter_ns()
+            fan.send(data, addrs)
+            times.append(time.perf_counter_ns() - t0)
+            time.sleep(0.01)
+    finally:
+        sock.close()
+    return float(np.median(times)) / 1e6
+
+
+def _plane_cpu(server) -> float:
+    """CPU seconds of the data plane's process so far (0 while the frames go from the server's thread)."""
+    proc = getattr(server._fanout._plane, "process", None)
+    return cpu_seconds(proc.pid) if proc is not None and proc.poll() is None else 0.0
+
+
+async def measure(n: int, seconds: float, port: int, base: int, plane: str = "auto") -> dict:
     sinkp = None
     if n:
         sinkp = subprocess.Popen([sys.executable, __file__, "--sink", str(n)], stdin=subprocess.PIPE,
                                  stdout=subprocess.PIPE)
         ports = json.loads(sinkp.stdout.readline())
+    floor = kernel_alone(ports) if n else 0.0
     sensors = TimedSensors()
     cfg = ServerConfig(port=port, sensor_port=base, max_clients=n + 1, per_address=n + 1, max_pending=64,
-                       pending_per_address=64, status_interval=3600.0)
+                       pending_per_address=64, status_interval=3600.0, data_plane=plane)
     server = MutupServer(cfg, [sensors])
     await server.start()
     core = server.core
@@ -128,10 +158,10 @@ async def measure(n: int, seconds: float, port: int, base: int) -> dict:
     received: dict[int, int] = {}
     submit = server._fanout.submit
 
-    def queued(frames, targets) -> None:
+    def queued(frames, targets, performer: int = 0) -> None:
         if sensors.t0 is not None and window[0] <= time.monotonic() < window[1]:
             received[id(frames)] = sensors.t0
-        submit(frames, targets)
+        submit(frames, targets, performer)
 
     def sent(frames, ns: int) -> None:
         t0 = received.pop(id(frames), None)
@@ -142,8 +172,24 @@ async def measure(n: int, seconds: float, port: int, base: int) -> dict:
     server._fanout.on_sent = sent
     simp = None
     try:
+        async def pongs() -> None:
+            while True:
+                await asyncio.sleep(0.1)
+                now = time.monotonic()
+                for session in list(answer):
+                    server._run(core.receive(session, PONG, now))
+                answer.clear()
+
+        async def keep(session: int) -> None:  # what the server's session task does between reads
+            while core.has(session):
+                await asyncio.sleep(max(0.0, core.deadline(session) - time.monotonic()))
+                server._run(core.expire(session, time.monotonic()))
+
         # The clients, through the core's handshake: tokens are rate-limited (1,000/s in all), so a
-        # refused probe is tried again a moment later, as a client would.
+        # refused probe is tried again a moment later, as a client would. Each is kept (pinged, its
+        # pongs answered) from the moment it streams, as the server's session task keeps a real one:
+        # kept only once all 10,000 were in, the first ones had been silent past the client timeout.
+        answering = [asyncio.ensure_future(pongs())]
         for k in range(n):
             conn = P.ClientConnection(name=f"sink{k}")
             addr = ("127.0.0.1", ports[k])
@@ -165,29 +211,17 @@ async def measure(n: int, seconds: float, port: int, base: int) -> dict:
             server._run(core.receive(session, conn.data_to_send(), time.monotonic()))  # prove -> streaming
             if conn.state is not P.State.STREAMING:
                 raise RuntimeError(f"client {k} did not get to streaming ({conn.state})")
+            answering.append(asyncio.ensure_future(keep(session)))
         simp = subprocess.Popen([str(BIN / "hanim-sim"), "--motion", "walk", "--loop", "--port", str(base),
                                  "--packet-size", "0", "-q"])
 
-        async def pongs() -> None:
-            while True:
-                await asyncio.sleep(0.1)
-                now = time.monotonic()
-                for session in list(answer):
-                    server._run(core.receive(session, PONG, now))
-                answer.clear()
-
-        async def keep(session: int) -> None:  # what the server's session task does between reads
-            while core.has(session):
-                await asyncio.sleep(max(0.0, core.deadline(session) - time.monotonic()))
-                server._run(core.expire(session, time.monotonic()))
-
-        answering = [asyncio.ensure_future(pongs())] + [asyncio.ensure_future(keep(s)) for s in fakes]
         await asyncio.sleep(3.0)  # the sensors live, the frames flowing
-        r0, c0 = time.monotonic(), resource.getrusage(resource.RUSAGE_SELF)
+        r0, c0, p0 = time.monotonic(), resource.getrusage(resource.RUSAGE_SELF), _plane_cpu(server)
         sent0 = core.stats.datagrams_out
         window[:] = [r0, r0 + seconds]
         await asyncio.sleep(seconds)
-        c1, r1 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+        c1, r1, p1 = resource.getrusage(resource.RUSAGE_SELF), time.monotonic(), _plane_cpu(server)
+        in_process = server._fanout.in_process
         sent = core.stats.datagrams_out - sent0
         for t in answering:
             t.cancel()
@@ -198,11 +232,11 @@ async def measure(n: int, seconds: float, port: int, base: int) -> dict:
         if sinkp is not None:
             sinkp.stdin.close()
             sinkp.wait(timeout=30)
-    cpu = (c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime) / (r1 - r0)
+    cpu = (c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime + p1 - p0) / (r1 - r0)
     arr = np.array(lat, dtype=float) / 1e6 if lat else np.full(1, np.nan)
     return {"clients": n, "kept": streaming, "frames": len(lat), "datagrams_per_s": sent / (r1 - r0),
             "p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)),
-            "max": float(np.max(arr)), "cpu": 100.0 * cpu}
+            "max": float(np.max(arr)), "cpu": 100.0 * cpu, "floor": floor, "plane": "process" if in_process else "thread"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -210,38 +244,43 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "--sink":
         return sink(int(argv[1]))
     if argv and argv[0] == "--one":
-        n, seconds, port, base = int(argv[1]), float(argv[2]), int(argv[3]), int(argv[4])
-        print(json.dumps(asyncio.run(measure(n, seconds, port, base))), flush=True)
+        n, seconds, port, base, plane = int(argv[1]), float(argv[2]), int(argv[3]), int(argv[4]), argv[5]
+        print(json.dumps(asyncio.run(measure(n, seconds, port, base, plane))), flush=True)
         return 0
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clients", type=int, nargs="+", default=[0, 1000, 5000, 10000])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--port", type=int, default=17100)
     ap.add_argument("--sensor-port", type=int, default=18100)
+    ap.add_argument("--data-plane", choices=("auto", "thread", "process"), default="auto")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     raise_file_limit(65536)
     rows = []
     for n in args.clients:
         out = subprocess.run([sys.executable, __file__, "--one", str(n), str(args.seconds), str(args.port),
-                              str(args.sensor_port)], stdout=subprocess.PIPE, check=True, text=True)
+                              str(args.sensor_port), args.data_plane], stdout=subprocess.PIPE, check=True, text=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
     idle = next((r["cpu"] for r in rows if r["clients"] == 0), None)
     lines = ["## MUTUP fan-out, server side", "",
              f"Command: `python bench/bench_fanout_server.py --seconds {args.seconds:g} --clients "
-             f"{' '.join(map(str, args.clients))}` on {machine()}.",
+             f"{' '.join(map(str, args.clients))}"
+             f"{'' if args.data_plane == 'auto' else ' --data-plane ' + args.data_plane}` on {machine()}.",
              "One MutupServer in its own process, hanim-sim's walk at 100 Hz into its sensor ports, N clients made",
              "through the core's handshake on UDP sockets nobody reads (their pings answered in the server's",
              "process). *Latency*: the kernel's receipt of the sensor datagram that completed a frame to the",
-             "return of the last sendmmsg handing that frame to the kernel for the last client. *CPU*: the",
-             "server process's share of one core; *per 1,000 clients*: its share above the server with no",
-             "client, per 1,000.", "",
-             "| clients | kept | frames timed | datagrams/s out | latency p50 | latency p99 | max | CPU | CPU per 1,000 clients |",
-             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "return of the last sendmmsg handing that frame to the kernel for the last client. *Data plane*:",
+             "who sent the frames (`--data-plane`: auto sends from a process of its own from 64 clients).",
+             "*CPU*: the server process's share of one core, with its data plane's process; *per 1,000",
+             "clients*: its share above the server with no client, per 1,000. *Kernel alone*: the median time",
+             "one sendmmsg loop with nothing else running takes to hand one frame to the kernel for every client",
+             "(the floor under the latency; on loopback the kernel also delivers each datagram to its receiver).", "",
+             "| clients | data plane | kept | frames timed | datagrams/s out | kernel alone | latency p50 | latency p99 | max | CPU | CPU per 1,000 clients |",
+             "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         per = (f"{(r['cpu'] - idle) * 1000 / r['clients']:.1f}%" if idle is not None and r["clients"] else "")
-        lines.append(f"| {r['clients']:,} | {r['kept']:,} | {r['frames']:,} | {r['datagrams_per_s']:,.0f} | "
+        lines.append(f"| {r['clients']:,} | {r['plane']} | {r['kept']:,} | {r['frames']:,} | {r['datagrams_per_s']:,.0f} | {r['floor']:.2f} ms | "
                      f"{r['p50']:.3f} ms | {r['p99']:.3f} ms | {r['max']:.2f} ms | {r['cpu']:.1f}% | {per} |")
     body = "\n".join(lines)
     print(body)
