@@ -54,8 +54,21 @@ _HEAD = D._HEAD
 
 
 def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process and of its live descendants (a server's data plane runs
+    in a process of its own from 64 clients: it is the server's CPU too)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+        children = {int(c) for t in tasks for c in (t / "children").read_text().split()}
+    except OSError:
+        return total
+    for child in children:
+        try:
+            total += cpu_seconds(child)
+        except OSError:  # it ended between the listing and the reading
+            pass
+    return total
 
 
 class Client:

@@ -75,7 +75,7 @@ class SensorBank:
         self.acc[sensors] = u[:, 3:6]
         q = self.filter.step(u[:, 0:3], u[:, 3:6], u[:, 6:9], sensors)
         ok = self.filter.last_valid
-        bad = ~np.isfinite(q).all(axis=1) | (np.abs(quat.norm(q) - 1.0) > 1e-6)
+        bad = ~(np.abs((q * q).sum(axis=1) - 1.0) <= 2e-6)  # not finite (NaN fails), or off the unit sphere
         if bad.any():
             gone = sensors[bad]
             self.filter.reset(gone)

@@ -82,10 +82,12 @@ def valid_samples(gyr: np.ndarray | None, acc: np.ndarray, mag: np.ndarray) -> n
             gyr = np.asarray(gyr, dtype=float)
             g2 = (gyr * gyr).sum(-1)
             ok &= g2 <= _MAX_GYR**2  # NaN compares False
-        ax, ay, az = acc[..., 0], acc[..., 1], acc[..., 2]
-        mx, my, mz = mag[..., 0], mag[..., 1], mag[..., 2]
-        c2 = (ay * mz - az * my) ** 2 + (az * mx - ax * mz) ** 2 + (ax * my - ay * mx) ** 2
+        cross = acc[..., _YZX] * mag[..., _ZXY] - acc[..., _ZXY] * mag[..., _YZX]
+        c2 = (cross * cross).sum(-1)
         return ok & (c2 > _MIN_SINE**2 * a2 * m2)
+
+
+_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])  # a × b = a[YZX] b[ZXY] - a[ZXY] b[YZX]
 
 
 def _hold(valid: np.ndarray, solved: np.ndarray, last: np.ndarray) -> np.ndarray:

@@ -22,6 +22,8 @@ with its segment and the wearer to face north: ``W = Q_ENU_FROM_X3D^-1 ⊗ S``.
 
 from __future__ import annotations
 
+import functools
+
 import re
 from dataclasses import dataclass
 
@@ -44,12 +46,18 @@ def world_of(local: np.ndarray, parents) -> np.ndarray:
     return w
 
 
+@functools.lru_cache(maxsize=64)
+def _parent_index(parents: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's parent (a root its own) and which joints are roots, made once per skeleton."""
+    return (np.array([p if p >= 0 else j for j, p in enumerate(parents)], dtype=np.intp),
+            np.array([p < 0 for p in parents], dtype=bool))
+
+
 def local_of(world: np.ndarray, parents) -> np.ndarray:
     """Joint-local rotations (J, 4), canonical, from segment world orientations (J, 4): inverse(parent's
     world) ⊗ own world; the root keeps its world. The inverse of :func:`world_of`."""
-    parent = np.array([p if p >= 0 else j for j, p in enumerate(parents)])
+    parent, roots = _parent_index(tuple(parents))
     loc = quat.multiply(quat.conjugate(world[parent]), world)
-    roots = np.array([p < 0 for p in parents])
     loc[roots] = world[roots]
     return quat.canonical(loc)
 
