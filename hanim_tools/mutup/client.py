@@ -299,15 +299,13 @@ class MutupClient(FrameSource):
         refused = 0
         where = f"{self.host}:{self.port}"
         while not self._closing:
-            busy = False
             try:
                 await self._session()
             except RefusedError as exc:
                 if exc.fatal or not self.reconnect:
                     raise HanimError(f"{where}: {exc}") from exc
-                busy = exc.code == "busy"
                 self.last_refusal = str(exc)
-                log.warning("%s: %s; retrying in %.2f s", where, exc, min(backoff, 0.25) if busy else backoff)
+                log.warning("%s: %s; retrying in about %.2f s", where, exc, backoff)
             except socket.gaierror as exc:  # a name that does not resolve: an error, unless it streamed before
                 if not self._streamed or not self.reconnect:
                     raise HanimError(f"{where}: cannot find the host {self.host!r} ({exc.strerror or exc})") from exc
@@ -336,10 +334,10 @@ class MutupClient(FrameSource):
             if self._closing or not self.reconnect:
                 break
             self.stats.reconnects += 1
-            if busy:  # a busy server answers in a moment: its pool makes room for newcomers (jittered)
-                await asyncio.sleep(0.15 + 0.1 * random.random())
-                continue
-            # jittered: a crowd turned away together (a restarted or busy server) must not come back together
+            # jittered, and doubling for a busy server too: a crowd turned away together (a restarted or busy
+            # server) must not come back together, and a crowd of 1,000 that came back every 0.2 s made the
+            # server spend itself on refusals while the handshakes it had let in starved (918 of 1,000 in
+            # after 30 s on a slow machine)
             await asyncio.sleep(backoff * (0.5 + random.random()))
             backoff = min(backoff * 2, self.max_backoff)
         if not self._queue.full():

@@ -26,6 +26,7 @@ __all__ = ["ClientLinks", "Client"]
 log = logging.getLogger("hanim_tools.mutup.server")
 
 _REQUESTS = (E.StatusRequest, E.ResetRequest, E.AssignRequest)
+SILENT_AFTER = 0.5  # seconds a connection logging in may say nothing before a newcomer may take its place
 
 
 class Client:
@@ -171,12 +172,14 @@ class ClientLinks:
 
     @staticmethod
     def _evictable(pool: list, now: float):
-        """Of connections still logging in, the one to drop for a newcomer (None: none may go)."""
-        silent = [cl for cl in pool if cl.conn.state is P.State.CHALLENGED]
-        if silent:
-            return min(silent, key=lambda cl: cl.conn.created)
-        stalled = [cl for cl in pool if cl.conn.state is P.State.WELCOMED and now - cl.conn.last_heard > 0.5]
-        return min(stalled, key=lambda cl: cl.conn.created) if stalled else None
+        """Of connections still logging in, the one to drop for a newcomer (None: none may go, and the
+        newcomer is told to wait): the oldest that has said nothing for :data:`SILENT_AFTER` seconds
+        since its challenge, or since its welcome. Evicting the silent at once made a crowd of 1,000
+        on a slow machine thrash: each newcomer dropped one whose hello was on its way, and 162 of
+        1,000 got in, told to wait 31,628 times."""
+        silent = [cl for cl in pool if cl.conn.state in (P.State.CHALLENGED, P.State.WELCOMED)
+                  and now - cl.conn.last_heard > SILENT_AFTER]
+        return min(silent, key=lambda cl: cl.conn.created) if silent else None
 
     def deadline(self, session: int) -> float:
         client = self._clients.get(session)
