@@ -71,6 +71,7 @@ class ServerCore:
         self.links = ClientLinks(c, self.stats, self.roster, self.layout)
         self._next_panel = 0.0
         self._panel_slice = 0
+        self._layout: tuple | None = None  # (what it depends on, the welcome's Layout)
         self._next_status = 0.0
         self._rate = (0.0, 0, 0)  # (time, samples, frames) of the last status line
         self._asked = float("inf")  # the deadline next_deadline last gave
@@ -430,12 +431,17 @@ class ServerCore:
 
     # -- status ----------------------------------------------------------------------------------------
     def layout(self) -> E.Layout:
-        mc = {"group": self.cfg.multicast, "port": self.multicast_port} if self.cfg.multicast else None
+        """What every welcome states, made again only when it changes (the data port, the calibration)."""
         calibrated = (self.cfg.calibrated if self.cfg.calibrated is not None
                       else all(p.calibrated for p in self.performers))
-        return E.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
-                        calibrated=calibrated, roster=self.roster,
-                        bodies=tuple((p.name, p.shape) for p in self.performers), replay=self.cfg.replay)
+        key = (calibrated, self.multicast_port)
+        if self._layout is None or self._layout[0] != key:
+            mc = {"group": self.cfg.multicast, "port": self.multicast_port} if self.cfg.multicast else None
+            self._layout = key, E.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
+                                         calibrated=calibrated, roster=self.roster,
+                                         bodies=tuple((p.name, p.shape) for p in self.performers),
+                                         replay=self.cfg.replay)
+        return self._layout[1]
 
     @property
     def udp_port(self) -> int:

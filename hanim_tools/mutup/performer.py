@@ -88,12 +88,13 @@ class Performer:
     @property
     def shape(self) -> E.BodyShape:
         """The body as the welcome states it: as its origin stated it (frames made elsewhere), or this one's."""
-        if self._shape is not None:
-            return self._shape
-        d = self.description
-        off = self.body.offsets
-        return E.BodyShape(round(d.height or ANDY_HEIGHT, 4), tuple((k, round(d.length(k), 4)) for k in SEGMENTS),
-                           None if off is None else tuple(tuple(round(float(v), 6) for v in o) for o in off))
+        if self._shape is None:  # made once: every welcome states it (a crowd's 1,000 logins made it 1,000 times)
+            d = self.description
+            off = self.body.offsets
+            self._shape = E.BodyShape(round(d.height or ANDY_HEIGHT, 4),
+                                      tuple((k, round(d.length(k), 4)) for k in SEGMENTS),
+                                      None if off is None else tuple(tuple(round(float(v), 6) for v in o) for o in off))
+        return self._shape
 
     # -- the body -----------------------------------------------------------------------------------
     def _dt(self, counter: int) -> float:
