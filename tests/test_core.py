@@ -445,6 +445,38 @@ def test_the_panel_goes_to_a_slice_of_the_clients_at_a_time_and_to_each_once_an_
     assert pushed == {p.session for p in peers}
 
 
+def test_a_server_too_far_behind_sheds_the_older_datagrams_of_each_port_and_counts_them():
+    """Twenty suits on a slow machine took 3 s a turn of the loop, and no client could log in. A turn's
+    batch past the budget, while the timers come late, keeps each port's newest datagrams only."""
+    from hanim_tools.mutup.core import BATCH_BUDGET, SHED_BEHIND
+    from hanim_tools.mutup.limits import shed
+
+    batch = [(pid, k, bytes([i]), ("127.0.0.1", 9000)) for i in range(10) for pid in range(4) for k in range(15)]
+    kept = shed(batch, 120)  # 60 ports: two each, the newest, in order
+    assert len(kept) == 120 and [d[0] for _, _, d, _ in kept[:60]] == [8] * 60 and kept == [b for b in batch if b[2][0] >= 8]
+    assert shed(batch[:3], 1) == batch[:3]  # one at least, for each port
+
+    def behind(c, late):  # the core's next timer comes ``late`` seconds after it asked for it
+        when = c.next_deadline()
+        c.tick(when + late, int((when + late) * 1e6))
+
+    c = core(performers=tuple(PerformerSpec(f"p{k}", 9000 + 20 * k) for k in range(4)))
+    big = [(pid, k, encode_sample(k, i, REC.counts[i, k]), ("127.0.0.1", 9000))
+           for i in range(BATCH_BUDGET // 60 + 5) for pid in range(4) for k in range(15)]
+    c.tick(0.5, 500_000)
+    behind(c, 0.0)
+    c.sensor_datagrams(big, 1.0, 1_000_000)  # on time: all of it decoded
+    assert c.stats.shed_sensor_datagrams == 0 and c.performers[0].hub.samples == len(big) // 4
+    later = [(pid, k, encode_sample(k, 20 + i, REC.counts[i, k]), a) for i, (pid, k, _, a) in
+             ((j // 60, b) for j, b in enumerate(big))]
+    behind(c, SHED_BEHIND + 0.5)
+    c.sensor_datagrams(later, 3.0, 3_000_000)
+    keep = BATCH_BUDGET // 60
+    assert c.stats.shed_sensor_datagrams == len(later) - 60 * keep
+    assert c.performers[0].hub.samples == len(big) // 4 + 15 * keep
+    assert c.status(3.0).shed_sensor_datagrams == c.stats.shed_sensor_datagrams
+
+
 def test_a_server_of_thirty_two_performers_welcomes_its_clients_and_shows_every_sensor():
     """Ten performers' welcome was 4,548 bytes, past the 4,096-byte control limit: the server raised on
     every login and no client got in. A server's messages may take the u16 length's 65,535 bytes."""

@@ -118,6 +118,7 @@ class ServerStats:
     send_drops: int = 0
     rejected_sensor_datagrams: int = 0
     flooded_sensor_datagrams: int = 0  # past a performer's share (Performer.intake)
+    shed_sensor_datagrams: int = 0  # older ones of a port, dropped by a server too far behind (ServerCore.SHED_BEHIND)
     bad_data_datagrams: int = 0
     protocol_errors: int = 0
     busy: int = 0

@@ -36,7 +36,7 @@ from hanim_tools.mutup.links import ClientLinks
 from hanim_tools.mutup.performer import Performer
 from hanim_tools.mutup.protocol import encode_panel, shown
 from hanim_tools.mutup.resets import Joined, Take
-from hanim_tools.mutup.limits import SourceFilter, TokenBucket
+from hanim_tools.mutup.limits import SourceFilter, TokenBucket, shed
 
 __all__ = [
     "ServerConfig", "ServerCore", "ServerStats", "PerformerSpec",
@@ -44,6 +44,7 @@ __all__ = [
 ]
 
 PANEL_SLICES = 10  # the streaming clients get the panel in this many slices over its interval
+BATCH_BUDGET, SHED_BEHIND = 600, 0.1  # datagrams a turn decodes at most while the timers are this late (s)
 BEHIND_WARN = 0.1  # seconds late past which the status line says the server is behind
 
 log = logging.getLogger("hanim_tools.mutup.server")
@@ -226,8 +227,10 @@ class ServerCore:
     def sensor_datagrams(self, batch: list[tuple], now: float, now_us: int) -> list:
         """Datagrams that arrived together, each (performer, port index, data, address), in order: each
         performer's frames of the batch go out in one :class:`SendFrames`."""
-        out: list = []
-        frames: dict[int, list[bytes]] = {}
+        if len(batch) > BATCH_BUDGET and self.links.behind > SHED_BEHIND:  # too far behind: the newest of each port
+            batch, n = shed(batch, BATCH_BUDGET), len(batch)
+            self.stats.shed_sensor_datagrams += n - len(batch)
+        out, frames = [], {}
         for pid, port_index, data, addr in batch:
             for a in self.sensor_datagram(pid, port_index, data, addr, now, now_us):
                 if isinstance(a, SendFrames):
@@ -432,15 +435,13 @@ class ServerCore:
     # -- status ----------------------------------------------------------------------------------------
     def layout(self) -> E.Layout:
         """What every welcome states, made again only when it changes (the data port, the calibration)."""
-        calibrated = (self.cfg.calibrated if self.cfg.calibrated is not None
-                      else all(p.calibrated for p in self.performers))
-        key = (calibrated, self.multicast_port)
+        cfg = self.cfg
+        key = (cfg.calibrated if cfg.calibrated is not None else all(p.calibrated for p in self.performers), self.multicast_port)
         if self._layout is None or self._layout[0] != key:
-            mc = {"group": self.cfg.multicast, "port": self.multicast_port} if self.cfg.multicast else None
-            self._layout = key, E.Layout(self.cfg.names, self.cfg.parents, self.cfg.rate_hz, self.cfg.estimator, mc,
-                                         calibrated=calibrated, roster=self.roster,
-                                         bodies=tuple((p.name, p.shape) for p in self.performers),
-                                         replay=self.cfg.replay)
+            mc = {"group": cfg.multicast, "port": key[1]} if cfg.multicast else None
+            self._layout = key, E.Layout(cfg.names, cfg.parents, cfg.rate_hz, cfg.estimator, mc, calibrated=key[0],
+                                         roster=self.roster, bodies=tuple((p.name, p.shape) for p in self.performers),
+                                         replay=cfg.replay)
         return self._layout[1]
 
     @property
@@ -476,7 +477,7 @@ class ServerCore:
             rejected_samples=sum(int(p.bank.rejected.sum()) for p in self.performers),
             estimator_resets=sum(int(p.bank.resets.sum()) for p in self.performers),
             rejected_sensor_datagrams=st.rejected_sensor_datagrams, bad_data_datagrams=st.bad_data_datagrams,
-            flooded_sensor_datagrams=st.flooded_sensor_datagrams,
+            flooded_sensor_datagrams=st.flooded_sensor_datagrams, shed_sensor_datagrams=st.shed_sensor_datagrams,
             protocol_errors=st.protocol_errors, send_drops=st.send_drops, busy=st.busy,
             slow_dropped=st.slow_dropped,
             stale={p.name: self.stale(p.pid, now) for p in self.performers},
@@ -486,11 +487,11 @@ class ServerCore:
         st = self.status(now)
         stale = ", ".join(f"{name}: {','.join(self.cfg.names[k] for k in ks)}" if not self.roster.single
                           else ",".join(self.cfg.names[k] for k in ks) for name, ks in st.stale.items() if ks)
-        log.info("clients %d | in %.0f samples/s | out %.0f frames/s | lost %d, dup %d, late %d, crc %d, "
-                 "rejected %d | send drops %d | stale %s%s", st.clients, st.samples_per_s, st.frames_per_s,
-                 st.lost_samples, st.duplicate_samples, st.late_samples, st.crc_errors,
-                 st.rejected_sensor_datagrams, st.send_drops, stale or "none",
-                 "" if st.calibrated else " | NOMINAL calibration")
+        log.info("clients %d | in %.0f samples/s | out %.0f frames/s | lost %d, dup %d, late %d, crc %d, rejected %d%s"
+                 " | send drops %d | stale %s%s", st.clients, st.samples_per_s, st.frames_per_s, st.lost_samples,
+                 st.duplicate_samples, st.late_samples, st.crc_errors, st.rejected_sensor_datagrams,
+                 f", shed {st.shed_sensor_datagrams} (behind)" if st.shed_sensor_datagrams else "", st.send_drops,
+                 stale or "none", "" if st.calibrated else " | NOMINAL calibration")
         if st.behind_ms > BEHIND_WARN * 1000:
             log.warning("the server is behind: its timers came up to %.0f ms late in the last %g s (the machine "
                         "is busy, or a flood holds it): frames go out late and logins may time out",

@@ -274,6 +274,7 @@ class ServerStatus:
     estimator_resets: int = 0
     rejected_sensor_datagrams: int = 0
     flooded_sensor_datagrams: int = 0
+    shed_sensor_datagrams: int = 0
     bad_data_datagrams: int = 0
     protocol_errors: int = 0
     send_drops: int = 0

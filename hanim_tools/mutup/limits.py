@@ -13,7 +13,7 @@ import ipaddress
 
 from hanim_tools.errors import HanimError
 
-__all__ = ["TokenBucket", "SourceFilter"]
+__all__ = ["TokenBucket", "SourceFilter", "shed"]
 
 
 class TokenBucket:
@@ -63,3 +63,19 @@ class SourceFilter:
 
     def __iter__(self):
         return iter(self.specs)
+
+
+def shed(batch: list[tuple], budget: int) -> list[tuple]:
+    """Of sensor datagrams read together, each (performer, port index, ...) in order: each port's newest,
+    as many as the budget allows (at least one), in order; for a server too far behind to catch up, which
+    drops the older ones before they are decoded. Twenty suits on a slow machine took 3 s a turn of the
+    loop: no client could log in, and every frame that went out was of sensors seconds old."""
+    keep = max(1, budget // len({item[:2] for item in batch}))
+    seen: dict[tuple, int] = {}
+    kept = []
+    for item in reversed(batch):
+        n = seen.get(item[:2], 0)
+        if n < keep:
+            seen[item[:2]] = n + 1
+            kept.append(item)
+    return kept[::-1]
