@@ -612,3 +612,22 @@ def jsonl_of_replay(path, count: int, *replay_args) -> list[dict]:
         replay.stop()
     assert r.returncode == 0, r.stderr
     return [json.loads(x) for x in r.stdout.splitlines()]
+
+
+@contextlib.contextmanager
+def loopback(n: int, family=socket.AF_INET):
+    """A bound non-blocking sender and ``n`` bound receivers (3 s timeouts) on loopback, closed after."""
+    host = "127.0.0.1" if family == socket.AF_INET else "::1"
+    receivers = [socket.socket(family, socket.SOCK_DGRAM) for _ in range(n)]
+    sender = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        for r in receivers:
+            r.bind((host, 0))
+            r.settimeout(3)
+        sender.bind((host, 0))
+        sender.setblocking(False)
+        yield sender, receivers
+    finally:
+        sender.close()
+        for r in receivers:
+            r.close()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import socket
@@ -12,26 +11,7 @@ import pytest
 from hanim_tools.mutup import dataplane as DP
 from hanim_tools.mutup.fanout import BACKLOG, Fanout
 
-from .helpers import Sensors, client, collect, run, serving
-
-
-@contextlib.contextmanager
-def loopback(n: int, family=socket.AF_INET):
-    """A bound non-blocking sender and ``n`` bound receivers (3 s timeouts), closed after."""
-    host = "127.0.0.1" if family == socket.AF_INET else "::1"
-    receivers = [socket.socket(family, socket.SOCK_DGRAM) for _ in range(n)]
-    sender = socket.socket(family, socket.SOCK_DGRAM)
-    try:
-        for r in receivers:
-            r.bind((host, 0))
-            r.settimeout(3)
-        sender.bind((host, 0))
-        sender.setblocking(False)
-        yield sender, receivers
-    finally:
-        sender.close()
-        for r in receivers:
-            r.close()
+from .helpers import Sensors, client, collect, loopback, run, serving
 
 
 def test_the_process_sends_every_frame_from_the_servers_port_counted_and_timed():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import socket
 import subprocess
@@ -19,7 +18,8 @@ from hanim_tools.marg import sim
 from hanim_tools.mutup import datagrams as D
 from hanim_tools.mutup.server import MutupServer
 
-from .helpers import BIN, Frames, Process, Sensors, client, collect, free_ports, make_config, run, serving, until
+from .helpers import (BIN, Frames, Process, Sensors, client, collect, free_ports, loopback, make_config, run,
+                      serving, until)
 
 
 @pytest.mark.parametrize("layout", ["sensor", "compact"])
@@ -216,7 +216,7 @@ def test_multicast_transport():
 def test_fanout_reaches_every_address(batched):
     from hanim_tools.mutup.fanout import Fanout
 
-    with _loopback(40) as (sender, receivers):
+    with loopback(40) as (sender, receivers):
         fan = Fanout(sender)
         fan.enabled = fan.enabled and batched
         addrs = [r.getsockname() for r in receivers]
@@ -225,23 +225,6 @@ def test_fanout_reaches_every_address(batched):
             assert fan.send(data, addrs) == (40, 0)
             assert all(r.recv(4096) == data for r in receivers)
         assert fan.send(b"x", []) == (0, 0)
-
-
-@contextlib.contextmanager
-def _loopback(n: int):
-    """A non-blocking sender and ``n`` bound receivers (2 s timeouts) on loopback, closed after."""
-    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        for r in receivers:
-            r.bind(("127.0.0.1", 0))
-            r.settimeout(2)
-        sender.setblocking(False)
-        yield sender, receivers
-    finally:
-        sender.close()
-        for r in receivers:
-            r.close()
 
 
 def test_any_skeleton_streams_end_to_end():
@@ -279,7 +262,7 @@ def test_the_data_plane_thread_sends_every_frame_and_skips_the_old_when_behind()
     sending seconds-old poses."""
     from hanim_tools.mutup import fanout
 
-    with _loopback(5) as (sender, receivers):
+    with loopback(5) as (sender, receivers):
         addrs = tuple(r.getsockname() for r in receivers)
         plane = fanout.FanoutThread(sender)
         stamps = []
