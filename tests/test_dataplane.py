@@ -44,8 +44,9 @@ def test_the_process_sends_to_ipv6_addresses_and_to_lists_past_one_sendmmsg():
     with loopback(3, socket.AF_INET6) as (sender, receivers):
         addrs = tuple(r.getsockname() for r in receivers)
         plane = DP.FanoutProcess(sender)
-        plane.submit((b"six",), addrs)
-        assert [r.recv(64) for r in receivers] == [b"six"] * 3
+        big = bytes(range(256)) * 24  # 6,144 bytes: a frame past the sender's first buffer (a skeleton of many joints)
+        plane.submit((b"six", big), addrs)
+        assert [(r.recv(64), r.recv(8192)) for r in receivers] == [(b"six", big)] * 3
         plane.close()
     with loopback(1) as (sender, (r,)):
         # 1,500 destinations (two sendmmsg calls of at most 1,024): one real receiver among closed ports

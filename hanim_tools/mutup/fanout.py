@@ -158,7 +158,7 @@ class Fanout:
         """Send ``data`` to every address; returns (sent, dropped)."""
         if not addrs:
             return 0, 0
-        if self.enabled and len(data) <= len(self._buf):
+        if self.enabled:
             try:
                 kept = self._batches.get(id(addrs))
                 if kept is None or kept[0] is not addrs:
@@ -180,7 +180,10 @@ class Fanout:
         return sent, dropped
 
     def send_batch(self, data: bytes, batch: Batch) -> tuple[int, int]:
-        """Send ``data`` (at most the buffer's size) to every destination of ``batch``: (sent, dropped)."""
+        """Send ``data`` to every destination of ``batch``: (sent, dropped)."""
+        if len(data) > len(self._buf):  # a larger frame (a skeleton of many joints): a larger buffer
+            self._buf = ctypes.create_string_buffer(len(data))
+            self._iov.iov_base = ctypes.addressof(self._buf)
         ctypes.memmove(self._buf, data, len(data))
         self._iov.iov_len = len(data)
         fd = self.sock.fileno()
