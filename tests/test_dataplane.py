@@ -33,6 +33,8 @@ def test_the_process_sends_every_frame_from_the_servers_port_counted_and_timed()
             plane.close()
         assert plane.process.returncode == 0
         assert plane.counts() == (6 * 2 + 2, 0)
+        plane.close()  # again: nothing more to do
+        assert plane.counts() == (0, 0)
         assert stamps == [(b"one", b"two"), (b"three",)]
         for r in receivers[2:]:
             r.settimeout(0.05)

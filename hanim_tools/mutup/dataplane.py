@@ -193,7 +193,7 @@ class FanoutProcess:
             self._writer_loop = None
 
     def _read_back(self) -> None:
-        while True:
+        while self._out >= 0:
             try:
                 data = os.read(self._out, 1 << 16)
             except BlockingIOError:
@@ -230,6 +230,8 @@ class FanoutProcess:
 
     def close(self, timeout: float = 5.0) -> None:
         """Send what is queued, end the process (killed after ``timeout`` seconds) and read its last counts."""
+        if self._in < 0:
+            return
         if self._fallback is not None:
             self._fallback.close()
         self._stop_writer()
@@ -254,6 +256,7 @@ class FanoutProcess:
         self._read_back()
         os.close(self._in)
         os.close(self._out)
+        self._in = self._out = -1
 
 
 class DataPlane:
