@@ -26,7 +26,6 @@ from hanim_tools.mutup.core import (
     ServerConfig,
     ServerCore,
 )
-from hanim_tools.mutup.links import SILENT_AFTER
 
 REC = sim.simulate(sim.builtin_motion("arm-raise"), duration=2.0)
 
@@ -93,28 +92,24 @@ def test_admission_the_pool_the_limits_and_drops():
     actions = third.send(0.3)
     assert any(isinstance(x, E.Refused) and x.code == "busy" for x in third.events)
     assert Close(third.session, "too many clients from 10.0.0.1 (limit 1)") in actions
-    # the pre-login pool, per address and in all: when either is full, the oldest member silent for
-    # SILENT_AFTER makes room; while none has been, the newcomer is told to wait (its hello may be on the way)
+    # the pre-login pool, per address and in all: when either is full, the oldest silent member makes room
     p1, p2 = Peer(c, 1.0, "10.0.0.9"), Peer(c, 1.1, "10.0.0.9")
-    session, refused = c.accept("10.0.0.9", 1.2)
-    assert not c.has(session) and b"too many connections logging in" in refused[0].data
-    assert c.has(p1.session) and c.stats.pending_evicted == 0
-    p5 = Peer(c, 1.0 + SILENT_AFTER + 0.1, "10.0.0.9")
+    p5 = Peer(c, 1.2, "10.0.0.9")
     assert not c.has(p1.session) and c.has(p2.session) and c.has(p5.session) and c.stats.pending_evicted == 1
-    p3 = Peer(c, 1.7, "10.0.0.8")
-    p4 = Peer(c, 1.8, "10.0.0.7")  # the pool of three was full: p2, the oldest silent one, goes
+    p3 = Peer(c, 1.3, "10.0.0.8")
+    p4 = Peer(c, 1.4, "10.0.0.7")  # the pool of three was full: p2, the oldest silent one, goes
     assert not c.has(p2.session) and c.has(p4.session) and c.stats.pending_evicted == 2
     # members that said hello and still talk are not dropped for a newcomer: it is refused
     for p in (p3, p4, p5):
-        p.send(1.9)
-    session, refused = c.accept("10.0.0.6", 2.0)
+        p.send(1.5)
+    session, refused = c.accept("10.0.0.6", 1.6)
     assert not c.has(session) and refused == [Refuse(session, refused[0].data)]
     assert b"pre-login pool full" in refused[0].data
     # ... one welcomed that has said nothing for a second does make room
-    p6 = Peer(c, 3.0, "10.0.0.6")
+    p6 = Peer(c, 2.6, "10.0.0.6")
     assert c.has(p6.session) and c.stats.pending_evicted == 3
     # a silent pre-login connection times out at its login deadline
-    assert c.expire(p6.session, 3.0 + c.cfg.login_timeout + 0.01)[-1] == Close(p6.session, "handshake timeout")
+    assert c.expire(p6.session, 2.6 + c.cfg.login_timeout + 0.01)[-1] == Close(p6.session, "handshake timeout")
     # hellos that never prove hold no slot: the streaming clients are counted
     for p in list(c.links._clients.values()):
         if not p.logged_in:

@@ -139,9 +139,7 @@ def test_the_pre_login_pool_keeps_a_real_client_getting_in():
 
     times, stats = run(main())
     assert max(times) < 1.0, times
-    # the hogs past their per-address cap were told to wait: their own fresh connections (silent for less
-    # than SILENT_AFTER) were not dropped for them
-    assert stats.busy > 0
+    assert stats.pending_evicted > 0  # the hogs, silent, made room for newcomers past their per-address cap
 
 
 async def tcp_streaming(port: int, name: str = "reader"):

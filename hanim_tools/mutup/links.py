@@ -26,7 +26,7 @@ __all__ = ["ClientLinks", "Client"]
 log = logging.getLogger("hanim_tools.mutup.server")
 
 _REQUESTS = (E.StatusRequest, E.ResetRequest, E.AssignRequest)
-SILENT_AFTER = 0.5  # seconds a connection logging in may say nothing before a newcomer may take its place
+SILENT_AFTER = 0.5  # seconds a welcomed connection may say nothing before a newcomer may take its place
 
 
 class Client:
@@ -173,13 +173,15 @@ class ClientLinks:
     @staticmethod
     def _evictable(pool: list, now: float):
         """Of connections still logging in, the one to drop for a newcomer (None: none may go, and the
-        newcomer is told to wait): the oldest that has said nothing for :data:`SILENT_AFTER` seconds
-        since its challenge, or since its welcome. Evicting the silent at once made a crowd of 1,000
-        on a slow machine thrash: each newcomer dropped one whose hello was on its way, and 162 of
-        1,000 got in, told to wait 31,628 times."""
-        silent = [cl for cl in pool if cl.conn.state in (P.State.CHALLENGED, P.State.WELCOMED)
-                  and now - cl.conn.last_heard > SILENT_AFTER]
-        return min(silent, key=lambda cl: cl.conn.created) if silent else None
+        newcomer is told to wait): the oldest that has said nothing since its challenge, else the oldest
+        welcomed one silent for :data:`SILENT_AFTER`. (Sparing the silent for half a second too let a
+        flood of silent connections keep a real client out past 2 s on a busy machine; what had made a
+        crowd thrash was its clients coming back every 0.2 s when told to wait.)"""
+        silent = [cl for cl in pool if cl.conn.state is P.State.CHALLENGED]
+        if silent:
+            return min(silent, key=lambda cl: cl.conn.created)
+        stalled = [cl for cl in pool if cl.conn.state is P.State.WELCOMED and now - cl.conn.last_heard > SILENT_AFTER]
+        return min(stalled, key=lambda cl: cl.conn.created) if stalled else None
 
     def deadline(self, session: int) -> float:
         client = self._clients.get(session)
