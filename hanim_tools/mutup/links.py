@@ -85,7 +85,6 @@ class ClientLinks:
         self.timeouts = P.Timeouts(login=c.login_timeout, handshake=c.handshake_timeout, keepalive=c.keepalive,
                                    pong=c.pong_timeout, client=c.client_timeout)
         self._clients: dict[int, Client] = {}
-        self._pending_by_ip: dict[str, int] = {}
         self._pending: dict[int, Client] = {}  # the connections still logging in, oldest first
         # the clients holding a slot (their data address proven), in all and by address: counted, not
         # searched, so that the 10,000th login costs what the first did
@@ -162,7 +161,6 @@ class ClientLinks:
         client = Client(conn, peer, cfg.status_rate)
         self._clients[conn.session] = client
         self._pending[conn.session] = client
-        self._pending_by_ip[peer] = self._pending_by_ip.get(peer, 0) + 1
         self.stats.clients_total += 1
         return conn.session, out + self._flush(client)
 
@@ -331,11 +329,6 @@ class ClientLinks:
 
     def _unpend(self, client: Client) -> None:
         self._pending.pop(client.conn.session, None)
-        n = self._pending_by_ip.get(client.peer, 0) - 1
-        if n > 0:
-            self._pending_by_ip[client.peer] = n
-        else:
-            self._pending_by_ip.pop(client.peer, None)
 
     # -- data links -----------------------------------------------------------------------------------
     def datagram(self, data: bytes, addr: tuple, now: float) -> list:
