@@ -116,7 +116,7 @@ def test_a_data_plane_whose_process_ends_sends_from_a_thread_again(caplog):
 def test_auto_moves_to_a_process_once_a_performer_has_enough_clients():
     with loopback(4) as (sender, receivers):
         addrs = tuple(r.getsockname() for r in receivers)
-        plane = DP.DataPlane(sender, mode="auto", process_at=4)
+        plane = DP.DataPlane(sender, None, "auto", process_at=4)
         plane.submit((b"few",), addrs[:3])
         assert not plane.in_process
         assert [r.recv(64) for r in receivers[:3]] == [b"few"] * 3
@@ -126,7 +126,7 @@ def test_auto_moves_to_a_process_once_a_performer_has_enough_clients():
         plane.close()
         assert plane.counts() == (7, 0)
     with pytest.raises(ValueError, match="one of auto, thread, process"):
-        DP.DataPlane(sender, mode="fast")
+        DP.DataPlane(sender, None, "fast", process_at=4)
 
 
 def test_a_server_with_its_data_plane_in_a_process_streams_to_its_clients():

@@ -2,10 +2,11 @@
 
 A small server sends from a thread of its own (:class:`~.fanout.FanoutThread`): cheap, and nothing on
 the event loop holds a frame back, but the thread and the loop share one interpreter lock, so what the
-loop's Python does while a frame is being sent (a thousand clients' pings, the intake) makes the frame
-wait for the lock: at 1,000 clients its tail was ten times its median. From :data:`PROCESS_AT` clients
-of a performer (``"auto"``, the default), or always (``"process"``), the frames go from a process of its
-own instead (:class:`FanoutProcess`): it holds the same UDP socket (passed to it when it starts), so
+loop's Python does while a frame is being sent (thousands of clients' pings, the intake) makes the
+sender wait for the lock between its system calls: at 5,000 and 10,000 clients the thread handed the
+kernel 0.54-0.57 times the datagrams a second that a process did. From ``ServerConfig.data_plane_process_at``
+clients of a performer (``"auto"``, the default), or always (``"process"``), the frames go from a process
+of its own instead (:class:`FanoutProcess`): it holds the same UDP socket (passed to it when it starts), so
 clients see the frames come from the server's data port as before; the loop writes each performer's
 frames once into a pipe, and the list of its followers only when it changes. The process sends with
 ``sendmmsg`` and its own interpreter; nothing the server does can delay it but the machine.
@@ -40,12 +41,11 @@ from pathlib import Path
 
 from hanim_tools.mutup.fanout import Fanout, FanoutThread, behind
 
-__all__ = ["DataPlane", "FanoutProcess", "PROCESS_AT", "MODES"]
+__all__ = ["DataPlane", "FanoutProcess", "MODES"]
 
 log = logging.getLogger(__name__)
 
 MODES = ("auto", "thread", "process")
-PROCESS_AT = 64  # clients of one performer from which "auto" sends from a process
 _HEAD = struct.Struct("<BII")  # kind, key, body length
 _TAG = struct.Struct("<QHI")  # an F record's tag, frame count and performer
 _LEN = struct.Struct("<H")
@@ -261,10 +261,10 @@ class FanoutProcess:
 
 class DataPlane:
     """The server's data plane, by ``mode`` (:data:`MODES`): a thread, a process, or (``"auto"``) the
-    thread until a performer has :data:`PROCESS_AT` clients, then a process for good."""
+    thread until a performer has ``process_at`` clients (the server's ``data_plane_process_at``), then a
+    process for good."""
 
-    def __init__(self, sock: socket.socket, multicast: tuple | None = None, mode: str = "auto",
-                 process_at: int = PROCESS_AT) -> None:
+    def __init__(self, sock: socket.socket, multicast: tuple | None, mode: str, process_at: int) -> None:
         if mode not in MODES:
             raise ValueError(f"the data plane is one of {', '.join(MODES)}, not {mode!r}")
         self._sock, self._multicast = sock, multicast
