@@ -26,7 +26,7 @@ __all__ = ["Fanout", "FanoutThread", "Batch", "sockaddr"]
 log = logging.getLogger(__name__)
 
 _BATCH = 1024
-BACKLOG = 4  # a performer's queued instants the data plane may be behind before its older ones are skipped
+BACKLOG = 8  # a performer's queued instants the data plane may be behind before its older ones are skipped
 
 
 def behind(performers: list) -> set[int]:
