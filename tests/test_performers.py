@@ -138,22 +138,24 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
         url = wait_url(view)
         with playwright() as pw:
             browser, page, console = open_viewer(pw, url, {"width": 960, "height": 720})
-            # both copies of the humanoid loaded (X_ITE loads the second as the first: seconds on a busy machine)
+            # Each phase waits on its own, so that a starved machine's failure says which one it was.
+            # Both copies of the humanoid loaded: X_ITE loads the second as the first did (seconds on a busy
+            # machine, and the suite runs three browsers on two cores).
             page.wait_for_function("window.hanimViewer.performers.names.length === 2", timeout=30000)
             names = page.evaluate("window.hanimViewer.performers.names")
             legend = page.text_content("#performers")
+            _page_waits(page, "bob's copy loaded", "!!window.hanimViewer.performers.others[1]", 60000)
             # bob's copy of the humanoid moves: its hip joint turns while walking (the angle's range as the
             # page shows it, watched frame by frame, once alice's copy has had 20 frames, until it spans
-            # 0.05 rad, or 20 s).
-            page.wait_for_function("""() => {
+            # 0.05 rad, or 30 s).
+            _page_waits(page, "bob's hip turning", """() => {
                 if (window.hanimViewer.applied <= 20) return false;
                 const copy = window.hanimViewer.performers.others[1];
-                if (!copy) return false;  // bob's copy still loading
                 const a = copy[window.hanimViewer.config.joints.indexOf('l_hip')].rotation.angle;
                 const seen = (window.bobHip = window.bobHip || { lo: a, hi: a });
                 seen.lo = Math.min(seen.lo, a);
                 seen.hi = Math.max(seen.hi, a);
-                return seen.hi - seen.lo > 0.05; }""", timeout=20000)
+                return seen.hi - seen.lo > 0.05; }""", 30000)
             hips = page.evaluate("[window.bobHip.lo, window.bobHip.hi]")
             alice_seen = page.evaluate("window.hanimViewer.applied")
             browser.close()
@@ -165,6 +167,21 @@ def test_hanim_stream_follows_one_performer_and_the_page_shows_each_side_by_side
     assert names == ["alice", "bob"] and legend == "performers, left to right: alice, bob"
     assert np.ptp(hips) > 0.05 and alice_seen > 20
     assert [c for c in console if c[0] in ("error", "pageerror")] == []
+
+
+def _page_waits(page, what: str, predicate: str, timeout_ms: int) -> None:
+    """Wait for ``predicate`` on the page; past ``timeout_ms``, fail saying what the page had seen (its frames,
+    of each performer, the copies loaded, bob's hip), not only that the time ran out."""
+    from playwright.sync_api import TimeoutError as PageTimeout
+
+    try:
+        page.wait_for_function(predicate, timeout=timeout_ms)
+    except PageTimeout:
+        seen = page.evaluate("""() => { const v = window.hanimViewer;
+            return { frames: v.frames, applied: v.applied, last_performer: v.lastFrame && v.lastFrame.performer,
+                     last_stale: v.lastFrame && v.lastFrame.stale, copies: Object.keys(v.performers.others),
+                     bob_hip: window.bobHip || null, connected: v.connected }; }""")
+        raise AssertionError(f"{what}: not within {timeout_ms / 1000:g} s; the page had {seen}") from None
 
 
 def test_a_recording_of_two_performers_exports_each(tmp_path):

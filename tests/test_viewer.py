@@ -501,6 +501,8 @@ def test_the_page_lists_an_unassigned_slimevr_tracker_and_one_click_assigns_it(t
 def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_are_named(tmp_path):
     """Six trackers' worth of sensors (lower6) walking: the page's root joint walks with the frames' root,
     the camera rig follows it (and stays when "follow" is off), and the header names the inferred joints."""
+    from playwright.sync_api import TimeoutError as PageTimeout
+
     base = free_ports(17)
     port, http = base + 15, base + 16
     cal = tmp_path / "cal.json"
@@ -529,6 +531,14 @@ def test_the_avatar_walks_over_the_grid_the_camera_follows_and_inferred_joints_a
             moved = page.evaluate("window.hanimViewer.moved")
             root = page.evaluate("window.hanimViewer.lastFrame.root")
             rig = page.evaluate("[window.hanimViewer.rig.translation.x, window.hanimViewer.rig.translation.z]")
+            # the header names the joints without a sensor, and not l_hip, which has one. Read once the last frame
+            # says so, within 10 s: beside two busy loops the suite once caught a frame in which l_hip's sensor
+            # had been a second without data (so inferred for that moment), which is the body's rule, not a fault.
+            try:
+                page.wait_for_function("""() => { const t = document.getElementById('inferred').textContent;
+                    return t.includes('l_ankle') && !t.includes('l_hip'); }""", timeout=10000)
+            except PageTimeout:
+                pass  # the assertions below say what the header held
             inferred = page.text_content("#inferred")
             page.uncheck("#follow")
             page.wait_for_function("window.hanimViewer.rig.translation.z === 0", timeout=2000)
