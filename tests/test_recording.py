@@ -306,17 +306,53 @@ def test_a_full_disk_ends_a_raw_recording_in_one_line(tmp_path):
 
 def test_a_recorder_with_a_duration_ends_when_its_time_is_up_with_no_server(tmp_path):
     """Issues 31 and 32: hanim-record --duration 2 with no server (or one that sends no frame) ran until
-    killed. Its time is up two seconds after the start when no frame has come; the refused connection is
+    killed. Its time is up ten seconds after the start when no frame has come (the first frame's wait,
+longer than its duration); the refused connection is
     named once, with the hint to start hanim-serve, not once a second."""
     from .helpers import free_ports
 
     port = free_ports(1)
     out = tmp_path / "x.mcap"
+    began = time.monotonic()
     r = subprocess.run([str(BIN / "hanim-record"), "--server", f"127.0.0.1:{port}", "-o", str(out), "--duration", "2"],
                        capture_output=True, text=True, timeout=60)
+    took = time.monotonic() - began
     assert r.returncode == 0, r.stderr
     assert "no frames arrived" in r.stderr and not out.exists()
+    assert took >= 10.0  # no frame: the duration, or the first frame's wait (10 s) if that is longer
     assert r.stderr.count("is hanim-serve running there?") == 1, r.stderr
+
+
+def test_a_short_recording_waits_for_a_server_that_lets_it_in_late(tmp_path, monkeypatch):
+    """A "--duration 2" recorder whose first frame came later than 2 s after its start (a loaded machine, a
+    server letting a crowd in) ended with nothing recorded. It now waits for its first frame up to
+    FIRST_FRAME_WAIT (10 s; 3 s here), then records its duration from that frame."""
+    import asyncio
+
+    from hanim_tools.mutup.server import MutupServer
+    from hanim_tools.recording import recorder as R
+
+    from .helpers import client, make_config, run, Sensors
+
+    monkeypatch.setattr(R, "FIRST_FRAME_WAIT", 3.0)
+    cfg, base, port = make_config(reset_delay=0)
+    out = R.PartedOutput(tmp_path / "late.mcap")
+
+    async def main():
+        rec = client(port, name="recorder")
+        job = asyncio.ensure_future(R.record_frames(rec, out, duration=0.3))
+        await asyncio.sleep(0.25)
+        await asyncio.sleep(0.25)
+        async with MutupServer(cfg, []), Sensors(base, motion="walk"):  # the server starts after the duration
+            frames = await asyncio.wait_for(job, 10)
+        await rec.close()
+        out.close()
+        return frames
+
+    frames = run(main())
+    rec = recording.read(tmp_path / "late.mcap")
+    assert frames == len(rec.frames) > 10  # 0.3 s at 100 Hz, from the first frame
+    assert (rec.frames[-1].timestamp_us - rec.frames[0].timestamp_us) / 1e6 > 0.25
 
 
 def test_ground_truth_is_read_for_the_arrays_the_clip_takes(tmp_path):

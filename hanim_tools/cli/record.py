@@ -55,7 +55,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default="hanim-record", help="client name shown by the server")
     add_secret(p, "if the server asks for one")
     p.add_argument("-o", "--output", required=True, help="the recording (.mcap)")
-    p.add_argument("--duration", type=positive, help="stop after this many seconds of recording")
+    p.add_argument("--duration", type=positive, help="stop after this many seconds of recording; with --server counted from the first "
+                   "frame (with no frame: after this long, or 10 s if that is longer)")
     p.add_argument("--split-size", type=float, metavar="MB", help="start a new file after this many MB")
     p.add_argument("--split-time", type=float, metavar="S", help="start a new file after this many seconds")
     p.add_argument("--no-reconnect", action="store_true", help="stop when the server goes away")

@@ -93,6 +93,11 @@ class PartedOutput:
             del rec
 
 
+FIRST_FRAME_WAIT = 10.0  # s a recorder with a duration waits for its first frame at least: a server busy with a
+# crowd lets a client in after seconds (1,000 in after 5-11 s, docs/benchmarks.md); a loaded test machine took
+# more than 2 s to give a "--duration 2" recorder its first frame, which then ended with nothing recorded
+
+
 def _write_failed(path, exc: OSError) -> HanimError:
     return HanimError(f"{path}: cannot write the recording: {exc.strerror or exc} (it is closed, and reads up to "
                       "its last complete chunk)")
@@ -102,8 +107,9 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
                         progress: Callable[[float, int, int, float], None] | None = None) -> int:
     """Write every frame ``client`` receives (the datagram as the server sent it), every layout and
     reset, into ``out`` until the client ends or ``duration`` seconds have been recorded (counted from the
-    first frame; when none has come ``duration`` seconds after the start, the time is up all the same:
-    no server, or one that sends nothing, never holds a recorder for ever); returns the frames written. ``progress(seconds, frames, bytes, loss %)`` is called twice a second.
+    first frame; with none ``duration`` seconds after the start, or :data:`FIRST_FRAME_WAIT` if longer,
+    the time is up all the same: no server holds a recorder for ever, and one that lets a crowd in late
+    does not end a short recording before it has begun); returns the frames written. ``progress(seconds, frames, bytes, loss %)`` is called twice a second.
 
     A :class:`~hanim_tools.mutup.client.MutupClient` hands each datagram over as it arrives
     (``on_raw``), undecoded and unqueued; any other client (a NATS subscriber) goes through its frames."""
@@ -157,7 +163,8 @@ async def record_frames(client, out: PartedOutput, *, duration: float | None = N
         while True:
             await asyncio.sleep(0.1)
             first = state["start"]
-            if time.monotonic() - (began if first is None else first) >= duration:
+            since = time.monotonic() - (began if first is None else first)
+            if since >= (max(duration, FIRST_FRAME_WAIT) if first is None else duration):
                 done.set()
                 return
 
