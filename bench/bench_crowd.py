@@ -10,8 +10,10 @@ many were told to wait (busy) on the way. Then the server is killed and started 
 ports, and the same clients, reconnecting on their own, are timed until all stream again.
 
 All the clients come from one address (loopback), so the server runs with its per-address limits
-raised to the crowd's size (one machine's clients would otherwise be held to 16 logged in); the
-pre-login pool keeps its size (64). ``--load N`` runs N busy loops beside it.
+raised to the crowd's size (one machine's clients would otherwise be held to 16 logged in, and 4
+logging in); the pre-login pool has its default size for the client limit (a quarter of it, 252 for
+1,000 clients: ``ServerConfig.pending_pool``), as a crowd from many addresses would meet it. ``--load N``
+runs N busy loops beside it.
 
 Run ``python bench/bench_crowd.py``; it rewrites its section of docs/benchmarks.md.
 """
@@ -31,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import machine, write_section  # noqa: E402
 from hanim_tools.adapters.serving import raise_file_limit  # noqa: E402
+from hanim_tools.mutup.config import ServerConfig  # noqa: E402
 from hanim_tools.processes import stop_processes  # noqa: E402
 
 BIN = Path(sys.executable).parent
@@ -78,7 +81,12 @@ def _serve(args) -> subprocess.Popen:
     return subprocess.Popen([str(BIN / "hanim-serve"), "--port", str(args.port), "--sensor-port", str(args.port + 100),
                              "--layout", "frame",
                              "--max-clients", str(args.clients + 10), "--per-address", str(args.clients + 10),
-                             "--pending-per-address", "64", "--status-interval", "3600", "-q"])
+                             "--pending-per-address", str(_pool(args)), "--status-interval", "3600", "-q"])
+
+
+def _pool(args) -> int:
+    """The pre-login pool of a server for this crowd (its default for the client limit)."""
+    return ServerConfig(max_clients=args.clients + 10).pending_pool()
 
 
 def _phase(workers: list, n: int) -> dict:
@@ -145,7 +153,8 @@ def main(argv=None) -> int:
                       f"Command: `python bench/bench_crowd.py{' --load %d' % args.load if args.load else ''}` on "
                       f"{machine()}; {args.workers} client processes of the real MutupClient, each client starting "
                       "within the first second; *in*: streaming (a server without sensors). All from one address, so the "
-                      "per-address limits are raised to the crowd; the pre-login pool keeps its 64.\n\n"
+                      f"per-address limits are raised to the crowd; the pre-login pool has its default, {_pool(args)} "
+                      "places (a quarter of the client limit).\n\n"
                       "| crowd | in | all in after | within 5 s | told to wait (busy) |\n"
                       "| --- | ---: | ---: | ---: | ---: |\n" + table + "\n\n"
                       f"Target, every client in within 5 s (the ones that wait told so and retried with backoff and "

@@ -122,6 +122,18 @@ def test_admission_the_pool_the_limits_and_drops():
     assert c.status(5.0).clients == 3
 
 
+def test_the_pre_login_pool_grows_with_the_client_limit():
+    """A crowd of 1,000 at a server for 1,010 with a pool of 64: each newcomer evicted a connection whose hello
+    was on its way (3,212 evictions in one run of bench_crowd). The pool is a quarter of the client limit now,
+    at least 64; one set on its own is kept."""
+    assert ServerConfig().pending_pool() == 64 and ServerConfig(max_clients=100).pending_pool() == 64
+    assert ServerConfig(max_clients=1000).pending_pool() == 250
+    assert ServerConfig(max_clients=1000, max_pending=10).pending_pool() == 10
+    c = core(max_clients=1000, per_address=1000, pending_per_address=1000)
+    crowd = [Peer(c, 0.001 * k, f"10.0.{k // 200}.{k % 200}") for k in range(251)]  # silent, as a crowd's in flight
+    assert [c.has(p.session) for p in crowd] == [False] + [True] * 250 and c.stats.pending_evicted == 1
+
+
 def test_frames_go_to_the_proven_addresses_of_the_followers_of_their_performer():
     c = core(performers=(PerformerSpec("alice", 8000), PerformerSpec("bob", 8020)))
     everyone = Peer(c, 0.0, port=1).stream(0.0)

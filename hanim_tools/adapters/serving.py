@@ -120,7 +120,7 @@ async def serve(cfg: ServerConfig, sources: list, stop: asyncio.Event, *, publis
     its last frame, whose last frames then leave before the clients are told goodbye); with ``publish``,
     every frame and event also goes to NATS under ``prefix``. A port that cannot be bound is a one-line
     HanimError."""
-    raise_file_limit(2 * (cfg.max_clients + cfg.max_pending) + 64)
+    raise_file_limit(2 * (cfg.max_clients + cfg.pending_pool()) + 64)
     server = MutupServer(cfg, sources)
     try:
         await server.start()

@@ -76,8 +76,8 @@ def parser() -> argparse.ArgumentParser:
                    help=f"client limit; more get a 'busy' answer (default {D.max_clients})")
     p.add_argument("--per-address", type=int, default=D.per_address,
                    help=f"client limit per client address (default {D.per_address})")
-    p.add_argument("--max-pending", type=int, default=D.max_pending,
-                   help=f"connections still logging in (their own pool, the oldest dropped when full; default {D.max_pending})")
+    p.add_argument("--max-pending", type=int, default=D.max_pending, help="connections still logging in (a pool, "
+                   "the oldest dropped when full; default 1/4 of --max-clients, at least 64)")
     p.add_argument("--pending-per-address", type=int, default=D.pending_per_address,
                    help=f"connections logging in per address (default {D.pending_per_address})")
     p.add_argument("--handshake-timeout", type=float, default=D.handshake_timeout,

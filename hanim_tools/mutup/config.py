@@ -58,7 +58,9 @@ class ServerConfig:
     parents: tuple[int, ...] = ANDY15_PARENTS
     max_clients: int = 64  # logged-in clients
     per_address: int = 16  # logged-in clients per address
-    max_pending: int = 64  # connections before login (their own pool)
+    # connections before login (their own pool); 0: a quarter of max_clients, at least 64 (pending_pool()). A
+    # crowd of 1,000 at a 64-place pool: each newcomer evicted one whose hello was on its way (3,212 evictions)
+    max_pending: int = 0
     pending_per_address: int = 4
     login_timeout: float = 2.0  # challenge to hello
     handshake_timeout: float = 5.0  # challenge to streaming
@@ -96,6 +98,11 @@ class ServerConfig:
     # clients, then a process of its own; "thread"; "process".
     data_plane: str = "auto"
     data_plane_process_at: int = 64
+
+    def pending_pool(self) -> int:
+        """The pre-login pool's places: :attr:`max_pending`, or by default a quarter of the client limit,
+        at least 64 (a server for 1,000 clients lets 250 log in at once; the default 64 one, 64)."""
+        return self.max_pending if self.max_pending > 0 else max(64, self.max_clients // 4)
 
     @property
     def n_sensors(self) -> int:

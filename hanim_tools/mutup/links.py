@@ -146,7 +146,7 @@ class ClientLinks:
         pending = list(self._pending.values())
         for pool, limit, what in (([cl for cl in pending if cl.peer == peer], cfg.pending_per_address,
                                    f"too many connections logging in from {peer}"),
-                                  (pending, cfg.max_pending, "pre-login pool full")):
+                                  (pending, cfg.pending_pool(), "pre-login pool full")):
             if len(pool) < limit:
                 continue
             victim = self._evictable(pool, now)
