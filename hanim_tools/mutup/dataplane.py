@@ -39,7 +39,7 @@ import sys
 import time
 from pathlib import Path
 
-from hanim_tools.mutup.fanout import Fanout, FanoutThread, behind
+from hanim_tools.mutup.fanout import Fanout, FanoutThread, behind, kept
 
 __all__ = ["DataPlane", "FanoutProcess", "MODES"]
 
@@ -67,7 +67,7 @@ class FanoutProcess:
         self._names = Fanout(sock)  # only to make sockaddrs
         self.on_sent = None
         self.skipped = 0
-        self._keys: dict[int, tuple] = {}  # id(targets) -> (targets, key)
+        self._keys: dict[int, tuple] = {}  # id(targets) -> (targets, key): fanout.kept
         self._next_key = 1
         self._tags: dict[int, tuple] = {}  # tag -> frames, while on_sent is set
         self._next_tag = 1
@@ -107,14 +107,7 @@ class FanoutProcess:
         if len(self._pending) > _PENDING_LIMIT:
             self._local_dropped += len(frames) * len(targets)
             return
-        kept = self._keys.get(id(targets))
-        if kept is None or kept[0] is not targets:
-            if len(self._keys) >= _KEYS:
-                del self._keys[next(iter(self._keys))]
-            kept = self._keys[id(targets)] = (targets, self._next_key)
-            self._next_key = self._next_key % 0xFFFFFFFF + 1
-            names = self._names.names(targets)
-            self._write(_HEAD.pack(ord("T"), kept[1], len(names)) + names)
+        key = kept(self._keys, targets, _KEYS, self._new_key)
         tag = 0
         if self.on_sent is not None:
             tag = self._next_tag
@@ -126,10 +119,18 @@ class FanoutProcess:
         for f in frames:
             body += (_LEN.pack(len(f)), f)
         data = b"".join(body)
-        self._write(_HEAD.pack(ord("F"), kept[1], len(data)) + data)
+        self._write(_HEAD.pack(ord("F"), key, len(data)) + data)
         if self._fallback is not None:  # the process ended on this item: the thread sends it
             self._tags.pop(tag, None)
             self._fallback.submit(frames, targets, performer)
+
+    def _new_key(self, targets) -> int:
+        """A key for a list of targets the process has not been given: its sockaddrs go to it (a T record)."""
+        key = self._next_key
+        self._next_key = key % 0xFFFFFFFF + 1
+        names = self._names.names(targets)
+        self._write(_HEAD.pack(ord("T"), key, len(names)) + names)
+        return key
 
     def _write(self, record: bytes) -> None:
         if self._fallback is not None:
@@ -308,7 +309,7 @@ class DataPlane:
         plane.on_sent = self._on_sent
         if self._plane is not None:  # the thread sends what it holds and ends; its counts are read below
             self._old = self._plane
-            self._old._queue.put(None)
+            self._old.finish()
         self._plane = plane
 
     def submit(self, frames: tuple, targets, performer: int = 0) -> None:

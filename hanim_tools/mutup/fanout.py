@@ -21,12 +21,23 @@ import threading
 import time
 from array import array
 
-__all__ = ["Fanout", "FanoutThread", "Batch", "sockaddr"]
+__all__ = ["Fanout", "FanoutThread", "Batch", "sockaddr", "kept", "behind"]
 
 log = logging.getLogger(__name__)
 
 _BATCH = 1024
 BACKLOG = 8  # a performer's queued instants the data plane may be behind before its older ones are skipped
+
+
+def kept(cache: dict, obj, limit: int, make):
+    """What ``cache`` keeps for ``obj`` (by identity: the core hands over the same tuple of targets until a
+    client comes or goes), made by ``make(obj)`` when new; at most ``limit`` kept, the oldest dropped."""
+    got = cache.get(id(obj))
+    if got is None or got[0] is not obj:
+        if len(cache) >= limit:
+            del cache[next(iter(cache))]
+        got = cache[id(obj)] = (obj, make(obj))
+    return got[1]
 
 
 def behind(performers: list) -> set[int]:
@@ -160,12 +171,8 @@ class Fanout:
             return 0, 0
         if self.enabled:
             try:
-                kept = self._batches.get(id(addrs))
-                if kept is None or kept[0] is not addrs:
-                    if len(self._batches) >= self.KEPT:
-                        del self._batches[next(iter(self._batches))]
-                    kept = self._batches[id(addrs)] = (addrs, self.batch(self.names(addrs)))
-                return self.send_batch(data, kept[1])
+                batch = kept(self._batches, addrs, self.KEPT, lambda a: self.batch(self.names(a)))
+                return self.send_batch(data, batch)
             except (OSError, ValueError, TypeError, struct.error) as exc:
                 log.warning("sendmmsg failed (%s); falling back to sendto", exc)
                 self.enabled = False
@@ -236,9 +243,13 @@ class FanoutThread:
             self._sent = self._dropped = 0
         return out
 
+    def finish(self) -> None:
+        """Send what is queued and end, without waiting for it (:meth:`close` waits)."""
+        self._queue.put(None)
+
     def close(self, timeout: float = 2.0) -> None:
         if self._thread.is_alive():
-            self._queue.put(None)
+            self.finish()
             self._thread.join(timeout)
 
     def _take(self) -> list | None:
