@@ -338,11 +338,12 @@ def test_a_short_recording_waits_for_a_server_that_lets_it_in_late(tmp_path, mon
     cfg, base, port = make_config(reset_delay=0)
     out = R.PartedOutput(tmp_path / "late.mcap")
 
+    duration = 0.2
+
     async def main():
         rec = client(port, name="recorder")
-        job = asyncio.ensure_future(R.record_frames(rec, out, duration=0.3))
-        await asyncio.sleep(0.25)
-        await asyncio.sleep(0.25)
+        job = asyncio.ensure_future(R.record_frames(rec, out, duration=duration))
+        await asyncio.sleep(duration + 0.05)  # what is tested: the duration passes with no server
         async with MutupServer(cfg, []), Sensors(base, motion="walk"):  # the server starts after the duration
             frames = await asyncio.wait_for(job, 10)
         await rec.close()
@@ -351,8 +352,8 @@ def test_a_short_recording_waits_for_a_server_that_lets_it_in_late(tmp_path, mon
 
     frames = run(main())
     rec = recording.read(tmp_path / "late.mcap")
-    assert frames == len(rec.frames) > 10  # 0.3 s at 100 Hz, from the first frame
-    assert (rec.frames[-1].timestamp_us - rec.frames[0].timestamp_us) / 1e6 > 0.25
+    assert frames == len(rec.frames) > 10  # the duration at 100 Hz (20 frames), from the first frame
+    assert (rec.frames[-1].timestamp_us - rec.frames[0].timestamp_us) / 1e6 > duration - 0.05
 
 
 def test_ground_truth_is_read_for_the_arrays_the_clip_takes(tmp_path):
