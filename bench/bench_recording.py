@@ -29,17 +29,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import machine, write_section  # noqa: E402
+from bench.bench_fanout import cpu_seconds  # noqa: E402
 from hanim_tools import quat  # noqa: E402
 from hanim_tools.recording.load import motion_humanoid  # noqa: E402
 from hanim_tools.motion.clip import Clip  # noqa: E402
 from hanim_tools.export import ExportOptions, export_clip, skeleton_of  # noqa: E402
 
 BIN = Path(sys.executable).parent
-
-
-def _cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def record_cost(seconds: float) -> dict:
@@ -63,7 +59,7 @@ def record_cost(seconds: float) -> dict:
             last = (0.0, 0.0)
             while rec.poll() is None:
                 try:
-                    peak = _cpu_seconds(rec.pid)
+                    peak = cpu_seconds(rec.pid)
                 except OSError:
                     break
                 now = time.monotonic() - t0
